@@ -1,0 +1,191 @@
+"""The environment interface, spaces, auto-reset with episode statistics, and the registry.
+
+Every per-agent array has a leading agent axis (``obs[n_agents, d_obs]``,
+``actions[n_agents]``, ``reward[n_agents]``). Environments are frozen dataclasses holding the
+*static* configuration (sizes that fix array shapes); everything that may be swept under ``vmap``
+(noise level, probabilities) lives in a ``flax.struct`` ``EnvParams`` pytree.
+
+``step`` returns ``terminated`` and ``truncated`` separately: bootstrapping differs at a time
+limit. ``info["metrics"]`` holds per-step scalars whose sum over an episode is an episode metric
+(the env emits e.g. ``capture = 1`` on the step of a capture); ``AutoReset`` accumulates them.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import inspect
+from typing import Any, Callable, Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from pse_jax.symmetry import Group
+
+# ----------------------------------------------------------------------------------------------
+# Spaces
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Discrete:
+    n: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    low: float
+    high: float
+    shape: Tuple[int, ...]
+
+
+# ----------------------------------------------------------------------------------------------
+# Interface
+# ----------------------------------------------------------------------------------------------
+
+
+class Environment(abc.ABC):
+    """A cooperative multi-agent environment as pure functions of an explicit state."""
+
+    n_agents: int
+    obs_dim: int
+    state_dim: int
+    action_space: Discrete | Box
+    metric_names: Tuple[str, ...] = ()
+    # The metric whose episode mean is the task's headline number (capture rate, ...).
+    task_metric: str = ""
+
+    @abc.abstractmethod
+    def default_params(self) -> Any: ...
+
+    @abc.abstractmethod
+    def reset(self, key: jax.Array, params: Any) -> Tuple[jax.Array, Any]: ...
+
+    @abc.abstractmethod
+    def step(self, key: jax.Array, state: Any, actions: jax.Array, params: Any):
+        """-> ``(obs, state, reward[n], terminated, truncated, info)``."""
+
+    @abc.abstractmethod
+    def global_state(self, state: Any) -> jax.Array: ...
+
+    @abc.abstractmethod
+    def group(self, name: str | None = None) -> Group: ...
+
+    @abc.abstractmethod
+    def transform_state(self, state: Any, group: Group, g: jax.Array) -> Any:
+        """The env state moved by element ``g`` (an index into ``group``)."""
+
+    def observe(self, state: Any) -> jax.Array:
+        """``obs[n_agents, d_obs]`` of a state (envs override; used by reset and step)."""
+        raise NotImplementedError
+
+
+# ----------------------------------------------------------------------------------------------
+# Auto-reset with episode statistics
+# ----------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class EpisodeStats:
+    episode_return: jax.Array  # running team return (mean over agents) of the current episode
+    episode_length: jax.Array
+    metrics: Dict[str, jax.Array]
+
+
+@struct.dataclass
+class AutoResetState:
+    env_state: Any
+    stats: EpisodeStats
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoReset:
+    """Resets an episode as soon as it ends and reports the finished episode's statistics.
+
+    ``info`` gains ``final_obs`` and ``final_global_state`` (of the state reached by the step,
+    before any reset: needed to bootstrap at a time limit), ``done``, and ``episode`` — the
+    finished episode's return, length and summed metrics, valid where ``done`` is true.
+    """
+
+    env: Environment
+
+    def reset(self, key, params):
+        obs, state = self.env.reset(key, params)
+        return obs, AutoResetState(state, self._zero_stats())
+
+    def _zero_stats(self):
+        return EpisodeStats(
+            episode_return=jnp.zeros((), jnp.float32),
+            episode_length=jnp.zeros((), jnp.int32),
+            metrics={k: jnp.zeros((), jnp.float32) for k in self.env.metric_names},
+        )
+
+    def step(self, key, state: AutoResetState, actions, params):
+        key_step, key_reset = jax.random.split(key)
+        obs, env_state, reward, terminated, truncated, info = self.env.step(
+            key_step, state.env_state, actions, params
+        )
+        done = jnp.logical_or(terminated, truncated)
+        stats = EpisodeStats(
+            episode_return=state.stats.episode_return + reward.mean(),
+            episode_length=state.stats.episode_length + 1,
+            metrics={k: state.stats.metrics[k] + info["metrics"][k] for k in self.env.metric_names},
+        )
+        reset_obs, reset_state = self.env.reset(key_reset, params)
+        final_global_state = self.env.global_state(env_state)
+        new_obs = jnp.where(done, reset_obs, obs)
+        new_env_state = jax.tree_util.tree_map(lambda r, s: jnp.where(done, r, s), reset_state, env_state)
+        new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
+        out_info = {
+            "final_obs": obs,
+            "final_global_state": final_global_state,
+            "done": done,
+            "episode": stats,
+        }
+        return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
+
+    def global_state(self, state: AutoResetState):
+        return self.env.global_state(state.env_state)
+
+
+# ----------------------------------------------------------------------------------------------
+# Registry
+# ----------------------------------------------------------------------------------------------
+
+_REGISTRY: Dict[str, Callable[..., Environment]] = {}
+
+
+def register(name: str):
+    """Decorator for an env factory: ``@register("wildlife")``."""
+
+    def deco(factory):
+        if name in _REGISTRY:
+            raise ValueError(f"environment {name!r} is registered twice")
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def registered() -> Tuple[str, ...]:
+    _load_builtin()
+    return tuple(sorted(_REGISTRY))
+
+
+def make(name: str, **kwargs) -> Environment:
+    """Build a registered environment; unknown names and arguments give a clear ``ValueError``."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
+    factory = _REGISTRY[name]
+    accepted = inspect.signature(factory).parameters
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        raise ValueError(f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}")
+    return factory(**kwargs)
+
+
+def _load_builtin():
+    # Importing an env module registers it; the list is the one place that names them.
+    import envs.wildlife  # noqa: F401

@@ -1,0 +1,234 @@
+"""Wildlife monitoring: drones catch a poacher on a toroidal grid (van der Pol et al., 2021).
+
+Rules (DESIGN section 6). ``n_agents`` agents and one poacher on a ``size x size`` torus. Actions
+are stay, up, right, down, left. Agents move first; agents whose target cells coincide are sent
+back to where they were (repeated until no two agents share a cell). A capture happens when an
+agent stands on the poacher's cell while another agent is orthogonally adjacent to it; the episode
+then terminates. Otherwise the poacher moves to a uniformly random neighbour with probability
+``poacher_move_prob`` (0.8) and stays otherwise; the episode is truncated after ``max_steps``.
+
+Reward (every agent receives the team sum): ``-0.05`` per step for the team, ``+1`` for each
+agent taking part in a capture (the one on the poacher and those adjacent to it).
+
+Noise (supplement section 4.2): at level ``i`` each agent's move slips with probability
+``i / 10``, landing one cell beyond where it meant to go, which is "somewhere other than
+intended". ``slip="drift"`` (default) pushes the agent along the fixed direction
+``params.drift`` (east), like a wind or a slope: this breaks the rotation symmetry.
+``slip="uniform"`` pushes it in a uniformly random direction, which keeps the transition
+*distribution* symmetric; it is kept for comparison.
+
+Observation of agent ``i`` (all in the torus frame, wrapped offsets in ``[-(n-1)/2, (n-1)/2]``),
+linear in C4 and D4 (the rules are reflection-symmetric too):
+  * ``poacher``: offset to the poacher, a 2-D vector;
+  * ``others``: offsets to the other agents (in agent-index order), 2-D vectors;
+  * ``grid``: an egocentric ``size x size`` image of the torus centred on the agent, two
+    channels (poacher, other agents); rotations permute its cells about the centre.
+Global state: agents' and poacher's positions centred on the grid (``p - (n-1)/2``, 2-D vectors),
+absolute occupancy images (agents, poacher), and the fraction of the episode elapsed
+(invariant). The grid size must be odd so that the quarter turns map cells and wrapped offsets
+onto themselves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import Discrete, Environment, register
+from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, build_group, move_action_matrix, planar_group
+
+SLIP_MODES = ("drift", "uniform")
+MAX_NOISE = 9
+
+
+@struct.dataclass
+class WildlifeParams:
+    noise: jax.Array  # level 0..9: slip probability noise / 10
+    poacher_move_prob: jax.Array
+    drift: jax.Array  # (2,) int displacement of a drift slip
+
+
+@struct.dataclass
+class WildlifeState:
+    agents: jax.Array  # (n_agents, 2) int32 cell coordinates
+    poacher: jax.Array  # (2,) int32
+    t: jax.Array  # int32 step counter
+
+
+def make_params(noise: float = 0.0, poacher_move_prob: float = 0.8, drift=(1, 0)) -> WildlifeParams:
+    if not 0 <= noise <= MAX_NOISE:
+        raise ValueError(f"wildlife noise level must be in [0, {MAX_NOISE}], got {noise}")
+    if not 0.0 <= poacher_move_prob <= 1.0:
+        raise ValueError(f"poacher_move_prob must be in [0, 1], got {poacher_move_prob}")
+    return WildlifeParams(
+        noise=jnp.asarray(noise, jnp.float32),
+        poacher_move_prob=jnp.asarray(poacher_move_prob, jnp.float32),
+        drift=jnp.asarray(drift, jnp.int32),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class WildlifeMonitoring(Environment):
+    size: int = 7
+    n_agents: int = 3
+    max_steps: int = 100
+    slip: str = "drift"
+    noise: float = 0.0
+    group_name: str = "c4"
+
+    metric_names = ("capture",)
+    task_metric = "capture"
+
+    def __post_init__(self):
+        if self.size < 3 or self.size % 2 == 0:
+            raise ValueError(f"wildlife grid size must be odd and >= 3 (C4 acts on its cells), got {self.size}")
+        if not 2 <= self.n_agents < self.size * self.size:
+            raise ValueError(f"wildlife needs 2 <= n_agents < size^2, got {self.n_agents}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.slip not in SLIP_MODES:
+            raise ValueError(f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}")
+        make_params(self.noise)  # validates the level
+        planar_group(self.group_name)  # validates the name
+
+    # ------------------------------------------------------------------ sizes and layouts
+    @property
+    def obs_dim(self) -> int:
+        return 2 + 2 * (self.n_agents - 1) + 2 * self.size * self.size
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * self.n_agents + 2 + 2 * self.size * self.size + 1
+
+    @property
+    def action_space(self) -> Discrete:
+        return Discrete(5)
+
+    def obs_layout(self):
+        return [Vec2("poacher")] + [Vec2(f"other{j}") for j in range(self.n_agents - 1)] + [
+            Grid("grid", self.size, channels=2)
+        ]
+
+    def state_layout(self):
+        return (
+            [Vec2(f"agent{j}") for j in range(self.n_agents)]
+            + [Vec2("poacher")]
+            + [Grid("occupancy", self.size, channels=2), Invariant("time", 1)]
+        )
+
+    @functools.lru_cache(maxsize=None)
+    def group(self, name: str | None = None) -> Group:
+        return build_group(
+            name or self.group_name,
+            self.obs_layout(),
+            self.state_layout(),
+            functools.partial(move_action_matrix, MOVES_5),
+            self.obs_dim,
+            self.state_dim,
+        )
+
+    def default_params(self) -> WildlifeParams:
+        return make_params(self.noise)
+
+    # ------------------------------------------------------------------ dynamics
+    def reset(self, key, params):
+        n = self.size
+        cells = jax.random.choice(key, n * n, shape=(self.n_agents + 1,), replace=False)
+        xy = jnp.stack([cells // n, cells % n], axis=-1).astype(jnp.int32)
+        state = WildlifeState(agents=xy[:-1], poacher=xy[-1], t=jnp.zeros((), jnp.int32))
+        return self.observe(state), state
+
+    def _resolve_collisions(self, old, new):
+        def body(_, pos):
+            same = jnp.all(pos[:, None, :] == pos[None, :, :], axis=-1)
+            clash = (same.sum(axis=1) > 1)[:, None]
+            return jnp.where(clash, old, pos)
+
+        return jax.lax.fori_loop(0, self.n_agents, body, new)
+
+    def step(self, key, state: WildlifeState, actions, params: WildlifeParams):
+        n = self.size
+        k_slip, k_dir, k_pmove, k_pdir = jax.random.split(key, 4)
+        moves = jnp.asarray(MOVES_5, jnp.int32)
+        intended = moves[actions]
+        slips = jax.random.uniform(k_slip, (self.n_agents,)) < params.noise / 10.0
+        if self.slip == "drift":
+            push = jnp.broadcast_to(params.drift, intended.shape)
+        else:
+            push = moves[1 + jax.random.randint(k_dir, (self.n_agents,), 0, 4)]
+        delta = intended + jnp.where(slips[:, None], push, 0)
+        proposed = (state.agents + delta) % n
+        agents = self._resolve_collisions(state.agents, proposed)
+
+        on_poacher = jnp.all(agents == state.poacher, axis=-1)
+        off = (agents - state.poacher + n // 2) % n - n // 2
+        adjacent = jnp.abs(off).sum(axis=-1) == 1
+        captured = jnp.logical_and(on_poacher.any(), adjacent.any())
+        n_capturing = jnp.where(captured, on_poacher.sum() + adjacent.sum(), 0)
+        team_reward = -0.05 + n_capturing.astype(jnp.float32)
+
+        pmove = jax.random.uniform(k_pmove) < params.poacher_move_prob
+        pdir = moves[1 + jax.random.randint(k_pdir, (), 0, 4)]
+        poacher = jnp.where(jnp.logical_and(pmove, ~captured), (state.poacher + pdir) % n, state.poacher)
+
+        t = state.t + 1
+        new_state = WildlifeState(agents=agents, poacher=poacher, t=t)
+        terminated = captured
+        truncated = jnp.logical_and(t >= self.max_steps, ~captured)
+        reward = jnp.full((self.n_agents,), team_reward, jnp.float32)
+        info = {"metrics": {"capture": captured.astype(jnp.float32)}}
+        return self.observe(new_state), new_state, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ views
+    def _wrap(self, d):
+        n = self.size
+        return (d + n // 2) % n - n // 2
+
+    def _image(self, cells):
+        """Occupancy image ``(size*size,)`` of integer cells ``(k, 2)``."""
+        n = self.size
+        flat = cells[:, 0] * n + cells[:, 1]
+        return jnp.zeros((n * n,), jnp.float32).at[flat].add(1.0)
+
+    def observe(self, state: WildlifeState):
+        n, c = self.size, self.size // 2
+        idx = jnp.arange(self.n_agents)
+        others_idx = jnp.stack([jnp.concatenate([idx[:i], idx[i + 1 :]]) for i in range(self.n_agents)])
+
+        def one(i, oth):
+            me = state.agents[i]
+            poacher = self._wrap(state.poacher - me)
+            others = self._wrap(state.agents[oth] - me)
+            ego = lambda cells: self._image((cells + c) % n)  # noqa: E731  (centred on the agent)
+            grid = jnp.concatenate([ego(poacher[None]), ego(others)])
+            return jnp.concatenate([poacher.astype(jnp.float32), others.reshape(-1).astype(jnp.float32), grid])
+
+        return jax.vmap(one)(idx, others_idx)
+
+    def global_state(self, state: WildlifeState):
+        c = (self.size - 1) / 2.0
+        centred = jnp.concatenate([state.agents.reshape(-1), state.poacher]).astype(jnp.float32) - c
+        images = jnp.concatenate([self._image(state.agents), self._image(state.poacher[None])])
+        time = (state.t / self.max_steps).astype(jnp.float32)[None]
+        return jnp.concatenate([centred, images, time])
+
+    def transform_state(self, state: WildlifeState, group: Group, g):
+        """Rotate every position about the grid centre by element ``g``."""
+        rot = group.vec[g].astype(jnp.int32)
+        c2 = self.size - 1  # twice the centre, to stay in integers
+
+        def move(p):
+            return ((2 * p - c2) @ rot.T + c2) // 2
+
+        return state.replace(agents=move(state.agents), poacher=move(state.poacher))
+
+
+@register("wildlife")
+def make_wildlife(size=7, n_agents=3, max_steps=100, noise=0.0, slip="drift", group="c4") -> WildlifeMonitoring:
+    return WildlifeMonitoring(
+        size=int(size), n_agents=int(n_agents), max_steps=int(max_steps), slip=slip, noise=float(noise), group_name=group
+    )

@@ -1,0 +1,15 @@
+# python -m pse_jax.train env=wildlife alg=mappo pse=pse seeds=4 total_steps=2e5 ...
+defaults:
+  - env: wildlife
+  - alg: mappo
+  - pse: pse
+  - _self_
+
+seeds: 4               # trained together as a vmap axis in one compiled call
+seed: 0                # base seed; seed i uses PRNGKey(seed) split into `seeds` keys
+total_steps: 200000    # env steps per seed (rounded up to whole chunks of log_every updates)
+log_every: 5           # updates per compiled chunk: one progress/CSV/checkpoint tick each
+out: null              # run folder; default runs/<env>-<alg>-<pse>-<date>-<time>
+resume: null           # a run folder to continue (its saved config is used; total_steps may grow)
+progress: true         # show a progress bar
+compile_cache: false   # persistent XLA cache in ~/.cache/pse_jax (faster second start)

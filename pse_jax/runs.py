@@ -1,0 +1,169 @@
+"""A run folder: resolved config, per-seed metrics CSV, Orbax checkpoints, curves and summary.
+
+Layout of ``<run>/``::
+
+    config.yaml      the resolved Hydra config (what ``resume=<run>`` reloads)
+    metrics.csv      one row per seed and update
+    checkpoints/     Orbax CheckpointManager: the full learner state (seed axis kept) + config
+    curves.png       mean and spread over seeds against env steps
+    summary.json     final numbers over seeds, random-policy baseline, timings
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+METRICS_FILE = "metrics.csv"
+SUMMARY_FILE = "summary.json"
+CONFIG_FILE = "config.yaml"
+CURVES_FILE = "curves.png"
+
+
+class RunFolder:
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    # ------------------------------------------------------------------ metrics
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / METRICS_FILE
+
+    def append_metrics(self, rows: list[dict]) -> None:
+        if not rows:
+            return
+        new = not self.metrics_path.exists()
+        with open(self.metrics_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            if new:
+                writer.writeheader()
+            writer.writerows(rows)
+
+    def read_metrics(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        with open(self.metrics_path, newline="") as f:
+            return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+    def truncate_metrics(self, last_update: int) -> None:
+        """Drop rows past ``last_update`` (written after the checkpoint a resume starts from)."""
+        rows = [r for r in self.read_metrics() if r["update"] <= last_update]
+        if self.metrics_path.exists():
+            self.metrics_path.unlink()
+        self.append_metrics(rows)
+
+    # ------------------------------------------------------------------ summary
+    def write_summary(self, summary: dict) -> None:
+        with open(self.path / SUMMARY_FILE, "w") as f:
+            json.dump(summary, f, indent=2, default=float)
+
+    def read_summary(self) -> dict:
+        with open(self.path / SUMMARY_FILE) as f:
+            return json.load(f)
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_manager(self):
+        import orbax.checkpoint as ocp
+
+        options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False)
+        return ocp.CheckpointManager((self.path / "checkpoints").absolute(), options=options)
+
+    def save_checkpoint(self, manager, step: int, state: Any, config: dict) -> None:
+        import orbax.checkpoint as ocp
+
+        manager.save(
+            step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config))
+        )
+        manager.wait_until_finished()
+
+    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None):
+        """``(step, state)`` of the latest (or given) checkpoint; ``(None, None)`` when there is none."""
+        import orbax.checkpoint as ocp
+
+        step = manager.latest_step() if step is None else step
+        if step is None:
+            return None, None
+        restored = manager.restore(
+            step,
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore()),
+        )
+        return step, restored["state"]
+
+
+def _number(v: str):
+    try:
+        x = float(v)
+    except ValueError:
+        return v
+    return int(x) if x.is_integer() and "." not in v and "e" not in v.lower() else x
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation over seeds
+# ----------------------------------------------------------------------------------------------
+
+
+def per_seed(rows: Iterable[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(env_steps [U], values [S, U])`` of one metric from metrics rows."""
+    rows = list(rows)
+    seeds = sorted({int(r["seed"]) for r in rows})
+    updates = sorted({int(r["update"]) for r in rows})
+    index = {u: i for i, u in enumerate(updates)}
+    values = np.full((len(seeds), len(updates)), np.nan)
+    steps = np.zeros(len(updates))
+    for r in rows:
+        i = index[int(r["update"])]
+        values[seeds.index(int(r["seed"])), i] = float(r[key])
+        steps[i] = float(r["env_steps"])
+    return steps, values
+
+
+def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
+    """Mean over the last ``tail`` share of updates (at least one) per seed, then mean/std over seeds."""
+    _, values = per_seed(rows, key)
+    k = max(1, int(math.ceil(tail * values.shape[1])))
+    seed_means = np.nanmean(values[:, -k:], axis=1)
+    return {
+        "mean": float(np.mean(seed_means)),
+        "std": float(np.std(seed_means)),
+        "per_seed": [float(x) for x in seed_means],
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Plots
+# ----------------------------------------------------------------------------------------------
+
+
+def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str | os.PathLike, baselines=None):
+    """One panel per metric: mean over seeds with a +-1 std band, one line per run.
+
+    ``baselines``: optional ``{metric: value}`` drawn as a dashed line (the random policy).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        for label, rows in runs:
+            steps, values = per_seed(rows, key)
+            mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            (line,) = ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        if baselines and key in baselines:
+            ax.axhline(baselines[key], color="grey", linestyle="--", label="random policy")
+        ax.set_xlabel("env steps per seed")
+        ax.set_title(key.replace("_", " "))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

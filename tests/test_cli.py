@@ -1,0 +1,99 @@
+"""The CLI end to end: run folder contents, resume equals an uninterrupted run, Ctrl-C, bad input."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pse_jax.train import main
+
+TINY = ["alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=2", "seeds=2", "progress=false", "log_every=1"]
+
+
+def _rows(path):
+    with open(path / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_cli_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", "env=wildlife", "total_steps=300", f"out={out}", *TINY],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "run folder" in proc.stdout and "summary.json" in proc.stdout
+    for name in ("config.yaml", "metrics.csv", "curves.png", "summary.json", "checkpoints"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
+    for key in ("episode_return", "capture", "episode_length"):
+        assert len(summary["final"][key]["per_seed"]) == 2
+        assert key in summary["random_policy"]
+    assert summary["compile_time_s"] > 0 and summary["env_steps_per_s"] > 0
+    rows = _rows(out)
+    assert len(rows) == 2 * 3
+    assert {"seed", "update", "env_steps", "episode_return", "capture", "pg_loss", "value_loss",
+            "consistency", "consistency_weight"} <= set(rows[0])
+
+
+def test_resume_matches_uninterrupted_run(tmp_path, capsys):
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["total_steps=300", f"out={full}", *TINY]) == 0
+    assert main(["total_steps=100", f"out={part}", *TINY]) == 0
+    assert len(_rows(part)) == 2
+    assert main([f"resume={part}", "total_steps=300"]) == 0
+    a, b = _rows(full), _rows(part)
+    assert len(a) == len(b) == 6
+    for x, y in zip(a, b):
+        assert x["episode_return"] == y["episode_return"] and x["pg_loss"] == y["pg_loss"]
+
+
+def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000", f"out={out}", *TINY]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / "metrics.csv").exists():
+        time.sleep(0.5)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert f"resume={out}" in err
+    steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
+    assert steps, "no checkpoint left"
+    # the run continues from the last checkpoint, with the CSV cut back to it
+    assert main([f"resume={out}", "total_steps=" + str((max(steps) + 1) * 100)]) == 0
+    updates = [int(r["update"]) for r in _rows(out)]
+    assert sorted(set(updates)) == list(range(1, max(steps) + 2))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["env=nope"], "unknown env 'nope'"),
+        (["alg=nope"], "unknown alg 'nope'"),
+        (["pse=nope"], "unknown pse 'nope'"),
+        (["total_steps=-5"], "total_steps must be a positive"),
+        (["seeds=0"], "seeds must be a positive"),
+        (["env.noise=12"], "noise level must be in [0, 9]"),
+        (["env.size=6"], "grid size must be odd"),
+        (["env.slip=sideways"], "unknown slip mode"),
+        (["env.group=c8"], "unknown group 'c8'"),
+        (["alg.lr=fast"], "alg.lr must be float"),
+        (["pse.schedule=zigzag"], "unknown consistency schedule"),
+        (["resume=/definitely/not/here"], "cannot resume"),
+    ],
+)
+def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
+    assert main(args + [f"out={tmp_path / 'x'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,91 @@
+"""MAPPO: every PSE mode runs, seeds vmap, a tiny budget learns, checkpoints round-trip."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import core
+from pse_jax.pse import PSEConfig
+from pse_jax.runs import RunFolder
+from train.common import random_policy_metrics
+from train.mappo import MAPPOConfig, make_learner, make_train
+
+SMALL = dict(num_envs=4, rollout_len=20, update_epochs=2, num_minibatches=2, hidden=(32, 32))
+
+
+@pytest.fixture(scope="module")
+def env():
+    return core.make("wildlife")
+
+
+@pytest.mark.parametrize("mode", ["none", "da", "pse"])
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_update_runs_and_is_finite(env, mode, recurrent):
+    cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode), **SMALL)
+    learner = make_learner(cfg, env)
+    state = learner.init(jax.random.PRNGKey(0))
+    G = env.group().size
+    chex.assert_shape(state.hidden, (G if mode == "pse" else 1, 4, env.n_agents, 64 if recurrent else 1))
+    state, metrics = jax.jit(learner.update)(state)
+    assert int(state.update) == 1
+    for k in ("pg_loss", "value_loss", "entropy", "approx_kl", "grad_norm"):
+        assert np.isfinite(metrics[k]), k
+    if mode == "pse":
+        assert metrics["consistency"] > 0  # a random network is not equivariant
+    else:
+        assert metrics["consistency"] == 0
+    assert int(metrics["env_steps"]) == cfg.steps_per_update
+
+
+def test_make_train_vmaps_over_seeds(env):
+    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse"), **SMALL)
+    train = jax.jit(jax.vmap(make_train(cfg, env)))
+    state, metrics = train(jax.random.split(jax.random.PRNGKey(1), 3))
+    chex.assert_shape(metrics["pg_loss"], (3, cfg.num_updates))
+    np.testing.assert_array_equal(np.asarray(state.update), [cfg.num_updates] * 3)
+    # different seeds give different learners
+    leaves = jax.tree_util.tree_leaves(state.train.params)
+    assert not np.allclose(leaves[0][0], leaves[0][1])
+
+
+def test_pse_mappo_learns_on_a_tiny_budget(env):
+    """PSE-MAPPO beats the random policy's capture rate and time-to-capture within ~16k steps."""
+    cfg = MAPPOConfig(total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse"))
+    _, metrics = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    final_capture = float(np.mean(metrics["capture"][-3:]))
+    final_length = float(np.mean(metrics["episode_length"][-3:]))
+    assert final_capture > float(rand["capture"]) + 0.2, (final_capture, rand["capture"])
+    assert final_length < 0.6 * float(rand["episode_length"]), (final_length, rand["episode_length"])
+
+
+def test_checkpoint_round_trip_continues_identically(env, tmp_path):
+    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse"), **SMALL)
+    learner = make_learner(cfg, env)
+    init = jax.jit(jax.vmap(learner.init))
+    update = jax.jit(jax.vmap(learner.update))
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    state, _ = update(init(keys))
+
+    folder = RunFolder(tmp_path)
+    manager = folder.checkpoint_manager()
+    folder.save_checkpoint(manager, 1, state, {"note": "test"})
+    step, restored = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(init, keys))
+    assert step == 1
+    chex.assert_trees_all_equal(jax.device_get(state), jax.device_get(restored))
+
+    a, ma = update(state)
+    b, mb = update(restored)
+    chex.assert_trees_all_close(jax.device_get(a.train.params), jax.device_get(b.train.params))
+    np.testing.assert_array_equal(ma["episode_return"], mb["episode_return"])
+
+
+def test_bad_config_is_refused(env):
+    with pytest.raises(ValueError, match="total_steps"):
+        MAPPOConfig(total_steps=-1)
+    with pytest.raises(ValueError, match="chunk_len"):
+        MAPPOConfig(recurrent=True, rollout_len=25, chunk_len=10)
+    with pytest.raises(ValueError, match="pse mode"):
+        PSEConfig(mode="bogus")

@@ -1,0 +1,108 @@
+"""Pieces every algorithm shares: GAE, value normalisation, episode metrics, a random baseline."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import AutoReset, Discrete, Environment
+
+
+def gae(rewards, values, boot_values, terminated, dones, gamma: float, lam: float):
+    """Generalised advantage estimation over a time-major rollout ``[T, ...]``.
+
+    ``boot_values[t]`` is the value of the state reached by step ``t`` *before* any auto-reset, so a
+    time limit bootstraps (``terminated`` false) while a true end does not; ``dones`` (either end)
+    cuts the recursion between episodes. Returns ``(advantages, returns)``.
+    """
+    deltas = rewards + gamma * (1.0 - terminated) * boot_values - values
+
+    def body(next_adv, xs):
+        delta, done = xs
+        adv = delta + gamma * lam * (1.0 - done) * next_adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(deltas[0]), (deltas, dones.astype(deltas.dtype)), reverse=True)
+    return adv, adv + values
+
+
+@struct.dataclass
+class ValueNorm:
+    """Running mean / variance of value targets with debiasing (MAPPO's ValueNorm)."""
+
+    mean: jax.Array
+    mean_sq: jax.Array
+    debias: jax.Array
+    beta: float = struct.field(pytree_node=False, default=0.99999)
+
+    @classmethod
+    def create(cls, beta: float = 0.99999) -> "ValueNorm":
+        z = jnp.zeros((), jnp.float32)
+        return cls(mean=z, mean_sq=z, debias=z, beta=beta)
+
+    def stats(self):
+        d = jnp.maximum(self.debias, 1e-5)
+        mean = self.mean / d
+        var = jnp.maximum(self.mean_sq / d - mean**2, 1e-2)
+        return mean, jnp.sqrt(var)
+
+    def update(self, x) -> "ValueNorm":
+        b = self.beta
+        return self.replace(
+            mean=b * self.mean + (1 - b) * x.mean(),
+            mean_sq=b * self.mean_sq + (1 - b) * jnp.square(x).mean(),
+            debias=b * self.debias + (1 - b),
+        )
+
+    def normalize(self, x):
+        mean, std = self.stats()
+        return jnp.where(self.debias > 0, (x - mean) / std, x)
+
+    def denormalize(self, x):
+        mean, std = self.stats()
+        return jnp.where(self.debias > 0, x * std + mean, x)
+
+
+def episode_metrics(info, metric_names) -> dict:
+    """Means over the episodes that finished in a rollout (``nan`` when none did).
+
+    ``info["done"] [T, E]`` and ``info["episode"]`` (``EpisodeStats`` of ``AutoReset``).
+    """
+    done = info["done"].astype(jnp.float32)
+    count = done.sum()
+    ep = info["episode"]
+
+    def mean(x):
+        return jnp.where(count > 0, (x * done).sum() / jnp.maximum(count, 1.0), jnp.nan)
+
+    out = {
+        "episode_return": mean(ep.episode_return),
+        "episode_length": mean(ep.episode_length.astype(jnp.float32)),
+        "episodes": count,
+    }
+    for k in metric_names:
+        out[k] = mean(ep.metrics[k])
+    return out
+
+
+def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64, num_steps: int | None = None):
+    """Episode metrics of the uniformly random policy: the yardstick every summary reports."""
+    if not isinstance(env.action_space, Discrete):
+        raise ValueError("random_policy_metrics supports discrete actions")
+    wrapped = AutoReset(env)
+    num_steps = num_steps or 4 * getattr(env, "max_steps", 100)
+    k_reset, key = jax.random.split(key)
+    obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), env_params)
+
+    def body(carry, _):
+        state, key = carry
+        key, k_a, k_s = jax.random.split(key, 3)
+        actions = jax.random.randint(k_a, (num_envs, env.n_agents), 0, env.action_space.n)
+        _, state, _, _, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_s, num_envs), state, actions, env_params
+        )
+        return (state, key), {"done": info["done"], "episode": info["episode"]}
+
+    _, infos = jax.lax.scan(body, (state, key), None, num_steps)
+    return episode_metrics(infos, env.metric_names)

@@ -1,0 +1,333 @@
+"""MAPPO with parameter sharing and a centralised critic, with PSE fused into the update.
+
+``make_learner(cfg, env)`` gives ``init(key) -> LearnerState`` and ``update(state) ->
+(state, metrics)``: one rollout of ``num_envs x rollout_len`` steps, GAE, and
+``update_epochs x num_minibatches`` gradient steps, all one jittable function.
+``make_train(cfg, env)`` composes them into ``train(key)``, the whole run as one ``lax.scan``;
+seeds are a ``vmap`` axis of either.
+
+PSE (``cfg.pse``). Every minibatch holds whole real samples; with ``da`` or ``pse`` it is
+augmented inside the update by every group element with one ``einsum`` (observations, global
+states) and a gather (actions), giving ``|G|`` times the data:
+  * ``da`` scores the transformed sample against the behaviour probability of the *original*
+    one, ``pi(K_g a | L_g o) / pi_old(a | o)`` (supplement eq. 5) — the unstable baseline;
+  * ``pse`` uses the behaviour log-prob of the transformed sample itself,
+    ``pi_old(K_g a | L_g o)``, computed during the rollout by running the behaviour policy on the
+    transformed observation streams (for a GRU this is the only way to get the right recurrent
+    state: the transformed history has its own). It adds the consistency loss of
+    ``pse_jax.pse`` with the scheduled weight.
+
+Defaults follow supplement Table 1 (GAE 0.95, gamma 0.99, Huber delta 10, clip-norm 10, Adam eps
+1e-5, orthogonal init, value and feature normalisation, recurrent chunks of 10). Actor and critic
+are optimised by one Adam on the summed loss with one global gradient clip (Yu et al. use two
+optimisers; with equal learning rates the difference is the shared clip only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from flax.training.train_state import TrainState
+
+from envs.core import AutoReset, Discrete, Environment
+from pse_jax import pse as P
+from pse_jax.nets import Actor, Critic
+from train.common import ValueNorm, episode_metrics, gae
+
+
+@dataclasses.dataclass(frozen=True)
+class MAPPOConfig:
+    total_steps: int = 200_000  # env steps per seed (one env step moves every agent)
+    num_envs: int = 16
+    rollout_len: int = 100
+    update_epochs: int = 4
+    num_minibatches: int = 2
+    lr: float = 7e-4
+    anneal_lr: bool = False
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 1.0
+    max_grad_norm: float = 10.0
+    huber_delta: float = 10.0
+    adam_eps: float = 1e-5
+    hidden: tuple = (64, 64)
+    activation: str = "relu"
+    feature_norm: bool = True
+    value_norm: bool = True
+    recurrent: bool = False
+    gru_features: int = 64
+    chunk_len: int = 10
+    pse: P.PSEConfig = P.PSEConfig()
+
+    def __post_init__(self):
+        if self.total_steps <= 0:
+            raise ValueError(f"total_steps must be > 0, got {self.total_steps}")
+        for name in ("num_envs", "rollout_len", "update_epochs", "num_minibatches", "chunk_len"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.recurrent and self.rollout_len % self.chunk_len:
+            raise ValueError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
+        if self.activation not in ("relu", "tanh"):
+            raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.rollout_len
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, -(-self.total_steps // self.steps_per_update))
+
+    @property
+    def seq_len(self) -> int:
+        return self.chunk_len if self.recurrent else 1
+
+
+@struct.dataclass
+class LearnerState:
+    train: TrainState  # params {"actor", "critic"} and the optimiser
+    value_norm: ValueNorm
+    env_state: Any  # AutoResetState batched over envs
+    obs: jax.Array  # [E, N, d_obs]
+    starts: jax.Array  # [E] true where obs is the first of an episode
+    hidden: jax.Array  # [G', E, N, h]: G' = |G| with pse (transformed streams), else 1
+    key: jax.Array
+    update: jax.Array  # int32 number of updates done
+    env_params: Any
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # [E, N, d]
+    gstate: jax.Array  # [E, d_s]
+    action: jax.Array  # [E, N]
+    logp: jax.Array  # [G', E, N] behaviour log-prob (of each transformed stream with pse)
+    value: jax.Array  # [E, N]
+    boot_value: jax.Array  # [E, N] value of the state the step reached (pre-reset)
+    reward: jax.Array  # [E, N]
+    terminated: jax.Array  # [E]
+    done: jax.Array  # [E]
+    start: jax.Array  # [E] obs is the first of an episode
+    hidden: jax.Array  # [G', E, N, h] recurrent state before this step
+    info: Any
+
+
+class Learner(NamedTuple):
+    init: Callable
+    update: Callable
+    cfg: MAPPOConfig
+    env: Environment
+
+
+def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
+    if not isinstance(env.action_space, Discrete):
+        raise ValueError("MAPPO here supports discrete actions; continuous actions come with the formation task")
+    pcfg = cfg.pse
+    group = env.group(pcfg.group)
+    G = group.size if pcfg.augments else 1
+    streams = group.size if pcfg.mode == "pse" else 1  # behaviour streams tracked in the rollout
+    n, n_act = env.n_agents, env.action_space.n
+    wrapped = AutoReset(env)
+    env_params = env.default_params() if env_params is None else env_params
+    actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
+    critic = Critic(cfg.hidden, cfg.activation, cfg.feature_norm)
+    ids = jnp.eye(n, dtype=jnp.float32)
+    E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
+
+    def values(params, gstate):
+        """``[..., N]`` normalised values of global states ``[..., d_s]`` for every agent."""
+        gs = jnp.broadcast_to(gstate[..., None, :], gstate.shape[:-1] + (n, gstate.shape[-1]))
+        return critic.apply(params, gs, jnp.broadcast_to(ids, gs.shape[:-1] + (n,)))
+
+    def lr_schedule(count):
+        if not cfg.anneal_lr:
+            return cfg.lr
+        per_update = cfg.update_epochs * cfg.num_minibatches
+        return cfg.lr * (1.0 - jnp.minimum(count // per_update, cfg.num_updates) / cfg.num_updates)
+
+    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
+
+    def init(key) -> LearnerState:
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        h0 = actor.initial_hidden((1, E * n))
+        actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
+        critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n)))
+        train = TrainState.create(apply_fn=None, params={"actor": actor_params, "critic": critic_params}, tx=tx)
+        obs, env_state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_env, E), env_params)
+        return LearnerState(
+            train=train,
+            value_norm=ValueNorm.create(),
+            env_state=env_state,
+            obs=obs,
+            starts=jnp.ones((E,), bool),
+            hidden=actor.initial_hidden((streams, E, n)),
+            key=key,
+            update=jnp.zeros((), jnp.int32),
+            env_params=env_params,
+        )
+
+    # ------------------------------------------------------------------ rollout
+    def rollout_step(carry, _):
+        ls, params = carry
+        key, k_act, k_step = jax.random.split(ls.key, 3)
+        obs_streams = P.augment_obs(group, ls.obs) if streams > 1 else ls.obs[None]  # [S, E, N, d]
+        resets = jnp.broadcast_to(ls.starts[None, :, None], (streams, E, n))
+        hidden, logits = actor.apply(
+            params["actor"],
+            ls.hidden.reshape(streams * E * n, -1),
+            obs_streams.reshape(1, streams * E * n, -1),
+            resets.reshape(1, -1),
+        )
+        logits = logits.reshape(streams, E, n, n_act)
+        action = jax.random.categorical(k_act, logits[0])  # stream 0 is the identity element
+        stream_actions = P.augment_discrete_actions(group, action)[:streams] if streams > 1 else action[None]
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), stream_actions[..., None], axis=-1)[..., 0]
+        gstate = jax.vmap(wrapped.global_state)(ls.env_state)
+        obs, env_state, reward, term, trunc, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_step, E), ls.env_state, action, ls.env_params
+        )
+        value = ls.value_norm.denormalize(values(params["critic"], gstate))
+        boot = ls.value_norm.denormalize(values(params["critic"], info["final_global_state"]))
+        tr = Transition(
+            obs=ls.obs, gstate=gstate, action=action, logp=logp, value=value, boot_value=boot,
+            reward=reward, terminated=term, done=info["done"], start=ls.starts, hidden=ls.hidden,
+            info={"done": info["done"], "episode": info["episode"]},
+        )
+        ls = ls.replace(
+            env_state=env_state, obs=obs, starts=info["done"], key=key,
+            hidden=hidden.reshape(streams, E, n, -1),
+        )
+        return (ls, params), tr
+
+    # ------------------------------------------------------------------ loss
+    def loss_fn(params, vnorm: ValueNorm, mb, weight):
+        """``mb``: real samples ``[L, B, ...]`` (sequences of ``L`` steps), augmented here."""
+        obs, gstate, action = mb["obs"], mb["gstate"], mb["action"]
+        if G > 1:
+            obs = P.augment_obs(group, obs)  # [G, L, B, d]
+            gstate = P.augment_state(group, gstate)
+            action = P.augment_discrete_actions(group, action)
+        else:
+            obs, gstate, action = obs[None], gstate[None], action[None]
+        old_logp = mb["logp"]  # [S, L, B]
+        old_logp = jnp.broadcast_to(old_logp, (G,) + old_logp.shape[1:]) if old_logp.shape[0] != G else old_logp
+        adv = P.broadcast_group(G, mb["adv"])
+        target = P.broadcast_group(G, vnorm.normalize(mb["ret"]))
+        B = obs.shape[2]
+        _, logits = actor.apply(
+            params["actor"],
+            mb["hidden"].reshape(G * B, -1) if mb["hidden"].shape[0] == G else jnp.tile(mb["hidden"][0], (G, 1)),
+            jnp.moveaxis(obs, 0, 1).reshape(L, G * B, -1),
+            jnp.tile(mb["start"], (1, G)),
+        )
+        logits = jnp.moveaxis(logits.reshape(L, G, B, n_act), 1, 0)  # [G, L, B, A]
+        logp_all = jax.nn.log_softmax(logits)
+        logp = jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0]
+        ratio = jnp.exp(logp - old_logp)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
+        entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
+        v = critic.apply(params["critic"], gstate, jnp.broadcast_to(mb["agent"], gstate.shape[:-1] + (n,)))
+        v_loss = optax.huber_loss(v, target, delta=cfg.huber_delta).mean()
+        if pcfg.mode == "pse":
+            cons_pi = P.policy_consistency(group, logits[0], logits)
+            cons_v = P.value_consistency(v[0], v)
+        else:
+            cons_pi = cons_v = jnp.zeros(())
+        consistency = cons_pi + pcfg.value_weight * cons_v
+        total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + weight * consistency
+        stats = {
+            "pg_loss": pg, "value_loss": v_loss, "entropy": entropy,
+            "consistency": consistency, "policy_consistency": cons_pi, "value_consistency": cons_v,
+            "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
+            "clip_frac": (jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
+        }
+        return total, stats
+
+    # ------------------------------------------------------------------ update
+    def to_sequences(x, lead=0):
+        """``[..., T, E, N, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E*N, ...]``."""
+        shape = x.shape
+        pre, rest = shape[:lead], shape[lead + 3 :]
+        x = x.reshape(pre + (T // L, L, E * n) + rest)
+        x = jnp.moveaxis(x, lead + 1, lead)  # [..., L, T/L, E*N, ...]
+        return x.reshape(pre + (L, T // L * E * n) + rest)
+
+    def update(ls: LearnerState):
+        params = ls.train.params
+        (ls, _), traj = jax.lax.scan(rollout_step, (ls, params), None, T)
+        adv, ret = gae(
+            traj.reward, traj.value, traj.boot_value, traj.terminated[..., None], traj.done[..., None],
+            cfg.gamma, cfg.gae_lambda,
+        )
+        vnorm = ls.value_norm.update(ret) if cfg.value_norm else ls.value_norm
+        agents = lambda x: jnp.broadcast_to(x[..., None], x.shape + (n,))  # noqa: E731  [T,E] -> [T,E,N]
+        data = {
+            "obs": to_sequences(traj.obs),
+            "gstate": to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
+            "agent": to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
+            "action": to_sequences(traj.action),
+            "logp": to_sequences(jnp.moveaxis(traj.logp, 1, 0), lead=1),  # [S, L, B]
+            "adv": to_sequences(adv),
+            "ret": to_sequences(ret),
+            "start": to_sequences(agents(traj.start)),
+            # recurrent state at each chunk start: [S, B, h]
+            "hidden": to_sequences(jnp.moveaxis(traj.hidden, 1, 0), lead=1)[:, 0],
+        }
+        num_seqs = T // L * E * n
+        mb_size = num_seqs // cfg.num_minibatches
+        progress = ls.update.astype(jnp.float32) / cfg.num_updates
+        weight = P.consistency_weight(pcfg.schedule, pcfg.weight, pcfg.weight_end, progress)
+        seq_axis = {k: (2 if k in ("logp",) else 1) for k in data}
+        seq_axis["hidden"] = 1
+
+        def epoch(carry, _):
+            train, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
+
+            def split(x, ax):
+                x = jnp.take(x, perm, axis=ax)
+                x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
+                return jnp.moveaxis(x, ax, 0)
+
+            mbs = {k: split(v, seq_axis[k]) for k, v in data.items()}
+
+            def minibatch(train, mb):
+                grads, stats = jax.grad(loss_fn, has_aux=True)(train.params, vnorm, mb, weight)
+                stats["grad_norm"] = optax.global_norm(grads)
+                return train.apply_gradients(grads=grads), stats
+
+            train, stats = jax.lax.scan(minibatch, train, mbs)
+            return (train, key), stats
+
+        key, k_epochs = jax.random.split(ls.key)
+        (train, _), stats = jax.lax.scan(epoch, (ls.train, k_epochs), None, cfg.update_epochs)
+        ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1)
+        metrics = {k: v.mean() for k, v in stats.items()}
+        metrics.update(episode_metrics(traj.info, env.metric_names))
+        metrics["consistency_weight"] = weight
+        metrics["update"] = ls.update
+        metrics["env_steps"] = ls.update * cfg.steps_per_update
+        return ls, metrics
+
+    return Learner(init=init, update=update, cfg=cfg, env=env)
+
+
+def make_train(cfg: MAPPOConfig, env: Environment, env_params=None):
+    """One jittable ``train(key) -> (LearnerState, metrics[num_updates])``; vmap it over seeds."""
+    learner = make_learner(cfg, env, env_params)
+
+    def train(key):
+        def body(ls, _):
+            return learner.update(ls)
+
+        return jax.lax.scan(body, learner.init(key), None, cfg.num_updates)
+
+    return train
