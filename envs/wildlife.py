@@ -11,10 +11,11 @@ Reward (every agent receives the team sum): ``-0.05`` per step for the team, ``+
 agent taking part in a capture (the one on the poacher and those adjacent to it).
 
 Noise (supplement section 4.2): at level ``i`` each agent's move slips with probability
-``i / 10``, landing one cell beyond where it meant to go, which is "somewhere other than
-intended". ``slip="drift"`` (default) pushes the agent along the fixed direction
+``i / 10``: it is pushed one extra cell from the cell it meant to reach, so it lands
+"somewhere other than intended" (a push against a move cancels it: intending west and slipping
+east leaves the agent where it was). ``slip="drift"`` (default) pushes along the fixed direction
 ``params.drift`` (east), like a wind or a slope: this breaks the rotation symmetry.
-``slip="uniform"`` pushes it in a uniformly random direction, which keeps the transition
+``slip="uniform"`` pushes in a uniformly random direction, which keeps the transition
 *distribution* symmetric; it is kept for comparison.
 
 Observation of agent ``i`` (all in the torus frame, wrapped offsets in ``[-(n-1)/2, (n-1)/2]``),

@@ -15,6 +15,7 @@ import csv
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -128,7 +129,9 @@ def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
     """Mean over the last ``tail`` share of updates (at least one) per seed, then mean/std over seeds."""
     _, values = per_seed(rows, key)
     k = max(1, int(math.ceil(tail * values.shape[1])))
-    seed_means = np.nanmean(values[:, -k:], axis=1)
+    with warnings.catch_warnings():  # no episode finished in a tiny run: nan, said as such
+        warnings.simplefilter("ignore", RuntimeWarning)
+        seed_means = np.nanmean(values[:, -k:], axis=1)
     return {
         "mean": float(np.mean(seed_means)),
         "std": float(np.std(seed_means)),
@@ -155,7 +158,9 @@ def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str |
     for ax, key in zip(axes[0], keys):
         for label, rows in runs:
             steps, values = per_seed(rows, key)
-            mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
             (line,) = ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         if baselines and key in baselines:

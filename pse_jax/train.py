@@ -12,6 +12,7 @@ import datetime
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 CONF_DIR = Path(__file__).parent / "conf"
@@ -214,7 +215,9 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             folder.append_metrics(rows)
             folder.save_checkpoint(manager, int(np.asarray(state.update)[0]), state, conf)
             steps_done += seeds * chunk * steps_per_update
-            shown = {k: np.nanmean([r[k] for r in rows[-seeds:]]) for k in metric_names}
+            with warnings.catch_warnings():  # no episode finished yet in this chunk
+                warnings.simplefilter("ignore", RuntimeWarning)
+                shown = {k: np.nanmean([r[k] for r in rows[-seeds:]]) for k in metric_names}
             bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
             bar.update(chunk)
     finally:

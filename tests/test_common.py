@@ -1,0 +1,287 @@
+"""GAE, ValueNorm, AutoReset, episode metrics, the random baseline, and the recurrent actor's resets."""
+
+import types
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.core import AutoReset, AutoResetState, Box, EpisodeStats
+from envs.wildlife import WildlifeMonitoring, WildlifeState
+from pse_jax.nets import Actor, Critic
+from train.common import ValueNorm, episode_metrics, gae, random_policy_metrics
+
+# ----------------------------------------------------------------------------------------------
+# GAE
+# ----------------------------------------------------------------------------------------------
+
+
+def test_gae_hand_computed():
+    gamma, lam = 0.9, 0.8
+    # time-major [T=4, E=2]. Env 0 terminates at t=2 (its boot value 9.0 must be ignored);
+    # env 1 is truncated at t=1 (it bootstraps from the pre-reset state's value 7.0, but the
+    # recursion is cut there: t=2 belongs to the next episode).
+    rewards = [[1.0, 0.0], [2.0, 1.0], [3.0, 0.0], [4.0, 1.0]]
+    values = [[0.5, 1.0], [1.0, 2.0], [1.5, 0.5], [2.0, 1.0]]
+    boot = [[1.0, 2.0], [1.5, 7.0], [9.0, 1.0], [2.5, 3.0]]
+    term = [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0]]
+    done = [[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, 0.0]]
+
+    # plain-Python recursion:
+    #   delta_t = r_t + gamma (1 - term_t) boot_t - v_t
+    #   A_t = delta_t + gamma lam (1 - done_t) A_{t+1},  A_T = 0;  R_t = A_t + v_t
+    T, E = 4, 2
+    exp_adv = [[0.0] * E for _ in range(T)]
+    for e in range(E):
+        nxt = 0.0
+        for t in reversed(range(T)):
+            delta = rewards[t][e] + gamma * (1 - term[t][e]) * boot[t][e] - values[t][e]
+            nxt = delta + gamma * lam * (1 - done[t][e]) * nxt
+            exp_adv[t][e] = nxt
+    # worked by hand for env 0: deltas 1.4, 2.35, 1.5, 4.25 -> A = 1.4 + 0.72 * 3.43, 2.35 + 0.72 * 1.5, 1.5, 4.25
+    # env 1: deltas 0.8, 5.3, 0.4, 2.7 -> A = 0.8 + 0.72 * 5.3, 5.3, 0.4 + 0.72 * 2.7, 2.7
+    np.testing.assert_allclose(np.array(exp_adv)[:, 0], [3.8696, 3.43, 1.5, 4.25], rtol=1e-9)
+    np.testing.assert_allclose(np.array(exp_adv)[:, 1], [4.616, 5.3, 2.344, 2.7], rtol=1e-9)
+
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    adv, ret = gae(f(rewards), f(values), f(boot), f(term), jnp.asarray(done, bool), gamma, lam)
+    chex.assert_shape([adv, ret], (T, E))
+    np.testing.assert_allclose(adv, exp_adv, rtol=1e-5)
+    np.testing.assert_allclose(ret, np.array(exp_adv) + np.array(values), rtol=1e-5)
+
+
+def test_gae_lambda_one_no_ends_is_discounted_return():
+    # with lambda 1, gamma 0.5, no ends and a final bootstrap: R_0 = sum_k 0.5^k r_k + 0.5^T V_T
+    r = jnp.ones((3, 1))
+    v = jnp.zeros((3, 1))
+    boot = jnp.array([[0.0], [0.0], [8.0]])
+    z = jnp.zeros((3, 1))
+    _, ret = gae(r, v, boot, z, z, 0.5, 1.0)
+    np.testing.assert_allclose(ret[:, 0], [1 + 0.5 + 0.25 + 0.125 * 8, 1 + 0.5 + 0.25 * 8, 1 + 0.5 * 8])
+
+
+# ----------------------------------------------------------------------------------------------
+# ValueNorm
+# ----------------------------------------------------------------------------------------------
+
+
+def test_value_norm():
+    vn = ValueNorm.create()
+    x = jnp.array([1.0, 5.0, -2.0])
+    # before any update it is the identity
+    np.testing.assert_array_equal(vn.normalize(x), x)
+    np.testing.assert_array_equal(vn.denormalize(x), x)
+    # constant data: the debiased mean is the data mean despite beta close to 1
+    c = vn
+    for _ in range(10):
+        c = c.update(jnp.full((8,), 3.0))
+    mean, std = c.stats()
+    assert float(mean) == pytest.approx(3.0, rel=1e-4)
+    assert float(std) == pytest.approx(0.1, rel=1e-3)  # variance floor 1e-2
+    assert float(c.normalize(jnp.float32(3.0))) == pytest.approx(0.0, abs=1e-3)
+    np.testing.assert_allclose(c.denormalize(c.normalize(x)), x, rtol=1e-5, atol=1e-5)
+    # two-valued data: mean 2, std 1
+    d = vn
+    for _ in range(5):
+        d = d.update(jnp.array([1.0, 3.0, 1.0, 3.0]))
+    mean, std = d.stats()
+    assert float(mean) == pytest.approx(2.0, rel=1e-4)
+    assert float(std) == pytest.approx(1.0, rel=1e-3)
+    np.testing.assert_allclose(d.normalize(jnp.array([1.0, 3.0])), [-1.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(d.denormalize(d.normalize(x)), x, rtol=1e-5, atol=1e-5)
+    # tracks a shift with a fast beta
+    e = ValueNorm.create(beta=0.5)
+    for _ in range(30):
+        e = e.update(jnp.full((4,), -7.0))
+    assert float(e.stats()[0]) == pytest.approx(-7.0, rel=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# AutoReset
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    return WildlifeMonitoring(max_steps=3)
+
+
+@pytest.fixture(scope="module")
+def wrapped(short_env):
+    return AutoReset(short_env)
+
+
+@pytest.fixture(scope="module")
+def wstep(wrapped):
+    return jax.jit(wrapped.step)
+
+
+def test_auto_reset_after_truncation(short_env, wrapped, wstep):
+    env = short_env
+    params = env.default_params().replace(poacher_move_prob=jnp.float32(0.0))
+    obs0, state = wrapped.reset(jax.random.PRNGKey(0), params)
+    chex.assert_shape(obs0, (env.n_agents, env.obs_dim))
+    assert int(state.stats.episode_length) == 0
+    stay = jnp.zeros((env.n_agents,), jnp.int32)  # nobody moves, the poacher stays: no capture
+    first_state = state.env_state
+    for t in range(2):
+        obs, state, reward, term, trunc, info = wstep(jax.random.PRNGKey(10 + t), state, stay, params)
+        assert not bool(info["done"])
+        np.testing.assert_array_equal(obs, info["final_obs"])  # no reset yet
+        assert int(state.stats.episode_length) == t + 1
+        assert float(state.stats.episode_return) == pytest.approx(-0.05 * (t + 1))
+    prev = state.env_state
+    key = jax.random.PRNGKey(99)
+    obs, state, reward, term, trunc, info = wstep(key, state, stay, params)
+    assert bool(info["done"]) and bool(trunc) and not bool(term)
+    # the returned obs/state are a fresh reset drawn with the wrapper's reset key
+    key_step, key_reset = jax.random.split(key)
+    reset_obs, reset_state = env.reset(key_reset, params)
+    np.testing.assert_array_equal(obs, reset_obs)
+    np.testing.assert_array_equal(state.env_state.agents, reset_state.agents)
+    np.testing.assert_array_equal(state.env_state.poacher, reset_state.poacher)
+    assert int(state.env_state.t) == 0
+    # final_obs / final_global_state are of the state the step reached, before the reset
+    pre_obs, pre_state, *_ = env.step(key_step, prev, stay, params)
+    np.testing.assert_array_equal(info["final_obs"], pre_obs)
+    np.testing.assert_array_equal(pre_state.agents, first_state.agents)  # everyone stayed
+    np.testing.assert_allclose(info["final_global_state"], env.global_state(pre_state))
+    assert float(info["final_global_state"][-1]) == pytest.approx(1.0)  # t / max_steps = 3 / 3
+    assert not np.array_equal(info["final_obs"], obs)
+    # the finished episode's statistics, and fresh ones for the next
+    ep = info["episode"]
+    assert float(ep.episode_return) == pytest.approx(-0.15)
+    assert int(ep.episode_length) == 3
+    assert float(ep.metrics["capture"]) == 0.0
+    assert float(state.stats.episode_return) == 0.0
+    assert int(state.stats.episode_length) == 0
+    assert float(state.stats.metrics["capture"]) == 0.0
+    np.testing.assert_allclose(wrapped.global_state(state), env.global_state(reset_state))
+
+
+def test_auto_reset_after_capture(short_env, wrapped, wstep):
+    env = short_env
+    params = env.default_params()
+    s = WildlifeState(
+        agents=jnp.array([[3, 2], [4, 3], [0, 0]], jnp.int32), poacher=jnp.array([3, 3], jnp.int32), t=jnp.int32(1)
+    )
+    stats = EpisodeStats(
+        episode_return=jnp.float32(-0.05), episode_length=jnp.int32(1), metrics={"capture": jnp.float32(0.0)}
+    )
+    obs, state, reward, term, trunc, info = wstep(
+        jax.random.PRNGKey(1), AutoResetState(s, stats), jnp.array([1, 0, 0], jnp.int32), params
+    )
+    assert bool(term) and bool(info["done"])
+    np.testing.assert_allclose(reward, 1.95, rtol=1e-6)
+    ep = info["episode"]
+    assert float(ep.episode_return) == pytest.approx(-0.05 + 1.95)
+    assert int(ep.episode_length) == 2
+    assert float(ep.metrics["capture"]) == 1.0
+    assert int(state.env_state.t) == 0 and int(state.stats.episode_length) == 0
+    assert float(state.stats.metrics["capture"]) == 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Episode metrics and the random baseline
+# ----------------------------------------------------------------------------------------------
+
+
+def _info(done, ret, length, capture):
+    return {
+        "done": jnp.asarray(done, bool),
+        "episode": EpisodeStats(
+            episode_return=jnp.asarray(ret, jnp.float32),
+            episode_length=jnp.asarray(length, jnp.int32),
+            metrics={"capture": jnp.asarray(capture, jnp.float32)},
+        ),
+    }
+
+
+def test_episode_metrics_hand_case():
+    # [T=2, E=3]; the finished episodes are (0,1), (1,0), (1,2); the others hold junk running values
+    info = _info(
+        done=[[0, 1, 0], [1, 0, 1]],
+        ret=[[99.0, 2.0, 99.0], [-1.0, 99.0, 5.0]],
+        length=[[50, 10, 50], [20, 50, 30]],
+        capture=[[9.0, 1.0, 9.0], [0.0, 9.0, 1.0]],
+    )
+    m = episode_metrics(info, ("capture",))
+    assert float(m["episodes"]) == 3
+    assert float(m["episode_return"]) == pytest.approx((2.0 - 1.0 + 5.0) / 3)
+    assert float(m["episode_length"]) == pytest.approx(20.0)
+    assert float(m["capture"]) == pytest.approx(2 / 3)
+
+
+def test_episode_metrics_nan_when_none_finished():
+    info = _info(done=[[0, 0]], ret=[[1.0, 2.0]], length=[[3, 4]], capture=[[1.0, 0.0]])
+    m = episode_metrics(info, ("capture",))
+    assert float(m["episodes"]) == 0
+    for k in ("episode_return", "episode_length", "capture"):
+        assert np.isnan(float(m[k])), k
+
+
+def test_random_policy_metrics():
+    env = WildlifeMonitoring()
+    m = random_policy_metrics(env, env.default_params(), jax.random.PRNGKey(0), num_envs=16, num_steps=200)
+    assert float(m["episodes"]) > 10
+    assert 0.0 < float(m["capture"]) < 1.0
+    assert 1.0 <= float(m["episode_length"]) <= env.max_steps
+    # return = -0.05 per step + at least 2 per capture
+    assert float(m["episode_return"]) >= -0.05 * float(m["episode_length"]) + 2 * float(m["capture"]) - 1e-4
+    with pytest.raises(ValueError, match="discrete actions"):
+        random_policy_metrics(types.SimpleNamespace(action_space=Box(-1.0, 1.0, (2,))), None, jax.random.PRNGKey(0))
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+
+
+def test_recurrent_actor_resets_hidden_state():
+    """The recurrent state is zeroed where ``resets`` is true (episode ends inside a sequence)."""
+    L, B, d, k = 6, 3, 4, 3
+    actor = Actor(n_actions=5, hidden=(16,), recurrent=True, gru_features=8)
+    k_obs, k_h, k_h2, k_init = jax.random.split(jax.random.PRNGKey(0), 4)
+    obs = jax.random.normal(k_obs, (L, B, d))
+    h0 = jax.random.normal(k_h, (B, 8))
+    resets = np.zeros((L, B), bool)
+    resets[k, [0, 2]] = True  # envs 0 and 2 start a new episode at step k, env 1 does not
+    resets = jnp.asarray(resets)
+    params = actor.init(k_init, actor.initial_hidden((B,)), obs, resets)
+    apply = jax.jit(actor.apply)
+
+    h_full, logits_full = apply(params, h0, obs, resets)
+    chex.assert_shape(logits_full, (L, B, 5))
+    chex.assert_shape(h_full, (B, 8))
+
+    # a fresh sequence from step k, whatever hidden state it is handed, with a reset at its start
+    fresh_resets = resets[k:].at[0].set(True)
+    h_fresh, logits_fresh = apply(params, jax.random.normal(k_h2, (B, 8)), obs[k:], fresh_resets)
+    for b in (0, 2):
+        np.testing.assert_allclose(logits_full[k:, b], logits_fresh[:, b], atol=1e-6)
+        np.testing.assert_allclose(h_full[b], h_fresh[b], atol=1e-6)
+    # env 1 carried its state through step k: it differs from the fresh start
+    assert not np.allclose(h_full[1], h_fresh[1], atol=1e-4)
+    assert not np.allclose(logits_full[k:, 1], logits_fresh[:, 1], atol=1e-7)
+    # and before step k the initial hidden state matters (so the reset is what removes it)
+    h_zero, logits_zero = apply(params, jnp.zeros((B, 8)), obs, resets)
+    assert not np.allclose(logits_full[:k], logits_zero[:k], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(h_zero)[[0, 2]], np.asarray(h_full)[[0, 2]], atol=1e-6)
+
+
+def test_feedforward_actor_and_critic_shapes():
+    actor = Actor(n_actions=5, hidden=(8,))
+    obs = jnp.ones((2, 3, 4))
+    resets = jnp.zeros((2, 3), bool)
+    h = actor.initial_hidden((3,))
+    chex.assert_shape(h, (3, 1))
+    params = actor.init(jax.random.PRNGKey(0), h, obs, resets)
+    h2, logits = actor.apply(params, h, obs, resets)
+    chex.assert_shape(logits, (2, 3, 5))
+    np.testing.assert_array_equal(h2, h)  # the feed-forward actor passes hidden through
+    critic = Critic(hidden=(8,))
+    gs, ids = jnp.ones((2, 3, 6)), jnp.eye(3)[None].repeat(2, 0)
+    cp = critic.init(jax.random.PRNGKey(1), gs, ids)
+    chex.assert_shape(critic.apply(cp, gs, ids), (2, 3))
