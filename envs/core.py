@@ -188,4 +188,5 @@ def make(name: str, **kwargs) -> Environment:
 
 def _load_builtin():
     # Importing an env module registers it; the list is the one place that names them.
+    import envs.mpe  # noqa: F401
     import envs.wildlife  # noqa: F401

@@ -301,7 +301,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
             def minibatch(train, mb):
                 grads, stats = jax.grad(loss_fn, has_aux=True)(train.params, vnorm, mb, weight)
-                stats["grad_norm"] = optax.global_norm(grads)
+                stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                 return train.apply_gradients(grads=grads), stats
 
             train, stats = jax.lax.scan(minibatch, train, mbs)
