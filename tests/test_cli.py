@@ -43,16 +43,49 @@ def test_cli_end_to_end(tmp_path):
             "consistency", "consistency_weight"} <= set(rows[0])
 
 
-def test_resume_matches_uninterrupted_run(tmp_path, capsys):
-    full, part = tmp_path / "full", tmp_path / "part"
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    """An uninterrupted run and one stopped after one update, then resumed to the same budget."""
+    root = tmp_path_factory.mktemp("runs")
+    full, part = root / "full", root / "part"
     assert main(["total_steps=300", f"out={full}", *TINY]) == 0
     assert main(["total_steps=100", f"out={part}", *TINY]) == 0
     assert len(_rows(part)) == 2
     assert main([f"resume={part}", "total_steps=300"]) == 0
+    return full, part
+
+
+def test_resume_matches_uninterrupted_run(two_runs):
+    full, part = two_runs
     a, b = _rows(full), _rows(part)
     assert len(a) == len(b) == 6
     for x, y in zip(a, b):
         assert x["episode_return"] == y["episode_return"] and x["pg_loss"] == y["pg_loss"]
+
+
+def test_compare_draws_one_figure_and_a_table(two_runs, tmp_path, capsys):
+    from pse_jax.compare import main as compare
+
+    fig = tmp_path / "cmp.png"
+    assert compare([str(p) for p in two_runs] + ["--out", str(fig)]) == 0
+    out = capsys.readouterr().out
+    assert fig.stat().st_size > 0
+    assert "full" in out and "part" in out and "random policy" in out
+    assert compare([str(tmp_path)]) == 2  # not a run folder
+
+
+@pytest.mark.slow
+def test_default_job_learns(tmp_path):
+    """The README's first command: PSE-MAPPO on wildlife, default budget, clearly above random."""
+    out = tmp_path / "default"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", "env=wildlife", f"out={out}", "progress=false"],
+        capture_output=True, text=True, timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["final"]["capture"]["mean"] > summary["random_policy"]["capture"] + 0.3
+    assert summary["final"]["episode_length"]["mean"] < 0.3 * summary["random_policy"]["episode_length"]
 
 
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
@@ -87,6 +120,8 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["env.size=6"], "grid size must be odd"),
         (["env.slip=sideways"], "unknown slip mode"),
         (["env.group=c8"], "unknown group 'c8'"),
+        (["env=cooperative_navigation", "env.noise=-1"], "noise intensity must be >= 0"),
+        (["env=predator_prey", "env.noise_var=-2"], "noise variance must be >= 0"),
         (["alg.lr=fast"], "alg.lr must be float"),
         (["pse.schedule=zigzag"], "unknown consistency schedule"),
         (["resume=/definitely/not/here"], "cannot resume"),
