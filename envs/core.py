@@ -76,6 +76,14 @@ class Environment(abc.ABC):
     def transform_state(self, state: Any, group: Group, g: jax.Array) -> Any:
         """The env state moved by element ``g`` (an index into ``group``)."""
 
+    # Noise levels a breaking sweep visits by default (``python -m pse_jax.quantify``).
+    noise_levels: Tuple[float, ...] = ()
+
+    def noise_sweeps(self, levels):
+        """``[(label, env, stacked params)]``: the env's noise model over ``levels``, and a variant
+        that keeps the symmetry in distribution, for comparison."""
+        raise NotImplementedError(f"{type(self).__name__} declares no noise sweeps")
+
     def observe(self, state: Any) -> jax.Array:
         """``obs[n_agents, d_obs]`` of a state (envs override; used by reset and step)."""
         raise NotImplementedError
@@ -147,6 +155,11 @@ class AutoReset:
 
     def global_state(self, state: AutoResetState):
         return self.env.global_state(state.env_state)
+
+
+def stack_params(params_list):
+    """One params pytree with a leading axis from a list (a noise sweep as a ``vmap`` axis)."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *params_list)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Discrete, Environment, register
+from envs.core import Discrete, Environment, register, stack_params
 from pse_jax.symmetry import Group, Invariant, Vec2, build_group, move_action_matrix, planar_group
 
 # stay, up, down, left, right (supplement §4.1)
@@ -85,6 +85,14 @@ class ParticleWorld(Environment):
 
     def default_params(self) -> MPEParams:
         return make_params(self.noise, self.noise_mean, self.noise_var)
+
+    noise_levels = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+
+    def noise_sweeps(self, levels):
+        return [
+            ("mean = variance = m (a slope)", self, stack_params([make_params(m) for m in levels])),
+            ("zero mean, variance = m (rough, flat)", self, stack_params([make_params(0.0, 0.0, m) for m in levels])),
+        ]
 
     # ------------------------------------------------------------------ layouts and group
     def entity_names(self) -> list[str]:

@@ -34,12 +34,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.core import Discrete, Environment, register
+from envs.core import Discrete, Environment, register, stack_params
 from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, build_group, move_action_matrix, planar_group
 
 SLIP_MODES = ("drift", "uniform")
@@ -51,6 +52,14 @@ class WildlifeParams:
     noise: jax.Array  # level 0..9: slip probability noise / 10
     poacher_move_prob: jax.Array
     drift: jax.Array  # (2,) int displacement of a drift slip
+
+
+@struct.dataclass
+class WildlifeNoise:
+    slips: jax.Array  # (n_agents,) bool: the move slips
+    push_dirs: jax.Array  # (n_agents,) int32 move index of a uniform slip's push (1..4)
+    poacher_moves: jax.Array  # bool
+    poacher_dir: jax.Array  # int32 move index (1..4)
 
 
 @struct.dataclass
@@ -83,6 +92,7 @@ class WildlifeMonitoring(Environment):
 
     metric_names = ("capture",)
     task_metric = "capture"
+    noise_levels = tuple(range(MAX_NOISE + 1))
 
     def __post_init__(self):
         if self.size < 3 or self.size % 2 == 0:
@@ -135,6 +145,13 @@ class WildlifeMonitoring(Environment):
     def default_params(self) -> WildlifeParams:
         return make_params(self.noise)
 
+    def noise_sweeps(self, levels):
+        stacked = stack_params([make_params(level) for level in levels])
+        return [
+            ("drift slip (breaks C4)", dataclasses.replace(self, slip="drift"), stacked),
+            ("uniform slip (symmetric in distribution)", dataclasses.replace(self, slip="uniform"), stacked),
+        ]
+
     # ------------------------------------------------------------------ dynamics
     def reset(self, key, params):
         n = self.size
@@ -152,16 +169,59 @@ class WildlifeMonitoring(Environment):
         return jax.lax.fori_loop(0, self.n_agents, body, new)
 
     def step(self, key, state: WildlifeState, actions, params: WildlifeParams):
-        n = self.size
+        new_state, reward, terminated, truncated, info = self.transition(
+            state, actions, self.sample_noise(key, params), params
+        )
+        return self.observe(new_state), new_state, reward, terminated, truncated, info
+
+    def sample_noise(self, key, params: WildlifeParams) -> WildlifeNoise:
+        """The random part of a step: slips, their directions, the poacher's move."""
         k_slip, k_dir, k_pmove, k_pdir = jax.random.split(key, 4)
+        return WildlifeNoise(
+            slips=jax.random.uniform(k_slip, (self.n_agents,)) < params.noise / 10.0,
+            push_dirs=1 + jax.random.randint(k_dir, (self.n_agents,), 0, 4),
+            poacher_moves=jax.random.uniform(k_pmove) < params.poacher_move_prob,
+            poacher_dir=1 + jax.random.randint(k_pdir, (), 0, 4),
+        )
+
+    def noise_outcomes(self, params: WildlifeParams) -> tuple[WildlifeNoise, jax.Array]:
+        """Every outcome of ``sample_noise`` that leads somewhere different, with its probability.
+
+        Used by exact (tabular) computations: ``sum_o p_o f(transition(s, a, o))`` is the exact
+        expectation of ``f`` over the next state.
+        """
+        n = self.n_agents
+        p_slip = params.noise / 10.0
+        dirs = range(1, 5) if self.slip == "uniform" else (1,)  # a drift slip has one direction
+        per_agent = [(False, 1)] + [(True, d) for d in dirs]
+        combos = list(itertools.product(per_agent, repeat=n))
+        poacher = [(False, 1)] + [(True, d) for d in range(1, 5)]
+        slips, push, pmove, pdir, probs = [], [], [], [], []
+        for combo in combos:
+            for moves_, d in poacher:
+                slips.append([c[0] for c in combo])
+                push.append([c[1] for c in combo])
+                pmove.append(moves_)
+                pdir.append(d)
+                p_agents = jnp.prod(jnp.asarray([p_slip / len(dirs) if c[0] else 1.0 - p_slip for c in combo]))
+                p_poacher = params.poacher_move_prob / 4.0 if moves_ else 1.0 - params.poacher_move_prob
+                probs.append(p_agents * p_poacher)
+        noise = WildlifeNoise(
+            slips=jnp.asarray(slips), push_dirs=jnp.asarray(push, jnp.int32),
+            poacher_moves=jnp.asarray(pmove), poacher_dir=jnp.asarray(pdir, jnp.int32),
+        )
+        return noise, jnp.stack(probs)
+
+    def transition(self, state: WildlifeState, actions, noise: WildlifeNoise, params: WildlifeParams):
+        """The step as a deterministic function of the noise: ``(state, reward, term, trunc, info)``."""
+        n = self.size
         moves = jnp.asarray(MOVES_5, jnp.int32)
         intended = moves[actions]
-        slips = jax.random.uniform(k_slip, (self.n_agents,)) < params.noise / 10.0
         if self.slip == "drift":
             push = jnp.broadcast_to(params.drift, intended.shape)
         else:
-            push = moves[1 + jax.random.randint(k_dir, (self.n_agents,), 0, 4)]
-        delta = intended + jnp.where(slips[:, None], push, 0)
+            push = moves[noise.push_dirs]
+        delta = intended + jnp.where(noise.slips[:, None], push, 0)
         proposed = (state.agents + delta) % n
         agents = self._resolve_collisions(state.agents, proposed)
 
@@ -172,9 +232,9 @@ class WildlifeMonitoring(Environment):
         n_capturing = jnp.where(captured, on_poacher.sum() + adjacent.sum(), 0)
         team_reward = -0.05 + n_capturing.astype(jnp.float32)
 
-        pmove = jax.random.uniform(k_pmove) < params.poacher_move_prob
-        pdir = moves[1 + jax.random.randint(k_pdir, (), 0, 4)]
-        poacher = jnp.where(jnp.logical_and(pmove, ~captured), (state.poacher + pdir) % n, state.poacher)
+        pdir = moves[noise.poacher_dir]
+        moving = jnp.logical_and(noise.poacher_moves, ~captured)
+        poacher = jnp.where(moving, (state.poacher + pdir) % n, state.poacher)
 
         t = state.t + 1
         new_state = WildlifeState(agents=agents, poacher=poacher, t=t)
@@ -182,7 +242,7 @@ class WildlifeMonitoring(Environment):
         truncated = jnp.logical_and(t >= self.max_steps, ~captured)
         reward = jnp.full((self.n_agents,), team_reward, jnp.float32)
         info = {"metrics": {"capture": captured.astype(jnp.float32)}}
-        return self.observe(new_state), new_state, reward, terminated, truncated, info
+        return new_state, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ views
     def _wrap(self, d):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Sequence, Union
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -236,6 +237,11 @@ def build_group(
     state = np.stack([layout_matrix(state_layout, r) for r in rots])
     action = np.stack([np.asarray(action_matrices(r), dtype=np.float64) for r in rots])
     table, inverse = validate_group(rots, {"observation": obs, "global state": state, "action": action})
+    with jax.ensure_compile_time_eval():  # concrete arrays even when first built inside a trace
+        return _make_group(rots, obs, state, action, inverse, table, names, discrete)
+
+
+def _make_group(rots, obs, state, action, inverse, table, names, discrete) -> Group:
     return Group(
         vec=jnp.asarray(rots, jnp.float32),
         obs=jnp.asarray(obs, jnp.float32),

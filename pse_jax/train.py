@@ -15,55 +15,18 @@ import time
 import warnings
 from pathlib import Path
 
-CONF_DIR = Path(__file__).parent / "conf"
-GROUPS = ("env", "alg", "pse")
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit status 2."""
-
+from pse_jax.cli import UsageError, compose, make_env, resolve
 
 # ----------------------------------------------------------------------------------------------
 # Config
 # ----------------------------------------------------------------------------------------------
 
 
-def _options(group: str) -> list[str]:
-    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
-
-
-def compose(overrides: list[str]):
-    """The Hydra config for CLI overrides, with unknown group options caught first."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    for o in overrides:
-        key, _, value = o.partition("=")
-        if key in GROUPS and value not in _options(key):
-            raise UsageError(f"unknown {key} {value!r}: choose one of {', '.join(_options(key))}")
-    try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-            return hydra_compose(config_name="config", overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as e:
-        raise UsageError(str(e).strip().splitlines()[0]) from None
-
-
-def resolve(cfg) -> dict:
-    from omegaconf import OmegaConf
-
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
 def build(conf: dict):
     """``(env, env_params, alg_config, run options)`` from a resolved config dict; raises UsageError."""
-    from envs import core
     from pse_jax.pse import PSEConfig
     from train import algorithm
 
-    env_kw = dict(conf["env"])
-    env_name = env_kw.pop("name")
     alg_kw = dict(conf["alg"])
     alg_name = alg_kw.pop("name")
     total = conf["total_steps"]
@@ -74,9 +37,8 @@ def build(conf: dict):
         raise UsageError(f"seeds must be a positive integer, got {seeds!r}")
     if not isinstance(conf["log_every"], int) or conf["log_every"] < 1:
         raise UsageError(f"log_every must be a positive integer, got {conf['log_every']!r}")
+    env, env_params = make_env(conf["env"])
     try:
-        env = core.make(env_name, **env_kw)
-        env_params = env.default_params()
         config_cls, module = algorithm(alg_name)
         fields = {f for f in config_cls.__dataclass_fields__}
         unknown = sorted(set(alg_kw) - fields)
@@ -309,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
                     conf["progress"] = value.lower() in ("1", "true", "yes")
             run(conf, run_dir, resuming=True)
         else:
-            conf = resolve(compose(argv))
+            conf = resolve(compose(argv, "config"))
             run_dir = Path(conf["out"]) if conf.get("out") else default_run_dir(conf)
             build(conf)  # validate before touching the file system
             if (run_dir / "metrics.csv").exists():

@@ -1,0 +1,326 @@
+"""How broken is the symmetry? ``eps_hat``, ``delta_hat`` (MMD) and the Proposition-1 bound.
+
+For sampled triples ``(s, a, g)`` — states from rollouts (not only resets), actions, and
+non-identity group elements — the simulator is asked directly, through ``transform_state``:
+
+* ``eps``: the reward gap ``|R(s, a) - R(gs, ga)|``, each side the mean team reward of ``K`` steps.
+  With noisy rewards the gap of two estimates is positive even when ``R`` is invariant, so the
+  same gap between two independent estimates of ``R(s, a)`` (the noise floor) is subtracted from
+  the mean; an exactly invariant deterministic reward gives exactly zero;
+* ``delta``: the MMD between ``K`` next global states of ``(s, a)`` and ``K`` next global states of
+  ``(gs, ga)`` mapped back by ``g^-1`` (independent keys), RBF kernel with a median-heuristic
+  bandwidth. The unbiased MMD^2 estimate of each triple is averaged over triples (``mmd2``, with
+  its standard error: centred on zero when the symmetry holds in distribution); ``delta`` is the
+  root of that mean, floored at zero, and ``delta_se`` the one-sigma half-width on the same root
+  scale (``sqrt(mmd2 + se) - delta``). Averaging the roots instead would be biased upwards by the
+  estimator's noise. A permutation test of "the mean MMD^2 is zero" gives a p-value;
+* the Proposition-1 bound ``(eps + gamma * delta) / (1 - gamma)``.
+
+Caveat on the bound: Proposition 1 takes the MMD over a class of functions that contains
+``max_a' Q(., a')``; the RBF-kernel MMD is over the unit ball of the kernel's RKHS, so the value
+here is a *measure* of breaking on a comparable scale, not a certified bound. The exact check on a
+tabular instance is in ``pse_jax.tabular``.
+
+Everything is jitted and vmapped over triples; ``sweep`` vmaps over a stack of env params (noise
+levels) in one call.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs.core import AutoReset, Environment
+from pse_jax.symmetry import Group
+
+
+class Breaking(NamedTuple):
+    eps_mean: jax.Array  # mean reward gap less its sampling-noise floor, floored at 0
+    eps_max: jax.Array  # largest raw gap of one triple (noise included)
+    eps_floor: jax.Array  # mean gap between two independent estimates of the same R(s, a)
+    delta: jax.Array
+    delta_se: jax.Array
+    mmd2: jax.Array  # mean unbiased MMD^2 over triples (the permutation test's statistic)
+    mmd2_se: jax.Array
+    p_value: jax.Array
+    bound: jax.Array
+    bandwidth: jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# MMD
+# ----------------------------------------------------------------------------------------------
+
+
+def sq_dists(x, y):
+    return jnp.sum(jnp.square(x[:, None, :] - y[None, :, :]), axis=-1)
+
+
+def median_bandwidth(z):
+    """Median pairwise distance of the rows of ``z`` (the median heuristic), floored at 1e-3."""
+    n = z.shape[0]
+    i, j = jnp.triu_indices(n, k=1)
+    d = jnp.sqrt(sq_dists(z, z))[i, j]
+    return jnp.maximum(jnp.median(d), 1e-3)
+
+
+def mmd2_unbiased(x, y, bandwidth):
+    """Unbiased MMD^2 of samples ``x [m, d]`` and ``y [n, d]`` with an RBF kernel."""
+    gamma = 1.0 / (2.0 * bandwidth**2)
+    kxx = jnp.exp(-gamma * sq_dists(x, x))
+    kyy = jnp.exp(-gamma * sq_dists(y, y))
+    kxy = jnp.exp(-gamma * sq_dists(x, y))
+    m, n = x.shape[0], y.shape[0]
+    sxx = (kxx.sum() - jnp.trace(kxx)) / (m * (m - 1))
+    syy = (kyy.sum() - jnp.trace(kyy)) / (n * (n - 1))
+    return sxx + syy - 2.0 * kxy.mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampling
+# ----------------------------------------------------------------------------------------------
+
+
+def sample_states(env: Environment, params, key, num: int, horizon: int | None = None):
+    """``num`` env states visited by the uniformly random policy (a random time of each rollout)."""
+    wrapped = AutoReset(env)
+    horizon = horizon or getattr(env, "max_steps", 50)
+    k_reset, k_roll, k_pick = jax.random.split(key, 3)
+    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_reset, num), params)
+
+    def body(carry, _):
+        state, key = carry
+        key, k_a, k_s = jax.random.split(key, 3)
+        actions = jax.random.randint(k_a, (num, env.n_agents), 0, env.action_space.n)
+        _, state, *_ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(jax.random.split(k_s, num), state, actions, params)
+        return (state, key), state.env_state
+
+    _, states = jax.lax.scan(body, (state, k_roll), None, horizon)  # [T, num, ...]
+    pick = jax.random.randint(k_pick, (num,), 0, horizon)
+    return jax.tree_util.tree_map(lambda x: x[pick, jnp.arange(num)], states)
+
+
+def _next(env, params, state, actions, keys):
+    """Team rewards ``[K]`` and next global states ``[K, d]`` (before any reset) of one ``(s, a)``."""
+
+    def one(k):
+        _, nxt, reward, *_ = env.step(k, state, actions, params)
+        return reward.mean(), env.global_state(nxt)
+
+    return jax.vmap(one)(keys)
+
+
+def measure_triples(env: Environment, params, group: Group, states, actions, elements, key, samples: int):
+    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]`` and next states ``x, y [n, K, d]``.
+
+    Three independent sets of ``K`` keys: ``(s, a)`` with the first (rewards and next states
+    ``x``), ``(gs, ga)`` with the second (rewards and next states, mapped back by ``g^-1``: ``y``),
+    and ``(s, a)`` again with the third, whose reward gap to the first is the sampling noise floor.
+    """
+
+    def one(state, act, g, k):
+        keys = jax.random.split(k, 3 * samples).reshape(3, samples, -1)
+        gs = env.transform_state(state, group, g)
+        ga = group.action_perm[g][act]
+        r_x, x = _next(env, params, state, act, keys[0])
+        r_y, y_moved = _next(env, params, gs, ga, keys[1])
+        r_x2, _ = _next(env, params, state, act, keys[2])
+        y = y_moved @ group.state[group.inverse[g]].T  # map back by g^-1
+        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), x, y
+
+    keys = jax.random.split(key, actions.shape[0])
+    return jax.vmap(one)(states, actions, elements, keys)
+
+
+def measure(
+    env: Environment,
+    params,
+    key,
+    group: Group | None = None,
+    states=None,
+    actions=None,
+    num_samples: int = 128,
+    samples: int = 32,
+    num_permutations: int = 200,
+    gamma: float = 0.99,
+    bandwidth=None,
+) -> Breaking:
+    """Measure the symmetry breaking of ``env`` under ``params`` (jittable).
+
+    ``states``/``actions``: the triples' states and actions (e.g. an agent's own rollout);
+    sampled from random-policy rollouts and uniform actions when not given. ``bandwidth``: the RBF
+    bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass one
+    value to compare several noise levels on one scale).
+    """
+    group = env.group() if group is None else group
+    k_s, k_a, k_g, k_m, k_p = jax.random.split(key, 5)
+    if states is None:
+        states = sample_states(env, params, k_s, num_samples)
+    n = jax.tree_util.tree_leaves(states)[0].shape[0]
+    if actions is None:
+        actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
+    if group.size > 1:
+        elements = jax.random.randint(k_g, (n,), 1, group.size)
+    else:
+        elements = jnp.zeros((n,), jnp.int32)
+    if bandwidth is None:
+        bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
+    eps, floor, x, y = measure_triples(env, params, group, states, actions, elements, k_m, samples)
+    mmd2 = jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(x, y, bandwidth)
+    stat = mmd2.mean()
+    stat_se = mmd2.std() / jnp.sqrt(n)
+
+    def permuted(k):
+        pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
+        perms = jax.vmap(lambda kk: jax.random.permutation(kk, 2 * samples))(jax.random.split(k, n))
+        shuffled = jnp.take_along_axis(pooled, perms[..., None], axis=1)
+        return jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(shuffled[:, :samples], shuffled[:, samples:], bandwidth).mean()
+
+    null = jax.lax.map(permuted, jax.random.split(k_p, num_permutations))
+    p_value = (1.0 + jnp.sum(null >= stat)) / (num_permutations + 1.0)
+    eps_mean = jnp.maximum(eps.mean() - floor.mean(), 0.0)
+    delta = jnp.sqrt(jnp.maximum(stat, 0.0))
+    return Breaking(
+        eps_mean=eps_mean,
+        eps_max=eps.max(),
+        eps_floor=floor.mean(),
+        delta=delta,
+        delta_se=jnp.sqrt(jnp.maximum(stat + stat_se, 0.0)) - delta,
+        mmd2=stat,
+        mmd2_se=stat_se,
+        p_value=p_value,
+        bound=(eps_mean + gamma * delta) / (1.0 - gamma),
+        bandwidth=jnp.asarray(bandwidth, jnp.float32),
+    )
+
+
+def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
+    """``measure`` at several env params (a pytree with a leading level axis) in one vmapped call.
+
+    All levels share the states' bandwidth of the first level, so their deltas are on one scale.
+    """
+    first = jax.tree_util.tree_map(lambda x: x[0], stacked_params)
+    k_bw, k = jax.random.split(key)
+    if kwargs.get("bandwidth") is None:
+        states = sample_states(env, first, k_bw, kwargs.get("num_samples", 128))
+        kwargs["bandwidth"] = median_bandwidth(jax.vmap(env.global_state)(states))
+    return jax.vmap(lambda p: measure(env, p, k, **kwargs))(stacked_params)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------
+
+FIELDS = ("eps_mean", "eps_floor", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
+
+
+def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99):
+    """``[(label, {field: [levels]})]`` for each of the env's noise sweeps, one compiled call each."""
+    out = []
+    for label, sweep_env, stacked in env.noise_sweeps(levels):
+        fn = jax.jit(
+            lambda p, k, e=sweep_env: sweep(
+                e, p, k, num_samples=num_samples, samples=samples, num_permutations=permutations, gamma=gamma
+            )
+        )
+        result = jax.device_get(fn(stacked, key))
+        out.append((label, {f: [float(x) for x in getattr(result, f)] for f in FIELDS}))
+    return out
+
+
+def format_table(label: str, levels, table: dict) -> str:
+    lines = [
+        f"{label}",
+        f"  {'level':>6} {'eps':>8} {'(floor)':>8} {'delta ± se':>17} {'MMD² ± se':>19} {'p':>6} {'bound':>9}",
+    ]
+    for i, level in enumerate(levels):
+        lines.append(
+            f"  {level:>6g} {table['eps_mean'][i]:>8.4f} {table['eps_floor'][i]:>8.4f} "
+            f"{table['delta'][i]:>8.4f} ± {table['delta_se'][i]:<6.4f} "
+            f"{table['mmd2'][i]:>9.5f} ± {table['mmd2_se'][i]:<7.5f} {table['p_value'][i]:>6.3f} {table['bound'][i]:>9.3f}"
+        )
+    return "\n".join(lines)
+
+
+def plot(results, levels, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_d, ax_b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for label, table in results:
+        ax_d.errorbar(levels, table["delta"], yerr=table["delta_se"], marker="o", capsize=3, label=label)
+        ax_b.plot(levels, table["bound"], marker="o", label=label)
+    ax_d.set_title("delta (MMD of next states)")
+    ax_b.set_title("Proposition-1 bound (eps + γ delta)/(1 − γ)")
+    for ax in (ax_d, ax_b):
+        ax.set_xlabel("noise level")
+        ax.grid(alpha=0.3)
+    ax_d.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    import datetime
+    import json
+    import sys
+    import time
+    from pathlib import Path
+
+    from pse_jax.cli import UsageError, compose, make_env, resolve
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        conf = resolve(compose(argv, "quantify"))
+        env, _ = make_env(conf["env"])
+        levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)
+        if not levels:
+            raise UsageError(f"env {conf['env']['name']!r} declares no noise levels: pass levels=[...]")
+        for k in ("num_samples", "samples", "permutations"):
+            if not isinstance(conf[k], int) or conf[k] < 2:
+                raise UsageError(f"{k} must be an integer >= 2, got {conf[k]!r}")
+        if not 0 < conf["gamma"] < 1:
+            raise UsageError(f"gamma must be in (0, 1), got {conf['gamma']}")
+        try:
+            env.noise_sweeps(levels[:1])  # validates the levels (e.g. a wildlife level above 9)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(conf["out"]) if conf.get("out") else Path("quantify") / f"{conf['env']['name']}-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+    group = env.group()
+    print(
+        f"pse_jax.quantify: env={conf['env']['name']} group={group.size} elements | levels {levels} | "
+        f"{conf['num_samples']} (s, a, g) triples x {conf['samples']} next states per side, "
+        f"{conf['permutations']} permutations | gamma {conf['gamma']}",
+        flush=True,
+    )
+    t0 = time.time()
+    results = run_sweeps(
+        env, levels, jax.random.PRNGKey(conf["seed"]), conf["num_samples"], conf["samples"], conf["permutations"],
+        conf["gamma"],
+    )
+    for label, table in results:
+        print(format_table(label, levels, table))
+    print("eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, median "
+          "bandwidth of the first level); p: permutation test of MMD² = 0; bound: (eps + γ delta)/(1 − γ)")
+    with open(out / "table.json", "w") as f:
+        json.dump({"config": conf, "levels": levels, "sweeps": {label: t for label, t in results}}, f, indent=2)
+    plot(results, levels, out / "breaking.png")
+    print(f"{time.time() - t0:.0f}s | table {out / 'table.json'} | plot {out / 'breaking.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
