@@ -124,25 +124,75 @@ class PSEConfig:
     ``mode``: ``none`` (plain), ``da`` (naive augmentation: transformed samples scored against
     the original behaviour probability, supplement eq. 5), ``pse`` (augmented samples with their
     own behaviour log-probs, plus the consistency loss). ``group``: the env's group by name
-    (``None``: the env's default). ``weight``/``weight_end``/``schedule``: the consistency
-    weight and its annealing. ``value_weight``: relative weight of the value-invariance term.
+    (``None``: the env's default). ``weight``: the consistency weight — a number, annealed to
+    ``weight_end`` by ``schedule`` — or ``"adaptive"`` (see ``adaptive_trust``): the weight and
+    the share of augmented samples in the loss follow the measured symmetry breaking.
+    ``value_weight``: relative weight of the value-invariance term.
     """
 
     mode: str = "pse"
     group: str | None = None
-    weight: float = 0.1
+    weight: float | str = 0.1
     weight_end: float = 0.0
     schedule: str = "fixed"
     value_weight: float = 1.0
+    adaptive_max: float = 0.1  # adaptive: the weight at full trust (no measured breaking)
+    adaptive_scale: float = 1.0  # adaptive: relative breaking rho at which trust halves
+    remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
+    measure_samples: int = 32  # adaptive: (s, a, g) triples per measurement, K = 16 next states
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}")
-        if self.weight < 0 or self.weight_end < 0 or self.value_weight < 0:
+        if isinstance(self.weight, str):
+            if self.weight != "adaptive":
+                raise ValueError(f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}")
+            if self.mode != "pse":
+                raise ValueError("pse.weight=adaptive needs pse=pse (the consistency loss)")
+        elif self.weight < 0:
             raise ValueError("consistency weights must be >= 0")
+        if self.weight_end < 0 or self.value_weight < 0 or self.adaptive_max < 0:
+            raise ValueError("consistency weights must be >= 0")
+        if self.adaptive_scale <= 0 or self.remeasure_every < 1 or self.measure_samples < 2:
+            raise ValueError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
 
     @property
     def augments(self) -> bool:
         return self.mode in ("da", "pse")
+
+    @property
+    def adaptive(self) -> bool:
+        return self.weight == "adaptive"
+
+    def weight_at(self, progress, trust):
+        """The consistency weight at training ``progress`` for the current ``trust`` in [0, 1].
+
+        Fixed weights follow ``schedule``. Adaptive: ``adaptive_max * trust``, annealed to zero by
+        ``schedule`` (cosine when ``schedule`` is ``fixed``): the symmetry prior helps most early,
+        and late in training the policy should fit the dynamics it actually meets.
+        """
+        if not self.adaptive:
+            return consistency_weight(self.schedule, self.weight, self.weight_end, progress)
+        anneal = consistency_weight("cosine" if self.schedule == "fixed" else self.schedule, 1.0, 0.0, progress)
+        return self.adaptive_max * trust * anneal
+
+
+def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float):
+    """How much to trust the symmetry, in ``(0, 1]``, from measured breaking (Proposition 1).
+
+    Proposition 1 bounds the value error of assuming symmetry by ``(eps + gamma delta)/(1-gamma)``,
+    ``delta`` being a discrepancy of expected *values* of next states. Our ``delta`` is a kernel MMD
+    of next states; a value function of range ``V ~ R/(1-gamma)`` changes its expectation by about
+    ``V * MMD`` (for functions in the kernel's RKHS), so relative to the value scale ``V`` the
+    bound reads ``rho = eps / R + gamma * delta / (1 - gamma)``, with ``R`` the scale of per-step
+    rewards. The ``1/(1 - gamma)`` amplifies estimation noise a hundredfold, so only breaking that
+    is statistically there counts: ``delta`` is the root of a 3-standard-error lower confidence
+    bound of the mean MMD^2 (zero when that bound is negative; ``eps`` is already corrected for
+    its noise floor). The trust is ``1 / (1 + rho / scale)``: 1 for an exact symmetry, 1/2 when
+    the bound equals ``scale`` value ranges, and towards 0 as breaking compounds over the horizon.
+    """
+    delta_eff = jnp.sqrt(jnp.maximum(mmd2 - 3.0 * mmd2_se, 0.0))
+    rho = jnp.maximum(eps, 0.0) / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
+    return 1.0 / (1.0 + rho / scale)

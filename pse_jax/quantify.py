@@ -47,6 +47,7 @@ class Breaking(NamedTuple):
     p_value: jax.Array
     bound: jax.Array
     bandwidth: jax.Array
+    reward_std: jax.Array  # spread of per-step team rewards at the sampled (s, a): the reward scale
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,7 +114,8 @@ def _next(env, params, state, actions, keys):
 
 
 def measure_triples(env: Environment, params, group: Group, states, actions, elements, key, samples: int):
-    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]`` and next states ``x, y [n, K, d]``.
+    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]``, rewards ``[n, K]`` of ``(s, a)``
+    and next states ``x, y [n, K, d]``.
 
     Three independent sets of ``K`` keys: ``(s, a)`` with the first (rewards and next states
     ``x``), ``(gs, ga)`` with the second (rewards and next states, mapped back by ``g^-1``: ``y``),
@@ -124,11 +126,12 @@ def measure_triples(env: Environment, params, group: Group, states, actions, ele
         keys = jax.random.split(k, 3 * samples).reshape(3, samples, -1)
         gs = env.transform_state(state, group, g)
         ga = group.action_perm[g][act]
-        r_x, x = _next(env, params, state, act, keys[0])
-        r_y, y_moved = _next(env, params, gs, ga, keys[1])
-        r_x2, _ = _next(env, params, state, act, keys[2])
-        y = y_moved @ group.state[group.inverse[g]].T  # map back by g^-1
-        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), x, y
+        # one traced step for the three sides: (s, a), (gs, ga), (s, a) again
+        triple = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a]), state, gs)
+        rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(triple, jnp.stack([act, ga, act]), keys)
+        r_x, r_y, r_x2 = rewards
+        x, y = nxt[0], nxt[1] @ group.state[group.inverse[g]].T  # map (gs, ga)'s next states back by g^-1
+        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), r_x, x, y
 
     keys = jax.random.split(key, actions.shape[0])
     return jax.vmap(one)(states, actions, elements, keys)
@@ -150,6 +153,7 @@ def measure(
     """Measure the symmetry breaking of ``env`` under ``params`` (jittable).
 
     ``states``/``actions``: the triples' states and actions (e.g. an agent's own rollout);
+    ``num_permutations=0`` skips the permutation test (``p_value`` is nan);
     sampled from random-policy rollouts and uniform actions when not given. ``bandwidth``: the RBF
     bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass one
     value to compare several noise levels on one scale).
@@ -167,7 +171,7 @@ def measure(
         elements = jnp.zeros((n,), jnp.int32)
     if bandwidth is None:
         bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
-    eps, floor, x, y = measure_triples(env, params, group, states, actions, elements, k_m, samples)
+    eps, floor, rewards, x, y = measure_triples(env, params, group, states, actions, elements, k_m, samples)
     mmd2 = jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(x, y, bandwidth)
     stat = mmd2.mean()
     stat_se = mmd2.std() / jnp.sqrt(n)
@@ -178,8 +182,11 @@ def measure(
         shuffled = jnp.take_along_axis(pooled, perms[..., None], axis=1)
         return jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(shuffled[:, :samples], shuffled[:, samples:], bandwidth).mean()
 
-    null = jax.lax.map(permuted, jax.random.split(k_p, num_permutations))
-    p_value = (1.0 + jnp.sum(null >= stat)) / (num_permutations + 1.0)
+    if num_permutations > 0:
+        null = jax.lax.map(permuted, jax.random.split(k_p, num_permutations))
+        p_value = (1.0 + jnp.sum(null >= stat)) / (num_permutations + 1.0)
+    else:
+        p_value = jnp.asarray(jnp.nan, jnp.float32)
     eps_mean = jnp.maximum(eps.mean() - floor.mean(), 0.0)
     delta = jnp.sqrt(jnp.maximum(stat, 0.0))
     return Breaking(
@@ -193,6 +200,7 @@ def measure(
         p_value=p_value,
         bound=(eps_mean + gamma * delta) / (1.0 - gamma),
         bandwidth=jnp.asarray(bandwidth, jnp.float32),
+        reward_std=rewards.std(),
     )
 
 

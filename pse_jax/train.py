@@ -62,7 +62,9 @@ def check_types(defaults, values: dict, where: str) -> None:
     """Reject a value whose type does not match the default's (``alg.lr=x``)."""
     for k, v in values.items():
         d = getattr(defaults, k)
-        if isinstance(d, bool):
+        if isinstance(v, str) and "str" in str(type(defaults).__dataclass_fields__[k].type):
+            ok = True
+        elif isinstance(d, bool):
             ok = isinstance(v, bool)
         elif isinstance(d, int):
             ok = isinstance(v, int) and not isinstance(v, bool)

@@ -36,6 +36,7 @@ from flax.training.train_state import TrainState
 
 from envs.core import AutoReset, Discrete, Environment
 from pse_jax import pse as P
+from pse_jax import quantify
 from pse_jax.nets import Actor, Critic
 from train.common import ValueNorm, episode_metrics, gae
 
@@ -101,6 +102,8 @@ class LearnerState:
     key: jax.Array
     update: jax.Array  # int32 number of updates done
     env_params: Any
+    trust: jax.Array  # adaptive PSE: trust in the symmetry in [0, 1] (1 otherwise)
+    breaking: jax.Array  # adaptive PSE: last measured (eps, delta, mmd2, mmd2_se)
 
 
 class Transition(NamedTuple):
@@ -116,6 +119,7 @@ class Transition(NamedTuple):
     start: jax.Array  # [E] obs is the first of an episode
     hidden: jax.Array  # [G', E, N, h] recurrent state before this step
     info: Any
+    env_state: Any  # the env states stepped from (adaptive PSE re-measures on them), else None
 
 
 class Learner(NamedTuple):
@@ -153,13 +157,26 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
 
+    def measure_trust(key, params, states=None, actions=None):
+        """Adaptive PSE: measure the breaking (no permutation test) and turn it into trust."""
+        b = quantify.measure(
+            env, params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
+            samples=16, num_permutations=0, gamma=cfg.gamma,
+        )
+        trust = P.adaptive_trust(b.eps_mean, b.mmd2, b.mmd2_se, b.reward_std, cfg.gamma, pcfg.adaptive_scale)
+        return trust, jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se])
+
     def init(key) -> LearnerState:
-        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        k_actor, k_critic, k_env, k_measure, key = jax.random.split(key, 5)
         h0 = actor.initial_hidden((1, E * n))
         actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
         critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n)))
         train = TrainState.create(apply_fn=None, params={"actor": actor_params, "critic": critic_params}, tx=tx)
         obs, env_state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_env, E), env_params)
+        if pcfg.adaptive:  # measured at the start on random-policy states
+            trust, breaking = measure_trust(k_measure, env_params)
+        else:
+            trust, breaking = jnp.ones(()), jnp.zeros((4,))
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),
@@ -170,6 +187,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             key=key,
             update=jnp.zeros((), jnp.int32),
             env_params=env_params,
+            trust=trust,
+            breaking=breaking,
         )
 
     # ------------------------------------------------------------------ rollout
@@ -198,6 +217,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             obs=ls.obs, gstate=gstate, action=action, logp=logp, value=value, boot_value=boot,
             reward=reward, terminated=term, done=info["done"], start=ls.starts, hidden=ls.hidden,
             info={"done": info["done"], "episode": info["episode"]},
+            env_state=ls.env_state.env_state if pcfg.adaptive else None,
         )
         ls = ls.replace(
             env_state=env_state, obs=obs, starts=info["done"], key=key,
@@ -206,7 +226,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return (ls, params), tr
 
     # ------------------------------------------------------------------ loss
-    def loss_fn(params, vnorm: ValueNorm, mb, weight):
+    def loss_fn(params, vnorm: ValueNorm, mb, weight, share):
         """``mb``: real samples ``[L, B, ...]`` (sequences of ``L`` steps), augmented here."""
         obs, gstate, action = mb["obs"], mb["gstate"], mb["action"]
         if G > 1:
@@ -231,10 +251,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         logp = jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0]
         ratio = jnp.exp(logp - old_logp)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
+        # weight of each element's samples: the real ones 1, the transformed ones `share`
+        w_g = jnp.concatenate([jnp.ones((1,)), jnp.full((G - 1,), share)]) if G > 1 else jnp.ones((1,))
+        w_g = w_g / w_g.sum()
+        per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
+        pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
         entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
         v = critic.apply(params["critic"], gstate, jnp.broadcast_to(mb["agent"], gstate.shape[:-1] + (n,)))
-        v_loss = optax.huber_loss(v, target, delta=cfg.huber_delta).mean()
+        v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
         if pcfg.mode == "pse":
             cons_pi = P.policy_consistency(group, logits[0], logits)
             cons_v = P.value_consistency(v[0], v)
@@ -283,7 +307,20 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         num_seqs = T // L * E * n
         mb_size = num_seqs // cfg.num_minibatches
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
-        weight = P.consistency_weight(pcfg.schedule, pcfg.weight, pcfg.weight_end, progress)
+        trust, breaking = ls.trust, ls.breaking
+        if pcfg.adaptive:  # re-measured on the states and actions of this rollout
+            key, k_measure, k_pick = jax.random.split(ls.key, 3)
+            pick = jax.random.choice(k_pick, T * E, (pcfg.measure_samples,), replace=False)
+            flat = lambda x: x.reshape((T * E,) + x.shape[2:])[pick]  # noqa: E731
+            new_trust, new_breaking = measure_trust(
+                k_measure, ls.env_params, jax.tree_util.tree_map(flat, traj.env_state), flat(traj.action)
+            )
+            due = (ls.update % pcfg.remeasure_every) == 0
+            trust = jnp.where(due, new_trust, trust)
+            breaking = jnp.where(due, new_breaking, breaking)
+            ls = ls.replace(key=key)
+        weight = pcfg.weight_at(progress, trust)
+        share = trust if pcfg.adaptive else jnp.ones(())
         seq_axis = {k: (2 if k in ("logp",) else 1) for k in data}
         seq_axis["hidden"] = 1
 
@@ -300,7 +337,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             mbs = {k: split(v, seq_axis[k]) for k, v in data.items()}
 
             def minibatch(train, mb):
-                grads, stats = jax.grad(loss_fn, has_aux=True)(train.params, vnorm, mb, weight)
+                grads, stats = jax.grad(loss_fn, has_aux=True)(train.params, vnorm, mb, weight, share)
                 stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                 return train.apply_gradients(grads=grads), stats
 
@@ -309,10 +346,12 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
         key, k_epochs = jax.random.split(ls.key)
         (train, _), stats = jax.lax.scan(epoch, (ls.train, k_epochs), None, cfg.update_epochs)
-        ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1)
+        ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1, trust=trust, breaking=breaking)
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update(episode_metrics(traj.info, env.metric_names))
         metrics["consistency_weight"] = weight
+        metrics["symmetry_trust"] = trust
+        metrics["measured_eps"], metrics["measured_delta"] = breaking[0], breaking[1]
         metrics["update"] = ls.update
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
