@@ -70,6 +70,8 @@ class ParticleWorld(Environment):
     vector_fields: tuple = ()
 
     def __post_init__(self):
+        if getattr(self, "obstacle_limit", 1.0) <= 0:
+            raise ValueError("obstacles do not fit: half_width must exceed obstacle_radius + 2 * particle radius")
         if self.n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
         if self.max_steps < 1:
@@ -277,6 +279,9 @@ class PreyState:
 class PredatorPrey(ParticleWorld):
     """Learning predators chase one faster prey that runs a fixed escape heuristic.
 
+    Obstacles are drawn far enough from the walls and from each other (``sample_obstacles``)
+    that pushing a particle out of one never puts it outside the arena or into another.
+
     The prey moves ``prey_speed`` units per step along ``sum_j (p - q_j) / |p - q_j|^2`` over the
     predators ``q_j`` (away from them, the nearest weighing most), normalised; ground noise, walls
     and obstacles act on it as on the predators. The heuristic is a function of positions only, so
@@ -312,9 +317,30 @@ class PredatorPrey(ParticleWorld):
     def _keep_out(self, pos, obstacles, radius):
         return self.push_out(pos, obstacles, self.obstacle_radius + radius)
 
+    @property
+    def obstacle_limit(self) -> float:
+        """Obstacle centres stay this far inside: a particle pushed onto a rim stays in the arena."""
+        return self.half_width - self.obstacle_radius - 2 * max(self.agent_radius, self.prey_radius)
+
+    def sample_obstacles(self, key, candidates: int = 16):
+        """Obstacle centres, each the first of ``candidates`` uniform draws far enough from the ones
+        before it (``2 * (obstacle_radius + largest particle radius)``), so that a push out of one
+        obstacle cannot land in another. The rule depends on distances only, so a transformed
+        layout is as likely as the original."""
+        lim = self.obstacle_limit
+        sep = 2 * (self.obstacle_radius + max(self.agent_radius, self.prey_radius))
+        draws = jax.random.uniform(key, (self.n_obstacles, candidates, 2), minval=-lim, maxval=lim)
+        placed = jnp.zeros((self.n_obstacles, 2))
+        for j in range(self.n_obstacles):
+            d = jnp.linalg.norm(draws[j][:, None] - placed[None, :j], axis=-1)  # [C, j]
+            ok = (d >= sep).all(axis=1) if j else jnp.ones((candidates,), bool)
+            pick = jnp.where(ok.any(), jnp.argmax(ok), candidates - 1)
+            placed = placed.at[j].set(draws[j][pick])
+        return placed
+
     def reset(self, key, params):
         k_o, k_a, k_p = jax.random.split(key, 3)
-        obstacles = self.sample_positions(k_o, self.n_obstacles, self.obstacle_radius)
+        obstacles = self.sample_obstacles(k_o)
         agents = self._keep_out(self.sample_positions(k_a, self.n_agents, self.agent_radius), obstacles, self.agent_radius)
         prey = self._keep_out(self.sample_positions(k_p, 1, self.prey_radius), obstacles, self.prey_radius)[0]
         state = PreyState(agents=agents, prey=prey, prey_velocity=jnp.zeros(2), obstacles=obstacles, t=jnp.zeros((), jnp.int32))
