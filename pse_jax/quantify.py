@@ -6,7 +6,7 @@ non-identity group elements — the simulator is asked directly, through ``trans
 * ``eps``: the reward gap ``|R(s, a) - R(gs, ga)|``, each side the mean team reward of ``K`` steps.
   With noisy rewards the gap of two estimates is positive even when ``R`` is invariant, so the
   same gap between two independent estimates of ``R(s, a)`` (the noise floor) is subtracted from
-  the mean; an exactly invariant deterministic reward gives exactly zero;
+  the mean; an exactly invariant deterministic reward gives zero up to float32 rounding;
 * ``delta``: the MMD between ``K`` next global states of ``(s, a)`` and ``K`` next global states of
   ``(gs, ga)`` mapped back by ``g^-1`` (independent keys), RBF kernel with a median-heuristic
   bandwidth. The unbiased MMD^2 estimate of each triple is averaged over triples (``mmd2``, with
@@ -47,7 +47,7 @@ class Breaking(NamedTuple):
     p_value: jax.Array
     bound: jax.Array
     bandwidth: jax.Array
-    reward_std: jax.Array  # spread of per-step team rewards at the sampled (s, a): the reward scale
+    reward_std: jax.Array  # spread of per-step team rewards of both sides of the triples: the reward scale
 
 
 # ----------------------------------------------------------------------------------------------
@@ -114,8 +114,8 @@ def _next(env, params, state, actions, keys):
 
 
 def measure_triples(env: Environment, params, group: Group, states, actions, elements, key, samples: int):
-    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]``, rewards ``[n, K]`` of ``(s, a)``
-    and next states ``x, y [n, K, d]``.
+    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]``, rewards ``[n, 2K]`` of both
+    sides (their spread is the reward scale) and next states ``x, y [n, K, d]``.
 
     Three independent sets of ``K`` keys: ``(s, a)`` with the first (rewards and next states
     ``x``), ``(gs, ga)`` with the second (rewards and next states, mapped back by ``g^-1``: ``y``),
@@ -131,7 +131,7 @@ def measure_triples(env: Environment, params, group: Group, states, actions, ele
         rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(triple, jnp.stack([act, ga, act]), keys)
         r_x, r_y, r_x2 = rewards
         x, y = nxt[0], nxt[1] @ group.state[group.inverse[g]].T  # map (gs, ga)'s next states back by g^-1
-        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), r_x, x, y
+        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), jnp.concatenate([r_x, r_y]), x, y
 
     keys = jax.random.split(key, actions.shape[0])
     return jax.vmap(one)(states, actions, elements, keys)

@@ -1,0 +1,461 @@
+"""Measured symmetry breaking (``pse_jax.quantify``), the exact tabular check of Proposition 1
+(``pse_jax.tabular``), the adaptive trust rule and adaptive MAPPO end to end.
+
+Sizes are modest (48 triples x 24 next states per side, 100 permutations) and keys fixed; the
+thresholds below were checked over several keys (numbers measured with other keys in comments).
+"""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from envs import core, mpe, wildlife
+from envs.core import stack_params
+from pse_jax import quantify, tabular
+from pse_jax.pse import PSEConfig, adaptive_trust
+from pse_jax.quantify import median_bandwidth, mmd2_unbiased
+
+NUM_SAMPLES, SAMPLES, PERMS = 48, 24, 100
+KEY = jax.random.PRNGKey(0)
+
+
+@functools.lru_cache(maxsize=None)
+def measure_fn(env, num_permutations=PERMS):
+    """``measure`` jitted once per env; params and key are arguments (noise levels share a compile)."""
+    return jax.jit(
+        lambda p, k: quantify.measure(
+            env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=num_permutations
+        )
+    )
+
+
+def measured(env, params, key=KEY):
+    return jax.device_get(measure_fn(env)(params, key))
+
+
+def nav():
+    return core.make("cooperative_navigation")
+
+
+def wild(slip="drift"):
+    return core.make("wildlife", slip=slip)
+
+
+# ----------------------------------------------------------------------------------------------
+# MMD pieces
+# ----------------------------------------------------------------------------------------------
+
+
+def _gaussian_mmd2(shift, n=40, d=2, repeats=200, bw=1.0, key=jax.random.PRNGKey(7)):
+    """``repeats`` unbiased MMD^2 of ``N(0, I)`` against ``N(shift * e_1, I)``, ``n`` points per side."""
+
+    def one(k):
+        kx, ky = jax.random.split(k)
+        x = jax.random.normal(kx, (n, d))
+        y = jax.random.normal(ky, (n, d)).at[:, 0].add(shift)
+        return mmd2_unbiased(x, y, bw)
+
+    return np.asarray(jax.jit(jax.vmap(one))(jax.random.split(key, repeats)))
+
+
+def _gaussian_mmd2_exact(shift, d=2, bw=1.0):
+    """Closed form for unit Gaussians and an RBF kernel of bandwidth ``bw``:
+    ``E k(X, X') = c = (h^2 / (h^2 + 2))^(d/2)``, ``E k(X, Y) = c exp(-|mu|^2 / (2 (h^2 + 2)))``."""
+    h2 = bw**2
+    c = (h2 / (h2 + 2.0)) ** (d / 2)
+    return 2.0 * c * (1.0 - math.exp(-(shift**2) / (2.0 * (h2 + 2.0))))
+
+
+def test_mmd2_unbiased_same_distribution_is_centred_on_zero():
+    vals = _gaussian_mmd2(0.0)
+    se = vals.std() / np.sqrt(len(vals))
+    # unbiased: the mean over repeats is within 3 s.e. of zero (a biased V-statistic, diagonal
+    # included, would sit at about 2 (1 - 1/3) / 40 = 0.033, ~25 s.e. away)
+    assert abs(vals.mean()) < 3 * se, (vals.mean(), se)
+    assert (vals < 0).any()  # single estimates do go negative: no flooring inside the estimator
+
+
+def test_mmd2_unbiased_shifted_distribution_matches_closed_form():
+    vals = _gaussian_mmd2(2.0)  # shifted by 2 bandwidths
+    se = vals.std() / np.sqrt(len(vals))
+    exact = _gaussian_mmd2_exact(2.0)  # 0.3244
+    assert vals.mean() > 0.25 and (vals > 0).all()
+    assert abs(vals.mean() - exact) < 3 * se, (vals.mean(), exact, se)
+
+
+def test_mmd2_unbiased_hand_case():
+    # 1-D, two points against three (unequal sizes catch an m/n mix-up), bandwidth 1.5
+    x = np.array([[0.0], [1.0]])
+    y = np.array([[0.5], [2.0], [3.0]])
+    bw = 1.5
+    k = lambda a, b: np.exp(-((a - b) ** 2) / (2 * bw**2))  # noqa: E731
+    sxx = 2 * k(0.0, 1.0) / (2 * 1)
+    syy = 2 * (k(0.5, 2.0) + k(0.5, 3.0) + k(2.0, 3.0)) / (3 * 2)
+    sxy = sum(k(a, b) for a in (0.0, 1.0) for b in (0.5, 2.0, 3.0)) / 6
+    expected = sxx + syy - 2 * sxy
+    got = float(mmd2_unbiased(jnp.asarray(x), jnp.asarray(y), bw))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(float(mmd2_unbiased(jnp.asarray(y), jnp.asarray(x), bw)), expected, rtol=1e-5)
+    # two points per side, 2-D, the same sample on both sides: 2 k12 - (2 + 2 k12) / 2 = k12 - 1
+    z = jnp.asarray([[0.0, 0.0], [1.0, 1.0]])
+    kz = math.exp(-2.0 / (2 * 1.0))
+    np.testing.assert_allclose(float(mmd2_unbiased(z, z, 1.0)), kz + kz - 2 * (2 + 2 * kz) / 4, rtol=1e-5)
+
+
+def test_median_bandwidth_hand_cases():
+    # pairwise distances 3, 4, 5 -> median 4
+    assert float(median_bandwidth(jnp.asarray([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]))) == pytest.approx(4.0)
+    # 1-D points 0, 1, 3, 7: distances 1, 3, 7, 2, 6, 4 -> median of six = (3 + 4) / 2
+    assert float(median_bandwidth(jnp.asarray([[0.0], [1.0], [3.0], [7.0]]))) == pytest.approx(3.5)
+    # identical points: floored at 1e-3
+    assert float(median_bandwidth(jnp.zeros((5, 3)))) == pytest.approx(1e-3)
+
+
+# ----------------------------------------------------------------------------------------------
+# measure
+# ----------------------------------------------------------------------------------------------
+
+
+def assert_zero_eps(b):
+    """An invariant deterministic reward: zero up to float32 rounding of the means of ``K`` equal
+    rewards (measured: navigation eps_max 4.9e-7 with rewards ~ -5, wildlife 1.5e-9; not exactly
+    0.0 as the module docstring says, because XLA rounds the per-row means differently)."""
+    assert b.eps_mean < 1e-7 and b.eps_max < 2e-6 and b.eps_floor < 2e-6, (b.eps_mean, b.eps_max, b.eps_floor)
+
+
+def test_measure_exact_symmetry_deterministic_navigation():
+    b = measured(nav(), mpe.make_params(0.0))
+    assert_zero_eps(b)
+    assert abs(b.mmd2) < 1e-6 and b.mmd2_se < 1e-6
+    assert b.delta < 1e-3 and b.bound < 1e-1
+    assert b.p_value > 0.5  # measured 1.0 (every permuted statistic ties with the observed one)
+    assert b.bandwidth > 1.0 and b.reward_std > 0.0
+
+
+@pytest.mark.parametrize(
+    "make_env, params",
+    [
+        (nav, mpe.make_params(0.0, 0.0, 2.0)),  # zero mean, variance 2: rough but flat ground
+        (functools.partial(wild, "uniform"), wildlife.make_params(6)),  # uniform slip
+    ],
+    ids=["navigation-isotropic", "wildlife-uniform-slip"],
+)
+def test_measure_zero_mean_noise_is_symmetric_in_distribution(make_env, params):
+    b = measured(make_env(), params)
+    # the noise is really on: next states vary (se > 0)
+    assert b.mmd2_se > 0.0
+    # mmd2 / se measured over keys 0, 1, 2: navigation -0.05, -0.5, -1.2; wildlife -0.2, -0.4, -1.5
+    assert abs(b.mmd2) < 3 * b.mmd2_se, (b.mmd2, b.mmd2_se)
+    assert b.p_value > 0.01  # measured 0.42-0.76 (navigation), 0.55-0.86 (wildlife)
+
+
+@pytest.mark.parametrize(
+    "make_env, params",
+    [
+        (wild, wildlife.make_params(6)),  # drift slip east
+        (nav, mpe.make_params(2.0)),  # mean = variance = 2: a slope
+    ],
+    ids=["wildlife-drift", "navigation-slope"],
+)
+def test_measure_drift_breaks_the_symmetry(make_env, params):
+    b = measured(make_env(), params)
+    # mmd2 / se measured over keys 0, 1, 2: wildlife 10.8, 9.7, 12.0; navigation 13.4, 9.3, 9.9
+    assert b.mmd2 > 5 * b.mmd2_se, (b.mmd2, b.mmd2_se)
+    assert b.delta > 0.05 and b.delta == pytest.approx(math.sqrt(b.mmd2), rel=1e-4)
+    assert b.p_value <= 0.05  # measured 1/101 each: no permuted statistic reaches the observed one
+    assert b.bound >= 0.99 * b.delta / 0.01 * 0.999
+
+
+@pytest.mark.parametrize(
+    "make_env, params",
+    [(wild, wildlife.make_params(0)), (nav, mpe.make_params(0.0))],
+    ids=["wildlife", "navigation"],
+)
+def test_measure_invariant_reward_gives_zero_eps(make_env, params):
+    b = measured(make_env(), params)
+    assert_zero_eps(b)
+    assert b.p_value > 0.05  # wildlife at noise 0 is symmetric (the poacher's move is uniform)
+
+
+def test_sample_states_come_from_rollouts():
+    env = wild()
+    states = jax.device_get(jax.jit(lambda k: quantify.sample_states(env, env.default_params(), k, 32))(KEY))
+    assert states.agents.shape == (32, env.n_agents, 2) and states.t.shape == (32,)
+    assert (states.t > 0).any() and (states.t <= env.max_steps).all()
+    assert (states.agents >= 0).all() and (states.agents < env.size).all()
+
+
+def test_measure_with_given_states_and_no_permutations():
+    """States passed in are the ones measured, and ``num_permutations=0`` only drops the p-value."""
+    env, params = nav(), mpe.make_params(2.0)
+    n = NUM_SAMPLES
+    # measure samples its states with the first of five subkeys: pass those very states in
+    k_s, k_a = jax.random.split(KEY, 5)[:2]
+    states = quantify.sample_states(env, params, k_s, n)
+    actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
+    fn = jax.jit(
+        lambda p, k, s, a: quantify.measure(env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0)
+    )
+    given_ = jax.device_get(fn(params, KEY, states, actions))
+    internal = measured(env, params)
+    assert np.isnan(given_.p_value) and not np.isnan(internal.p_value)
+    for f in ("eps_mean", "eps_max", "eps_floor", "delta", "mmd2", "mmd2_se", "bound", "bandwidth", "reward_std"):
+        np.testing.assert_allclose(getattr(given_, f), getattr(internal, f), rtol=1e-4, atol=1e-7, err_msg=f)
+    # other states (here: all the same reset state) give other numbers
+    _, s0 = env.reset(jax.random.PRNGKey(3), params)
+    same = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), s0)
+    other = jax.device_get(fn(params, KEY, same, actions))
+    assert other.bandwidth == pytest.approx(1e-3)  # every global state identical: the floor
+    assert other.mmd2 != pytest.approx(internal.mmd2, rel=1e-3)
+
+
+# ----------------------------------------------------------------------------------------------
+# sweep
+# ----------------------------------------------------------------------------------------------
+
+
+def test_sweep_wildlife_drift_levels_in_one_call():
+    levels = [0, 3, 6, 9]
+    label, env, stacked = wild().noise_sweeps(levels)[0]
+    assert env.slip == "drift"
+    fn = jax.jit(lambda p, k: quantify.sweep(env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=50))
+    b = jax.device_get(fn(stacked, KEY))
+    for f in b._fields:
+        assert np.shape(getattr(b, f)) == (4,), f
+    assert np.all(b.bandwidth == b.bandwidth[0])  # one scale for every level
+    # delta measured over keys 0, 1, 2: [0.024, 0.20, 0.41, 0.61], [0, 0.21, 0.41, 0.55], [0, 0.19, 0.39, 0.54]
+    assert b.delta[0] < 0.1
+    assert np.all(np.diff(b.delta) > 0.05), b.delta
+    assert np.all(np.diff(b.bound) > 0), b.bound  # e.g. [2.4, 19.3, 41.8, 64.0]
+    assert np.all(b.p_value[1:] <= 0.05) and b.p_value[0] > 0.05
+
+
+# ----------------------------------------------------------------------------------------------
+# Tabular Proposition 1
+# ----------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def prop1(noise, slip="drift"):
+    return tabular.check_proposition1(size=5, n_agents=2, noise=noise, slip=slip, gamma=0.9)
+
+
+def test_proposition1_exact_symmetry_at_noise_0():
+    c = prop1(0)
+    assert c.gap < 1e-5 and c.eps < 1e-5 and c.delta < 1e-5
+    assert c.gap <= c.bound + 1e-5
+    assert c.iterations < 2000  # value iteration converged
+
+
+@pytest.mark.parametrize("noise", [3, 9])
+def test_proposition1_bound_holds_under_drift(noise):
+    c = prop1(noise)
+    # measured: level 3 gap 0.344, bound 14.7; level 9 gap 0.664, bound 32.1
+    assert c.gap <= c.bound + 1e-5
+    assert c.gap > 0.01 and c.eps > 0 and c.delta > 0  # the symmetry is really broken
+    assert c.tightness == pytest.approx(c.gap / c.bound)
+    assert c.iterations < 2000
+
+
+def test_proposition1_breaking_grows_with_drift():
+    lo, hi = prop1(3), prop1(9)
+    assert hi.gap > lo.gap and hi.bound > lo.bound
+
+
+@pytest.mark.slow
+def test_proposition1_uniform_slip_is_symmetric_in_distribution():
+    c = prop1(5, "uniform")
+    assert c.gap < 1e-4 and c.eps < 1e-4 and c.delta < 1e-4
+    assert c.gap <= c.bound + 1e-5
+
+
+def test_enumerate_states_and_state_index_round_trip():
+    env = wildlife.WildlifeMonitoring(size=3, n_agents=2)
+    states = tabular.enumerate_states(env)
+    S = 9**3
+    assert states.agents.shape == (S, 2, 2) and states.poacher.shape == (S, 2)
+    np.testing.assert_array_equal(np.asarray(tabular.state_index(env, states)), np.arange(S))
+    rows = np.concatenate([np.asarray(states.agents).reshape(S, -1), np.asarray(states.poacher)], axis=1)
+    assert len({tuple(r) for r in rows.tolist()}) == S  # every placement exactly once
+    # hand case: agents at cells 1 = (0, 1) and 6 = (2, 0), poacher at 4 = (1, 1): 1*81 + 6*9 + 4
+    s = wildlife.WildlifeState(agents=jnp.asarray([[0, 1], [2, 0]]), poacher=jnp.asarray([1, 1]), t=jnp.int32(0))
+    assert int(tabular.state_index(env, s)) == 139
+    np.testing.assert_array_equal(np.asarray(states.agents[139]), [[0, 1], [2, 0]])
+    np.testing.assert_array_equal(np.asarray(states.poacher[139]), [1, 1])
+    acts = tabular.joint_actions(env)
+    np.testing.assert_array_equal(np.asarray(tabular.state_index_actions(acts, 5)), np.arange(25))
+
+
+@pytest.mark.parametrize("slip", ["drift", "uniform"])
+@pytest.mark.parametrize("noise, move_prob", [(0, 0.8), (3, 0.8), (9, 0.3)])
+def test_noise_outcomes_probabilities_sum_to_one(slip, noise, move_prob):
+    env = wildlife.WildlifeMonitoring(size=5, n_agents=2, slip=slip)
+    params = wildlife.make_params(noise, poacher_move_prob=move_prob)
+    outcomes, probs = env.noise_outcomes(params)
+    per_agent = 2 if slip == "drift" else 5
+    assert probs.shape == (per_agent**2 * 5,) and outcomes.slips.shape == (per_agent**2 * 5, 2)
+    assert float(probs.sum()) == pytest.approx(1.0, abs=1e-6) and (np.asarray(probs) >= 0).all()
+    slips = np.asarray(outcomes.slips)
+    for i in range(2):  # each agent's slip probability is noise / 10
+        assert float(np.asarray(probs)[slips[:, i]].sum()) == pytest.approx(noise / 10, abs=1e-6)
+    assert float(np.asarray(probs)[np.asarray(outcomes.poacher_moves)].sum()) == pytest.approx(move_prob, abs=1e-6)
+
+
+@pytest.mark.parametrize("slip", ["drift", "uniform"])
+def test_noise_outcomes_match_sampled_next_states(slip):
+    """The exact next-state distribution from ``noise_outcomes`` matches ``sample_noise`` frequencies."""
+    env = wildlife.WildlifeMonitoring(size=5, n_agents=2, slip=slip)
+    params = wildlife.make_params(5)
+    state = wildlife.WildlifeState(agents=jnp.asarray([[0, 0], [2, 3]]), poacher=jnp.asarray([4, 1]), t=jnp.int32(0))
+    actions = jnp.asarray([1, 4])  # up, left
+    outcomes, probs = env.noise_outcomes(params)
+    nxt = lambda o: tabular.state_index(env, env.transition(state, actions, o, params)[0])  # noqa: E731
+    exact_idx = np.asarray(jax.vmap(nxt)(outcomes))
+    exact = {}
+    for i, p in zip(exact_idx.tolist(), np.asarray(probs).tolist()):
+        exact[i] = exact.get(i, 0.0) + p
+    N = 20_000
+
+    @jax.jit
+    def sample(keys):
+        noise = jax.vmap(env.sample_noise, in_axes=(0, None))(keys, params)
+        return jax.vmap(nxt)(noise), noise.slips
+
+    sampled, slips = jax.device_get(sample(jax.random.split(jax.random.PRNGKey(1), N)))
+    idx, counts = np.unique(sampled, return_counts=True)
+    assert set(idx.tolist()) <= set(exact)  # nothing reachable that the outcomes miss
+    freq = dict(zip(idx.tolist(), (counts / N).tolist()))
+    for i, p in exact.items():
+        assert abs(freq.get(i, 0.0) - p) < 5 * math.sqrt(p * (1 - p) / N) + 1e-3, (i, p, freq.get(i))
+    # and the raw slip frequency of sample_noise is the slip probability
+    assert float(slips.mean()) == pytest.approx(0.5, abs=0.01)
+
+
+# ----------------------------------------------------------------------------------------------
+# Adaptive rule
+# ----------------------------------------------------------------------------------------------
+
+
+def trust(eps=0.0, mmd2=0.0, se=1e-6, reward=1.0, gamma=0.9, scale=1.0):
+    return float(adaptive_trust(jnp.float32(eps), jnp.float32(mmd2), jnp.float32(se), jnp.float32(reward), gamma, scale))
+
+
+def test_adaptive_trust_hand_cases():
+    assert trust() == 1.0
+    assert trust(eps=0.0, mmd2=-0.01, se=0.0) == 1.0  # a negative MMD^2 estimate counts as none
+    # rho = eps / R = 0.3 / 1 equals scale -> 1/2; three times the scale -> 1/4
+    assert trust(eps=0.3, scale=0.3) == pytest.approx(0.5, rel=1e-5)
+    assert trust(eps=0.9, scale=0.3) == pytest.approx(0.25, rel=1e-5)
+    # rho = gamma * sqrt(mmd2 - 3 se) / (1 - gamma) = 0.9 * 0.2 / 0.1 = 1.8
+    assert trust(mmd2=0.04 + 3e-3, se=1e-3, scale=1.8) == pytest.approx(0.5, rel=1e-4)
+    # both terms: 0.5 / 2 + 1.8 = 2.05
+    assert trust(eps=0.5, reward=2.0, mmd2=0.043, se=1e-3, scale=2.05) == pytest.approx(0.5, rel=1e-4)
+
+
+def test_adaptive_trust_ignores_mmd2_within_three_standard_errors():
+    assert trust(mmd2=0.029, se=0.01) == 1.0
+    assert trust(mmd2=0.0299, se=0.01, gamma=0.99) == 1.0
+    assert trust(mmd2=0.031, se=0.01) < 1.0
+    assert trust(mmd2=0.05, se=0.0) < trust(mmd2=0.05, se=0.01) < 1.0
+
+
+HYP = settings(max_examples=30, deadline=None)
+
+
+@HYP
+@given(
+    a=st.floats(0.0, 1.0), b=st.floats(0.0, 1.0), gamma=st.floats(0.5, 0.99), scale=st.floats(0.1, 10.0)
+)
+def test_adaptive_trust_decreases_with_delta(a, b, gamma, scale):
+    lo, hi = min(a, b), max(a, b)
+    t_lo, t_hi = trust(mmd2=lo, se=1e-6, gamma=gamma, scale=scale), trust(mmd2=hi, se=1e-6, gamma=gamma, scale=scale)
+    assert 0.0 < t_hi <= t_lo <= 1.0
+    if hi - lo > 1e-3:
+        assert t_hi < t_lo
+
+
+@HYP
+@given(
+    a=st.floats(0.0, 5.0), b=st.floats(0.0, 5.0), reward=st.floats(0.01, 10.0), scale=st.floats(0.1, 10.0),
+    mmd2=st.floats(0.0, 0.5),
+)
+def test_adaptive_trust_decreases_with_eps(a, b, reward, scale, mmd2):
+    lo, hi = min(a, b), max(a, b)
+    kw = dict(mmd2=mmd2, se=1e-6, reward=reward, gamma=0.9, scale=scale)
+    t_lo, t_hi = trust(eps=lo, **kw), trust(eps=hi, **kw)
+    assert 0.0 < t_hi <= t_lo <= 1.0
+    if (hi - lo) / reward > 1e-3:
+        assert t_hi < t_lo
+
+
+def test_pse_config_adaptive_validation():
+    cfg = PSEConfig(mode="pse", weight="adaptive")
+    assert cfg.adaptive and cfg.augments
+    for mode in ("da", "none"):
+        with pytest.raises(ValueError, match="adaptive"):
+            PSEConfig(mode=mode, weight="adaptive")
+    with pytest.raises(ValueError, match="bogus"):
+        PSEConfig(weight="bogus")
+    with pytest.raises(ValueError):
+        PSEConfig(weight="adaptive", adaptive_scale=0.0)
+    assert not PSEConfig(weight=0.3).adaptive
+
+
+def test_weight_at_adaptive_and_fixed():
+    cfg = PSEConfig(mode="pse", weight="adaptive", adaptive_max=0.2)
+    for t in (1.0, 0.4, 0.0):
+        assert float(cfg.weight_at(0.0, t)) == pytest.approx(0.2 * t)
+        assert float(cfg.weight_at(1.0, t)) == pytest.approx(0.0, abs=1e-8)
+        assert float(cfg.weight_at(0.5, t)) == pytest.approx(0.1 * t, abs=1e-7)  # cosine: half way at 1/2
+        assert float(cfg.weight_at(0.25, t)) == pytest.approx(0.2 * t * (1 + math.cos(math.pi / 4)) / 2, abs=1e-7)
+    lin = PSEConfig(mode="pse", weight="adaptive", adaptive_max=0.2, schedule="linear")
+    assert float(lin.weight_at(0.25, 0.5)) == pytest.approx(0.2 * 0.5 * 0.75)
+    # fixed weights follow their schedule whatever the trust
+    fixed = PSEConfig(weight=0.3)
+    lin_fixed = PSEConfig(weight=0.3, weight_end=0.1, schedule="linear")
+    for p in (0.0, 0.5, 1.0):
+        assert float(fixed.weight_at(p, 0.1)) == float(fixed.weight_at(p, 1.0)) == pytest.approx(0.3)
+        assert float(lin_fixed.weight_at(p, 0.1)) == float(lin_fixed.weight_at(p, 1.0))
+    assert float(lin_fixed.weight_at(0.5, 0.0)) == pytest.approx(0.2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Adaptive MAPPO end to end
+# ----------------------------------------------------------------------------------------------
+
+
+def test_adaptive_mappo_trust_follows_measured_breaking():
+    from train.mappo import MAPPOConfig, make_train
+
+    env = core.make("wildlife")
+    cfg = MAPPOConfig(
+        total_steps=400, num_envs=4, rollout_len=50, update_epochs=1, num_minibatches=1, hidden=(32, 32),
+        pse=PSEConfig(mode="pse", weight="adaptive", remeasure_every=1, measure_samples=16),
+    )
+    assert cfg.num_updates == 2
+    # noise 0 and noise 8 (drift) as one vmap over env params: one compile
+    stacked = stack_params([wildlife.make_params(0), wildlife.make_params(8)])
+    fn = jax.jit(jax.vmap(lambda p, k: make_train(cfg, env, p)(k), in_axes=(0, None)))
+    ls, m = jax.device_get(fn(stacked, jax.random.PRNGKey(0)))
+    trust, weight, delta = m["symmetry_trust"], m["consistency_weight"], m["measured_delta"]
+    assert trust.shape == (2, 2)
+    # measured over seeds 0, 1, 2: final trust 1.0 at noise 0; <= 0.026 at noise 8
+    assert trust[0, -1] > 0.8, trust
+    assert trust[1, -1] < 0.3, trust
+    assert np.all(delta[1] > delta[0] + 0.2), delta  # measured ~0.5 against <= 0.07
+    assert weight[1, -1] < weight[0, -1], weight
+    # the weight is adaptive_max * trust * cosine anneal at progress update / num_updates
+    np.testing.assert_allclose(weight[:, 0], 0.1 * trust[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(weight[:, 1], 0.05 * trust[:, 1], rtol=1e-4, atol=1e-8)
+    # the learner state carries the last measurement
+    np.testing.assert_allclose(ls.trust, trust[:, -1])
+    np.testing.assert_allclose(ls.breaking[:, 1], delta[:, -1])
+    assert ls.breaking.shape == (2, 4)
+    for k in ("pg_loss", "value_loss", "consistency"):
+        assert np.all(np.isfinite(m[k])), k
