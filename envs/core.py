@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import inspect
 from typing import Any, Callable, Dict, Tuple
 
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from pse_jax.symmetry import Group
+from pse_jax.symmetry import Group, build_group, move_action_matrix
 
 # ----------------------------------------------------------------------------------------------
 # Spaces
@@ -69,8 +70,29 @@ class Environment(abc.ABC):
     @abc.abstractmethod
     def global_state(self, state: Any) -> jax.Array: ...
 
-    @abc.abstractmethod
-    def group(self, name: str | None = None) -> Group: ...
+    # Displacement of each discrete move action, ``(n_actions, 2)``: how the group permutes actions.
+    moves: Any = None
+    group_name: str = "c4"
+
+    def obs_layout(self) -> list:
+        raise NotImplementedError
+
+    def state_layout(self) -> list:
+        raise NotImplementedError
+
+    @functools.lru_cache(maxsize=None)
+    def group(self, name: str | None = None) -> Group:
+        """The group ``name`` (default: the env's) built from ``obs_layout()``, ``state_layout()``
+        and ``moves``, and validated against the env's dimensions (a ``GroupError`` says which
+        slice does not fit). Envs with other action representations override this."""
+        return build_group(
+            name or self.group_name,
+            self.obs_layout(),
+            self.state_layout(),
+            functools.partial(move_action_matrix, self.moves),
+            self.obs_dim,
+            self.state_dim,
+        )
 
     @abc.abstractmethod
     def transform_state(self, state: Any, group: Group, g: jax.Array) -> Any:

@@ -21,7 +21,6 @@ units wide.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +28,7 @@ import numpy as np
 from flax import struct
 
 from envs.core import Discrete, Environment, register, stack_params
-from pse_jax.symmetry import Group, Invariant, Vec2, build_group, move_action_matrix, planar_group
+from pse_jax.symmetry import Group, Invariant, Vec2, planar_group
 
 # stay, up, down, left, right (supplement §4.1)
 MPE_MOVES = np.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], dtype=np.int64)
@@ -66,6 +65,7 @@ class ParticleWorld(Environment):
     noise_var: float | None = None
     group_name: str = "d4"
 
+    moves = MPE_MOVES
     # names of the state fields that hold 2-D positions or velocities (rotated by transform_state)
     vector_fields: tuple = ()
 
@@ -118,16 +118,6 @@ class ParticleWorld(Environment):
     def state_layout(self):
         return [Vec2(n) for n in self.state_vectors()] + [Invariant("time", 1)]
 
-    @functools.lru_cache(maxsize=None)
-    def group(self, name: str | None = None) -> Group:
-        return build_group(
-            name or self.group_name,
-            self.obs_layout(),
-            self.state_layout(),
-            functools.partial(move_action_matrix, MPE_MOVES),
-            self.obs_dim,
-            self.state_dim,
-        )
 
     def transform_state(self, state, group: Group, g):
         rot = group.vec[g]

@@ -33,7 +33,6 @@ onto themselves.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 
 import jax
@@ -41,7 +40,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import Discrete, Environment, register, stack_params
-from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, build_group, move_action_matrix, planar_group
+from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, planar_group
 
 SLIP_MODES = ("drift", "uniform")
 MAX_NOISE = 9
@@ -92,6 +91,7 @@ class WildlifeMonitoring(Environment):
 
     metric_names = ("capture",)
     task_metric = "capture"
+    moves = MOVES_5
     noise_levels = tuple(range(MAX_NOISE + 1))
 
     def __post_init__(self):
@@ -131,16 +131,6 @@ class WildlifeMonitoring(Environment):
             + [Grid("occupancy", self.size, channels=2), Invariant("time", 1)]
         )
 
-    @functools.lru_cache(maxsize=None)
-    def group(self, name: str | None = None) -> Group:
-        return build_group(
-            name or self.group_name,
-            self.obs_layout(),
-            self.state_layout(),
-            functools.partial(move_action_matrix, MOVES_5),
-            self.obs_dim,
-            self.state_dim,
-        )
 
     def default_params(self) -> WildlifeParams:
         return make_params(self.noise)

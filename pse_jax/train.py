@@ -98,7 +98,6 @@ def enable_compile_cache() -> None:
 
 def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from omegaconf import OmegaConf
     from tqdm import tqdm
