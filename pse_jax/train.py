@@ -103,6 +103,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     from tqdm import tqdm
 
     from pse_jax.runs import CONFIG_FILE, CURVES_FILE, RunFolder, final_stats, plot_curves
+    from pse_jax.sharding import can_shard, shard_seeds
     from train.common import random_policy_metrics
 
     env, env_params, alg_cfg, module = build(conf)
@@ -129,6 +130,16 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
 
     learner = module.make_learner(alg_cfg, env, env_params)
     keys = jax.random.split(jax.random.PRNGKey(conf["seed"]), seeds)
+    shard = jax.device_count() > 1 and can_shard(seeds)
+    if shard:  # JAX's SPMD over the seed axis: the same jitted program, partitioned by its inputs
+        keys = shard_seeds(keys)
+        print(f"seeds sharded over {jax.device_count()} devices", file=out, flush=True)
+    elif jax.device_count() > 1:
+        print(
+            f"{seeds} seeds do not split over {jax.device_count()} devices: running on one "
+            f"(use a multiple of {jax.device_count()} to shard)",
+            file=out, flush=True,
+        )
     init = jax.jit(jax.vmap(learner.init))
 
     def chunk_fn(states):
@@ -143,6 +154,8 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     if resuming:
         abstract = jax.eval_shape(init, keys)
         done_step, state = folder.restore_checkpoint(manager, abstract)
+        if state is not None and shard:
+            state = shard_seeds(state)
         if state is not None:
             folder.truncate_metrics(done_step)
             print(f"resuming from update {done_step}", file=out, flush=True)

@@ -55,6 +55,17 @@ def two_runs(tmp_path_factory):
     return full, part
 
 
+def test_cli_shards_seeds_over_devices(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", "total_steps=100", f"out={tmp_path / 'run'}", *TINY],
+        capture_output=True, text=True, timeout=600, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "seeds sharded over 2 devices" in proc.stdout
+    assert (tmp_path / "run" / "summary.json").exists()
+
+
 def test_resume_matches_uninterrupted_run(two_runs):
     full, part = two_runs
     a, b = _rows(full), _rows(part)

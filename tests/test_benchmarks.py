@@ -1,0 +1,74 @@
+"""The benchmark scripts run (``--quick``), print their table and write JSON with the expected keys.
+
+Both scripts run at once in two subprocesses (each is mostly single-threaded XLA compilation).
+"""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from envs.core import registered
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run_quick(tmp_path, names):
+    procs = {}
+    for name in names:
+        out = tmp_path / f"{name}.json"
+        procs[name] = (out, subprocess.Popen(
+            [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        ))
+    done = {}
+    for name, (out, proc) in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, f"{name} failed:\n{stderr[-4000:]}"
+        assert out.exists(), f"{name} wrote no JSON"
+        done[name] = (stdout, json.loads(out.read_text()))
+    return done
+
+
+def _check_machine(stdout, data):
+    assert "machine:" in stdout and "cpu_count=" in stdout
+    assert data["machine"]["devices"] and data["machine"]["cpu_count"] >= 1
+    assert data["quick"] is True
+
+
+def test_benchmark_scripts_quick(tmp_path):
+    runs = _run_quick(tmp_path, ["env_throughput", "sweep_scaling"])
+
+    stdout, data = runs["env_throughput"]
+    _check_machine(stdout, data)
+    assert "env steps/s" in stdout and "compile s" in stdout
+    assert data["benchmark"] == "env_throughput"
+    seen = {(r["env"], r["num_envs"]) for r in data["results"]}
+    assert seen == {(e, n) for e in registered() for n in data["config"]["sizes"]}
+    for r in data["results"]:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
+        assert f"{r['env']}" in stdout
+    if importlib.util.find_spec("jaxmarl") is None:
+        assert "jaxmarl is not installed" in stdout and 'pip install -e ".[bench]"' in stdout
+        assert data["jaxmarl"]["available"] is False
+    else:
+        assert data["jaxmarl"]["available"] is True and "dynamics differ" in stdout
+        assert all(p["ratio_ours_over_theirs"] > 0 for p in data["jaxmarl"]["pairs"])
+
+    stdout, data = runs["sweep_scaling"]
+    _check_machine(stdout, data)
+    assert "seq/vmap" in stdout and "vmap compile s" in stdout
+    assert data["benchmark"] == "sweep_scaling"
+    axes = {r["axis"] for r in data["results"]}
+    assert axes == {"seeds", "noise"}
+    for r in data["results"]:
+        for k in ("n", "vmap_s", "sequential_s", "vmap_per_item_s", "sequential_per_item_s",
+                  "speedup_sequential_over_vmap", "compile_s"):
+            assert k in r, k
+        assert r["vmap_s"] > 0 and r["sequential_s"] > 0
+    assert data["compile_s"]["single"] > 0
+    assert all(r["last_seed_agrees"] for r in data["results"] if r["axis"] == "seeds")
+    checks = data["checks"]
+    assert any(k.endswith("differs_from_level9") and v for k, v in checks.items())
+    assert all(v for k, v in checks.items() if k.endswith("equals_concrete_seed_run"))
