@@ -274,11 +274,13 @@ def main(argv: list[str] | None = None) -> int:
             if not saved.exists():
                 raise UsageError(f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)")
             conf = resolve(OmegaConf.load(saved))
-            run_dir = run_dir
             for a in argv:  # a resumed run keeps its config; only the budget may grow
                 key, _, value = a.partition("=")
                 if key == "total_steps":
-                    conf["total_steps"] = float(value)
+                    try:
+                        conf["total_steps"] = float(value)
+                    except ValueError:
+                        raise UsageError(f"total_steps must be a positive whole number of env steps, got {value!r}") from None
                 elif key not in ("resume", "progress"):
                     raise UsageError(f"{key} cannot change on resume (the run keeps its saved config)")
                 elif key == "progress":
