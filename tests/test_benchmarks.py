@@ -72,3 +72,24 @@ def test_benchmark_scripts_quick(tmp_path):
     checks = data["checks"]
     assert any(k.endswith("differs_from_level9") and v for k, v in checks.items())
     assert all(v for k, v in checks.items() if k.endswith("equals_concrete_seed_run"))
+
+
+def test_train_throughput_quick(tmp_path):
+    stdout, data = _run_quick(tmp_path, ["train_throughput"])["train_throughput"]
+    _check_machine(stdout, data)
+    assert "env steps/s" in stdout and "ratio to none" in stdout and "pse/none" in stdout and "of matmul" in stdout
+    assert data["benchmark"] == "train_throughput"
+    cfg = data["config"]
+    assert {(r["env"], r["mode"]) for r in data["training"]} == {(e, m) for e in cfg["envs"] for m in cfg["modes"]}
+    for r in data["training"]:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and r["update_s"] > 0
+        assert r["ratio_to_none"] > 0 and (r["mode"] != "none" or r["ratio_to_none"] == 1.0)
+    assert [r["group"] for r in data["group_scaling"]] == cfg["groups"]
+    for r in data["group_scaling"]:
+        assert r["none_num_envs"] == r["pse_num_envs"] * r["group_size"]
+        for k in ("pse_update_s", "none_update_s", "ratio_pse_over_none", "pse_s_per_env_step", "none_s_per_env_step"):
+            assert r[k] > 0, k
+    assert data["matmul"]["flops_per_s"] > 0
+    for r in data["flops"]:
+        assert r["flops_cost_analysis"] > 0 and r["flops_per_s"] > 0 and r["fraction_of_matmul"] > 0
+    assert all(len(r["update_call_s"]) == cfg["repeats"] for r in data["results"])
