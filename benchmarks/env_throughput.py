@@ -34,7 +34,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from envs.core import AutoReset, Box, Discrete, make, registered
+from envs.core import AutoReset, Box, Discrete, available, make
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
           f"one env step = every agent of one env acting once", flush=True)
 
     results = []
-    for name in registered():
+    for name in available():
         for n in cfg["sizes"]:
             results.append(bench(ours, name, n, cfg))
             r = results[-1]

@@ -191,13 +191,19 @@ def stack_params(params_list):
 _REGISTRY: Dict[str, Callable[..., Environment]] = {}
 
 
-def register(name: str):
-    """Decorator for an env factory: ``@register("wildlife")``."""
+_REQUIRES: Dict[str, str] = {}
+
+
+def register(name: str, requires: str | None = None):
+    """Decorator for an env factory: ``@register("wildlife")``; ``requires`` names an optional
+    package the env needs (it is then listed by ``available`` only when installed)."""
 
     def deco(factory):
         if name in _REGISTRY:
             raise ValueError(f"environment {name!r} is registered twice")
         _REGISTRY[name] = factory
+        if requires:
+            _REQUIRES[name] = requires
         return factory
 
     return deco
@@ -206,6 +212,13 @@ def register(name: str):
 def registered() -> Tuple[str, ...]:
     _load_builtin()
     return tuple(sorted(_REGISTRY))
+
+
+def available() -> Tuple[str, ...]:
+    """Registered envs whose optional packages are installed (what benchmarks loop over)."""
+    import importlib.util
+
+    return tuple(n for n in registered() if n not in _REQUIRES or importlib.util.find_spec(_REQUIRES[n]) is not None)
 
 
 def make(name: str, **kwargs) -> Environment:

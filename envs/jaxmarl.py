@@ -133,6 +133,6 @@ class JaxMARLAdapter(Environment):
         return self.observe(state).reshape(-1)
 
 
-@register("jaxmarl")
+@register("jaxmarl", requires="jaxmarl")
 def make_jaxmarl(scenario="MPE_simple_spread_v3", done_is_truncation=True) -> JaxMARLAdapter:
     return JaxMARLAdapter(scenario=scenario, done_is_truncation=bool(done_is_truncation))

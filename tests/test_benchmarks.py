@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from envs.core import registered
+from envs.core import available
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,7 +45,7 @@ def test_benchmark_scripts_quick(tmp_path):
     assert "env steps/s" in stdout and "compile s" in stdout
     assert data["benchmark"] == "env_throughput"
     seen = {(r["env"], r["num_envs"]) for r in data["results"]}
-    assert seen == {(e, n) for e in registered() for n in data["config"]["sizes"]}
+    assert seen == {(e, n) for e in available() for n in data["config"]["sizes"]}
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
         assert f"{r['env']}" in stdout
