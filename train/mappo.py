@@ -312,12 +312,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             key, k_measure, k_pick = jax.random.split(ls.key, 3)
             pick = jax.random.choice(k_pick, T * E, (pcfg.measure_samples,), replace=False)
             flat = lambda x: x.reshape((T * E,) + x.shape[2:])[pick]  # noqa: E731
-            new_trust, new_breaking = measure_trust(
-                k_measure, ls.env_params, jax.tree_util.tree_map(flat, traj.env_state), flat(traj.action)
+            # measured only when due (under a vmap over seeds the cond becomes a select)
+            trust, breaking = jax.lax.cond(
+                (ls.update % pcfg.remeasure_every) == 0,
+                lambda: measure_trust(
+                    k_measure, ls.env_params, jax.tree_util.tree_map(flat, traj.env_state), flat(traj.action)
+                ),
+                lambda: (trust, breaking),
             )
-            due = (ls.update % pcfg.remeasure_every) == 0
-            trust = jnp.where(due, new_trust, trust)
-            breaking = jnp.where(due, new_breaking, breaking)
             ls = ls.replace(key=key)
         weight = pcfg.weight_at(progress, trust)
         share = trust if pcfg.adaptive else jnp.ones(())
