@@ -91,3 +91,58 @@ class Critic(nn.Module):
         x = jnp.concatenate([global_state, agent_onehot], axis=-1)
         x = Torso(self.hidden, self.activation, self.feature_norm)(x)
         return _dense(1, 1.0)(x)[..., 0]
+
+
+class RecurrentQ(nn.Module):
+    """QMIX's shared agent network: ``obs -> MLP -> GRU -> Q-values``.
+
+    ``apply(params, hidden [B, h], obs [L, B, d], resets [L, B], next_obs=None)`` returns
+    ``(hidden_seq [L, B, h], q [L, B, A], q_next)``: ``hidden_seq[t]`` is the state after reading
+    ``obs[t]``; ``q_next[t]`` (when ``next_obs`` is given) the Q-values of ``next_obs[t]`` read one
+    step on from ``hidden_seq[t]`` — the bootstrap of step ``t`` even where the env reset after it.
+    """
+
+    n_actions: int
+    hidden: Sequence[int] = (64,)
+    gru_features: int = 64
+    activation: str = "relu"
+    feature_norm: bool = True
+
+    @nn.compact
+    def __call__(self, hidden, obs, resets, next_obs=None):
+        torso = Torso(self.hidden, self.activation, self.feature_norm)
+        gru = ResetGRU(self.gru_features)
+        head = _dense(self.n_actions, 1.0)
+        _, hs = gru(hidden, (torso(obs), resets))
+        q = head(hs)
+        if next_obs is None:
+            return hs, q, None
+        L, B = obs.shape[:2]
+        flat = hs.reshape(L * B, -1)
+        _, hn = gru(flat, (torso(next_obs).reshape(1, L * B, -1), jnp.zeros((1, L * B), bool)))
+        return hs, q, head(hn).reshape(L, B, -1)
+
+
+class MonotonicMixer(nn.Module):
+    """QMIX mixer: ``Q_tot = elu(q W1 + b1) W2 + V(s)`` with ``W1, W2 >= 0`` from hypernetworks.
+
+    ``apply(params, q [..., N], state [..., d_s]) -> Q_tot [...]``; ``dQ_tot/dq_i >= 0`` by
+    construction (absolute values of the hypernetwork outputs), Rashid et al. 2018.
+    """
+
+    embed: int = 32
+    hyper_hidden: int = 64
+    feature_norm: bool = True
+
+    @nn.compact
+    def __call__(self, q, state):
+        n = q.shape[-1]
+        if self.feature_norm:  # global states hold raw positions (tens of units in the MPE arena)
+            state = nn.LayerNorm()(state)
+        hyper = lambda out: nn.Sequential([nn.Dense(self.hyper_hidden), nn.relu, nn.Dense(out)])  # noqa: E731
+        w1 = jnp.abs(hyper(n * self.embed)(state)).reshape(state.shape[:-1] + (n, self.embed))
+        b1 = nn.Dense(self.embed)(state)
+        w2 = jnp.abs(hyper(self.embed)(state))
+        v = hyper(1)(state)[..., 0]
+        hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
+        return jnp.einsum("...e,...e->...", hidden, w2) + v

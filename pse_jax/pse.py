@@ -196,3 +196,11 @@ def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float)
     delta_eff = jnp.sqrt(jnp.maximum(mmd2 - 3.0 * mmd2_se, 0.0))
     rho = jnp.maximum(eps, 0.0) / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
     return 1.0 / (1.0 + rho / scale)
+
+
+def action_consistency(group: Group, actions: jax.Array, actions_transformed: jax.Array) -> jax.Array:
+    """Deterministic or mean continuous actions: mean ``|K_g mu(s) - mu(L_g s)|^2``.
+
+    ``actions [..., d_act]`` on the original observations, ``actions_transformed [G, ..., d_act]``.
+    """
+    return jnp.square(actions_transformed - transform(group.action, actions)).sum(-1).mean()

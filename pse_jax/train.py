@@ -37,6 +37,9 @@ def build(conf: dict):
         raise UsageError(f"seeds must be a positive integer, got {seeds!r}")
     if not isinstance(conf["log_every"], int) or conf["log_every"] < 1:
         raise UsageError(f"log_every must be a positive integer, got {conf['log_every']!r}")
+    every = conf.get("checkpoint_every", 0)
+    if not isinstance(every, (int, float)) or isinstance(every, bool) or every < 0:
+        raise UsageError(f"checkpoint_every must be a number of seconds >= 0, got {every!r}")
     env, env_params = make_env(conf["env"])
     try:
         config_cls, module = algorithm(alg_name)
@@ -141,6 +144,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             file=out, flush=True,
         )
     init = jax.jit(jax.vmap(learner.init))
+    buffer_bytes = replay_memory(jax.eval_shape(init, keys), seeds, out)
 
     def chunk_fn(states):
         def body(s, _):
@@ -179,6 +183,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
         file=sys.stderr, dynamic_ncols=True,
     )
     train_time, steps_done = 0.0, 0
+    saved, last_save = start_update, time.time()
     try:
         while int(np.asarray(state.update)[0]) < total_updates:
             t = time.time()
@@ -189,13 +194,21 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             state = new_state
             rows = _rows(metrics, seeds, chunk)
             folder.append_metrics(rows)
-            folder.save_checkpoint(manager, int(np.asarray(state.update)[0]), state, conf)
+            done = int(np.asarray(state.update)[0])
+            if done >= total_updates or time.time() - last_save >= conf.get("checkpoint_every", 0):
+                folder.save_checkpoint(manager, done, state, conf)
+                saved, last_save = done, time.time()
             steps_done += seeds * chunk * steps_per_update
             with warnings.catch_warnings():  # no episode finished yet in this chunk
                 warnings.simplefilter("ignore", RuntimeWarning)
                 shown = {k: np.nanmean([r[k] for r in rows[-seeds:]]) for k in metric_names}
             bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
             bar.update(chunk)
+    except KeyboardInterrupt:  # keep the last finished chunk (the CSV already holds it)
+        done = int(np.asarray(state.update)[0])
+        if done != saved:
+            folder.save_checkpoint(manager, done, state, conf)
+        raise
     finally:
         bar.close()
 
@@ -216,6 +229,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
         "compile_time_s": compile_time,
         "train_time_s": train_time,
         "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
+        "replay_buffer_bytes_per_seed": buffer_bytes,
         "run_dir": str(run_dir),
         "checkpoint": str(run_dir / "checkpoints"),
         "curves": str(run_dir / CURVES_FILE),
@@ -223,6 +237,27 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     folder.write_summary(summary)
     _print_summary(summary, metric_names, out)
     return summary
+
+
+def replay_memory(abstract_state, seeds: int, out) -> int | None:
+    """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in memory."""
+    if not hasattr(abstract_state, "buffer"):
+        return None
+    from train.replay import buffer_bytes
+
+    per_seed = buffer_bytes(abstract_state.buffer) // seeds
+    total = per_seed * seeds
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        physical = None
+    if physical and total > 0.8 * physical:
+        raise UsageError(
+            f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed x {seeds} seeds), "
+            f"more than this machine's {physical / 2**30:.0f} GiB allows: lower alg.buffer_size or seeds"
+        )
+    print(f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds)", file=out, flush=True)
+    return per_seed
 
 
 def _rows(metrics: dict, seeds: int, chunk: int) -> list[dict]:

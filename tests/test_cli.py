@@ -143,3 +143,37 @@ def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not (tmp_path / "x").exists()
+
+
+OFF_POLICY_TINY = {
+    "qmix": ["alg=qmix", "alg.seq_len=10", "alg.burn_in=2", "alg.batch_size=4", "alg.grad_steps=1"],
+    "maddpg": ["alg=maddpg", "alg.batch_size=32", "alg.grad_steps=1"],
+}
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path, alg):
+    """Replay buffers are part of the checkpoint: a resumed run continues exactly."""
+    tiny = [
+        *OFF_POLICY_TINY[alg], "alg.num_envs=4", "alg.rollout_len=25", "alg.buffer_size=2000",
+        "alg.learning_starts=25", "seeds=2", "progress=false", "log_every=1",
+    ]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["total_steps=300", f"out={full}", *tiny]) == 0
+    assert main(["total_steps=200", f"out={part}", *tiny]) == 0
+    assert main([f"resume={part}", "total_steps=300"]) == 0
+    summary = json.loads((full / "summary.json").read_text())
+    assert summary["alg"] == alg and summary["updates"] == 3
+    # 2000 transitions of 3 agents' obs (104) and next obs, 2 global states (107), actions, rewards, flags
+    assert 2000 * (2 * 3 * 104 * 4 + 2 * 107 * 4) < summary["replay_buffer_bytes_per_seed"] < 2000 * 3500
+    a, b = _rows(full), _rows(part)
+    assert len(a) == len(b) == 6
+    loss = "td_loss" if alg == "qmix" else "critic_loss"
+    for x, y in zip(a, b):
+        assert x["episode_return"] == y["episode_return"] and x[loss] == y[loss], (x, y)
+    assert any(r[loss] != "nan" for r in a[2:])  # gradient steps ran after learning_starts
+
+
+def test_replay_that_cannot_fit_is_refused(capsys, tmp_path):
+    assert main(["alg=maddpg", "alg.buffer_size=2000000000", "seeds=8", f"out={tmp_path / 'r'}"]) == 2
+    assert "lower alg.buffer_size or seeds" in capsys.readouterr().err

@@ -3,7 +3,11 @@
 
 import importlib
 
-ALGORITHMS = {"mappo": ("train.mappo", "MAPPOConfig")}
+ALGORITHMS = {
+    "mappo": ("train.mappo", "MAPPOConfig"),
+    "qmix": ("train.qmix", "QMIXConfig"),
+    "maddpg": ("train.maddpg", "MADDPGConfig"),
+}
 
 
 def algorithm(name: str):

@@ -87,9 +87,9 @@ def episode_metrics(info, metric_names) -> dict:
 
 
 def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64, num_steps: int | None = None):
-    """Episode metrics of the uniformly random policy: the yardstick every summary reports."""
-    if not isinstance(env.action_space, Discrete):
-        raise ValueError("random_policy_metrics supports discrete actions")
+    """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
+    every summary reports."""
+    space = env.action_space
     wrapped = AutoReset(env)
     num_steps = num_steps or 4 * getattr(env, "max_steps", 100)
     k_reset, key = jax.random.split(key)
@@ -98,7 +98,11 @@ def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64,
     def body(carry, _):
         state, key = carry
         key, k_a, k_s = jax.random.split(key, 3)
-        actions = jax.random.randint(k_a, (num_envs, env.n_agents), 0, env.action_space.n)
+        if isinstance(space, Discrete):
+            actions = jax.random.randint(k_a, (num_envs, env.n_agents), 0, space.n)
+        else:
+            shape = (num_envs, env.n_agents) + tuple(space.shape)
+            actions = jax.random.uniform(k_a, shape, minval=space.low, maxval=space.high)
         _, state, _, _, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_s, num_envs), state, actions, env_params
         )
@@ -106,3 +110,26 @@ def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64,
 
     _, infos = jax.lax.scan(body, (state, key), None, num_steps)
     return episode_metrics(infos, env.metric_names)
+
+
+def gumbel_softmax(key, logits, temperature: float = 1.0, hard: bool = True):
+    """A differentiable sample of a categorical (Jang et al. 2017) as a vector over the last axis.
+
+    ``hard``: the forward value is the one-hot of the sample, the gradient that of the soft
+    sample (straight-through estimator), as MADDPG uses for discrete actions.
+    """
+    gumbel = -jnp.log(-jnp.log(jax.random.uniform(key, logits.shape, minval=1e-10, maxval=1.0)))
+    soft = jax.nn.softmax((logits + gumbel) / temperature)
+    if not hard:
+        return soft
+    one_hot = jax.nn.one_hot(jnp.argmax(soft, axis=-1), logits.shape[-1], dtype=soft.dtype)
+    return soft + jax.lax.stop_gradient(one_hot - soft)
+
+
+def scan_updates(learner, num_updates: int):
+    """``train(key) -> (state, metrics[num_updates])``: a whole run as one ``lax.scan``."""
+
+    def train(key):
+        return jax.lax.scan(lambda state, _: learner.update(state), learner.init(key), None, num_updates)
+
+    return train

@@ -38,7 +38,8 @@ from envs.core import AutoReset, Discrete, Environment
 from pse_jax import pse as P
 from pse_jax import quantify
 from pse_jax.nets import Actor, Critic
-from train.common import ValueNorm, episode_metrics, gae
+from train.common import ValueNorm, episode_metrics, gae, scan_updates
+from train.rollout import EnvCarry, reset_envs, rollout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,31 +96,13 @@ class MAPPOConfig:
 class LearnerState:
     train: TrainState  # params {"actor", "critic"} and the optimiser
     value_norm: ValueNorm
-    env_state: Any  # AutoResetState batched over envs
-    obs: jax.Array  # [E, N, d_obs]
-    starts: jax.Array  # [E] true where obs is the first of an episode
+    envs: EnvCarry  # env states, current observations, episode starts
     hidden: jax.Array  # [G', E, N, h]: G' = |G| with pse (transformed streams), else 1
     key: jax.Array
     update: jax.Array  # int32 number of updates done
     env_params: Any
     trust: jax.Array  # adaptive PSE: trust in the symmetry in [0, 1] (1 otherwise)
     breaking: jax.Array  # adaptive PSE: last measured (eps, delta, mmd2, mmd2_se)
-
-
-class Transition(NamedTuple):
-    obs: jax.Array  # [E, N, d]
-    gstate: jax.Array  # [E, d_s]
-    action: jax.Array  # [E, N]
-    logp: jax.Array  # [G', E, N] behaviour log-prob (of each transformed stream with pse)
-    value: jax.Array  # [E, N]
-    boot_value: jax.Array  # [E, N] value of the state the step reached (pre-reset)
-    reward: jax.Array  # [E, N]
-    terminated: jax.Array  # [E]
-    done: jax.Array  # [E]
-    start: jax.Array  # [E] obs is the first of an episode
-    hidden: jax.Array  # [G', E, N, h] recurrent state before this step
-    info: Any
-    env_state: Any  # the env states stepped from (adaptive PSE re-measures on them), else None
 
 
 class Learner(NamedTuple):
@@ -172,7 +155,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
         critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n)))
         train = TrainState.create(apply_fn=None, params={"actor": actor_params, "critic": critic_params}, tx=tx)
-        obs, env_state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_env, E), env_params)
         if pcfg.adaptive:  # measured at the start on random-policy states
             trust, breaking = measure_trust(k_measure, env_params)
         else:
@@ -180,9 +162,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),
-            env_state=env_state,
-            obs=obs,
-            starts=jnp.ones((E,), bool),
+            envs=reset_envs(wrapped, k_env, env_params, E),
             hidden=actor.initial_hidden((streams, E, n)),
             key=key,
             update=jnp.zeros((), jnp.int32),
@@ -192,38 +172,25 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         )
 
     # ------------------------------------------------------------------ rollout
-    def rollout_step(carry, _):
-        ls, params = carry
-        key, k_act, k_step = jax.random.split(ls.key, 3)
-        obs_streams = P.augment_obs(group, ls.obs) if streams > 1 else ls.obs[None]  # [S, E, N, d]
-        resets = jnp.broadcast_to(ls.starts[None, :, None], (streams, E, n))
-        hidden, logits = actor.apply(
-            params["actor"],
-            ls.hidden.reshape(streams * E * n, -1),
-            obs_streams.reshape(1, streams * E * n, -1),
-            resets.reshape(1, -1),
-        )
-        logits = logits.reshape(streams, E, n, n_act)
-        action = jax.random.categorical(k_act, logits[0])  # stream 0 is the identity element
-        stream_actions = P.augment_discrete_actions(group, action)[:streams] if streams > 1 else action[None]
-        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), stream_actions[..., None], axis=-1)[..., 0]
-        gstate = jax.vmap(wrapped.global_state)(ls.env_state)
-        obs, env_state, reward, term, trunc, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_step, E), ls.env_state, action, ls.env_params
-        )
-        value = ls.value_norm.denormalize(values(params["critic"], gstate))
-        boot = ls.value_norm.denormalize(values(params["critic"], info["final_global_state"]))
-        tr = Transition(
-            obs=ls.obs, gstate=gstate, action=action, logp=logp, value=value, boot_value=boot,
-            reward=reward, terminated=term, done=info["done"], start=ls.starts, hidden=ls.hidden,
-            info={"done": info["done"], "episode": info["episode"]},
-            env_state=ls.env_state.env_state if pcfg.adaptive else None,
-        )
-        ls = ls.replace(
-            env_state=env_state, obs=obs, starts=info["done"], key=key,
-            hidden=hidden.reshape(streams, E, n, -1),
-        )
-        return (ls, params), tr
+    def behaviour(params):
+        """The rollout policy; with ``pse`` it also runs on every transformed observation stream."""
+
+        def policy(hidden_in, key, obs, starts):
+            obs_streams = P.augment_obs(group, obs) if streams > 1 else obs[None]  # [S, E, N, d]
+            resets = jnp.broadcast_to(starts[None, :, None], (streams, E, n))
+            hidden, logits = actor.apply(
+                params["actor"],
+                hidden_in.reshape(streams * E * n, -1),
+                obs_streams.reshape(1, streams * E * n, -1),
+                resets.reshape(1, -1),
+            )
+            logits = logits.reshape(streams, E, n, n_act)
+            action = jax.random.categorical(key, logits[0])  # stream 0 is the identity element
+            stream_actions = P.augment_discrete_actions(group, action)[:streams] if streams > 1 else action[None]
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), stream_actions[..., None], axis=-1)[..., 0]
+            return hidden.reshape(streams, E, n, -1), action, {"logp": logp, "hidden": hidden_in}
+
+        return policy
 
     # ------------------------------------------------------------------ loss
     def loss_fn(params, vnorm: ValueNorm, mb, weight, share):
@@ -285,10 +252,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     def update(ls: LearnerState):
         params = ls.train.params
-        (ls, _), traj = jax.lax.scan(rollout_step, (ls, params), None, T)
+        envs, hidden, key, traj = rollout(
+            wrapped, ls.env_params, behaviour(params), ls.envs, ls.hidden, ls.key, T, keep_states=pcfg.adaptive
+        )
+        ls = ls.replace(envs=envs, hidden=hidden, key=key)
+        value = ls.value_norm.denormalize(values(params["critic"], traj.gstate))
+        boot = ls.value_norm.denormalize(values(params["critic"], traj.next_gstate))
         adv, ret = gae(
-            traj.reward, traj.value, traj.boot_value, traj.terminated[..., None], traj.done[..., None],
-            cfg.gamma, cfg.gae_lambda,
+            traj.reward, value, boot, traj.terminated[..., None], traj.done[..., None], cfg.gamma, cfg.gae_lambda
         )
         vnorm = ls.value_norm.update(ret) if cfg.value_norm else ls.value_norm
         agents = lambda x: jnp.broadcast_to(x[..., None], x.shape + (n,))  # noqa: E731  [T,E] -> [T,E,N]
@@ -297,12 +268,12 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             "gstate": to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
             "agent": to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
             "action": to_sequences(traj.action),
-            "logp": to_sequences(jnp.moveaxis(traj.logp, 1, 0), lead=1),  # [S, L, B]
+            "logp": to_sequences(jnp.moveaxis(traj.extra["logp"], 1, 0), lead=1),  # [S, L, B]
             "adv": to_sequences(adv),
             "ret": to_sequences(ret),
             "start": to_sequences(agents(traj.start)),
             # recurrent state at each chunk start: [S, B, h]
-            "hidden": to_sequences(jnp.moveaxis(traj.hidden, 1, 0), lead=1)[:, 0],
+            "hidden": to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
         }
         num_seqs = T // L * E * n
         mb_size = num_seqs // cfg.num_minibatches
@@ -362,13 +333,5 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
 
 def make_train(cfg: MAPPOConfig, env: Environment, env_params=None):
-    """One jittable ``train(key) -> (LearnerState, metrics[num_updates])``; vmap it over seeds."""
-    learner = make_learner(cfg, env, env_params)
-
-    def train(key):
-        def body(ls, _):
-            return learner.update(ls)
-
-        return jax.lax.scan(body, learner.init(key), None, cfg.num_updates)
-
-    return train
+    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
+    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

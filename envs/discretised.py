@@ -1,0 +1,124 @@
+"""A continuous-action env seen through a grid of atomic actions (for QMIX, supplement §6).
+
+Each action dimension of ``[low, high]`` is cut at ``step`` intervals (0.2 on [-1, 1]: 11 values)
+and a discrete action indexes the product grid, ``k^d`` actions per agent (121 for two wheels).
+The group's continuous action matrices ``K_g`` become permutations of the grid: ``K_g`` must map
+grid points onto grid points (signed permutations of the coordinates on a grid symmetric about
+zero do), otherwise building the group fails with a ``GroupError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.core import Box, Discrete, Environment
+from pse_jax.symmetry import Group, GroupError
+
+
+def action_grid(space: Box, step: float) -> np.ndarray:
+    """``(k^d, d)``: every grid action, the last dimension varying fastest."""
+    count = int(round((space.high - space.low) / step)) + 1
+    values = np.linspace(space.low, space.high, count)
+    if not np.allclose(np.diff(values), step):
+        raise ValueError(f"step {step} does not divide [{space.low}, {space.high}] evenly")
+    dims = int(np.prod(space.shape))
+    return np.array(list(itertools.product(values, repeat=dims)), np.float32)
+
+
+def grid_permutations(grid: np.ndarray, mats: np.ndarray) -> np.ndarray:
+    """``(G, n, n)`` 0/1 matrices: column ``i`` of element ``g`` is one-hot at the grid index of
+    ``K_g grid[i]`` (the convention of ``Group.action``: ``M e_a = e_{K_g a}``)."""
+    n = grid.shape[0]
+    out = np.zeros((mats.shape[0], n, n), np.float32)
+    for g, m in enumerate(mats):
+        moved = grid @ m.T
+        dist = np.abs(moved[:, None, :] - grid[None, :, :]).max(-1)
+        j = dist.argmin(1)
+        if not np.all(dist[np.arange(n), j] < 1e-5):
+            raise GroupError(f"group element {g} moves action grid points off the grid")
+        out[g, j, np.arange(n)] = 1.0
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Discretised(Environment):
+    env: Environment
+    step: float = 0.2
+
+    def __post_init__(self):
+        if not isinstance(self.env.action_space, Box):
+            raise ValueError(f"Discretised needs a continuous (Box) action space, got {self.env.action_space}")
+        if self.step <= 0:
+            raise ValueError(f"step must be > 0, got {self.step}")
+
+    @functools.cached_property
+    def grid(self) -> np.ndarray:
+        return action_grid(self.env.action_space, self.step)
+
+    # ------------------------------------------------------------------ delegated
+    @property
+    def n_agents(self):
+        return self.env.n_agents
+
+    @property
+    def obs_dim(self):
+        return self.env.obs_dim
+
+    @property
+    def state_dim(self):
+        return self.env.state_dim
+
+    @property
+    def action_space(self):
+        return Discrete(self.grid.shape[0])
+
+    @property
+    def metric_names(self):
+        return self.env.metric_names
+
+    @property
+    def task_metric(self):
+        return self.env.task_metric
+
+    @property
+    def max_steps(self):
+        return self.env.max_steps
+
+    @property
+    def noise_levels(self):
+        return self.env.noise_levels
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        return self.env.reset(key, params)
+
+    def continuous(self, actions: jax.Array) -> jax.Array:
+        """``[..., d]`` continuous actions of grid indices ``[...]``."""
+        return jnp.asarray(self.grid)[actions]
+
+    def step(self, key, state, actions, params):
+        return self.env.step(key, state, self.continuous(actions), params)
+
+    def global_state(self, state):
+        return self.env.global_state(state)
+
+    def transform_state(self, state, group: Group, g):
+        return self.env.transform_state(state, group, g)
+
+    def observe(self, state):
+        return self.env.observe(state)
+
+    @functools.lru_cache(maxsize=None)
+    def group(self, name: str | None = None) -> Group:
+        base = self.env.group(name)
+        perms = grid_permutations(self.grid, np.asarray(base.action))
+        with jax.ensure_compile_time_eval():
+            return base.replace(action=jnp.asarray(perms), discrete=True)

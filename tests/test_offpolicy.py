@@ -1,0 +1,264 @@
+"""QMIX and MADDPG: mixer monotonicity, target updates, TD targets, Gumbel straight-through,
+replay with vmapped seeds and PSE copies, the Q consistency term, and learning on tiny budgets."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from envs import core
+from pse_jax import pse as P
+from pse_jax.nets import MonotonicMixer
+from pse_jax.pse import PSEConfig
+from train import replay
+from train.common import gumbel_softmax, random_policy_metrics
+from train.maddpg import MADDPGConfig
+from train.maddpg import make_learner as maddpg_learner
+from train.maddpg import make_train as maddpg_train
+from train.offpolicy import OffPolicyConfig, episode_end, target_update
+from train.qmix import QMIXConfig, td_targets
+from train.qmix import make_learner as qmix_learner
+from train.qmix import make_train as qmix_train
+
+
+@pytest.fixture(scope="module")
+def wildlife():
+    return core.make("wildlife")
+
+
+@pytest.fixture(scope="module")
+def navigation():
+    return core.make("cooperative_navigation")
+
+
+# ----------------------------------------------------------------------------------------------
+# Pieces
+# ----------------------------------------------------------------------------------------------
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 5))
+def test_mixer_is_monotonic_in_every_agent_q(seed, n):
+    k_init, k_q, k_s = jax.random.split(jax.random.PRNGKey(seed), 3)
+    mixer = MonotonicMixer(embed=8, hyper_hidden=16)
+    q = 3.0 * jax.random.normal(k_q, (32, n))
+    s = 3.0 * jax.random.normal(k_s, (32, 7))
+    params = mixer.init(k_init, q[0], s[0])
+    grads = jax.vmap(jax.grad(lambda q, s: mixer.apply(params, q, s)))(q, s)
+    chex.assert_shape(grads, (32, n))
+    assert np.all(np.asarray(grads) >= 0.0)
+    assert np.any(np.asarray(grads) > 0.0)
+
+
+def test_polyak_and_hard_target_updates():
+    params, target = {"w": jnp.full((3,), 2.0)}, {"w": jnp.zeros((3,))}
+    soft = target_update(OffPolicyConfig(tau=0.25), params, target, jnp.asarray(7))
+    np.testing.assert_allclose(soft["w"], 0.5)  # (1 - tau) * 0 + tau * 2
+    hard = OffPolicyConfig(target_period=4)
+    np.testing.assert_allclose(target_update(hard, params, target, jnp.asarray(3))["w"], 0.0)
+    np.testing.assert_allclose(target_update(hard, params, target, jnp.asarray(8))["w"], 2.0)
+
+
+def test_td_targets_hand_computed():
+    reward = jnp.array([1.0, -0.5, 0.25])
+    end = jnp.array([False, True, False])
+    next_q = jnp.array([2.0, 5.0, -1.0])
+    np.testing.assert_allclose(td_targets(reward, end, next_q, 0.9), [1.0 + 1.8, -0.5, 0.25 - 0.9])
+    # no gradient flows into the target network's value
+    g = jax.grad(lambda q: td_targets(reward, end, q, 0.9).sum())(next_q)
+    np.testing.assert_array_equal(g, 0.0)
+
+
+def test_episode_end_bootstraps_at_the_time_limit_unless_told_not_to():
+    batch = replay.Transition(*[None] * 9)._replace(
+        terminated=jnp.array([True, False, False]), done=jnp.array([True, True, False])
+    )
+    np.testing.assert_array_equal(episode_end(OffPolicyConfig(), batch), [True, False, False])
+    np.testing.assert_array_equal(episode_end(OffPolicyConfig(bootstrap_truncated=False), batch), [True, True, False])
+
+
+def test_gumbel_softmax_is_one_hot_forward_and_soft_backward():
+    key = jax.random.PRNGKey(0)
+    logits = jnp.array([[0.5, -1.0, 2.0, 0.0], [1.0, 1.0, -2.0, 0.3]])
+    hard = gumbel_softmax(key, logits, 0.7, hard=True)
+    soft = gumbel_softmax(key, logits, 0.7, hard=False)
+    np.testing.assert_allclose(hard.sum(-1), 1.0)
+    assert set(np.unique(np.asarray(hard))) <= {0.0, 1.0}
+    np.testing.assert_array_equal(np.argmax(hard, -1), np.argmax(soft, -1))
+    w = jnp.array([[1.0, -2.0, 3.0, 0.5], [0.0, 1.0, -1.0, 2.0]])
+    g_hard = jax.grad(lambda x: jnp.sum(w * gumbel_softmax(key, x, 0.7, hard=True)))(logits)
+    g_soft = jax.grad(lambda x: jnp.sum(w * gumbel_softmax(key, x, 0.7, hard=False)))(logits)
+    np.testing.assert_allclose(g_hard, g_soft, rtol=1e-5)
+    assert np.abs(np.asarray(g_hard)).sum() > 0
+
+
+def test_q_consistency_is_zero_for_an_equivariant_q_and_positive_otherwise(wildlife):
+    group = wildlife.group()
+    k_s, k_a = jax.random.split(jax.random.PRNGKey(1))
+    s = jax.random.normal(k_s, (16, wildlife.state_dim))
+    a = jax.random.randint(k_a, (16, wildlife.n_agents), 0, 5)
+    s_g, a_g = P.augment_state(group, s), P.augment_discrete_actions(group, a)
+
+    def invariant_q(s, a):  # L_g is orthogonal and "stay" (action 0) is fixed by every K_g
+        return jnp.sum(s**2, -1) + jnp.sum(a == 0, -1)
+
+    def biased_q(s, a):  # prefers one direction and one coordinate
+        return s[..., 0] + jnp.sum(a == 1, -1)
+
+    assert float(P.q_consistency(invariant_q(s, a), invariant_q(s_g, a_g))) < 1e-8
+    assert float(P.q_consistency(biased_q(s, a), biased_q(s_g, a_g))) > 0.1
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay
+# ----------------------------------------------------------------------------------------------
+
+
+def _steps(env, T, E, key):
+    """A real rollout record of ``T`` random steps in ``E`` envs."""
+    from envs.core import AutoReset
+    from train.rollout import reset_envs, rollout
+
+    wrapped = AutoReset(env)
+    params = env.default_params()
+    envs = reset_envs(wrapped, key, params, E)
+
+    def policy(carry, k, obs, starts):
+        return carry, jax.random.randint(k, obs.shape[:2], 0, env.action_space.n), {}
+
+    return rollout(wrapped, params, policy, envs, jnp.zeros(()), key, T)[3]
+
+
+def test_buffer_insert_and_sample_with_vmapped_seeds(wildlife):
+    T, E, seeds, L = 30, 2, 3, 8
+    buffer = replay.make_buffer(capacity=200, rows=E, batch_size=5, seq_len=L)
+
+    def one_seed(key):
+        state = buffer.init(replay.example(wildlife, discrete=True))
+        tr = replay.transitions(_steps(wildlife, T, E, key))
+        state = replay.add_rollout(buffer, state, tr, None)
+        return state, buffer.sample(state, key).experience
+
+    state, batch = jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.PRNGKey(0), seeds))
+    chex.assert_shape(batch.obs, (seeds, 5, L, wildlife.n_agents, wildlife.obs_dim))
+    chex.assert_shape(batch.gstate, (seeds, 5, L, wildlife.state_dim))
+    # sampled steps are consecutive steps of one env: next obs is the following obs (no reset between)
+    nxt, follow = np.asarray(batch.next_obs[:, :, :-1]), np.asarray(batch.obs[:, :, 1:])
+    same = np.all(np.isclose(nxt, follow), axis=(-1, -2))
+    np.testing.assert_array_equal(same, ~np.asarray(batch.start[:, :, 1:]))
+    # the seeds' buffers are their own
+    assert not np.allclose(state.experience.obs[0], state.experience.obs[1])
+    per_seed = jax.tree_util.tree_map(lambda x: x[0], state)
+    assert replay.buffer_bytes(per_seed) == replay.buffer_bytes(state) // seeds
+    assert replay.buffer_bytes(jax.eval_shape(lambda: per_seed)) == replay.buffer_bytes(per_seed)
+
+
+def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
+    group = wildlife.group()
+    T, E = 10, 2
+    tr = replay.transitions(_steps(wildlife, T, E, jax.random.PRNGKey(2)))
+    plain = replay.make_buffer(capacity=400, rows=E, batch_size=4, seq_len=4)
+    aug = replay.make_buffer(capacity=400, rows=E * group.size, batch_size=4, seq_len=4)
+    ex = replay.example(wildlife, discrete=True)
+    s_plain = replay.add_rollout(plain, plain.init(ex), tr, None)
+    s_aug = replay.add_rollout(aug, aug.init(ex), tr, group)
+    assert abs(replay.buffer_bytes(s_aug) - replay.buffer_bytes(s_plain)) <= 0.01 * replay.buffer_bytes(s_plain)
+    rows = s_aug.experience  # [G*E, time, ...]: row g*E + e is env e moved by element g
+    for g in range(group.size):
+        for e in range(E):
+            np.testing.assert_allclose(rows.obs[g * E + e, :T], P.augment_obs(group, tr.obs[:, e])[g], atol=1e-6)
+            np.testing.assert_array_equal(
+                rows.action[g * E + e, :T], P.augment_discrete_actions(group, tr.action[:, e])[g]
+            )
+            np.testing.assert_array_equal(rows.reward[g * E + e, :T], tr.reward[:, e])
+    with pytest.raises(ValueError, match="raise buffer_size"):
+        replay.make_buffer(capacity=20, rows=E * group.size, batch_size=4, seq_len=4)
+
+
+# ----------------------------------------------------------------------------------------------
+# Learners
+# ----------------------------------------------------------------------------------------------
+
+SMALL_QMIX = dict(num_envs=2, rollout_len=10, batch_size=4, seq_len=10, burn_in=2, grad_steps=1, learning_starts=10,
+                  buffer_size=400, hidden=(16,), gru_features=16, mixer_embed=8)
+SMALL_MADDPG = dict(num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, learning_starts=10, buffer_size=400,
+                    hidden=(16, 16))
+
+
+@pytest.mark.parametrize("mode", ["none", "da", "pse"])
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_update_runs_and_is_finite(wildlife, alg, mode):
+    make, small, cfg_cls = {
+        "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)
+    }[alg]
+    cfg = cfg_cls(total_steps=60, pse=PSEConfig(mode=mode), **small)
+    learner = make(cfg, wildlife)
+    state = learner.init(jax.random.PRNGKey(0))
+    G = wildlife.group().size if mode != "none" else 1
+    chex.assert_shape(state.buffer.experience.obs, (2 * G, 400 // (2 * G), wildlife.n_agents, wildlife.obs_dim))
+    update = jax.jit(learner.update)
+    state, m = update(state)
+    assert int(m["gradient_steps"]) == 1 and int(m["env_steps"]) == cfg.steps_per_update
+    state, m = update(state)
+    loss = "td_loss" if alg == "qmix" else "critic_loss"
+    assert np.isfinite(m[loss]) and np.isfinite(m["grad_norm"])
+    if mode == "pse":
+        assert m["consistency"] > 0  # a random network is not equivariant
+    else:
+        assert m["consistency"] == 0
+    # the online network learned: it has left its target (hard copies come every 200 steps, and
+    # Polyak averaging trails it)
+    assert not np.allclose(jax.tree_util.tree_leaves(state.target_params)[0], jax.tree_util.tree_leaves(state.params)[0])
+
+
+def test_learning_waits_for_the_buffer(wildlife):
+    cfg = MADDPGConfig(total_steps=200, pse=PSEConfig(mode="none"), **dict(SMALL_MADDPG, learning_starts=30))
+    learner = maddpg_learner(cfg, wildlife)
+    state = learner.init(jax.random.PRNGKey(0))
+    update = jax.jit(learner.update)
+    counts = []
+    for _ in range(4):
+        state, m = update(state)
+        counts.append(int(m["gradient_steps"]))
+    assert counts == [0, 0, 1, 2]  # 10 steps per stream per update: ready from the third
+
+
+def test_bad_configs_are_refused(wildlife):
+    with pytest.raises(ValueError, match="burn_in"):
+        QMIXConfig(seq_len=10, burn_in=10)
+    with pytest.raises(ValueError, match="tau"):
+        MADDPGConfig(tau=0.0)
+    with pytest.raises(ValueError, match="adaptive"):
+        QMIXConfig(pse=PSEConfig(weight="adaptive"))
+    with pytest.raises(ValueError, match="learning_starts"):
+        maddpg_learner(MADDPGConfig(buffer_size=400, num_envs=2, learning_starts=300, pse=PSEConfig(mode="none")), wildlife)
+
+
+def _learns(train_fn, cfg, env, metric, key=0):
+    _, m = jax.jit(train_fn(cfg, env))(jax.random.PRNGKey(key))
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    return float(np.nanmean(m[metric][-5:])), float(rand[metric])
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_learns_wildlife_on_a_tiny_budget(wildlife, alg):
+    """Capture rate clearly above the random policy's within 30k steps (PSE on)."""
+    if alg == "qmix":
+        got, rand = _learns(qmix_train, QMIXConfig(total_steps=30_000, eps_anneal=0.5), wildlife, "capture")
+    else:
+        got, rand = _learns(maddpg_train, MADDPGConfig(total_steps=30_000), wildlife, "capture")
+    assert got > rand + 0.15, (got, rand)
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
+    """Return clearly above the random policy's within 30k steps (PSE on)."""
+    if alg == "qmix":
+        got, rand = _learns(qmix_train, QMIXConfig(total_steps=30_000, eps_anneal=0.5), navigation, "episode_return")
+    else:
+        got, rand = _learns(maddpg_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return")
+    assert got > rand + 10.0, (got, rand)
+

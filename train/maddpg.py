@@ -1,0 +1,164 @@
+"""MADDPG (Lowe et al. 2017) with PSE: decentralised actors, a centralised critic ``Q(s, a_1..a_N)``.
+
+Parameter sharing for homogeneous agents: one actor over each agent's observation, one critic
+``Q_i(s, a_1..a_N) = Q(s, a, onehot(i))`` trained on agent ``i``'s own reward. Discrete actions
+are one-hot vectors: the rollout samples the actor's categorical, the losses use Gumbel-softmax
+samples with the straight-through estimator; continuous actions are ``tanh`` outputs with
+Gaussian exploration noise (``explore_std``) clipped to [-1, 1]. Targets use the target actor and
+critic, ``y_i = r_i + gamma (1 - end) Q_i^-(s', mu^-(o'))`` (``end``: see ``offpolicy.episode_end``), both target networks
+following the online ones by Polyak averaging (``tau``). Agent ``i``'s actor loss is
+``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents' actions from the buffer, plus a
+small penalty on the actor's raw outputs (``actor_reg``, as in the original code). Learning
+rates (0.01), batch (1024) and ``tau`` (0.01) are Lowe et al.'s MPE settings: with 1e-3 and
+batches of 256 the actor collapsed onto "stay" on cooperative navigation (return -105 against
+the random policy's -112, one seed, 200k steps), with them it reached -82.
+
+PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and two consistency
+terms are added with the scheduled weight: supplement eq. 10 on the critic,
+``(Q(s, a) - Q(L_g s, K_g a))^2``, and DESIGN §1's actor term — the KL between ``K_g pi(.|o)`` and
+``pi(.|L_g o)`` for discrete actions, ``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are
+averaged over the group and flow into both sides. ``pse=da``: the copies only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from envs.core import Discrete, Environment
+from pse_jax import pse as P
+from pse_jax.nets import Actor, Critic
+from train.common import gumbel_softmax, scan_updates
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner
+
+
+@dataclasses.dataclass(frozen=True)
+class MADDPGConfig(OffPolicyConfig):
+    num_envs: int = 8
+    rollout_len: int = 25
+    buffer_size: int = 100_000
+    batch_size: int = 1024
+    grad_steps: int = 2
+    learning_starts: int = 50
+    lr: float = 1e-2  # critic
+    actor_lr: float = 1e-2
+    tau: float = 0.01
+    hidden: tuple = (64, 64)
+    gumbel_temperature: float = 1.0
+    explore_std: float = 0.1  # continuous actions
+    actor_reg: float = 1e-3
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.gumbel_temperature <= 0 or self.explore_std < 0 or self.actor_reg < 0:
+            raise ValueError("need gumbel_temperature > 0, explore_std >= 0, actor_reg >= 0")
+
+
+def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
+    pcfg = cfg.pse
+    group = env.group(pcfg.group)
+    discrete = isinstance(env.action_space, Discrete)
+    n, E = env.n_agents, cfg.num_envs
+    A = env.action_space.n if discrete else env.action_space.shape[-1]
+    actor = Actor(A, cfg.hidden)
+    critic = Critic(cfg.hidden)
+    ids = jnp.eye(n, dtype=jnp.float32)
+
+    def pi(params, obs):
+        """Actor outputs (logits, or pre-``tanh`` means) ``[..., N, A]`` of ``obs [..., N, d]``."""
+        flat = obs.reshape(1, -1, obs.shape[-1])
+        _, out = actor.apply(params, jnp.zeros((flat.shape[1], 1)), flat, jnp.zeros(flat.shape[:2], bool))
+        return out.reshape(obs.shape[:-1] + (A,))
+
+    def act_vector(key, out):
+        """Differentiable actions from actor outputs: straight-through Gumbel one-hots or ``tanh``."""
+        return gumbel_softmax(key, out, cfg.gumbel_temperature) if discrete else jnp.tanh(out)
+
+    def q_values(params, gstate, joint):
+        """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``, ``joint [..., N, A]`` -> ``[..., N]``."""
+        x = jnp.concatenate([gstate, joint.reshape(joint.shape[:-2] + (n * A,))], axis=-1)
+        x = jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (n, x.shape[-1]))
+        return critic.apply(params, x, jnp.broadcast_to(ids, x.shape[:-1] + (n,)))
+
+    def init_params(key):
+        k_a, k_c = jax.random.split(key)
+        obs = jnp.zeros((1, n, env.obs_dim))
+        return {
+            "actor": actor.init(k_a, jnp.zeros((n, 1)), obs, jnp.zeros((1, n), bool)),
+            "critic": critic.init(k_c, jnp.zeros((1, env.state_dim + n * A)), jnp.zeros((1, n))),
+        }
+
+    def policy(params, progress):
+        def act(carry, key, obs, starts):
+            out = pi(params["actor"], obs)
+            if discrete:
+                action = jax.random.categorical(key, out).astype(jnp.int32)
+            else:
+                noise = cfg.explore_std * jax.random.normal(key, out.shape)
+                action = jnp.clip(jnp.tanh(out) + noise, -1.0, 1.0)
+            return carry, action, {}
+
+        return act
+
+    def loss(params, target, batch, key, weight):
+        b = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
+        a = jax.nn.one_hot(b.action, A) if discrete else b.action  # [B, N, A]
+        k_next, k_pi = jax.random.split(key)
+        next_a = act_vector(k_next, pi(target["actor"], b.next_obs))
+        end = episode_end(cfg, b).astype(jnp.float32)[:, None]
+        y = b.reward + cfg.gamma * (1.0 - end) * q_values(target["critic"], b.next_gstate, next_a)
+        q = q_values(params["critic"], b.gstate, a)
+        critic_loss = jnp.square(q - jax.lax.stop_gradient(y)).mean()
+        # actor: agent i's action from the current policy, the others' from the buffer
+        out = pi(params["actor"], b.obs)
+        own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
+        joint = jnp.where(own, act_vector(k_pi, out)[:, None], a[:, None])  # [B, i, N, A]
+        q_pi = jax.vmap(lambda j: q_values(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
+        q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [B, N]
+        actor_loss = -q_pi.mean() + cfg.actor_reg * jnp.square(out).mean()
+        if pcfg.mode == "pse":
+            q_g = q_values(params["critic"], P.augment_state(group, b.gstate), P.transform(group.action, a))
+            cons_q = P.q_consistency(q, q_g)
+            out_g = pi(params["actor"], P.augment_obs(group, b.obs))
+            if discrete:
+                cons_pi = P.policy_consistency(group, out, out_g)
+            else:
+                cons_pi = P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g))
+        else:
+            cons_q = cons_pi = jnp.zeros(())
+        consistency = cons_q + cons_pi
+        stats = {
+            "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
+            "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
+        }
+        return critic_loss + actor_loss + weight * consistency, stats
+
+    part = lambda name: optax.chain(  # noqa: E731
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.adam(cfg.actor_lr if name == "actor" else cfg.lr, eps=cfg.adam_eps),
+    )
+    optimizer = optax.multi_transform(
+        {"actor": part("actor"), "critic": part("critic")},
+        lambda params: {k: jax.tree_util.tree_map(lambda _: k, v) for k, v in params.items()},
+    )
+    return Algorithm(
+        init_params=init_params,
+        init_carry=lambda: jnp.zeros(()),
+        policy=policy,
+        loss=loss,
+        seq_len=1,
+        discrete=discrete,
+        optimizer=optimizer,
+    )
+
+
+def make_learner(cfg: MADDPGConfig, env: Environment, env_params=None):
+    return make_offpolicy_learner(cfg, env, env_params, make_algorithm(cfg, env))
+
+
+def make_train(cfg: MADDPGConfig, env: Environment, env_params=None):
+    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
+    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

@@ -1,0 +1,210 @@
+"""What QMIX and MADDPG share: the config fields, the learner state and the update loop.
+
+One update (one jittable function): a rollout of ``num_envs x rollout_len`` steps with the
+algorithm's exploring policy, its record added to the replay buffer (with its transformed copies
+under ``pse=da|pse``), then ``grad_steps`` gradient steps, each on a fresh sample, each followed by
+a target-network update (Polyak averaging with ``tau``, or a hard copy every ``target_period``
+gradient steps). Gradient steps are skipped (``lax.cond``) until the buffer holds
+``learning_starts`` steps per stream. An algorithm supplies an ``Algorithm``: its networks'
+initialisation, the exploring policy, and its loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.core import AutoReset, Environment
+from pse_jax import pse as P
+from train import replay
+from train.common import episode_metrics
+from train.rollout import EnvCarry, reset_envs, rollout
+
+
+@dataclasses.dataclass(frozen=True)
+class OffPolicyConfig:
+    total_steps: int = 200_000  # env steps per seed
+    num_envs: int = 8
+    rollout_len: int = 25
+    buffer_size: int = 50_000  # transitions (each holding every agent), the same with and without PSE
+    batch_size: int = 32  # sampled sequences (QMIX) or transitions (MADDPG) per gradient step
+    grad_steps: int = 1  # gradient steps per update
+    learning_starts: int = 100  # steps per buffer stream before the first gradient step
+    lr: float = 5e-4
+    max_grad_norm: float = 10.0
+    adam_eps: float = 1e-5
+    gamma: float = 0.99
+    tau: float = 0.005  # Polyak step of the target networks (used when target_period is 0)
+    target_period: int = 0  # > 0: hard target copy every this many gradient steps instead
+    hidden: tuple = (64, 64)
+    bootstrap_truncated: bool = True  # bootstrap at the time limit (see ``episode_end``)
+    pse: P.PSEConfig = P.PSEConfig()
+
+    def __post_init__(self):
+        if self.total_steps <= 0:
+            raise ValueError(f"total_steps must be > 0, got {self.total_steps}")
+        for name in ("num_envs", "rollout_len", "buffer_size", "batch_size", "grad_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.target_period < 0 or self.learning_starts < 0:
+            raise ValueError("target_period and learning_starts must be >= 0")
+        if self.pse.adaptive:
+            raise ValueError("pse.weight=adaptive is implemented for MAPPO only; give QMIX/MADDPG a number")
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.rollout_len
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, -(-self.total_steps // self.steps_per_update))
+
+
+class Algorithm(NamedTuple):
+    """What is specific to an off-policy algorithm.
+
+    ``init_params(key) -> params``; ``init_carry() -> carry`` of the rollout policy;
+    ``policy(params, progress) -> rollout policy`` (see ``train.rollout``), exploring according
+    to training ``progress`` in [0, 1] and returning ``extra`` metrics (means are logged);
+    ``loss(params, target_params, batch, key, weight) -> (loss, stats)`` on a sample of
+    ``Transition`` s ``[B, seq_len, ...]``; ``seq_len``: sampled sequence length;
+    ``discrete``: actions stored as integers; ``optimizer``: optional ``optax`` transformation
+    (default: clipped Adam with ``cfg.lr``).
+    """
+
+    init_params: Callable
+    init_carry: Callable
+    policy: Callable
+    loss: Callable
+    seq_len: int
+    discrete: bool
+    optimizer: Any = None
+
+
+@struct.dataclass
+class OffPolicyState:
+    params: Any
+    target_params: Any
+    opt_state: Any
+    buffer: Any  # flashbax TrajectoryBufferState
+    envs: EnvCarry
+    carry: Any  # the rollout policy's recurrent state
+    key: jax.Array
+    update: jax.Array  # int32 updates done
+    grad_steps: jax.Array  # int32 gradient steps taken
+    env_params: Any
+
+
+class Learner(NamedTuple):
+    init: Callable
+    update: Callable
+    cfg: Any
+    env: Environment
+    buffer: Any  # the flashbax buffer (its functions)
+
+
+def episode_end(cfg: OffPolicyConfig, batch):
+    """Where a TD target stops bootstrapping: at true ends; at the time limit only when asked.
+
+    By default a time limit bootstraps (``bootstrap_truncated``), the infinite-horizon
+    convention MAPPO's GAE uses too. Every env's global state carries the normalised time, so a
+    finite-horizon reading — nothing follows the last step — is defensible as well
+    (``bootstrap_truncated=false``); it did worse: QMIX on cooperative navigation, one seed,
+    200k steps, returned -81.0 (0.48 landmarks covered) against -65.1 (0.94) bootstrapping.
+    """
+    return batch.terminated if cfg.bootstrap_truncated else batch.done
+
+
+def target_update(cfg: OffPolicyConfig, params, target, step):
+    """Polyak averaging (``tau``), or a hard copy every ``target_period`` gradient steps."""
+    if cfg.target_period > 0:
+        return optax.periodic_update(params, target, step, cfg.target_period)
+    return optax.incremental_update(params, target, cfg.tau)
+
+
+def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, alg: Algorithm) -> Learner:
+    pcfg = cfg.pse
+    group = env.group(pcfg.group)
+    wrapped = AutoReset(env)
+    env_params = env.default_params() if env_params is None else env_params
+    E, T = cfg.num_envs, cfg.rollout_len
+    rows = E * group.size if pcfg.augments else E
+    buffer = replay.make_buffer(cfg.buffer_size, rows, cfg.batch_size, alg.seq_len)
+    if cfg.learning_starts * rows > cfg.buffer_size:
+        raise ValueError(f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer")
+    tx = alg.optimizer or optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=cfg.adam_eps)
+    )
+    ready_at = max(cfg.learning_starts, alg.seq_len)
+
+    def init(key) -> OffPolicyState:
+        k_params, k_env, key = jax.random.split(key, 3)
+        params = alg.init_params(k_params)
+        return OffPolicyState(
+            params=params,
+            target_params=params,
+            opt_state=tx.init(params),
+            buffer=buffer.init(replay.example(env, alg.discrete)),
+            envs=reset_envs(wrapped, k_env, env_params, E),
+            carry=alg.init_carry(),
+            key=key,
+            update=jnp.zeros((), jnp.int32),
+            grad_steps=jnp.zeros((), jnp.int32),
+            env_params=env_params,
+        )
+
+    def gradient_step(carry, key, weight):
+        params, target, opt_state, steps, buffer_state = carry
+        k_sample, k_loss = jax.random.split(key)
+        batch = buffer.sample(buffer_state, k_sample).experience
+        grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight)
+        stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        steps = steps + 1
+        target = target_update(cfg, params, target, steps)
+        return (params, target, opt_state, steps, buffer_state), stats
+
+    def update(ls: OffPolicyState):
+        progress = ls.update.astype(jnp.float32) / cfg.num_updates
+        envs, carry, key, steps = rollout(wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T)
+        buffer_state = replay.add_rollout(
+            buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
+        )
+        weight = pcfg.weight_at(progress, jnp.ones(())) if pcfg.mode == "pse" else jnp.zeros(())
+        key, k_grad = jax.random.split(key)
+        grad_keys = jax.random.split(k_grad, cfg.grad_steps)
+        learn = (ls.update + 1) * T >= ready_at
+
+        def learn_all(c):
+            return jax.lax.scan(lambda c, k: gradient_step(c, k, weight), c, grad_keys)
+
+        c0 = (ls.params, ls.target_params, ls.opt_state, ls.grad_steps, buffer_state)
+        stats_shape = jax.eval_shape(learn_all, c0)[1]
+        (params, target, opt_state, n_grad, _), stats = jax.lax.cond(
+            learn,
+            learn_all,
+            lambda c: (c, jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), stats_shape)),
+            c0,
+        )
+        ls = ls.replace(
+            params=params, target_params=target, opt_state=opt_state, buffer=buffer_state, envs=envs,
+            carry=carry, key=key, update=ls.update + 1, grad_steps=n_grad,
+        )
+        metrics = {k: v.mean() for k, v in stats.items()}
+        metrics.update({k: v.mean() for k, v in steps.extra.items()})
+        metrics.update(episode_metrics(steps.info, env.metric_names))
+        metrics["consistency_weight"] = weight
+        metrics["gradient_steps"] = n_grad
+        metrics["update"] = ls.update
+        metrics["env_steps"] = ls.update * cfg.steps_per_update
+        return ls, metrics
+
+    return Learner(init=init, update=update, cfg=cfg, env=env, buffer=buffer)

@@ -1,0 +1,171 @@
+"""QMIX (Rashid et al. 2018) with PSE: a shared recurrent agent Q-network and a monotonic mixer.
+
+Agents share one GRU Q-network over their own observations (parameter sharing; no agent id, the
+agents of every task here are interchangeable). The mixer's non-negative weights come from
+hypernetworks on the global state, so ``Q_tot`` is monotonic in every agent's Q. Targets are
+double Q-learning: the online network picks ``argmax_a Q(o', a)``, the target networks value it,
+``y = mean_i r_i + gamma (1 - end) Q_tot^-(s', a*)`` (the team reward is the agents' mean,
+as the episode return is). Exploration is epsilon-greedy, annealed linearly from ``eps_start`` to
+``eps_end`` over the first ``eps_anneal`` of training.
+
+Replay (our choice where pymarl stores whole episodes): the buffer keeps each env's stream of
+steps; a sample is ``seq_len`` consecutive steps, the GRU starts from zero at the sequence start,
+is reset at episode starts inside it, and the first ``burn_in`` steps only warm the state up and
+are left out of the loss (R2D2's zero-state with burn-in). This needs no padding when episodes
+end early (a wildlife capture) and keeps every step usable. The sequences must be long: with
+``seq_len=20`` the GRU only ever trains on states at most 20 steps from zero while acting on
+100-step histories, and greedy wildlife capture collapsed (0.04–0.25 after epsilon annealed,
+against 1.0 with ``seq_len=60``, one seed, 200k steps).
+
+PSE: ``pse=da`` adds each rollout's transformed copies to the buffer (same capacity);
+``pse=pse`` adds as well the consistency term of supplement eq. 10 on ``Q_tot``,
+``(Q_tot(s, a) - Q_tot(L_g s, K_g a))^2``, averaged over the group (computed on the non-identity
+elements only; the identity's term is zero), with gradients through both sides.
+
+Continuous-action tasks run through ``envs.discretised.Discretised`` (each action dimension of [-1, 1]
+at 0.2 steps, supplement §6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from envs.core import Box, Discrete, Environment
+from envs.discretised import Discretised
+from pse_jax import pse as P
+from pse_jax.nets import MonotonicMixer, RecurrentQ
+from train.common import scan_updates
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner
+
+
+@dataclasses.dataclass(frozen=True)
+class QMIXConfig(OffPolicyConfig):
+    num_envs: int = 8
+    rollout_len: int = 25
+    buffer_size: int = 50_000
+    batch_size: int = 16
+    grad_steps: int = 4
+    learning_starts: int = 50
+    lr: float = 5e-4
+    target_period: int = 200  # hard target copies, as in pymarl
+    hidden: tuple = (64,)
+    gru_features: int = 64
+    mixer_embed: int = 32
+    seq_len: int = 60
+    burn_in: int = 10
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_anneal: float = 0.2  # fraction of training over which epsilon anneals
+    double_q: bool = True
+    action_step: float = 0.2  # continuous-action tasks: grid step of each action dimension
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 <= self.burn_in < self.seq_len:
+            raise ValueError(f"burn_in ({self.burn_in}) must be in [0, seq_len={self.seq_len})")
+        if not (0 <= self.eps_end <= self.eps_start <= 1 and 0 < self.eps_anneal <= 1):
+            raise ValueError("need 0 <= eps_end <= eps_start <= 1 and 0 < eps_anneal <= 1")
+
+
+def epsilon(cfg: QMIXConfig, progress):
+    return optax.linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_anneal)(progress)
+
+
+def td_targets(reward, end, next_q_tot, gamma: float):
+    """``y = r + gamma (1 - end) Q_tot^-(s', a*)`` (no gradient into the target)."""
+    return reward + gamma * (1.0 - end.astype(reward.dtype)) * jax.lax.stop_gradient(next_q_tot)
+
+
+def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
+    if not isinstance(env.action_space, Discrete):
+        raise ValueError("QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised")
+    pcfg = cfg.pse
+    group = env.group(pcfg.group)
+    n, n_act, E = env.n_agents, env.action_space.n, cfg.num_envs
+    qnet = RecurrentQ(n_act, cfg.hidden, cfg.gru_features)
+    mixer = MonotonicMixer(cfg.mixer_embed)
+    h0 = lambda batch: jnp.zeros((batch, cfg.gru_features), jnp.float32)  # noqa: E731
+
+    def init_params(key):
+        k_q, k_mix = jax.random.split(key)
+        return {
+            "agent": qnet.init(k_q, h0(n), jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool)),
+            "mixer": mixer.init(k_mix, jnp.zeros((n,)), jnp.zeros((env.state_dim,))),
+        }
+
+    def policy(params, progress):
+        eps = epsilon(cfg, progress)
+
+        def act(hidden, key, obs, starts):
+            resets = jnp.broadcast_to(starts[:, None], (E, n)).reshape(1, E * n)
+            hs, q, _ = qnet.apply(params["agent"], hidden, obs.reshape(1, E * n, -1), resets)
+            k_explore, k_random = jax.random.split(key)
+            greedy = jnp.argmax(q[0], axis=-1)
+            random = jax.random.randint(k_random, greedy.shape, 0, n_act)
+            action = jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, random, greedy)
+            return hs[0], action.reshape(E, n).astype(jnp.int32), {"epsilon": eps}
+
+        return act
+
+    def agent_q(params, obs, start, next_obs=None):
+        """``q [L, B, N, A]`` (and ``q_next``) of time-major sequences ``obs [L, B, N, d]``."""
+        L, B = obs.shape[:2]
+        flat = lambda x: None if x is None else x.reshape(L, B * n, -1)  # noqa: E731
+        resets = jnp.broadcast_to(start[..., None], (L, B, n)).reshape(L, B * n)
+        _, q, q_next = qnet.apply(params, h0(B * n), flat(obs), resets, flat(next_obs))
+        unflat = lambda x: None if x is None else x.reshape(L, B, n, n_act)  # noqa: E731
+        return unflat(q), unflat(q_next)
+
+    def loss(params, target, batch, key, weight):
+        b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
+        q, q_next = agent_q(params["agent"], b.obs, b.start, b.next_obs)
+        _, tq_next = agent_q(target["agent"], b.obs, b.start, b.next_obs)
+        take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
+        q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
+        a_star = jnp.argmax(q_next if cfg.double_q else tq_next, axis=-1)
+        next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
+        y = td_targets(b.reward.mean(-1), episode_end(cfg, b), next_q_tot, cfg.gamma)
+        mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
+        td = jnp.sum(mask * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
+        if pcfg.mode == "pse" and group.size > 1:
+            rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
+            obs_g = rest(P.augment_obs(group, b.obs))  # [G-1, L, B, N, d]
+            G1 = obs_g.shape[0]
+            q_g, _ = agent_q(
+                params["agent"], jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * obs_g.shape[2]) + obs_g.shape[3:]),
+                jnp.tile(b.start, (1, G1)),
+            )
+            q_g = jnp.moveaxis(q_g.reshape((cfg.seq_len, G1, -1) + q_g.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
+            a_g = rest(P.augment_discrete_actions(group, b.action))
+            q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
+            # mean over all |G| elements, the identity's zero term included (as the other losses)
+            consistency = jnp.mean(mask * jnp.square(q_tot_g - q_tot[None])) / mask.mean() * G1 / group.size
+        else:
+            consistency = jnp.zeros(())
+        stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
+        return td + weight * consistency, stats
+
+    return Algorithm(
+        init_params=init_params,
+        init_carry=lambda: h0(E * n),
+        policy=policy,
+        loss=loss,
+        seq_len=cfg.seq_len,
+        discrete=True,
+    )
+
+
+def make_learner(cfg: QMIXConfig, env: Environment, env_params=None):
+    """The QMIX learner; a continuous-action env is seen through ``Discretised`` (``action_step``)."""
+    if isinstance(env.action_space, Box):
+        env = Discretised(env, cfg.action_step)
+    return make_offpolicy_learner(cfg, env, env_params, make_algorithm(cfg, env))
+
+
+def make_train(cfg: QMIXConfig, env: Environment, env_params=None):
+    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
+    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

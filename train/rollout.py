@@ -1,0 +1,80 @@
+"""The one rollout every algorithm uses: ``T`` steps of ``E`` auto-resetting envs under a policy.
+
+A policy is a pure function ``policy(carry, key, obs[E, N, d], starts[E]) -> (carry, actions,
+extra)``: ``carry`` is whatever it threads through time (a GRU state, nothing), ``extra`` any
+per-step pytree it wants back (behaviour log-probs, epsilon). The rollout returns the time-major
+``Step`` record; values, targets and replay records are computed from it afterwards, in one
+batched call instead of once per step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+from flax import struct
+
+from envs.core import AutoReset
+
+
+@struct.dataclass
+class EnvCarry:
+    """The envs between rollouts: their states, current observations, episode-start flags."""
+
+    state: Any  # AutoResetState batched over envs
+    obs: jax.Array  # [E, N, d_obs]
+    starts: jax.Array  # [E] true where obs is the first of an episode
+
+
+class Step(NamedTuple):
+    obs: jax.Array  # [E, N, d] observation acted on
+    gstate: jax.Array  # [E, d_s] global state acted in
+    action: jax.Array  # [E, N] (discrete) or [E, N, d_act]
+    reward: jax.Array  # [E, N]
+    terminated: jax.Array  # [E]
+    done: jax.Array  # [E] terminated or truncated (the env was reset after this step)
+    start: jax.Array  # [E] obs is the first of an episode
+    next_obs: jax.Array  # [E, N, d] observation reached, before any reset
+    next_gstate: jax.Array  # [E, d_s] global state reached, before any reset
+    extra: Any  # what the policy returned beside the actions
+    info: Any  # {"done", "episode"} for episode_metrics
+    env_state: Any  # the env states acted in (keep_states=True), else None
+
+
+def reset_envs(wrapped: AutoReset, key: jax.Array, env_params, num_envs: int) -> EnvCarry:
+    obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
+    return EnvCarry(state=state, obs=obs, starts=jax.numpy.ones((num_envs,), bool))
+
+
+def rollout(
+    wrapped: AutoReset,
+    env_params,
+    policy: Callable,
+    envs: EnvCarry,
+    carry: Any,
+    key: jax.Array,
+    num_steps: int,
+    keep_states: bool = False,
+):
+    """``num_steps`` steps from ``envs``: ``(envs, carry, key, Step[T, E, ...])``."""
+    num_envs = envs.starts.shape[0]
+
+    def body(c, _):
+        envs, carry, key = c
+        key, k_act, k_step = jax.random.split(key, 3)
+        gstate = jax.vmap(wrapped.global_state)(envs.state)
+        carry, action, extra = policy(carry, k_act, envs.obs, envs.starts)
+        obs, state, reward, terminated, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_step, num_envs), envs.state, action, env_params
+        )
+        step = Step(
+            obs=envs.obs, gstate=gstate, action=action, reward=reward, terminated=terminated,
+            done=info["done"], start=envs.starts, next_obs=info["final_obs"],
+            next_gstate=info["final_global_state"], extra=extra,
+            info={"done": info["done"], "episode": info["episode"]},
+            env_state=envs.state.env_state if keep_states else None,
+        )
+        return (EnvCarry(state=state, obs=obs, starts=info["done"]), carry, key), step
+
+    (envs, carry, key), steps = jax.lax.scan(body, (envs, carry, key), None, num_steps)
+    return envs, carry, key, steps
