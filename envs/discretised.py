@@ -1,6 +1,6 @@
 """A continuous-action env seen through a grid of atomic actions (for QMIX, supplement §6).
 
-Each action dimension of ``[low, high]`` is cut at ``step`` intervals (0.2 on [-1, 1]: 11 values)
+Each action dimension of ``[low, high]`` is cut at ``action_step`` intervals (0.2 on [-1, 1]: 11 values)
 and a discrete action indexes the product grid, ``k^d`` actions per agent (121 for two wheels).
 The group's continuous action matrices ``K_g`` become permutations of the grid: ``K_g`` must map
 grid points onto grid points (signed permutations of the coordinates on a grid symmetric about
@@ -49,17 +49,17 @@ def grid_permutations(grid: np.ndarray, mats: np.ndarray) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class Discretised(Environment):
     env: Environment
-    step: float = 0.2
+    action_step: float = 0.2
 
     def __post_init__(self):
         if not isinstance(self.env.action_space, Box):
             raise ValueError(f"Discretised needs a continuous (Box) action space, got {self.env.action_space}")
-        if self.step <= 0:
-            raise ValueError(f"step must be > 0, got {self.step}")
+        if self.action_step <= 0:
+            raise ValueError(f"action_step must be > 0, got {self.action_step}")
 
     @functools.cached_property
     def grid(self) -> np.ndarray:
-        return action_grid(self.env.action_space, self.step)
+        return action_grid(self.env.action_space, self.action_step)
 
     # ------------------------------------------------------------------ delegated
     @property

@@ -1,4 +1,5 @@
-"""Discrete MPE-style particle tasks: cooperative navigation and predator-prey (supplement §4.1).
+"""MPE-style particle tasks: cooperative navigation and predator-prey (supplement §4.1), with the
+supplement's five discrete moves or (``actions=continuous``) a velocity in [-1, 1]^2.
 
 One particle world serves both tasks. A square arena ``[-half_width, half_width]^2`` centred on the
 origin, so that its symmetries (D4, with the C4 subgroup) are linear maps of positions. Actions
@@ -21,14 +22,15 @@ units wide.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Discrete, Environment, register, stack_params
-from pse_jax.symmetry import Group, Invariant, Vec2, planar_group
+from envs.core import Box, Discrete, Environment, register, stack_params
+from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
 
 # stay, up, down, left, right (supplement §4.1)
 MPE_MOVES = np.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], dtype=np.int64)
@@ -64,6 +66,7 @@ class ParticleWorld(Environment):
     noise_mean: float | None = None
     noise_var: float | None = None
     group_name: str = "d4"
+    continuous: bool = False  # actions: a velocity in [-1, 1]^2 (x step_size) instead of 5 moves
 
     moves = MPE_MOVES
     # names of the state fields that hold 2-D positions or velocities (rotated by transform_state)
@@ -82,8 +85,18 @@ class ParticleWorld(Environment):
         make_params(self.noise, self.noise_mean, self.noise_var)
 
     @property
-    def action_space(self) -> Discrete:
-        return Discrete(len(MPE_MOVES))
+    def action_space(self) -> Discrete | Box:
+        return Box(-1.0, 1.0, (2,)) if self.continuous else Discrete(len(MPE_MOVES))
+
+    @functools.lru_cache(maxsize=None)
+    def group(self, name: str | None = None) -> Group:
+        """Discrete moves are permuted by the group; a continuous velocity turns with the arena."""
+        if not self.continuous:
+            return super().group(name)
+        return build_group(
+            name or self.group_name, self.obs_layout(), self.state_layout(), lambda rot: rot,
+            self.obs_dim, self.state_dim, discrete=False,
+        )
 
     def default_params(self) -> MPEParams:
         return make_params(self.noise, self.noise_mean, self.noise_var)
@@ -149,6 +162,8 @@ class ParticleWorld(Environment):
         return pos
 
     def agent_moves(self, actions):
+        if self.continuous:
+            return jnp.clip(actions, -1.0, 1.0) * self.step_size
         return jnp.asarray(MPE_MOVES, jnp.float32)[actions] * self.step_size
 
     def offsets(self, origin, others):
@@ -385,8 +400,11 @@ class PredatorPrey(ParticleWorld):
         )
 
 
-def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group):
+def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions):
+    if actions not in ("discrete", "continuous"):
+        raise ValueError(f"actions must be discrete or continuous, got {actions!r}")
     return dict(
+        continuous=actions == "continuous",
         n_agents=int(n_agents), max_steps=int(max_steps), noise=float(noise),
         noise_mean=None if noise_mean is None else float(noise_mean),
         noise_var=None if noise_var is None else float(noise_var), group_name=group,
@@ -395,17 +413,17 @@ def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group):
 
 @register("cooperative_navigation")
 def make_cooperative_navigation(
-    n_agents=3, n_landmarks=3, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4"
+    n_agents=3, n_landmarks=3, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4", actions="discrete"
 ) -> CooperativeNavigation:
     return CooperativeNavigation(
-        n_landmarks=int(n_landmarks), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group)
+        n_landmarks=int(n_landmarks), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
     )
 
 
 @register("predator_prey")
 def make_predator_prey(
-    n_agents=3, n_obstacles=2, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4"
+    n_agents=3, n_obstacles=2, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4", actions="discrete"
 ) -> PredatorPrey:
     return PredatorPrey(
-        n_obstacles=int(n_obstacles), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group)
+        n_obstacles=int(n_obstacles), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
     )

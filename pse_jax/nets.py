@@ -146,3 +146,18 @@ class MonotonicMixer(nn.Module):
         v = hyper(1)(state)[..., 0]
         hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
         return jnp.einsum("...e,...e->...", hidden, w2) + v
+
+
+class ActionCritic(nn.Module):
+    """MADDPG's ``Q(s, a_1..a_N, i)``: the global state is layer-normalised on its own before the
+    joint action and the agent's one-hot id join it (normalising them together would let tens-of-
+    units positions drown the 0/1 action features, leaving Q nearly blind to actions)."""
+
+    hidden: Sequence[int] = (64, 64)
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, global_state, joint_action, agent_onehot):
+        x = jnp.concatenate([nn.LayerNorm()(global_state), joint_action, agent_onehot], axis=-1)
+        x = Torso(self.hidden, self.activation, feature_norm=False)(x)
+        return _dense(1, 1.0)(x)[..., 0]

@@ -52,6 +52,13 @@ def augment_discrete_actions(group: Group, actions: jax.Array) -> jax.Array:
     return jnp.take(group.action_perm, actions, axis=1)
 
 
+def augment_actions(group: Group, actions: jax.Array) -> jax.Array:
+    """``[G, ...]`` images of actions: integer actions by the permutations, vectors by ``K_g``."""
+    if jnp.issubdtype(actions.dtype, jnp.integer):
+        return augment_discrete_actions(group, actions)
+    return transform(group.action, actions)
+
+
 def broadcast_group(group_size: int, x: jax.Array) -> jax.Array:
     """Repeat an invariant quantity (advantages, returns, masks) along a leading group axis."""
     return jnp.broadcast_to(x, (group_size,) + x.shape)

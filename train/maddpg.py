@@ -8,10 +8,7 @@ Gaussian exploration noise (``explore_std``) clipped to [-1, 1]. Targets use the
 critic, ``y_i = r_i + gamma (1 - end) Q_i^-(s', mu^-(o'))`` (``end``: see ``offpolicy.episode_end``), both target networks
 following the online ones by Polyak averaging (``tau``). Agent ``i``'s actor loss is
 ``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents' actions from the buffer, plus a
-small penalty on the actor's raw outputs (``actor_reg``, as in the original code). Learning
-rates (0.01), batch (1024) and ``tau`` (0.01) are Lowe et al.'s MPE settings: with 1e-3 and
-batches of 256 the actor collapsed onto "stay" on cooperative navigation (return -105 against
-the random policy's -112, one seed, 200k steps), with them it reached -82.
+small penalty on the actor's raw outputs (``actor_reg``, as in the original code).
 
 PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and two consistency
 terms are added with the scheduled weight: supplement eq. 10 on the critic,
@@ -30,7 +27,7 @@ import optax
 
 from envs.core import Discrete, Environment
 from pse_jax import pse as P
-from pse_jax.nets import Actor, Critic
+from pse_jax.nets import ActionCritic, Actor
 from train.common import gumbel_softmax, scan_updates
 from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner
 
@@ -40,11 +37,11 @@ class MADDPGConfig(OffPolicyConfig):
     num_envs: int = 8
     rollout_len: int = 25
     buffer_size: int = 100_000
-    batch_size: int = 1024
+    batch_size: int = 256
     grad_steps: int = 2
     learning_starts: int = 50
-    lr: float = 1e-2  # critic
-    actor_lr: float = 1e-2
+    lr: float = 1e-3  # critic
+    actor_lr: float = 1e-3
     tau: float = 0.01
     hidden: tuple = (64, 64)
     gumbel_temperature: float = 1.0
@@ -64,7 +61,7 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
     n, E = env.n_agents, cfg.num_envs
     A = env.action_space.n if discrete else env.action_space.shape[-1]
     actor = Actor(A, cfg.hidden)
-    critic = Critic(cfg.hidden)
+    critic = ActionCritic(cfg.hidden)
     ids = jnp.eye(n, dtype=jnp.float32)
 
     def pi(params, obs):
@@ -79,16 +76,18 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
 
     def q_values(params, gstate, joint):
         """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``, ``joint [..., N, A]`` -> ``[..., N]``."""
-        x = jnp.concatenate([gstate, joint.reshape(joint.shape[:-2] + (n * A,))], axis=-1)
-        x = jnp.broadcast_to(x[..., None, :], x.shape[:-1] + (n, x.shape[-1]))
-        return critic.apply(params, x, jnp.broadcast_to(ids, x.shape[:-1] + (n,)))
+        lead = joint.shape[:-2]
+        per_agent = lambda x: jnp.broadcast_to(x[..., None, :], lead + (n, x.shape[-1]))  # noqa: E731
+        return critic.apply(
+            params, per_agent(gstate), per_agent(joint.reshape(lead + (n * A,))), jnp.broadcast_to(ids, lead + (n, n))
+        )
 
     def init_params(key):
         k_a, k_c = jax.random.split(key)
         obs = jnp.zeros((1, n, env.obs_dim))
         return {
             "actor": actor.init(k_a, jnp.zeros((n, 1)), obs, jnp.zeros((1, n), bool)),
-            "critic": critic.init(k_c, jnp.zeros((1, env.state_dim + n * A)), jnp.zeros((1, n))),
+            "critic": critic.init(k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))),
         }
 
     def policy(params, progress):

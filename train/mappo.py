@@ -17,6 +17,10 @@ states) and a gather (actions), giving ``|G|`` times the data:
     state: the transformed history has its own). It adds the consistency loss of
     ``pse_jax.pse`` with the scheduled weight.
 
+Discrete actions use a categorical policy, continuous ones a Gaussian with a learned
+state-independent log-std, sampled unclipped and clipped to the action box for the env
+(``train.policies``); ``K_g`` acts on them by permutation or by matrix.
+
 Defaults follow supplement Table 1 (GAE 0.95, gamma 0.99, Huber delta 10, clip-norm 10, Adam eps
 1e-5, orthogonal init, value and feature normalisation, recurrent chunks of 10). Actor and critic
 are optimised by one Adam on the summed loss with one global gradient clip (Yu et al. use two
@@ -34,11 +38,12 @@ import optax
 from flax import struct
 from flax.training.train_state import TrainState
 
-from envs.core import AutoReset, Discrete, Environment
+from envs.core import AutoReset, Environment
 from pse_jax import pse as P
 from pse_jax import quantify
 from pse_jax.nets import Actor, Critic
 from train.common import ValueNorm, episode_metrics, gae, scan_updates
+from train.policies import distribution
 from train.rollout import EnvCarry, reset_envs, rollout
 
 
@@ -66,6 +71,7 @@ class MAPPOConfig:
     recurrent: bool = False
     gru_features: int = 64
     chunk_len: int = 10
+    init_log_std: float = -0.5  # continuous actions: initial log-std of the Gaussian policy
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
@@ -113,13 +119,13 @@ class Learner(NamedTuple):
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
-    if not isinstance(env.action_space, Discrete):
-        raise ValueError("MAPPO here supports discrete actions; continuous actions come with the formation task")
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     G = group.size if pcfg.augments else 1
     streams = group.size if pcfg.mode == "pse" else 1  # behaviour streams tracked in the rollout
-    n, n_act = env.n_agents, env.action_space.n
+    n = env.n_agents
+    dist = distribution(env.action_space)
+    n_act = dist.size
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
@@ -154,7 +160,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         h0 = actor.initial_hidden((1, E * n))
         actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
         critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n)))
-        train = TrainState.create(apply_fn=None, params={"actor": actor_params, "critic": critic_params}, tx=tx)
+        params = {"actor": actor_params, "critic": critic_params}
+        if not dist.discrete:  # state-independent log-std of the Gaussian policy
+            params["log_std"] = jnp.full((n_act,), cfg.init_log_std, jnp.float32)
+        train = TrainState.create(apply_fn=None, params=params, tx=tx)
         if pcfg.adaptive:  # measured at the start on random-policy states
             trust, breaking = measure_trust(k_measure, env_params)
         else:
@@ -185,10 +194,12 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 resets.reshape(1, -1),
             )
             logits = logits.reshape(streams, E, n, n_act)
-            action = jax.random.categorical(key, logits[0])  # stream 0 is the identity element
-            stream_actions = P.augment_discrete_actions(group, action)[:streams] if streams > 1 else action[None]
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), stream_actions[..., None], axis=-1)[..., 0]
-            return hidden.reshape(streams, E, n, -1), action, {"logp": logp, "hidden": hidden_in}
+            log_std = params.get("log_std")
+            action = dist.sample(key, logits[0], log_std)  # stream 0 is the identity element
+            stream_actions = P.augment_actions(group, action)[:streams] if streams > 1 else action[None]
+            logp = dist.log_prob(logits, log_std, stream_actions)
+            extra = {"logp": logp, "hidden": hidden_in, "action": action}
+            return hidden.reshape(streams, E, n, -1), dist.env_action(action), extra
 
         return policy
 
@@ -199,7 +210,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if G > 1:
             obs = P.augment_obs(group, obs)  # [G, L, B, d]
             gstate = P.augment_state(group, gstate)
-            action = P.augment_discrete_actions(group, action)
+            action = P.augment_actions(group, action)
         else:
             obs, gstate, action = obs[None], gstate[None], action[None]
         old_logp = mb["logp"]  # [S, L, B]
@@ -214,8 +225,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             jnp.tile(mb["start"], (1, G)),
         )
         logits = jnp.moveaxis(logits.reshape(L, G, B, n_act), 1, 0)  # [G, L, B, A]
-        logp_all = jax.nn.log_softmax(logits)
-        logp = jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0]
+        log_std = params.get("log_std")
+        logp = dist.log_prob(logits, log_std, action)
         ratio = jnp.exp(logp - old_logp)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         # weight of each element's samples: the real ones 1, the transformed ones `share`
@@ -223,11 +234,11 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         w_g = w_g / w_g.sum()
         per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
         pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
-        entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
+        entropy = dist.entropy(logits, log_std).mean()
         v = critic.apply(params["critic"], gstate, jnp.broadcast_to(mb["agent"], gstate.shape[:-1] + (n,)))
         v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
         if pcfg.mode == "pse":
-            cons_pi = P.policy_consistency(group, logits[0], logits)
+            cons_pi = dist.consistency(group, logits[0], logits, log_std)
             cons_v = P.value_consistency(v[0], v)
         else:
             cons_pi = cons_v = jnp.zeros(())
@@ -267,7 +278,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             "obs": to_sequences(traj.obs),
             "gstate": to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
             "agent": to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
-            "action": to_sequences(traj.action),
+            "action": to_sequences(traj.extra["action"]),  # continuous: the unclipped sample
             "logp": to_sequences(jnp.moveaxis(traj.extra["logp"], 1, 0), lead=1),  # [S, L, B]
             "adv": to_sequences(adv),
             "ret": to_sequences(ret),

@@ -45,10 +45,7 @@ def transitions(steps: Step) -> Transition:
 
 def augment(group: Group, tr: Transition) -> Transition:
     """``[G, ...]``: the record moved by every group element (actions by ``K_g``)."""
-    if jnp.issubdtype(tr.action.dtype, jnp.integer):
-        action = P.augment_discrete_actions(group, tr.action)
-    else:
-        action = P.transform(group.action, tr.action)
+    action = P.augment_actions(group, tr.action)
     G = group.size
     return Transition(
         obs=P.augment_obs(group, tr.obs), action=action, reward=P.broadcast_group(G, tr.reward),

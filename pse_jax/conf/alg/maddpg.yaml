@@ -3,11 +3,11 @@ name: maddpg
 num_envs: 8
 rollout_len: 25        # steps per env per update
 buffer_size: 100000    # transitions, the same with and without PSE
-batch_size: 1024       # sampled transitions per gradient step
+batch_size: 256        # sampled transitions per gradient step
 grad_steps: 2          # gradient steps per update
 learning_starts: 50    # steps per buffer stream before learning
-lr: 1.0e-2             # critic (Lowe et al.'s MPE settings)
-actor_lr: 1.0e-2
+lr: 1.0e-3             # critic
+actor_lr: 1.0e-3
 max_grad_norm: 10.0
 adam_eps: 1.0e-5
 gamma: 0.99

@@ -7,3 +7,4 @@ noise: 0            # intensity m: Gaussian noise of mean m and variance m on ea
 noise_mean: null    # set apart from noise: a slope (non-zero mean) ...
 noise_var: null     # ... or only roughness (zero mean, non-zero variance)
 group: d4           # d4 | c4 | c2 | trivial
+actions: discrete   # discrete (5 moves) | continuous (a velocity in [-1, 1]^2)

@@ -7,3 +7,4 @@ noise: 0            # intensity m: Gaussian noise of mean m and variance m on ea
 noise_mean: null
 noise_var: null
 group: d4           # d4 | c4 | c2 | trivial
+actions: discrete   # discrete (5 moves) | continuous (a velocity in [-1, 1]^2)
