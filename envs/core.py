@@ -33,12 +33,20 @@ from pse_jax.symmetry import Group, build_group, move_action_matrix
 class Discrete:
     n: int
 
+    def sample(self, key, shape) -> jax.Array:
+        """Uniformly random actions ``[*shape]``."""
+        return jax.random.randint(key, tuple(shape), 0, self.n)
+
 
 @dataclasses.dataclass(frozen=True)
 class Box:
     low: float
     high: float
     shape: Tuple[int, ...]
+
+    def sample(self, key, shape) -> jax.Array:
+        """Uniformly random actions ``[*shape, *self.shape]``."""
+        return jax.random.uniform(key, tuple(shape) + tuple(self.shape), minval=self.low, maxval=self.high)
 
 
 # ----------------------------------------------------------------------------------------------

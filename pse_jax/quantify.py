@@ -94,7 +94,7 @@ def sample_states(env: Environment, params, key, num: int, horizon: int | None =
     def body(carry, _):
         state, key = carry
         key, k_a, k_s = jax.random.split(key, 3)
-        actions = jax.random.randint(k_a, (num, env.n_agents), 0, env.action_space.n)
+        actions = env.action_space.sample(k_a, (num, env.n_agents))
         _, state, *_ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(jax.random.split(k_s, num), state, actions, params)
         return (state, key), state.env_state
 
@@ -125,7 +125,7 @@ def measure_triples(env: Environment, params, group: Group, states, actions, ele
     def one(state, act, g, k):
         keys = jax.random.split(k, 3 * samples).reshape(3, samples, -1)
         gs = env.transform_state(state, group, g)
-        ga = group.action_perm[g][act]
+        ga = group.action_perm[g][act] if group.discrete else act @ group.action[g].T
         # one traced step for the three sides: (s, a), (gs, ga), (s, a) again
         triple = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a]), state, gs)
         rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(triple, jnp.stack([act, ga, act]), keys)
@@ -164,7 +164,7 @@ def measure(
         states = sample_states(env, params, k_s, num_samples)
     n = jax.tree_util.tree_leaves(states)[0].shape[0]
     if actions is None:
-        actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
+        actions = env.action_space.sample(k_a, (n, env.n_agents))
     if group.size > 1:
         elements = jax.random.randint(k_g, (n,), 1, group.size)
     else:

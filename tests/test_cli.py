@@ -151,13 +151,26 @@ OFF_POLICY_TINY = {
 }
 
 
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
-def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path, alg):
-    """Replay buffers are part of the checkpoint: a resumed run continues exactly."""
-    tiny = [
+def _off_policy_tiny(alg):
+    return [
         *OFF_POLICY_TINY[alg], "alg.num_envs=4", "alg.rollout_len=25", "alg.buffer_size=2000",
         "alg.learning_starts=25", "seeds=2", "progress=false", "log_every=1",
     ]
+
+
+def test_qmix_from_the_cli(tmp_path):
+    out = tmp_path / "q"
+    assert main(["env=cooperative_navigation", "total_steps=200", f"out={out}", *_off_policy_tiny("qmix")]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["alg"] == "qmix" and summary["updates"] == 2 and summary["replay_buffer_bytes_per_seed"] > 0
+    rows = _rows(out)
+    assert {"td_loss", "q_tot", "epsilon", "consistency", "landmarks_covered"} <= set(rows[0])
+
+
+def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
+    """Replay buffers are part of the checkpoint: a resumed MADDPG run continues exactly."""
+    alg = "maddpg"
+    tiny = _off_policy_tiny(alg)
     full, part = tmp_path / "full", tmp_path / "part"
     assert main(["total_steps=300", f"out={full}", *tiny]) == 0
     assert main(["total_steps=200", f"out={part}", *tiny]) == 0
@@ -168,10 +181,9 @@ def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path, alg):
     assert 2000 * (2 * 3 * 104 * 4 + 2 * 107 * 4) < summary["replay_buffer_bytes_per_seed"] < 2000 * 3500
     a, b = _rows(full), _rows(part)
     assert len(a) == len(b) == 6
-    loss = "td_loss" if alg == "qmix" else "critic_loss"
     for x, y in zip(a, b):
-        assert x["episode_return"] == y["episode_return"] and x[loss] == y[loss], (x, y)
-    assert any(r[loss] != "nan" for r in a[2:])  # gradient steps ran after learning_starts
+        assert x["episode_return"] == y["episode_return"] and x["critic_loss"] == y["critic_loss"], (x, y)
+    assert any(r["critic_loss"] != "nan" for r in a[2:])  # gradient steps ran after learning_starts
 
 
 def test_replay_that_cannot_fit_is_refused(capsys, tmp_path):

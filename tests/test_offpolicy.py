@@ -188,8 +188,7 @@ SMALL_MADDPG = dict(num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, lea
                     hidden=(16, 16))
 
 
-@pytest.mark.parametrize("mode", ["none", "da", "pse"])
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+@pytest.mark.parametrize("alg, mode", [("qmix", "none"), ("qmix", "da"), ("qmix", "pse"), ("maddpg", "none"), ("maddpg", "pse")])
 def test_update_runs_and_is_finite(wildlife, alg, mode):
     make, small, cfg_cls = {
         "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)

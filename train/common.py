@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.core import AutoReset, Discrete, Environment
+from envs.core import AutoReset, Environment
 
 
 def gae(rewards, values, boot_values, terminated, dones, gamma: float, lam: float):
@@ -98,11 +98,7 @@ def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64,
     def body(carry, _):
         state, key = carry
         key, k_a, k_s = jax.random.split(key, 3)
-        if isinstance(space, Discrete):
-            actions = jax.random.randint(k_a, (num_envs, env.n_agents), 0, space.n)
-        else:
-            shape = (num_envs, env.n_agents) + tuple(space.shape)
-            actions = jax.random.uniform(k_a, shape, minval=space.low, maxval=space.high)
+        actions = space.sample(k_a, (num_envs, env.n_agents))
         _, state, _, _, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_s, num_envs), state, actions, env_params
         )

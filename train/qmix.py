@@ -105,7 +105,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
             hs, q, _ = qnet.apply(params["agent"], hidden, obs.reshape(1, E * n, -1), resets)
             k_explore, k_random = jax.random.split(key)
             greedy = jnp.argmax(q[0], axis=-1)
-            random = jax.random.randint(k_random, greedy.shape, 0, n_act)
+            random = env.action_space.sample(k_random, greedy.shape)
             action = jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, random, greedy)
             return hs[0], action.reshape(E, n).astype(jnp.int32), {"epsilon": eps}
 

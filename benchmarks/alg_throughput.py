@@ -1,0 +1,116 @@
+"""Training throughput of every algorithm: MAPPO, QMIX and MADDPG with ``pse=none`` and ``pse=pse``.
+
+What is timed: one compiled ``learner.update`` of each algorithm's *default* config (the one
+``python -m pse_jax.train alg=<alg>`` runs): for MAPPO a rollout of 16 x 100 env steps and
+4 x 2 minibatch steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and
+``grad_steps`` gradient steps on replay samples (with a full-enough buffer: the state timed has
+been trained past ``learning_starts``). Env steps/s = ``steps_per_update`` / median time per
+update; "grad steps/s" counts the gradient steps. The algorithms do different amounts of
+learning per env step, so env steps/s compares what a user waits for at the default budgets, not
+implementation quality.
+
+How: every config is compiled once, advanced a few updates (so that the off-policy learners do
+their gradient steps), then all are timed interleaved, one update each per round, for
+``repeats`` rounds on the same input state (``block_until_ready``), so that all see the same
+machine load; the median is reported.
+
+    python benchmarks/alg_throughput.py [--quick] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from envs.core import make
+from pse_jax.pse import PSEConfig
+from train import algorithm
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_OUT = HERE / "results" / "alg_throughput.json"
+
+FULL = dict(envs=("wildlife", "cooperative_navigation"), algs=("mappo", "qmix", "maddpg"), modes=("none", "pse"),
+            repeats=7, overrides={})
+QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "qmix", "maddpg"), modes=("none",), repeats=2,
+             overrides={"mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
+                        "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
+                        "maddpg": dict(num_envs=2, batch_size=32, grad_steps=1)})
+
+
+class Bench:
+    def __init__(self, env_name: str, alg: str, mode: str, overrides: dict):
+        env = make(env_name)
+        config_cls, module = algorithm(alg)
+        self.cfg = config_cls(pse=PSEConfig(mode=mode), **overrides)
+        self.env, self.alg, self.mode = env_name, alg, mode
+        learner = module.make_learner(self.cfg, env)
+        state = jax.jit(learner.init)(jax.random.PRNGKey(0))
+        t = time.perf_counter()
+        self.compiled = jax.jit(learner.update).lower(state).compile()
+        self.compile_s = time.perf_counter() - t
+        warm = -(-getattr(self.cfg, "learning_starts", 0) // self.cfg.rollout_len) + 1
+        for _ in range(warm):  # past learning_starts: the off-policy updates do their gradient steps
+            state, metrics = self.compiled(state)
+        c = self.cfg
+        self.grad_steps = c.grad_steps if hasattr(c, "grad_steps") else c.update_epochs * c.num_minibatches
+        self.state = jax.block_until_ready(state)
+        self.times: list[float] = []
+
+    def time_once(self) -> None:
+        t = time.perf_counter()
+        jax.block_until_ready(self.compiled(self.state))
+        self.times.append(time.perf_counter() - t)
+
+    def result(self) -> dict:
+        s = statistics.median(self.times)
+        return {"env": self.env, "alg": self.alg, "mode": self.mode, "steps_per_update": self.cfg.steps_per_update,
+                "grad_steps_per_update": self.grad_steps, "update_s": s,
+                "steps_per_s": self.cfg.steps_per_update / s, "grad_steps_per_s": self.grad_steps / s,
+                "compile_s": self.compile_s, "update_call_s": self.times}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)")
+    ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
+    args = ap.parse_args(argv)
+    cfg = QUICK if args.quick else FULL
+    info = machine()
+    print_machine(info)
+    benches = []
+    for e in cfg["envs"]:
+        for a in cfg["algs"]:
+            for m in cfg["modes"]:
+                b = Bench(e, a, m, cfg["overrides"].get(a, {}))
+                print(f"  compiled {e} {a} pse={m}: {b.compile_s:.1f}s", flush=True)
+                benches.append(b)
+    for _ in range(cfg["repeats"]):
+        for b in benches:
+            b.time_once()
+    rows = [b.result() for b in benches]
+    none = {(r["env"], r["alg"]): r for r in rows if r["mode"] == "none"}
+    for r in rows:
+        base = none.get((r["env"], r["alg"]))
+        r["pse_over_none_time"] = r["update_s"] / base["update_s"] if base else None
+    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, median of {cfg['repeats']} interleaved updates")
+    print(table(["env", "alg", "pse", "env steps/update", "update ms", "env steps/s", "grad steps/s", "time vs none"],
+                [[r["env"], r["alg"], r["mode"], r["steps_per_update"], f"{r['update_s'] * 1e3:.1f}",
+                  f"{r['steps_per_s']:,.0f}", f"{r['grad_steps_per_s']:,.1f}",
+                  "-" if r["mode"] == "none" else f"{r['pse_over_none_time']:.2f}x"] for r in rows]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"benchmark": "alg_throughput", "quick": args.quick, "machine": info,
+                               "config": {k: v for k, v in cfg.items()}, "results": rows}, indent=2) + "\n")
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
