@@ -7,6 +7,16 @@ import platform
 
 import jax
 
+from envs.core import available
+
+# Envs timed by a benchmark of their own (an MJX step is ~1000x a kinematic one on this CPU).
+TIMED_ELSEWHERE = {"formation": "benchmarks/mjx_throughput.py"}
+
+
+def benchmark_envs() -> tuple[str, ...]:
+    """The installed envs the general benchmarks loop over."""
+    return tuple(n for n in available() if n not in TIMED_ELSEWHERE)
+
 
 def machine() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None

@@ -34,8 +34,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from envs.core import AutoReset, Box, Discrete, available, make
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+from envs.core import AutoReset, Box, Discrete, make
+from _common import benchmark_envs, machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "env_throughput.json"
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
           f"one env step = every agent of one env acting once", flush=True)
 
     results = []
-    for name in available():
+    for name in benchmark_envs():
         for n in cfg["sizes"]:
             results.append(bench(ours, name, n, cfg))
             r = results[-1]

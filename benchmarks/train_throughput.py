@@ -42,10 +42,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from envs.core import available, make
+from envs.core import make
 from pse_jax.pse import PSEConfig
 from train.mappo import MAPPOConfig, make_learner
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+from _common import benchmark_envs, machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "train_throughput.json"
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
-    cfg["envs"] = tuple(cfg["envs"] or available())
+    cfg["envs"] = tuple(cfg["envs"] or benchmark_envs())
     info = machine()
     print_machine(info)
     print(f"mode: {'quick' if args.quick else 'full'}; MAPPO num_envs={cfg['num_envs']} rollout_len={cfg['rollout_len']} "

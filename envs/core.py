@@ -245,5 +245,6 @@ def make(name: str, **kwargs) -> Environment:
 def _load_builtin():
     # Importing an env module registers it; the list is the one place that names them.
     import envs.jaxmarl  # noqa: F401  (imports jaxmarl itself only when the env is made)
+    import envs.formation  # noqa: F401  (imports mujoco itself only when the env is made)
     import envs.mpe  # noqa: F401
     import envs.wildlife  # noqa: F401

@@ -9,9 +9,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-from envs.core import available
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import benchmark_envs  # noqa: E402
 
 
 def _run_quick(tmp_path, names):
@@ -45,7 +47,7 @@ def test_benchmark_scripts_quick(tmp_path):
     assert "env steps/s" in stdout and "compile s" in stdout
     assert data["benchmark"] == "env_throughput"
     seen = {(r["env"], r["num_envs"]) for r in data["results"]}
-    assert seen == {(e, n) for e in available() for n in data["config"]["sizes"]}
+    assert seen == {(e, n) for e in benchmark_envs() for n in data["config"]["sizes"]}
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
         assert f"{r['env']}" in stdout
@@ -93,3 +95,28 @@ def test_train_throughput_quick(tmp_path):
     for r in data["flops"]:
         assert r["flops_cost_analysis"] > 0 and r["flops_per_s"] > 0 and r["fraction_of_matmul"] > 0
     assert all(len(r["update_call_s"]) == cfg["repeats"] for r in data["results"])
+
+
+@pytest.mark.slow
+def test_mjx_throughput_quick(tmp_path):
+    pytest.importorskip("mujoco.mjx")
+    stdout, data = _run_quick(tmp_path, ["mjx_throughput"])["mjx_throughput"]
+    _check_machine(stdout, data)
+    assert "MJX/C" in stdout and "control steps/s" in stdout
+    assert data["benchmark"] == "mjx_throughput"
+    cfg = data["config"]
+    assert {(r["impl"], r["num_envs"]) for r in data["results"]} == {(k, n) for k in cfg["kinds"] for n in cfg["sizes"]}
+    for r in data["results"]:
+        assert r["steps_per_s"] > 0 and r["c_steps_per_s_interleaved"] > 0 and r["ratio_mjx_over_c"] > 0
+        assert len(r["call_s"]) == cfg["repeats"] and r["compile_s"] > 0
+    assert data["c_mujoco"]["steps_per_s"] > 0
+
+
+def test_alg_throughput_quick(tmp_path):
+    stdout, data = _run_quick(tmp_path, ["alg_throughput"])["alg_throughput"]
+    _check_machine(stdout, data)
+    assert "grad steps/s" in stdout and data["benchmark"] == "alg_throughput"
+    assert {r["alg"] for r in data["results"]} == {"mappo", "qmix", "maddpg"}
+    for r in data["results"]:
+        assert r["steps_per_s"] > 0 and r["grad_steps_per_update"] >= 1 and r["compile_s"] > 0
+        assert len(r["update_call_s"]) == data["config"]["repeats"]

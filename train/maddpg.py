@@ -47,11 +47,12 @@ class MADDPGConfig(OffPolicyConfig):
     gumbel_temperature: float = 1.0
     explore_std: float = 0.1  # continuous actions
     actor_reg: float = 1e-3
+    actor_consistency: float = 1.0  # weight of the actor's consistency term relative to the critic's
 
     def __post_init__(self):
         super().__post_init__()
-        if self.gumbel_temperature <= 0 or self.explore_std < 0 or self.actor_reg < 0:
-            raise ValueError("need gumbel_temperature > 0, explore_std >= 0, actor_reg >= 0")
+        if self.gumbel_temperature <= 0 or min(self.explore_std, self.actor_reg, self.actor_consistency) < 0:
+            raise ValueError("need gumbel_temperature > 0 and explore_std, actor_reg, actor_consistency >= 0")
 
 
 def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
@@ -128,7 +129,7 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
                 cons_pi = P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g))
         else:
             cons_q = cons_pi = jnp.zeros(())
-        consistency = cons_q + cons_pi
+        consistency = cons_q + cfg.actor_consistency * cons_pi
         stats = {
             "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
             "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
@@ -143,9 +144,17 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
         {"actor": part("actor"), "critic": part("critic")},
         lambda params: {k: jax.tree_util.tree_map(lambda _: k, v) for k, v in params.items()},
     )
+    def greedy(params):
+        def act(carry, obs):
+            out = pi(params["actor"], obs)
+            return carry, jnp.argmax(out, -1) if discrete else jnp.tanh(out)
+
+        return jnp.zeros(()), act
+
     return Algorithm(
         init_params=init_params,
         init_carry=lambda: jnp.zeros(()),
+        greedy=greedy,
         policy=policy,
         loss=loss,
         seq_len=1,

@@ -116,6 +116,7 @@ class Learner(NamedTuple):
     update: Callable
     cfg: MAPPOConfig
     env: Environment
+    greedy: Callable  # greedy(state) -> (carry, act): act(carry, obs[N, d]) -> (carry, env actions)
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
@@ -340,7 +341,18 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
 
-    return Learner(init=init, update=update, cfg=cfg, env=env)
+    def greedy(ls: LearnerState):
+        """The trained policy without exploration (most likely action, or the Gaussian mean) for
+        one env, from a single seed's state."""
+        params = ls.train.params
+
+        def act(hidden, obs):
+            hidden, out = actor.apply(params["actor"], hidden, obs[None], jnp.zeros((1, n), bool))
+            return hidden, jnp.argmax(out[0], -1) if dist.discrete else dist.env_action(out[0])
+
+        return actor.initial_hidden((n,)), act
+
+    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy)
 
 
 def make_train(cfg: MAPPOConfig, env: Environment, env_params=None):

@@ -75,8 +75,9 @@ class Algorithm(NamedTuple):
     to training ``progress`` in [0, 1] and returning ``extra`` metrics (means are logged);
     ``loss(params, target_params, batch, key, weight) -> (loss, stats)`` on a sample of
     ``Transition`` s ``[B, seq_len, ...]``; ``seq_len``: sampled sequence length;
-    ``discrete``: actions stored as integers; ``optimizer``: optional ``optax`` transformation
-    (default: clipped Adam with ``cfg.lr``).
+    ``discrete``: actions stored as integers; ``greedy(params) -> (carry, act)``: the policy
+    without exploration for one env, ``act(carry, obs[N, d]) -> (carry, env actions)``;
+    ``optimizer``: optional ``optax`` transformation (default: clipped Adam with ``cfg.lr``).
     """
 
     init_params: Callable
@@ -85,6 +86,7 @@ class Algorithm(NamedTuple):
     loss: Callable
     seq_len: int
     discrete: bool
+    greedy: Callable
     optimizer: Any = None
 
 
@@ -108,6 +110,7 @@ class Learner(NamedTuple):
     cfg: Any
     env: Environment
     buffer: Any  # the flashbax buffer (its functions)
+    greedy: Callable  # greedy(state) -> (carry, act) for one env, from a single seed's state
 
 
 def episode_end(cfg: OffPolicyConfig, batch):
@@ -207,4 +210,6 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
 
-    return Learner(init=init, update=update, cfg=cfg, env=env, buffer=buffer)
+    return Learner(
+        init=init, update=update, cfg=cfg, env=env, buffer=buffer, greedy=lambda ls: alg.greedy(ls.params)
+    )

@@ -149,9 +149,18 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
         return td + weight * consistency, stats
 
+    def greedy(params):
+        def act(hidden, obs):
+            hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
+            a = jnp.argmax(q[0], -1)
+            return hs[0], env.continuous(a) if isinstance(env, Discretised) else a
+
+        return h0(n), act
+
     return Algorithm(
         init_params=init_params,
         init_carry=lambda: h0(E * n),
+        greedy=greedy,
         policy=policy,
         loss=loss,
         seq_len=cfg.seq_len,

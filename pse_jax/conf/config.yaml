@@ -1,9 +1,9 @@
 # python -m pse_jax.train env=wildlife alg=mappo pse=pse seeds=4 total_steps=2e5 ...
 defaults:
+  - _self_             # first, so that an env may set its own default budget (formation does)
   - env: wildlife
   - alg: mappo
   - pse: pse
-  - _self_
 
 seeds: 4               # trained together as a vmap axis in one compiled call
 seed: 0                # base seed; seed i uses PRNGKey(seed) split into `seeds` keys

@@ -1,0 +1,464 @@
+"""The formation-change env (envs/formation.py, MuJoCo MJX): model, wheel kinematics, resting on
+terrain, per-env batched terrain, D4 equivariance on flat ground, terrain scaling, rewards and
+metrics on hand-built cases, group action on wheel speeds, bad input, the registry without
+mujoco, the GIF renderer, long random rollouts without NaN and the batched-Cholesky hang.
+
+MJX compiles slowly on this CPU: every fast test reuses the module's jitted ``reset``/``step``
+(one compiled shape); only the slow tests compile more.
+"""
+
+import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco.mjx")
+
+from envs import core  # noqa: E402
+from envs.formation import (  # noqa: E402
+    BODY_RADIUS,
+    MAX_WHEEL_SPEED,
+    MJX_EXTRA_HINT,
+    WHEEL_RADIUS,
+    FormationChange,
+    FormationState,
+    make_params,
+    terrain_heights,
+)
+from pse_jax.symmetry import GroupError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FAR_OBSTACLES = [[-0.6, 0.6], [0.6, -0.6]]  # out of the way of hand cases near the centre
+V_MAX = MAX_WHEEL_SPEED * WHEEL_RADIUS  # 0.129 m/s
+DT = 0.05  # one control step (5 x 0.01 s)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return core.make("formation")
+
+
+@pytest.fixture(scope="module")
+def jstep(env):
+    return jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def jreset(env):
+    return jax.jit(env.reset)
+
+
+P_FLAT = make_params(0.0)
+P_ROUGH = make_params(4.0)
+
+
+def hand_state(env, xy, heading, goals, obstacles=FAR_OBSTACLES, terrain=None, t=0):
+    xy = jnp.asarray(xy, jnp.float32)
+    terrain = jnp.zeros((env.grid, env.grid)) if terrain is None else terrain
+    nv = env.mj_model.nv
+    return FormationState(
+        qpos=env.initial_qpos(xy, jnp.asarray(heading, jnp.float32), terrain),
+        qvel=jnp.zeros(nv), qacc_warmstart=jnp.zeros(nv), terrain=terrain,
+        goals=jnp.asarray(goals, jnp.float32), obstacles=jnp.asarray(obstacles, jnp.float32),
+        t=jnp.asarray(t, jnp.int32),
+    )
+
+
+SPREAD = [[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]]
+
+
+def run(jstep, state, actions, params, steps):
+    rewards, obs, info = [], None, None
+    for k in range(steps):
+        obs, state, reward, term, trunc, info = jstep(jax.random.PRNGKey(k), state, jnp.asarray(actions, jnp.float32), params)
+        rewards.append(reward)
+    return obs, state, jnp.stack(rewards), info
+
+
+def yaw(env, state):
+    h = np.asarray(env.headings(state))
+    return np.arctan2(h[:, 1], h[:, 0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Model, shapes, observations
+# ----------------------------------------------------------------------------------------------
+
+
+def test_model_shapes_and_observation_definition(env, jreset):
+    assert (env.n_agents, env.obs_dim, env.state_dim) == (4, 8, 2 * (3 * 4 + 2) + 1)
+    assert env.action_space == core.Box(-1.0, 1.0, (2,))
+    assert env.task_metric == "final_distance" and "risky_states" in env.metric_names
+    m = env.mj_model
+    assert (m.nq, m.nv, m.nu) == (4 * 9, 4 * 8, 4 * 2)
+    obs, s = jreset(jax.random.PRNGKey(3), P_ROUGH)
+    assert obs.shape == (4, 8) and env.global_state(s).shape == (env.state_dim,)
+    pos, head = np.asarray(env.positions(s)), np.asarray(env.headings(s))
+    goals, obst = np.asarray(s.goals), np.asarray(s.obstacles)
+    assert np.abs(pos).max() <= env.spawn_half and np.abs(goals).max() <= env.spawn_half
+    for i in range(4):
+        near_o = obst[np.argmin(np.linalg.norm(obst - pos[i], axis=1))] - pos[i]
+        others = [j for j in range(4) if j != i]
+        near_r = pos[others[np.argmin([np.linalg.norm(pos[j] - pos[i]) for j in others])]] - pos[i]
+        expect = np.concatenate([head[i], near_o, goals[i] - pos[i], near_r])
+        np.testing.assert_allclose(np.asarray(obs[i]), expect, atol=1e-6)
+    gs = np.asarray(env.global_state(s))
+    np.testing.assert_allclose(gs[:8], pos.ravel(), atol=1e-6)
+    np.testing.assert_allclose(gs[8:16], head.ravel(), atol=1e-6)
+    assert gs[-1] == 0.0
+    # the goals are the corners of a regular polygon of radius formation_radius
+    centre = goals.mean(axis=0)
+    np.testing.assert_allclose(np.linalg.norm(goals - centre, axis=1), env.formation_radius, atol=1e-5)
+
+
+def test_rough_steps_without_nan_and_robots_rest_on_the_terrain(env, jstep, jreset):
+    obs, s = jreset(jax.random.PRNGKey(5), P_ROUGH)
+    assert float(s.terrain.max()) == pytest.approx(0.04, abs=1e-6)
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        obs, s, reward, *_ = jstep(jax.random.PRNGKey(k), s, jnp.asarray(rng.uniform(-1, 1, (4, 2)), jnp.float32), P_ROUGH)
+        assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(reward)).all()
+        gap = np.asarray(env.heights(s) - env.ground_height(s.terrain, env.positions(s)))
+        # the axle stays a wheel radius above the ground: not sinking, not floating away
+        assert np.all(np.abs(gap - WHEEL_RADIUS) < 0.006), gap
+
+
+# ----------------------------------------------------------------------------------------------
+# Wheel kinematics
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("heading", [0.0, 2.0])
+def test_both_wheels_forward_drive_along_the_heading(env, jstep, heading):
+    s = hand_state(env, SPREAD, [heading] * 4, SPREAD)
+    steps = 20
+    _, s2, _, _ = run(jstep, s, np.ones((4, 2)), P_FLAT, steps)
+    d = np.asarray(env.positions(s2) - env.positions(s))
+    fwd = np.array([math.cos(heading), math.sin(heading)])
+    along, across = d @ fwd, d @ np.array([-fwd[1], fwd[0]])
+    # ideal 20 * 0.05 s * 0.129 m/s = 0.129 m, less the spin-up of the first steps
+    assert np.all(along > 0.8 * steps * DT * V_MAX) and np.all(along < 1.05 * steps * DT * V_MAX), along
+    assert np.all(np.abs(across) < 0.1 * np.abs(along)), across
+    _, s3, _, _ = run(jstep, s, -np.ones((4, 2)), P_FLAT, 10)
+    assert np.all(np.asarray(env.positions(s3) - env.positions(s)) @ fwd < -0.04)
+
+
+def test_opposite_wheels_turn_in_place(env, jstep):
+    s = hand_state(env, SPREAD, [0.3] * 4, SPREAD)
+    # right wheel forward, left backward: counter-clockwise (positive yaw); the reverse: clockwise
+    _, ccw, _, _ = run(jstep, s, [[-1.0, 1.0]] * 4, P_FLAT, 4)
+    _, cw, _, _ = run(jstep, s, [[1.0, -1.0]] * 4, P_FLAT, 4)
+    turn_ccw, turn_cw = yaw(env, ccw) - 0.3, yaw(env, cw) - 0.3
+    ideal = 4 * DT * 2 * V_MAX / (2 * 0.0265)  # 0.97 rad at full wheel speed
+    assert np.all(turn_ccw > 0.4 * ideal) and np.all(turn_ccw < 1.1 * ideal), turn_ccw
+    assert np.all(turn_cw < -0.4 * ideal) and np.all(turn_cw > -1.1 * ideal), turn_cw
+    for st in (ccw, cw):  # in place: the centre barely moves
+        assert np.abs(np.asarray(env.positions(st) - env.positions(s))).max() < 0.01
+
+
+# ----------------------------------------------------------------------------------------------
+# Terrain
+# ----------------------------------------------------------------------------------------------
+
+
+def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
+    key = jax.random.PRNGKey(7)
+    t0, t1, t3 = (np.asarray(terrain_heights(key, env.grid, m)) for m in (0.0, 1.0, 3.0))
+    assert np.all(t0 == 0.0)
+    np.testing.assert_allclose(t3, 3.0 * t1, rtol=1e-5, atol=1e-8)
+    assert t1.min() == 0.0 and t1.max() == pytest.approx(0.01) and t1.std() > 1e-3
+    # per-episode terrain comes from the reset key; a fixed seed gives one map for every key
+    a, b = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0))) for k in (0, 1))
+    assert not np.allclose(a, b)
+    fa, fb = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1))
+    np.testing.assert_array_equal(fa, fb)
+    # the heightfield adds a raised 2-vertex wall ring and obstacle columns
+    hf = np.asarray(env.hfield(jnp.asarray(a), jnp.asarray(FAR_OBSTACLES, jnp.float32)))
+    assert np.all(hf[:2] == env.wall_height) and np.all(hf[:, -2:] == env.wall_height)
+    col = np.argmin(np.abs(env.vertex_coords() - 0.6))
+    row = np.argmin(np.abs(env.vertex_coords() + 0.6))
+    assert hf[row, col] == env.wall_height  # obstacle (0.6, -0.6): [row = y, col = x]
+    assert hf[env.grid // 2, env.grid // 2] == a[env.grid // 2, env.grid // 2]
+
+
+def test_batched_terrain_is_per_env(env):
+    """``vmap`` over envs with different terrains: only ``hfield_data`` is batched, and every
+    robot rides on its own env's terrain (the same as the unbatched step)."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    params = make_params(4.0)
+    obs, s = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
+    # the same start positions in both envs: only the terrain differs
+    s = s.replace(qpos=s.qpos.at[1].set(s.qpos[0]), goals=s.goals.at[1].set(s.goals[0]),
+                  obstacles=s.obstacles.at[1].set(s.obstacles[0]))
+    xy = env.positions(jax.tree_util.tree_map(lambda x: x[0], s))
+    s = s.replace(qpos=jax.jit(jax.vmap(env.initial_qpos, in_axes=(None, None, 0)))(xy, jnp.zeros(4), s.terrain))
+    vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))
+    actions = jnp.asarray([[0.6, 0.4]] * 4, jnp.float32)
+    for k in range(15):
+        obs, s, *_ = vstep(keys, s, actions, params)
+    for b in range(2):
+        sb = jax.tree_util.tree_map(lambda x: x[b], s)
+        gap = np.asarray(env.heights(sb) - env.ground_height(sb.terrain, env.positions(sb)))
+        assert np.all(np.abs(gap - WHEEL_RADIUS) < 0.006), gap
+    z0, z1 = np.asarray(env.heights(jax.tree_util.tree_map(lambda x: x[0], s))), np.asarray(
+        env.heights(jax.tree_util.tree_map(lambda x: x[1], s)))
+    assert np.abs(z0 - z1).max() > 0.003  # different terrains carry the robots at different heights
+
+
+# ----------------------------------------------------------------------------------------------
+# Group
+# ----------------------------------------------------------------------------------------------
+
+
+def test_group_swaps_wheels_under_reflections(env):
+    g = env.group()
+    assert g.names == ("e", "r90", "r180", "r270", "f", "r90f", "r180f", "r270f") and g.discrete is False
+    swap = np.array([[0.0, 1.0], [1.0, 0.0]])
+    for k in range(8):
+        det = np.linalg.det(np.asarray(g.vec[k]))
+        np.testing.assert_array_equal(np.asarray(g.action[k]), np.eye(2) if det > 0 else swap)
+        np.testing.assert_array_equal(np.asarray(g.obs[k][:2, :2]), np.asarray(g.vec[k]))
+    # group laws on the action representation (validate ran in build_group; check the table)
+    a = np.asarray(g.action)
+    for i in range(8):
+        for j in range(8):
+            np.testing.assert_array_equal(a[i] @ a[j], a[int(g.table[i, j])])
+    assert all(np.array_equal(m, np.eye(2)) for m in np.asarray(env.group("c4").action))
+
+
+def test_transform_state_moves_every_feature(env, jreset):
+    group = env.group()
+    _, s = jreset(jax.random.PRNGKey(2), P_ROUGH)
+    s = s.replace(qvel=jax.random.normal(jax.random.PRNGKey(0), s.qvel.shape))
+    for g in range(group.size):
+        sg = env.transform_state(s, group, g)
+        np.testing.assert_allclose(np.asarray(env.global_state(sg)), np.asarray(group.state[g] @ env.global_state(s)), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(env.observe(sg)), np.asarray(env.observe(s) @ group.obs[g].T), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(sg.terrain), np.asarray(s.terrain))  # terrain stays
+        back = env.transform_state(sg, group, int(group.inverse[g]))
+        for a, b in ((back.qvel, s.qvel), (back.goals, s.goals)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+        qa, qb = np.asarray(back.qpos).reshape(4, 9), np.asarray(s.qpos).reshape(4, 9)
+        np.testing.assert_allclose(qa[:, :3], qb[:, :3], atol=1e-5)
+        np.testing.assert_allclose(np.abs(np.sum(qa[:, 3:7] * qb[:, 3:7], axis=1)), 1.0, atol=1e-5)  # same rotation
+        if np.linalg.det(np.asarray(group.vec[g])) < 0:
+            np.testing.assert_array_equal(np.asarray(sg.qvel).reshape(4, 8)[:, 6:], np.asarray(s.qvel).reshape(4, 8)[:, 6:][:, ::-1])
+
+
+def test_flat_dynamics_are_equivariant_under_every_element(env, jstep):
+    """``step(g s, K_g a) ~= g step(s, a)`` on obs, global state and reward, away from walls and
+    obstacle columns. MJX splits every heightfield cell along the diagonal ``y = x``, and which
+    prisms report a wheel's contact depends on where the wheel sits on that grid, so even flat
+    ground is exactly symmetric only under the elements that keep the diagonal (the half turn and
+    the reflections across ``y = +-x``); the others differ by ~1e-3 rad of heading and ~0.1 mm of
+    position after one step."""
+    group = env.group()
+    xy = [[-0.25, -0.2], [0.2, -0.3], [0.3, 0.25], [-0.2, 0.3]]
+    goals = [[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0], [0.0, -0.1]]
+    s = hand_state(env, xy, [0.4, 2.0, -1.0, 3.0], goals)
+    rng = np.random.default_rng(1)
+    _, s, _, _ = run(jstep, s, rng.uniform(-1, 1, (4, 2)), P_FLAT, 3)  # moving, with warm start
+    a = jnp.asarray(rng.uniform(-1, 1, (4, 2)), jnp.float32)
+    obs, nxt, reward, *_ = jstep(jax.random.PRNGKey(0), s, a, P_FLAT)
+    errors = {}
+    for g in range(group.size):
+        obs_g, nxt_g, reward_g, *_ = jstep(jax.random.PRNGKey(0), env.transform_state(s, group, g), a @ group.action[g].T, P_FLAT)
+        e_obs = np.abs(np.asarray(obs_g) - np.asarray(obs @ group.obs[g].T)).max()
+        e_state = np.abs(np.asarray(env.global_state(nxt_g)) - np.asarray(group.state[g] @ env.global_state(nxt))).max()
+        e_reward = np.abs(np.asarray(reward_g) - np.asarray(reward)).max()
+        errors[group.names[g]] = (e_obs, e_state, e_reward)
+        assert e_obs < 3e-3 and e_state < 3e-3 and e_reward < 2e-2, (group.names[g], errors[group.names[g]])
+    for name in ("e", "r180", "r90f", "r270f"):  # they keep the cell diagonal
+        assert max(errors[name][:2]) < 1e-4, (name, errors[name])
+    # and the actions matter: the reflected step with *unswapped* wheels is far off
+    f = group.names.index("f")
+    obs_f, *_ = jstep(jax.random.PRNGKey(0), env.transform_state(s, group, f), a, P_FLAT)
+    assert np.abs(np.asarray(obs_f) - np.asarray(obs @ group.obs[f].T)).max() > 1e-2
+
+
+# ----------------------------------------------------------------------------------------------
+# Rewards and metrics
+# ----------------------------------------------------------------------------------------------
+
+
+def test_reward_is_centimetres_gained_toward_the_goal(env, jstep):
+    # robots 0 and 1 face their goals 0.3 m ahead and drive; 2 and 3 stand still on theirs
+    xy = [[-0.4, -0.4], [0.4, -0.4], [0.4, 0.3], [-0.4, 0.3]]
+    goals = [[-0.1, -0.4], [0.4, -0.1], [0.4, 0.3], [-0.4, 0.3]]
+    s = hand_state(env, xy, [0.0, math.pi / 2, 0.0, 0.0], goals)
+    steps = 20
+    _, s2, rewards, _ = run(jstep, s, [[1.0, 1.0], [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]], P_FLAT, steps)
+    total = np.asarray(rewards.sum(axis=0))
+    d0, d1 = np.asarray(env.goal_distance(s)), np.asarray(env.goal_distance(s2))
+    np.testing.assert_allclose(total, 100.0 * (d0 - d1), atol=1e-3)  # the sum telescopes
+    assert np.all(total[:2] > 0.8 * 100 * steps * DT * V_MAX) and np.all(total[:2] < 1.05 * 100 * steps * DT * V_MAX)
+    assert np.all(np.abs(total[2:]) < 0.2)
+
+
+def test_keepout_penalty_and_metrics(env, jstep):
+    # robot 0 stands 0.1 m from obstacle 0 (inside the 0.15 m keep-out, clear of the column);
+    # robots 1 and 2 stand 0.1 m apart (a gap of 3 cm < 5 cm: risky); robot 3 on its goal
+    obstacles = [[-0.5, -0.5], [0.6, 0.6]]
+    xy = [[-0.4, -0.5], [0.1, 0.0], [0.2, 0.0], [-0.3, 0.5]]
+    goals = [[-0.4, -0.5], [0.1, 0.0], [0.2, 0.0], [-0.3, 0.5]]
+    s = hand_state(env, xy, [0.0] * 4, goals, obstacles)
+    zero = jnp.zeros((4, 2))
+    obs, s1, reward, term, trunc, info = jstep(jax.random.PRNGKey(0), s, zero, P_FLAT)
+    np.testing.assert_allclose(np.asarray(reward), [-0.35, 0.0, 0.0, 0.0], atol=0.05)
+    m = {k: float(v) for k, v in info["metrics"].items()}
+    assert m["obstacle_violations"] == 1 and m["risky_states"] == 1
+    assert m["final_distance"] == 0 and m["formation_reached"] == 0 and not bool(trunc) and not bool(term)
+    # on the last step every robot is on its goal: formation reached, final distance ~0
+    last = s.replace(t=jnp.asarray(env.max_steps - 1, jnp.int32))
+    _, _, _, term, trunc, info = jstep(jax.random.PRNGKey(0), last, zero, P_FLAT)
+    assert bool(trunc) and not bool(term)
+    assert float(info["metrics"]["formation_reached"]) == 1 and float(info["metrics"]["final_distance"]) < 0.005
+    # the same robots moved 0.2 m off their goals: not reached, final distance 0.2
+    off = hand_state(env, np.asarray(xy) + [0.0, 0.2], [0.0] * 4, goals, obstacles, t=env.max_steps - 1)
+    _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), off, zero, P_FLAT)
+    assert float(info["metrics"]["formation_reached"]) == 0
+    assert float(info["metrics"]["final_distance"]) == pytest.approx(0.2, abs=0.005)
+
+
+# ----------------------------------------------------------------------------------------------
+# Registry and bad input
+# ----------------------------------------------------------------------------------------------
+
+
+def test_registry_kwargs_and_bad_input():
+    assert "formation" in core.available()
+    e = core.make("formation", n_agents=3, n_obstacles=1, max_steps=50, noise=1.5, terrain_seed=4, group="c4")
+    assert (e.n_agents, e.n_obstacles, e.max_steps, e.group_name, e.state_dim) == (3, 1, 50, "c4", 2 * 10 + 1)
+    assert float(e.default_params().noise) == 1.5 and int(e.default_params().terrain_seed) == 4
+    with pytest.raises(ValueError, match="no option wheels"):
+        core.make("formation", wheels=3)
+    with pytest.raises(ValueError, match="noise"):
+        core.make("formation", noise=-1.0)
+    with pytest.raises(ValueError, match="n_agents"):
+        core.make("formation", n_agents=0)
+    with pytest.raises(GroupError, match="unknown group"):
+        core.make("formation", group="c3")
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "pse_jax/conf/env/formation.yaml").read_text())
+    cfg.pop("name")
+    assert isinstance(core.make("formation", **cfg), FormationChange)
+    labels = [label for label, _, _ in core.make("formation").noise_sweeps([0.0, 2.0])]
+    assert len(labels) == 2
+
+
+def test_without_mujoco_the_registry_works_and_make_names_the_extra(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n.split(".")[0] == "mujoco" else real(n, *a))
+    monkeypatch.setitem(sys.modules, "mujoco", None)
+    monkeypatch.setitem(sys.modules, "mujoco.mjx", None)
+    assert "formation" in core.registered() and "formation" not in core.available()
+    with pytest.raises(ImportError, match=r'pip install -e "\.\[mjx\]"'):
+        core.make("formation")
+    assert 'pip install -e ".[mjx]"' in MJX_EXTRA_HINT
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering
+# ----------------------------------------------------------------------------------------------
+
+
+def test_render_episode_writes_a_gif(env, tmp_path):
+    pytest.importorskip("matplotlib")
+    from PIL import Image
+
+    from envs.formation_render import greedy_policy, render_episode
+
+    path = tmp_path / "episode.gif"
+    rewards = render_episode(env, make_params(2.0), greedy_policy, jax.random.PRNGKey(0), path, steps=40, max_frames=8)
+    assert rewards.shape == (40, 4) and np.isfinite(rewards).all()
+    assert rewards.sum() > 0  # the greedy policy gets closer to the goals
+    with Image.open(path) as im:
+        assert im.format == "GIF" and im.n_frames == 8
+
+
+# ----------------------------------------------------------------------------------------------
+# Slow: long random rollouts, the batched-Cholesky hang
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_long_random_rollouts_on_the_roughest_terrain_have_no_nan():
+    env = core.make("formation", noise=max(FormationChange.noise_levels), max_steps=1000)
+    params = env.default_params()
+    batch, steps = 64, 300
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    _, s = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+    def roll(s, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (batch, env.n_agents, 2), minval=-1, maxval=1)
+            obs, s, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k, batch), s, a, params)
+            q = s.qpos.reshape(batch, env.n_agents, 9)
+            up = 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)  # z component of the body's up axis
+            gap = q[..., 2] - jax.vmap(env.ground_height)(s.terrain, q[..., :2]) - WHEEL_RADIUS
+            bad = ~jnp.isfinite(obs).all() | ~jnp.isfinite(r).all()
+            return s, (bad, up.min(), jnp.abs(q[..., :2]).max(), jnp.abs(gap).max())
+
+        return jax.lax.scan(body, s, jax.random.split(key, steps))
+
+    s, (bad, up, reach, gap) = jax.jit(roll)(s, jax.random.PRNGKey(1))
+    assert not bool(bad.any()) and np.isfinite(np.asarray(s.qpos)).all()
+    assert float(up.min()) > 0.9  # nobody tipped over (less than 25 degrees from upright)
+    assert float(gap.max()) < 0.005  # every axle rides a wheel radius above the terrain
+    assert float(reach.max()) < env.half_width - env.cell  # the walls hold
+
+
+@pytest.mark.slow
+def test_batched_mjx_step_does_not_hang():
+    """jax/jaxlib 0.10.x on 2 CPU cores hung forever in ``jit(vmap(mjx.step))`` at batch >= 32
+    (batched LAPACK Cholesky); run it in a subprocess and fail, not hang, on a timeout."""
+    code = textwrap.dedent("""
+        import jax, jax.numpy as jnp
+        from mujoco import mjx
+        from envs import core
+        env = core.make("formation")
+        model = env.mjx_model
+        data = jax.vmap(lambda _: mjx.make_data(model))(jnp.arange(64))
+        data = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))(model, data)
+        assert bool(jnp.isfinite(data.qpos).all())
+        print("ok", data.qpos.shape)
+    """)
+    try:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        pytest.fail("jit(vmap(mjx.step)) at batch 64 did not finish in 300 s: the batched-Cholesky hang is back")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "ok (64, 36)" in out.stdout
+
+
+@pytest.mark.slow
+def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
+    """PSE-MAPPO trains on formation from the CLI; the checkpoint renders as a GIF."""
+    import csv
+    import json
+
+    from pse_jax.render import main as render
+    from pse_jax.train import main as train
+
+    out = tmp_path / "run"
+    args = ["env=formation", "total_steps=40", "seeds=1", "alg.num_envs=2", "alg.rollout_len=20",
+            "alg.update_epochs=1", "alg.hidden=[16,16]", "log_every=1", "progress=false", f"out={out}"]
+    assert train(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env"] == "formation" and summary["updates"] == 1
+    assert "final_distance" in summary["final"] and summary["random_policy"]["final_distance"] > 0
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 1 and np.isfinite(float(rows[0]["pg_loss"])) and float(rows[0]["consistency"]) > 0
+    gif = tmp_path / "episode.gif"
+    assert render([str(out), "--out", str(gif)]) == 0
+    assert gif.stat().st_size > 0
+    assert render([str(tmp_path)]) == 2  # not a run folder
