@@ -133,17 +133,21 @@ class MonotonicMixer(nn.Module):
     embed: int = 32
     hyper_hidden: int = 64
     feature_norm: bool = True
+    out_gain: float = 0.01
 
     @nn.compact
     def __call__(self, q, state):
         n = q.shape[-1]
         if self.feature_norm:  # global states hold raw positions (tens of units in the MPE arena)
             state = nn.LayerNorm()(state)
-        hyper = lambda out: nn.Sequential([nn.Dense(self.hyper_hidden), nn.relu, nn.Dense(out)])  # noqa: E731
+        def hyper(out, gain=1.0):
+            return nn.Sequential([_dense(self.hyper_hidden, np.sqrt(2)), nn.relu, _dense(out, gain)])
+
         w1 = jnp.abs(hyper(n * self.embed)(state)).reshape(state.shape[:-1] + (n, self.embed))
-        b1 = nn.Dense(self.embed)(state)
-        w2 = jnp.abs(hyper(self.embed)(state))
-        v = hyper(1)(state)[..., 0]
+        b1 = _dense(self.embed, 1.0)(state)
+        # the output layer starts near zero, so that Q_tot starts near zero whatever the state scale
+        w2 = jnp.abs(hyper(self.embed, self.out_gain)(state))
+        v = hyper(1, self.out_gain)(state)[..., 0]
         hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
         return jnp.einsum("...e,...e->...", hidden, w2) + v
 

@@ -10,11 +10,16 @@ following the online ones by Polyak averaging (``tau``). Agent ``i``'s actor los
 ``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents' actions from the buffer, plus a
 small penalty on the actor's raw outputs (``actor_reg``, as in the original code).
 
-PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and two consistency
+PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and the consistency
 terms are added with the scheduled weight: supplement eq. 10 on the critic,
-``(Q(s, a) - Q(L_g s, K_g a))^2``, and DESIGN §1's actor term — the KL between ``K_g pi(.|o)`` and
-``pi(.|L_g o)`` for discrete actions, ``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are
-averaged over the group and flow into both sides. ``pse=da``: the copies only.
+``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, DESIGN §1's actor term
+— the KL between ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for discrete actions,
+``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are averaged over the group and flow into
+both sides. ``pse=da``: the copies only. The actor term is off by default: the actor's gradient
+through a straight-through sample of the critic is weak, so under Adam's normalised steps even a
+small consistency gradient dominates it and the actor stops learning (wildlife, 200k steps:
+capture 0.667 ± 0.092 with the term at the critic's weight, 4 seeds; 0.773 ± 0.125 at 0.1 and
+0.863 ± 0.008 at 0, 2 seeds; 0.937 with the copies alone).
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ class MADDPGConfig(OffPolicyConfig):
     gumbel_temperature: float = 1.0
     explore_std: float = 0.1  # continuous actions
     actor_reg: float = 1e-3
-    actor_consistency: float = 1.0  # weight of the actor's consistency term relative to the critic's
+    actor_consistency: float = 0.0  # pse=pse: weight of the actor's consistency term relative to the critic's
 
     def __post_init__(self):
         super().__post_init__()

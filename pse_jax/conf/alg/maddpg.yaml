@@ -18,4 +18,4 @@ hidden: [64, 64]
 gumbel_temperature: 1.0
 explore_std: 0.1       # Gaussian exploration for continuous actions
 actor_reg: 1.0e-3
-actor_consistency: 1.0  # pse=pse: the actor term relative to the critic term
+actor_consistency: 0.0  # pse=pse: the actor term relative to the critic term (off: README)
