@@ -101,7 +101,8 @@ def test_default_job_learns(tmp_path):
 
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000", f"out={out}", *TINY]
+    # a budget it cannot finish before the signal (tiny updates take milliseconds)
+    cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000000", f"out={out}", *TINY]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     while time.time() < deadline and not (out / "metrics.csv").exists():

@@ -1,6 +1,5 @@
 """GAE, ValueNorm, AutoReset, episode metrics, the random baseline, and the recurrent actor's resets."""
 
-import types
 
 import chex
 import jax
@@ -8,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.core import AutoReset, AutoResetState, Box, EpisodeStats
+from envs.core import AutoReset, AutoResetState, EpisodeStats
 from envs.wildlife import WildlifeMonitoring, WildlifeState
 from pse_jax.nets import Actor, Critic
 from train.common import ValueNorm, episode_metrics, gae, random_policy_metrics
@@ -230,8 +229,12 @@ def test_random_policy_metrics():
     assert 1.0 <= float(m["episode_length"]) <= env.max_steps
     # return = -0.05 per step + at least 2 per capture
     assert float(m["episode_return"]) >= -0.05 * float(m["episode_length"]) + 2 * float(m["capture"]) - 1e-4
-    with pytest.raises(ValueError, match="discrete actions"):
-        random_policy_metrics(types.SimpleNamespace(action_space=Box(-1.0, 1.0, (2,))), None, jax.random.PRNGKey(0))
+    # box actions are drawn uniformly from the box
+    from envs import core
+
+    nav = core.make("cooperative_navigation", actions="continuous")
+    m = random_policy_metrics(nav, nav.default_params(), jax.random.PRNGKey(0), num_envs=8)
+    assert float(m["episodes"]) >= 8 and float(m["episode_return"]) < 0
 
 
 # ----------------------------------------------------------------------------------------------

@@ -346,9 +346,11 @@ def test_registry_kwargs_and_bad_input():
         core.make("formation", group="c3")
     import yaml
 
-    cfg = yaml.safe_load((ROOT / "pse_jax/conf/env/formation.yaml").read_text())
+    conf = yaml.safe_load((ROOT / "pse_jax/conf/env/formation.yaml").read_text())
+    cfg = dict(conf["env"])  # a global package: the env's options, and its own default budget
     cfg.pop("name")
     assert isinstance(core.make("formation", **cfg), FormationChange)
+    assert conf["total_steps"] < 200_000 and conf["seeds"] >= 1
     labels = [label for label, _, _ in core.make("formation").noise_sweeps([0.0, 2.0])]
     assert len(labels) == 2
 
