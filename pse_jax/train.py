@@ -184,8 +184,11 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     )
     train_time, steps_done = 0.0, 0
     saved, last_save = start_update, time.time()
+    stop = _GracefulStop()
     try:
         while int(np.asarray(state.update)[0]) < total_updates:
+            if stop.requested:
+                raise KeyboardInterrupt
             t = time.time()
             new_state, metrics = compiled(state)
             metrics = jax.device_get(metrics)
@@ -210,6 +213,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             folder.save_checkpoint(manager, done, state, conf)
         raise
     finally:
+        stop.restore()
         bar.close()
 
     rows = folder.read_metrics()
@@ -237,6 +241,33 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     folder.write_summary(summary)
     _print_summary(summary, metric_names, out)
     return summary
+
+
+class _GracefulStop:
+    """The first Ctrl-C asks the training loop to stop after the chunk it is running (so that no
+    compiled call or checkpoint write is cut in half); a second one interrupts at once."""
+
+    def __init__(self):
+        import signal
+        import threading
+
+        self.requested = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        import signal
+
+        self.requested = True
+        signal.signal(signal.SIGINT, self._previous or signal.default_int_handler)
+
+    def restore(self):
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
 
 
 def replay_memory(abstract_state, seeds: int, out) -> int | None:
