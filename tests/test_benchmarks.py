@@ -112,6 +112,7 @@ def test_mjx_throughput_quick(tmp_path):
     assert data["c_mujoco"]["steps_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_alg_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["alg_throughput"])["alg_throughput"]
     _check_machine(stdout, data)
