@@ -9,6 +9,26 @@ from flax import struct
 from envs.core import AutoReset, Environment
 
 
+class RolloutBudget:
+    """What every algorithm config shares: a budget of ``total_steps`` env steps per seed spent in
+    updates of ``num_envs x rollout_len`` steps, and the check of its counts."""
+
+    def check_counts(self, *names: str) -> None:
+        if self.total_steps <= 0:
+            raise ValueError(f"total_steps must be > 0, got {self.total_steps}")
+        for name in ("num_envs", "rollout_len") + names:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.rollout_len
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, -(-self.total_steps // self.steps_per_update))
+
+
 def gae(rewards, values, boot_values, terminated, dones, gamma: float, lam: float):
     """Generalised advantage estimation over a time-major rollout ``[T, ...]``.
 

@@ -42,13 +42,13 @@ from envs.core import AutoReset, Environment
 from pse_jax import pse as P
 from pse_jax import quantify
 from pse_jax.nets import Actor, Critic
-from train.common import ValueNorm, episode_metrics, gae, scan_updates
+from train.common import RolloutBudget, ValueNorm, episode_metrics, gae, scan_updates
 from train.policies import distribution
 from train.rollout import EnvCarry, reset_envs, rollout
 
 
 @dataclasses.dataclass(frozen=True)
-class MAPPOConfig:
+class MAPPOConfig(RolloutBudget):
     total_steps: int = 200_000  # env steps per seed (one env step moves every agent)
     num_envs: int = 16
     rollout_len: int = 100
@@ -75,23 +75,11 @@ class MAPPOConfig:
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
-        if self.total_steps <= 0:
-            raise ValueError(f"total_steps must be > 0, got {self.total_steps}")
-        for name in ("num_envs", "rollout_len", "update_epochs", "num_minibatches", "chunk_len"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_counts("update_epochs", "num_minibatches", "chunk_len")
         if self.recurrent and self.rollout_len % self.chunk_len:
             raise ValueError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
         if self.activation not in ("relu", "tanh"):
             raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
-
-    @property
-    def steps_per_update(self) -> int:
-        return self.num_envs * self.rollout_len
-
-    @property
-    def num_updates(self) -> int:
-        return max(1, -(-self.total_steps // self.steps_per_update))
 
     @property
     def seq_len(self) -> int:

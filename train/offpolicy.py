@@ -22,12 +22,12 @@ from flax import struct
 from envs.core import AutoReset, Environment
 from pse_jax import pse as P
 from train import replay
-from train.common import episode_metrics
+from train.common import RolloutBudget, episode_metrics
 from train.rollout import EnvCarry, reset_envs, rollout
 
 
 @dataclasses.dataclass(frozen=True)
-class OffPolicyConfig:
+class OffPolicyConfig(RolloutBudget):
     total_steps: int = 200_000  # env steps per seed
     num_envs: int = 8
     rollout_len: int = 25
@@ -46,25 +46,13 @@ class OffPolicyConfig:
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
-        if self.total_steps <= 0:
-            raise ValueError(f"total_steps must be > 0, got {self.total_steps}")
-        for name in ("num_envs", "rollout_len", "buffer_size", "batch_size", "grad_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_counts("buffer_size", "batch_size", "grad_steps")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
         if self.target_period < 0 or self.learning_starts < 0:
             raise ValueError("target_period and learning_starts must be >= 0")
         if self.pse.adaptive:
             raise ValueError("pse.weight=adaptive is implemented for MAPPO only; give QMIX/MADDPG a number")
-
-    @property
-    def steps_per_update(self) -> int:
-        return self.num_envs * self.rollout_len
-
-    @property
-    def num_updates(self) -> int:
-        return max(1, -(-self.total_steps // self.steps_per_update))
 
 
 class Algorithm(NamedTuple):
