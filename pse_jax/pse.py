@@ -3,7 +3,7 @@
 Augmentation maps a batch by every group element at once (``einsum`` over the stacked matrices,
 no Python loop over elements) and returns arrays with a new leading group axis ``[G, ...]``.
 
-Consistency losses (DESIGN section 1, part 2):
+Consistency losses (``docs/design.md``, "The symmetry-consistency loss"):
   * policy: ``KL(K_g pi(.|s) || pi(.|L_g s))`` for categorical policies — the transformed
     policy of the original observation against the policy of the transformed observation. It is
     zero exactly when the policy is equivariant. Gradients flow through both terms, so the
@@ -76,23 +76,46 @@ def categorical_kl(logits_p: jax.Array, logits_q: jax.Array) -> jax.Array:
     return jnp.sum(jnp.exp(logp) * (logp - logq), axis=-1)
 
 
-def policy_consistency(group: Group, logits: jax.Array, logits_transformed: jax.Array) -> jax.Array:
+def element_mean(x: jax.Array, weights: jax.Array | None = None) -> jax.Array:
+    """Reduce a per-element term ``x [G, ...]`` to a scalar: the batch mean of each element,
+    weighted by ``weights [G]`` (1 each when ``None``) and divided by ``G``.
+
+    With unit weights this is the plain mean; a weight below 1 shrinks that element's pull
+    without renormalising the others (a distrusted element adds less, it does not hand its
+    share to the rest).
+    """
+    per = x.reshape(x.shape[0], -1).mean(axis=1)
+    if weights is None:
+        return per.mean()
+    return jnp.sum(weights * per) / x.shape[0]
+
+
+def policy_consistency(group: Group, logits: jax.Array, logits_transformed: jax.Array, weights=None) -> jax.Array:
     """Mean ``KL(K_g pi(.|s) || pi(.|L_g s))``.
 
     ``logits [..., n_act]`` on the original observations, ``logits_transformed [G, ..., n_act]`` on
-    the transformed ones.
+    the transformed ones; ``weights [G]`` per element (see ``element_mean``).
     """
-    return categorical_kl(augment_logits(group, logits), logits_transformed).mean()
+    return element_mean(categorical_kl(augment_logits(group, logits), logits_transformed), weights)
 
 
-def value_consistency(values: jax.Array, values_transformed: jax.Array) -> jax.Array:
+def value_consistency(values: jax.Array, values_transformed: jax.Array, weights=None) -> jax.Array:
     """Mean ``(V(s) - V(L_g s))^2``; ``values [...]``, ``values_transformed [G, ...]``."""
-    return jnp.square(values_transformed - values[None]).mean()
+    return element_mean(jnp.square(values_transformed - values[None]), weights)
 
 
-def q_consistency(q: jax.Array, q_transformed: jax.Array) -> jax.Array:
+def q_consistency(q: jax.Array, q_transformed: jax.Array, weights=None) -> jax.Array:
     """Supplement eq. 10: mean ``(Q(s, a) - Q(L_g s, K_g a))^2``; ``q [...]``, ``q_transformed [G, ...]``."""
-    return jnp.square(q_transformed - q[None]).mean()
+    return element_mean(jnp.square(q_transformed - q[None]), weights)
+
+
+def action_consistency(group: Group, actions: jax.Array, actions_transformed: jax.Array, weights=None) -> jax.Array:
+    """Deterministic or mean continuous actions: mean ``|K_g mu(s) - mu(L_g s)|^2``.
+
+    ``actions [..., d_act]`` on the original observations, ``actions_transformed [G, ..., d_act]``.
+    """
+    gap = jnp.square(actions_transformed - transform(group.action, actions)).sum(-1)
+    return element_mean(gap, weights)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -122,35 +145,45 @@ def consistency_weight(schedule: str, start: float, end: float, progress: jax.Ar
 # ----------------------------------------------------------------------------------------------
 
 MODES = ("none", "da", "pse")
+RATIOS = ("behaviour", "transformed")
 
 
 @dataclasses.dataclass(frozen=True)
 class PSEConfig:
     """How symmetry is exploited.
 
-    ``mode``: ``none`` (plain), ``da`` (naive augmentation: transformed samples scored against
-    the original behaviour probability, supplement eq. 5), ``pse`` (augmented samples with their
-    own behaviour log-probs, plus the consistency loss). ``group``: the env's group by name
-    (``None``: the env's default). ``weight``: the consistency weight — a number, annealed to
-    ``weight_end`` by ``schedule`` — or ``"adaptive"`` (see ``adaptive_trust``): the weight and
-    the share of augmented samples in the loss follow the measured symmetry breaking.
-    ``value_weight``: relative weight of the value-invariance term.
+    ``mode``: ``none`` (plain), ``da`` (augmented samples in the PPO / TD loss, no consistency
+    term), ``pse`` (augmented samples plus the consistency loss: the supplement's PSE).
+    ``ratio``: the PPO importance ratio of an augmented sample ``(L_g o, K_g a)``:
+    ``behaviour`` is supplement eq. 5, ``pi(K_g a | L_g o) / pi_old(a | o)`` — the virtual
+    sample was drawn from ``K_g pi_old(.|o)``, so this is its importance weight; ``transformed``
+    is the ablation ``pi(K_g a | L_g o) / pi_old(K_g a | L_g o)``, numerator and denominator
+    both on the transformed sample (supplement section 2 calls this "not the correct value").
+    ``group``: the env's group by name (``None``: the env's default). ``weight``: the
+    consistency weight — a number, annealed to ``weight_end`` by ``schedule`` — or
+    ``"adaptive"``: every group element gets its own trust from its measured breaking (see
+    ``adaptive_trust`` and ``element_weights``), used for its consistency term and for the share
+    of its augmented samples. ``value_weight``: relative weight of the value-invariance term.
     """
 
     mode: str = "pse"
     group: str | None = None
+    ratio: str = "behaviour"
     weight: float | str = 0.1
     weight_end: float = 0.0
     schedule: str = "fixed"
     value_weight: float = 1.0
-    adaptive_max: float = 0.1  # adaptive: the weight at full trust (no measured breaking)
+    adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 1.0  # adaptive: relative breaking rho at which trust halves
+    fade: float = 0.25  # adaptive: share of training over which early full trust fades to the measured one
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
-    measure_samples: int = 32  # adaptive: (s, a, g) triples per measurement, K = 16 next states
+    measure_samples: int = 32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
+        if self.ratio not in RATIOS:
+            raise ValueError(f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}")
         if isinstance(self.weight, str):
@@ -164,6 +197,8 @@ class PSEConfig:
             raise ValueError("consistency weights must be >= 0")
         if self.adaptive_scale <= 0 or self.remeasure_every < 1 or self.measure_samples < 2:
             raise ValueError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
+        if not 0 <= self.fade <= 1:
+            raise ValueError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
 
     @property
     def augments(self) -> bool:
@@ -173,17 +208,39 @@ class PSEConfig:
     def adaptive(self) -> bool:
         return self.weight == "adaptive"
 
-    def weight_at(self, progress, trust):
-        """The consistency weight at training ``progress`` for the current ``trust`` in [0, 1].
+    @property
+    def transformed_ratio(self) -> bool:
+        """The rollout must score actions on every transformed observation stream."""
+        return self.augments and self.ratio == "transformed"
 
-        Fixed weights follow ``schedule``. Adaptive: ``adaptive_max * trust``, annealed to zero by
-        ``schedule`` (cosine when ``schedule`` is ``fixed``): the symmetry prior helps most early,
-        and late in training the policy should fit the dynamics it actually meets.
+    def element_weights(self, progress, trust):
+        """``(consistency [G], share [G])``: per-element consistency weights and the weight of each
+        element's augmented samples against the real ones, at training ``progress`` in [0, 1]
+        for the measured per-element ``trust [G]`` (1 for the identity).
+
+        Fixed weights: every element gets the scheduled weight, every augmented sample counts as
+        much as a real one. Adaptive: ``element_trust`` (full trust early, fading to the
+        measured trust), times ``adaptive_max`` for the consistency term.
         """
+        trust = jnp.asarray(trust, jnp.float32)
         if not self.adaptive:
-            return consistency_weight(self.schedule, self.weight, self.weight_end, progress)
-        anneal = consistency_weight("cosine" if self.schedule == "fixed" else self.schedule, 1.0, 0.0, progress)
-        return self.adaptive_max * trust * anneal
+            w = consistency_weight(self.schedule, self.weight, self.weight_end, progress)
+            return jnp.full(trust.shape, w, jnp.float32), jnp.ones_like(trust)
+        t = element_trust(trust, progress, self.fade)
+        return self.adaptive_max * t, t
+
+
+def element_trust(trust: jax.Array, progress, fade: float) -> jax.Array:
+    """Trust ``[G]`` at training ``progress``: full (1) at the start, moving linearly to the
+    measured ``trust`` by ``progress = fade``, the measured value after.
+
+    An element measured exact (trust 1) keeps full weight for the whole run; a broken one gives
+    its head start early (when any symmetry prior beats none) and fades as training goes on.
+    """
+    if fade <= 0:
+        return trust
+    early = jnp.clip(1.0 - jnp.asarray(progress, jnp.float32) / fade, 0.0, 1.0)
+    return trust + (1.0 - trust) * early
 
 
 def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float):
@@ -204,10 +261,3 @@ def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float)
     rho = jnp.maximum(eps, 0.0) / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
     return 1.0 / (1.0 + rho / scale)
 
-
-def action_consistency(group: Group, actions: jax.Array, actions_transformed: jax.Array) -> jax.Array:
-    """Deterministic or mean continuous actions: mean ``|K_g mu(s) - mu(L_g s)|^2``.
-
-    ``actions [..., d_act]`` on the original observations, ``actions_transformed [G, ..., d_act]``.
-    """
-    return jnp.square(actions_transformed - transform(group.action, actions)).sum(-1).mean()

@@ -1,7 +1,8 @@
 """How broken is the symmetry? ``eps_hat``, ``delta_hat`` (MMD) and the Proposition-1 bound.
 
-For sampled triples ``(s, a, g)`` — states from rollouts (not only resets), actions, and
-non-identity group elements — the simulator is asked directly, through ``transform_state``:
+For sampled pairs ``(s, a)`` — states from rollouts (not only resets) and actions — and **every**
+group element ``g`` (a triple ``(s, a, g)``), the simulator is asked directly, through
+``transform_state``. Elements do not break alike, so every number below is per element:
 
 * ``eps``: the reward gap ``|R(s, a) - R(gs, ga)|``, each side the mean team reward of ``K`` steps.
   With noisy rewards the gap of two estimates is positive even when ``R`` is invariant, so the
@@ -21,8 +22,8 @@ Caveat on the bound: Proposition 1 takes the MMD over a class of functions that 
 here is a *measure* of breaking on a comparable scale, not a certified bound. The exact check on a
 tabular instance is in ``pse_jax.tabular``.
 
-Everything is jitted and vmapped over triples; ``sweep`` vmaps over a stack of env params (noise
-levels) in one call.
+Everything is jitted and vmapped over triples and elements; ``sweep`` vmaps over a stack of env
+params (noise levels) in one call.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.core import AutoReset, Environment
 from pse_jax.symmetry import Group
@@ -137,53 +139,32 @@ def measure_triples(env: Environment, params, group: Group, states, actions, ele
     return jax.vmap(one)(states, actions, elements, keys)
 
 
-def measure(
-    env: Environment,
-    params,
-    key,
-    group: Group | None = None,
-    states=None,
-    actions=None,
-    num_samples: int = 128,
-    samples: int = 32,
-    num_permutations: int = 200,
-    gamma: float = 0.99,
-    bandwidth=None,
-) -> Breaking:
-    """Measure the symmetry breaking of ``env`` under ``params`` (jittable).
+def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
+    """Unbiased MMD^2 of the first ``m`` rows against the rest, from their pooled kernel matrix
+    ``k [m + n, m + n]`` (a permutation test then permutes indices instead of recomputing kernels)."""
+    n = k.shape[0] - m
+    kxx, kyy, kxy = k[:m, :m], k[m:, m:], k[:m, m:]
+    sxx = (kxx.sum() - jnp.trace(kxx)) / (m * (m - 1))
+    syy = (kyy.sum() - jnp.trace(kyy)) / (n * (n - 1))
+    return sxx + syy - 2.0 * kxy.mean()
 
-    ``states``/``actions``: the triples' states and actions (e.g. an agent's own rollout);
-    ``num_permutations=0`` skips the permutation test (``p_value`` is nan);
-    sampled from random-policy rollouts and uniform actions when not given. ``bandwidth``: the RBF
-    bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass one
-    value to compare several noise levels on one scale).
-    """
-    group = env.group() if group is None else group
-    k_s, k_a, k_g, k_m, k_p = jax.random.split(key, 5)
-    if states is None:
-        states = sample_states(env, params, k_s, num_samples)
-    n = jax.tree_util.tree_leaves(states)[0].shape[0]
-    if actions is None:
-        actions = env.action_space.sample(k_a, (n, env.n_agents))
-    if group.size > 1:
-        elements = jax.random.randint(k_g, (n,), 1, group.size)
-    else:
-        elements = jnp.zeros((n,), jnp.int32)
-    if bandwidth is None:
-        bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
-    eps, floor, rewards, x, y = measure_triples(env, params, group, states, actions, elements, k_m, samples)
-    mmd2 = jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(x, y, bandwidth)
+
+def _element_breaking(eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float) -> Breaking:
+    """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see ``measure_triples``)."""
+    n, samples = x.shape[0], x.shape[1]
+    pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
+    kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(pooled)  # [n, 2K, 2K]
+    mmd2 = jax.vmap(mmd2_from_kernel, in_axes=(0, None))(kernels, samples)
     stat = mmd2.mean()
     stat_se = mmd2.std() / jnp.sqrt(n)
 
     def permuted(k):
-        pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
         perms = jax.vmap(lambda kk: jax.random.permutation(kk, 2 * samples))(jax.random.split(k, n))
-        shuffled = jnp.take_along_axis(pooled, perms[..., None], axis=1)
-        return jax.vmap(mmd2_unbiased, in_axes=(0, 0, None))(shuffled[:, :samples], shuffled[:, samples:], bandwidth).mean()
+        shuffled = jax.vmap(lambda km, p: km[p][:, p])(kernels, perms)
+        return jax.vmap(mmd2_from_kernel, in_axes=(0, None))(shuffled, samples).mean()
 
     if num_permutations > 0:
-        null = jax.lax.map(permuted, jax.random.split(k_p, num_permutations))
+        null = jax.lax.map(permuted, jax.random.split(key, num_permutations))
         p_value = (1.0 + jnp.sum(null >= stat)) / (num_permutations + 1.0)
     else:
         p_value = jnp.asarray(jnp.nan, jnp.float32)
@@ -202,6 +183,80 @@ def measure(
         bandwidth=jnp.asarray(bandwidth, jnp.float32),
         reward_std=rewards.std(),
     )
+
+
+def measure(
+    env: Environment,
+    params,
+    key,
+    group: Group | None = None,
+    states=None,
+    actions=None,
+    num_samples: int = 128,
+    samples: int = 32,
+    num_permutations: int = 200,
+    gamma: float = 0.99,
+    bandwidth=None,
+) -> Breaking:
+    """Measure the symmetry breaking of ``env`` under ``params``, **per group element** (jittable).
+
+    Every field of the result has a leading element axis ``[|G|]``: element ``g``'s numbers come
+    from the same ``num_samples`` states and actions moved by ``g`` (vmapped over elements, with
+    common random numbers, so elements are compared on the same triples). Element 0, the
+    identity, is a null control: its delta is centred on zero by construction. Group elements do
+    not break alike (a drift along x commutes with the reflection ``y -> -y``), which is why
+    nothing is pooled here; ``pooled`` averages the non-identity elements when one number is
+    wanted.
+
+    ``states``/``actions``: the states and actions measured (e.g. an agent's own rollout);
+    sampled from random-policy rollouts and uniform actions when not given.
+    ``num_permutations=0`` skips the permutation test (``p_value`` is nan). ``bandwidth``: the RBF
+    bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass
+    one value to compare several noise levels on one scale).
+    """
+    group = env.group() if group is None else group
+    k_s, k_a, k_m, k_p = jax.random.split(key, 4)
+    if states is None:
+        states = sample_states(env, params, k_s, num_samples)
+    n = jax.tree_util.tree_leaves(states)[0].shape[0]
+    if actions is None:
+        actions = env.action_space.sample(k_a, (n, env.n_agents))
+    if bandwidth is None:
+        bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
+
+    def element(g, k_perm):
+        eps, floor, rewards, x, y = measure_triples(
+            env, params, group, states, actions, jnp.full((n,), g, jnp.int32), k_m, samples
+        )
+        return _element_breaking(eps, floor, rewards, x, y, bandwidth, k_perm, num_permutations, gamma)
+
+    return jax.vmap(element)(jnp.arange(group.size), jax.random.split(k_p, group.size))
+
+
+def pooled(b: Breaking) -> Breaking:
+    """One number per field from a per-element ``Breaking [..., G]``: the mean over the non-identity
+    elements (the smallest p-value for ``p_value``, the largest gap for ``eps_max``; ``delta`` the
+    root of the mean MMD^2)."""
+    rest = jax.tree_util.tree_map(lambda x: x[..., 1:] if x.shape[-1] > 1 else x, b)
+    out = jax.tree_util.tree_map(lambda x: x.mean(-1), rest)
+    # the elements share their (s, a) side's samples, so their estimates are correlated: the mean
+    # of their standard errors bounds the standard error of their mean from above
+    mmd2_se = rest.mmd2_se.mean(-1)
+    delta = jnp.sqrt(jnp.maximum(out.mmd2, 0.0))
+    return out._replace(
+        eps_max=rest.eps_max.max(-1), p_value=rest.p_value.min(-1), delta=delta, mmd2_se=mmd2_se,
+        delta_se=jnp.sqrt(jnp.maximum(out.mmd2 + mmd2_se, 0.0)) - delta,
+    )
+
+
+def exact_elements(b: Breaking, z: float = 3.0) -> jax.Array:
+    """``[..., G]`` bool: the elements whose breaking is within the noise — no significant MMD^2
+    (its ``z``-standard-error lower bound is at most zero: the rule ``pse.adaptive_trust`` uses,
+    so these are the elements adaptive PSE trusts fully) and a reward gap within its noise floor
+    (``eps_mean``, already floor-corrected, below 10 % of the per-step reward spread). The
+    permutation p-value is reported beside it; with the elements sharing their ``(s, a)`` side's
+    samples, their p-values move together, so one unlucky draw would flag several elements."""
+    return (b.mmd2 - z * b.mmd2_se <= 0.0) & (b.eps_mean <= 0.1 * jnp.maximum(b.reward_std, 1e-6))
 
 
 def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
@@ -224,24 +279,32 @@ def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
 FIELDS = ("eps_mean", "eps_floor", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
 
 
-def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99):
-    """``[(label, {field: [levels]})]`` for each of the env's noise sweeps, one compiled call each."""
+def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99, group=None):
+    """``[(label, {field: [level][element]}, {field: [level]})]`` for each of the env's noise
+    sweeps, one compiled call each: per-element tables and their pooled (non-identity mean) rows."""
     out = []
     for label, sweep_env, stacked in env.noise_sweeps(levels):
+        g = sweep_env.group(group)
         fn = jax.jit(
-            lambda p, k, e=sweep_env: sweep(
-                e, p, k, num_samples=num_samples, samples=samples, num_permutations=permutations, gamma=gamma
+            lambda p, k, e=sweep_env, g=g: sweep(
+                e, p, k, group=g, num_samples=num_samples, samples=samples, num_permutations=permutations,
+                gamma=gamma,
             )
         )
-        result = jax.device_get(fn(stacked, key))
-        out.append((label, {f: [float(x) for x in getattr(result, f)] for f in FIELDS}))
+        result = fn(stacked, key)
+        exact = jax.device_get(exact_elements(result))
+        result, summary = jax.device_get((result, pooled(result)))
+        per_element = {f: getattr(result, f).tolist() for f in FIELDS}
+        per_element["exact"] = exact.tolist()
+        out.append((label, per_element, {f: [float(x) for x in getattr(summary, f)] for f in FIELDS}))
     return out
 
 
 def format_table(label: str, levels, table: dict) -> str:
+    """The pooled table (one row per level, the mean over non-identity elements)."""
     lines = [
-        f"{label}",
-        f"  {'level':>6} {'eps':>8} {'(floor)':>8} {'delta ± se':>17} {'MMD² ± se':>19} {'p':>6} {'bound':>9}",
+        f"{label}: mean over the non-identity elements",
+        f"  {'level':>6} {'eps':>8} {'(floor)':>8} {'delta ± se':>17} {'MMD² ± se':>19} {'min p':>6} {'bound':>9}",
     ]
     for i, level in enumerate(levels):
         lines.append(
@@ -252,22 +315,51 @@ def format_table(label: str, levels, table: dict) -> str:
     return "\n".join(lines)
 
 
-def plot(results, levels, path) -> None:
+def format_elements(label: str, levels, names, table: dict) -> str:
+    """Per element: delta (p-value) at every level, ``*`` where the element is exact within the
+    noise (``exact_elements``), and which elements are exact at every level."""
+    width = 15
+    lines = [f"{label}: per element, delta (p); * exact within the noise (MMD² < 3 s.e., eps within its floor)"]
+    lines.append(f"  {'level':>6} " + " ".join(f"{n:>{width}}" for n in names))
+    for i, level in enumerate(levels):
+        cells = []
+        for j in range(len(names)):
+            mark = "*" if table["exact"][i][j] else " "
+            cells.append(f"{table['delta'][i][j]:.4f} ({table['p_value'][i][j]:.3f}){mark}".rjust(width))
+        lines.append(f"  {level:>6g} " + " ".join(cells))
+    always = [n for j, n in enumerate(names) if j > 0 and all(row[j] for row in table["exact"])]
+    broken = [n for j, n in enumerate(names) if j > 0 and not any(row[j] for row in table["exact"][1:])]
+    lines.append(f"  exact at every level: {', '.join(always) or 'none but the identity'}")
+    if len(levels) > 1:
+        lines.append(f"  broken at every level above the first: {', '.join(broken) or 'none'}")
+    return "\n".join(lines)
+
+
+def plot(results, levels, path, names=None) -> None:
+    """Pooled delta and bound per sweep (left, middle) and per-element delta of the first sweep (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_d, ax_b) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for label, table in results:
+    fig, (ax_d, ax_b, ax_e) = plt.subplots(1, 3, figsize=(13, 3.4))
+    for label, _, table in results:
         ax_d.errorbar(levels, table["delta"], yerr=table["delta_se"], marker="o", capsize=3, label=label)
         ax_b.plot(levels, table["bound"], marker="o", label=label)
-    ax_d.set_title("delta (MMD of next states)")
+    label0, elements, _ = results[0]
+    delta = np.asarray(elements["delta"])  # [level, element]
+    se = np.asarray(elements["delta_se"])
+    names = names or [str(j) for j in range(delta.shape[1])]
+    for j in range(1, delta.shape[1]):
+        ax_e.errorbar(levels, delta[:, j], yerr=se[:, j], marker="o", capsize=2, label=names[j])
+    ax_d.set_title("delta, mean over elements")
     ax_b.set_title("Proposition-1 bound (eps + γ delta)/(1 − γ)")
-    for ax in (ax_d, ax_b):
+    ax_e.set_title(f"delta per element: {label0}", fontsize=9)
+    for ax in (ax_d, ax_b, ax_e):
         ax.set_xlabel("noise level")
         ax.grid(alpha=0.3)
     ax_d.legend(fontsize=7)
+    ax_e.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -307,8 +399,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     group = env.group()
     print(
-        f"pse_jax.quantify: env={conf['env']['name']} group={group.size} elements | levels {levels} | "
-        f"{conf['num_samples']} (s, a, g) triples x {conf['samples']} next states per side, "
+        f"pse_jax.quantify: env={conf['env']['name']} group {', '.join(group.names)} | levels {levels} | "
+        f"{conf['num_samples']} (s, a) pairs x every element x {conf['samples']} next states per side, "
         f"{conf['permutations']} permutations | gamma {conf['gamma']}",
         flush=True,
     )
@@ -317,13 +409,15 @@ def main(argv=None) -> int:
         env, levels, jax.random.PRNGKey(conf["seed"]), conf["num_samples"], conf["samples"], conf["permutations"],
         conf["gamma"],
     )
-    for label, table in results:
+    for label, elements, table in results:
         print(format_table(label, levels, table))
+        print(format_elements(label, levels, group.names, elements))
     print("eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, median "
           "bandwidth of the first level); p: permutation test of MMD² = 0; bound: (eps + γ delta)/(1 − γ)")
+    sweeps = {label: {"pooled": t, "elements": e} for label, e, t in results}
     with open(out / "table.json", "w") as f:
-        json.dump({"config": conf, "levels": levels, "sweeps": {label: t for label, t in results}}, f, indent=2)
-    plot(results, levels, out / "breaking.png")
+        json.dump({"config": conf, "levels": levels, "elements": list(group.names), "sweeps": sweeps}, f, indent=2)
+    plot(results, levels, out / "breaking.png", list(group.names))
     print(f"{time.time() - t0:.0f}s | table {out / 'table.json'} | plot {out / 'breaking.png'}")
     return 0
 

@@ -69,8 +69,35 @@ def test_gaussian_log_prob_entropy_and_consistency(env):
     equivariant = P.transform(group.action, mean)  # mu(L_g o) = K_g mu(o)
     assert float(dist.consistency(group, mean, equivariant, jnp.zeros(2))) < 1e-10
     assert float(dist.consistency(group, mean, jnp.broadcast_to(mean, equivariant.shape), jnp.zeros(2))) > 0.1
-    # a log-std that differs between the two axes is not symmetric under the reflections
+    # a log-std that differs between the two axes is not symmetric under the quarter turns
     assert float(dist.consistency(group, mean, equivariant, log_std)) > 0.1
+
+
+def test_equivariant_gaussian_policy_scores_exactly_zero(env):
+    """A linear policy made equivariant by group averaging, ``mu(o) = A o`` with
+    ``A = mean_g K_g^T A0 L_g``, and an isotropic log-std: a standard deviation moves only by the
+    permutation part ``|K_g|`` (a signed ``K_g`` would turn the isotropic -0.5 into +0.5 on one
+    axis under a quarter turn and pull it towards 0)."""
+    group, dist = env.group(), distribution(env.action_space)
+    a0 = jax.random.normal(jax.random.PRNGKey(1), (2, env.obs_dim))
+    a_eq = jnp.mean(jnp.einsum("gji,jk,gkl->gil", group.action, a0, group.obs), axis=0)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (16, env.n_agents, env.obs_dim)) * 10
+    mu = lambda o: o @ a_eq.T  # noqa: E731
+    out, out_g = mu(obs), mu(P.augment_obs(group, obs))
+    np.testing.assert_allclose(out_g, P.transform(group.action, out), atol=1e-4)  # it is equivariant
+    iso = jnp.full((2,), -0.5)
+    assert float(dist.consistency(group, out, out_g, iso)) < 1e-9
+    # the signed matrices would have scored it: r90 maps (-0.5, -0.5) to (0.5, -0.5)
+    signed_gap = jnp.square(P.transform(group.action, iso) - iso).sum(-1).mean()
+    assert float(signed_gap) > 0.4
+    # per-element weights of zero silence the term; the non-equivariant mean still counts elsewhere
+    raw = jnp.broadcast_to(out, out_g.shape)
+    w = jnp.zeros(group.size).at[1].set(1.0)
+    np.testing.assert_allclose(
+        float(dist.consistency(group, out, raw, iso, w)),
+        float(P.action_consistency(group, out, raw, w)), rtol=1e-6,
+    )
+    assert float(dist.consistency(group, out, raw, iso, jnp.zeros(group.size))) == 0.0
 
 
 @pytest.mark.parametrize("mode", ["none", "pse"])

@@ -27,7 +27,9 @@ def test_update_runs_and_is_finite(env, mode, recurrent):
     learner = make_learner(cfg, env)
     state = learner.init(jax.random.PRNGKey(0))
     G = env.group().size
-    chex.assert_shape(state.hidden, (G if mode == "pse" else 1, 4, env.n_agents, 64 if recurrent else 1))
+    # eq. 5 needs no transformed behaviour streams, except for a GRU's transformed histories
+    streams = G if mode != "none" and recurrent else 1
+    chex.assert_shape(state.hidden, (streams, 4, env.n_agents, 64 if recurrent else 1))
     state, metrics = jax.jit(learner.update)(state)
     assert int(state.update) == 1
     for k in ("pg_loss", "value_loss", "entropy", "approx_kl", "grad_norm"):

@@ -36,7 +36,8 @@ def measure_fn(env, num_permutations=PERMS):
 
 
 def measured(env, params, key=KEY):
-    return jax.device_get(measure_fn(env)(params, key))
+    """The pooled numbers (mean over non-identity elements) of ``measure``'s per-element result."""
+    return jax.device_get(quantify.pooled(measure_fn(env)(params, key)))
 
 
 def nav():
@@ -202,7 +203,7 @@ def test_measure_with_given_states_and_no_permutations():
     fn = jax.jit(
         lambda p, k, s, a: quantify.measure(env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0)
     )
-    given_ = jax.device_get(fn(params, KEY, states, actions))
+    given_ = jax.device_get(quantify.pooled(fn(params, KEY, states, actions)))
     internal = measured(env, params)
     assert np.isnan(given_.p_value) and not np.isnan(internal.p_value)
     for f in ("eps_mean", "eps_max", "eps_floor", "delta", "mmd2", "mmd2_se", "bound", "bandwidth", "reward_std"):
@@ -210,7 +211,7 @@ def test_measure_with_given_states_and_no_permutations():
     # other states (here: all the same reset state) give other numbers
     _, s0 = env.reset(jax.random.PRNGKey(3), params)
     same = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), s0)
-    other = jax.device_get(fn(params, KEY, same, actions))
+    other = jax.device_get(quantify.pooled(fn(params, KEY, same, actions)))
     assert other.bandwidth == pytest.approx(1e-3)  # every global state identical: the floor
     assert other.mmd2 != pytest.approx(internal.mmd2, rel=1e-3)
 
@@ -225,7 +226,10 @@ def test_sweep_wildlife_drift_levels_in_one_call():
     label, env, stacked = wild().noise_sweeps(levels)[0]
     assert env.slip == "drift"
     fn = jax.jit(lambda p, k: quantify.sweep(env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=50))
-    b = jax.device_get(fn(stacked, KEY))
+    per_element = jax.device_get(fn(stacked, KEY))
+    for f in per_element._fields:
+        assert np.shape(getattr(per_element, f)) == (4, env.group().size), f
+    b = jax.device_get(quantify.pooled(per_element))
     for f in b._fields:
         assert np.shape(getattr(b, f)) == (4,), f
     assert np.all(b.bandwidth == b.bandwidth[0])  # one scale for every level
@@ -234,6 +238,97 @@ def test_sweep_wildlife_drift_levels_in_one_call():
     assert np.all(np.diff(b.delta) > 0.05), b.delta
     assert np.all(np.diff(b.bound) > 0), b.bound  # e.g. [2.4, 19.3, 41.8, 64.0]
     assert np.all(b.p_value[1:] <= 0.05) and b.p_value[0] > 0.05
+
+
+# ----------------------------------------------------------------------------------------------
+# Per group element
+# ----------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def wildlife_d4_drift():
+    """Per-element breaking of wildlife with east drift at levels 0, 3, 9 under D4 (one call)."""
+    levels = [0, 3, 9]
+    _, env, stacked = core.make("wildlife", group="d4").noise_sweeps(levels)[0]
+    fn = jax.jit(lambda p, k: quantify.sweep(env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=PERMS))
+    b = fn(stacked, KEY)
+    return env.group().names, jax.device_get(b), jax.device_get(quantify.exact_elements(b))
+
+
+def test_per_element_drift_keeps_the_reflection_that_fixes_its_axis():
+    """East drift commutes with ``y -> -y`` (element ``f``): that element stays exact at every
+    level, while every quarter turn (and every other reflection) breaks."""
+    names, b, exact = wildlife_d4_drift()
+    assert names[4] == "f"
+    f = names.index("f")
+    for i in range(3):
+        # delta within noise of 0 (MMD² within 3 s.e.), p not small. f measured over keys 0, 1, 2:
+        # MMD²/s.e. at most 1.6, p >= 0.04 (the elements share their (s, a) samples, so an unlucky
+        # draw lowers the identity's p-value with f's: key 1, level 3, identity 0.01, f 0.04)
+        assert b.mmd2[i, f] < 3 * b.mmd2_se[i, f], (i, b.mmd2[i, f], b.mmd2_se[i, f])
+        assert b.p_value[i, f] > 0.01, (i, b.p_value[i, f])
+        assert exact[i, f]
+    for i in (1, 2):  # drift 3 and 9: measured MMD²/s.e. >= 7 for every broken element
+        for g in ("r90", "r180", "r270", "r90f", "r180f", "r270f"):
+            j = names.index(g)
+            assert b.p_value[i, j] <= 0.02 and b.mmd2[i, j] > 5 * b.mmd2_se[i, j], (i, g, b.mmd2[i, j])
+            assert not exact[i, j]
+        # the broken elements' delta dwarfs the exact one's
+        assert b.delta[i, f] < 0.4 * b.delta[i, names.index("r90")]  # measured <= 0.31 (key 1, level 3)
+    # the identity is a null control: never significantly above zero
+    assert np.all(b.mmd2[:, 0] < 3 * b.mmd2_se[:, 0]) and np.all(exact[:, 0])
+
+
+def test_per_element_slope_keeps_the_diagonal_reflection():
+    """A slope of mean (m, m) on both coordinates commutes with the swap ``(x, y) -> (y, x)``
+    (element ``r90f``), and with nothing else of D4."""
+    env = nav()
+    names = env.group().names
+    b = jax.device_get(measure_fn(env)(mpe.make_params(2.0), KEY))
+    j = names.index("r90f")
+    # measured over keys 0, 1, 2: MMD²/s.e. -2.1, -0.4, 1.6 (the others 17-28); p 0.94, 0.57, 0.04
+    assert b.mmd2[j] < 3 * b.mmd2_se[j] and b.p_value[j] > 0.01, (b.mmd2[j], b.p_value[j])
+    for g in ("r90", "r180", "r270", "f", "r180f", "r270f"):
+        k = names.index(g)
+        assert b.mmd2[k] > 5 * b.mmd2_se[k], (g, b.mmd2[k], b.mmd2_se[k])
+
+
+def test_pooled_hand_case():
+    G = 3
+    z = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    b = quantify.Breaking(
+        eps_mean=z(0.0, 0.0, 0.4), eps_max=z(0.0, 1.0, 3.0), eps_floor=z(0.1, 0.1, 0.3),
+        delta=z(0.0, 0.5, 0.1), delta_se=z(0.1, 0.1, 0.1), mmd2=z(0.0, 0.25, 0.01), mmd2_se=z(0.01, 0.03, 0.04),
+        p_value=z(0.8, 0.01, 0.3), bound=z(0.0, 10.0, 5.0), bandwidth=z(2.0, 2.0, 2.0), reward_std=z(1.0, 1.0, 1.0),
+    )
+    p = jax.device_get(quantify.pooled(b))
+    assert p.eps_mean == pytest.approx(0.2) and p.eps_max == pytest.approx(3.0)  # identity left out
+    assert p.mmd2 == pytest.approx(0.13) and p.delta == pytest.approx(math.sqrt(0.13))
+    assert p.mmd2_se == pytest.approx(0.035)  # correlated elements: the mean s.e. (an upper bound)
+    assert p.p_value == pytest.approx(0.01) and p.bound == pytest.approx(7.5)
+    exact = np.asarray(quantify.exact_elements(b))
+    # element 1: MMD² 0.25 > 3 x 0.03; element 2: MMD² within 3 s.e. but eps 0.4 > 0.1 x reward spread
+    np.testing.assert_array_equal(exact, [True, False, False])
+    b2 = b._replace(eps_mean=z(0.0, 0.0, 0.05))
+    np.testing.assert_array_equal(np.asarray(quantify.exact_elements(b2)), [True, False, True])
+    assert G == exact.shape[0]
+
+
+def test_quantify_cli_prints_elements_and_writes_them(tmp_path, capsys):
+    rc = quantify.main([
+        "env=wildlife", "env.group=d4", "levels=[0,6]", "num_samples=16", "samples=8", "permutations=20",
+        f"out={tmp_path}",
+    ])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "per element" in out and "exact at every level" in out and "r270f" in out
+    import json
+
+    table = json.loads((tmp_path / "table.json").read_text())
+    assert table["elements"] == ["e", "r90", "r180", "r270", "f", "r90f", "r180f", "r270f"]
+    sweep = table["sweeps"]["drift slip (breaks C4)"]
+    assert np.shape(sweep["elements"]["delta"]) == (2, 8) and len(sweep["pooled"]["delta"]) == 2
+    assert (tmp_path / "breaking.png").exists()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -407,22 +502,28 @@ def test_pse_config_adaptive_validation():
     assert not PSEConfig(weight=0.3).adaptive
 
 
-def test_weight_at_adaptive_and_fixed():
-    cfg = PSEConfig(mode="pse", weight="adaptive", adaptive_max=0.2)
-    for t in (1.0, 0.4, 0.0):
-        assert float(cfg.weight_at(0.0, t)) == pytest.approx(0.2 * t)
-        assert float(cfg.weight_at(1.0, t)) == pytest.approx(0.0, abs=1e-8)
-        assert float(cfg.weight_at(0.5, t)) == pytest.approx(0.1 * t, abs=1e-7)  # cosine: half way at 1/2
-        assert float(cfg.weight_at(0.25, t)) == pytest.approx(0.2 * t * (1 + math.cos(math.pi / 4)) / 2, abs=1e-7)
-    lin = PSEConfig(mode="pse", weight="adaptive", adaptive_max=0.2, schedule="linear")
-    assert float(lin.weight_at(0.25, 0.5)) == pytest.approx(0.2 * 0.5 * 0.75)
-    # fixed weights follow their schedule whatever the trust
+def test_element_weights_adaptive_and_fixed():
+    cfg = PSEConfig(mode="pse", weight="adaptive", adaptive_max=0.2, fade=0.5)
+    trust = jnp.asarray([1.0, 1.0, 0.2, 0.0])
+    for progress, early in ((0.0, 1.0), (0.25, 0.5), (0.5, 0.0), (1.0, 0.0)):
+        w, share = jax.device_get(cfg.element_weights(progress, trust))
+        expected = np.asarray(trust) + (1 - np.asarray(trust)) * early  # full early, the measured trust after `fade`
+        np.testing.assert_allclose(share, expected, rtol=1e-6)
+        np.testing.assert_allclose(w, 0.2 * expected, rtol=1e-6)
+        assert share[0] == share[1] == 1.0  # exact elements keep full weight the whole run
+    # fade = 0: the measured trust from the start
+    now = PSEConfig(mode="pse", weight="adaptive", fade=0.0)
+    np.testing.assert_allclose(jax.device_get(now.element_weights(0.0, trust))[1], trust)
+    # fixed weights follow their schedule whatever the trust, and every image counts fully
     fixed = PSEConfig(weight=0.3)
     lin_fixed = PSEConfig(weight=0.3, weight_end=0.1, schedule="linear")
     for p in (0.0, 0.5, 1.0):
-        assert float(fixed.weight_at(p, 0.1)) == float(fixed.weight_at(p, 1.0)) == pytest.approx(0.3)
-        assert float(lin_fixed.weight_at(p, 0.1)) == float(lin_fixed.weight_at(p, 1.0))
-    assert float(lin_fixed.weight_at(0.5, 0.0)) == pytest.approx(0.2)
+        w, share = jax.device_get(fixed.element_weights(p, trust))
+        np.testing.assert_allclose(w, 0.3, rtol=1e-6)
+        np.testing.assert_array_equal(share, 1.0)
+    np.testing.assert_allclose(jax.device_get(lin_fixed.element_weights(0.5, trust))[0], 0.2, rtol=1e-6)
+    with pytest.raises(ValueError, match="fade"):
+        PSEConfig(weight="adaptive", fade=1.5)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -430,32 +531,32 @@ def test_weight_at_adaptive_and_fixed():
 # ----------------------------------------------------------------------------------------------
 
 
-def test_adaptive_mappo_trust_follows_measured_breaking():
+def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
     from train.mappo import MAPPOConfig, make_train
 
-    env = core.make("wildlife")
+    env = core.make("wildlife", group="d4")
+    names = env.group().names
     cfg = MAPPOConfig(
         total_steps=400, num_envs=4, rollout_len=50, update_epochs=1, num_minibatches=1, hidden=(32, 32),
-        pse=PSEConfig(mode="pse", weight="adaptive", remeasure_every=1, measure_samples=16),
+        pse=PSEConfig(mode="pse", weight="adaptive", remeasure_every=1, measure_samples=16, fade=0.5),
     )
     assert cfg.num_updates == 2
     # noise 0 and noise 8 (drift) as one vmap over env params: one compile
     stacked = stack_params([wildlife.make_params(0), wildlife.make_params(8)])
     fn = jax.jit(jax.vmap(lambda p, k: make_train(cfg, env, p)(k), in_axes=(0, None)))
     ls, m = jax.device_get(fn(stacked, jax.random.PRNGKey(0)))
-    trust, weight, delta = m["symmetry_trust"], m["consistency_weight"], m["measured_delta"]
-    assert trust.shape == (2, 2)
-    # measured over seeds 0, 1, 2: final trust 1.0 at noise 0; <= 0.026 at noise 8
-    assert trust[0, -1] > 0.8, trust
-    assert trust[1, -1] < 0.3, trust
-    assert np.all(delta[1] > delta[0] + 0.2), delta  # measured ~0.5 against <= 0.07
-    assert weight[1, -1] < weight[0, -1], weight
-    # the weight is adaptive_max * trust * cosine anneal at progress update / num_updates
-    np.testing.assert_allclose(weight[:, 0], 0.1 * trust[:, 0], rtol=1e-5)
-    np.testing.assert_allclose(weight[:, 1], 0.05 * trust[:, 1], rtol=1e-4, atol=1e-8)
-    # the learner state carries the last measurement
-    np.testing.assert_allclose(ls.trust, trust[:, -1])
-    np.testing.assert_allclose(ls.breaking[:, 1], delta[:, -1])
-    assert ls.breaking.shape == (2, 4)
-    for k in ("pg_loss", "value_loss", "consistency"):
+    assert ls.trust.shape == (2, 8) and ls.breaking.shape == (2, 8, 4)
+    assert np.all(ls.trust[:, 0] == 1.0)  # the identity
+    # noise 0: every element trusted; drift 8: the quarter turns distrusted, the reflection f kept
+    assert np.all(ls.trust[0] > 0.8), ls.trust[0]
+    for g in ("r90", "r180", "r270", "r90f", "r180f", "r270f"):
+        assert m[f"trust_{g}"][1, -1] < 0.3, (g, m[f"trust_{g}"][1])
+        assert m[f"delta_{g}"][1, -1] > m[f"delta_{g}"][0, -1] + 0.2
+    assert m["trust_f"][1, -1] > 0.8, m["trust_f"][1]
+    # weights: adaptive_max x (trust + (1 - trust) x (1 - progress / fade)); progress 0 then 1/2
+    for g in names[1:]:
+        np.testing.assert_allclose(m[f"weight_{g}"][:, 0], 0.1, rtol=1e-5)  # full trust at the start
+        np.testing.assert_allclose(m[f"weight_{g}"][:, 1], 0.1 * m[f"trust_{g}"][:, 1], rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(ls.breaking[:, 1:, 1], np.stack([m[f"delta_{g}"][:, -1] for g in names[1:]], 1))
+    for k in ("pg_loss", "value_loss", "consistency", "symmetry_trust"):
         assert np.all(np.isfinite(m[k])), k

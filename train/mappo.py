@@ -8,14 +8,17 @@ seeds are a ``vmap`` axis of either.
 
 PSE (``cfg.pse``). Every minibatch holds whole real samples; with ``da`` or ``pse`` it is
 augmented inside the update by every group element with one ``einsum`` (observations, global
-states) and a gather (actions), giving ``|G|`` times the data:
-  * ``da`` scores the transformed sample against the behaviour probability of the *original*
-    one, ``pi(K_g a | L_g o) / pi_old(a | o)`` (supplement eq. 5) — the unstable baseline;
-  * ``pse`` uses the behaviour log-prob of the transformed sample itself,
-    ``pi_old(K_g a | L_g o)``, computed during the rollout by running the behaviour policy on the
-    transformed observation streams (for a GRU this is the only way to get the right recurrent
-    state: the transformed history has its own). It adds the consistency loss of
-    ``pse_jax.pse`` with the scheduled weight.
+states) and a gather (actions), giving ``|G|`` times the data. The PPO ratio of a transformed
+sample is supplement eq. 5's, ``pi(K_g a | L_g o) / pi_old(a | o)`` (``pse.ratio=behaviour``): the
+virtual sample was drawn from ``K_g pi_old(.|o)``, so that is its importance weight;
+``pse.ratio=transformed`` is the ablation ``pi(K_g a | L_g o) / pi_old(K_g a | L_g o)``, whose
+denominator needs the behaviour policy run on every transformed observation stream during the
+rollout. ``da`` is augmentation alone; ``pse`` adds the consistency loss of ``pse_jax.pse``, which
+keeps ``pi(K_g a | L_g o)`` near ``pi(a | o)`` and so eq. 5's ratio near the real one.
+A GRU policy tracks the ``|G|`` transformed streams in the rollout under either ratio: a
+transformed history has its own recurrent state. Each element ``g`` has its own weight of
+augmented samples and of consistency (``PSEConfig.element_weights``): all equal for a fixed
+weight, each following its own measured breaking for ``pse.weight=adaptive``.
 
 Discrete actions use a categorical policy, continuous ones a Gaussian with a learned
 state-independent log-std, sampled unclipped and clipped to the action box for the env
@@ -45,6 +48,26 @@ from pse_jax.nets import Actor, Critic
 from train.common import RolloutBudget, ValueNorm, episode_metrics, gae, scan_updates
 from train.policies import distribution
 from train.rollout import EnvCarry, reset_envs, rollout
+
+
+def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> jax.Array:
+    """PPO importance ratios ``[G, L, B]`` of a sample's ``G`` images ``(L_g o, K_g a)``.
+
+    ``logp [G, L, B]``: ``log pi(K_g a | L_g o)`` under the policy being optimised (element 0 the
+    identity). ``behaviour_logp [S, L, B]``: the rollout's behaviour log-probs, stream 0
+    ``log pi_old(a | o)`` and, when the rollout tracked transformed streams (``S = G``), stream
+    ``g`` ``log pi_old(K_g a | L_g o)``. Eq. 5 (``transformed=False``) divides every image by
+    ``pi_old(a | o)``, the probability with which the virtual sample was drawn; the ablation
+    (``transformed=True``, needs ``S = G``) divides image ``g`` by ``pi_old(K_g a | L_g o)``.
+    """
+    if transformed:
+        if behaviour_logp.shape[0] != logp.shape[0]:
+            raise ValueError(f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}")
+        return jnp.exp(logp - behaviour_logp)
+    return jnp.exp(logp - behaviour_logp[:1])
+
+
+MEASURE_NEXT_STATES = 16  # adaptive PSE: next states per side of each measured (s, a, g)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,12 +114,12 @@ class LearnerState:
     train: TrainState  # params {"actor", "critic"} and the optimiser
     value_norm: ValueNorm
     envs: EnvCarry  # env states, current observations, episode starts
-    hidden: jax.Array  # [G', E, N, h]: G' = |G| with pse (transformed streams), else 1
+    hidden: jax.Array  # [S, E, N, h]: S = |G| behaviour streams when tracked (see `streams`), else 1
     key: jax.Array
     update: jax.Array  # int32 number of updates done
     env_params: Any
-    trust: jax.Array  # adaptive PSE: trust in the symmetry in [0, 1] (1 otherwise)
-    breaking: jax.Array  # adaptive PSE: last measured (eps, delta, mmd2, mmd2_se)
+    trust: jax.Array  # [G] adaptive PSE: measured trust per group element in [0, 1] (1 otherwise)
+    breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
 
 
 class Learner(NamedTuple):
@@ -111,7 +134,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     G = group.size if pcfg.augments else 1
-    streams = group.size if pcfg.mode == "pse" else 1  # behaviour streams tracked in the rollout
+    # behaviour streams tracked in the rollout: for the transformed ratio's denominator, or the
+    # recurrent states of the transformed histories
+    streams = group.size if pcfg.augments and (pcfg.transformed_ratio or cfg.recurrent) else 1
     n = env.n_agents
     dist = distribution(env.action_space)
     n_act = dist.size
@@ -136,13 +161,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
 
     def measure_trust(key, params, states=None, actions=None):
-        """Adaptive PSE: measure the breaking (no permutation test) and turn it into trust."""
+        """Adaptive PSE: measure every element's breaking (no permutation test) and turn it into
+        its trust ``[G]``; the identity is trusted fully."""
         b = quantify.measure(
             env, params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
-            samples=16, num_permutations=0, gamma=cfg.gamma,
+            samples=MEASURE_NEXT_STATES, num_permutations=0, gamma=cfg.gamma,
         )
         trust = P.adaptive_trust(b.eps_mean, b.mmd2, b.mmd2_se, b.reward_std, cfg.gamma, pcfg.adaptive_scale)
-        return trust, jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se])
+        return trust.at[0].set(1.0), jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se], axis=-1)
 
     def init(key) -> LearnerState:
         k_actor, k_critic, k_env, k_measure, key = jax.random.split(key, 5)
@@ -156,7 +182,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if pcfg.adaptive:  # measured at the start on random-policy states
             trust, breaking = measure_trust(k_measure, env_params)
         else:
-            trust, breaking = jnp.ones(()), jnp.zeros((4,))
+            trust, breaking = jnp.ones((group.size,)), jnp.zeros((group.size, 4))
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),
@@ -194,7 +220,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     # ------------------------------------------------------------------ loss
     def loss_fn(params, vnorm: ValueNorm, mb, weight, share):
-        """``mb``: real samples ``[L, B, ...]`` (sequences of ``L`` steps), augmented here."""
+        """``mb``: real samples ``[L, B, ...]`` (sequences of ``L`` steps), augmented here;
+        ``weight [G]`` consistency weight and ``share [G]`` augmented-sample weight per element."""
         obs, gstate, action = mb["obs"], mb["gstate"], mb["action"]
         if G > 1:
             obs = P.augment_obs(group, obs)  # [G, L, B, d]
@@ -202,8 +229,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             action = P.augment_actions(group, action)
         else:
             obs, gstate, action = obs[None], gstate[None], action[None]
-        old_logp = mb["logp"]  # [S, L, B]
-        old_logp = jnp.broadcast_to(old_logp, (G,) + old_logp.shape[1:]) if old_logp.shape[0] != G else old_logp
         adv = P.broadcast_group(G, mb["adv"])
         target = P.broadcast_group(G, vnorm.normalize(mb["ret"]))
         B = obs.shape[2]
@@ -216,11 +241,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         logits = jnp.moveaxis(logits.reshape(L, G, B, n_act), 1, 0)  # [G, L, B, A]
         log_std = params.get("log_std")
         logp = dist.log_prob(logits, log_std, action)
-        ratio = jnp.exp(logp - old_logp)
+        ratio = ppo_ratio(logp, mb["logp"], pcfg.transformed_ratio)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        # weight of each element's samples: the real ones 1, the transformed ones `share`
-        w_g = jnp.concatenate([jnp.ones((1,)), jnp.full((G - 1,), share)]) if G > 1 else jnp.ones((1,))
-        w_g = w_g / w_g.sum()
+        # weight of each element's samples: the real ones 1, element g's images share[g]
+        w_g = share[:G] / share[:G].sum()
         per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
         pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
         entropy = dist.entropy(logits, log_std).mean()
@@ -229,10 +253,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if pcfg.mode == "pse":
             cons_pi = dist.consistency(group, logits[0], logits, log_std)
             cons_v = P.value_consistency(v[0], v)
+            cons_loss = dist.consistency(group, logits[0], logits, log_std, weight) + pcfg.value_weight * (
+                P.value_consistency(v[0], v, weight)
+            )
         else:
-            cons_pi = cons_v = jnp.zeros(())
+            cons_pi = cons_v = cons_loss = jnp.zeros(())
         consistency = cons_pi + pcfg.value_weight * cons_v
-        total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + weight * consistency
+        total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + cons_loss
         stats = {
             "pg_loss": pg, "value_loss": v_loss, "entropy": entropy,
             "consistency": consistency, "policy_consistency": cons_pi, "value_consistency": cons_v,
@@ -292,8 +319,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 lambda: (trust, breaking),
             )
             ls = ls.replace(key=key)
-        weight = pcfg.weight_at(progress, trust)
-        share = trust if pcfg.adaptive else jnp.ones(())
+        weight, share = pcfg.element_weights(progress, trust)
         seq_axis = {k: (2 if k in ("logp",) else 1) for k in data}
         seq_axis["hidden"] = 1
 
@@ -322,9 +348,15 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1, trust=trust, breaking=breaking)
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update(episode_metrics(traj.info, env.metric_names))
-        metrics["consistency_weight"] = weight
-        metrics["symmetry_trust"] = trust
-        metrics["measured_eps"], metrics["measured_delta"] = breaking[0], breaking[1]
+        rest = slice(1, None) if group.size > 1 else slice(None)  # the non-identity elements
+        metrics["consistency_weight"] = weight[rest].mean()
+        metrics["symmetry_trust"] = trust[rest].mean()
+        metrics["measured_eps"], metrics["measured_delta"] = breaking[rest, 0].mean(), breaking[rest, 1].mean()
+        if pcfg.adaptive:  # one column per element
+            for j, name in enumerate(group.names[1:], start=1):
+                metrics[f"trust_{name}"] = trust[j]
+                metrics[f"delta_{name}"] = breaking[j, 1]
+                metrics[f"weight_{name}"] = weight[j]
         metrics["update"] = ls.update
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics

@@ -169,7 +169,11 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         buffer_state = replay.add_rollout(
             buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
         )
-        weight = pcfg.weight_at(progress, jnp.ones(())) if pcfg.mode == "pse" else jnp.zeros(())
+        # one weight for every element: adaptive per-element trust is MAPPO's only (refused above)
+        weight = (
+            P.consistency_weight(pcfg.schedule, pcfg.weight, pcfg.weight_end, progress)
+            if pcfg.mode == "pse" else jnp.zeros(())
+        )
         key, k_grad = jax.random.split(key)
         grad_keys = jax.random.split(k_grad, cfg.grad_steps)
         learn = (ls.update + 1) * T >= ready_at

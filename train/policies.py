@@ -3,9 +3,12 @@ Gaussian with a learned state-independent log-std for continuous ones.
 
 A network's raw output ``out [..., A]`` is the logits or the Gaussian mean. Continuous samples
 are clipped to the action box only on their way to the env; log-probabilities are of the raw
-sample (the usual PPO treatment). PSE's policy consistency (DESIGN §1): the KL between
+sample (the usual PPO treatment). PSE's policy consistency (``docs/design.md``): the KL between
 ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for categoricals; for Gaussians the squared distance of the
-means, ``|K_g mu(o) - mu(L_g o)|^2``, plus that of the log-stds, ``|K_g log_std - log_std|^2``.
+means, ``|K_g mu(o) - mu(L_g o)|^2``, plus that of the log-stds, ``||K_g| log_std - log_std|^2``.
+A standard deviation only moves with the permutation part ``|K_g|`` of a signed matrix (a
+rotation by 90 degrees swaps the axes' spreads; a sign flip leaves a spread alone), so an
+equivariant Gaussian policy scores exactly zero.
 """
 
 from __future__ import annotations
@@ -47,13 +50,14 @@ class Distribution(NamedTuple):
             return -(jnp.exp(logp) * logp).sum(-1)
         return jnp.broadcast_to(jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e)), out.shape[:-1])
 
-    def consistency(self, group: Group, out, out_transformed, log_std):
+    def consistency(self, group: Group, out, out_transformed, log_std, weights=None):
         """Mean policy consistency; ``out [...]`` on original, ``out_transformed [G, ...]`` on
-        transformed observations."""
+        transformed observations, ``weights [G]`` per element (``pse.element_mean``)."""
         if self.discrete:
-            return P.policy_consistency(group, out, out_transformed)
-        log_std_gap = jnp.square(P.transform(group.action, log_std) - log_std[None]).sum(-1).mean()
-        return P.action_consistency(group, out, out_transformed) + log_std_gap
+            return P.policy_consistency(group, out, out_transformed, weights)
+        # the log-std is state-independent: its own per-element gap, [G]
+        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(-1)
+        return P.action_consistency(group, out, out_transformed, weights) + P.element_mean(log_std_gap, weights)
 
 
 def distribution(space) -> Distribution:

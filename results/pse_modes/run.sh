@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The PSE-mode comparison of results/pse_modes/README.md: 8 seeds per cell, resumable.
+#   bash results/pse_modes/run.sh            # trains every missing cell into runs/pse_modes/
+#   python -m pse_jax.stats runs/pse_modes --out results/pse_modes   # tables with 95 % intervals
+# A cell whose folder has summary.json is done; one with checkpoints is resumed; others restart.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=${PY:-python}
+root=runs/pse_modes
+mkdir -p "$root"
+
+cell() {
+  local name=$1; shift
+  local dir=$root/$name
+  if [ -f "$dir/summary.json" ]; then return; fi
+  echo "== $name ($(date +%H:%M:%S))"
+  if [ -d "$dir/checkpoints" ] && [ -f "$dir/config.yaml" ]; then
+    $PY -m pse_jax.train resume="$dir" progress=false
+  else
+    rm -rf "$dir"
+    $PY -m pse_jax.train "$@" seeds=8 seed=0 out="$dir" progress=false
+  fi
+}
+
+declare -A MODE=(
+  [none]="pse=none"
+  [da]="pse=da"
+  [pse]="pse=pse"
+  [adaptive]="pse=pse pse.weight=adaptive"
+  [transformed]="pse=pse pse.ratio=transformed"
+)
+modes=${MODES:-"none pse adaptive da transformed"}
+
+for m in $modes; do
+  for level in 0 3 6 9; do
+    # shellcheck disable=SC2086
+    cell "wildlife-d4-drift$level-$m" env=wildlife env.group=d4 env.noise=$level total_steps=100000 ${MODE[$m]}
+  done
+  for level in 0 1 3; do
+    # shellcheck disable=SC2086
+    cell "navigation-d4-noise$level-$m" env=cooperative_navigation env.noise=$level ${MODE[$m]}
+  done
+done
