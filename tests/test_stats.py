@@ -1,0 +1,92 @@
+"""``pse_jax.stats``: intervals on hand cases, env steps to a threshold, and the table from run folders."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from pse_jax import stats
+from pse_jax.runs import RunFolder
+
+
+def test_mean_interval_hand_case():
+    # n = 4, mean 2.5, sample sd sqrt(5/3); t(0.975, 3) = 3.182446
+    m, lo, hi = stats.mean_interval([1.0, 2.0, 3.0, 4.0])
+    half = 3.182446 * math.sqrt(5 / 3) / 2
+    assert m == pytest.approx(2.5)
+    assert lo == pytest.approx(2.5 - half, rel=1e-5) and hi == pytest.approx(2.5 + half, rel=1e-5)
+    # all equal: a zero-width interval, not nan
+    assert stats.mean_interval([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
+
+
+def test_difference_interval_hand_case():
+    x, y = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 4.0, 6.0])
+    d, lo, hi = stats.difference_interval(x, y)
+    vx, vy = x.var(ddof=1) / 4, y.var(ddof=1) / 3
+    se = math.sqrt(vx + vy)
+    df = (vx + vy) ** 2 / (vx**2 / 3 + vy**2 / 2)  # Welch-Satterthwaite: 3.66
+    from scipy.stats import t
+
+    half = t.ppf(0.975, df) * se
+    assert d == pytest.approx(-1.5)
+    assert lo == pytest.approx(-1.5 - half, rel=1e-6) and hi == pytest.approx(-1.5 + half, rel=1e-6)
+    assert lo < 0 < hi  # these two samples do not differ significantly
+
+
+def test_steps_to_threshold():
+    steps = np.array([100, 200, 300, 400, 500])
+    values = np.array([
+        [0.0, 1.0, 1.0, 1.0, 1.0],  # trailing means of 2: 0, .5, 1, 1, 1 -> reaches 0.9 at 300
+        [0.0, 0.0, 0.0, 0.0, 0.5],  # never
+        [np.nan, 2.0, 2.0, 2.0, 2.0],  # nan counts as not reached: trailing -inf, then 2 at 300
+    ])
+    got = stats.steps_to_threshold(steps, values, 0.9, smooth=2)
+    np.testing.assert_array_equal(got[[0, 2]], [300, 300])
+    assert np.isnan(got[1])
+    np.testing.assert_array_equal(stats.steps_to_threshold(steps, values[:1], 0.9, smooth=1), [200])
+
+
+def test_variant_names():
+    base = {"alg": {"recurrent": False}}
+    assert stats.variant({**base, "pse": {"mode": "none"}}) == "none"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "pse"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
+    assert stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}}) == "da-gru"
+
+
+def fake_run(path, mode, finals, level=0.0, updates=10):
+    """A finished run folder whose per-seed returns ramp linearly to ``finals`` over 5 updates."""
+    folder = RunFolder(path)
+    path.mkdir(parents=True)
+    rows = []
+    for s, f in enumerate(finals):
+        for u in range(1, updates + 1):
+            rows.append({"seed": s, "update": u, "env_steps": 100 * u, "episode_return": f * min(1.0, u / 5), "capture": 1.0})
+    folder.append_metrics(rows)
+    conf = {"total_steps": 100 * updates, "env": {"name": "wildlife", "noise": level}, "alg": {"name": "mappo"},
+            "pse": {"mode": mode}}
+    (path / "config.yaml").write_text(yaml.safe_dump(conf))
+    (path / "summary.json").write_text(json.dumps({"random_policy": {"episode_return": 0.0}, "env_steps_per_s": 1000.0}))
+
+
+def test_cli_table_from_run_folders(tmp_path, capsys):
+    fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1, 0.9, 1.0])
+    fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])
+    fake_run(tmp_path / "runs" / "c", "da", [1.0, 1.2, 0.8, 1.05])
+    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    table = (tmp_path / "out" / "table.md").read_text()
+    lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
+    assert set(lines) == {"`none`", "`pse`", "`da`"}
+    # final = mean of the last update (10 % of 10 updates): pse - none = 1.0, well away from zero
+    assert "+1.000" in lines["`pse`"] and "includes 0" not in lines["`pse`"]
+    assert "includes 0" in lines["`da`"]
+    # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
+    assert "0.8k [" in lines["`pse`"] and "(4/4)" in lines["`pse`"] and "(0/4)" in lines["`none`"]
+    rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
+    assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,level,variant,seed,")
+    assert (tmp_path / "out" / "levels.png").exists()
+    assert stats.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")]) == 2
+    assert "no finished run folder" in capsys.readouterr().err
