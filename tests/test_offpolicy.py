@@ -18,8 +18,10 @@ from train.common import gumbel_softmax, random_policy_metrics
 from train.maddpg import MADDPGConfig
 from train.maddpg import make_learner as maddpg_learner
 from train.maddpg import make_train as maddpg_train
-from train.offpolicy import OffPolicyConfig, episode_end, target_update
+from train.maddpg import make_algorithm as maddpg_algorithm
+from train.offpolicy import OffPolicyConfig, episode_end, sample_weights, target_update
 from train.qmix import QMIXConfig, td_targets
+from train.qmix import make_algorithm as qmix_algorithm
 from train.qmix import make_learner as qmix_learner
 from train.qmix import make_train as qmix_train
 
@@ -231,7 +233,7 @@ def test_bad_configs_are_refused(wildlife):
     with pytest.raises(ValueError, match="tau"):
         MADDPGConfig(tau=0.0)
     with pytest.raises(ValueError, match="adaptive"):
-        QMIXConfig(pse=PSEConfig(weight="adaptive"))
+        QMIXConfig(pse=PSEConfig(mode="da", weight="adaptive"))
     with pytest.raises(ValueError, match="learning_starts"):
         maddpg_learner(MADDPGConfig(buffer_size=400, num_envs=2, learning_starts=300, pse=PSEConfig(mode="none")), wildlife)
 
@@ -264,3 +266,83 @@ def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
         got, rand = _learns(maddpg_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return")
     assert got > rand + 10.0, (got, rand)
 
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-element trust on the replay copies
+# ----------------------------------------------------------------------------------------------
+
+
+def test_sample_weights_hand_case():
+    share = jnp.asarray([1.0, 0.5, 0.0, 1.0])
+    w = np.asarray(sample_weights(share, jnp.asarray([0, 1, 2, 2])))
+    np.testing.assert_allclose(w, np.array([1.0, 0.5, 0.0, 0.0]) / 0.375)  # normalised to mean 1
+    np.testing.assert_allclose(np.asarray(sample_weights(jnp.ones(4), jnp.asarray([3, 0]))), [1.0, 1.0])
+
+
+def test_replay_copies_carry_their_element(wildlife):
+    tr = replay.example(wildlife, True)
+    tr = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (5, 2) + x.shape), tr)  # [T, E, ...]
+    G = wildlife.group().size
+    aug = replay.augment(wildlife.group(), tr)
+    chex.assert_shape(aug.element, (G, 5, 2))
+    np.testing.assert_array_equal(np.asarray(aug.element[:, 0, 0]), np.arange(G))
+    assert int(tr.element.max()) == 0
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
+    """share = (1, 0, ...): a batch of a real row and a copy's row gives the real row's TD loss."""
+    pcfg = PSEConfig(mode="da")
+    if alg == "qmix":
+        cfg = QMIXConfig(seq_len=12, burn_in=2, hidden=(16,), gru_features=16, pse=pcfg)
+        algo = qmix_algorithm(cfg, wildlife)
+        key_stat = "td_loss"
+    else:
+        cfg = MADDPGConfig(hidden=(16,), pse=pcfg)
+        algo = maddpg_algorithm(cfg, wildlife)
+        key_stat = "critic_loss"
+    params = algo.init_params(jax.random.PRNGKey(0))
+    L = algo.seq_len
+    k_o, k_a, k_r = jax.random.split(jax.random.PRNGKey(1), 3)
+    ex = replay.example(wildlife, True)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (2, L) + x.shape), ex)
+    batch = batch._replace(
+        obs=jax.random.uniform(k_o, batch.obs.shape), next_obs=jax.random.uniform(k_o, batch.obs.shape) * 0.5,
+        action=jax.random.randint(k_a, batch.action.shape, 0, 5), reward=jax.random.normal(k_r, batch.reward.shape),
+        element=jnp.asarray([[0] * L, [3] * L]),
+    )
+    G = wildlife.group().size
+    share = jnp.zeros(G).at[0].set(1.0)
+    zero = jnp.zeros(G)
+    _, both = algo.loss(params, params, batch, jax.random.PRNGKey(2), zero, share)
+    real = jax.tree_util.tree_map(lambda x: x[:1], batch)
+    _, alone = algo.loss(params, params, real, jax.random.PRNGKey(2), zero, jnp.ones(G))
+    np.testing.assert_allclose(float(both[key_stat]), float(alone[key_stat]), rtol=1e-5)
+    _, full = algo.loss(params, params, batch, jax.random.PRNGKey(2), zero, jnp.ones(G))
+    assert abs(float(full[key_stat]) - float(alone[key_stat])) > 1e-4  # the copy's row does count at full trust
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
+    """Drift 8 on wildlife under D4: the quarter turns lose their trust, the reflection f keeps it."""
+    env = core.make("wildlife", group="d4", noise=8)
+    pcfg = PSEConfig(mode="pse", weight="adaptive", measure_samples=16, remeasure_every=1)
+    if alg == "qmix":
+        cfg = QMIXConfig(total_steps=200, num_envs=2, rollout_len=50, buffer_size=1600, seq_len=20, burn_in=2,
+                         learning_starts=20, batch_size=4, hidden=(16,), gru_features=16, pse=pcfg)
+        learner = qmix_learner(cfg, env)
+    else:
+        cfg = MADDPGConfig(total_steps=200, num_envs=2, rollout_len=50, buffer_size=1600, learning_starts=20,
+                           batch_size=16, hidden=(16,), pse=pcfg)
+        learner = maddpg_learner(cfg, env)
+    state = learner.init(jax.random.PRNGKey(0))
+    chex.assert_shape(state.trust, (8,))
+    state, m = jax.jit(learner.update)(state)
+    state, m = jax.jit(learner.update)(state)
+    assert float(state.trust[0]) == 1.0
+    assert float(m["trust_f"]) > 0.8, m["trust_f"]
+    for g in ("r90", "r180", "r270"):
+        assert float(m[f"trust_{g}"]) < 0.3, (g, m[f"trust_{g}"])
+    for k in ("consistency", "consistency_weight", "symmetry_trust"):
+        assert np.isfinite(m[k]), k

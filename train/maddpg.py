@@ -34,7 +34,7 @@ from envs.core import Discrete, Environment
 from pse_jax import pse as P
 from pse_jax.nets import ActionCritic, Actor
 from train.common import gumbel_softmax, scan_updates
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,38 +108,40 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
 
         return act
 
-    def loss(params, target, batch, key, weight):
+    def loss(params, target, batch, key, weight, share):
         b = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
+        w = sample_weights(share, b.element)[:, None]  # [B, 1]
         a = jax.nn.one_hot(b.action, A) if discrete else b.action  # [B, N, A]
         k_next, k_pi = jax.random.split(key)
         next_a = act_vector(k_next, pi(target["actor"], b.next_obs))
         end = episode_end(cfg, b).astype(jnp.float32)[:, None]
         y = b.reward + cfg.gamma * (1.0 - end) * q_values(target["critic"], b.next_gstate, next_a)
         q = q_values(params["critic"], b.gstate, a)
-        critic_loss = jnp.square(q - jax.lax.stop_gradient(y)).mean()
+        critic_loss = (w * jnp.square(q - jax.lax.stop_gradient(y))).mean()
         # actor: agent i's action from the current policy, the others' from the buffer
         out = pi(params["actor"], b.obs)
         own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
         joint = jnp.where(own, act_vector(k_pi, out)[:, None], a[:, None])  # [B, i, N, A]
         q_pi = jax.vmap(lambda j: q_values(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
         q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [B, N]
-        actor_loss = -q_pi.mean() + cfg.actor_reg * jnp.square(out).mean()
+        actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
         if pcfg.mode == "pse":
             q_g = q_values(params["critic"], P.augment_state(group, b.gstate), P.transform(group.action, a))
-            cons_q = P.q_consistency(q, q_g)
             out_g = pi(params["actor"], P.augment_obs(group, b.obs))
             if discrete:
-                cons_pi = P.policy_consistency(group, out, out_g)
+                pi_gap = lambda wt: P.policy_consistency(group, out, out_g, wt)  # noqa: E731
             else:
-                cons_pi = P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g))
+                pi_gap = lambda wt: P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g), wt)  # noqa: E731
+            cons_q, cons_pi = P.q_consistency(q, q_g), pi_gap(None)
+            weighted = P.q_consistency(q, q_g, weight) + cfg.actor_consistency * pi_gap(weight)
         else:
-            cons_q = cons_pi = jnp.zeros(())
+            cons_q = cons_pi = weighted = jnp.zeros(())
         consistency = cons_q + cfg.actor_consistency * cons_pi
         stats = {
             "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
             "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
         }
-        return critic_loss + actor_loss + weight * consistency, stats
+        return critic_loss + actor_loss + weighted, stats
 
     part = lambda name: optax.chain(  # noqa: E731
         optax.clip_by_global_norm(cfg.max_grad_norm),

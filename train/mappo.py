@@ -43,10 +43,10 @@ from flax.training.train_state import TrainState
 
 from envs.core import AutoReset, Environment
 from pse_jax import pse as P
-from pse_jax import quantify
 from pse_jax.nets import Actor, Critic
 from train.common import RolloutBudget, ValueNorm, episode_metrics, gae, scan_updates
 from train.policies import distribution
+from train import adaptive
 from train.rollout import EnvCarry, reset_envs, rollout
 
 
@@ -65,9 +65,6 @@ def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> 
             raise ValueError(f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}")
         return jnp.exp(logp - behaviour_logp)
     return jnp.exp(logp - behaviour_logp[:1])
-
-
-MEASURE_NEXT_STATES = 16  # adaptive PSE: next states per side of each measured (s, a, g)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,16 +157,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
 
-    def measure_trust(key, params, states=None, actions=None):
-        """Adaptive PSE: measure every element's breaking (no permutation test) and turn it into
-        its trust ``[G]``; the identity is trusted fully."""
-        b = quantify.measure(
-            env, params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
-            samples=MEASURE_NEXT_STATES, num_permutations=0, gamma=cfg.gamma,
-        )
-        trust = P.adaptive_trust(b.eps_mean, b.mmd2, b.mmd2_se, b.reward_std, cfg.gamma, pcfg.adaptive_scale)
-        return trust.at[0].set(1.0), jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se], axis=-1)
-
     def init(key) -> LearnerState:
         k_actor, k_critic, k_env, k_measure, key = jax.random.split(key, 5)
         h0 = actor.initial_hidden((1, E * n))
@@ -180,9 +167,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             params["log_std"] = jnp.full((n_act,), cfg.init_log_std, jnp.float32)
         train = TrainState.create(apply_fn=None, params=params, tx=tx)
         if pcfg.adaptive:  # measured at the start on random-policy states
-            trust, breaking = measure_trust(k_measure, env_params)
+            trust, breaking = adaptive.measure(env, group, pcfg, cfg.gamma, k_measure, env_params)
         else:
-            trust, breaking = jnp.ones((group.size,)), jnp.zeros((group.size, 4))
+            trust, breaking = adaptive.initial(group)
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),
@@ -307,16 +294,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
         trust, breaking = ls.trust, ls.breaking
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
-            key, k_measure, k_pick = jax.random.split(ls.key, 3)
-            pick = jax.random.choice(k_pick, T * E, (pcfg.measure_samples,), replace=False)
-            flat = lambda x: x.reshape((T * E,) + x.shape[2:])[pick]  # noqa: E731
-            # measured only when due (under a vmap over seeds the cond becomes a select)
-            trust, breaking = jax.lax.cond(
-                (ls.update % pcfg.remeasure_every) == 0,
-                lambda: measure_trust(
-                    k_measure, ls.env_params, jax.tree_util.tree_map(flat, traj.env_state), flat(traj.action)
-                ),
-                lambda: (trust, breaking),
+            key, k_measure = jax.random.split(ls.key)
+            trust, breaking = adaptive.remeasure(
+                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, ls.update, trust, breaking,
+                traj.env_state, traj.action,
             )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
@@ -348,15 +329,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1, trust=trust, breaking=breaking)
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update(episode_metrics(traj.info, env.metric_names))
-        rest = slice(1, None) if group.size > 1 else slice(None)  # the non-identity elements
-        metrics["consistency_weight"] = weight[rest].mean()
-        metrics["symmetry_trust"] = trust[rest].mean()
-        metrics["measured_eps"], metrics["measured_delta"] = breaking[rest, 0].mean(), breaking[rest, 1].mean()
-        if pcfg.adaptive:  # one column per element
-            for j, name in enumerate(group.names[1:], start=1):
-                metrics[f"trust_{name}"] = trust[j]
-                metrics[f"delta_{name}"] = breaking[j, 1]
-                metrics[f"weight_{name}"] = weight[j]
+        metrics.update(adaptive.metrics(group, pcfg, trust, breaking, weight))
         metrics["update"] = ls.update
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics

@@ -21,7 +21,7 @@ from flax import struct
 
 from envs.core import AutoReset, Environment
 from pse_jax import pse as P
-from train import replay
+from train import adaptive, replay
 from train.common import RolloutBudget, episode_metrics
 from train.rollout import EnvCarry, reset_envs, rollout
 
@@ -51,8 +51,6 @@ class OffPolicyConfig(RolloutBudget):
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
         if self.target_period < 0 or self.learning_starts < 0:
             raise ValueError("target_period and learning_starts must be >= 0")
-        if self.pse.adaptive:
-            raise ValueError("pse.weight=adaptive is implemented for MAPPO only; give QMIX/MADDPG a number")
 
 
 class Algorithm(NamedTuple):
@@ -61,8 +59,10 @@ class Algorithm(NamedTuple):
     ``init_params(key) -> params``; ``init_carry() -> carry`` of the rollout policy;
     ``policy(params, progress) -> rollout policy`` (see ``train.rollout``), exploring according
     to training ``progress`` in [0, 1] and returning ``extra`` metrics (means are logged);
-    ``loss(params, target_params, batch, key, weight) -> (loss, stats)`` on a sample of
-    ``Transition`` s ``[B, seq_len, ...]``; ``seq_len``: sampled sequence length;
+    ``loss(params, target_params, batch, key, weight, share) -> (loss, stats)`` on a sample of
+    ``Transition`` s ``[B, seq_len, ...]``, with ``weight [G]`` the consistency weight and
+    ``share [G]`` the weight of the TD (and actor) terms of each element's copies, looked up by
+    ``Transition.element`` (``sample_weights``); ``seq_len``: sampled sequence length;
     ``discrete``: actions stored as integers; ``greedy(params) -> (carry, act)``: the policy
     without exploration for one env, ``act(carry, obs[N, d]) -> (carry, env actions)``;
     ``optimizer``: optional ``optax`` transformation (default: clipped Adam with ``cfg.lr``).
@@ -90,6 +90,8 @@ class OffPolicyState:
     update: jax.Array  # int32 updates done
     grad_steps: jax.Array  # int32 gradient steps taken
     env_params: Any
+    trust: jax.Array  # [G] adaptive PSE: measured trust per group element (1 otherwise)
+    breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
 
 
 class Learner(NamedTuple):
@@ -111,6 +113,13 @@ def episode_end(cfg: OffPolicyConfig, batch):
     200k steps, returned -81.0 (0.48 landmarks covered) against -65.1 (0.94) bootstrapping.
     """
     return batch.terminated if cfg.bootstrap_truncated else batch.done
+
+
+def sample_weights(share: jax.Array, element: jax.Array) -> jax.Array:
+    """Per-sample weights ``[B]`` of a replay sample, normalised to mean 1: ``share[element]``,
+    the trust in the group element that made each copy (``element [B]``, 0 for real steps)."""
+    w = share[element]
+    return w / jnp.maximum(w.mean(), 1e-8)
 
 
 def target_update(cfg: OffPolicyConfig, params, target, step):
@@ -136,8 +145,12 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     ready_at = max(cfg.learning_starts, alg.seq_len)
 
     def init(key) -> OffPolicyState:
-        k_params, k_env, key = jax.random.split(key, 3)
+        k_params, k_env, k_measure, key = jax.random.split(key, 4)
         params = alg.init_params(k_params)
+        if pcfg.adaptive:  # measured at the start on random-policy states
+            trust, breaking = adaptive.measure(env, group, pcfg, cfg.gamma, k_measure, env_params)
+        else:
+            trust, breaking = adaptive.initial(group)
         return OffPolicyState(
             params=params,
             target_params=params,
@@ -149,13 +162,15 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             update=jnp.zeros((), jnp.int32),
             grad_steps=jnp.zeros((), jnp.int32),
             env_params=env_params,
+            trust=trust,
+            breaking=breaking,
         )
 
-    def gradient_step(carry, key, weight):
+    def gradient_step(carry, key, weight, share):
         params, target, opt_state, steps, buffer_state = carry
         k_sample, k_loss = jax.random.split(key)
         batch = buffer.sample(buffer_state, k_sample).experience
-        grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight)
+        grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight, share)
         stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
@@ -165,21 +180,29 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
 
     def update(ls: OffPolicyState):
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
-        envs, carry, key, steps = rollout(wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T)
+        envs, carry, key, steps = rollout(
+            wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T,
+            keep_states=pcfg.adaptive,
+        )
         buffer_state = replay.add_rollout(
             buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
         )
-        # one weight for every element: adaptive per-element trust is MAPPO's only (refused above)
-        weight = (
-            P.consistency_weight(pcfg.schedule, pcfg.weight, pcfg.weight_end, progress)
-            if pcfg.mode == "pse" else jnp.zeros(())
-        )
+        trust, breaking = ls.trust, ls.breaking
+        if pcfg.adaptive:  # re-measured on the states and actions of this rollout
+            key, k_measure = jax.random.split(key)
+            trust, breaking = adaptive.remeasure(
+                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, ls.update, trust, breaking,
+                steps.env_state, steps.action,
+            )
+        weight, share = pcfg.element_weights(progress, trust)
+        if pcfg.mode != "pse":
+            weight = jnp.zeros_like(weight)
         key, k_grad = jax.random.split(key)
         grad_keys = jax.random.split(k_grad, cfg.grad_steps)
         learn = (ls.update + 1) * T >= ready_at
 
         def learn_all(c):
-            return jax.lax.scan(lambda c, k: gradient_step(c, k, weight), c, grad_keys)
+            return jax.lax.scan(lambda c, k: gradient_step(c, k, weight, share), c, grad_keys)
 
         c0 = (ls.params, ls.target_params, ls.opt_state, ls.grad_steps, buffer_state)
         stats_shape = jax.eval_shape(learn_all, c0)[1]
@@ -191,12 +214,12 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         )
         ls = ls.replace(
             params=params, target_params=target, opt_state=opt_state, buffer=buffer_state, envs=envs,
-            carry=carry, key=key, update=ls.update + 1, grad_steps=n_grad,
+            carry=carry, key=key, update=ls.update + 1, grad_steps=n_grad, trust=trust, breaking=breaking,
         )
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update({k: v.mean() for k, v in steps.extra.items()})
         metrics.update(episode_metrics(steps.info, env.metric_names))
-        metrics["consistency_weight"] = weight
+        metrics.update(adaptive.metrics(group, pcfg, trust, breaking, weight))
         metrics["gradient_steps"] = n_grad
         metrics["update"] = ls.update
         metrics["env_steps"] = ls.update * cfg.steps_per_update

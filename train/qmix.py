@@ -39,7 +39,7 @@ from envs.discretised import Discretised
 from pse_jax import pse as P
 from pse_jax.nets import MonotonicMixer, RecurrentQ
 from train.common import scan_updates
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,8 +120,9 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         unflat = lambda x: None if x is None else x.reshape(L, B, n, n_act)  # noqa: E731
         return unflat(q), unflat(q_next)
 
-    def loss(params, target, batch, key, weight):
+    def loss(params, target, batch, key, weight, share):
         b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
+        w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
         q, q_next = agent_q(params["agent"], b.obs, b.start, b.next_obs)
         _, tq_next = agent_q(target["agent"], b.obs, b.start, b.next_obs)
         take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
@@ -130,7 +131,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
         y = td_targets(b.reward.mean(-1), episode_end(cfg, b), next_q_tot, cfg.gamma)
         mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
-        td = jnp.sum(mask * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
+        td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
         if pcfg.mode == "pse" and group.size > 1:
             rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
             obs_g = rest(P.augment_obs(group, b.obs))  # [G-1, L, B, N, d]
@@ -142,12 +143,14 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
             q_g = jnp.moveaxis(q_g.reshape((cfg.seq_len, G1, -1) + q_g.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
             a_g = rest(P.augment_discrete_actions(group, b.action))
             q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
-            # mean over all |G| elements, the identity's zero term included (as the other losses)
-            consistency = jnp.mean(mask * jnp.square(q_tot_g - q_tot[None])) / mask.mean() * G1 / group.size
+            # per element over the burn-in mask; the identity's term is zero (as in pse.element_mean)
+            gap = mask * jnp.square(q_tot_g - q_tot[None]) / mask.mean()  # [G-1, L, B]
+            gap = jnp.concatenate([jnp.zeros_like(gap[:1]), gap])
+            consistency, weighted = P.element_mean(gap), P.element_mean(gap, weight)
         else:
-            consistency = jnp.zeros(())
+            consistency = weighted = jnp.zeros(())
         stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
-        return td + weight * consistency, stats
+        return td + weighted, stats
 
     def greedy(params):
         def act(hidden, obs):

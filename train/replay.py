@@ -33,6 +33,7 @@ class Transition(NamedTuple):
     next_obs: jax.Array  # [N, d] before any reset
     gstate: jax.Array  # [d_s]
     next_gstate: jax.Array  # [d_s] before any reset
+    element: jax.Array  # [] int32: the group element that made this copy (0: the real transition)
 
 
 def transitions(steps: Step) -> Transition:
@@ -40,6 +41,7 @@ def transitions(steps: Step) -> Transition:
     return Transition(
         obs=steps.obs, action=steps.action, reward=steps.reward, terminated=steps.terminated,
         done=steps.done, start=steps.start, next_obs=steps.next_obs, gstate=steps.gstate, next_gstate=steps.next_gstate,
+        element=jnp.zeros(steps.done.shape, jnp.int32),
     )
 
 
@@ -52,6 +54,7 @@ def augment(group: Group, tr: Transition) -> Transition:
         terminated=P.broadcast_group(G, tr.terminated), done=P.broadcast_group(G, tr.done), start=P.broadcast_group(G, tr.start),
         next_obs=P.augment_obs(group, tr.next_obs), gstate=P.augment_state(group, tr.gstate),
         next_gstate=P.augment_state(group, tr.next_gstate),
+        element=jnp.broadcast_to(jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * tr.element.ndim), (G,) + tr.element.shape),
     )
 
 
@@ -62,7 +65,7 @@ def example(env, discrete: bool) -> Transition:
     return Transition(
         obs=jnp.zeros((n, env.obs_dim)), action=action, reward=jnp.zeros((n,)),
         terminated=jnp.zeros((), bool), done=jnp.zeros((), bool), start=jnp.zeros((), bool), next_obs=jnp.zeros((n, env.obs_dim)),
-        gstate=jnp.zeros((env.state_dim,)), next_gstate=jnp.zeros((env.state_dim,)),
+        gstate=jnp.zeros((env.state_dim,)), next_gstate=jnp.zeros((env.state_dim,)), element=jnp.zeros((), jnp.int32),
     )
 
 
