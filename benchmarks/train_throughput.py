@@ -4,8 +4,11 @@ What is timed: one compiled ``learner.update`` (``train/mappo.py``): a rollout o
 ``num_envs x rollout_len`` env steps, GAE and ``update_epochs x num_minibatches`` gradient steps.
 Env steps/s = ``steps_per_update`` / median time per update.
 
-1. Every registered env, with ``pse=none``, ``da`` and ``pse`` (the env's default group), and the
-   ratio of each to ``none``.
+1. Every registered env, with ``pse=none``, ``da``, ``pse`` (the env's default group) and
+   ``pse-transformed`` (``pse.ratio=transformed``: the behaviour policy also runs on the |G|
+   transformed observation streams in the rollout, which eq. 5's ratio does not need for a
+   feed-forward policy), and the ratio of each to ``none``; ``pse-transformed`` over ``pse`` is
+   what eq. 5 saves.
 2. PSE cost vs group size on ``cooperative_navigation``: ``pse=pse`` with the groups trivial, c2,
    c4, d4 (1, 2, 4, 8 elements), each next to plain MAPPO (``pse=none``) on a batch |G| times
    larger (``num_envs * |G|``). Full augmentation multiplies the data of the gradient steps by
@@ -51,10 +54,16 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "train_throughput.json"
 SCALING_ENV = "cooperative_navigation"
 
-FULL = dict(envs=None, modes=("none", "da", "pse"), group=None, groups=("trivial", "c2", "c4", "d4"),
+FULL = dict(envs=None, modes=("none", "da", "pse", "pse-transformed"), group=None, groups=("trivial", "c2", "c4", "d4"),
             num_envs=16, rollout_len=50, update_epochs=2, num_minibatches=2, repeats=5, matmul_n=1024)
-QUICK = dict(envs=(SCALING_ENV,), modes=("none", "pse"), group="c4", groups=("trivial", "c4"),
+QUICK = dict(envs=(SCALING_ENV,), modes=("none", "pse", "pse-transformed"), group="c4", groups=("trivial", "c4"),
              num_envs=4, rollout_len=10, update_epochs=1, num_minibatches=2, repeats=5, matmul_n=512)
+
+
+def pse_config(mode: str, group) -> PSEConfig:
+    """``none``, ``da``, ``pse`` or ``pse-transformed`` (the ratio ablation)."""
+    base, _, ratio = mode.partition("-")
+    return PSEConfig(mode=base, group=group, ratio=ratio or "behaviour")
 
 
 def rate(x: float) -> str:
@@ -81,7 +90,7 @@ class Bench:
 
         def mappo(num_minibatches):
             return MAPPOConfig(num_envs=num_envs, rollout_len=cfg["rollout_len"], update_epochs=cfg["update_epochs"],
-                               num_minibatches=num_minibatches, pse=PSEConfig(mode=mode, group=group))
+                               num_minibatches=num_minibatches, pse=pse_config(mode, group))
 
         self.mcfg = mappo(cfg["num_minibatches"])
         learner = make_learner(self.mcfg, env)

@@ -1,6 +1,6 @@
 """Wildlife monitoring: drones catch a poacher on a toroidal grid (van der Pol et al., 2021).
 
-Rules (DESIGN section 6). ``n_agents`` agents and one poacher on a ``size x size`` torus. Actions
+Rules (docs/design.md §7). ``n_agents`` agents and one poacher on a ``size x size`` torus. Actions
 are stay, up, right, down, left. Agents move first; agents whose target cells coincide are sent
 back to where they were (repeated until no two agents share a cell). A capture happens when an
 agent stands on the poacher's cell while another agent is orthogonally adjacent to it; the episode

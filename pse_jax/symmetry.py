@@ -163,7 +163,7 @@ def check_layout(blocks: Sequence[Block], expected_dim: int, what: str) -> None:
             raise GroupError(f"{what} layout block {b.name!r}: grid size must be >= 1")
 
 
-# Move actions: stay, up, right, down, left (DESIGN section 6), displacement per action.
+# Move actions: stay, up, right, down, left (docs/design.md §7), displacement per action.
 MOVES_5 = np.array([[0, 0], [0, 1], [1, 0], [0, -1], [-1, 0]], dtype=np.int64)
 
 

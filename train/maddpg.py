@@ -12,7 +12,7 @@ small penalty on the actor's raw outputs (``actor_reg``, as in the original code
 
 PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and the consistency
 terms are added with the scheduled weight: supplement eq. 10 on the critic,
-``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, DESIGN §1's actor term
+``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, the actor term of docs/design.md §2
 — the KL between ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for discrete actions,
 ``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are averaged over the group and flow into
 both sides. ``pse=da``: the copies only. The actor term is off by default: the actor's gradient
