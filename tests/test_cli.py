@@ -136,6 +136,9 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["env=predator_prey", "env.noise_var=-2"], "noise variance must be >= 0"),
         (["alg.lr=fast"], "alg.lr must be float"),
         (["pse.schedule=zigzag"], "unknown consistency schedule"),
+        (["pse.ratio=both"], "unknown pse.ratio 'both'"),
+        (["pse.weight=adaptive", "pse.fade=2"], "pse.fade must be in [0, 1]"),
+        (["pse=da", "pse.weight=adaptive"], "pse.weight=adaptive needs pse=pse"),
         (["resume=/definitely/not/here"], "cannot resume"),
     ],
 )
