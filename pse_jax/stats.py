@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
 
 CONFIDENCE = 0.95
@@ -84,12 +85,18 @@ def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPD
 
 
 def variant(conf: dict) -> str:
-    """The PSE variant of a run config: ``none``, ``da``, ``pse``, ``adaptive`` or ``transformed``
-    (the ratio ablation), with ``-gru`` for a recurrent policy."""
+    """The PSE variant of a run config: ``none``, ``da``, ``pse``, ``adaptive`` (``-fade<x>``,
+    ``-scale<x>`` when those differ from the defaults) or ``transformed`` (the ratio ablation),
+    with ``-gru`` for a recurrent policy."""
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse" and pse.get("weight") == "adaptive":
         name = "adaptive"
+        fade = pse.get("fade", PSEConfig.fade)
+        if fade != PSEConfig.fade:
+            name += f"-fade{fade:g}"
+        if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
+            name += f"-scale{pse['adaptive_scale']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":
         name = "transformed" if name == "pse" else f"{name}-transformed"
     if conf["alg"].get("recurrent"):

@@ -53,6 +53,7 @@ def test_variant_names():
     assert stats.variant({**base, "pse": {"mode": "none"}}) == "none"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "pse"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive-fade0"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
     assert stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}}) == "da-gru"
 

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Why adaptive PSE trails pse=none at strong drift. Resumable.
+#   VARIANT=fade0   the same cells without the early full trust (every element weighted by its
+#                   measured trust from the first update)
+#   VARIANT=scale0.1  a ten times sharper trust (broken elements' residual share ~0.4 % instead of ~4 %)
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=${PY:-python}
+root=runs/pse_modes
+variant=${VARIANT:-fade0}
+case $variant in
+  fade0) extra="pse.fade=0" ;;
+  scale0.1) extra="pse.adaptive_scale=0.1" ;;
+  *) echo "unknown VARIANT $variant" >&2; exit 2 ;;
+esac
+for level in ${LEVELS:-6 9}; do
+  dir=$root/wildlife-d4-drift$level-adaptive-$variant
+  [ -f "$dir/summary.json" ] && continue
+  echo "== $(basename "$dir") ($(date +%H:%M:%S))"
+  if [ -d "$dir/checkpoints" ]; then
+    $PY -m pse_jax.train resume="$dir" progress=false
+  else
+    rm -rf "$dir"
+    $PY -m pse_jax.train env=wildlife env.group=d4 env.noise="$level" total_steps=100000 pse=pse \
+      pse.weight=adaptive $extra seeds=8 seed=0 out="$dir" progress=false
+  fi
+done
