@@ -75,7 +75,7 @@ def test_td_targets_hand_computed():
 
 
 def test_episode_end_bootstraps_at_the_time_limit_unless_told_not_to():
-    batch = replay.Transition(*[None] * 9)._replace(
+    batch = replay.Transition(*[None] * len(replay.Transition._fields))._replace(
         terminated=jnp.array([True, False, False]), done=jnp.array([True, True, False])
     )
     np.testing.assert_array_equal(episode_end(OffPolicyConfig(), batch), [True, False, False])
