@@ -323,7 +323,8 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     assert abs(float(full[key_stat]) - float(alone[key_stat])) > 1e-4  # the copy's row does count at full trust
 
 
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+# QMIX's variant compiles for ~65 s on 2 cores: slow; MADDPG's covers the shared off-policy path
+@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), "maddpg"])
 def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
     """Drift 8 on wildlife under D4: the quarter turns lose their trust, the reflection f keeps it."""
     env = core.make("wildlife", group="d4", noise=8)
