@@ -2,7 +2,8 @@
 # Why adaptive PSE trails pse=none at strong drift. Resumable.
 #   VARIANT=fade0   the same cells without the early full trust (every element weighted by its
 #                   measured trust from the first update)
-#   VARIANT=scale0.1  a ten times sharper trust (broken elements' residual share ~0.4 % instead of ~4 %)
+#   VARIANT=scale0.1  a ten times sharper trust (broken elements' trust ~0.004 instead of ~0.035)
+#   LEVELS="6 9"    noise levels; TASK=navigation for cooperative navigation (default: wildlife)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-python}
@@ -13,15 +14,22 @@ case $variant in
   scale0.1) extra="pse.adaptive_scale=0.1" ;;
   *) echo "unknown VARIANT $variant" >&2; exit 2 ;;
 esac
+task=${TASK:-wildlife}
 for level in ${LEVELS:-6 9}; do
-  dir=$root/wildlife-d4-drift$level-adaptive-$variant
+  if [ "$task" = navigation ]; then
+    dir=$root/navigation-d4-noise$level-adaptive-$variant
+    env_args="env=cooperative_navigation env.noise=$level"
+  else
+    dir=$root/wildlife-d4-drift$level-adaptive-$variant
+    env_args="env=wildlife env.group=d4 env.noise=$level total_steps=100000"
+  fi
   [ -f "$dir/summary.json" ] && continue
   echo "== $(basename "$dir") ($(date +%H:%M:%S))"
   if [ -d "$dir/checkpoints" ]; then
     $PY -m pse_jax.train resume="$dir" progress=false
   else
     rm -rf "$dir"
-    $PY -m pse_jax.train env=wildlife env.group=d4 env.noise="$level" total_steps=100000 pse=pse \
-      pse.weight=adaptive $extra seeds=8 seed=0 out="$dir" progress=false
+    # shellcheck disable=SC2086
+    $PY -m pse_jax.train $env_args pse=pse pse.weight=adaptive $extra seeds=8 seed=0 out="$dir" progress=false
   fi
 done
