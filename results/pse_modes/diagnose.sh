@@ -23,7 +23,8 @@ for level in ${LEVELS:-6 9}; do
     dir=$root/wildlife-d4-drift$level-adaptive-$variant
     env_args="env=wildlife env.group=d4 env.noise=$level total_steps=100000"
   fi
-  [ -f "$dir/summary.json" ] && continue
+  keep=results/pse_modes/runs/$(basename "$dir")
+  [ -f "$keep/summary.json" ] && continue
   echo "== $(basename "$dir") ($(date +%H:%M:%S))"
   if [ -d "$dir/checkpoints" ]; then
     $PY -m pse_jax.train resume="$dir" progress=false
@@ -32,4 +33,5 @@ for level in ${LEVELS:-6 9}; do
     # shellcheck disable=SC2086
     $PY -m pse_jax.train $env_args pse=pse pse.weight=adaptive $extra seeds=8 seed=0 out="$dir" progress=false
   fi
+  mkdir -p "$keep" && cp "$dir/config.yaml" "$dir/summary.json" "$dir/metrics.csv" "$keep/"
 done

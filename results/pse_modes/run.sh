@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The PSE-mode comparison of results/pse_modes/README.md: 8 seeds per cell, resumable.
 #   bash results/pse_modes/run.sh            # trains every missing cell into runs/pse_modes/
-#   python -m pse_jax.stats runs/pse_modes --out results/pse_modes   # tables with 95 % intervals
-# A cell whose folder has summary.json is done; one with checkpoints is resumed; others restart.
+#   python -m pse_jax.stats results/pse_modes/runs --out results/pse_modes   # tables with 95 % intervals
+# A cell kept under results/pse_modes/runs/ is done; one with checkpoints in runs/pse_modes/ is
+# resumed; others start afresh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-python}
@@ -11,8 +12,8 @@ mkdir -p "$root"
 
 cell() {
   local name=$1; shift
-  local dir=$root/$name
-  if [ -f "$dir/summary.json" ]; then return; fi
+  local dir=$root/$name keep=results/pse_modes/runs/$name
+  if [ -f "$keep/summary.json" ]; then return; fi
   echo "== $name ($(date +%H:%M:%S))"
   if [ -d "$dir/checkpoints" ] && [ -f "$dir/config.yaml" ]; then
     $PY -m pse_jax.train resume="$dir" progress=false
@@ -20,6 +21,8 @@ cell() {
     rm -rf "$dir"
     $PY -m pse_jax.train "$@" seeds=8 seed=0 out="$dir" progress=false
   fi
+  # the small files of a finished cell are kept with the results (checkpoints stay in runs/)
+  mkdir -p "$keep" && cp "$dir/config.yaml" "$dir/summary.json" "$dir/metrics.csv" "$keep/"
 }
 
 declare -A MODE=(
