@@ -42,7 +42,8 @@ from envs import core
 from envs.wildlife import make_params
 from pse_jax.pse import PSEConfig
 from pse_jax.sharding import can_shard, shard_seeds
-from train.mappo import MAPPOConfig, make_train
+from train import make_train
+from train.mappo import MAPPOConfig
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent

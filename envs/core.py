@@ -60,6 +60,7 @@ class Environment(abc.ABC):
     n_agents: int
     obs_dim: int
     state_dim: int
+    max_steps: int  # time limit of an episode (it is truncated there)
     action_space: Discrete | Box
     metric_names: Tuple[str, ...] = ()
     # The metric whose episode mean is the task's headline number (capture rate, ...).
@@ -119,6 +120,54 @@ class Environment(abc.ABC):
         raise NotImplementedError
 
 
+class Wrapper(Environment):
+    """An env seen through another: everything is the inner env's (``self.env``) unless a
+    subclass overrides it. Subclasses are frozen dataclasses with an ``env`` field."""
+
+    env: Environment
+
+    n_agents = property(lambda self: self.env.n_agents)
+    obs_dim = property(lambda self: self.env.obs_dim)
+    state_dim = property(lambda self: self.env.state_dim)
+    max_steps = property(lambda self: self.env.max_steps)
+    action_space = property(lambda self: self.env.action_space)
+    metric_names = property(lambda self: self.env.metric_names)
+    task_metric = property(lambda self: self.env.task_metric)
+    noise_levels = property(lambda self: self.env.noise_levels)
+    moves = property(lambda self: self.env.moves)
+    group_name = property(lambda self: self.env.group_name)
+
+    def default_params(self):
+        return self.env.default_params()
+
+    def reset(self, key, params):
+        return self.env.reset(key, params)
+
+    def step(self, key, state, actions, params):
+        return self.env.step(key, state, actions, params)
+
+    def global_state(self, state):
+        return self.env.global_state(state)
+
+    def observe(self, state):
+        return self.env.observe(state)
+
+    def obs_layout(self):
+        return self.env.obs_layout()
+
+    def state_layout(self):
+        return self.env.state_layout()
+
+    def group(self, name: str | None = None) -> Group:
+        return self.env.group(name)
+
+    def transform_state(self, state, group: Group, g):
+        return self.env.transform_state(state, group, g)
+
+    def noise_sweeps(self, levels):
+        return self.env.noise_sweeps(levels)
+
+
 # ----------------------------------------------------------------------------------------------
 # Auto-reset with episode statistics
 # ----------------------------------------------------------------------------------------------
@@ -141,7 +190,7 @@ class AutoResetState:
 class AutoReset:
     """Resets an episode as soon as it ends and reports the finished episode's statistics.
 
-    ``info`` gains ``final_obs`` and ``final_global_state`` (of the state reached by the step,
+    ``info`` gains ``final_obs``, ``final_state`` and ``final_global_state`` (of the state reached by the step,
     before any reset: needed to bootstrap at a time limit), ``done``, and ``episode`` — the
     finished episode's return, length and summed metrics, valid where ``done`` is true.
     """
@@ -177,6 +226,7 @@ class AutoReset:
         new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
         out_info = {
             "final_obs": obs,
+            "final_state": env_state,
             "final_global_state": final_global_state,
             "done": done,
             "episode": stats,
@@ -196,29 +246,38 @@ def stack_params(params_list):
 # Registry
 # ----------------------------------------------------------------------------------------------
 
-_REGISTRY: Dict[str, Callable[..., Environment]] = {}
+# name -> ("module:factory", optional package it needs). A module is imported only when its env
+# is made, so env modules depend on this one and never the other way round.
+_REGISTRY: Dict[str, Tuple[str | Callable[..., Environment], str | None]] = {
+    "wildlife": ("envs.wildlife:make_wildlife", None),
+    "cooperative_navigation": ("envs.mpe:make_cooperative_navigation", None),
+    "predator_prey": ("envs.mpe:make_predator_prey", None),
+    "formation": ("envs.formation:make_formation", "mujoco"),
+    "jaxmarl": ("envs.jaxmarl:make_jaxmarl", "jaxmarl"),
+}
 
 
-_REQUIRES: Dict[str, str] = {}
+def register(name: str, factory: str | Callable[..., Environment], requires: str | None = None) -> None:
+    """Add an env: ``factory`` is a callable or a ``"module:function"`` path (imported when the
+    env is first made); ``requires`` names an optional package it needs (``available`` lists the
+    env only when that is installed)."""
+    if name in _REGISTRY:
+        raise ValueError(f"environment {name!r} is registered twice")
+    _REGISTRY[name] = (factory, requires)
 
 
-def register(name: str, requires: str | None = None):
-    """Decorator for an env factory: ``@register("wildlife")``; ``requires`` names an optional
-    package the env needs (it is then listed by ``available`` only when installed)."""
+def run_defaults(**defaults):
+    """Decorator for an env factory whose env wants other run defaults (``total_steps``,
+    ``seeds``) than ``pse_jax.experiment.RunConfig``'s; the command line still overrides them."""
 
     def deco(factory):
-        if name in _REGISTRY:
-            raise ValueError(f"environment {name!r} is registered twice")
-        _REGISTRY[name] = factory
-        if requires:
-            _REQUIRES[name] = requires
+        factory.run_defaults = dict(defaults)
         return factory
 
     return deco
 
 
 def registered() -> Tuple[str, ...]:
-    _load_builtin()
     return tuple(sorted(_REGISTRY))
 
 
@@ -226,25 +285,27 @@ def available() -> Tuple[str, ...]:
     """Registered envs whose optional packages are installed (what benchmarks loop over)."""
     import importlib.util
 
-    return tuple(n for n in registered() if n not in _REQUIRES or importlib.util.find_spec(_REQUIRES[n]) is not None)
+    return tuple(n for n, (_, req) in sorted(_REGISTRY.items()) if req is None or importlib.util.find_spec(req) is not None)
+
+
+def factory(name: str) -> Callable[..., Environment]:
+    """The factory of a registered env (its module imported now)."""
+    import importlib
+
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
+    target = _REGISTRY[name][0]
+    if isinstance(target, str):
+        module, _, attr = target.partition(":")
+        target = getattr(importlib.import_module(module), attr)
+    return target
 
 
 def make(name: str, **kwargs) -> Environment:
     """Build a registered environment; unknown names and arguments give a clear ``ValueError``."""
-    _load_builtin()
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
-    factory = _REGISTRY[name]
-    accepted = inspect.signature(factory).parameters
+    build = factory(name)
+    accepted = inspect.signature(build).parameters
     unknown = sorted(set(kwargs) - set(accepted))
     if unknown:
         raise ValueError(f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}")
-    return factory(**kwargs)
-
-
-def _load_builtin():
-    # Importing an env module registers it; the list is the one place that names them.
-    import envs.jaxmarl  # noqa: F401  (imports jaxmarl itself only when the env is made)
-    import envs.formation  # noqa: F401  (imports mujoco itself only when the env is made)
-    import envs.mpe  # noqa: F401
-    import envs.wildlife  # noqa: F401
+    return build(**kwargs)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.core import Box, Discrete, Environment
+from envs.core import Box, Discrete, Environment, Wrapper
 from pse_jax.symmetry import Group, GroupError
 
 
@@ -47,7 +47,7 @@ def grid_permutations(grid: np.ndarray, mats: np.ndarray) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class Discretised(Environment):
+class Discretised(Wrapper):
     env: Environment
     action_step: float = 0.2
 
@@ -61,44 +61,9 @@ class Discretised(Environment):
     def grid(self) -> np.ndarray:
         return action_grid(self.env.action_space, self.action_step)
 
-    # ------------------------------------------------------------------ delegated
-    @property
-    def n_agents(self):
-        return self.env.n_agents
-
-    @property
-    def obs_dim(self):
-        return self.env.obs_dim
-
-    @property
-    def state_dim(self):
-        return self.env.state_dim
-
     @property
     def action_space(self):
         return Discrete(self.grid.shape[0])
-
-    @property
-    def metric_names(self):
-        return self.env.metric_names
-
-    @property
-    def task_metric(self):
-        return self.env.task_metric
-
-    @property
-    def max_steps(self):
-        return self.env.max_steps
-
-    @property
-    def noise_levels(self):
-        return self.env.noise_levels
-
-    def default_params(self):
-        return self.env.default_params()
-
-    def reset(self, key, params):
-        return self.env.reset(key, params)
 
     def continuous(self, actions: jax.Array) -> jax.Array:
         """``[..., d]`` continuous actions of grid indices ``[...]``."""
@@ -106,15 +71,6 @@ class Discretised(Environment):
 
     def step(self, key, state, actions, params):
         return self.env.step(key, state, self.continuous(actions), params)
-
-    def global_state(self, state):
-        return self.env.global_state(state)
-
-    def transform_state(self, state, group: Group, g):
-        return self.env.transform_state(state, group, g)
-
-    def observe(self, state):
-        return self.env.observe(state)
 
     @functools.lru_cache(maxsize=None)
     def group(self, name: str | None = None) -> Group:

@@ -1,75 +1,22 @@
 """Formation change (supplement §3, §4.3): e-puck robots drive to the places of a goal formation
 on a Perlin-noise heightfield, simulated with MuJoCo MJX.
 
-What runs: **wheeled robots with real contact** (not the planar fallback). Each robot is a free
-chassis with two wheel spheres on hinge joints driven by velocity actuators, and two small
-frictionless caster spheres in front of and behind the axle (an e-puck rests on its sliders);
-wheels and casters touch the heightfield. Measured on this 2-core CPU with 4 robots, both wheels
-at full speed for 5 s on flat ground: 0.123 m/s against the ideal ``6.28 rad/s * 2.05 cm =
-0.129 m/s`` (spin-up and slip), yaw drift 1-2 degrees; no NaN and no robot tipped over in 64 envs
-x 300 control steps of uniformly random wheel speeds on the roughest exposed terrain
-(``noise = 4``), axle height within 2 mm of terrain + wheel radius (``tests/test_formation.py``).
-Getting there needed a wheel armature (see ``WHEEL_ARMATURE``): float32 MJX tipped robots over
-where C MuJoCo did not. Throughput: ``benchmarks/mjx_throughput.py``.
+Each robot is a free chassis with two wheel spheres on hinge joints driven by velocity
+actuators, and two small frictionless caster spheres in front of and behind the axle; wheels and
+casters touch the heightfield. Units are metres and seconds; a control step is 0.05 s.
 
-Observation of robot i, in the arena frame, 8 numbers in metres (length scale 1 m, the arena's
-half width): ``(cos, sin)`` of its heading, the offset to the nearest obstacle centre, the offset
-to its own goal, the offset to the nearest other robot (4 ``Vec2`` blocks). Global state:
-``[positions (2n), headings (cos, sin) (2n), goals (2n), obstacle centres (2 n_obstacles),
-t / max_steps]`` (``Vec2`` blocks and one ``Invariant``). Actions: ``[n, 2]`` in ``[-1, 1]``,
-(left, right) wheel speed as a fraction of 6.28 rad/s.
-
-Decisions where the paper is silent:
-
-* Units are metres and seconds. The arena is the supplement's 2 m x 2 m lab (§5): the
-  heightfield spans ``[-1, 1]^2``, its two outermost rings of vertices are raised into a wall
-  ``wall_height`` (10 cm) high, so robots stay on the map. Observation offsets are in metres
-  (the length scale is 1 m = the arena's half width, so every number is O(1)).
-* Obstacles are columns of the heightfield (vertices within ``obstacle_radius`` of a centre are
-  raised to the wall height), so they cost no extra collision pairs. Keep-out zones are circles of
-  ``avoid_radius`` (0.15 m) about the obstacle centres; the supplement's 0.5 is for a Webots arena
-  of unstated size and would cover most of a 2 m lab.
-* Reward of robot i (eqs. 6-8): ``100 * (d_prev - d_now)`` with d in metres (so the reward is the
-  number of centimetres gained toward its goal) **minus** 0.35 on each step it ends inside the
-  keep-out zone of any obstacle (the supplement writes the 0.35 without a sign; it is applied as
-  a penalty, once per step however many zones overlap).
-* Goals: the places of a regular polygon (radius ``formation_radius``) with a uniform centre,
-  a uniform rotation and a random winding (clockwise or not, so that mirror images of a layout
-  are as likely as the layout); robot i takes corner i. Starts are uniform in a square centred on
-  the origin. Starts, goals and obstacles are each the first of several uniform candidates that
-  keeps its distances (to walls, obstacles, other robots); the rule uses distances only, so a
-  layout moved by any element of D4 is as likely as the original.
-* Terrain: 2-octave Perlin gradient noise on the heightfield vertices (lattices of 4 and 8 cells
-  across the arena: bumps 0.25-0.5 m wide), rescaled to heights in
-  ``[0, noise]`` **centimetres** (``params.noise`` is the peak height, 0 = exactly flat). With
-  ``params.terrain_seed < 0`` (default) a new terrain is drawn from the reset key every episode:
-  the *distribution* over terrains is then D4-symmetric (random gradient angles on a lattice
-  centred on the origin). A fixed map (``terrain_seed >= 0``, like the paper's one Webots world)
-  is what breaks the symmetry of the MDP; ``noise_sweeps`` offers both.
-* Batched per-episode terrain works: ``hfield_data`` is an array field of ``mjx.Model`` and the
-  heightfield collider reads it with static slices, so inside the env step (called under
-  ``vmap``) ``model.replace(hfield_data=hfield)`` makes only that field batched; the test
-  ``test_batched_terrain_is_per_env`` drives two envs with different terrains side by side and
-  checks each robot rides on its own terrain. The geometry (sizes, grid) is fixed by the model.
-* The heightfield is not transformed by the group: it is what breaks the symmetry. Even flat
-  ground is not exactly D4 symmetric in MJX: it splits every heightfield cell along the diagonal
-  ``y = x``, and which prisms report a wheel's contact (4 slots per pair) depends on where the
-  wheel sits on that grid. One step from the same state is therefore equivariant to float
-  precision (< 1e-4) under the elements that keep that diagonal (the half turn, the reflections
-  across ``y = +-x``) and within ~1e-3 rad of heading and ~0.1 mm of position under the other
-  four; walls and obstacle columns add their own triangulation asymmetry.
-* Risky states (supplement §5: robots "closer than 5 cm") count steps with two robots whose
-  bodies are less than 5 cm apart (centres closer than ``2 * 3.5 cm + 5 cm``): with chassis
-  collisions on, centres can never be 5 cm apart.
-* Physics (reported stable and verified here): ``timestep = 0.01``, implicitfast, Newton solver,
-  4 iterations, 8 line-search iterations, 5 substeps per control step (a control step is 0.05 s).
-  Contacts: each robot's 4 spheres meet the heightfield (4 contact slots each, condim 1 for the
-  casters, 3 for the wheels), chassis spheres meet each other; nothing else collides.
-* The episode ends only at the time limit (``max_steps``, default 200 = 10 s).
+Observation of robot i, in the arena frame, 8 numbers: ``(cos, sin)`` of its heading, the offset
+to the nearest obstacle centre, the offset to its own goal, the offset to the nearest other robot
+(4 ``Vec2`` blocks). Global state: ``[positions (2n), headings (cos, sin) (2n), goals (2n),
+obstacle centres (2 n_obstacles), t / max_steps]``. Actions: ``[n, 2]`` in ``[-1, 1]``, (left,
+right) wheel speed as a fraction of ``MAX_WHEEL_SPEED``. Reward (eqs. 6-8): centimetres gained
+toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an obstacle's keep-out zone.
 
 The env state keeps ``qpos``, ``qvel`` and the solver warm start (not the whole ``mjx.Data``);
 ``transform_state`` moves positions, orientations, velocities, goals and obstacles, and swaps the
-wheels under reflections (a mirrored left wheel is the right one).
+wheels under reflections (a mirrored left wheel is the right one). The heightfield is not moved:
+it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
+terrain, physics settings, risky states) are in ``docs/design.md`` §11.
 
 Requires the ``mjx`` extra (``pip install -e ".[mjx]"``); mujoco is imported when the env is made.
 """
@@ -87,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Box, Environment, register, stack_params
+from envs.core import Box, Environment, run_defaults, stack_params
 from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
 
 MJX_EXTRA_HINT = 'the formation env needs MuJoCo MJX: pip install -e ".[mjx]"'
@@ -98,16 +45,15 @@ AXLE_HALF = 0.0265
 BODY_RADIUS = 0.035
 MAX_WHEEL_SPEED = 6.28  # rad/s
 CHASSIS_MASS, WHEEL_MASS = 0.13, 0.015
-# Motors: velocity servos with gain MOTOR_KV (N m s/rad), torque limit MOTOR_TORQUE (N m; the
+# Motors: velocity servos with gain MOTOR_KV (N m s/rad) and torque limit MOTOR_TORQUE (N m; the
 # reaction on the chassis, twice the limit, stays below the restoring moment of the weight about a
-# caster, 0.16 kg * 9.81 * 0.025 m = 0.04 N m) and wheel armature WHEEL_ARMATURE (kg m^2, a geared
-# motor's rotor). The armature is what keeps MJX stable: without it (kv 0.005, no torque limit)
-# 60% of the robot-steps of 64 envs x 300 random-action steps on flat ground ended tipped over
-# (body up axis more than 25 degrees from vertical), 4-6% with the torque limit alone, while C MuJoCo on
-# the same model never tipped; float32 MJX with the bare 2.5e-6 kg m^2 wheel inertia is badly
-# conditioned. With the armature (or 10 solver iterations instead of 4): 0 of 256 robots tipped.
+# caster, 0.16 kg * 9.81 * 0.025 m = 0.04 N m); a wheel armature WHEEL_ARMATURE (kg m^2, a geared
+# motor's rotor) keeps float32 MJX from tipping robots over (docs/design.md §11).
 MOTOR_KV, MOTOR_TORQUE = 0.002, 0.01
 WHEEL_ARMATURE = 1e-4
+
+# where the parts of a robot's observation sit (``obs_layout``)
+OBS_HEADING, OBS_OBSTACLE, OBS_GOAL, OBS_ROBOT = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
 
 QPOS_PER_ROBOT = 9  # free joint (3 position + 4 quaternion), left wheel, right wheel
 QVEL_PER_ROBOT = 8  # free joint (3 linear world + 3 angular body), left wheel, right wheel
@@ -632,8 +578,19 @@ def transform_robot_qvel(v, rot):
 # ----------------------------------------------------------------------------------------------
 
 
-@register("formation", requires="mujoco")
-def make_formation(n_agents=4, n_obstacles=2, max_steps=200, noise=0.0, terrain_seed=None, group="d4") -> FormationChange:
+_F = FormationChange  # its field defaults are the options' defaults
+
+
+# MJX steps a few hundred control steps per second on a laptop CPU: a smaller default budget than
+# the kinematic tasks' (the command line still wins)
+@run_defaults(total_steps=48_000, seeds=2)
+def make_formation(
+    n_agents: int = _F.n_agents, n_obstacles: int = _F.n_obstacles, max_steps: int = _F.max_steps,
+    noise: float = _F.noise, terrain_seed: int | None = _F.terrain_seed, group: str = _F.group_name,
+) -> FormationChange:
+    """``env=formation`` (needs the mjx extra): ``noise`` is the peak terrain height in
+    centimetres (0 = flat); ``terrain_seed`` null draws a new terrain every episode (symmetric in
+    distribution), an int fixes one map; ``group`` d4 | c4 | c2 | trivial. A control step is 0.05 s."""
     return FormationChange(
         n_agents=int(n_agents), n_obstacles=int(n_obstacles), max_steps=int(max_steps), noise=float(noise),
         terrain_seed=None if terrain_seed is None else int(terrain_seed), group_name=group,

@@ -16,13 +16,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.formation import BODY_RADIUS, FormationChange
+from envs.core import AutoReset
+from envs.formation import BODY_RADIUS, OBS_GOAL, OBS_HEADING, FormationChange
+from envs.rollout import reset_envs
+from envs.rollout import rollout as rollout_envs
 
 
 def greedy_policy(key, obs):
     """Wheel speeds that turn each robot toward its goal and drive when roughly facing it."""
     del key
-    heading, goal = obs[:, 0:2], obs[:, 4:6]
+    heading, goal = obs[:, OBS_HEADING], obs[:, OBS_GOAL]
     cross = heading[:, 0] * goal[:, 1] - heading[:, 1] * goal[:, 0]
     dot = jnp.sum(heading * goal, axis=-1)
     err = jnp.arctan2(cross, dot)  # > 0: the goal is to the left
@@ -36,8 +39,8 @@ def random_policy(key, obs):
 
 
 def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_carry=None):
-    """One episode of ``steps`` control steps: the first state and per-step positions, headings
-    ``[steps + 1, n, 2]`` and rewards ``[steps, n]``.
+    """One episode of ``steps`` control steps (``envs.rollout.rollout`` on one env): the first
+    state and per-step positions, headings ``[steps + 1, n, 2]`` and rewards ``[steps, n]``.
 
     ``policy(key, obs) -> actions``, or with a ``policy_carry`` (a recurrent state)
     ``policy(carry, key, obs) -> (carry, actions)``."""
@@ -48,20 +51,21 @@ def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_ca
             return carry, stateless(k, obs)
 
         policy_carry = jnp.zeros(())
+
+    def one_env(carry, k, obs, starts):
+        carry, actions = policy(carry, k, obs[0])
+        return carry, actions[None], None
+
+    wrapped = AutoReset(env)
     k_reset, k_roll = jax.random.split(key)
-    obs, state = env.reset(k_reset, env_params)
-
-    def body(carry, k):
-        obs, state, pc = carry
-        k_pi, k_env = jax.random.split(k)
-        pc, actions = policy(pc, k_pi, obs)
-        obs, state, reward, *_ = env.step(k_env, state, actions, env_params)
-        return (obs, state, pc), (env.positions(state), env.headings(state), reward)
-
-    _, (pos, head, reward) = jax.lax.scan(body, (obs, state, policy_carry), jax.random.split(k_roll, steps))
-    pos = jnp.concatenate([env.positions(state)[None], pos])
-    head = jnp.concatenate([env.headings(state)[None], head])
-    return state, pos, head, reward
+    envs = reset_envs(wrapped, k_reset, env_params, 1)
+    *_, trace = rollout_envs(wrapped, env_params, one_env, envs, policy_carry, k_roll, steps, keep_states=True)
+    one = lambda tree: jax.tree_util.tree_map(lambda x: x[:, 0], tree)  # noqa: E731  [T, 1, ...] -> [T, ...]
+    states, reached = one(trace.env_state), one(trace.next_env_state)
+    last = jax.tree_util.tree_map(lambda x: x[-1], reached)
+    pos = jnp.concatenate([jax.vmap(env.positions)(states), env.positions(last)[None]])
+    head = jnp.concatenate([jax.vmap(env.headings)(states), env.headings(last)[None]])
+    return jax.tree_util.tree_map(lambda x: x[0], states), pos, head, trace.reward[:, 0]
 
 
 def render_episode(env: FormationChange, env_params, policy, key, path, steps: int | None = None,

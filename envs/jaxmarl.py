@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Discrete, Environment, register
+from envs.core import Discrete, Environment
 from pse_jax.symmetry import Group, Invariant, build_group, move_action_matrix
 
 
@@ -133,6 +133,10 @@ class JaxMARLAdapter(Environment):
         return self.observe(state).reshape(-1)
 
 
-@register("jaxmarl", requires="jaxmarl")
-def make_jaxmarl(scenario="MPE_simple_spread_v3", done_is_truncation=True) -> JaxMARLAdapter:
+def make_jaxmarl(
+    scenario: str = JaxMARLAdapter.scenario, done_is_truncation: bool = JaxMARLAdapter.done_is_truncation
+) -> JaxMARLAdapter:
+    """``env=jaxmarl`` (needs the bench extra): any JaxMARL MultiAgentEnv with homogeneous agents
+    and discrete actions; ``done_is_truncation``: JaxMARL's MPE episodes end only at the time
+    limit. The identity group unless one is declared in code."""
     return JaxMARLAdapter(scenario=scenario, done_is_truncation=bool(done_is_truncation))

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Box, Discrete, Environment, register, stack_params
+from envs.core import Box, Discrete, Environment, stack_params
 from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
 
 # stay, up, down, left, right (supplement §4.1)
@@ -411,19 +411,30 @@ def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, action
     )
 
 
-@register("cooperative_navigation")
+_N, _P = CooperativeNavigation, PredatorPrey  # their field defaults are the options' defaults
+
+
 def make_cooperative_navigation(
-    n_agents=3, n_landmarks=3, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4", actions="discrete"
+    n_agents: int = _N.n_agents, n_landmarks: int = _N.n_landmarks, max_steps: int = _N.max_steps,
+    noise: float = _N.noise, noise_mean: float | None = _N.noise_mean, noise_var: float | None = _N.noise_var,
+    group: str = _N.group_name, actions: str = "discrete",
 ) -> CooperativeNavigation:
+    """``env=cooperative_navigation``: ``noise`` is the intensity m, Gaussian noise of mean m and
+    variance m on each coordinate (``noise_mean`` / ``noise_var`` set one apart: a slope or only
+    roughness); ``group`` d4 | c4 | c2 | trivial; ``actions`` discrete (5 moves) or continuous (a
+    velocity in [-1, 1]^2)."""
     return CooperativeNavigation(
         n_landmarks=int(n_landmarks), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
     )
 
 
-@register("predator_prey")
 def make_predator_prey(
-    n_agents=3, n_obstacles=2, max_steps=25, noise=0.0, noise_mean=None, noise_var=None, group="d4", actions="discrete"
+    n_agents: int = _P.n_agents, n_obstacles: int = _P.n_obstacles, max_steps: int = _P.max_steps,
+    noise: float = _P.noise, noise_mean: float | None = _P.noise_mean, noise_var: float | None = _P.noise_var,
+    group: str = _P.group_name, actions: str = "discrete",
 ) -> PredatorPrey:
+    """``env=predator_prey``: learning predators chase a faster heuristic prey; the options are
+    cooperative navigation's."""
     return PredatorPrey(
         n_obstacles=int(n_obstacles), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
     )

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.core import Discrete, Environment, register, stack_params
+from envs.core import Discrete, Environment, stack_params
 from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, planar_group
 
 SLIP_MODES = ("drift", "uniform")
@@ -278,8 +278,16 @@ class WildlifeMonitoring(Environment):
         return state.replace(agents=move(state.agents), poacher=move(state.poacher))
 
 
-@register("wildlife")
-def make_wildlife(size=7, n_agents=3, max_steps=100, noise=0.0, slip="drift", group="c4") -> WildlifeMonitoring:
+_W = WildlifeMonitoring  # its field defaults are the options' defaults
+
+
+def make_wildlife(
+    size: int = _W.size, n_agents: int = _W.n_agents, max_steps: int = _W.max_steps, noise: float = _W.noise,
+    slip: str = _W.slip, group: str = _W.group_name,
+) -> WildlifeMonitoring:
+    """``env=wildlife``: ``noise`` is the slip level 0..9 (each move slips with probability
+    noise/10); ``slip`` drift (a fixed direction: breaks the symmetry) or uniform (symmetric in
+    distribution); ``group`` trivial | c2 | c4 | d4."""
     return WildlifeMonitoring(
         size=int(size), n_agents=int(n_agents), max_steps=int(max_steps), slip=slip, noise=float(noise), group_name=group
     )

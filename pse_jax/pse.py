@@ -64,6 +64,39 @@ def broadcast_group(group_size: int, x: jax.Array) -> jax.Array:
     return jnp.broadcast_to(x, (group_size,) + x.shape)
 
 
+# How ``augment`` moves each field of a batch: observations by ``L_g``, global states by the state
+# matrices, actions by ``K_g``, ``element`` becomes the index of the element that made the copy,
+# ``keep`` fields stay as they are (no group axis); any other field is invariant and is repeated.
+OBS, STATE, ACTION, ELEMENT, KEEP = "obs", "state", "action", "element", "keep"
+
+
+def augment(group: Group | None, batch, roles: dict):
+    """The batch (a ``NamedTuple``) moved by every element of ``group``: each field gains a
+    leading group axis ``[G, ...]`` (element 0 the identity), moved according to ``roles``
+    (field name -> ``OBS``, ``STATE``, ``ACTION``, ``ELEMENT`` or ``KEEP``; unnamed fields are
+    invariant and repeated). ``group=None``: no augmentation, only the leading axis ``[1, ...]``.
+    The one augmentation of PSE: MAPPO's minibatches and the off-policy replay records use it."""
+    G = 1 if group is None else group.size
+
+    def move(name, x):
+        role = roles.get(name)
+        if role == KEEP:
+            return x
+        if group is None:
+            return x[None]
+        if role == OBS:
+            return augment_obs(group, x)
+        if role == STATE:
+            return augment_state(group, x)
+        if role == ACTION:
+            return augment_actions(group, x)
+        if role == ELEMENT:
+            return jnp.broadcast_to(jnp.arange(G, dtype=x.dtype).reshape((G,) + (1,) * x.ndim), (G,) + x.shape)
+        return broadcast_group(G, x)
+
+    return type(batch)(**{name: move(name, x) for name, x in batch._asdict().items()})
+
+
 # ----------------------------------------------------------------------------------------------
 # Consistency losses
 # ----------------------------------------------------------------------------------------------

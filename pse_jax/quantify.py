@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import AutoReset, Environment
+from envs.rollout import random_policy, reset_envs, rollout
 from pse_jax.symmetry import Group
 
 
@@ -89,18 +90,13 @@ def mmd2_unbiased(x, y, bandwidth):
 def sample_states(env: Environment, params, key, num: int, horizon: int | None = None):
     """``num`` env states visited by the uniformly random policy (a random time of each rollout)."""
     wrapped = AutoReset(env)
-    horizon = horizon or getattr(env, "max_steps", 50)
+    horizon = horizon or env.max_steps
     k_reset, k_roll, k_pick = jax.random.split(key, 3)
-    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_reset, num), params)
-
-    def body(carry, _):
-        state, key = carry
-        key, k_a, k_s = jax.random.split(key, 3)
-        actions = env.action_space.sample(k_a, (num, env.n_agents))
-        _, state, *_ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(jax.random.split(k_s, num), state, actions, params)
-        return (state, key), state.env_state
-
-    _, states = jax.lax.scan(body, (state, k_roll), None, horizon)  # [T, num, ...]
+    envs = reset_envs(wrapped, k_reset, params, num)
+    policy = random_policy(env.action_space, num, env.n_agents)
+    # the states after steps 1..horizon (after any reset): drop the first state acted in
+    *_, steps = rollout(wrapped, params, policy, envs, None, k_roll, horizon + 1, keep_states=True)
+    states = jax.tree_util.tree_map(lambda x: x[1:], steps.env_state)  # [T, num, ...]
     pick = jax.random.randint(k_pick, (num,), 0, horizon)
     return jax.tree_util.tree_map(lambda x: x[pick, jnp.arange(num)], states)
 
@@ -372,11 +368,11 @@ def main(argv=None) -> int:
     import time
     from pathlib import Path
 
-    from pse_jax.cli import UsageError, compose, make_env, resolve
+    from pse_jax.experiment import UsageError, compose, make_env
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        conf = resolve(compose(argv, "quantify"))
+        conf = compose(argv, "quantify")
         env, _ = make_env(conf["env"])
         levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)
         if not levels:

@@ -13,28 +13,27 @@ import argparse
 import sys
 from pathlib import Path
 
-from pse_jax.cli import UsageError
+from pse_jax.experiment import UsageError
 
 
 def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, episode_seed: int = 0) -> Path:
     import jax
-    from omegaconf import OmegaConf
+    import yaml
 
-    from pse_jax.cli import resolve
+    from pse_jax.experiment import build, resume_config
     from pse_jax.runs import CONFIG_FILE, RunFolder
-    from pse_jax.train import build
 
     if not (run_dir / CONFIG_FILE).exists():
         raise UsageError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
-    conf = resolve(OmegaConf.load(run_dir / CONFIG_FILE))
-    if conf["env"]["name"] != "formation":
-        raise UsageError(f"only formation runs can be drawn; {run_dir} is a {conf['env']['name']} run")
-    env, env_params, alg_cfg, module = build(conf)
-    seeds = conf["seeds"]
+    saved = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
+    if saved["env"]["name"] != "formation":
+        raise UsageError(f"only formation runs can be drawn; {run_dir} is a {saved['env']['name']} run")
+    exp = build(resume_config(saved, []))
+    env, env_params, seeds = exp.env, exp.env_params, exp.run.seeds
     if not 0 <= seed_index < seeds:
         raise UsageError(f"seed index must be in [0, {seeds}), got {seed_index}")
-    learner = module.make_learner(alg_cfg, env, env_params)
-    keys = jax.random.split(jax.random.PRNGKey(conf["seed"]), seeds)
+    learner = exp.learner()
+    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
     folder = RunFolder(run_dir)
     step, state = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(jax.vmap(learner.init), keys))
     if state is None:

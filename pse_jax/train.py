@@ -15,71 +15,9 @@ import time
 import warnings
 from pathlib import Path
 
-from pse_jax.cli import UsageError, compose, make_env, resolve
+from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
 
-# ----------------------------------------------------------------------------------------------
-# Config
-# ----------------------------------------------------------------------------------------------
-
-
-def build(conf: dict):
-    """``(env, env_params, alg_config, run options)`` from a resolved config dict; raises UsageError."""
-    from pse_jax.pse import PSEConfig
-    from train import algorithm
-
-    alg_kw = dict(conf["alg"])
-    alg_name = alg_kw.pop("name")
-    total = conf["total_steps"]
-    if not isinstance(total, (int, float)) or total <= 0 or float(total) != int(total):
-        raise UsageError(f"total_steps must be a positive whole number of env steps, got {total!r}")
-    seeds = conf["seeds"]
-    if not isinstance(seeds, int) or seeds < 1:
-        raise UsageError(f"seeds must be a positive integer, got {seeds!r}")
-    if not isinstance(conf["log_every"], int) or conf["log_every"] < 1:
-        raise UsageError(f"log_every must be a positive integer, got {conf['log_every']!r}")
-    every = conf.get("checkpoint_every", 0)
-    if not isinstance(every, (int, float)) or isinstance(every, bool) or every < 0:
-        raise UsageError(f"checkpoint_every must be a number of seconds >= 0, got {every!r}")
-    env, env_params = make_env(conf["env"])
-    try:
-        config_cls, module = algorithm(alg_name)
-        fields = {f for f in config_cls.__dataclass_fields__}
-        unknown = sorted(set(alg_kw) - fields)
-        if unknown:
-            raise ValueError(f"alg {alg_name!r} has no option {', '.join(unknown)}")
-        alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
-        check_types(config_cls(), alg_kw, "alg")
-        pse_kw = dict(conf["pse"])
-        unknown = sorted(set(pse_kw) - set(PSEConfig.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"pse has no option {', '.join(unknown)}")
-        check_types(PSEConfig(), pse_kw, "pse")
-        alg_cfg = config_cls(total_steps=int(total), pse=PSEConfig(**pse_kw), **alg_kw)
-        env.group(alg_cfg.pse.group)  # builds and validates the group against the env's layout
-    except (ValueError, TypeError) as e:
-        raise UsageError(str(e)) from None
-    return env, env_params, alg_cfg, module
-
-
-def check_types(defaults, values: dict, where: str) -> None:
-    """Reject a value whose type does not match the default's (``alg.lr=x``)."""
-    for k, v in values.items():
-        d = getattr(defaults, k)
-        if isinstance(v, str) and "str" in str(type(defaults).__dataclass_fields__[k].type):
-            ok = True
-        elif isinstance(d, bool):
-            ok = isinstance(v, bool)
-        elif isinstance(d, int):
-            ok = isinstance(v, int) and not isinstance(v, bool)
-        elif isinstance(d, float):
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-        elif isinstance(d, tuple):
-            ok = isinstance(v, tuple) and all(isinstance(x, int) for x in v)
-        else:
-            ok = True
-        if not ok:
-            raise ValueError(f"{where}.{k} must be {type(d).__name__} like {d!r}, got {v!r}")
-
+RANDOM_BASELINE_SEED = 12345  # the random-policy yardstick in every summary: one fixed draw for all runs
 
 def default_run_dir(conf: dict) -> Path:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -99,7 +37,7 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
+def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     import jax
     import numpy as np
     from omegaconf import OmegaConf
@@ -107,21 +45,21 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
 
     from pse_jax.runs import CONFIG_FILE, CURVES_FILE, RunFolder, final_stats, plot_curves
     from pse_jax.sharding import can_shard, shard_seeds
-    from train.common import random_policy_metrics
+    from envs.rollout import random_policy_metrics
 
-    env, env_params, alg_cfg, module = build(conf)
-    if conf.get("compile_cache", False):
+    conf, env, env_params, alg_cfg = exp.conf, exp.env, exp.env_params, exp.alg
+    if exp.run.compile_cache:
         enable_compile_cache()
     folder = RunFolder(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(OmegaConf.create(conf), run_dir / CONFIG_FILE)
 
-    seeds, chunk = conf["seeds"], conf["log_every"]
+    seeds, chunk = exp.run.seeds, exp.run.log_every
     num_chunks = -(-alg_cfg.num_updates // chunk)
     total_updates = num_chunks * chunk
     steps_per_update = alg_cfg.steps_per_update
     pse_mode = alg_cfg.pse.mode
-    group = env.group(alg_cfg.pse.group)
+    group = exp.group
     print(
         f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) alg={conf['alg']['name']} "
         f"pse={pse_mode} group={group.size} elements | {seeds} seeds in one compiled call | "
@@ -131,8 +69,8 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
         flush=True,
     )
 
-    learner = module.make_learner(alg_cfg, env, env_params)
-    keys = jax.random.split(jax.random.PRNGKey(conf["seed"]), seeds)
+    learner = exp.learner()
+    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
     shard = jax.device_count() > 1 and can_shard(seeds)
     if shard:  # JAX's SPMD over the seed axis: the same jitted program, partitioned by its inputs
         keys = shard_seeds(keys)
@@ -170,7 +108,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
 
     random_metrics = {
         k: float(v)
-        for k, v in jax.jit(lambda k: random_policy_metrics(env, env_params, k))(jax.random.PRNGKey(12345)).items()
+        for k, v in jax.jit(lambda k: random_policy_metrics(env, env_params, k))(jax.random.PRNGKey(RANDOM_BASELINE_SEED)).items()
     }
     t0 = time.time()
     compiled = step_chunk.lower(state).compile()
@@ -179,7 +117,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     start_update = int(np.asarray(state.update)[0])
     metric_names = ["episode_return", env.task_metric, "episode_length"] if env.task_metric else ["episode_return"]
     bar = tqdm(
-        total=total_updates, initial=start_update, unit="upd", disable=not conf.get("progress", True),
+        total=total_updates, initial=start_update, unit="upd", disable=not exp.run.progress,
         file=sys.stderr, dynamic_ncols=True,
     )
     train_time, steps_done = 0.0, 0
@@ -198,7 +136,7 @@ def run(conf: dict, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             rows = _rows(metrics, seeds, chunk)
             folder.append_metrics(rows)
             done = int(np.asarray(state.update)[0])
-            if done >= total_updates or time.time() - last_save >= conf.get("checkpoint_every", 0):
+            if done >= total_updates or time.time() - last_save >= exp.run.checkpoint_every:
                 folder.save_checkpoint(manager, done, state, conf)
                 saved, last_save = done, time.time()
             steps_done += seeds * chunk * steps_per_update
@@ -331,34 +269,27 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     run_dir = None
     try:
+        if "--cfg" in argv:  # print the composed config (every option and its default) and stop
+            import yaml
+
+            print(yaml.safe_dump(compose([a for a in argv if a not in ("--cfg", "job")]), sort_keys=False), end="")
+            return 0
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
-            from omegaconf import OmegaConf
+            import yaml
 
             run_dir = Path(resume)
             saved = run_dir / "config.yaml"
             if not saved.exists():
                 raise UsageError(f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)")
-            conf = resolve(OmegaConf.load(saved))
-            for a in argv:  # a resumed run keeps its config; only the budget may grow
-                key, _, value = a.partition("=")
-                if key == "total_steps":
-                    try:
-                        conf["total_steps"] = float(value)
-                    except ValueError:
-                        raise UsageError(f"total_steps must be a positive whole number of env steps, got {value!r}") from None
-                elif key not in ("resume", "progress"):
-                    raise UsageError(f"{key} cannot change on resume (the run keeps its saved config)")
-                elif key == "progress":
-                    conf["progress"] = value.lower() in ("1", "true", "yes")
-            run(conf, run_dir, resuming=True)
+            exp = build(resume_config(yaml.safe_load(saved.read_text()), argv))
+            run(exp, run_dir, resuming=True)
         else:
-            conf = resolve(compose(argv, "config"))
-            run_dir = Path(conf["out"]) if conf.get("out") else default_run_dir(conf)
-            build(conf)  # validate before touching the file system
+            exp = build(compose(argv))  # validated before the file system is touched
+            run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
             if (run_dir / "metrics.csv").exists():
                 raise UsageError(f"run folder {run_dir} already holds a run: pick another out= or resume={run_dir}")
-            run(conf, run_dir, resuming=False)
+            run(exp, run_dir, resuming=False)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

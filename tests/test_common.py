@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from envs.core import AutoReset, AutoResetState, EpisodeStats
+from envs.rollout import episode_metrics, random_policy_metrics
 from envs.wildlife import WildlifeMonitoring, WildlifeState
 from pse_jax.nets import Actor, Critic
-from train.common import ValueNorm, episode_metrics, gae, random_policy_metrics
+from train.common import ValueNorm, gae
 
 # ----------------------------------------------------------------------------------------------
 # GAE

@@ -10,13 +10,14 @@ from jax.scipy.stats import norm
 
 from envs import core
 from envs.discretised import Discretised, action_grid
+from envs.rollout import random_policy_metrics
 from pse_jax import pse as P
 from pse_jax.pse import PSEConfig
 from pse_jax.symmetry import GroupError
-from train.common import random_policy_metrics
+from train import make_train
 from train.maddpg import MADDPGConfig
 from train.maddpg import make_learner as maddpg_learner
-from train.mappo import MAPPOConfig, make_train
+from train.mappo import MAPPOConfig
 from train.mappo import make_learner as mappo_learner
 from train.policies import distribution
 from train.qmix import QMIXConfig

@@ -344,13 +344,14 @@ def test_registry_kwargs_and_bad_input():
         core.make("formation", n_agents=0)
     with pytest.raises(GroupError, match="unknown group"):
         core.make("formation", group="c3")
-    import yaml
+    from pse_jax.experiment import compose
 
-    conf = yaml.safe_load((ROOT / "pse_jax/conf/env/formation.yaml").read_text())
-    cfg = dict(conf["env"])  # a global package: the env's options, and its own default budget
+    conf = compose(["env=formation"])  # the env's options, and its own default budget
+    cfg = dict(conf["env"])
     cfg.pop("name")
     assert isinstance(core.make("formation", **cfg), FormationChange)
     assert conf["total_steps"] < 200_000 and conf["seeds"] >= 1
+    assert compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000  # the command line wins
     labels = [label for label, _, _ in core.make("formation").noise_sweeps([0.0, 2.0])]
     assert len(labels) == 2
 

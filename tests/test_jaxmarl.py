@@ -57,7 +57,8 @@ def test_episode_ends_at_the_time_limit_as_truncation(env):
 @needs_jaxmarl
 def test_mappo_trains_through_the_adapter(env):
     from pse_jax.pse import PSEConfig
-    from train.mappo import MAPPOConfig, make_train
+    from train import make_train
+    from train.mappo import MAPPOConfig
 
     cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=50, update_epochs=1, num_minibatches=1,
                       hidden=(16, 16), pse=PSEConfig(mode="none"))

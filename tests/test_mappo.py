@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from envs import core
+from envs.rollout import random_policy_metrics
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder
-from train.common import random_policy_metrics
-from train.mappo import MAPPOConfig, make_learner, make_train
+from train import make_train
+from train.mappo import MAPPOConfig, make_learner
 
 SMALL = dict(num_envs=4, rollout_len=20, update_epochs=2, num_minibatches=2, hidden=(32, 32))
 

@@ -14,9 +14,10 @@ from hypothesis import strategies as st
 
 from envs import core
 from envs.mpe import CooperativeNavigation, NavState, PredatorPrey, PreyState, make_params
+from envs.rollout import random_policy_metrics
 from pse_jax.pse import PSEConfig
-from train.common import random_policy_metrics
-from train.mappo import MAPPOConfig, make_train
+from train import make_train
+from train.mappo import MAPPOConfig
 
 STAY, UP, DOWN, LEFT, RIGHT = range(5)  # MPE_MOVES order
 TASKS = ["cooperative_navigation", "predator_prey"]

@@ -10,20 +10,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from envs import core
+from envs.rollout import random_policy_metrics
 from pse_jax import pse as P
 from pse_jax.nets import MonotonicMixer
 from pse_jax.pse import PSEConfig
-from train import replay
-from train.common import gumbel_softmax, random_policy_metrics
+from train import make_train, replay
+from train.common import gumbel_softmax
 from train.maddpg import MADDPGConfig
-from train.maddpg import make_learner as maddpg_learner
-from train.maddpg import make_train as maddpg_train
 from train.maddpg import make_algorithm as maddpg_algorithm
+from train.maddpg import make_learner as maddpg_learner
 from train.offpolicy import OffPolicyConfig, episode_end, sample_weights, target_update
 from train.qmix import QMIXConfig, td_targets
 from train.qmix import make_algorithm as qmix_algorithm
 from train.qmix import make_learner as qmix_learner
-from train.qmix import make_train as qmix_train
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +121,7 @@ def test_q_consistency_is_zero_for_an_equivariant_q_and_positive_otherwise(wildl
 def _steps(env, T, E, key):
     """A real rollout record of ``T`` random steps in ``E`` envs."""
     from envs.core import AutoReset
-    from train.rollout import reset_envs, rollout
+    from envs.rollout import reset_envs, rollout
 
     wrapped = AutoReset(env)
     params = env.default_params()
@@ -246,14 +245,14 @@ def _learns(train_fn, cfg, env, metric, key=0):
 
 def test_qmix_learns_wildlife_on_a_tiny_budget(wildlife):
     """Capture rate clearly above the random policy's within 15k steps (PSE on)."""
-    got, rand = _learns(qmix_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture")
+    got, rand = _learns(make_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture")
     assert got > rand + 0.2, (got, rand)
 
 
 @pytest.mark.slow
 def test_maddpg_learns_wildlife(wildlife):
     """MADDPG is slow to start on wildlife (capture dips below random first): 120k steps."""
-    got, rand = _learns(maddpg_train, MADDPGConfig(total_steps=120_000), wildlife, "capture")
+    got, rand = _learns(make_train, MADDPGConfig(total_steps=120_000), wildlife, "capture")
     assert got > rand + 0.1, (got, rand)
 
 
@@ -261,9 +260,9 @@ def test_maddpg_learns_wildlife(wildlife):
 def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
     """Return clearly above the random policy's within 16k (QMIX) or 30k (MADDPG) steps, PSE on."""
     if alg == "qmix":
-        got, rand = _learns(qmix_train, QMIXConfig(total_steps=16_000, eps_anneal=0.5), navigation, "episode_return")
+        got, rand = _learns(make_train, QMIXConfig(total_steps=16_000, eps_anneal=0.5), navigation, "episode_return")
     else:
-        got, rand = _learns(maddpg_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return")
+        got, rand = _learns(make_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return")
     assert got > rand + 10.0, (got, rand)
 
 

@@ -49,6 +49,39 @@ def obs_batch(env):
 # ----------------------------------------------------------------------------------------------
 
 
+def test_augment_moves_each_field_by_its_role(env, G, obs_batch):
+    """``pse.augment``: observations by ``L_g``, states by the state matrices, actions by
+    ``K_g``, the element index filled in, ``keep`` fields untouched, the rest repeated."""
+    from typing import NamedTuple
+
+    class Batch(NamedTuple):
+        obs: jax.Array
+        gstate: jax.Array
+        action: jax.Array
+        element: jax.Array
+        reward: jax.Array
+        extra: jax.Array
+
+    obs, states = obs_batch
+    B = obs.shape[0]
+    batch = Batch(
+        obs=obs, gstate=jax.vmap(env.global_state)(states), action=jnp.arange(B * env.n_agents).reshape(B, -1) % 5,
+        element=jnp.zeros((B,), jnp.int32), reward=jnp.linspace(0, 1, B), extra=jnp.ones((3, B)),
+    )
+    roles = {"obs": pse.OBS, "gstate": pse.STATE, "action": pse.ACTION, "element": pse.ELEMENT, "extra": pse.KEEP}
+    aug = pse.augment(G, batch, roles)
+    for g in range(G.size):
+        np.testing.assert_allclose(aug.obs[g], obs @ np.asarray(G.obs[g]).T, atol=1e-6)
+        np.testing.assert_allclose(aug.gstate[g], batch.gstate @ np.asarray(G.state[g]).T, atol=1e-6)
+        np.testing.assert_array_equal(aug.action[g], np.asarray(G.action_perm[g])[np.asarray(batch.action)])
+        np.testing.assert_array_equal(aug.element[g], np.full((B,), g))
+        np.testing.assert_array_equal(aug.reward[g], batch.reward)
+    assert aug.extra.shape == (3, B) and aug.element.dtype == jnp.int32
+    none = pse.augment(None, batch, roles)
+    assert none.obs.shape == (1,) + obs.shape and none.extra.shape == (3, B)
+    np.testing.assert_array_equal(none.element[0], batch.element)
+
+
 def test_augment_obs_matches_loop(env, G, obs_batch):
     obs, _ = obs_batch
     B, N, d = obs.shape

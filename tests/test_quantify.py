@@ -532,7 +532,8 @@ def test_element_weights_adaptive_and_fixed():
 
 
 def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
-    from train.mappo import MAPPOConfig, make_train
+    from train import make_train
+    from train.mappo import MAPPOConfig
 
     env = core.make("wildlife", group="d4")
     names = env.group().names

@@ -103,7 +103,7 @@ def test_registry():
     with pytest.raises(ValueError, match=r"env 'wildlife'.*bogus"):
         core.make("wildlife", bogus=1)
     with pytest.raises(ValueError, match="registered twice"):
-        core.register("wildlife")(lambda: None)
+        core.register("wildlife", lambda: None)
 
 
 def test_bad_inputs():

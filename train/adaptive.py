@@ -26,6 +26,14 @@ def initial(group: Group) -> tuple[jax.Array, jax.Array]:
     return jnp.ones((group.size,)), jnp.zeros((group.size, 4))
 
 
+def at_start(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params):
+    """``(trust [G], breaking [G, 4])`` of a learner's initial state: measured on random-policy
+    states for ``pse.weight=adaptive``, else ``initial``."""
+    if pcfg.adaptive:
+        return measure(env, group, pcfg, gamma, key, env_params)
+    return initial(group)
+
+
 def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params, states=None, actions=None):
     """``(trust [G], breaking [G, 4])``, ``breaking`` holding ``(eps, delta, mmd2, mmd2_se)`` of each
     element; random-policy states when ``states`` is ``None``."""

@@ -1,12 +1,10 @@
-"""Pieces every algorithm shares: GAE, value normalisation, episode metrics, a random baseline."""
+"""Pieces every algorithm shares: the rollout budget, GAE, value normalisation, Gumbel-softmax."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-from envs.core import AutoReset, Environment
 
 
 class RolloutBudget:
@@ -84,50 +82,6 @@ class ValueNorm:
         return jnp.where(self.debias > 0, x * std + mean, x)
 
 
-def episode_metrics(info, metric_names) -> dict:
-    """Means over the episodes that finished in a rollout (``nan`` when none did).
-
-    ``info["done"] [T, E]`` and ``info["episode"]`` (``EpisodeStats`` of ``AutoReset``).
-    """
-    done = info["done"].astype(jnp.float32)
-    count = done.sum()
-    ep = info["episode"]
-
-    def mean(x):
-        return jnp.where(count > 0, (x * done).sum() / jnp.maximum(count, 1.0), jnp.nan)
-
-    out = {
-        "episode_return": mean(ep.episode_return),
-        "episode_length": mean(ep.episode_length.astype(jnp.float32)),
-        "episodes": count,
-    }
-    for k in metric_names:
-        out[k] = mean(ep.metrics[k])
-    return out
-
-
-def random_policy_metrics(env: Environment, env_params, key, num_envs: int = 64, num_steps: int | None = None):
-    """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
-    every summary reports."""
-    space = env.action_space
-    wrapped = AutoReset(env)
-    num_steps = num_steps or 4 * getattr(env, "max_steps", 100)
-    k_reset, key = jax.random.split(key)
-    obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), env_params)
-
-    def body(carry, _):
-        state, key = carry
-        key, k_a, k_s = jax.random.split(key, 3)
-        actions = space.sample(k_a, (num_envs, env.n_agents))
-        _, state, _, _, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_s, num_envs), state, actions, env_params
-        )
-        return (state, key), {"done": info["done"], "episode": info["episode"]}
-
-    _, infos = jax.lax.scan(body, (state, key), None, num_steps)
-    return episode_metrics(infos, env.metric_names)
-
-
 def gumbel_softmax(key, logits, temperature: float = 1.0, hard: bool = True):
     """A differentiable sample of a categorical (Jang et al. 2017) as a vector over the last axis.
 
@@ -140,12 +94,3 @@ def gumbel_softmax(key, logits, temperature: float = 1.0, hard: bool = True):
         return soft
     one_hot = jax.nn.one_hot(jnp.argmax(soft, axis=-1), logits.shape[-1], dtype=soft.dtype)
     return soft + jax.lax.stop_gradient(one_hot - soft)
-
-
-def scan_updates(learner, num_updates: int):
-    """``train(key) -> (state, metrics[num_updates])``: a whole run as one ``lax.scan``."""
-
-    def train(key):
-        return jax.lax.scan(lambda state, _: learner.update(state), learner.init(key), None, num_updates)
-
-    return train

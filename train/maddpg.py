@@ -17,14 +17,14 @@ terms are added with the scheduled weight: supplement eq. 10 on the critic,
 ``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are averaged over the group and flow into
 both sides. ``pse=da``: the copies only. The actor term is off by default: the actor's gradient
 through a straight-through sample of the critic is weak, so under Adam's normalised steps even a
-small consistency gradient dominates it and the actor stops learning (wildlife, 200k steps:
-capture 0.667 ± 0.092 with the term at the critic's weight, 4 seeds; 0.773 ± 0.125 at 0.1 and
-0.863 ± 0.008 at 0, 2 seeds; 0.937 with the copies alone).
+small consistency gradient dominates it and the actor stops learning (docs/design.md §12).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +33,8 @@ import optax
 from envs.core import Discrete, Environment
 from pse_jax import pse as P
 from pse_jax.nets import ActionCritic, Actor
-from train.common import gumbel_softmax, scan_updates
+from pse_jax.symmetry import Group
+from train.common import gumbel_softmax
 from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
 
 
@@ -60,45 +61,101 @@ class MADDPGConfig(OffPolicyConfig):
             raise ValueError("need gumbel_temperature > 0 and explore_std, actor_reg, actor_consistency >= 0")
 
 
+class MADDPGModel(NamedTuple):
+    """The static parts the MADDPG loss applies: actor, critic, group and action sizes."""
+
+    actor: Actor
+    critic: ActionCritic
+    group: Group
+    n_agents: int
+    n_actions: int  # logits (discrete) or action dimensions
+    discrete: bool
+
+
+def actor_out(model: MADDPGModel, params, obs):
+    """Actor outputs (logits, or pre-``tanh`` means) ``[..., N, A]`` of ``obs [..., N, d]``."""
+    flat = obs.reshape(1, -1, obs.shape[-1])
+    _, out = model.actor.apply(params, jnp.zeros((flat.shape[1], 1)), flat, jnp.zeros(flat.shape[:2], bool))
+    return out.reshape(obs.shape[:-1] + (model.n_actions,))
+
+
+def act_vector(model: MADDPGModel, cfg: MADDPGConfig, key, out):
+    """Differentiable actions from actor outputs: straight-through Gumbel one-hots or ``tanh``."""
+    return gumbel_softmax(key, out, cfg.gumbel_temperature) if model.discrete else jnp.tanh(out)
+
+
+def q_values(model: MADDPGModel, params, gstate, joint):
+    """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``, ``joint [..., N, A]`` -> ``[..., N]``."""
+    n, A = model.n_agents, model.n_actions
+    lead = joint.shape[:-2]
+    per_agent = lambda x: jnp.broadcast_to(x[..., None, :], lead + (n, x.shape[-1]))  # noqa: E731
+    return model.critic.apply(
+        params, per_agent(gstate), per_agent(joint.reshape(lead + (n * A,))),
+        jnp.broadcast_to(jnp.eye(n, dtype=jnp.float32), lead + (n, n)),
+    )
+
+
+def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, cfg: MADDPGConfig):
+    """Critic TD loss plus actor loss on a replay sample ``batch`` (``Transition`` s ``[B, 1,
+    ...]``), each sample weighted by its element's ``share [G]``; for ``pse=pse`` the critic's
+    ``Q`` consistency and (``actor_consistency``) the actor's, weighted by ``weight [G]``.
+    Returns ``(loss, stats)``."""
+    group, n, A, discrete = model.group, model.n_agents, model.n_actions, model.discrete
+    pi = functools.partial(actor_out, model)
+    q_of = functools.partial(q_values, model)
+    b = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
+    w = sample_weights(share, b.element)[:, None]  # [B, 1]
+    a = jax.nn.one_hot(b.action, A) if discrete else b.action  # [B, N, A]
+    k_next, k_pi = jax.random.split(key)
+    next_a = act_vector(model, cfg, k_next, pi(target["actor"], b.next_obs))
+    end = episode_end(cfg, b).astype(jnp.float32)[:, None]
+    y = b.reward + cfg.gamma * (1.0 - end) * q_of(target["critic"], b.next_gstate, next_a)
+    q = q_of(params["critic"], b.gstate, a)
+    critic_loss = (w * jnp.square(q - jax.lax.stop_gradient(y))).mean()
+    # actor: agent i's action from the current policy, the others' from the buffer
+    out = pi(params["actor"], b.obs)
+    own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
+    joint = jnp.where(own, act_vector(model, cfg, k_pi, out)[:, None], a[:, None])  # [B, i, N, A]
+    q_pi = jax.vmap(lambda j: q_of(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
+    q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [B, N]
+    actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
+    if cfg.pse.mode == "pse":
+        q_g = q_of(params["critic"], P.augment_state(group, b.gstate), P.transform(group.action, a))
+        out_g = pi(params["actor"], P.augment_obs(group, b.obs))
+        if discrete:
+            pi_gap = lambda wt: P.policy_consistency(group, out, out_g, wt)  # noqa: E731
+        else:
+            pi_gap = lambda wt: P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g), wt)  # noqa: E731
+        cons_q, cons_pi = P.q_consistency(q, q_g), pi_gap(None)
+        weighted = P.q_consistency(q, q_g, weight) + cfg.actor_consistency * pi_gap(weight)
+    else:
+        cons_q = cons_pi = weighted = jnp.zeros(())
+    consistency = cons_q + cfg.actor_consistency * cons_pi
+    stats = {
+        "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
+        "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
+    }
+    return critic_loss + actor_loss + weighted, stats
+
+
 def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
-    pcfg = cfg.pse
-    group = env.group(pcfg.group)
+    group = env.group(cfg.pse.group)
     discrete = isinstance(env.action_space, Discrete)
     n, E = env.n_agents, cfg.num_envs
     A = env.action_space.n if discrete else env.action_space.shape[-1]
-    actor = Actor(A, cfg.hidden)
-    critic = ActionCritic(cfg.hidden)
-    ids = jnp.eye(n, dtype=jnp.float32)
-
-    def pi(params, obs):
-        """Actor outputs (logits, or pre-``tanh`` means) ``[..., N, A]`` of ``obs [..., N, d]``."""
-        flat = obs.reshape(1, -1, obs.shape[-1])
-        _, out = actor.apply(params, jnp.zeros((flat.shape[1], 1)), flat, jnp.zeros(flat.shape[:2], bool))
-        return out.reshape(obs.shape[:-1] + (A,))
-
-    def act_vector(key, out):
-        """Differentiable actions from actor outputs: straight-through Gumbel one-hots or ``tanh``."""
-        return gumbel_softmax(key, out, cfg.gumbel_temperature) if discrete else jnp.tanh(out)
-
-    def q_values(params, gstate, joint):
-        """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``, ``joint [..., N, A]`` -> ``[..., N]``."""
-        lead = joint.shape[:-2]
-        per_agent = lambda x: jnp.broadcast_to(x[..., None, :], lead + (n, x.shape[-1]))  # noqa: E731
-        return critic.apply(
-            params, per_agent(gstate), per_agent(joint.reshape(lead + (n * A,))), jnp.broadcast_to(ids, lead + (n, n))
-        )
+    model = MADDPGModel(Actor(A, cfg.hidden), ActionCritic(cfg.hidden), group, n, A, discrete)
 
     def init_params(key):
         k_a, k_c = jax.random.split(key)
         obs = jnp.zeros((1, n, env.obs_dim))
         return {
-            "actor": actor.init(k_a, jnp.zeros((n, 1)), obs, jnp.zeros((1, n), bool)),
-            "critic": critic.init(k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))),
+            "actor": model.actor.init(k_a, jnp.zeros((n, 1)), obs, jnp.zeros((1, n), bool)),
+            "critic": model.critic.init(k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))),
         }
 
     def policy(params, progress):
         def act(carry, key, obs, starts):
-            out = pi(params["actor"], obs)
+            out = actor_out(model, params["actor"], obs)
             if discrete:
                 action = jax.random.categorical(key, out).astype(jnp.int32)
             else:
@@ -108,41 +165,6 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
 
         return act
 
-    def loss(params, target, batch, key, weight, share):
-        b = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
-        w = sample_weights(share, b.element)[:, None]  # [B, 1]
-        a = jax.nn.one_hot(b.action, A) if discrete else b.action  # [B, N, A]
-        k_next, k_pi = jax.random.split(key)
-        next_a = act_vector(k_next, pi(target["actor"], b.next_obs))
-        end = episode_end(cfg, b).astype(jnp.float32)[:, None]
-        y = b.reward + cfg.gamma * (1.0 - end) * q_values(target["critic"], b.next_gstate, next_a)
-        q = q_values(params["critic"], b.gstate, a)
-        critic_loss = (w * jnp.square(q - jax.lax.stop_gradient(y))).mean()
-        # actor: agent i's action from the current policy, the others' from the buffer
-        out = pi(params["actor"], b.obs)
-        own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
-        joint = jnp.where(own, act_vector(k_pi, out)[:, None], a[:, None])  # [B, i, N, A]
-        q_pi = jax.vmap(lambda j: q_values(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
-        q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [B, N]
-        actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
-        if pcfg.mode == "pse":
-            q_g = q_values(params["critic"], P.augment_state(group, b.gstate), P.transform(group.action, a))
-            out_g = pi(params["actor"], P.augment_obs(group, b.obs))
-            if discrete:
-                pi_gap = lambda wt: P.policy_consistency(group, out, out_g, wt)  # noqa: E731
-            else:
-                pi_gap = lambda wt: P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g), wt)  # noqa: E731
-            cons_q, cons_pi = P.q_consistency(q, q_g), pi_gap(None)
-            weighted = P.q_consistency(q, q_g, weight) + cfg.actor_consistency * pi_gap(weight)
-        else:
-            cons_q = cons_pi = weighted = jnp.zeros(())
-        consistency = cons_q + cfg.actor_consistency * cons_pi
-        stats = {
-            "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
-            "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
-        }
-        return critic_loss + actor_loss + weighted, stats
-
     part = lambda name: optax.chain(  # noqa: E731
         optax.clip_by_global_norm(cfg.max_grad_norm),
         optax.adam(cfg.actor_lr if name == "actor" else cfg.lr, eps=cfg.adam_eps),
@@ -151,9 +173,10 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
         {"actor": part("actor"), "critic": part("critic")},
         lambda params: {k: jax.tree_util.tree_map(lambda _: k, v) for k, v in params.items()},
     )
+
     def greedy(params):
         def act(carry, obs):
-            out = pi(params["actor"], obs)
+            out = actor_out(model, params["actor"], obs)
             return carry, jnp.argmax(out, -1) if discrete else jnp.tanh(out)
 
         return jnp.zeros(()), act
@@ -163,7 +186,7 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
         init_carry=lambda: jnp.zeros(()),
         greedy=greedy,
         policy=policy,
-        loss=loss,
+        loss=functools.partial(maddpg_loss, model=model, cfg=cfg),
         seq_len=1,
         discrete=discrete,
         optimizer=optimizer,
@@ -172,8 +195,3 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
 
 def make_learner(cfg: MADDPGConfig, env: Environment, env_params=None):
     return make_offpolicy_learner(cfg, env, env_params, make_algorithm(cfg, env))
-
-
-def make_train(cfg: MADDPGConfig, env: Environment, env_params=None):
-    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
-    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

@@ -1,10 +1,8 @@
 """MAPPO with parameter sharing and a centralised critic, with PSE fused into the update.
 
-``make_learner(cfg, env)`` gives ``init(key) -> LearnerState`` and ``update(state) ->
-(state, metrics)``: one rollout of ``num_envs x rollout_len`` steps, GAE, and
+``make_learner(cfg, env)`` gives a ``train.learner.Learner``: ``init(key) -> LearnerState`` and
+``update(state) -> (state, metrics)``, one rollout of ``num_envs x rollout_len`` steps, GAE, and
 ``update_epochs x num_minibatches`` gradient steps, all one jittable function.
-``make_train(cfg, env)`` composes them into ``train(key)``, the whole run as one ``lax.scan``;
-seeds are a ``vmap`` axis of either.
 
 PSE (``cfg.pse``). Every minibatch holds whole real samples; with ``da`` or ``pse`` it is
 augmented inside the update by every group element with one ``einsum`` (observations, global
@@ -42,12 +40,14 @@ from flax import struct
 from flax.training.train_state import TrainState
 
 from envs.core import AutoReset, Environment
+from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
 from pse_jax.nets import Actor, Critic
-from train.common import RolloutBudget, ValueNorm, episode_metrics, gae, scan_updates
-from train.policies import distribution
+from pse_jax.symmetry import Group
 from train import adaptive
-from train.rollout import EnvCarry, reset_envs, rollout
+from train.common import RolloutBudget, ValueNorm, gae
+from train.learner import Learner
+from train.policies import Distribution, distribution
 
 
 def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> jax.Array:
@@ -65,6 +65,29 @@ def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> 
             raise ValueError(f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}")
         return jnp.exp(logp - behaviour_logp)
     return jnp.exp(logp - behaviour_logp[:1])
+
+
+class PPOBatch(NamedTuple):
+    """Real samples of one update as sequences of ``L`` steps (``L = 1`` feed-forward),
+    ``B = T / L * E * N`` sequences (every agent's own); ``S`` behaviour streams."""
+
+    obs: jax.Array  # [L, B, d_obs]
+    gstate: jax.Array  # [L, B, d_s]
+    agent: jax.Array  # [L, B, N] one-hot agent id
+    action: jax.Array  # [L, B] int or [L, B, d_act] (continuous: the unclipped sample)
+    logp: jax.Array  # [S, L, B] behaviour log-probs (see ``ppo_ratio``)
+    adv: jax.Array  # [L, B]
+    ret: jax.Array  # [L, B] value targets (not normalised)
+    start: jax.Array  # [L, B] an episode starts at this step
+    hidden: jax.Array  # [S, B, h] recurrent state at each sequence start
+
+    # the axis of the B sequences in each field (minibatches are drawn along it)
+    SEQ_AXIS = {"logp": 2, "hidden": 1}
+
+
+# how PSE moves a minibatch (``pse.augment``): the behaviour log-probs and recurrent states keep
+# their own stream axis; advantages, targets, ids and starts are invariant
+PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +129,68 @@ class MAPPOConfig(RolloutBudget):
         return self.chunk_len if self.recurrent else 1
 
 
+class PPOModel(NamedTuple):
+    """The static parts ``ppo_loss`` applies: the networks, the action distribution, the env's
+    group and whether it augments each minibatch (``pse=da|pse`` with more than one element)."""
+
+    actor: Actor
+    critic: Critic
+    dist: Distribution
+    group: Group
+    augments: bool
+    n_agents: int
+
+
+def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, weight, share, model: PPOModel, cfg: MAPPOConfig):
+    """The MAPPO loss of one minibatch of real samples, augmented here to ``[G, L, B, ...]``
+    (``pse.augment``): the clipped surrogate with eq. 5's ratio (``ppo_ratio``), the entropy
+    bonus, the Huber value loss on normalised targets and, for ``pse=pse``, the policy and value
+    consistency terms. ``weight [G]``: each element's consistency weight; ``share [G]``: the
+    weight of each element's images in the surrogate and value loss (the real samples' is
+    ``share[0]``). Returns ``(loss, stats)``."""
+    pcfg, group, dist, n = cfg.pse, model.group, model.dist, model.n_agents
+    G = group.size if model.augments else 1
+    aug = P.augment(group if model.augments else None, mb, PPO_ROLES)
+    obs, gstate, action, adv = aug.obs, aug.gstate, aug.action, aug.adv
+    target = vnorm.normalize(aug.ret)
+    L, B = obs.shape[1], obs.shape[2]
+    _, logits = model.actor.apply(
+        params["actor"],
+        mb.hidden.reshape(G * B, -1) if mb.hidden.shape[0] == G else jnp.tile(mb.hidden[0], (G, 1)),
+        jnp.moveaxis(obs, 0, 1).reshape(L, G * B, -1),
+        jnp.tile(mb.start, (1, G)),
+    )
+    logits = jnp.moveaxis(logits.reshape(L, G, B, dist.size), 1, 0)  # [G, L, B, A]
+    log_std = params.get("log_std")
+    logp = dist.log_prob(logits, log_std, action)
+    ratio = ppo_ratio(logp, mb.logp, pcfg.transformed_ratio)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    # weight of each element's samples: the real ones 1, element g's images share[g]
+    w_g = share[:G] / share[:G].sum()
+    per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
+    pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    entropy = dist.entropy(logits, log_std).mean()
+    v = model.critic.apply(params["critic"], gstate, jnp.broadcast_to(mb.agent, gstate.shape[:-1] + (n,)))
+    v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
+    if pcfg.mode == "pse":
+        cons_pi = dist.consistency(group, logits[0], logits, log_std)
+        cons_v = P.value_consistency(v[0], v)
+        cons_loss = dist.consistency(group, logits[0], logits, log_std, weight) + pcfg.value_weight * (
+            P.value_consistency(v[0], v, weight)
+        )
+    else:
+        cons_pi = cons_v = cons_loss = jnp.zeros(())
+    consistency = cons_pi + pcfg.value_weight * cons_v
+    total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + cons_loss
+    stats = {
+        "pg_loss": pg, "value_loss": v_loss, "entropy": entropy,
+        "consistency": consistency, "policy_consistency": cons_pi, "value_consistency": cons_v,
+        "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
+        "clip_frac": (jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
+    }
+    return total, stats
+
+
 @struct.dataclass
 class LearnerState:
     train: TrainState  # params {"actor", "critic"} and the optimiser
@@ -117,14 +202,6 @@ class LearnerState:
     env_params: Any
     trust: jax.Array  # [G] adaptive PSE: measured trust per group element in [0, 1] (1 otherwise)
     breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
-
-
-class Learner(NamedTuple):
-    init: Callable
-    update: Callable
-    cfg: MAPPOConfig
-    env: Environment
-    greedy: Callable  # greedy(state) -> (carry, act): act(carry, obs[N, d]) -> (carry, env actions)
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
@@ -143,6 +220,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     critic = Critic(cfg.hidden, cfg.activation, cfg.feature_norm)
     ids = jnp.eye(n, dtype=jnp.float32)
     E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
+    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n)
 
     def values(params, gstate):
         """``[..., N]`` normalised values of global states ``[..., d_s]`` for every agent."""
@@ -166,10 +244,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if not dist.discrete:  # state-independent log-std of the Gaussian policy
             params["log_std"] = jnp.full((n_act,), cfg.init_log_std, jnp.float32)
         train = TrainState.create(apply_fn=None, params=params, tx=tx)
-        if pcfg.adaptive:  # measured at the start on random-policy states
-            trust, breaking = adaptive.measure(env, group, pcfg, cfg.gamma, k_measure, env_params)
-        else:
-            trust, breaking = adaptive.initial(group)
+        trust, breaking = adaptive.at_start(env, group, pcfg, cfg.gamma, k_measure, env_params)
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),
@@ -206,55 +281,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return policy
 
     # ------------------------------------------------------------------ loss
-    def loss_fn(params, vnorm: ValueNorm, mb, weight, share):
-        """``mb``: real samples ``[L, B, ...]`` (sequences of ``L`` steps), augmented here;
-        ``weight [G]`` consistency weight and ``share [G]`` augmented-sample weight per element."""
-        obs, gstate, action = mb["obs"], mb["gstate"], mb["action"]
-        if G > 1:
-            obs = P.augment_obs(group, obs)  # [G, L, B, d]
-            gstate = P.augment_state(group, gstate)
-            action = P.augment_actions(group, action)
-        else:
-            obs, gstate, action = obs[None], gstate[None], action[None]
-        adv = P.broadcast_group(G, mb["adv"])
-        target = P.broadcast_group(G, vnorm.normalize(mb["ret"]))
-        B = obs.shape[2]
-        _, logits = actor.apply(
-            params["actor"],
-            mb["hidden"].reshape(G * B, -1) if mb["hidden"].shape[0] == G else jnp.tile(mb["hidden"][0], (G, 1)),
-            jnp.moveaxis(obs, 0, 1).reshape(L, G * B, -1),
-            jnp.tile(mb["start"], (1, G)),
-        )
-        logits = jnp.moveaxis(logits.reshape(L, G, B, n_act), 1, 0)  # [G, L, B, A]
-        log_std = params.get("log_std")
-        logp = dist.log_prob(logits, log_std, action)
-        ratio = ppo_ratio(logp, mb["logp"], pcfg.transformed_ratio)
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        # weight of each element's samples: the real ones 1, element g's images share[g]
-        w_g = share[:G] / share[:G].sum()
-        per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
-        pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
-        entropy = dist.entropy(logits, log_std).mean()
-        v = critic.apply(params["critic"], gstate, jnp.broadcast_to(mb["agent"], gstate.shape[:-1] + (n,)))
-        v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
-        if pcfg.mode == "pse":
-            cons_pi = dist.consistency(group, logits[0], logits, log_std)
-            cons_v = P.value_consistency(v[0], v)
-            cons_loss = dist.consistency(group, logits[0], logits, log_std, weight) + pcfg.value_weight * (
-                P.value_consistency(v[0], v, weight)
-            )
-        else:
-            cons_pi = cons_v = cons_loss = jnp.zeros(())
-        consistency = cons_pi + pcfg.value_weight * cons_v
-        total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + cons_loss
-        stats = {
-            "pg_loss": pg, "value_loss": v_loss, "entropy": entropy,
-            "consistency": consistency, "policy_consistency": cons_pi, "value_consistency": cons_v,
-            "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
-            "clip_frac": (jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
-        }
-        return total, stats
-
     # ------------------------------------------------------------------ update
     def to_sequences(x, lead=0):
         """``[..., T, E, N, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E*N, ...]``."""
@@ -277,18 +303,17 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         )
         vnorm = ls.value_norm.update(ret) if cfg.value_norm else ls.value_norm
         agents = lambda x: jnp.broadcast_to(x[..., None], x.shape + (n,))  # noqa: E731  [T,E] -> [T,E,N]
-        data = {
-            "obs": to_sequences(traj.obs),
-            "gstate": to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
-            "agent": to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
-            "action": to_sequences(traj.extra["action"]),  # continuous: the unclipped sample
-            "logp": to_sequences(jnp.moveaxis(traj.extra["logp"], 1, 0), lead=1),  # [S, L, B]
-            "adv": to_sequences(adv),
-            "ret": to_sequences(ret),
-            "start": to_sequences(agents(traj.start)),
-            # recurrent state at each chunk start: [S, B, h]
-            "hidden": to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
-        }
+        data = PPOBatch(
+            obs=to_sequences(traj.obs),
+            gstate=to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
+            agent=to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
+            action=to_sequences(traj.extra["action"]),
+            logp=to_sequences(jnp.moveaxis(traj.extra["logp"], 1, 0), lead=1),
+            adv=to_sequences(adv),
+            ret=to_sequences(ret),
+            start=to_sequences(agents(traj.start)),
+            hidden=to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
+        )
         num_seqs = T // L * E * n
         mb_size = num_seqs // cfg.num_minibatches
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
@@ -301,8 +326,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
-        seq_axis = {k: (2 if k in ("logp",) else 1) for k in data}
-        seq_axis["hidden"] = 1
 
         def epoch(carry, _):
             train, key = carry
@@ -314,10 +337,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
                 return jnp.moveaxis(x, ax, 0)
 
-            mbs = {k: split(v, seq_axis[k]) for k, v in data.items()}
+            mbs = PPOBatch(**{k: split(v, PPOBatch.SEQ_AXIS.get(k, 1)) for k, v in data._asdict().items()})
 
             def minibatch(train, mb):
-                grads, stats = jax.grad(loss_fn, has_aux=True)(train.params, vnorm, mb, weight, share)
+                grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, weight, share, model, cfg)
                 stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                 return train.apply_gradients(grads=grads), stats
 
@@ -346,8 +369,3 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return actor.initial_hidden((n,)), act
 
     return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy)
-
-
-def make_train(cfg: MAPPOConfig, env: Environment, env_params=None):
-    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
-    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

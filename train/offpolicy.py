@@ -20,10 +20,11 @@ import optax
 from flax import struct
 
 from envs.core import AutoReset, Environment
+from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
 from train import adaptive, replay
-from train.common import RolloutBudget, episode_metrics
-from train.rollout import EnvCarry, reset_envs, rollout
+from train.common import RolloutBudget
+from train.learner import Learner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +58,7 @@ class Algorithm(NamedTuple):
     """What is specific to an off-policy algorithm.
 
     ``init_params(key) -> params``; ``init_carry() -> carry`` of the rollout policy;
-    ``policy(params, progress) -> rollout policy`` (see ``train.rollout``), exploring according
+    ``policy(params, progress) -> rollout policy`` (see ``envs.rollout``), exploring according
     to training ``progress`` in [0, 1] and returning ``extra`` metrics (means are logged);
     ``loss(params, target_params, batch, key, weight, share) -> (loss, stats)`` on a sample of
     ``Transition`` s ``[B, seq_len, ...]``, with ``weight [G]`` the consistency weight and
@@ -94,23 +95,13 @@ class OffPolicyState:
     breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
 
 
-class Learner(NamedTuple):
-    init: Callable
-    update: Callable
-    cfg: Any
-    env: Environment
-    buffer: Any  # the flashbax buffer (its functions)
-    greedy: Callable  # greedy(state) -> (carry, act) for one env, from a single seed's state
-
-
 def episode_end(cfg: OffPolicyConfig, batch):
     """Where a TD target stops bootstrapping: at true ends; at the time limit only when asked.
 
     By default a time limit bootstraps (``bootstrap_truncated``), the infinite-horizon
     convention MAPPO's GAE uses too. Every env's global state carries the normalised time, so a
     finite-horizon reading — nothing follows the last step — is defensible as well
-    (``bootstrap_truncated=false``); it did worse: QMIX on cooperative navigation, one seed,
-    200k steps, returned -81.0 (0.48 landmarks covered) against -65.1 (0.94) bootstrapping.
+    (``bootstrap_truncated=false``); it did worse in our runs (docs/design.md §12).
     """
     return batch.terminated if cfg.bootstrap_truncated else batch.done
 
@@ -147,10 +138,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     def init(key) -> OffPolicyState:
         k_params, k_env, k_measure, key = jax.random.split(key, 4)
         params = alg.init_params(k_params)
-        if pcfg.adaptive:  # measured at the start on random-policy states
-            trust, breaking = adaptive.measure(env, group, pcfg, cfg.gamma, k_measure, env_params)
-        else:
-            trust, breaking = adaptive.initial(group)
+        trust, breaking = adaptive.at_start(env, group, pcfg, cfg.gamma, k_measure, env_params)
         return OffPolicyState(
             params=params,
             target_params=params,
@@ -225,6 +213,4 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
 
-    return Learner(
-        init=init, update=update, cfg=cfg, env=env, buffer=buffer, greedy=lambda ls: alg.greedy(ls.params)
-    )
+    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=lambda ls: alg.greedy(ls.params))

@@ -12,10 +12,9 @@ Replay (our choice where pymarl stores whole episodes): the buffer keeps each en
 steps; a sample is ``seq_len`` consecutive steps, the GRU starts from zero at the sequence start,
 is reset at episode starts inside it, and the first ``burn_in`` steps only warm the state up and
 are left out of the loss (R2D2's zero-state with burn-in). This needs no padding when episodes
-end early (a wildlife capture) and keeps every step usable. The sequences must be long: with
-``seq_len=20`` the GRU only ever trains on states at most 20 steps from zero while acting on
-100-step histories, and greedy wildlife capture collapsed (0.04–0.25 after epsilon annealed,
-against 1.0 with ``seq_len=60``, one seed, 200k steps).
+end early (a wildlife capture) and keeps every step usable. The sequences must be long: the GRU
+acts on 100-step histories, and one trained only on states a few steps from zero does not
+generalise to them (docs/design.md §12).
 
 PSE: ``pse=da`` adds each rollout's transformed copies to the buffer (same capacity);
 ``pse=pse`` adds as well the consistency term of supplement eq. 10 on ``Q_tot``,
@@ -29,6 +28,8 @@ at 0.2 steps, supplement §6).
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +39,7 @@ from envs.core import Box, Discrete, Environment
 from envs.discretised import Discretised
 from pse_jax import pse as P
 from pse_jax.nets import MonotonicMixer, RecurrentQ
-from train.common import scan_updates
+from pse_jax.symmetry import Group
 from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
 
 
@@ -80,6 +81,67 @@ def td_targets(reward, end, next_q_tot, gamma: float):
     return reward + gamma * (1.0 - end.astype(reward.dtype)) * jax.lax.stop_gradient(next_q_tot)
 
 
+class QMIXModel(NamedTuple):
+    """The static parts ``qmix_loss`` applies: the agent network, the mixer and the group."""
+
+    qnet: RecurrentQ
+    mixer: MonotonicMixer
+    group: Group
+    n_agents: int
+    n_actions: int
+
+
+def agent_q(model: QMIXModel, params, obs, start, next_obs=None):
+    """``q [L, B, N, A]`` (and ``q_next``) of time-major sequences ``obs [L, B, N, d]``; the GRU
+    starts from zero and is reset where ``start [L, B]``."""
+    n, L, B = model.n_agents, obs.shape[0], obs.shape[1]
+    flat = lambda x: None if x is None else x.reshape(L, B * n, -1)  # noqa: E731
+    resets = jnp.broadcast_to(start[..., None], (L, B, n)).reshape(L, B * n)
+    h0 = jnp.zeros((B * n, model.qnet.gru_features), jnp.float32)
+    _, q, q_next = model.qnet.apply(params, h0, flat(obs), resets, flat(next_obs))
+    unflat = lambda x: None if x is None else x.reshape(L, B, n, model.n_actions)  # noqa: E731
+    return unflat(q), unflat(q_next)
+
+
+def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: QMIXConfig):
+    """TD loss of a replay sample ``batch`` (``Transition`` s ``[B, seq_len, ...]``) after the
+    burn-in, each sequence weighted by its element's ``share [G]``, plus for ``pse=pse`` the
+    ``Q_tot`` consistency of every non-identity element weighted by ``weight [G]``.
+    Returns ``(loss, stats)``."""
+    group, mixer = model.group, model.mixer
+    b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
+    w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
+    q, q_next = agent_q(model, params["agent"], b.obs, b.start, b.next_obs)
+    _, tq_next = agent_q(model, target["agent"], b.obs, b.start, b.next_obs)
+    take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
+    q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
+    a_star = jnp.argmax(q_next if cfg.double_q else tq_next, axis=-1)
+    next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
+    y = td_targets(b.reward.mean(-1), episode_end(cfg, b), next_q_tot, cfg.gamma)
+    mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
+    td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
+    if cfg.pse.mode == "pse" and group.size > 1:
+        rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
+        obs_g = rest(P.augment_obs(group, b.obs))  # [G-1, L, B, N, d]
+        G1 = obs_g.shape[0]
+        q_g, _ = agent_q(
+            model, params["agent"],
+            jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * obs_g.shape[2]) + obs_g.shape[3:]),
+            jnp.tile(b.start, (1, G1)),
+        )
+        q_g = jnp.moveaxis(q_g.reshape((cfg.seq_len, G1, -1) + q_g.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
+        a_g = rest(P.augment_discrete_actions(group, b.action))
+        q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
+        # per element over the burn-in mask; the identity's term is zero (as in pse.element_mean)
+        gap = mask * jnp.square(q_tot_g - q_tot[None]) / mask.mean()  # [G-1, L, B]
+        gap = jnp.concatenate([jnp.zeros_like(gap[:1]), gap])
+        consistency, weighted = P.element_mean(gap), P.element_mean(gap, weight)
+    else:
+        consistency = weighted = jnp.zeros(())
+    stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
+    return td + weighted, stats
+
+
 def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
     if not isinstance(env.action_space, Discrete):
         raise ValueError("QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised")
@@ -111,47 +173,6 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
         return act
 
-    def agent_q(params, obs, start, next_obs=None):
-        """``q [L, B, N, A]`` (and ``q_next``) of time-major sequences ``obs [L, B, N, d]``."""
-        L, B = obs.shape[:2]
-        flat = lambda x: None if x is None else x.reshape(L, B * n, -1)  # noqa: E731
-        resets = jnp.broadcast_to(start[..., None], (L, B, n)).reshape(L, B * n)
-        _, q, q_next = qnet.apply(params, h0(B * n), flat(obs), resets, flat(next_obs))
-        unflat = lambda x: None if x is None else x.reshape(L, B, n, n_act)  # noqa: E731
-        return unflat(q), unflat(q_next)
-
-    def loss(params, target, batch, key, weight, share):
-        b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
-        w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
-        q, q_next = agent_q(params["agent"], b.obs, b.start, b.next_obs)
-        _, tq_next = agent_q(target["agent"], b.obs, b.start, b.next_obs)
-        take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
-        q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
-        a_star = jnp.argmax(q_next if cfg.double_q else tq_next, axis=-1)
-        next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
-        y = td_targets(b.reward.mean(-1), episode_end(cfg, b), next_q_tot, cfg.gamma)
-        mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
-        td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
-        if pcfg.mode == "pse" and group.size > 1:
-            rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
-            obs_g = rest(P.augment_obs(group, b.obs))  # [G-1, L, B, N, d]
-            G1 = obs_g.shape[0]
-            q_g, _ = agent_q(
-                params["agent"], jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * obs_g.shape[2]) + obs_g.shape[3:]),
-                jnp.tile(b.start, (1, G1)),
-            )
-            q_g = jnp.moveaxis(q_g.reshape((cfg.seq_len, G1, -1) + q_g.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
-            a_g = rest(P.augment_discrete_actions(group, b.action))
-            q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
-            # per element over the burn-in mask; the identity's term is zero (as in pse.element_mean)
-            gap = mask * jnp.square(q_tot_g - q_tot[None]) / mask.mean()  # [G-1, L, B]
-            gap = jnp.concatenate([jnp.zeros_like(gap[:1]), gap])
-            consistency, weighted = P.element_mean(gap), P.element_mean(gap, weight)
-        else:
-            consistency = weighted = jnp.zeros(())
-        stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
-        return td + weighted, stats
-
     def greedy(params):
         def act(hidden, obs):
             hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
@@ -165,7 +186,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         init_carry=lambda: h0(E * n),
         greedy=greedy,
         policy=policy,
-        loss=loss,
+        loss=functools.partial(qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act), cfg=cfg),
         seq_len=cfg.seq_len,
         discrete=True,
     )
@@ -176,8 +197,3 @@ def make_learner(cfg: QMIXConfig, env: Environment, env_params=None):
     if isinstance(env.action_space, Box):
         env = Discretised(env, cfg.action_step)
     return make_offpolicy_learner(cfg, env, env_params, make_algorithm(cfg, env))
-
-
-def make_train(cfg: QMIXConfig, env: Environment, env_params=None):
-    """One jittable ``train(key) -> (state, metrics[num_updates])``; vmap it over seeds."""
-    return scan_updates(make_learner(cfg, env, env_params), cfg.num_updates)

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from pse_jax import pse as P
 from pse_jax.symmetry import Group
-from train.rollout import Step
+from envs.rollout import Step
 
 
 class Transition(NamedTuple):
@@ -45,17 +45,16 @@ def transitions(steps: Step) -> Transition:
     )
 
 
+# how PSE moves a replay record (``pse.augment``)
+TRANSITION_ROLES = {
+    "obs": P.OBS, "next_obs": P.OBS, "gstate": P.STATE, "next_gstate": P.STATE, "action": P.ACTION,
+    "element": P.ELEMENT,
+}
+
+
 def augment(group: Group, tr: Transition) -> Transition:
     """``[G, ...]``: the record moved by every group element (actions by ``K_g``)."""
-    action = P.augment_actions(group, tr.action)
-    G = group.size
-    return Transition(
-        obs=P.augment_obs(group, tr.obs), action=action, reward=P.broadcast_group(G, tr.reward),
-        terminated=P.broadcast_group(G, tr.terminated), done=P.broadcast_group(G, tr.done), start=P.broadcast_group(G, tr.start),
-        next_obs=P.augment_obs(group, tr.next_obs), gstate=P.augment_state(group, tr.gstate),
-        next_gstate=P.augment_state(group, tr.next_gstate),
-        element=jnp.broadcast_to(jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * tr.element.ndim), (G,) + tr.element.shape),
-    )
+    return P.augment(group, tr, TRANSITION_ROLES)
 
 
 def example(env, discrete: bool) -> Transition:

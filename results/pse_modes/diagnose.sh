@@ -8,6 +8,9 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-python}
 root=runs/pse_modes
+keep_root=results/pse_modes/runs
+# shellcheck source=../cell.sh
+source results/cell.sh
 variant=${VARIANT:-fade0}
 case $variant in
   fade0) extra="pse.fade=0" ;;
@@ -17,21 +20,11 @@ esac
 task=${TASK:-wildlife}
 for level in ${LEVELS:-6 9}; do
   if [ "$task" = navigation ]; then
-    dir=$root/navigation-d4-noise$level-adaptive-$variant
-    env_args="env=cooperative_navigation env.noise=$level"
-  else
-    dir=$root/wildlife-d4-drift$level-adaptive-$variant
-    env_args="env=wildlife env.group=d4 env.noise=$level total_steps=100000"
-  fi
-  keep=results/pse_modes/runs/$(basename "$dir")
-  [ -f "$keep/summary.json" ] && continue
-  echo "== $(basename "$dir") ($(date +%H:%M:%S))"
-  if [ -d "$dir/checkpoints" ]; then
-    $PY -m pse_jax.train resume="$dir" progress=false
-  else
-    rm -rf "$dir"
     # shellcheck disable=SC2086
-    $PY -m pse_jax.train $env_args pse=pse pse.weight=adaptive $extra seeds=8 seed=0 out="$dir" progress=false
+    cell "navigation-d4-noise$level-adaptive-$variant" env=cooperative_navigation env.noise=$level pse=pse pse.weight=adaptive $extra
+  else
+    # shellcheck disable=SC2086
+    cell "wildlife-d4-drift$level-adaptive-$variant" env=wildlife env.group=d4 env.noise=$level total_steps=100000 \
+      pse=pse pse.weight=adaptive $extra
   fi
-  mkdir -p "$keep" && cp "$dir/config.yaml" "$dir/summary.json" "$dir/metrics.csv" "$keep/"
 done

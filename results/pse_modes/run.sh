@@ -8,22 +8,10 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-python}
 root=runs/pse_modes
+keep_root=results/pse_modes/runs
 mkdir -p "$root"
-
-cell() {
-  local name=$1; shift
-  local dir=$root/$name keep=results/pse_modes/runs/$name
-  if [ -f "$keep/summary.json" ]; then return; fi
-  echo "== $name ($(date +%H:%M:%S))"
-  if [ -d "$dir/checkpoints" ] && [ -f "$dir/config.yaml" ]; then
-    $PY -m pse_jax.train resume="$dir" progress=false
-  else
-    rm -rf "$dir"
-    $PY -m pse_jax.train "$@" seeds=8 seed=0 out="$dir" progress=false
-  fi
-  # the small files of a finished cell are kept with the results (checkpoints stay in runs/)
-  mkdir -p "$keep" && cp "$dir/config.yaml" "$dir/summary.json" "$dir/metrics.csv" "$keep/"
-}
+# shellcheck source=../cell.sh
+source results/cell.sh
 
 declare -A MODE=(
   [none]="pse=none"

@@ -1,4 +1,5 @@
-"""The one rollout every algorithm uses: ``T`` steps of ``E`` auto-resetting envs under a policy.
+"""The one rollout: ``T`` steps of ``E`` auto-resetting envs under a policy. The learners, the
+random-policy baseline, quantify's state sampler and the renderer all call it.
 
 A policy is a pure function ``policy(carry, key, obs[E, N, d], starts[E]) -> (carry, actions,
 extra)``: ``carry`` is whatever it threads through time (a GRU state, nothing), ``extra`` any
@@ -12,6 +13,7 @@ from __future__ import annotations
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 from envs.core import AutoReset
@@ -39,6 +41,7 @@ class Step(NamedTuple):
     extra: Any  # what the policy returned beside the actions
     info: Any  # {"done", "episode"} for episode_metrics
     env_state: Any  # the env states acted in (keep_states=True), else None
+    next_env_state: Any  # the env states reached, before any reset (keep_states=True), else None
 
 
 def reset_envs(wrapped: AutoReset, key: jax.Array, env_params, num_envs: int) -> EnvCarry:
@@ -73,8 +76,51 @@ def rollout(
             next_gstate=info["final_global_state"], extra=extra,
             info={"done": info["done"], "episode": info["episode"]},
             env_state=envs.state.env_state if keep_states else None,
+            next_env_state=info["final_state"] if keep_states else None,
         )
         return (EnvCarry(state=state, obs=obs, starts=info["done"]), carry, key), step
 
     (envs, carry, key), steps = jax.lax.scan(body, (envs, carry, key), None, num_steps)
     return envs, carry, key, steps
+
+
+def random_policy(space, num_envs: int, n_agents: int) -> Callable:
+    """The uniformly random policy over ``space`` as a rollout policy (no carry, no extra)."""
+
+    def policy(carry, key, obs, starts):
+        return carry, space.sample(key, (num_envs, n_agents)), None
+
+    return policy
+
+
+def episode_metrics(info, metric_names) -> dict:
+    """Means over the episodes that finished in a rollout (``nan`` when none did).
+
+    ``info["done"] [T, E]`` and ``info["episode"]`` (``EpisodeStats`` of ``AutoReset``).
+    """
+    done = info["done"].astype(jnp.float32)
+    count = done.sum()
+    ep = info["episode"]
+
+    def mean(x):
+        return jnp.where(count > 0, (x * done).sum() / jnp.maximum(count, 1.0), jnp.nan)
+
+    out = {
+        "episode_return": mean(ep.episode_return),
+        "episode_length": mean(ep.episode_length.astype(jnp.float32)),
+        "episodes": count,
+    }
+    for k in metric_names:
+        out[k] = mean(ep.metrics[k])
+    return out
+
+
+def random_policy_metrics(env, env_params, key, num_envs: int = 64, num_steps: int | None = None):
+    """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
+    every summary reports."""
+    wrapped = AutoReset(env)
+    k_reset, key = jax.random.split(key)
+    envs = reset_envs(wrapped, k_reset, env_params, num_envs)
+    policy = random_policy(env.action_space, num_envs, env.n_agents)
+    *_, steps = rollout(wrapped, env_params, policy, envs, None, key, num_steps or 4 * env.max_steps)
+    return episode_metrics(steps.info, env.metric_names)

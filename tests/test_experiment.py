@@ -1,0 +1,67 @@
+"""Config composition (``pse_jax.experiment``): the dataclasses are the one source of defaults,
+every field can be overridden and is type-checked, and a resumed run keeps its saved config."""
+
+import dataclasses
+
+import pytest
+
+from pse_jax.experiment import RunConfig, UsageError, build, compose, options, resume_config
+from pse_jax.pse import PSEConfig
+from train import ALGORITHMS, algorithm
+
+
+def _defaults(cls, exclude=("total_steps", "pse")):
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in exclude:
+            v = getattr(cls(), f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+@pytest.mark.parametrize("alg", sorted(ALGORITHMS))
+def test_composed_defaults_are_the_dataclasses(alg):
+    conf = compose([f"alg={alg}"])
+    config_cls, _ = algorithm(alg)
+    assert conf["alg"] == {"name": alg, **_defaults(config_cls)}
+    assert conf["pse"] == _defaults(PSEConfig, ())
+    run = {k: v for k, v in conf.items() if k not in ("env", "alg", "pse")}
+    assert run == _defaults(RunConfig, ())
+
+
+def test_every_field_can_be_overridden_and_reaches_the_config():
+    exp = build(compose([
+        "env=cooperative_navigation", "env.actions=continuous", "alg.init_log_std=-1.5", "pse.group=c4",
+        "alg.hidden=[32]", "total_steps=1e4", "seeds=3",
+    ]))
+    assert exp.alg.init_log_std == -1.5 and exp.alg.pse.group == "c4" and exp.group.size == 4
+    assert exp.alg.hidden == (32,) and exp.alg.total_steps == 10_000 and exp.run.seeds == 3
+
+
+def test_an_env_moves_the_run_defaults_and_the_command_line_wins():
+    assert compose(["env=wildlife"])["total_steps"] == RunConfig.total_steps
+    assert "formation" in options("env")
+    formation = compose(["env=formation"])
+    assert formation["total_steps"] < RunConfig.total_steps
+    assert compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000
+
+
+def test_cfg_prints_the_composed_config(capsys):
+    import yaml
+
+    from pse_jax.train import main
+
+    assert main(["--cfg", "alg=qmix", "env.noise=2"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed == compose(["alg=qmix", "env.noise=2"]) and printed["alg"]["seq_len"] == 60
+
+
+def test_resume_keeps_the_saved_config_and_lets_only_the_budget_grow():
+    saved = compose(["env=wildlife", "env.noise=3", "alg.hidden=[16,16]", "pse.weight=adaptive", "out=runs/x"])
+    assert resume_config(saved, []) == saved
+    grown = resume_config(saved, ["total_steps=400000", "progress=false"])
+    assert grown["total_steps"] == 400_000 and grown["progress"] is False and grown["env"] == saved["env"]
+    with pytest.raises(UsageError, match="alg.lr cannot change on resume"):
+        resume_config(saved, ["alg.lr=0.1"])
+    with pytest.raises(UsageError, match="env.noise cannot change on resume"):
+        resume_config(saved, ["env.noise=5"])
