@@ -48,7 +48,7 @@ class Bench:
     def __init__(self, env_name: str, alg: str, mode: str, overrides: dict):
         env = make(env_name)
         config_cls, module = algorithm(alg)
-        self.cfg = config_cls(pse=PSEConfig(mode=mode), **overrides)
+        self.cfg = config_cls(pse=PSEConfig(mode=mode, weight=0.1), **overrides)  # fixed-weight PSE
         self.env, self.alg, self.mode = env_name, alg, mode
         learner = module.make_learner(self.cfg, env)
         state = jax.jit(learner.init)(jax.random.PRNGKey(0))

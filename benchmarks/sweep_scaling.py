@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     print_machine(info)
 
     env = core.make("wildlife")
-    cfg = MAPPOConfig(total_steps=opt["total_steps"], pse=PSEConfig(mode=args.mode), **SMALL)
+    cfg = MAPPOConfig(total_steps=opt["total_steps"], pse=PSEConfig(mode=args.mode, weight=0.1), **SMALL)
     print(f"mode: {'quick' if args.quick else 'full'}; wildlife, MAPPO pse={args.mode}, {cfg.num_updates} updates x "
           f"{cfg.steps_per_update} env steps per run; median of {opt['repeats']} interleaved rounds; "
           f"compile not counted", flush=True)

@@ -61,9 +61,10 @@ QUICK = dict(envs=(SCALING_ENV,), modes=("none", "pse", "pse-transformed"), grou
 
 
 def pse_config(mode: str, group) -> PSEConfig:
-    """``none``, ``da``, ``pse`` or ``pse-transformed`` (the ratio ablation)."""
+    """``none``, ``da``, ``pse`` or ``pse-transformed`` (the ratio ablation); ``pse`` at the
+    supplement's fixed weight, so that an update is timed without the adaptive measurement."""
     base, _, ratio = mode.partition("-")
-    return PSEConfig(mode=base, group=group, ratio=ratio or "behaviour")
+    return PSEConfig(mode=base, group=group, ratio=ratio or "behaviour", weight=0.1)
 
 
 def rate(x: float) -> str:

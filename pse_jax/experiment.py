@@ -298,6 +298,8 @@ def build(conf: dict) -> Experiment:
         env, env_params = make_env(conf["env"])
         alg_kw = dict(conf["alg"])
         config_cls, module = algorithm(alg_kw.pop("name"))
+        if conf["pse"]["mode"] != "pse" and conf["pse"]["weight"] == "adaptive":
+            raise ValueError(f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}")
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
         env.group(alg.pse.group)  # builds and validates the group against the env's layout

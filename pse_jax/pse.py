@@ -192,22 +192,24 @@ class PSEConfig:
     sample was drawn from ``K_g pi_old(.|o)``, so this is its importance weight; ``transformed``
     is the ablation ``pi(K_g a | L_g o) / pi_old(K_g a | L_g o)``, numerator and denominator
     both on the transformed sample (supplement section 2 calls this "not the correct value").
-    ``group``: the env's group by name (``None``: the env's default). ``weight``: the
-    consistency weight — a number, annealed to ``weight_end`` by ``schedule`` — or
-    ``"adaptive"``: every group element gets its own trust from its measured breaking (see
-    ``adaptive_trust`` and ``element_weights``), used for its consistency term and for the share
-    of its augmented samples. ``value_weight``: relative weight of the value-invariance term.
+    ``group``: the env's group by name (``None``: the env's default). ``weight``:
+    ``"adaptive"`` (the default, for ``pse``): every group element gets its own trust from its
+    measured breaking (see ``adaptive_trust`` and ``element_weights``), used for its consistency
+    term and for the share of its augmented samples; or a number, the supplement's fixed
+    consistency weight (0.1 there), annealed to ``weight_end`` by ``schedule``. The default was
+    chosen by measurement (docs/design.md §5). ``none`` and ``da`` have no consistency term and
+    ignore ``weight``. ``value_weight``: relative weight of the value-invariance term.
     """
 
     mode: str = "pse"
     group: str | None = None
     ratio: str = "behaviour"
-    weight: float | str = 0.1
+    weight: float | str = "adaptive"
     weight_end: float = 0.0
     schedule: str = "fixed"
     value_weight: float = 1.0
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
-    adaptive_scale: float = 1.0  # adaptive: relative breaking rho at which trust halves
+    adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
     fade: float = 0.25  # adaptive: share of training over which early full trust fades to the measured one
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
     measure_samples: int = 32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
@@ -222,8 +224,6 @@ class PSEConfig:
         if isinstance(self.weight, str):
             if self.weight != "adaptive":
                 raise ValueError(f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}")
-            if self.mode != "pse":
-                raise ValueError("pse.weight=adaptive needs pse=pse (the consistency loss)")
         elif self.weight < 0:
             raise ValueError("consistency weights must be >= 0")
         if self.weight_end < 0 or self.value_weight < 0 or self.adaptive_max < 0:
@@ -239,7 +239,7 @@ class PSEConfig:
 
     @property
     def adaptive(self) -> bool:
-        return self.weight == "adaptive"
+        return self.mode == "pse" and self.weight == "adaptive"
 
     @property
     def transformed_ratio(self) -> bool:
@@ -256,6 +256,8 @@ class PSEConfig:
         measured trust), times ``adaptive_max`` for the consistency term.
         """
         trust = jnp.asarray(trust, jnp.float32)
+        if self.mode != "pse":  # no consistency term; every augmented sample counts fully
+            return jnp.zeros(trust.shape, jnp.float32), jnp.ones_like(trust)
         if not self.adaptive:
             w = consistency_weight(self.schedule, self.weight, self.weight_end, progress)
             return jnp.full(trust.shape, w, jnp.float32), jnp.ones_like(trust)

@@ -103,7 +103,7 @@ def test_equivariant_gaussian_policy_scores_exactly_zero(env):
 
 @pytest.mark.parametrize("mode", ["none", "pse"])
 def test_mappo_gaussian_update_runs(env, mode):
-    cfg = MAPPOConfig(total_steps=80, num_envs=4, rollout_len=20, hidden=(32, 32), pse=PSEConfig(mode=mode))
+    cfg = MAPPOConfig(total_steps=80, num_envs=4, rollout_len=20, hidden=(32, 32), pse=PSEConfig(mode=mode, weight=0.1))
     learner = mappo_learner(cfg, env)
     state = learner.init(jax.random.PRNGKey(0))
     chex.assert_shape(state.train.params["log_std"], (2,))
@@ -113,7 +113,7 @@ def test_mappo_gaussian_update_runs(env, mode):
 
 
 def test_mappo_gaussian_learns_on_a_tiny_budget(env):
-    cfg = MAPPOConfig(total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse"))
+    cfg = MAPPOConfig(total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1))
     _, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     got = float(np.nanmean(m["episode_return"][-5:]))
@@ -123,7 +123,7 @@ def test_mappo_gaussian_learns_on_a_tiny_budget(env):
 def test_maddpg_continuous_update_runs(env):
     cfg = MADDPGConfig(
         total_steps=60, num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, learning_starts=10,
-        buffer_size=400, hidden=(16, 16), pse=PSEConfig(mode="pse"),
+        buffer_size=400, hidden=(16, 16), pse=PSEConfig(mode="pse", weight=0.1),
     )
     learner = maddpg_learner(cfg, env)
     state = learner.init(jax.random.PRNGKey(0))
@@ -167,7 +167,7 @@ def test_discretised_rejects_a_group_that_leaves_the_grid(env):
 def test_qmix_runs_continuous_tasks_on_the_action_grid(env):
     cfg = QMIXConfig(
         total_steps=40, num_envs=2, rollout_len=10, batch_size=4, seq_len=10, burn_in=2, grad_steps=1,
-        learning_starts=10, buffer_size=400, hidden=(16,), gru_features=16, mixer_embed=8, pse=PSEConfig(mode="pse"),
+        learning_starts=10, buffer_size=400, hidden=(16,), gru_features=16, mixer_embed=8, pse=PSEConfig(mode="pse", weight=0.1),
     )
     learner = qmix_learner(cfg, env)
     assert isinstance(learner.env, Discretised) and learner.env.action_space.n == 121

@@ -24,7 +24,7 @@ def env():
 @pytest.mark.parametrize("mode", ["none", "da", "pse"])
 @pytest.mark.parametrize("recurrent", [False, True])
 def test_update_runs_and_is_finite(env, mode, recurrent):
-    cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode), **SMALL)
+    cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode, weight=0.1), **SMALL)
     learner = make_learner(cfg, env)
     state = learner.init(jax.random.PRNGKey(0))
     G = env.group().size
@@ -43,7 +43,7 @@ def test_update_runs_and_is_finite(env, mode, recurrent):
 
 
 def test_make_train_vmaps_over_seeds(env):
-    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse"), **SMALL)
+    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse", weight=0.1), **SMALL)
     train = jax.jit(jax.vmap(make_train(cfg, env)))
     state, metrics = train(jax.random.split(jax.random.PRNGKey(1), 3))
     chex.assert_shape(metrics["pg_loss"], (3, cfg.num_updates))
@@ -55,7 +55,7 @@ def test_make_train_vmaps_over_seeds(env):
 
 def test_pse_mappo_learns_on_a_tiny_budget(env):
     """PSE-MAPPO beats the random policy's capture rate and time-to-capture within ~16k steps."""
-    cfg = MAPPOConfig(total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse"))
+    cfg = MAPPOConfig(total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1))
     _, metrics = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     final_capture = float(np.mean(metrics["capture"][-3:]))
@@ -65,7 +65,7 @@ def test_pse_mappo_learns_on_a_tiny_budget(env):
 
 
 def test_checkpoint_round_trip_continues_identically(env, tmp_path):
-    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse"), **SMALL)
+    cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse", weight=0.1), **SMALL)
     learner = make_learner(cfg, env)
     init = jax.jit(jax.vmap(learner.init))
     update = jax.jit(jax.vmap(learner.update))

@@ -748,7 +748,7 @@ LEARN = {
 def test_pse_mappo_learns_on_a_tiny_budget(name):
     env = core.make(name)
     budget, margin = LEARN[name]
-    cfg = MAPPOConfig(total_steps=budget, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse"))
+    cfg = MAPPOConfig(total_steps=budget, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1))
     _, metrics = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
     chex.assert_shape(metrics["episode_return"], (cfg.num_updates,))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))

@@ -194,7 +194,7 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     make, small, cfg_cls = {
         "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)
     }[alg]
-    cfg = cfg_cls(total_steps=60, pse=PSEConfig(mode=mode), **small)
+    cfg = cfg_cls(total_steps=60, pse=PSEConfig(mode=mode, weight=0.1), **small)
     learner = make(cfg, wildlife)
     state = learner.init(jax.random.PRNGKey(0))
     G = wildlife.group().size if mode != "none" else 1
@@ -231,8 +231,8 @@ def test_bad_configs_are_refused(wildlife):
         QMIXConfig(seq_len=10, burn_in=10)
     with pytest.raises(ValueError, match="tau"):
         MADDPGConfig(tau=0.0)
-    with pytest.raises(ValueError, match="adaptive"):
-        QMIXConfig(pse=PSEConfig(mode="da", weight="adaptive"))
+    # none and da have no consistency term: the adaptive default weight is ignored, not refused
+    assert not QMIXConfig(pse=PSEConfig(mode="da")).pse.adaptive
     with pytest.raises(ValueError, match="learning_starts"):
         maddpg_learner(MADDPGConfig(buffer_size=400, num_envs=2, learning_starts=300, pse=PSEConfig(mode="none")), wildlife)
 

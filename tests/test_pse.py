@@ -282,3 +282,21 @@ def test_pse_config():
     assert PSEConfig(mode="pse").augments and PSEConfig(mode="da").augments
     assert not PSEConfig(mode="none").augments
     assert set(pse.MODES) == {"none", "da", "pse"}
+
+
+def test_the_default_pse_is_the_measured_adaptive_rule_and_da_ignores_the_weight():
+    """The default is the per-element adaptive rule with the sharper trust (README "Results");
+    none and da have no consistency term, whatever ``weight`` holds."""
+    default = PSEConfig()
+    assert default.mode == "pse" and default.adaptive and default.adaptive_scale == 0.1
+    assert not PSEConfig(weight=0.1).adaptive
+    trust = jnp.array([1.0, 0.5, 0.01])
+    for mode in ("none", "da"):
+        cfg = PSEConfig(mode=mode)
+        assert not cfg.adaptive
+        weight, share = cfg.element_weights(0.5, trust)
+        np.testing.assert_array_equal(weight, 0.0)
+        np.testing.assert_array_equal(share, 1.0)
+    weight, share = default.element_weights(1.0, trust)  # after the fade: the measured trust
+    np.testing.assert_allclose(share, trust)
+    np.testing.assert_allclose(weight, default.adaptive_max * trust)

@@ -84,7 +84,7 @@ def test_hand_case_sanity():
 def test_ratios_of_every_mode_match_the_hand_values(group, mode):
     """The library's path: augment the sample, score it with the new policy, divide by the
     behaviour log-probs the rollout would have recorded, as ``train.mappo`` does."""
-    pcfg = PSEConfig(mode=mode.split("-")[0], ratio="transformed" if mode.endswith("transformed") else "behaviour")
+    pcfg = PSEConfig(mode=mode.split("-")[0], weight=0.1, ratio="transformed" if mode.endswith("transformed") else "behaviour")
     dist = distribution(core.Discrete(5))
     obs, action = jnp.asarray(O, jnp.float32)[None, None], jnp.asarray([[A]])  # [L=1, B=1, ...]
     if pcfg.augments:
@@ -116,7 +116,7 @@ def test_learner_first_step_ratios(wildlife, mode):
     """One epoch of one minibatch: the only gradient step is taken at the behaviour parameters.
     There the real ratio is exactly 1, so is the transformed ablation's; eq. 5's ratio of an image
     is ``pi(K_g a | L_g o) / pi(a | o)``, not 1 for a network that is not equivariant."""
-    pcfg = PSEConfig(mode=mode.split("-")[0], ratio="transformed" if mode.endswith("transformed") else "behaviour")
+    pcfg = PSEConfig(mode=mode.split("-")[0], weight=0.1, ratio="transformed" if mode.endswith("transformed") else "behaviour")
     cfg = MAPPOConfig(
         total_steps=40, num_envs=2, rollout_len=20, update_epochs=1, num_minibatches=1, hidden=(16,), pse=pcfg
     )

@@ -15,11 +15,12 @@ CHILD = textwrap.dedent(
     import json
     import jax, numpy as np
     from envs import core
+    from pse_jax.pse import PSEConfig
     from pse_jax.sharding import can_shard, seed_mesh, shard_seeds
     from train import make_train
     from train.mappo import MAPPOConfig
 
-    cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16))
+    cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16), pse=PSEConfig(weight=0.1))
     train = jax.jit(jax.vmap(make_train(cfg, core.make("wildlife"))))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     mesh = seed_mesh()
