@@ -85,20 +85,23 @@ def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPD
 
 
 def variant(conf: dict) -> str:
-    """The PSE variant of a run config: ``none``, ``da``, ``pse``, ``adaptive`` (``-fade<x>``,
-    ``-scale<x>`` when those differ from the defaults) or ``transformed`` (the ratio ablation),
-    with ``-gru`` for a recurrent policy."""
+    """The PSE variant of a run config: ``none``, ``da``, ``fixed`` (PSE at a fixed consistency
+    weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
+    when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE),
+    with ``-gru`` for a recurrent policy. Fields a config leaves out take ``PSEConfig``'s
+    defaults."""
     pse = conf["pse"]
     name = pse["mode"]
-    if name == "pse" and pse.get("weight") == "adaptive":
-        name = "adaptive"
+    if name == "pse":
+        name = "adaptive" if pse.get("weight", PSEConfig.weight) == "adaptive" else "fixed"
+    if name == "adaptive":
         fade = pse.get("fade", PSEConfig.fade)
         if fade != PSEConfig.fade:
             name += f"-fade{fade:g}"
         if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
             name += f"-scale{pse['adaptive_scale']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":
-        name = "transformed" if name == "pse" else f"{name}-transformed"
+        name = "transformed" if name == "fixed" else f"{name}-transformed"
     if conf["alg"].get("recurrent"):
         name += "-gru"
     return name
@@ -159,7 +162,7 @@ def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[
     return seed_rows, cells
 
 
-ORDER = ("none", "da", "pse", "transformed", "adaptive")
+ORDER = ("none", "da", "fixed", "transformed", "adaptive")
 
 
 def _order(v: str) -> tuple:

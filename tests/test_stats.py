@@ -51,7 +51,9 @@ def test_steps_to_threshold():
 def test_variant_names():
     base = {"alg": {"recurrent": False}}
     assert stats.variant({**base, "pse": {"mode": "none"}}) == "none"
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "pse"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "fixed"
+    assert stats.variant({**base, "pse": {"mode": "pse"}}) == "adaptive"  # the default
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "adaptive_scale": 1.0}}) == "adaptive-scale1"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive-fade0"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
@@ -75,17 +77,17 @@ def fake_run(path, mode, finals, level=0.0, updates=10):
 
 def test_cli_table_from_run_folders(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1, 0.9, 1.0])
-    fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])
+    fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])  # the default: adaptive
     fake_run(tmp_path / "runs" / "c", "da", [1.0, 1.2, 0.8, 1.05])
     assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
     table = (tmp_path / "out" / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
-    assert set(lines) == {"`none`", "`pse`", "`da`"}
-    # final = mean of the last update (10 % of 10 updates): pse - none = 1.0, well away from zero
-    assert "+1.000" in lines["`pse`"] and "includes 0" not in lines["`pse`"]
+    assert set(lines) == {"`none`", "`adaptive`", "`da`"}
+    # final = mean of the last update (10 % of 10 updates): adaptive - none = 1.0, well away from zero
+    assert "+1.000" in lines["`adaptive`"] and "includes 0" not in lines["`adaptive`"]
     assert "includes 0" in lines["`da`"]
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
-    assert "0.8k [" in lines["`pse`"] and "(4/4)" in lines["`pse`"] and "(0/4)" in lines["`none`"]
+    assert "0.8k [" in lines["`adaptive`"] and "(4/4)" in lines["`adaptive`"] and "(0/4)" in lines["`none`"]
     rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
     assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,level,variant,seed,")
     assert (tmp_path / "out" / "levels.png").exists()
