@@ -13,7 +13,7 @@ keep_root=results/pse_modes/runs
 source results/cell.sh
 variant=${VARIANT:-fade0}
 case $variant in
-  fade0) extra="pse.fade=0" ;;
+  fade0) extra="pse.fade=0 pse.adaptive_scale=1.0" ;;
   scale0.1) extra="pse.adaptive_scale=0.1" ;;
   *) echo "unknown VARIANT $variant" >&2; exit 2 ;;
 esac

@@ -13,14 +13,17 @@ mkdir -p "$root"
 # shellcheck source=../cell.sh
 source results/cell.sh
 
+# cell names predate the default change: `pse` is fixed-weight PSE, `adaptive` the rule at scale
+# 1, `adaptive-scale0.1` today's default pse=pse
 declare -A MODE=(
   [none]="pse=none"
   [da]="pse=da"
-  [pse]="pse=pse"
-  [adaptive]="pse=pse pse.weight=adaptive"
-  [transformed]="pse=pse pse.ratio=transformed"
+  [pse]="pse=pse pse.weight=0.1"
+  [adaptive]="pse=pse pse.weight=adaptive pse.adaptive_scale=1.0"
+  [adaptive-scale0.1]="pse=pse pse.weight=adaptive pse.adaptive_scale=0.1"
+  [transformed]="pse=pse pse.weight=0.1 pse.ratio=transformed"
 )
-modes=${MODES:-"none pse adaptive da transformed"}
+modes=${MODES:-"none pse adaptive adaptive-scale0.1 da transformed"}
 
 for m in $modes; do
   for level in 0 3 6 9; do
