@@ -492,9 +492,8 @@ def test_adaptive_trust_decreases_with_eps(a, b, reward, scale, mmd2):
 def test_pse_config_adaptive_validation():
     cfg = PSEConfig(mode="pse", weight="adaptive")
     assert cfg.adaptive and cfg.augments
-    for mode in ("da", "none"):
-        with pytest.raises(ValueError, match="adaptive"):
-            PSEConfig(mode=mode, weight="adaptive")
+    for mode in ("da", "none"):  # no consistency term: the weight is ignored (the CLI refuses it, test_cli)
+        assert not PSEConfig(mode=mode, weight="adaptive").adaptive
     with pytest.raises(ValueError, match="bogus"):
         PSEConfig(weight="bogus")
     with pytest.raises(ValueError):
