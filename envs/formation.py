@@ -51,6 +51,14 @@ CHASSIS_MASS, WHEEL_MASS = 0.13, 0.015
 # motor's rotor) keeps float32 MJX from tipping robots over (docs/design.md §11).
 MOTOR_KV, MOTOR_TORQUE = 0.002, 0.01
 WHEEL_ARMATURE = 1e-4
+WHEEL_DAMPING = 1e-5  # N m s/rad, the hinge's own friction
+# Casters: two small frictionless spheres in front of and behind the axle (an e-puck's sliders)
+CASTER_RADIUS, CASTER_MASS = 0.004, 0.001
+CASTER_X, CASTER_Z = 0.025, -0.0165  # offset from the axle centre (their bottoms touch the ground)
+CHASSIS_Z = 0.005  # chassis sphere centre above the axle
+# Friction (sliding, torsional, rolling): grippy wheels; a near-frictionless ground for the casters
+WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
+HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
 
 # where the parts of a robot's observation sit (``obs_layout``)
 OBS_HEADING, OBS_OBSTACLE, OBS_GOAL, OBS_ROBOT = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
@@ -236,10 +244,10 @@ class FormationChange(Environment):
   <option timestep="{self.timestep}" integrator="implicitfast" solver="Newton"
           iterations="{self.solver_iterations}" ls_iterations="{self.ls_iterations}"/>
   <asset><hfield name="terrain" nrow="{self.grid}" ncol="{self.grid}"
-                 size="{self.half_width} {self.half_width} 1.0 0.05"/></asset>
+                 size="{self.half_width} {self.half_width} {HFIELD_TOP} {HFIELD_BASE}"/></asset>
   <worldbody>
     <geom name="ground" type="hfield" hfield="terrain" contype="1" conaffinity="0" condim="1"
-          friction="0.01 0.005 0.0001"/>
+          friction="{GROUND_FRICTION}"/>
     {robots}
   </worldbody>
   <actuator>{motors}</actuator>
@@ -247,19 +255,19 @@ class FormationChange(Environment):
 
     def _robot_xml(self, i: int) -> str:
         x = -0.5 + 1.0 * i / max(self.n_agents, 1)  # placeholder pose; reset overwrites qpos
-        wheel = f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" conaffinity="1" condim="3" friction="1 0.005 0.0001"'
-        caster = 'type="sphere" size="0.004" mass="0.001" contype="0" conaffinity="1" condim="1"'
+        wheel = f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" conaffinity="1" condim="3" friction="{WHEEL_FRICTION}"'
+        caster = f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" conaffinity="1" condim="1"'
         return f"""
     <body name="robot{i}" pos="{x} 0 {WHEEL_RADIUS}">
       <freejoint name="root{i}"/>
-      <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 0.005" mass="{CHASSIS_MASS}"
+      <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 {CHASSIS_Z}" mass="{CHASSIS_MASS}"
             contype="2" conaffinity="2"/>
-      <geom name="caster_front{i}" pos="0.025 0 -0.0165" {caster}/>
-      <geom name="caster_back{i}" pos="-0.025 0 -0.0165" {caster}/>
+      <geom name="caster_front{i}" pos="{CASTER_X} 0 {CASTER_Z}" {caster}/>
+      <geom name="caster_back{i}" pos="{-CASTER_X} 0 {CASTER_Z}" {caster}/>
       <body name="left_wheel{i}" pos="0 {AXLE_HALF} 0">
-        <joint name="left{i}" type="hinge" axis="0 1 0" damping="1e-5" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
+        <joint name="left{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
       <body name="right_wheel{i}" pos="0 {-AXLE_HALF} 0">
-        <joint name="right{i}" type="hinge" axis="0 1 0" damping="1e-5" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
+        <joint name="right{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
     </body>"""
 
     @functools.cached_property
