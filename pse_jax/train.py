@@ -84,13 +84,18 @@ def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     init = jax.jit(jax.vmap(learner.init))
     buffer_bytes = replay_memory(jax.eval_shape(init, keys), seeds, out)
 
-    def chunk_fn(states):
-        def body(s, _):
-            return learner.update(s)
+    def chunk_fn(state, start):
+        def body(carry, _):
+            s, step = carry
+            s, metrics = learner.update(s, step)
+            return (s, step + 1), metrics
 
-        return jax.lax.scan(body, states, None, chunk)
+        (state, _), metrics = jax.lax.scan(body, (state, start), None, chunk)
+        return state, metrics
 
-    step_chunk = jax.jit(jax.vmap(chunk_fn))
+    # every seed has done the same number of updates: passed unbatched, so that the learners'
+    # lax.cond s stay branches under the vmap over seeds (train/learner.py)
+    step_chunk = jax.jit(lambda states: jax.vmap(chunk_fn, in_axes=(0, None))(states, states.update[0]))
     manager = folder.checkpoint_manager()
     state = None
     if resuming:

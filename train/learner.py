@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from envs.core import Environment
 
@@ -12,8 +13,11 @@ from envs.core import Environment
 class Learner(NamedTuple):
     """What ``make_learner(cfg, env, env_params)`` of every algorithm returns.
 
-    ``init(key) -> state`` and ``update(state) -> (state, metrics)`` are pure and jittable (one
-    update: rollout, then gradient steps); seeds are a ``vmap`` axis of either. ``greedy(state)
+    ``init(key) -> state`` and ``update(state, step=None) -> (state, metrics)`` are pure and
+    jittable (one update: rollout, then gradient steps); seeds are a ``vmap`` axis of either.
+    ``step``, the number of updates done, may be passed unbatched (``in_axes=None``): under a
+    vmap over seeds a ``lax.cond`` on the state's own batched counter becomes a select that runs
+    both branches (the adaptive remeasurement every update instead of every tenth). ``greedy(state)
     -> (carry, act)`` is the trained policy without exploration for one env, from a single
     seed's state: ``act(carry, obs[N, d]) -> (carry, env actions)``.
     """
@@ -26,9 +30,16 @@ class Learner(NamedTuple):
 
 
 def scan_updates(learner: Learner, num_updates: int) -> Callable:
-    """``train(key) -> (state, metrics[num_updates])``: a whole run as one ``lax.scan``."""
+    """``train(key) -> (state, metrics[num_updates])``: a whole run as one ``lax.scan``. The
+    update count is a carry of its own, unbatched under a vmap of ``train`` over seeds."""
 
     def train(key):
-        return jax.lax.scan(lambda state, _: learner.update(state), learner.init(key), None, num_updates)
+        def body(carry, _):
+            state, step = carry
+            state, metrics = learner.update(state, step)
+            return (state, step + 1), metrics
+
+        (state, _), metrics = jax.lax.scan(body, (learner.init(key), jnp.zeros((), jnp.int32)), None, num_updates)
+        return state, metrics
 
     return train

@@ -290,7 +290,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         x = jnp.moveaxis(x, lead + 1, lead)  # [..., L, T/L, E*N, ...]
         return x.reshape(pre + (L, T // L * E * n) + rest)
 
-    def update(ls: LearnerState):
+    def update(ls: LearnerState, step=None):
+        """One update; ``step`` (optional) is ``ls.update`` known outside a vmap over seeds, so
+        that the ``lax.cond`` of the adaptive remeasurement stays a branch instead of a select."""
+        done = ls.update if step is None else step
         params = ls.train.params
         envs, hidden, key, traj = rollout(
             wrapped, ls.env_params, behaviour(params), ls.envs, ls.hidden, ls.key, T, keep_states=pcfg.adaptive
@@ -321,7 +324,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(ls.key)
             trust, breaking = adaptive.remeasure(
-                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, ls.update, trust, breaking,
+                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
                 traj.env_state, traj.action,
             )
             ls = ls.replace(key=key)

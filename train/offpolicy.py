@@ -166,7 +166,11 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         target = target_update(cfg, params, target, steps)
         return (params, target, opt_state, steps, buffer_state), stats
 
-    def update(ls: OffPolicyState):
+    def update(ls: OffPolicyState, step=None):
+        """One update; ``step`` (optional) is ``ls.update`` known outside a vmap over seeds, so
+        that the ``lax.cond`` s (learning started, adaptive remeasurement) stay branches instead
+        of selects that compute both sides."""
+        done = ls.update if step is None else step
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
         envs, carry, key, steps = rollout(
             wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T,
@@ -179,7 +183,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(key)
             trust, breaking = adaptive.remeasure(
-                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, ls.update, trust, breaking,
+                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
                 steps.env_state, steps.action,
             )
         weight, share = pcfg.element_weights(progress, trust)
@@ -187,7 +191,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             weight = jnp.zeros_like(weight)
         key, k_grad = jax.random.split(key)
         grad_keys = jax.random.split(k_grad, cfg.grad_steps)
-        learn = (ls.update + 1) * T >= ready_at
+        learn = (done + 1) * T >= ready_at
 
         def learn_all(c):
             return jax.lax.scan(lambda c, k: gradient_step(c, k, weight, share), c, grad_keys)
