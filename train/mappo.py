@@ -1,7 +1,7 @@
 """MAPPO with parameter sharing and a centralised critic, with PSE fused into the update.
 
 ``make_learner(cfg, env)`` gives a ``train.learner.Learner``: ``init(key) -> LearnerState`` and
-``update(state) -> (state, metrics)``, one rollout of ``num_envs x rollout_len`` steps, GAE, and
+``update(state, step=None) -> (state, metrics)``, one rollout of ``num_envs x rollout_len`` steps, GAE, and
 ``update_epochs x num_minibatches`` gradient steps, all one jittable function.
 
 PSE (``cfg.pse``). Every minibatch holds whole real samples; with ``da`` or ``pse`` it is
