@@ -109,6 +109,9 @@ class Environment(abc.ABC):
 
     # Noise levels a breaking sweep visits by default (``python -m pse_jax.quantify``).
     noise_levels: Tuple[float, ...] = ()
+    # Factory options that only set ``default_params()``: configs differing only in these share
+    # one compiled program, their params a vmap axis (``python -m pse_jax.sweep``).
+    param_fields: Tuple[str, ...] = ()
 
     def noise_sweeps(self, levels):
         """``[(label, env, stacked params)]``: the env's noise model over ``levels``, and a variant
@@ -134,6 +137,7 @@ class Wrapper(Environment):
     metric_names = property(lambda self: self.env.metric_names)
     task_metric = property(lambda self: self.env.task_metric)
     noise_levels = property(lambda self: self.env.noise_levels)
+    param_fields = property(lambda self: self.env.param_fields)
     moves = property(lambda self: self.env.moves)
     group_name = property(lambda self: self.env.group_name)
 

@@ -181,6 +181,7 @@ class FormationChange(Environment):
     metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations")
     task_metric = "final_distance"
     noise_levels = (0.0, 0.5, 1.0, 2.0, 4.0)
+    param_fields = ("noise", "terrain_seed")
 
     def __post_init__(self):
         if self.n_agents < 1:

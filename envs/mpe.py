@@ -102,6 +102,7 @@ class ParticleWorld(Environment):
         return make_params(self.noise, self.noise_mean, self.noise_var)
 
     noise_levels = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+    param_fields = ("noise", "noise_mean", "noise_var")
 
     def noise_sweeps(self, levels):
         return [

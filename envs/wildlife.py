@@ -93,6 +93,7 @@ class WildlifeMonitoring(Environment):
     task_metric = "capture"
     moves = MOVES_5
     noise_levels = tuple(range(MAX_NOISE + 1))
+    param_fields = ("noise",)
 
     def __post_init__(self):
         if self.size < 3 or self.size % 2 == 0:

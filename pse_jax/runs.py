@@ -5,7 +5,7 @@ Layout of ``<run>/``::
     config.yaml      the resolved Hydra config (what ``resume=<run>`` reloads)
     metrics.csv      one row per seed and update
     checkpoints/     Orbax CheckpointManager: the full learner state (seed axis kept) + config
-    curves.png       mean and spread over seeds against env steps
+    curves.png       mean over seeds with its 95 % band against env steps
     summary.json     final numbers over seeds, random-policy baseline, timings
 """
 
@@ -126,15 +126,20 @@ def per_seed(rows: Iterable[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
-    """Mean over the last ``tail`` share of updates (at least one) per seed, then mean/std over seeds."""
+    """Mean over the last ``tail`` share of updates (at least one) per seed, then mean, std and
+    the 95 % t-interval (``ci95``) over seeds."""
+    from pse_jax.intervals import mean_interval
+
     _, values = per_seed(rows, key)
     k = max(1, int(math.ceil(tail * values.shape[1])))
     with warnings.catch_warnings():  # no episode finished in a tiny run: nan, said as such
         warnings.simplefilter("ignore", RuntimeWarning)
         seed_means = np.nanmean(values[:, -k:], axis=1)
+    _, low, high = mean_interval(seed_means)
     return {
         "mean": float(np.mean(seed_means)),
         "std": float(np.std(seed_means)),
+        "ci95": [low, high],
         "per_seed": [float(x) for x in seed_means],
     }
 
@@ -145,7 +150,8 @@ def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
 
 
 def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str | os.PathLike, baselines=None):
-    """One panel per metric: mean over seeds with a +-1 std band, one line per run.
+    """One panel per metric: mean over seeds with its 95 % t band, one line per run; a run
+    without a metric is left out of that panel.
 
     ``baselines``: optional ``{metric: value}`` drawn as a dashed line (the random policy).
     """
@@ -154,15 +160,17 @@ def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str |
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pse_jax.intervals import band
+
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for label, rows in runs:
+            if not rows or key not in rows[0]:
+                continue
             steps, values = per_seed(rows, key)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            mean, low, high = band(values)
             (line,) = ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
         if baselines and key in baselines:
             ax.axhline(baselines[key], color="grey", linestyle="--", label="random policy")
         ax.set_xlabel("env steps per seed")

@@ -10,11 +10,15 @@ groups them by env, noise level and PSE variant, and writes
   to the threshold (mean and interval; seeds that never reach it count as the full budget, and
   how many did is shown), and the difference to ``pse=none`` at the same env and level with its
   interval, marked when the interval includes zero;
-* ``levels.png``: final return against noise level, one line per variant, 95 % bands.
+* ``levels.png``: final return against noise level, one line per variant, 95 % bands;
+* ``curves.png``: learning curves, one panel per level, 95 % bands.
 
-Intervals: Student-t for a mean over seeds, Welch's t for a difference of two means
-(``scipy.stats``), both at 95 %. With 8 seeds a t interval is the standard choice for
-roughly symmetric per-seed finals; a bootstrap would be no better founded at that size.
+Runs of one env and algorithm whose configs differ in more than the noise level and the PSE
+variant (``env.group``, ``env.noise_mean``, a network size) are told apart by a *facet* naming
+those fields (``group=d4``), so that only like is compared with like.
+
+Intervals (``pse_jax.intervals``): Student-t for a mean over seeds, Welch's t for a difference of
+two means (``scipy.stats``), both at 95 %.
 """
 
 from __future__ import annotations
@@ -28,37 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pse_jax.intervals import CONFIDENCE, band, difference_interval, mean_interval  # noqa: F401 (re-exported)
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
 
-CONFIDENCE = 0.95
 THRESHOLD_SHARE = 0.9  # of the way from the random policy to the best variant's final return
 SMOOTH_UPDATES = 5  # trailing mean over updates before the threshold is looked for
 TASK_METRIC = {"wildlife": "capture", "cooperative_navigation": "landmarks_covered", "predator_prey": "touches"}
-
-
-def mean_interval(x, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
-    """``(mean, low, high)``: the Student-t interval of the mean of ``x`` (nan bounds for n < 2)."""
-    from scipy import stats
-
-    x = np.asarray(x, np.float64)
-    m = float(x.mean())
-    if x.size < 2 or np.all(x == x[0]):
-        return m, (m if x.size > 1 else math.nan), (m if x.size > 1 else math.nan)
-    lo, hi = stats.ttest_1samp(x, 0.0).confidence_interval(confidence)
-    return m, float(lo), float(hi)
-
-
-def difference_interval(x, y, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
-    """``(mean(x) - mean(y), low, high)``: Welch's t interval of a difference of two means."""
-    from scipy import stats
-
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    d = float(x.mean() - y.mean())
-    if np.all(x == x[0]) and np.all(y == y[0]):
-        return d, d, d
-    lo, hi = stats.ttest_ind(x, y, equal_var=False).confidence_interval(confidence)
-    return d, float(lo), float(hi)
 
 
 def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPDATES):
@@ -107,34 +87,91 @@ def variant(conf: dict) -> str:
     return name
 
 
-def load_runs(roots) -> list[dict]:
-    """Every finished run folder (with ``summary.json``) under ``roots``."""
+# Config fields that never make a facet: the variant (pse.*, alg.recurrent), the level, and
+# options that do not change what is trained
+NOT_FACETS = ("pse.", "alg.recurrent", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every")
+
+
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """``{"env.noise": 3, ...}`` from a nested config."""
+    flat = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            flat.update(flatten(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
+    return flat
+
+
+def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
+    """Per config, the fields besides level and variant in which it differs from the other
+    configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"`` (``""`` when none)."""
+    flat = [flatten(c) for c in confs]
+    by_task = defaultdict(list)
+    for i, f in enumerate(flat):
+        by_task[(f["env.name"], f["alg.name"])].append(i)
+    out = [""] * len(confs)
+    for members in by_task.values():
+        keys = sorted({k for i in members for k in flat[i]})
+        varying = [
+            k for k in keys
+            if k != level_key and not k.startswith(NOT_FACETS) and len({repr(flat[i].get(k)) for i in members}) > 1
+        ]
+        for i in members:
+            out[i] = ", ".join(f"{k.split('.')[-1]}={flat[i].get(k)}" for k in varying)
+    return out
+
+
+def load_runs(roots, level_key: str = "env.noise") -> list[dict]:
+    """Every finished run folder (with ``summary.json``) under ``roots`` (a path to one run
+    folder is fine too)."""
     import yaml
 
     runs = []
     for root in roots:
-        for summary in sorted(Path(root).glob("**/summary.json")):
-            folder = RunFolder(summary.parent)
-            conf = yaml.safe_load((folder.path / "config.yaml").read_text())
-            runs.append({
-                "name": folder.path.name, "env": conf["env"]["name"], "level": float(conf["env"].get("noise", 0)),
-                "variant": variant(conf), "rows": folder.read_metrics(), "summary": folder.read_summary(),
-                "alg": conf["alg"]["name"], "total_steps": int(conf["total_steps"]),
-            })
+        found = [Path(root) / "summary.json"] if (Path(root) / "summary.json").exists() else []
+        for summary in found or sorted(Path(root).glob("**/summary.json")):
+            runs.append(run_record(summary.parent, yaml.safe_load((summary.parent / "config.yaml").read_text()), level_key))
+    for r, facet in zip(runs, facets([r["conf"] for r in runs], level_key)):
+        r["facet"] = facet
+    return disambiguate(runs)
+
+
+def run_record(path: Path, conf: dict, level_key: str = "env.noise") -> dict:
+    """What ``analyse`` needs of one run folder (its facet is set by the caller)."""
+    folder = RunFolder(path)
+    level = flatten(conf).get(level_key, 0)
+    return {
+        "name": folder.path.name, "env": conf["env"]["name"], "level": float(level if level is not None else math.nan),
+        "variant": variant(conf), "rows": folder.read_metrics(), "summary": folder.read_summary(),
+        "alg": conf["alg"]["name"], "total_steps": int(conf["total_steps"]), "conf": conf, "facet": "",
+    }
+
+
+def disambiguate(runs: list[dict]) -> list[dict]:
+    """Runs that would land in the same table row (same env, alg, facet, level and variant) get
+    their folder name added to the variant, rather than being silently merged."""
+    seen = defaultdict(list)
+    for r in runs:
+        seen[(r["env"], r["alg"], r["facet"], r["level"], r["variant"])].append(r)
+    for same in seen.values():
+        if len(same) > 1:
+            for r in same:
+                r["variant"] = f"{r['variant']} ({r['name']})"
     return runs
 
 
 def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[dict]]:
-    """``(per-seed rows, per-cell rows)`` for runs grouped by ``(env, alg, level)``."""
+    """``(per-seed rows, per-cell rows)`` for runs grouped by ``(env, alg, facet, level)``."""
     groups = defaultdict(list)
     for r in runs:
-        groups[(r["env"], r["alg"], r["level"])].append(r)
+        groups[(r["env"], r["alg"], r.get("facet", ""), r["level"])].append(r)
     seed_rows, cells = [], []
-    for (env, alg, level), members in sorted(groups.items()):
+    for (env, alg, facet, level), members in sorted(groups.items()):
         metric = TASK_METRIC.get(env)
         finals = {r["variant"]: np.asarray(final_stats(r["rows"], "episode_return")["per_seed"]) for r in members}
         rand = members[0]["summary"]["random_policy"]["episode_return"]
-        best = max(float(np.mean(v)) for v in finals.values())
+        best = max(float(np.nanmean(v)) for v in finals.values())
         threshold = rand + THRESHOLD_SHARE * (best - rand)
         base = finals.get(baseline)
         for r in members:
@@ -146,15 +183,15 @@ def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[
             final = finals[r["variant"]]
             for s in range(len(final)):
                 seed_rows.append({
-                    "env": env, "alg": alg, "level": level, "variant": r["variant"], "seed": s,
+                    "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "seed": s,
                     "final_return": final[s], f"final_{metric or 'metric'}": task[s], "steps_to_threshold": reach[s],
                 })
             cell = {
-                "env": env, "alg": alg, "level": level, "variant": r["variant"], "n": len(final),
+                "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "n": len(final),
                 "return": mean_interval(final), "threshold": threshold, "steps": mean_interval(reach_filled),
                 "reached": int(np.sum(~np.isnan(reach))), "budget": budget,
                 "task_metric": metric, "task": mean_interval(task) if metric else None,
-                "steps_per_s": r["summary"].get("env_steps_per_s"),
+                "steps_per_s": r["summary"].get("env_steps_per_s"), "name": r["name"],
             }
             if base is not None and r["variant"] != baseline:
                 cell["diff"] = difference_interval(final, base)
@@ -176,10 +213,10 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
     out = []
     by_env = defaultdict(list)
     for c in cells:
-        by_env[(c["env"], c["alg"])].append(c)
-    for (env, alg), cs in by_env.items():
+        by_env[(c["env"], c["alg"], c.get("facet", ""))].append(c)
+    for (env, alg, facet), cs in by_env.items():
         metric = cs[0]["task_metric"]
-        out.append(f"### {env}, {alg}\n")
+        out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + "\n")
         out.append(
             f"| level | variant | n | final return [95 % CI] | {metric or 'task metric'} [95 % CI] | "
             f"env steps to threshold [95 % CI] (reached) | difference to `{baseline}` [95 % CI] | env steps/s |"
@@ -207,56 +244,116 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
     return "\n".join(out)
 
 
-def plot_levels(cells: list[dict], path) -> None:
+def _panels(cells: list[dict]) -> list[tuple]:
+    return sorted({(c["env"], c["alg"], c.get("facet", "")) for c in cells})
+
+
+def _title(panel: tuple) -> str:
+    env, alg, facet = panel
+    return f"{env} ({alg})" + (f"\n{facet}" if facet else "")
+
+
+def plot_levels(cells: list[dict], path, level_name: str = "noise level") -> None:
+    """Final return against the level, one line per variant with its 95 % band, one panel per
+    env, algorithm and facet."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    envs = sorted({(c["env"], c["alg"]) for c in cells})
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
-    for ax, (env, alg) in zip(axes[0], envs):
-        cs = [c for c in cells if c["env"] == env and c["alg"] == alg]
+    panels = _panels(cells)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        cs = [c for c in cells if (c["env"], c["alg"], c.get("facet", "")) == panel]
         for v in sorted({c["variant"] for c in cs}, key=_order):
             pts = sorted((c["level"], c["return"]) for c in cs if c["variant"] == v)
             lv = [p[0] for p in pts]
             m, lo, hi = (np.array([p[1][i] for p in pts]) for i in range(3))
             (line,) = ax.plot(lv, m, marker="o", label=v)
             ax.fill_between(lv, lo, hi, color=line.get_color(), alpha=0.15)
-        ax.set_title(f"{env} ({alg})")
-        ax.set_xlabel("noise level")
+        ax.set_title(_title(panel), fontsize=10)
+        ax.set_xlabel(level_name)
         ax.set_ylabel("final return (95 % CI over seeds)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level_name: str = "noise") -> None:
+    """Learning curves: one row per env, algorithm and facet, one panel per level, one line per
+    variant (mean over seeds with its 95 % band)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = _panels(runs)
+    levels = sorted({r["level"] for r in runs})
+    fig, axes = plt.subplots(len(panels), len(levels), figsize=(3.6 * len(levels), 3.0 * len(panels)),
+                             squeeze=False, sharey="row")
+    for i, panel in enumerate(panels):
+        for j, level in enumerate(levels):
+            ax = axes[i][j]
+            members = [r for r in runs if (r["env"], r["alg"], r.get("facet", "")) == panel and r["level"] == level]
+            for r in sorted(members, key=lambda r: _order(r["variant"])):
+                if not r["rows"] or key not in r["rows"][0]:
+                    continue
+                steps, values = per_seed(r["rows"], key)
+                mean, low, high = band(values)
+                (line,) = ax.plot(steps, mean, label=r["variant"], lw=1.2)
+                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+            ax.set_title(f"{_title(panel).splitlines()[0]}, {level_name} {level:g}" +
+                         (f"\n{panel[2]}" if panel[2] else ""), fontsize=9)
+            ax.set_xlabel("env steps per seed")
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(key.replace("_", " "))
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name: str = "noise level",
+                 extra_fields: dict | None = None, levels_file: str = "levels.png") -> str:
+    """``cells.csv``, ``table.md``, ``levels_file`` and ``curves.png`` of ``runs`` in ``out``;
+    ``extra_fields``: per run name, columns added to its ``cells.csv`` rows (a sweep's swept
+    fields). Returns the table."""
+    seed_rows, cells = analyse(runs, baseline)
+    if extra_fields:
+        names = {(r["env"], r["alg"], r.get("facet", ""), r["level"], r["variant"]): r["name"] for r in runs}
+        for row in seed_rows:
+            row.update(extra_fields.get(names[(row["env"], row["alg"], row["facet"], row["level"], row["variant"])], {}))
+    out.mkdir(parents=True, exist_ok=True)
+    lead = ["env", "alg", "facet", "level", "variant", "seed"]
+    fields = lead + sorted({k for r in seed_rows for k in r} - set(lead))
+    with open(out / "cells.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, restval="")
+        writer.writeheader()
+        writer.writerows(seed_rows)
+    table = format_table(cells, baseline)
+    (out / "table.md").write_text(table)
+    plot_levels(cells, out / levels_file, level_name)
+    plot_level_curves(runs, out / "curves.png", level_name=level_name.replace(" level", ""))
+    return table
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pse_jax.stats", description=__doc__.splitlines()[0])
     parser.add_argument("roots", nargs="+", help="folders holding finished run folders (searched recursively)")
-    parser.add_argument("--out", required=True, help="folder for cells.csv, table.md and levels.png")
+    parser.add_argument("--out", required=True, help="folder for cells.csv, table.md, levels.png and curves.png")
     parser.add_argument("--baseline", default="none", help="variant the differences are taken to (default: none)")
     args = parser.parse_args(argv)
     runs = load_runs(args.roots)
     if not runs:
         print(f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}", file=sys.stderr)
         return 2
-    seed_rows, cells = analyse(runs, args.baseline)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    lead = ["env", "alg", "level", "variant", "seed"]
-    fields = lead + sorted({k for r in seed_rows for k in r} - set(lead))
-    with open(out / "cells.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields, restval="")
-        writer.writeheader()
-        writer.writerows(seed_rows)
-    table = format_table(cells, args.baseline)
-    (out / "table.md").write_text(table)
-    plot_levels(cells, out / "levels.png")
+    table = write_report(runs, out, args.baseline)
     print(table)
-    print(f"{len(runs)} runs | {out / 'cells.csv'} | {out / 'table.md'} | {out / 'levels.png'}")
+    print(f"{len(runs)} runs | {out / 'cells.csv'} | {out / 'table.md'} | {out / 'levels.png'} | {out / 'curves.png'}")
     return 0
 
 

@@ -8,6 +8,7 @@ continues from it and ends where an uninterrupted run would.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import os
 import sys
@@ -29,6 +30,15 @@ def default_run_dir(conf: dict) -> Path:
 # ----------------------------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One configuration of a compiled group: its experiment and the run folder its
+    ``config.yaml``, ``metrics.csv``, ``curves.png`` and ``summary.json`` go to."""
+
+    exp: Experiment
+    folder: Path
+
+
 def enable_compile_cache() -> None:
     import jax
 
@@ -37,52 +47,70 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
+def group_updates(exp: Experiment) -> int:
+    """Updates a run of ``exp`` does: its budget rounded up to whole chunks of ``log_every``."""
+    return -(-exp.alg.num_updates // exp.run.log_every) * exp.run.log_every
+
+
+def group_steps(cells: list[Cell]) -> int:
+    """Env steps a compiled group does over all its cells and seeds (what a progress bar counts)."""
+    exp = cells[0].exp
+    return len(cells) * exp.run.seeds * group_updates(exp) * exp.alg.steps_per_update
+
+
+def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None) -> list[dict]:
+    """Train every cell of a group for every seed in one compiled call per chunk; ``-> summaries``.
+
+    The cells share all static config (algorithm, network, group, budget, seeds) and differ only
+    in their env params, so ``cells x seeds`` runs are one flat ``vmap`` axis over
+    ``(key, env params)`` pairs: seed ``i`` of every cell uses the same key as seed ``i`` of a
+    ``train`` run, so a cell equals the run ``train`` makes of its config. The state is
+    checkpointed in ``checkpoint_dir/checkpoints``; each cell's rows go to its own folder.
+    ``bar``: a tqdm bar counting env steps (one of its own when ``None``).
+    """
     import jax
+    import jax.numpy as jnp
     import numpy as np
     from omegaconf import OmegaConf
     from tqdm import tqdm
 
+    from envs.core import stack_params
+    from envs.rollout import random_policy_metrics
     from pse_jax.runs import CONFIG_FILE, CURVES_FILE, RunFolder, final_stats, plot_curves
     from pse_jax.sharding import can_shard, shard_seeds
-    from envs.rollout import random_policy_metrics
 
-    conf, env, env_params, alg_cfg = exp.conf, exp.env, exp.env_params, exp.alg
+    exp = cells[0].exp
+    env, alg_cfg = exp.env, exp.alg
     if exp.run.compile_cache:
         enable_compile_cache()
-    folder = RunFolder(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(OmegaConf.create(conf), run_dir / CONFIG_FILE)
+    folders = [RunFolder(c.folder) for c in cells]
+    for cell, folder in zip(cells, folders):
+        folder.path.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
+    store = RunFolder(checkpoint_dir)
 
-    seeds, chunk = exp.run.seeds, exp.run.log_every
-    num_chunks = -(-alg_cfg.num_updates // chunk)
-    total_updates = num_chunks * chunk
+    num_cells, seeds, chunk = len(cells), exp.run.seeds, exp.run.log_every
+    runs = num_cells * seeds
+    total_updates = group_updates(exp)
     steps_per_update = alg_cfg.steps_per_update
-    pse_mode = alg_cfg.pse.mode
-    group = exp.group
-    print(
-        f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) alg={conf['alg']['name']} "
-        f"pse={pse_mode} group={group.size} elements | {seeds} seeds in one compiled call | "
-        f"{total_updates} updates x {steps_per_update} env steps = {total_updates * steps_per_update:,} "
-        f"env steps per seed | run folder {run_dir}",
-        file=out,
-        flush=True,
-    )
 
-    learner = exp.learner()
-    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
-    shard = jax.device_count() > 1 and can_shard(seeds)
-    if shard:  # JAX's SPMD over the seed axis: the same jitted program, partitioned by its inputs
-        keys = shard_seeds(keys)
-        print(f"seeds sharded over {jax.device_count()} devices", file=out, flush=True)
+    learner = exp.learner()  # its update steps the envs with the params kept in the state
+    seed_keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
+    keys = jnp.tile(seed_keys, (num_cells, 1))
+    params = stack_params([c.exp.env_params for c in cells for _ in range(seeds)])
+    shard = jax.device_count() > 1 and can_shard(runs)
+    if shard:  # JAX's SPMD over the run axis: the same jitted program, partitioned by its inputs
+        keys, params = shard_seeds(keys), shard_seeds(params)
+        print(f"{runs} runs sharded over {jax.device_count()} devices", file=out, flush=True)
     elif jax.device_count() > 1:
         print(
-            f"{seeds} seeds do not split over {jax.device_count()} devices: running on one "
+            f"{runs} runs do not split over {jax.device_count()} devices: running on one "
             f"(use a multiple of {jax.device_count()} to shard)",
             file=out, flush=True,
         )
-    init = jax.jit(jax.vmap(learner.init))
-    buffer_bytes = replay_memory(jax.eval_shape(init, keys), seeds, out)
+    init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)))
+    abstract = jax.eval_shape(init, keys, params)
+    buffer_bytes = replay_memory(abstract, runs, out)
 
     def chunk_fn(state, start):
         def body(carry, _):
@@ -93,38 +121,39 @@ def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
         (state, _), metrics = jax.lax.scan(body, (state, start), None, chunk)
         return state, metrics
 
-    # every seed has done the same number of updates: passed unbatched, so that the learners'
-    # lax.cond s stay branches under the vmap over seeds (train/learner.py)
+    # every run has done the same number of updates: passed unbatched, so that the learners'
+    # lax.cond s stay branches under the vmap over runs (train/learner.py)
     step_chunk = jax.jit(lambda states: jax.vmap(chunk_fn, in_axes=(0, None))(states, states.update[0]))
-    manager = folder.checkpoint_manager()
+    manager = store.checkpoint_manager()
     state = None
     if resuming:
-        abstract = jax.eval_shape(init, keys)
-        done_step, state = folder.restore_checkpoint(manager, abstract)
+        done_step, state = store.restore_checkpoint(manager, abstract)
         if state is not None and shard:
             state = shard_seeds(state)
         if state is not None:
-            folder.truncate_metrics(done_step)
+            for folder in folders:
+                folder.truncate_metrics(done_step)
             print(f"resuming from update {done_step}", file=out, flush=True)
     if state is None:
-        state = init(keys)
-        if folder.metrics_path.exists():
-            folder.metrics_path.unlink()
+        state = init(keys, params)
+        for folder in folders:
+            if folder.metrics_path.exists():
+                folder.metrics_path.unlink()
 
-    random_metrics = {
-        k: float(v)
-        for k, v in jax.jit(lambda k: random_policy_metrics(env, env_params, k))(jax.random.PRNGKey(RANDOM_BASELINE_SEED)).items()
-    }
+    random_fn = jax.jit(lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED)))
+    random_metrics = [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in cells]
     t0 = time.time()
     compiled = step_chunk.lower(state).compile()
     compile_time = time.time() - t0
 
     start_update = int(np.asarray(state.update)[0])
     metric_names = ["episode_return", env.task_metric, "episode_length"] if env.task_metric else ["episode_return"]
-    bar = tqdm(
-        total=total_updates, initial=start_update, unit="upd", disable=not exp.run.progress,
-        file=sys.stderr, dynamic_ncols=True,
-    )
+    steps_per_chunk = runs * chunk * steps_per_update
+    own_bar = bar is None
+    if own_bar:
+        bar = tqdm(total=group_steps(cells), unit="step", unit_scale=True, disable=not exp.run.progress,
+                   file=sys.stderr, dynamic_ncols=True)
+    bar.update(start_update * runs * steps_per_update)  # what a resumed run has done already
     train_time, steps_done = 0.0, 0
     saved, last_save = start_update, time.time()
     stop = _GracefulStop()
@@ -138,50 +167,85 @@ def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
             jax.block_until_ready(new_state)
             train_time += time.time() - t
             state = new_state
-            rows = _rows(metrics, seeds, chunk)
-            folder.append_metrics(rows)
+            latest = []
+            for c, folder in enumerate(folders):
+                rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk)
+                folder.append_metrics(rows)
+                latest += rows[-seeds:]
             done = int(np.asarray(state.update)[0])
             if done >= total_updates or time.time() - last_save >= exp.run.checkpoint_every:
-                folder.save_checkpoint(manager, done, state, conf)
+                store.save_checkpoint(manager, done, state, _checkpoint_config(cells))
                 saved, last_save = done, time.time()
-            steps_done += seeds * chunk * steps_per_update
+            steps_done += steps_per_chunk
             with warnings.catch_warnings():  # no episode finished yet in this chunk
                 warnings.simplefilter("ignore", RuntimeWarning)
-                shown = {k: np.nanmean([r[k] for r in rows[-seeds:]]) for k in metric_names}
+                shown = {k: np.nanmean([r[k] for r in latest]) for k in metric_names}
             bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
-            bar.update(chunk)
-    except KeyboardInterrupt:  # keep the last finished chunk (the CSV already holds it)
+            bar.update(steps_per_chunk)
+    except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
         done = int(np.asarray(state.update)[0])
         if done != saved:
-            folder.save_checkpoint(manager, done, state, conf)
+            store.save_checkpoint(manager, done, state, _checkpoint_config(cells))
         raise
     finally:
         stop.restore()
-        bar.close()
+        if own_bar:
+            bar.close()
 
-    rows = folder.read_metrics()
-    plot_curves([(f"{conf['alg']['name']} pse={pse_mode}", rows)], metric_names, run_dir / CURVES_FILE, random_metrics)
-    summary = {
-        "env": conf["env"]["name"],
-        "alg": conf["alg"]["name"],
-        "pse": pse_mode,
-        "noise": conf["env"].get("noise"),
-        "seeds": seeds,
-        "updates": total_updates,
-        "env_steps_per_seed": total_updates * steps_per_update,
-        "final": {k: final_stats(rows, k) for k in metric_names},
-        "final_is": "mean over the last 10% of updates per seed, then mean/std over seeds",
-        "random_policy": {k: random_metrics[k] for k in metric_names},
-        "wall_time_s": train_time + compile_time,
-        "compile_time_s": compile_time,
-        "train_time_s": train_time,
-        "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
-        "replay_buffer_bytes_per_seed": buffer_bytes,
-        "run_dir": str(run_dir),
-        "checkpoint": str(run_dir / "checkpoints"),
-        "curves": str(run_dir / CURVES_FILE),
-    }
-    folder.write_summary(summary)
+    summaries = []
+    for cell, folder, rand in zip(cells, folders, random_metrics):
+        conf = cell.exp.conf
+        rows = folder.read_metrics()
+        plot_curves([(f"{conf['alg']['name']} pse={conf['pse']['mode']}", rows)], metric_names,
+                    folder.path / CURVES_FILE, rand)
+        summary = {
+            "env": conf["env"]["name"],
+            "alg": conf["alg"]["name"],
+            "pse": conf["pse"]["mode"],
+            "noise": conf["env"].get("noise"),
+            "seeds": seeds,
+            "updates": total_updates,
+            "env_steps_per_seed": total_updates * steps_per_update,
+            "final": {k: final_stats(rows, k) for k in metric_names},
+            "final_is": "mean over the last 10% of updates per seed, then mean, std and 95% t-interval over seeds",
+            "random_policy": {k: rand[k] for k in metric_names},
+            "compiled_runs": runs,
+            "wall_time_s": train_time + compile_time,
+            "compile_time_s": compile_time,
+            "train_time_s": train_time,
+            "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
+            "replay_buffer_bytes_per_seed": buffer_bytes,
+            "run_dir": str(folder.path),
+            "checkpoint": str(store.path / "checkpoints"),
+            "curves": str(folder.path / CURVES_FILE),
+        }
+        if runs > seeds:
+            summary["compiled_with"] = f"{num_cells} cells x {seeds} seeds in one compiled call; timings are the group's"
+        folder.write_summary(summary)
+        summaries.append(summary)
+    return summaries
+
+
+def _checkpoint_config(cells: list[Cell]) -> dict:
+    if len(cells) == 1:
+        return cells[0].exp.conf
+    return {"cells": [str(c.folder) for c in cells], "configs": [c.exp.conf for c in cells]}
+
+
+def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
+    """``python -m pse_jax.train``: one config, its seeds in one compiled call, into ``run_dir``."""
+    conf, alg_cfg = exp.conf, exp.alg
+    total_updates = group_updates(exp)
+    print(
+        f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) alg={conf['alg']['name']} "
+        f"pse={alg_cfg.pse.mode} group={exp.group.size} elements | {exp.run.seeds} seeds in one compiled call | "
+        f"{total_updates} updates x {alg_cfg.steps_per_update} env steps = {total_updates * alg_cfg.steps_per_update:,} "
+        f"env steps per seed | run folder {run_dir}",
+        file=out,
+        flush=True,
+    )
+    (summary,) = fit([Cell(exp, run_dir)], run_dir, resuming, out)
+    metric_names = list(summary["final"])
     _print_summary(summary, metric_names, out)
     return summary
 
@@ -249,10 +313,12 @@ def _rows(metrics: dict, seeds: int, chunk: int) -> list[dict]:
 
 
 def _print_summary(summary: dict, names: list[str], out) -> None:
-    print("\nresult (mean ± std over seeds; random policy for comparison)", file=out)
+    seeds = summary["seeds"]
+    print(f"\nresult (mean over {seeds} seeds [95 % interval]; random policy for comparison)", file=out)
     for k in names:
         f = summary["final"][k]
-        print(f"  {k:<16} {f['mean']:9.3f} ± {f['std']:.3f}   random {summary['random_policy'][k]:9.3f}", file=out)
+        low, high = f.get("ci95", (float("nan"), float("nan")))
+        print(f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random {summary['random_policy'][k]:9.3f}", file=out)
     rate = summary["env_steps_per_s"]
     print(
         f"  {summary['env_steps_per_seed']:,} env steps per seed x {summary['seeds']} seeds in "

@@ -89,7 +89,29 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
     assert "0.8k [" in lines["`adaptive`"] and "(4/4)" in lines["`adaptive`"] and "(0/4)" in lines["`none`"]
     rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
-    assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,level,variant,seed,")
-    assert (tmp_path / "out" / "levels.png").exists()
+    assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,facet,level,variant,seed,")
+    assert (tmp_path / "out" / "levels.png").exists() and (tmp_path / "out" / "curves.png").exists()
     assert stats.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")]) == 2
     assert "no finished run folder" in capsys.readouterr().err
+
+
+def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
+    for group in ("c4", "d4"):
+        for mode in ("none", "pse"):
+            fake_run(tmp_path / "runs" / f"{group}-{mode}", mode, [1.0, 1.2] if mode == "none" else [2.0, 2.2])
+            conf_path = tmp_path / "runs" / f"{group}-{mode}" / "config.yaml"
+            conf = yaml.safe_load(conf_path.read_text())
+            conf["env"]["group"] = group
+            conf_path.write_text(yaml.safe_dump(conf))
+    runs = stats.load_runs([tmp_path / "runs"])
+    assert sorted({r["facet"] for r in runs}) == ["group=c4", "group=d4"]
+    _, cells = stats.analyse(runs)
+    diffs = [c for c in cells if "diff" in c]
+    assert len(diffs) == 2 and all(c["diff"][0] == pytest.approx(1.0) for c in diffs)  # like with like
+    table = stats.format_table(cells)
+    assert "### wildlife, mappo, group=c4" in table and "### wildlife, mappo, group=d4" in table
+    # two runs that would share a row keep apart, named by their folders
+    for r in runs:
+        r["facet"] = ""
+    names = {r["variant"] for r in stats.disambiguate(runs)}
+    assert "none (c4-none)" in names and "adaptive (d4-pse)" in names

@@ -1,0 +1,172 @@
+"""``python -m pse_jax.sweep``: the grid, its compiled groups, the sweep folder, resume, and that a
+cell is the run ``train`` makes of its config."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from pse_jax import sweep
+from pse_jax.experiment import UsageError
+
+TINY = ["seeds=2", "total_steps=200", "alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=1",
+        "log_every=1", "checkpoint_every=0", "progress=false"]
+
+
+def test_parse_splits_sweeps_from_fixed_overrides():
+    fixed, swept = sweep.parse(["env=wildlife", "env.noise=0,3,6", "pse=none,da", "alg.hidden=[8,8]", "seed=range(0,4,2)"])
+    assert fixed == ["env=wildlife", "alg.hidden=[8,8]"]
+    assert swept == {"env.noise": ["0", "3", "6"], "pse": ["none", "da"], "seed": ["0", "2"]}
+    with pytest.raises(UsageError, match="option of the sweep itself"):
+        sweep.parse(["out=a,b"])
+    with pytest.raises(UsageError, match="lists a value twice"):
+        sweep.parse(["env.noise=3,3"])
+
+
+def test_cell_names_are_folder_safe():
+    assert sweep.cell_name({"env.noise": 3.0, "pse": "da"}) == "env.noise=3.0+pse=da"
+    assert sweep.cell_name({"alg.hidden": [8, 8]}) == "alg.hidden=_8__8_"
+    assert sweep.cell_name({}) == "single"
+
+
+def test_env_params_share_a_group_and_static_config_does_not():
+    plan = sweep.make_plan(["env=wildlife", "env.noise=0,3,9", "pse=none,da", *TINY])
+    assert len(plan.cells) == 6 and len(plan.groups) == 2  # one compiled program per PSE mode
+    for members in plan.groups:
+        assert len({plan.values[i]["pse"] for i in members}) == 1
+        assert sorted(plan.values[i]["env.noise"] for i in members) == [0.0, 3.0, 9.0]
+    assert plan.level_key == "env.noise"
+    # the symmetry group and the network are static: each value its own program
+    plan = sweep.make_plan(["env=wildlife", "env.group=c4,d4", "env.noise=0,6", "alg.hidden=[8],[16]", *TINY])
+    assert len(plan.cells) == 8 and len(plan.groups) == 4
+    # MPE: the noise mean and variance are params too
+    plan = sweep.make_plan(["env=cooperative_navigation", "env.noise=0,2", "env.noise_mean=null,0", *TINY])
+    assert len(plan.groups) == 1
+
+
+def test_bad_cells_are_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "sw"
+    assert sweep.main(["env=wildlife", "env.noise=0,12", f"out={out}", *TINY]) == 2
+    assert not out.exists()
+    with pytest.raises(UsageError, match=r"noise.*\(cell env.noise=12\)"):
+        sweep.make_plan(["env=wildlife", "env.noise=0,12", *TINY])
+
+
+@pytest.fixture(scope="module")
+def small_sweep(tmp_path_factory):
+    """2 noise levels x 2 modes x 2 seeds: two compiled groups of 4 runs."""
+    out = tmp_path_factory.mktemp("sweeps") / "sw"
+    assert sweep.main(["env=wildlife", "env.noise=0,9", "pse=none,da", f"out={out}", *TINY]) == 0
+    return out
+
+
+def test_sweep_folder(small_sweep):
+    out = small_sweep
+    for name in ("sweep.yaml", "metrics.csv", "cells.csv", "table.md", "sweep.png", "curves.png"):
+        assert (out / name).stat().st_size > 0, name
+    record = yaml.safe_load((out / "sweep.yaml").read_text())
+    assert record["swept"] == {"env.noise": ["0", "9"], "pse": ["none", "da"]}
+    assert len(record["cells"]) == 4 and {c["group"] for c in record["cells"]} == {0, 1}
+    for cell in record["cells"]:
+        folder = out / "cells" / cell["name"]
+        summary = json.loads((folder / "summary.json").read_text())
+        assert summary["compiled_runs"] == 4 and summary["seeds"] == 2
+        conf = yaml.safe_load((folder / "config.yaml").read_text())
+        assert conf["env"]["noise"] == cell["values"]["env.noise"] and conf["pse"]["mode"] == cell["values"]["pse"]
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[:5] == ["cell", "env.noise", "pse", "seed", "update"]
+    assert len(rows) == 4 * 2 * 2  # cells x seeds x updates
+    table = (out / "table.md").read_text()
+    da_rows = [ln for ln in table.splitlines() if "`da`" in ln]
+    assert len(da_rows) == 2 and all("[" in ln.split("|")[7] for ln in da_rows)  # a difference to none, with CI
+    assert sweep.main([f"out={out}", "env=wildlife", *TINY]) == 2  # the folder holds a sweep
+
+
+def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
+    from pse_jax.runs import RunFolder
+    from pse_jax.train import main as train
+
+    assert train(["env=wildlife", "env.noise=9", "pse=da", f"out={tmp_path / 'run'}", *TINY]) == 0
+    a = RunFolder(tmp_path / "run").read_metrics()
+    b = RunFolder(small_sweep / "cells" / "env.noise=9+pse=da").read_metrics()
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x["seed"] == y["seed"] and x["update"] == y["update"]
+        for k in x:  # a wider vmap may vectorise a reduction differently: float32 rounding only
+            np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep, tmp_path):
+    out = tmp_path / "sw"
+    shutil.copytree(small_sweep, out)
+    record = yaml.safe_load((out / "sweep.yaml").read_text())
+    lost = [c["name"] for c in record["cells"] if c["group"] == 1]
+    kept = [c["name"] for c in record["cells"] if c["group"] == 0]
+    before = {n: (out / "cells" / n / "metrics.csv").read_text() for n in lost + kept}
+    # as if killed during group 1's last chunk: its summaries and last checkpoint never written
+    for n in lost:
+        (out / "cells" / n / "summary.json").unlink()
+    ckpts = out / "groups" / "g1" / "checkpoints"
+    shutil.rmtree(ckpts / str(max(int(p.name) for p in ckpts.iterdir() if p.name.isdigit())))
+    stamp = {n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept}
+    assert sweep.main([f"resume={out}", "alg.lr=0.1"]) == 2  # only progress / checkpoint_every may change
+    assert sweep.main([f"resume={out}"]) == 0
+    assert {n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept} == stamp  # not retrained
+    for n in lost + kept:
+        assert (out / "cells" / n / "metrics.csv").read_text() == before[n], n
+    assert sweep.main([f"resume={tmp_path}"]) == 2  # not a sweep folder
+
+
+def test_compare_takes_sweep_folders(small_sweep, tmp_path, capsys):
+    from pse_jax.compare import main as compare
+
+    assert compare([str(small_sweep), "--out", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("sw/env.noise=") == 4 and "random policy" in out
+
+
+@pytest.mark.slow
+def test_sweep_shards_runs_over_devices(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.sweep", "env=wildlife", "env.noise=0,9", f"out={tmp_path / 'sw'}", *TINY],
+        capture_output=True, text=True, timeout=600, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "4 runs sharded over 2 devices" in proc.stdout
+    assert (tmp_path / "sw" / "table.md").exists()
+
+
+def _fake_run(path, env, metrics):
+    """A finished run folder of ``env`` logging ``metrics`` for 2 seeds and 3 updates."""
+    from pse_jax.runs import RunFolder, final_stats
+
+    path.mkdir(parents=True)
+    rows = [{"seed": s, "update": u, "env_steps": 10 * u, **{k: float(s + u) for k in metrics}}
+            for u in (1, 2, 3) for s in (0, 1)]
+    RunFolder(path).append_metrics(rows)
+    summary = {"env": env, "seeds": 2, "final": {k: final_stats(rows, k) for k in metrics},
+               "random_policy": {k: 0.0 for k in metrics}, "env_steps_per_s": 1.0}
+    (path / "summary.json").write_text(json.dumps(summary))
+
+
+def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
+    from pse_jax.compare import main as compare
+
+    _fake_run(tmp_path / "w", "wildlife", ["episode_return", "capture"])
+    _fake_run(tmp_path / "n", "cooperative_navigation", ["episode_return", "landmarks_covered"])
+    assert compare([str(tmp_path / "w"), str(tmp_path / "n"), "--out", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    header, w, n = out.splitlines()[:3]
+    assert "capture" in header and "landmarks_covered" in header
+    assert "—" in w and "—" in n  # each lacks the other's task metric
+    assert "3.500 [" in w  # seeds end at 3 and 4: mean 3.5 with a t interval
+    assert "runs of 2 envs" in out and (tmp_path / "c.png").exists()
