@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The paper's experiments as sweeps (results/sweeps/README.md): 8 seeds, default budgets, resumable.
+#   bash results/sweeps/run.sh                 # every sweep not yet kept under results/sweeps/
+#   SWEEPS="wildlife-c4" bash results/sweeps/run.sh
+# A sweep trains into runs/sweeps/<name>/ (checkpoints stay there); an unfinished one is resumed.
+# Its small files (sweep.yaml, table.md, cells.csv, figures, each cell's config and summary, and
+# the tidy metrics gzipped) are then kept under results/sweeps/<name>/.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=${PY:-python}
+
+declare -A SWEEP=(
+  [wildlife-c4]="env=wildlife env.group=c4 env.noise=0,3,6,9 pse=none,da,pse"
+  [wildlife-d4]="env=wildlife env.group=d4 env.noise=0,3,6,9 pse=none,da,pse"
+  [navigation]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
+  [predator-prey]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
+  [offpolicy-wildlife]="env=wildlife alg=qmix,maddpg env.noise=0,6 pse=none,da,pse"
+  [offpolicy-navigation]="env=cooperative_navigation alg=qmix,maddpg env.noise=0,2 pse=none,da,pse"
+)
+sweeps=${SWEEPS:-"wildlife-c4 wildlife-d4 navigation predator-prey offpolicy-wildlife offpolicy-navigation"}
+
+for name in $sweeps; do
+  dir=runs/sweeps/$name keep=results/sweeps/$name
+  if [ -f "$keep/table.md" ]; then continue; fi
+  echo "== $name ($(date +%H:%M:%S))"
+  if [ -f "$dir/sweep.yaml" ]; then
+    $PY -m pse_jax.sweep resume="$dir" progress=false
+  else
+    # shellcheck disable=SC2086
+    $PY -m pse_jax.sweep ${SWEEP[$name]} seeds=8 out="$dir" progress=false
+  fi
+  mkdir -p "$keep"
+  cp "$dir"/{sweep.yaml,table.md,cells.csv,sweep.png,curves.png} "$keep/"
+  gzip -c "$dir/metrics.csv" > "$keep/metrics.csv.gz"
+  for cell in "$dir"/cells/*/; do
+    mkdir -p "$keep/cells/$(basename "$cell")"
+    cp "$cell"/{config.yaml,summary.json} "$keep/cells/$(basename "$cell")/"
+  done
+done
