@@ -23,6 +23,16 @@ then replacing ``env_params`` in the state would leave the initial resets on the
 the same for wildlife, whose reset ignores the noise, but not in general.)
 
     python benchmarks/sweep_scaling.py [--quick] [--out PATH] [--mode none|da|pse]
+
+``--cli`` times the sweep command's own path instead (``pse_jax.sweep.make_plan`` and
+``pse_jax.train.fit``, checkpoints and CSVs included): one compiled group of 4 wildlife noise
+levels x 8 seeds (default MAPPO, ``pse=none``, a short budget) against the same 32 runs as 32
+single-seed ``fit`` calls one after another, which is what 32 ``python -m pse_jax.train`` commands
+do (each compiles), less process start-up. Each side runs in a fresh subprocess, so its peak
+resident memory (``ru_maxrss``) is its own. Wall time includes compilation; compile and train
+time are also given apart.
+
+    python benchmarks/sweep_scaling.py --cli [--quick] [--out PATH]
 """
 
 from __future__ import annotations
@@ -48,6 +58,9 @@ from _common import machine, print_machine, table  # benchmarks/ is on sys.path 
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "sweep_scaling.json"
+DEFAULT_CLI_OUT = HERE / "results" / "sweep_cli.json"
+CLI = dict(levels=(0, 3, 6, 9), seeds=8, total_steps=16_000)
+CLI_QUICK = dict(levels=(0, 9), seeds=2, total_steps=3_200)
 
 SMALL = dict(num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16))
 FULL = dict(seeds=(1, 4, 16, 64), noise_points=(2, 10), total_steps=2000, repeats=3, verify_concrete=True)
@@ -116,12 +129,96 @@ def compare(label, n, batched, single_args, repeats):
             "vmap_rounds_s": vm_t, "sequential_rounds_s": seq_t}
 
 
+# ----------------------------------------------------------------------------------------------
+# The sweep command's own path
+# ----------------------------------------------------------------------------------------------
+
+
+def cli_part(part: str, opt: dict) -> dict:
+    """One side of ``--cli``, in this (fresh) process: ``group`` or ``sequential``."""
+    import io
+    import resource
+    import tempfile
+
+    from pse_jax.sweep import make_plan
+    from pse_jax.train import fit
+
+    base = ["env=wildlife", "pse=none", f"total_steps={opt['total_steps']}", "progress=false"]
+    levels = ",".join(str(x) for x in opt["levels"])
+    sink = io.StringIO()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        t = time.perf_counter()
+        if part == "group":
+            plan = make_plan(base + [f"env.noise={levels}", f"seeds={opt['seeds']}"]).at(root)
+            assert len(plan.groups) == 1
+            summaries = fit(plan.cells, root / "g0", False, sink)
+            compile_s, train_s = summaries[0]["compile_time_s"], summaries[0]["train_time_s"]
+            runs = len(plan.cells) * opt["seeds"]
+        else:
+            compile_s = train_s = 0.0
+            runs = 0
+            for level in opt["levels"]:
+                for seed in range(opt["seeds"]):
+                    plan = make_plan(base + [f"env.noise={level}", "seeds=1", f"seed={seed}"]).at(root / f"{level}-{seed}")
+                    (summary,) = fit(plan.cells, root / f"{level}-{seed}", False, sink)
+                    compile_s += summary["compile_time_s"]
+                    train_s += summary["train_time_s"]
+                    runs += 1
+        wall = time.perf_counter() - t
+    return {"part": part, "runs": runs, "wall_s": wall, "compile_s": compile_s, "train_s": train_s,
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def cli_main(args) -> int:
+    import subprocess
+
+    opt = CLI_QUICK if args.quick else CLI
+    info = machine()
+    print_machine(info)
+    print(f"sweep CLI path: wildlife MAPPO pse=none, levels {opt['levels']} x {opt['seeds']} seeds, "
+          f"{opt['total_steps']} env steps per run; each side in a fresh subprocess", flush=True)
+    parts = {}
+    for part in ("group", "sequential"):
+        proc = subprocess.run(
+            [sys.executable, __file__, "--cli-part", part] + (["--quick"] if args.quick else []),
+            capture_output=True, text=True, check=False,
+        )
+        if proc.returncode != 0:
+            print(proc.stderr, file=sys.stderr)
+            return 1
+        parts[part] = json.loads(proc.stdout.strip().splitlines()[-1])
+        p = parts[part]
+        print(f"  {part}: {p['runs']} runs, wall {p['wall_s']:.1f}s (compile {p['compile_s']:.1f}s, "
+              f"train {p['train_s']:.1f}s), peak RSS {p['peak_rss_mib']:.0f} MiB", flush=True)
+    g, s = parts["group"], parts["sequential"]
+    ratios = {"wall_sequential_over_group": s["wall_s"] / g["wall_s"],
+              "train_sequential_over_group": s["train_s"] / g["train_s"],
+              "peak_rss_group_over_sequential": g["peak_rss_mib"] / s["peak_rss_mib"]}
+    print("ratios: " + ", ".join(f"{k}={v:.2f}" for k, v in ratios.items()))
+    out_path = Path(args.out or DEFAULT_CLI_OUT)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps({
+        "benchmark": "sweep_cli", "quick": args.quick, "machine": info,
+        "config": {"env": "wildlife", "alg": "mappo", "pse": "none", **opt}, "parts": parts, "ratios": ratios,
+    }, indent=2, default=list) + "\n")
+    print(f"wrote {out_path}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="4 seeds, noise 0 and 9, a tiny budget (< 1 min)")
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
+    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}; with --cli {DEFAULT_CLI_OUT})")
     ap.add_argument("--mode", default="none", choices=("none", "da", "pse"), help="PSE mode (default none)")
+    ap.add_argument("--cli", action="store_true", help="time the sweep command's own path (see the docstring)")
+    ap.add_argument("--cli-part", choices=("group", "sequential"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.cli_part:
+        print(json.dumps(cli_part(args.cli_part, CLI_QUICK if args.quick else CLI)))
+        return 0
+    if args.cli:
+        return cli_main(args)
     opt = QUICK if args.quick else FULL
     info = machine()
     print_machine(info)
@@ -194,7 +291,7 @@ def main(argv=None) -> int:
                 rows))
     print("checks: " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in checks.items()))
 
-    out_path = Path(args.out)
+    out_path = Path(args.out or DEFAULT_OUT)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps({
         "benchmark": "sweep_scaling", "quick": args.quick, "machine": info,

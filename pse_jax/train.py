@@ -99,12 +99,13 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     keys = jnp.tile(seed_keys, (num_cells, 1))
     params = stack_params([c.exp.env_params for c in cells for _ in range(seeds)])
     shard = jax.device_count() > 1 and can_shard(runs)
+    what = f"{seeds} seeds" if num_cells == 1 else f"{runs} runs ({num_cells} cells x {seeds} seeds)"
     if shard:  # JAX's SPMD over the run axis: the same jitted program, partitioned by its inputs
         keys, params = shard_seeds(keys), shard_seeds(params)
-        print(f"{runs} runs sharded over {jax.device_count()} devices", file=out, flush=True)
+        print(f"{what} sharded over {jax.device_count()} devices", file=out, flush=True)
     elif jax.device_count() > 1:
         print(
-            f"{runs} runs do not split over {jax.device_count()} devices: running on one "
+            f"{what} do not split over {jax.device_count()} devices: running on one "
             f"(use a multiple of {jax.device_count()} to shard)",
             file=out, flush=True,
         )

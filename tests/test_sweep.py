@@ -141,7 +141,7 @@ def test_sweep_shards_runs_over_devices(tmp_path):
         capture_output=True, text=True, timeout=600, env=env,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "4 runs sharded over 2 devices" in proc.stdout
+    assert "4 runs (2 cells x 2 seeds) sharded over 2 devices" in proc.stdout
     assert (tmp_path / "sw" / "table.md").exists()
 
 
