@@ -121,3 +121,21 @@ def test_alg_throughput_quick(tmp_path):
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["grad_steps_per_update"] >= 1 and r["compile_s"] > 0
         assert len(r["update_call_s"]) == data["config"]["repeats"]
+
+
+@pytest.mark.slow
+def test_sweep_cli_benchmark_quick(tmp_path):
+    out = tmp_path / "sweep_cli.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "sweep_scaling.py"), "--cli", "--quick", "--out", str(out)],
+        capture_output=True, text=True, cwd=ROOT, timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    data = json.loads(out.read_text())
+    _check_machine(proc.stdout, data)
+    assert data["benchmark"] == "sweep_cli"
+    g, s = data["parts"]["group"], data["parts"]["sequential"]
+    assert g["runs"] == s["runs"] == 4  # 2 levels x 2 seeds, the same runs on both sides
+    for part in (g, s):
+        assert part["wall_s"] >= part["compile_s"] + part["train_s"] > 0 and part["peak_rss_mib"] > 0
+    assert s["compile_s"] > g["compile_s"]  # four compiles against one
