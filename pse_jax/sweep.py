@@ -268,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     root = None
     try:
+        if "--help" in argv or "-h" in argv:
+            print(__doc__.strip())
+            return 0
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
             import yaml

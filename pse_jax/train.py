@@ -3,7 +3,8 @@
 The host loop only logs, checkpoints and shows progress: each tick runs one compiled chunk of
 ``log_every`` updates for every seed at once (``jit(vmap(scan(update)))``). Bad input exits with
 status 2 and one line on stderr. Ctrl-C saves the last finished chunk; ``resume=<run folder>``
-continues from it and ends where an uninterrupted run would.
+continues from it and ends where an uninterrupted run would. A grid of configs (noise levels, modes)
+is ``python -m pse_jax.sweep``, which trains through the same ``fit``.
 """
 
 from __future__ import annotations
@@ -341,6 +342,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     run_dir = None
     try:
+        if "--help" in argv or "-h" in argv:
+            print(__doc__.strip())
+            return 0
         if "--cfg" in argv:  # print the composed config (every option and its default) and stop
             import yaml
 

@@ -170,3 +170,10 @@ def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
     assert "—" in w and "—" in n  # each lacks the other's task metric
     assert "3.500 [" in w  # seeds end at 3 and 4: mean 3.5 with a t interval
     assert "runs of 2 envs" in out and (tmp_path / "c.png").exists()
+
+
+def test_help_prints_the_usage(capsys):
+    from pse_jax.train import main as train
+
+    assert sweep.main(["--help"]) == 0 and "python -m pse_jax.sweep" in capsys.readouterr().out
+    assert train(["-h"]) == 0 and "python -m pse_jax.train" in capsys.readouterr().out
