@@ -27,6 +27,7 @@ import argparse
 import csv
 import math
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -171,7 +172,10 @@ def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[
         metric = TASK_METRIC.get(env)
         finals = {r["variant"]: np.asarray(final_stats(r["rows"], "episode_return")["per_seed"]) for r in members}
         rand = members[0]["summary"]["random_policy"]["episode_return"]
-        best = max(float(np.nanmean(v)) for v in finals.values())
+        with warnings.catch_warnings():  # a variant none of whose seeds finished an episode: nan
+            warnings.simplefilter("ignore", RuntimeWarning)
+            means = [float(np.nanmean(v)) for v in finals.values()]
+        best = max((m for m in means if not math.isnan(m)), default=math.nan)
         threshold = rand + THRESHOLD_SHARE * (best - rand)
         base = finals.get(baseline)
         for r in members:
@@ -235,7 +239,7 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
             out.append(
                 f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {fmt(c['return'])} | {task} | {steps} | {diff} | {rate} |"
             )
-        thresholds = sorted({(c["level"], round(c["threshold"], 3)) for c in cs})
+        thresholds = sorted({c["level"]: round(c["threshold"], 3) for c in cs}.items())
         out.append(
             "\nThreshold per level (random policy + 90 % of the way to the best variant's final return): "
             + ", ".join(f"{lv:g}: {t}" for lv, t in thresholds)
