@@ -33,6 +33,12 @@ def seed_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     return Mesh(np.asarray(devices), (SEED_AXIS,))
 
 
+def seed_sharding(mesh: Mesh | None = None) -> NamedSharding:
+    """Leading (seed) axis partitioned over ``mesh``: as a jit's in/out sharding for a state
+    whose every leaf carries the seed axis, it keeps a chunk's outputs placed like its inputs."""
+    return NamedSharding(seed_mesh() if mesh is None else mesh, PartitionSpec(SEED_AXIS))
+
+
 def can_shard(num_seeds: int, mesh: Mesh | None = None) -> bool:
     """Whether ``num_seeds`` split evenly over the mesh's (default: all) devices."""
     n_dev = (mesh or seed_mesh()).devices.size

@@ -78,7 +78,7 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     from envs.core import stack_params
     from envs.rollout import random_policy_metrics
     from pse_jax.runs import CONFIG_FILE, CURVES_FILE, RunFolder, final_stats, plot_curves
-    from pse_jax.sharding import can_shard, shard_seeds
+    from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
 
     exp = cells[0].exp
     env, alg_cfg = exp.env, exp.alg
@@ -110,7 +110,8 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             f"(use a multiple of {jax.device_count()} to shard)",
             file=out, flush=True,
         )
-    init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)))
+    placed = dict(out_shardings=seed_sharding()) if shard else {}  # every state leaf split over devices
+    init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed)
     abstract = jax.eval_shape(init, keys, params)
     buffer_bytes = replay_memory(abstract, runs, out)
 
@@ -125,7 +126,10 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
 
     # every run has done the same number of updates: passed unbatched, so that the learners'
     # lax.cond s stay branches under the vmap over runs (train/learner.py)
-    step_chunk = jax.jit(lambda states: jax.vmap(chunk_fn, in_axes=(0, None))(states, states.update[0]))
+    # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
+    # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
+    placement = dict(in_shardings=seed_sharding(), out_shardings=seed_sharding()) if shard else {}
+    step_chunk = jax.jit(lambda states: jax.vmap(chunk_fn, in_axes=(0, None))(states, states.update[0]), **placement)
     manager = store.checkpoint_manager()
     state = None
     if resuming:

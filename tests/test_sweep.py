@@ -143,6 +143,17 @@ def test_sweep_shards_runs_over_devices(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "4 runs (2 cells x 2 seeds) sharded over 2 devices" in proc.stdout
     assert (tmp_path / "sw" / "table.md").exists()
+    # the same sweep on one device gives the same numbers
+    assert sweep.main(["env=wildlife", "env.noise=0,9", f"out={tmp_path / 'one'}", *TINY]) == 0
+    from pse_jax.runs import RunFolder
+
+    for cell in ("env.noise=0", "env.noise=9"):
+        a = RunFolder(tmp_path / "sw" / "cells" / cell).read_metrics()
+        b = RunFolder(tmp_path / "one" / "cells" / cell).read_metrics()
+        assert len(a) == len(b) == 4
+        for x, y in zip(a, b):
+            for k in x:
+                np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
 
 
 def _fake_run(path, env, metrics):
