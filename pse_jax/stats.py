@@ -354,6 +354,11 @@ def main(argv=None) -> int:
     if not runs:
         print(f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}", file=sys.stderr)
         return 2
+    empty = [r["name"] for r in runs if not r["rows"]]
+    if empty:
+        print(f"error: {empty[0]} has a summary.json but no metrics.csv rows (a results/ copy keeps only the "
+              f"small files: point stats at the run folders the sweep or train wrote)", file=sys.stderr)
+        return 2
     out = Path(args.out)
     table = write_report(runs, out, args.baseline)
     print(table)

@@ -115,3 +115,10 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
         r["facet"] = ""
     names = {r["variant"] for r in stats.disambiguate(runs)}
     assert "none (c4-none)" in names and "adaptive (d4-pse)" in names
+
+
+def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
+    fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1])
+    (tmp_path / "runs" / "a" / "metrics.csv").unlink()  # a results/ copy keeps only the small files
+    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
+    assert "no metrics.csv rows" in capsys.readouterr().err

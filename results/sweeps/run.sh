@@ -16,8 +16,10 @@ declare -A SWEEP=(
   [predator-prey]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
   [offpolicy-wildlife]="env=wildlife alg=qmix,maddpg env.noise=0,6 pse=none,da,pse"
   [offpolicy-navigation]="env=cooperative_navigation alg=qmix,maddpg env.noise=0,2 pse=none,da,pse"
+  # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
+  [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
 )
-sweeps=${SWEEPS:-"wildlife-c4 wildlife-d4 navigation predator-prey offpolicy-wildlife offpolicy-navigation"}
+sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife offpolicy-navigation"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
