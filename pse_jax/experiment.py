@@ -238,22 +238,25 @@ def resume_config(saved: dict, overrides: list[str]) -> dict:
     """A run folder's saved config under new ``overrides``: composed like a new run from the saved
     choices and values, then only ``RESUMABLE`` fields may differ from what was saved."""
     choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
-    values = [f"{k}={_override_value(v)}" for k, v in _flatten(saved) if k.split(".")[-1] != "name"]
+    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items() if k.split(".")[-1] != "name"]
     values = [v for v in values if not v.startswith(("pse.mode=", "resume="))]
     conf = compose(choices + values + [o for o in overrides if not o.startswith("resume=")])
-    before, after = dict(_flatten(saved)), dict(_flatten(conf))
+    before, after = flatten(saved), flatten(conf)
     for key in sorted(set(before) | set(after)):
         if key not in RESUMABLE + ("resume",) and before.get(key) != after.get(key):
             raise UsageError(f"{key} cannot change on resume (the run keeps its saved config)")
     return conf
 
 
-def _flatten(tree: dict, prefix: str = ""):
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """``{"env.noise": 3, ...}`` from a nested config (lists kept as they are)."""
+    flat = {}
     for k, v in tree.items():
         if isinstance(v, dict):
-            yield from _flatten(v, f"{prefix}{k}.")
+            flat.update(flatten(v, f"{prefix}{k}."))
         else:
-            yield f"{prefix}{k}", v
+            flat[f"{prefix}{k}"] = v
+    return flat
 
 
 def _override_value(v) -> str:

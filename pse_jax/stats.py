@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pse_jax.experiment import flatten
 from pse_jax.intervals import CONFIDENCE, band, difference_interval, mean_interval  # noqa: F401 (re-exported)
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
@@ -91,17 +92,6 @@ def variant(conf: dict) -> str:
 # Config fields that never make a facet: the variant (pse.*, alg.recurrent), the level, and
 # options that do not change what is trained
 NOT_FACETS = ("pse.", "alg.recurrent", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every")
-
-
-def flatten(tree: dict, prefix: str = "") -> dict:
-    """``{"env.noise": 3, ...}`` from a nested config."""
-    flat = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            flat.update(flatten(v, f"{prefix}{k}."))
-        else:
-            flat[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
-    return flat
 
 
 def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:

@@ -35,7 +35,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from pse_jax.experiment import UsageError, build, compose, make_env
+from pse_jax.experiment import UsageError, build, compose, flatten, make_env
 from pse_jax.train import Cell, fit, group_steps, group_updates
 
 SWEEP_FILE = "sweep.yaml"
@@ -97,8 +97,6 @@ def cell_name(values: dict[str, str]) -> str:
 def static_key(conf: dict, env) -> str:
     """What must be equal for two cells to share a compiled program: the config without the
     env's param fields (and without options that do not change what is trained)."""
-    from pse_jax.stats import flatten
-
     drop = {f"env.{f}" for f in env.param_fields} | set(NOT_SWEPT)
     return repr(sorted((k, v) for k, v in flatten(conf).items() if k not in drop))
 
@@ -108,8 +106,6 @@ def make_plan(argv: list[str]) -> Plan:
     import itertools
 
     import jax
-
-    from pse_jax.stats import flatten
 
     fixed, swept = parse(argv)
     keys = list(swept)
