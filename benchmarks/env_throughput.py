@@ -1,11 +1,13 @@
 """Environment throughput: env steps per second of every registered env at 1 to 8192 parallel envs.
 
 What is timed: one ``jax.jit`` call that runs ``lax.scan`` over ``T`` steps of
-``vmap(AutoReset(env).step)`` over ``N`` envs, with uniformly random actions drawn inside the
-scan. One env step is all agents of one env acting once, so a call is ``N * T`` env steps. The
-carry holds the observations and a running reward sum, so XLA cannot drop the observation or
-reward computation; the auto-reset (a fresh reset computed every step and selected where an
-episode ended) is included, as in training.
+``AutoReset(env).step_envs`` over ``N`` envs (the training rollout's step), with uniformly random
+actions drawn inside the scan. One env step is all agents of one env acting once, so a call is
+``N * T`` env steps. The carry holds the observations and a running reward sum, so XLA cannot drop
+the observation or reward computation. Beside it, interleaved call by call, the same scan of the
+env's raw ``vmap(step)`` without auto-reset (episodes run on past their end): the ratio is what
+auto-reset costs (resets of the done envs, episode statistics). Neither computes the global
+state (the rollout does, for the critic, with or without auto-reset).
 
 How: the initial states come from a separately jitted reset (not timed). Compilation is timed on
 its own (``.lower(...).compile()``); the compiled call is then run ``repeats`` times on the same
@@ -91,16 +93,21 @@ class Runner:
                 "env_steps_per_call": self.env_steps, "call_s": self.times}
 
 
-def ours(name: str):
+def ours(name: str, auto_reset: bool = True):
+    """Our env's batched step: ``AutoReset.step_envs`` (as in training), or the raw ``vmap(step)``."""
     env = make(name)
     wrapped, params = AutoReset(env), env.default_params()
     space = env.action_space
 
     def reset(keys):
-        return jax.vmap(wrapped.reset, in_axes=(0, None))(keys, params)
+        obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(keys, params)
+        return obs, (state if auto_reset else state.env_state)
 
     def step(keys, state, actions):
-        obs, state, reward, _, _, _ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(keys, state, actions, params)
+        if auto_reset:
+            obs, state, reward, _, _, _ = wrapped.step_envs(keys, state, actions, params)
+        else:
+            obs, state, reward, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, state, actions, params)
         return obs, state, reward
 
     def sample_actions(key, n):
@@ -137,13 +144,18 @@ def steps_for(num_envs: int, cfg: dict) -> int:
     return int(min(cfg["max_t"], max(cfg["min_t"], cfg["work"] // num_envs)))
 
 
-def bench(factory, name: str, num_envs: int, cfg: dict) -> dict:
-    reset, step, sample, n_agents = factory(name)
-    runner = Runner(reset, step, sample, num_envs, steps_for(num_envs, cfg))
+def bench(name: str, num_envs: int, cfg: dict) -> dict:
+    """Our env with auto-reset and its raw step, interleaved call by call."""
+    steps = steps_for(num_envs, cfg)
+    reset, step, sample, n_agents = ours(name)
+    auto = Runner(reset, step, sample, num_envs, steps)
+    raw = Runner(*ours(name, auto_reset=False)[:3], num_envs, steps)
     for _ in range(cfg["repeats"]):
-        runner.time_once()
-    return {"env": name, "num_envs": num_envs, "steps": steps_for(num_envs, cfg), "n_agents": n_agents,
-            **runner.result()}
+        auto.time_once()
+        raw.time_once()
+    a, r = auto.result(), raw.result()
+    return {"env": name, "num_envs": num_envs, "steps": steps, "n_agents": n_agents, **a, "raw_step": r,
+            "auto_reset_cost": r["steps_per_s"] / a["steps_per_s"] - 1.0}
 
 
 def main(argv=None) -> int:
@@ -160,13 +172,17 @@ def main(argv=None) -> int:
     results = []
     for name in benchmark_envs():
         for n in cfg["sizes"]:
-            results.append(bench(ours, name, n, cfg))
+            results.append(bench(name, n, cfg))
             r = results[-1]
-            print(f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s (compile {r['compile_s']:.2f}s)", flush=True)
+            print(f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s, raw step {rate(r['raw_step']['steps_per_s'])} "
+                  f"(compile {r['compile_s']:.2f}s)", flush=True)
     rows = [[r["env"], r["num_envs"], r["steps"], rate(r["steps_per_s"]), rate(r["steps_per_s"] * r["n_agents"]),
+             rate(r["raw_step"]["steps_per_s"]), f"{100 * r['auto_reset_cost']:+.0f} %",
              f"{r['median_call_s'] * 1e3:.1f}", f"{r['compile_s']:.2f}"] for r in results]
-    print("\nenv throughput (env steps/s; agent steps/s = env steps/s x agents)")
-    print(table(["env", "N envs", "T", "env steps/s", "agent steps/s", "call ms", "compile s"], rows))
+    print("\nenv throughput with auto-reset (env steps/s; agent steps/s = env steps/s x agents), and the raw "
+          "step without it")
+    print(table(["env", "N envs", "T", "env steps/s", "agent steps/s", "raw step/s", "reset cost", "call ms",
+                 "compile s"], rows))
 
     comparison = {"available": False}
     try:

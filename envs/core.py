@@ -194,9 +194,12 @@ class AutoResetState:
 class AutoReset:
     """Resets an episode as soon as it ends and reports the finished episode's statistics.
 
-    ``info`` gains ``final_obs``, ``final_state`` and ``final_global_state`` (of the state reached by the step,
-    before any reset: needed to bootstrap at a time limit), ``done``, and ``episode`` — the
-    finished episode's return, length and summed metrics, valid where ``done`` is true.
+    ``info`` gains ``final_obs`` and ``final_state`` (of the state reached by the step, before any
+    reset: needed to bootstrap at a time limit), ``done``, and ``episode`` — the finished
+    episode's return, length and summed metrics, valid where ``done`` is true.
+
+    ``step`` is one env; ``step_envs`` steps a batch of envs with the same results as
+    ``vmap(step)`` but computes resets only for the envs that are done (docs/design.md §14).
     """
 
     env: Environment
@@ -212,29 +215,64 @@ class AutoReset:
             metrics={k: jnp.zeros((), jnp.float32) for k in self.env.metric_names},
         )
 
+    def _stats(self, stats: EpisodeStats, reward, info) -> EpisodeStats:
+        """The running statistics after a step (``reward [..., n]``)."""
+        return EpisodeStats(
+            episode_return=stats.episode_return + reward.mean(-1),
+            episode_length=stats.episode_length + 1,
+            metrics={k: stats.metrics[k] + info["metrics"][k] for k in self.env.metric_names},
+        )
+
+    def _info(self, obs, env_state, done, stats):
+        return {"final_obs": obs, "final_state": env_state, "done": done, "episode": stats}
+
     def step(self, key, state: AutoResetState, actions, params):
         key_step, key_reset = jax.random.split(key)
         obs, env_state, reward, terminated, truncated, info = self.env.step(
             key_step, state.env_state, actions, params
         )
         done = jnp.logical_or(terminated, truncated)
-        stats = EpisodeStats(
-            episode_return=state.stats.episode_return + reward.mean(),
-            episode_length=state.stats.episode_length + 1,
-            metrics={k: state.stats.metrics[k] + info["metrics"][k] for k in self.env.metric_names},
-        )
+        stats = self._stats(state.stats, reward, info)
         reset_obs, reset_state = self.env.reset(key_reset, params)
-        final_global_state = self.env.global_state(env_state)
         new_obs = jnp.where(done, reset_obs, obs)
         new_env_state = jax.tree_util.tree_map(lambda r, s: jnp.where(done, r, s), reset_state, env_state)
         new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
-        out_info = {
-            "final_obs": obs,
-            "final_state": env_state,
-            "final_global_state": final_global_state,
-            "done": done,
-            "episode": stats,
-        }
+        out_info = self._info(obs, env_state, done, stats)
+        return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
+
+    def step_envs(self, keys, state: AutoResetState, actions, params, reset_chunk: int | None = None):
+        """``vmap(step)`` over a leading env axis (``keys [E]``, one ``params`` for all), computing
+        resets only where an episode ended: the done envs are reset ``reset_chunk`` at a time
+        (default ``ceil(E / 16)``) in a ``while_loop`` that stops when all are, and scattered in.
+        Every env uses the reset key ``step`` would, so the results are ``step``'s exactly."""
+        num_envs = keys.shape[0]
+        chunk = reset_chunk or -(-num_envs // 16)
+        split = jax.vmap(jax.random.split)(keys)
+        key_step, key_reset = split[:, 0], split[:, 1]
+        obs, env_state, reward, terminated, truncated, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
+            key_step, state.env_state, actions, params
+        )
+        done = jnp.logical_or(terminated, truncated)
+        stats = self._stats(state.stats, reward, info)
+
+        n_chunks = -(-num_envs // chunk)
+        # indices of the done envs first, then num_envs (out of bounds: dropped by the scatter)
+        order = jnp.nonzero(done, size=n_chunks * chunk, fill_value=num_envs)[0]
+
+        def reset_next(carry):
+            i, new_obs, new_state = carry
+            idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
+            keys_i = key_reset[jnp.minimum(idx, num_envs - 1)]
+            r_obs, r_state = jax.vmap(self.env.reset, in_axes=(0, None))(keys_i, params)
+            put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
+            return i + 1, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
+
+        n_done = done.sum()
+        _, new_obs, new_env_state = jax.lax.while_loop(
+            lambda c: c[0] * chunk < n_done, reset_next, (jnp.zeros((), jnp.int32), obs, env_state)
+        )
+        new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
+        out_info = self._info(obs, env_state, done, stats)
         return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
 
     def global_state(self, state: AutoResetState):

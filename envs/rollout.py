@@ -67,13 +67,13 @@ def rollout(
         key, k_act, k_step = jax.random.split(key, 3)
         gstate = jax.vmap(wrapped.global_state)(envs.state)
         carry, action, extra = policy(carry, k_act, envs.obs, envs.starts)
-        obs, state, reward, terminated, _, info = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
+        obs, state, reward, terminated, _, info = wrapped.step_envs(
             jax.random.split(k_step, num_envs), envs.state, action, env_params
         )
         step = Step(
             obs=envs.obs, gstate=gstate, action=action, reward=reward, terminated=terminated,
             done=info["done"], start=envs.starts, next_obs=info["final_obs"],
-            next_gstate=info["final_global_state"], extra=extra,
+            next_gstate=jax.vmap(wrapped.env.global_state)(info["final_state"]), extra=extra,
             info={"done": info["done"], "episode": info["episode"]},
             env_state=envs.state.env_state if keep_states else None,
             next_env_state=info["final_state"] if keep_states else None,

@@ -68,6 +68,22 @@ class WildlifeState:
     t: jax.Array  # int32 step counter
 
 
+def distinct_cells(key, num_cells: int, k: int) -> jax.Array:
+    """``k`` distinct integers of ``[0, num_cells)`` in uniformly random order: the distribution of
+    ``jax.random.choice(key, num_cells, (k,), replace=False)`` (a uniform ordered sample without
+    replacement), drawn without its full shuffle of ``num_cells`` elements (which costs a sort per
+    reset, docs/design.md §14). The ``j``-th draw is uniform over the ``num_cells - j`` cells not
+    yet taken: draw a rank ``r`` among them and step it past the earlier picks in ascending order."""
+    ranks = jax.random.randint(key, (k,), 0, num_cells - jnp.arange(k))
+    picks = []
+    for j in range(k):
+        cell = ranks[j]
+        for taken in (jnp.sort(jnp.stack(picks)) if picks else ()):
+            cell = cell + (cell >= taken)
+        picks.append(cell)
+    return jnp.stack(picks)
+
+
 def make_params(noise: float = 0.0, poacher_move_prob: float = 0.8, drift=(1, 0)) -> WildlifeParams:
     if not 0 <= noise <= MAX_NOISE:
         raise ValueError(f"wildlife noise level must be in [0, {MAX_NOISE}], got {noise}")
@@ -146,7 +162,7 @@ class WildlifeMonitoring(Environment):
     # ------------------------------------------------------------------ dynamics
     def reset(self, key, params):
         n = self.size
-        cells = jax.random.choice(key, n * n, shape=(self.n_agents + 1,), replace=False)
+        cells = distinct_cells(key, n * n, self.n_agents + 1)
         xy = jnp.stack([cells // n, cells % n], axis=-1).astype(jnp.int32)
         state = WildlifeState(agents=xy[:-1], poacher=xy[-1], t=jnp.zeros((), jnp.int32))
         return self.observe(state), state

@@ -1,7 +1,10 @@
 """PSE pieces shared by every algorithm: augmentation, consistency losses, weight schedules.
 
 Augmentation maps a batch by every group element at once (``einsum`` over the stacked matrices,
-no Python loop over elements) and returns arrays with a new leading group axis ``[G, ...]``.
+no Python loop over elements) and returns arrays with a new leading group axis ``[G, ...]``. Where
+every matrix is a signed permutation (the grid and 90-degree groups of the envs here), the same
+product is a gather and a sign flip: ``O(d)`` per sample instead of ``O(d^2)``, with identical
+results.
 
 Consistency losses (``docs/design.md``, "The symmetry-consistency loss"):
   * policy: ``KL(K_g pi(.|s) || pi(.|L_g s))`` for categorical policies — the transformed
@@ -21,6 +24,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pse_jax.symmetry import Group
 
@@ -29,9 +33,29 @@ from pse_jax.symmetry import Group
 # ----------------------------------------------------------------------------------------------
 
 
+def signed_permutation(mats) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(source [G, d], sign [G, d])`` with ``mats[g] @ x == sign[g] * x[source[g]]`` when the
+    matrices are known (not traced) and every row holds a single ``+-1``; else ``None``."""
+    if isinstance(mats, jax.core.Tracer):
+        return None
+    m = np.asarray(mats)
+    source = np.abs(m).argmax(axis=-1)
+    sign = np.take_along_axis(m, source[..., None], axis=-1)[..., 0]
+    rebuilt = np.zeros_like(m)
+    np.put_along_axis(rebuilt, source[..., None], sign[..., None], axis=-1)
+    if not (np.array_equal(rebuilt, m) and np.all(np.abs(sign) == 1)):
+        return None
+    return source.astype(np.int32), sign
+
+
 def transform(mats: jax.Array, x: jax.Array) -> jax.Array:
     """``[G, ...]``: every ``mats[g] @ x[..., :]`` for ``mats (G, d, d)`` and ``x [..., d]``."""
-    return jnp.einsum("gij,...j->g...i", mats, x)
+    perm = signed_permutation(mats)
+    if perm is None:
+        return jnp.einsum("gij,...j->g...i", mats, x)
+    source, sign = perm
+    moved = jnp.take(x, source.reshape(-1), axis=-1).reshape(x.shape[:-1] + source.shape)  # [..., G, d]
+    return jnp.moveaxis(moved * sign.astype(x.dtype), -2, 0)
 
 
 def augment_obs(group: Group, obs: jax.Array) -> jax.Array:

@@ -143,12 +143,13 @@ def test_auto_reset_after_truncation(short_env, wrapped, wstep):
     np.testing.assert_array_equal(state.env_state.agents, reset_state.agents)
     np.testing.assert_array_equal(state.env_state.poacher, reset_state.poacher)
     assert int(state.env_state.t) == 0
-    # final_obs / final_global_state are of the state the step reached, before the reset
+    # final_obs / final_state are of the state the step reached, before the reset
     pre_obs, pre_state, *_ = env.step(key_step, prev, stay, params)
     np.testing.assert_array_equal(info["final_obs"], pre_obs)
     np.testing.assert_array_equal(pre_state.agents, first_state.agents)  # everyone stayed
-    np.testing.assert_allclose(info["final_global_state"], env.global_state(pre_state))
-    assert float(info["final_global_state"][-1]) == pytest.approx(1.0)  # t / max_steps = 3 / 3
+    np.testing.assert_array_equal(info["final_state"].agents, pre_state.agents)
+    assert int(info["final_state"].t) == 3
+    assert float(env.global_state(info["final_state"])[-1]) == pytest.approx(1.0)  # t / max_steps = 3 / 3
     assert not np.array_equal(info["final_obs"], obs)
     # the finished episode's statistics, and fresh ones for the next
     ep = info["episode"]
@@ -183,6 +184,43 @@ def test_auto_reset_after_capture(short_env, wrapped, wstep):
     assert float(state.stats.metrics["capture"]) == 0.0
 
 
+@pytest.mark.parametrize("name,chunk", [("wildlife", 2), ("predator_prey", None)])
+def test_step_envs_equals_vmapped_step(name, chunk):
+    """The batched step resets only the done envs, a chunk at a time; its observations, states,
+    episode statistics and final observations are those of ``vmap(step)``, also when more envs
+    end together than one chunk holds and under an outer vmap over two noise levels. A discrete
+    env matches exactly; MPE's float dynamics to float32 rounding (XLA fuses them differently)."""
+    from envs.core import make
+
+    options = {"max_steps": 4} if name == "wildlife" else {}  # synchronised time limits
+    env = make(name, **options)
+    wrapped, num_envs = AutoReset(env), 7
+    params = [make(name, noise=level, **options).default_params() for level in (0.0, 3.0)]
+    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *params)
+
+    def both(params, key):
+        obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+
+        def body(carry, k):
+            ref, new = carry
+            k_act, k_step = jax.random.split(k)
+            actions = env.action_space.sample(k_act, (num_envs, env.n_agents))
+            keys = jax.random.split(k_step, num_envs)
+            a = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(keys, ref, actions, params)
+            b = wrapped.step_envs(keys, new, actions, params, reset_chunk=chunk)
+            return (a[1], b[1]), (a, b)
+
+        return jax.lax.scan(body, (state, state), jax.random.split(key, 30))[1]
+
+    ref, new = jax.jit(jax.vmap(both))(params, jax.random.split(jax.random.PRNGKey(3), 2))
+    assert int(ref[5]["done"].sum(-1).max()) > (chunk or 1)  # more envs ended together than a chunk holds
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(ref)[0], jax.tree_util.tree_leaves(new)):
+        if name == "wildlife" or not jnp.issubdtype(a.dtype, jnp.floating):
+            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4, err_msg=jax.tree_util.keystr(path))
+
+
 # ----------------------------------------------------------------------------------------------
 # Episode metrics and the random baseline
 # ----------------------------------------------------------------------------------------------
@@ -193,6 +231,7 @@ def _info(done, ret, length, capture):
         "done": jnp.asarray(done, bool),
         "episode": EpisodeStats(
             episode_return=jnp.asarray(ret, jnp.float32),
+
             episode_length=jnp.asarray(length, jnp.int32),
             metrics={"capture": jnp.asarray(capture, jnp.float32)},
         ),

@@ -112,6 +112,21 @@ def test_augment_state_matches_loop(env, G, obs_batch):
         np.testing.assert_allclose(aug[g], gs @ G.state[g].T, atol=1e-6)
 
 
+def test_transform_gathers_signed_permutations_exactly_and_falls_back_to_matrices(G):
+    x = jax.random.normal(jax.random.PRNGKey(0), (6, 2, G.obs.shape[-1]))
+    dense = jnp.einsum("gij,...j->g...i", G.obs, x)
+    source, sign = pse.signed_permutation(G.obs)  # grid rotations: one +-1 per row
+    chex.assert_shape([source, sign], (G.size, G.obs.shape[-1]))
+    np.testing.assert_array_equal(pse.transform(G.obs, x), dense)
+    # a 45-degree rotation is no permutation, and traced matrices cannot be inspected: einsum
+    c = np.cos(np.pi / 4)
+    rot = jnp.asarray([[[1.0, 0.0], [0.0, 1.0]], [[c, -c], [c, c]]])
+    assert pse.signed_permutation(rot) is None
+    v = jax.random.normal(jax.random.PRNGKey(1), (5, 2))
+    np.testing.assert_allclose(pse.transform(rot, v), jnp.einsum("gij,...j->g...i", rot, v), rtol=1e-6)
+    np.testing.assert_allclose(jax.jit(pse.transform)(G.obs, x), dense, atol=1e-6)
+
+
 def test_augment_discrete_actions(G):
     actions = jnp.array([[0, 1, 2], [3, 4, 1]])
     aug = augment_discrete_actions(G, actions)

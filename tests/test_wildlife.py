@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from envs import core
-from envs.wildlife import WildlifeMonitoring, WildlifeState, make_params
+from envs.wildlife import WildlifeMonitoring, WildlifeState, distinct_cells, make_params
 
 STAY, UP, RIGHT, DOWN, LEFT = range(5)
 
@@ -94,6 +94,27 @@ def test_reset_step_shapes_and_dtypes(env, step):
     assert env.metric_names == ("capture",) and env.task_metric == "capture"
 
 
+@pytest.mark.parametrize("num_cells,k", [(5, 2), (49, 4)])
+def test_distinct_cells_is_a_uniform_sample_without_replacement(num_cells, k):
+    """Reset's sampler has ``choice(replace=False)``'s law: picks distinct, every ordered tuple
+    equally likely (chi-square over all 20 ordered pairs of 5 cells; over the 49 cells for each
+    position of 4)."""
+    from scipy import stats
+
+    draws = np.asarray(jax.jit(jax.vmap(lambda key: distinct_cells(key, num_cells, k)))(
+        jax.random.split(jax.random.PRNGKey(0), 40_000)
+    ))
+    assert draws.min() >= 0 and draws.max() < num_cells
+    assert all(len(set(row)) == k for row in draws[:5000].tolist())
+    if k == 2:
+        counts = np.bincount(draws[:, 0] * num_cells + draws[:, 1], minlength=num_cells**2)
+        counts = counts[[a * num_cells + b for a in range(num_cells) for b in range(num_cells) if a != b]]
+        assert counts.sum() == len(draws)
+        assert stats.chisquare(counts).pvalue > 1e-3
+    for j in range(k):
+        assert stats.chisquare(np.bincount(draws[:, j], minlength=num_cells)).pvalue > 1e-3
+
+
 def test_registry():
     assert "wildlife" in core.registered()
     env = core.make("wildlife", size=5, n_agents=2)
@@ -149,7 +170,7 @@ def test_step_equivariant_exactly_at_noise_zero(env, det_params, group):
         return out, out_g, env.transform_state(out[1], G, g)
 
     run = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
-    batch = 512
+    batch = 4096
     states, actions = random_batch(env, jax.random.PRNGKey(3), batch)
     keys = jax.random.split(jax.random.PRNGKey(4), batch)
     any_capture = False
