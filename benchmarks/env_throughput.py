@@ -17,7 +17,9 @@ so that every call does a similar amount of work.
 JaxMARL: when ``import jaxmarl`` works, ``MPE_simple_spread_v3`` and ``MPE_simple_tag_v3`` (its
 built-in auto-reset ``step``, discrete actions) are timed the same way, interleaved call by call
 with our ``cooperative_navigation`` and ``predator_prey``, and the ratio ours/theirs of steps/s is
-printed. The dynamics differ (JaxMARL follows PettingZoo's continuous physics with velocities and
+printed; our env is also timed at noise 1, where MPE draws its Gaussian ground noise (at noise 0
+the draw is skipped when the params are shared by the batch, as here; in training the runs'
+params are a vmap axis and the draw always happens, so the noise-1 rate is the training one). The dynamics differ (JaxMARL follows PettingZoo's continuous physics with velocities and
 damping and in simple_tag also steps the prey as an agent; ours are discrete moves with scripted
 prey), so the ratio compares implementations of similar tasks, not the same computation.
 
@@ -65,7 +67,7 @@ class Runner:
                 key, state, obs, total = carry
                 key, k_act, k_step = jax.random.split(key, 3)
                 actions = sample_actions(k_act, num_envs)
-                obs, state, reward = step(jax.random.split(k_step, num_envs), state, actions)
+                obs, state, reward = step(k_step, state, actions)
                 total = total + sum(jnp.sum(r) for r in jax.tree_util.tree_leaves(reward))
                 return (key, state, obs, total), None
 
@@ -93,9 +95,9 @@ class Runner:
                 "env_steps_per_call": self.env_steps, "call_s": self.times}
 
 
-def ours(name: str, auto_reset: bool = True):
+def ours(name: str, auto_reset: bool = True, **options):
     """Our env's batched step: ``AutoReset.step_envs`` (as in training), or the raw ``vmap(step)``."""
-    env = make(name)
+    env = make(name, **options)
     wrapped, params = AutoReset(env), env.default_params()
     space = env.action_space
 
@@ -103,10 +105,14 @@ def ours(name: str, auto_reset: bool = True):
         obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(keys, params)
         return obs, (state if auto_reset else state.env_state)
 
-    def step(keys, state, actions):
-        if auto_reset:
-            obs, state, reward, _, _, _ = wrapped.step_envs(keys, state, actions, params)
+    def step(key, state, actions):
+        if auto_reset:  # as the rollout does: a key per env, one for the resets
+            k_step, k_reset = jax.random.split(key)
+            obs, state, reward, _, _, _ = wrapped.step_envs(
+                jax.random.split(k_step, len(actions)), state, actions, params, k_reset
+            )
         else:
+            keys = jax.random.split(key, len(actions))
             obs, state, reward, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, state, actions, params)
         return obs, state, reward
 
@@ -129,7 +135,8 @@ def theirs(name: str):
     def reset(keys):
         return jax.vmap(env.reset)(keys)
 
-    def step(keys, state, actions):
+    def step(key, state, actions):
+        keys = jax.random.split(key, len(jax.tree_util.tree_leaves(actions)[0]))
         obs, state, reward, _, _ = jax.vmap(env.step)(keys, state, actions)
         return obs, state, reward
 
@@ -196,20 +203,25 @@ def main(argv=None) -> int:
             for n in cfg["sizes"]:
                 steps = steps_for(n, cfg)
                 a = Runner(*ours(ours_name)[:3], n, steps)
+                a1 = Runner(*ours(ours_name, noise=1.0)[:3], n, steps)
                 b = Runner(*theirs(their_name)[:3], n, steps)
-                for _ in range(cfg["repeats"]):  # interleaved, so both see the same machine load
+                for _ in range(cfg["repeats"]):  # interleaved, so all see the same machine load
                     a.time_once()
+                    a1.time_once()
                     b.time_once()
-                ra, rb = a.result(), b.result()
+                ra, ra1, rb = a.result(), a1.result(), b.result()
                 comparison["pairs"].append({"ours": ours_name, "theirs": their_name, "num_envs": n, "steps": steps,
-                                            "ours_result": ra, "theirs_result": rb,
-                                            "ratio_ours_over_theirs": ra["steps_per_s"] / rb["steps_per_s"]})
+                                            "ours_result": ra, "ours_noise1_result": ra1, "theirs_result": rb,
+                                            "ratio_ours_over_theirs": ra["steps_per_s"] / rb["steps_per_s"],
+                                            "ratio_ours_noise1_over_theirs": ra1["steps_per_s"] / rb["steps_per_s"]})
         print("\nours vs JaxMARL (interleaved). The dynamics differ: JaxMARL follows PettingZoo's continuous "
               "physics;\nours are discrete moves (scripted prey), so this compares implementations, not equal work.")
         print(table(
-            ["ours", "theirs", "N envs", "ours steps/s", "theirs steps/s", "ours/theirs"],
+            ["ours", "theirs", "N envs", "ours steps/s", "ours noise 1", "theirs steps/s", "ours/theirs",
+             "noise 1/theirs"],
             [[p["ours"], p["theirs"], p["num_envs"], rate(p["ours_result"]["steps_per_s"]),
-              rate(p["theirs_result"]["steps_per_s"]), f"{p['ratio_ours_over_theirs']:.2f}"]
+              rate(p["ours_noise1_result"]["steps_per_s"]), rate(p["theirs_result"]["steps_per_s"]),
+              f"{p['ratio_ours_over_theirs']:.2f}", f"{p['ratio_ours_noise1_over_theirs']:.2f}"]
              for p in comparison["pairs"]],
         ))
 

@@ -198,8 +198,8 @@ class AutoReset:
     reset: needed to bootstrap at a time limit), ``done``, and ``episode`` — the finished
     episode's return, length and summed metrics, valid where ``done`` is true.
 
-    ``step`` is one env; ``step_envs`` steps a batch of envs with the same results as
-    ``vmap(step)`` but computes resets only for the envs that are done (docs/design.md §14).
+    ``step`` is one env; ``step_envs`` steps a batch of envs with the results of ``vmap(step)``
+    but computes resets only for the envs that are done (docs/design.md §14).
     """
 
     env: Environment
@@ -226,8 +226,10 @@ class AutoReset:
     def _info(self, obs, env_state, done, stats):
         return {"final_obs": obs, "final_state": env_state, "done": done, "episode": stats}
 
-    def step(self, key, state: AutoResetState, actions, params):
-        key_step, key_reset = jax.random.split(key)
+    def step(self, key, state: AutoResetState, actions, params, reset_key=None):
+        """One env's step; where the episode ended it is reset with ``reset_key`` (default: a key
+        split from ``key``, which then steps with the other half)."""
+        key_step, key_reset = jax.random.split(key) if reset_key is None else (key, reset_key)
         obs, env_state, reward, terminated, truncated, info = self.env.step(
             key_step, state.env_state, actions, params
         )
@@ -240,17 +242,16 @@ class AutoReset:
         out_info = self._info(obs, env_state, done, stats)
         return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
 
-    def step_envs(self, keys, state: AutoResetState, actions, params, reset_chunk: int | None = None):
-        """``vmap(step)`` over a leading env axis (``keys [E]``, one ``params`` for all), computing
-        resets only where an episode ended: the done envs are reset ``reset_chunk`` at a time
-        (default ``ceil(E / 16)``) in a ``while_loop`` that stops when all are, and scattered in.
-        Every env uses the reset key ``step`` would, so the results are ``step``'s exactly."""
+    def step_envs(self, keys, state: AutoResetState, actions, params, reset_key, reset_chunk: int | None = None):
+        """A batch of envs: env ``i`` steps with ``keys[i]`` and, where its episode ended, is reset
+        with ``fold_in(reset_key, i)``; the results are ``vmap(step)``'s with those keys. Resets are
+        computed only where an episode ended: the done envs are reset ``reset_chunk`` at a time
+        (default ``ceil(E / 16)``) in a ``while_loop`` that stops when all are, and scattered in;
+        their keys are derived only for them (docs/design.md §14). One ``params`` for all."""
         num_envs = keys.shape[0]
         chunk = reset_chunk or -(-num_envs // 16)
-        split = jax.vmap(jax.random.split)(keys)
-        key_step, key_reset = split[:, 0], split[:, 1]
         obs, env_state, reward, terminated, truncated, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
-            key_step, state.env_state, actions, params
+            keys, state.env_state, actions, params
         )
         done = jnp.logical_or(terminated, truncated)
         stats = self._stats(state.stats, reward, info)
@@ -262,7 +263,7 @@ class AutoReset:
         def reset_next(carry):
             i, new_obs, new_state = carry
             idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
-            keys_i = key_reset[jnp.minimum(idx, num_envs - 1)]
+            keys_i = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(reset_key, jnp.minimum(idx, num_envs - 1))
             r_obs, r_state = jax.vmap(self.env.reset, in_axes=(0, None))(keys_i, params)
             put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
             return i + 1, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,17 @@ def make_params(noise: float = 0.0, noise_mean: float | None = None, noise_var: 
     if var < 0:
         raise ValueError(f"MPE noise variance must be >= 0, got {var}")
     return MPEParams(noise_mean=jnp.asarray(mean, jnp.float32), noise_var=jnp.asarray(var, jnp.float32))
+
+
+def gaussian(key, shape) -> jax.Array:
+    """Standard normal draws of ``shape`` by the Box-Muller transform: two uniforms give two
+    independent normals with one log, one square root, a sine and a cosine. On the CPU this is
+    1.8x faster than ``jax.random.normal`` (an inverse error function per draw), the largest
+    part of an MPE step (docs/design.md §14); the law is the same, the draws for a key differ."""
+    size = math.prod(shape)
+    u = jax.random.uniform(key, (2, -(-size // 2)), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
+    radius, angle = jnp.sqrt(-2.0 * jnp.log(u[0])), 2.0 * jnp.pi * u[1]
+    return jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:size].reshape(shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,8 +155,10 @@ class ParticleWorld(Environment):
         return jax.random.uniform(key, (n, 2), minval=-lim, maxval=lim)
 
     def noisy(self, key, delta, params: MPEParams):
-        """A displacement plus the Gaussian ground noise on each coordinate."""
-        eps = jax.random.normal(key, delta.shape)
+        """A displacement plus the Gaussian ground noise on each coordinate. Without variance the
+        draw is skipped (it would be multiplied by zero); when the params are shared by a batch of
+        envs this ``cond`` stays a branch (under a vmap over params it is a select of both)."""
+        eps = jax.lax.cond(params.noise_var > 0, lambda: gaussian(key, delta.shape), lambda: jnp.zeros(delta.shape))
         return delta + params.noise_mean + jnp.sqrt(params.noise_var) * eps
 
     def clip_to_walls(self, pos, radius: float):

@@ -64,11 +64,11 @@ def rollout(
 
     def body(c, _):
         envs, carry, key = c
-        key, k_act, k_step = jax.random.split(key, 3)
+        key, k_act, k_step, k_reset = jax.random.split(key, 4)
         gstate = jax.vmap(wrapped.global_state)(envs.state)
         carry, action, extra = policy(carry, k_act, envs.obs, envs.starts)
         obs, state, reward, terminated, _, info = wrapped.step_envs(
-            jax.random.split(k_step, num_envs), envs.state, action, env_params
+            jax.random.split(k_step, num_envs), envs.state, action, env_params, k_reset
         )
         step = Step(
             obs=envs.obs, gstate=gstate, action=action, reward=reward, terminated=terminated,

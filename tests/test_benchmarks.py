@@ -50,13 +50,17 @@ def test_benchmark_scripts_quick(tmp_path):
     assert seen == {(e, n) for e in benchmark_envs() for n in data["config"]["sizes"]}
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
+        assert r["raw_step"]["steps_per_s"] > 0 and len(r["raw_step"]["call_s"]) == data["config"]["repeats"]
+        assert r["auto_reset_cost"] == pytest.approx(r["raw_step"]["steps_per_s"] / r["steps_per_s"] - 1)
         assert f"{r['env']}" in stdout
+    assert "reset cost" in stdout
     if importlib.util.find_spec("jaxmarl") is None:
         assert "jaxmarl is not installed" in stdout and 'pip install -e ".[bench]"' in stdout
         assert data["jaxmarl"]["available"] is False
     else:
         assert data["jaxmarl"]["available"] is True and "dynamics differ" in stdout
-        assert all(p["ratio_ours_over_theirs"] > 0 for p in data["jaxmarl"]["pairs"])
+        assert all(p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
+                   for p in data["jaxmarl"]["pairs"])
 
     stdout, data = runs["sweep_scaling"]
     _check_machine(stdout, data)

@@ -203,11 +203,12 @@ def test_step_envs_equals_vmapped_step(name, chunk):
 
         def body(carry, k):
             ref, new = carry
-            k_act, k_step = jax.random.split(k)
+            k_act, k_step, k_reset = jax.random.split(k, 3)
             actions = env.action_space.sample(k_act, (num_envs, env.n_agents))
             keys = jax.random.split(k_step, num_envs)
-            a = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(keys, ref, actions, params)
-            b = wrapped.step_envs(keys, new, actions, params, reset_chunk=chunk)
+            reset_keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(k_reset, jnp.arange(num_envs))
+            a = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None, 0))(keys, ref, actions, params, reset_keys)
+            b = wrapped.step_envs(keys, new, actions, params, k_reset, reset_chunk=chunk)
             return (a[1], b[1]), (a, b)
 
         return jax.lax.scan(body, (state, state), jax.random.split(key, 30))[1]

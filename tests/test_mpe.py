@@ -337,6 +337,21 @@ def _stay_fn(env):
     return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
 
 
+def test_box_muller_draws_are_standard_normal():
+    """The ground noise's sampler: standard normal by Kolmogorov-Smirnov, independent halves
+    (the cosine and sine draws of one pair), any shape (odd sizes drop the last sine)."""
+    from scipy import stats
+
+    from envs.mpe import gaussian
+
+    z = np.asarray(jax.jit(lambda k: gaussian(k, (100_001,)))(jax.random.PRNGKey(0)))
+    assert z.shape == (100_001,) and np.isfinite(z).all()
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    half = len(z) // 2
+    assert abs(np.corrcoef(z[:half], z[half : 2 * half])[0, 1]) < 5 / np.sqrt(half)
+    assert gaussian(jax.random.PRNGKey(1), (3, 2)).shape == (3, 2)
+
+
 @pytest.mark.parametrize("m", [1.0, 2.0])
 def test_noise_intensity_sets_mean_and_variance(m):
     keys = jax.random.split(jax.random.PRNGKey(int(m)), N_KEYS)
