@@ -333,10 +333,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         def epoch(carry, _):
             train, key = carry
             key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
+            # one minibatch of every sequence: its order cannot change the mean loss, so no shuffle
+            perm = None
+            if cfg.num_minibatches > 1:
+                perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
 
             def split(x, ax):
-                x = jnp.take(x, perm, axis=ax)
+                x = x if perm is None else jnp.take(x, perm, axis=ax)
                 x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
                 return jnp.moveaxis(x, ax, 0)
 
