@@ -42,20 +42,120 @@ class Torso(nn.Module):
         return x
 
 
-class ResetGRU(nn.Module):
-    """A GRU scanned over time that zeroes its state wherever ``reset`` is true."""
+class _Affine(nn.Module):
+    """The kernel (and bias) of an ``nn.Dense`` of the same name, created as it creates them
+    (same shapes, initialisers and PRNG streams) but returned rather than applied."""
+
+    features: int
+    use_bias: bool
+    kernel_init: nn.initializers.Initializer
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        kernel = self.param("kernel", self.kernel_init, (in_features, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias else None
+        return kernel, bias
+
+
+class _GRUWeights(nn.Module):
+    """``nn.GRUCell``'s parameters (``ir iz in hr hz hn``, same tree and initialisation), stacked
+    as ``W_i [d, 3h]``, ``b_i [3h]``, ``W_h [h, 3h]``, ``b_h [3h]`` in gate order r, z, n."""
 
     features: int
 
-    @functools.partial(
-        nn.scan, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0
-    )
+    @nn.compact
+    def __call__(self, in_features: int):
+        h = self.features
+        lecun, orth = nn.initializers.lecun_normal(), nn.initializers.orthogonal()
+        inp = [_Affine(h, True, lecun, name=g)(in_features) for g in ("ir", "iz", "in")]
+        rec = [_Affine(h, g == "hn", orth, name=g)(h) for g in ("hr", "hz", "hn")]
+        w_i = jnp.concatenate([k for k, _ in inp], axis=1)
+        b_i = jnp.concatenate([b for _, b in inp])
+        w_h = jnp.concatenate([k for k, _ in rec], axis=1)
+        b_h = jnp.concatenate([jnp.zeros((2 * h,), jnp.float32), rec[2][1]])
+        return w_i, b_i, w_h, b_h
+
+
+def _gru_gates(w_h, b_h, h, x_r, x_z, x_n, reset):
+    """One GRU step (``nn.GRUCell``'s arithmetic) after zeroing ``h`` where ``reset``: the new
+    state and what the backward pass needs (the state read, the gates r, z, n and ``W_hn h + b_hn``)."""
+    f = h.shape[-1]
+    h_read = jnp.where(reset[..., None], jnp.zeros_like(h), h)
+    hp = h_read @ w_h + b_h
+    r = nn.sigmoid(x_r + hp[..., :f])
+    z = nn.sigmoid(x_z + hp[..., f : 2 * f])
+    n = jnp.tanh(x_n + r * hp[..., 2 * f :])
+    return (1.0 - z) * n + z * h_read, (h_read, r, z, n, hp[..., 2 * f :])
+
+
+@jax.custom_vjp
+def gru_scan(h0, x_r, x_z, x_n, resets, w_h, b_h):
+    """A GRU over time: ``h0 [B, h]``, the input projections of the three gates
+    ``x_r, x_z, x_n [L, B, h]``, ``resets [L, B]``, recurrent weights ``w_h [h, 3h]`` and
+    ``b_h [3h]`` (gate order r, z, n) -> ``(h_L, hs [L, B, h])``.
+
+    Two things make it fast on CPU. The gates' inputs are separate arrays: sliced out of one
+    ``[L, B, 3h]`` array inside the loop, XLA fuses the per-step slice into the gate arithmetic
+    and runs it several times slower. And the backward pass is written out so that the weight
+    gradients are one matmul over all steps after the reverse loop: differentiating the loop
+    accumulates ``dW_h`` in the loop's carry, copied at every step.
+    """
+
+    def step(h, inp):
+        h, _ = _gru_gates(w_h, b_h, h, *inp)
+        return h, h
+
+    return jax.lax.scan(step, h0, (x_r, x_z, x_n, resets))
+
+
+def _gru_scan_fwd(h0, x_r, x_z, x_n, resets, w_h, b_h):
+    def step(h, inp):
+        h, saved = _gru_gates(w_h, b_h, h, *inp)
+        return h, (h, saved)
+
+    h_last, (hs, saved) = jax.lax.scan(step, h0, (x_r, x_z, x_n, resets))
+    return (h_last, hs), (saved, resets, w_h)
+
+
+def _gru_scan_bwd(residuals, cotangents):
+    (h_read, r, z, n, hn), resets, w_h = residuals
+    d_last, d_hs = cotangents
+
+    def step(g, inp):
+        d_h, h_read, r, z, n, hn, reset = inp
+        g = g + d_h  # dLoss/dh_t: from the output at t and from step t + 1
+        dn = g * (1.0 - z) * (1.0 - n * n)
+        dz = g * (h_read - n) * z * (1.0 - z)
+        dr = dn * hn * r * (1.0 - r)
+        d_read = g * z + jnp.concatenate([dr, dz, dn * r], axis=-1) @ w_h.T
+        return jnp.where(reset[..., None], jnp.zeros_like(d_read), d_read), (dr, dz, dn)
+
+    d_h0, (dr, dz, dn) = jax.lax.scan(step, d_last, (d_hs, h_read, r, z, n, hn, resets), reverse=True)
+    f = h_read.shape[-1]
+    d_hp = jnp.concatenate([dr, dz, dn * r], axis=-1).reshape(-1, 3 * f)
+    return d_h0, dr, dz, dn, None, h_read.reshape(-1, f).T @ d_hp, d_hp.sum(axis=0)
+
+
+gru_scan.defvjp(_gru_scan_fwd, _gru_scan_bwd)
+
+
+class ResetGRU(nn.Module):
+    """A GRU over time ``[L, B, d] -> [L, B, h]`` that zeroes its state wherever ``reset`` is true.
+
+    ``nn.GRUCell``'s arithmetic and parameters (so checkpoints and seeds carry over), arranged
+    for speed: the input projections of all ``L`` steps are one matmul before the loop, each step
+    one ``[B, h] @ [h, 3h]`` matmul and the gates (``gru_scan``).
+    """
+
+    features: int
+
     @nn.compact
     def __call__(self, carry, xs):
         x, reset = xs
-        carry = jnp.where(reset[..., None], jnp.zeros_like(carry), carry)
-        carry, y = nn.GRUCell(self.features)(carry, x)
-        return carry, y
+        w_i, b_i, w_h, b_h = _GRUWeights(self.features, name="GRUCell_0")(x.shape[-1])
+        x_proj = x @ w_i + b_i
+        f = self.features
+        return gru_scan(carry, x_proj[..., :f], x_proj[..., f : 2 * f], x_proj[..., 2 * f :], reset, w_h, b_h)
 
 
 class Actor(nn.Module):

@@ -1,7 +1,9 @@
 """GAE, ValueNorm, AutoReset, episode metrics, the random baseline, and the recurrent actor's resets."""
 
+import functools
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ import pytest
 from envs.core import AutoReset, AutoResetState, EpisodeStats
 from envs.rollout import episode_metrics, random_policy_metrics
 from envs.wildlife import WildlifeMonitoring, WildlifeState
-from pse_jax.nets import Actor, Critic
+from pse_jax.nets import Actor, Critic, ResetGRU
 from train.common import ValueNorm, gae
 
 # ----------------------------------------------------------------------------------------------
@@ -313,6 +315,47 @@ def test_recurrent_actor_resets_hidden_state():
     h_zero, logits_zero = apply(params, jnp.zeros((B, 8)), obs, resets)
     assert not np.allclose(logits_full[:k], logits_zero[:k], atol=1e-7)
     np.testing.assert_allclose(np.asarray(h_zero)[[0, 2]], np.asarray(h_full)[[0, 2]], atol=1e-6)
+
+
+class _FlaxGRU(nn.Module):
+    """The reference: ``nn.GRUCell`` scanned over time, the state zeroed where ``reset``."""
+
+    features: int
+
+    @functools.partial(nn.scan, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0)
+    @nn.compact
+    def __call__(self, carry, xs):
+        x, reset = xs
+        carry = jnp.where(reset[..., None], jnp.zeros_like(carry), carry)
+        return nn.GRUCell(self.features)(carry, x)
+
+
+def test_gru_is_flax_gru_cell_with_its_gradients():
+    """``ResetGRU`` (one input matmul, a hand-written backward pass) is ``nn.GRUCell`` over time:
+    the same parameters from the same key, the same states, and the same gradients with respect
+    to every parameter, the initial state and the inputs, through resets inside the sequence."""
+    L, B, d, h = 9, 5, 7, 6
+    ks = jax.random.split(jax.random.PRNGKey(0), 6)
+    x = jax.random.normal(ks[0], (L, B, d))
+    resets = jax.random.bernoulli(ks[1], 0.3, (L, B))
+    h0 = jax.random.normal(ks[2], (B, h))
+    w_seq, w_last = jax.random.normal(ks[3], (L, B, h)), jax.random.normal(ks[4], (B, h))
+    ours, ref = ResetGRU(h), _FlaxGRU(h)
+    params = ours.init(ks[5], h0, (x, resets))
+    chex.assert_trees_all_equal(params, ref.init(ks[5], h0, (x, resets)))
+
+    def loss(model):
+        def f(params, h0, x):
+            h_last, hs = model.apply(params, h0, (x, resets))
+            return jnp.sum(hs * w_seq) + jnp.sum(jnp.sin(h_last) * w_last)
+
+        return f
+
+    chex.assert_trees_all_close(ours.apply(params, h0, (x, resets)), ref.apply(params, h0, (x, resets)), atol=1e-6)
+    grads = jax.grad(loss(ours), argnums=(0, 1, 2))(params, h0, x)
+    ref_grads = jax.grad(loss(ref), argnums=(0, 1, 2))(params, h0, x)
+    chex.assert_trees_all_close(grads, ref_grads, atol=1e-5)
+    assert float(jnp.abs(grads[1]).max()) > 1e-3  # the initial state's gradient is not trivially zero
 
 
 def test_feedforward_actor_and_critic_shapes():
