@@ -1,0 +1,86 @@
+"""Compile time and speed of training with JAX's rolled Threefry lowering on CPU against the
+unrolled one ``pse_jax`` registers (``pse_jax/threefry_cpu.py``).
+
+Each row is one ``python -m pse_jax.train`` command (``train.fit``: compiled chunks of
+``log_every`` updates) run in a fresh process, once with ``PSE_JAX_ROLLED_THREEFRY=1`` (JAX's
+default: every random draw a five-round while loop) and once without, alternating, ``--repeats``
+times; the medians of the run's ``compile_time_s`` and ``env_steps_per_s`` (from its
+``summary.json``) are reported with their ratios. Every run has a compilation cache of its own
+(``PSE_JAX_CACHE``), so that every run compiles. The random bits are the same either way, so
+each pair of runs gives the same metrics.
+
+    python benchmarks/compile_time.py [--repeats N] [--out PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_OUT = HERE / "results" / "compile_time.json"
+ROWS = [
+    ("wildlife MAPPO pse=pse (the default job)", "env=wildlife"),
+    ("wildlife MAPPO pse=none", "env=wildlife pse=none"),
+    ("navigation MAPPO-GRU pse=pse", "env=cooperative_navigation alg.recurrent=true"),
+    ("navigation QMIX pse=pse", "env=cooperative_navigation alg=qmix"),
+    ("wildlife MADDPG pse=none", "env=wildlife alg=maddpg pse=none"),
+]
+STEPS = 16_000
+
+
+def run(overrides: str, rolled: bool, folder: Path) -> dict:
+    # a fresh compilation cache per run, so that every run compiles
+    env = dict(os.environ, PSE_JAX_ROLLED_THREEFRY="1" if rolled else "0", PSE_JAX_CACHE=str(folder / "xla-cache"))
+    cmd = [sys.executable, "-m", "pse_jax.train", *overrides.split(), f"total_steps={STEPS}", "seeds=2",
+           "progress=false", f"out={folder}"]
+    subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=HERE.parent)
+    s = json.loads((folder / "summary.json").read_text())
+    return {"compile_time_s": s["compile_time_s"], "env_steps_per_s": s["env_steps_per_s"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=str(DEFAULT_OUT))
+    args = ap.parse_args(argv)
+    info = machine()
+    print_machine(info)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (name, overrides) in enumerate(ROWS):
+            runs = {"rolled": [], "unrolled": []}
+            for r in range(args.repeats):
+                for kind in ("rolled", "unrolled"):
+                    runs[kind].append(run(overrides, kind == "rolled", Path(tmp) / f"r{i}-{kind}-{r}"))
+            med = {k: {m: statistics.median(x[m] for x in v) for m in ("compile_time_s", "env_steps_per_s")}
+                   for k, v in runs.items()}
+            row = {"name": name, "command": f"python -m pse_jax.train {overrides} total_steps={STEPS} seeds=2",
+                   "runs": runs, "median": med,
+                   "compile_ratio": med["unrolled"]["compile_time_s"] / med["rolled"]["compile_time_s"],
+                   "speed_ratio": med["unrolled"]["env_steps_per_s"] / med["rolled"]["env_steps_per_s"]}
+            results.append(row)
+            print(f"  {name}: compile {med['rolled']['compile_time_s']:.1f} -> {med['unrolled']['compile_time_s']:.1f} s, "
+                  f"speed x{row['speed_ratio']:.2f}", flush=True)
+    print(table(["run", "compile rolled s", "compile unrolled s", "unrolled/rolled compile", "unrolled/rolled steps/s"],
+                [[r["name"], f"{r['median']['rolled']['compile_time_s']:.1f}",
+                  f"{r['median']['unrolled']['compile_time_s']:.1f}", f"{r['compile_ratio']:.2f}",
+                  f"{r['speed_ratio']:.2f}"] for r in results]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"benchmark": "compile_time", "machine": info, "steps": STEPS,
+                               "repeats": args.repeats, "results": results}, indent=2) + "\n")
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

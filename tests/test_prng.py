@@ -1,0 +1,27 @@
+"""The Threefry lowering ``pse_jax`` registers for CPU: the same bits, no loop."""
+
+import jax
+import numpy as np
+import pytest
+from jax._src import prng
+
+import pse_jax
+
+# Random123's known answers for Threefry-2x32 with 20 rounds: (key, counter) -> output
+KNOWN = [
+    ((0x00000000, 0x00000000), (0x00000000, 0x00000000), (0x6B200159, 0x99BA4EFE)),
+    ((0xFFFFFFFF, 0xFFFFFFFF), (0xFFFFFFFF, 0xFFFFFFFF), (0x1CB996FC, 0xBB002BE7)),
+    ((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3), (0xC4923A9C, 0x483DF7A0)),
+]
+
+
+@pytest.mark.parametrize("key, count, expected", KNOWN)
+def test_threefry_known_answers(key, count, expected):
+    out = jax.jit(prng.threefry_2x32)(np.uint32(key), np.uint32(count))
+    assert tuple(int(x) for x in np.asarray(out)) == expected
+
+
+def test_random_draws_compile_without_a_loop():
+    assert pse_jax.UNROLLED_THREEFRY
+    hlo = jax.jit(lambda k: jax.random.normal(k, (3,))).lower(jax.random.PRNGKey(0)).compile().as_text()
+    assert "while" not in hlo
