@@ -1,7 +1,9 @@
-"""Training throughput of every algorithm: MAPPO, QMIX and MADDPG with ``pse=none`` and ``pse=pse``.
+"""Training throughput of every algorithm: MAPPO (feed-forward and GRU), QMIX and MADDPG with ``pse=none`` and ``pse=pse``.
 
-What is timed: one compiled ``learner.update`` of each algorithm's *default* config (the one
-``python -m pse_jax.train alg=<alg>`` runs): for MAPPO a rollout of 16 x 100 env steps and
+What is timed: compiled ``learner.update`` s of each algorithm's *default* config (the one
+``python -m pse_jax.train alg=<alg>`` runs; ``mappo-gru`` is MAPPO with ``alg.recurrent=true``),
+as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over one seed, per call
+(``pse_jax/train.py``). For MAPPO an update is a rollout of 16 x 100 env steps and
 4 x 2 minibatch steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and
 ``grad_steps`` gradient steps on replay samples (with a full-enough buffer: the state timed has
 been trained past ``learning_starts``). Env steps/s = ``steps_per_update`` / median time per
@@ -36,9 +38,12 @@ from _common import machine, print_machine, table  # benchmarks/ is on sys.path 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "alg_throughput.json"
 
-FULL = dict(envs=("wildlife", "cooperative_navigation"), algs=("mappo", "qmix", "maddpg"), modes=("none", "pse"),
+CHUNK = 5  # updates per compiled call
+VARIANTS = {"mappo": ("mappo", {}), "mappo-gru": ("mappo", {"recurrent": True}), "qmix": ("qmix", {}),
+            "maddpg": ("maddpg", {})}
+FULL = dict(envs=("wildlife", "cooperative_navigation"), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none", "pse"),
             repeats=7, overrides={})
-QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "qmix", "maddpg"), modes=("none",), repeats=2,
+QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none",), repeats=2,
              overrides={"mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
                         "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
                         "maddpg": dict(num_envs=2, batch_size=32, grad_steps=1)})
@@ -47,17 +52,28 @@ QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "qmix", "maddpg"),
 class Bench:
     def __init__(self, env_name: str, alg: str, mode: str, overrides: dict):
         env = make(env_name)
-        config_cls, module = algorithm(alg)
-        self.cfg = config_cls(pse=PSEConfig(mode=mode, weight=0.1), **overrides)  # fixed-weight PSE
+        name, variant = VARIANTS[alg]
+        config_cls, module = algorithm(name)
+        self.cfg = config_cls(pse=PSEConfig(mode=mode, weight=0.1), **variant, **overrides)  # fixed-weight PSE
         self.env, self.alg, self.mode = env_name, alg, mode
         learner = module.make_learner(self.cfg, env)
-        state = jax.jit(learner.init)(jax.random.PRNGKey(0))
+        state = jax.jit(jax.vmap(learner.init))(jax.random.PRNGKey(0)[None])
+
+        def chunk(state, start):  # the update count unbatched, as in pse_jax/train.py
+            def body(carry, _):
+                s, step = carry
+                s, metrics = learner.update(s, step)
+                return (s, step + 1), metrics
+
+            return jax.lax.scan(body, (state, start), None, CHUNK)[0][0]
+
         t = time.perf_counter()
-        self.compiled = jax.jit(learner.update).lower(state).compile()
+        run = jax.jit(lambda states: jax.vmap(chunk, in_axes=(0, None))(states, states.update[0]))
+        self.compiled = run.lower(state).compile()
         self.compile_s = time.perf_counter() - t
-        warm = -(-getattr(self.cfg, "learning_starts", 0) // self.cfg.rollout_len) + 1
+        warm = -(-getattr(self.cfg, "learning_starts", 0) // (self.cfg.rollout_len * CHUNK)) + 1
         for _ in range(warm):  # past learning_starts: the off-policy updates do their gradient steps
-            state, metrics = self.compiled(state)
+            state = self.compiled(state)
         c = self.cfg
         self.grad_steps = c.grad_steps if hasattr(c, "grad_steps") else c.update_epochs * c.num_minibatches
         self.state = jax.block_until_ready(state)
@@ -69,7 +85,7 @@ class Bench:
         self.times.append(time.perf_counter() - t)
 
     def result(self) -> dict:
-        s = statistics.median(self.times)
+        s = statistics.median(self.times) / CHUNK
         return {"env": self.env, "alg": self.alg, "mode": self.mode, "steps_per_update": self.cfg.steps_per_update,
                 "grad_steps_per_update": self.grad_steps, "update_s": s,
                 "steps_per_s": self.cfg.steps_per_update / s, "grad_steps_per_s": self.grad_steps / s,
@@ -88,7 +104,7 @@ def main(argv=None) -> int:
     for e in cfg["envs"]:
         for a in cfg["algs"]:
             for m in cfg["modes"]:
-                b = Bench(e, a, m, cfg["overrides"].get(a, {}))
+                b = Bench(e, a, m, cfg["overrides"].get(VARIANTS[a][0], {}))
                 print(f"  compiled {e} {a} pse={m}: {b.compile_s:.1f}s", flush=True)
                 benches.append(b)
     for _ in range(cfg["repeats"]):
@@ -99,7 +115,7 @@ def main(argv=None) -> int:
     for r in rows:
         base = none.get((r["env"], r["alg"]))
         r["pse_over_none_time"] = r["update_s"] / base["update_s"] if base else None
-    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, median of {cfg['repeats']} interleaved updates")
+    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, median of {cfg['repeats']} interleaved calls of {CHUNK} updates")
     print(table(["env", "alg", "pse", "env steps/update", "update ms", "env steps/s", "grad steps/s", "time vs none"],
                 [[r["env"], r["alg"], r["mode"], r["steps_per_update"], f"{r['update_s'] * 1e3:.1f}",
                   f"{r['steps_per_s']:,.0f}", f"{r['grad_steps_per_s']:,.1f}",

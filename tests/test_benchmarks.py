@@ -121,7 +121,7 @@ def test_alg_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["alg_throughput"])["alg_throughput"]
     _check_machine(stdout, data)
     assert "grad steps/s" in stdout and data["benchmark"] == "alg_throughput"
-    assert {r["alg"] for r in data["results"]} == {"mappo", "qmix", "maddpg"}
+    assert {r["alg"] for r in data["results"]} == {"mappo", "mappo-gru", "qmix", "maddpg"}
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["grad_steps_per_update"] >= 1 and r["compile_s"] > 0
         assert len(r["update_call_s"]) == data["config"]["repeats"]
