@@ -25,3 +25,14 @@ def test_random_draws_compile_without_a_loop():
     assert pse_jax.UNROLLED_THREEFRY
     hlo = jax.jit(lambda k: jax.random.normal(k, (3,))).lower(jax.random.PRNGKey(0)).compile().as_text()
     assert "while" not in hlo
+
+
+def test_large_hashes_with_batched_keys_keep_the_loop():
+    """A vmapped draw with one key per env at thousands of envs keeps JAX's rolled loop; the
+    same number of draws from one key is unrolled. Both give the same bits as one draw per key."""
+    keys = jax.random.split(jax.random.PRNGKey(1), 8192)
+    draw = jax.jit(jax.vmap(lambda k: jax.random.uniform(k, (6,))))
+    assert "while" in draw.lower(keys).compile().as_text()
+    one_key = jax.jit(lambda k: jax.random.uniform(k, (8192, 6)))
+    assert "while" not in one_key.lower(keys[0]).compile().as_text()
+    np.testing.assert_array_equal(np.asarray(draw(keys))[[0, 4097]], np.stack([jax.random.uniform(keys[i], (6,)) for i in (0, 4097)]))
