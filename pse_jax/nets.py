@@ -27,18 +27,71 @@ def _dense(features: int, gain: float) -> nn.Dense:
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
+LN_EPSILON = 1e-6  # nn.LayerNorm's
+
+
+def standardize(x: jax.Array, extra: int = 0) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """``((x - mean) / std, (mean, 1 / std))`` over the last axis of ``x [..., d]``, as
+    ``nn.LayerNorm`` computes them (``E[x^2] - E[x]^2`` clipped at 0, epsilon 1e-6), each
+    statistic ``[..., 1]``. ``extra``: the statistics of ``x`` followed by a one-hot of that
+    length (it adds 1 to the sum and to the sum of squares, whichever entry is hot).
+
+    The row sums are matrix-vector products: XLA on the CPU lowers a reduction's row sums
+    through a reduce-window, several times slower."""
+    d, hot = x.shape[-1] + extra, (1.0 if extra else 0.0) / (x.shape[-1] + extra)
+    avg = jnp.full((x.shape[-1], 1), 1.0 / d, x.dtype)
+    mean = x @ avg + hot
+    var = jnp.maximum(0.0, (x * x) @ avg + hot - mean * mean)
+    inv_std = jax.lax.rsqrt(var + LN_EPSILON)
+    return (x - mean) * inv_std, (mean, inv_std)
+
+
+def norm_affine(x: jax.Array, norm, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``Dense(LayerNorm(x))`` for ``norm = (scale, shift)``, as
+    ``x_hat @ (scale * kernel) + (shift @ kernel + bias)``: the standardised input ``x_hat``
+    does not depend on parameters, so the backward pass needs no gradient with respect to the
+    layer's input, and the norm's parameters get theirs from the ``[d, h]`` kernel gradient."""
+    scale, shift = norm
+    return standardize(x)[0] @ (scale[:, None] * kernel) + (shift @ kernel + bias)
+
+
+class _NormParams(nn.Module):
+    """The ``scale`` and ``bias`` of an ``nn.LayerNorm`` of the same name, returned rather than applied."""
+
+    @nn.compact
+    def __call__(self, features: int):
+        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        return scale, self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
+
+
+class LayerNorm(nn.Module):
+    """``nn.LayerNorm`` (the same parameters and arithmetic) with ``standardize``'s statistics."""
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (d,), jnp.float32)
+        shift = self.param("bias", nn.initializers.zeros, (d,), jnp.float32)
+        return standardize(x)[0] * scale + shift
+
+
 class Torso(nn.Module):
+    """An MLP; with ``feature_norm`` a layer norm of its input, folded into the first layer
+    (``norm_affine``). The parameters are those of ``nn.LayerNorm`` and ``nn.Dense`` layers."""
+
     hidden: Sequence[int]
     activation: str = "relu"
     feature_norm: bool = True
 
     @nn.compact
     def __call__(self, x):
-        if self.feature_norm:
-            x = nn.LayerNorm()(x)
         act = ACTIVATIONS[self.activation]
-        for h in self.hidden:
-            x = act(_dense(h, np.sqrt(2))(x))
+        norm = _NormParams(name="LayerNorm_0")(x.shape[-1]) if self.feature_norm else None
+        if norm is not None and not self.hidden:
+            return standardize(x)[0] * norm[0] + norm[1]
+        for j, h in enumerate(self.hidden):
+            kernel, bias = _Affine(h, True, nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(x.shape[-1])
+            x = act(norm_affine(x, norm, kernel, bias) if j == 0 and norm is not None else x @ kernel + bias)
         return x
 
 
@@ -179,18 +232,68 @@ class Actor(nn.Module):
         return jnp.zeros(tuple(batch_shape) + (size,), jnp.float32)
 
 
-class Critic(nn.Module):
-    """``V(s, i)``: centralised value of the global state ``s`` for agent ``i`` (one-hot id)."""
+def agent_first_layer(state, n_agents: int, kernel, bias, norm=None) -> jax.Array:
+    """``[..., N, h]``: the affine layer ``(kernel [d_s + N, h], bias [h])`` applied to
+    ``[s; onehot(i)]`` for every agent ``i`` and state ``s [..., d_s]``, after a layer norm of
+    that input when ``norm = (scale, shift)`` is given, without building the ``N`` inputs.
 
+    A one-hot adds 1 to the sum and to the sum of squares of the input whatever ``i``, so the
+    normalisation statistics are the agents' common ones (``standardize(s, extra=N)``); the
+    state's part is one matmul per state (the norm folded in as ``norm_affine`` does), and agent
+    ``i`` adds its own row of ``kernel``, scaled as the normalisation scales its one-hot entry.
+    """
+    d_s = state.shape[-1]
+    k_s, k_e = kernel[:d_s], kernel[d_s:]
+    if norm is None:
+        return (state @ k_s + bias)[..., None, :] + k_e
+    scale, shift = norm
+    s_hat, (mean, inv_std) = standardize(state, extra=n_agents)
+    base = s_hat @ (scale[:d_s, None] * k_s) + (shift @ kernel + bias) - (inv_std * mean) * (scale[d_s:] @ k_e)
+    return base[..., None, :] + inv_std[..., None] * (scale[d_s:, None] * k_e)
+
+
+class _CriticTorso(nn.Module):
+    """The parameters of ``Torso(hidden, feature_norm)`` on an input of ``features``: the layer
+    norm's ``(scale, bias)`` (or ``None``) and each hidden layer's ``(kernel, bias)``."""
+
+    hidden: Sequence[int]
+    feature_norm: bool
+
+    @nn.compact
+    def __call__(self, features: int):
+        norm = _NormParams(name="LayerNorm_0")(features) if self.feature_norm else None
+        widths = (features,) + tuple(self.hidden)
+        layers = [
+            _Affine(h, True, nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(widths[j])
+            for j, h in enumerate(self.hidden)
+        ]
+        return norm, layers
+
+
+class Critic(nn.Module):
+    """``V(s, i)`` of every agent: ``global_state [..., d_s] -> values [..., n_agents]``.
+
+    Agent ``i``'s value is an MLP on ``[s; onehot(i)]`` (layer-normalised with ``feature_norm``;
+    the parameters are those of ``Torso`` and a head on that input). It is computed without
+    the ``N`` concatenations: ``agent_first_layer`` is one matmul per state, the later layers run
+    per agent.
+    """
+
+    n_agents: int
     hidden: Sequence[int] = (64, 64)
     activation: str = "relu"
     feature_norm: bool = True
 
     @nn.compact
-    def __call__(self, global_state, agent_onehot):
-        x = jnp.concatenate([global_state, agent_onehot], axis=-1)
-        x = Torso(self.hidden, self.activation, self.feature_norm)(x)
-        return _dense(1, 1.0)(x)[..., 0]
+    def __call__(self, global_state):
+        n = self.n_agents
+        norm, layers = _CriticTorso(self.hidden, self.feature_norm, name="Torso_0")(global_state.shape[-1] + n)
+        width = self.hidden[-1] if self.hidden else global_state.shape[-1] + n
+        affines = layers + [_Affine(1, True, nn.initializers.orthogonal(1.0), name="Dense_0")(width)]
+        x = agent_first_layer(global_state, n, *affines[0], norm)
+        for kernel, bias in affines[1:]:
+            x = ACTIVATIONS[self.activation](x) @ kernel + bias
+        return x[..., 0]
 
 
 class RecurrentQ(nn.Module):
@@ -239,7 +342,7 @@ class MonotonicMixer(nn.Module):
     def __call__(self, q, state):
         n = q.shape[-1]
         if self.feature_norm:  # global states hold raw positions (tens of units in the MPE arena)
-            state = nn.LayerNorm()(state)
+            state = LayerNorm()(state)
         def hyper(out, gain=1.0):
             return nn.Sequential([_dense(self.hyper_hidden, np.sqrt(2)), nn.relu, _dense(out, gain)])
 
@@ -262,6 +365,6 @@ class ActionCritic(nn.Module):
 
     @nn.compact
     def __call__(self, global_state, joint_action, agent_onehot):
-        x = jnp.concatenate([nn.LayerNorm()(global_state), joint_action, agent_onehot], axis=-1)
+        x = jnp.concatenate([LayerNorm()(global_state), joint_action, agent_onehot], axis=-1)
         x = Torso(self.hidden, self.activation, feature_norm=False)(x)
         return _dense(1, 1.0)(x)[..., 0]

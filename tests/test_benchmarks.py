@@ -143,3 +143,32 @@ def test_sweep_cli_benchmark_quick(tmp_path):
     for part in (g, s):
         assert part["wall_s"] >= part["compile_s"] + part["train_s"] > 0 and part["peak_rss_mib"] > 0
     assert s["compile_s"] > g["compile_s"]  # four compiles against one
+
+
+@pytest.mark.slow
+def test_profile_update_quick(tmp_path):
+    """The profile attributes the update's time to its named parts, and the parts add up."""
+    stdout, data = _run_quick(tmp_path, ["profile_update"])["profile_update"]
+    _check_machine(stdout, data)
+    assert data["benchmark"] == "profile_update" and "busy ms / update" in stdout
+    for r in data["results"].values():
+        parts = r["parts"]
+        assert {"rollout", "gae", "optimizer", "loss: actor forward", "loss: actor backward",
+                "loss: critic forward", "loss: critic backward"} <= set(parts)
+        assert sum(p["share"] for p in parts.values()) == pytest.approx(1.0)
+        assert sum(p["busy_ms"] for p in parts.values()) == pytest.approx(r["busy_ms_per_update"])
+        assert r["wall_ms_per_update"] > 0 and r["top_ops"]
+        named = sum(p["share"] for k, p in parts.items() if not k.startswith("other"))
+        assert named > 0.5, parts  # most of the time is attributed to a named part
+
+
+def test_profile_parts_from_scope_names():
+    from profile_update import part
+
+    prefix = "jit(<lambda>)/vmap()/while/body/closed_call/"
+    assert part(prefix + "rollout/while/body/closed_call/Actor/Torso_0/dot_general") == "rollout"
+    assert part(prefix + "while/body/closed_call/loss/jvp(Actor)/Torso_0/mul") == "loss: actor forward"
+    assert part(prefix + "while/body/closed_call/loss/transpose(jvp(Critic))/select_n") == "loss: critic backward"
+    assert part(prefix + "while/body/closed_call/jvp(loss)/jvp(jit(log_softmax))/exp") == "loss: augment, ratio, consistency forward"
+    assert part(prefix + "while/body/closed_call/optimizer/add") == "optimizer"
+    assert part(prefix + "add").startswith("other")

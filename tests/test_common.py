@@ -12,7 +12,7 @@ import pytest
 from envs.core import AutoReset, AutoResetState, EpisodeStats
 from envs.rollout import episode_metrics, random_policy_metrics
 from envs.wildlife import WildlifeMonitoring, WildlifeState
-from pse_jax.nets import Actor, Critic, ResetGRU
+from pse_jax.nets import Actor, Critic, LayerNorm, ResetGRU, Torso
 from train.common import ValueNorm, gae
 
 # ----------------------------------------------------------------------------------------------
@@ -368,7 +368,80 @@ def test_feedforward_actor_and_critic_shapes():
     h2, logits = actor.apply(params, h, obs, resets)
     chex.assert_shape(logits, (2, 3, 5))
     np.testing.assert_array_equal(h2, h)  # the feed-forward actor passes hidden through
-    critic = Critic(hidden=(8,))
-    gs, ids = jnp.ones((2, 3, 6)), jnp.eye(3)[None].repeat(2, 0)
-    cp = critic.init(jax.random.PRNGKey(1), gs, ids)
-    chex.assert_shape(critic.apply(cp, gs, ids), (2, 3))
+    critic = Critic(n_agents=3, hidden=(8,))
+    gs = jnp.ones((2, 6))
+    cp = critic.init(jax.random.PRNGKey(1), gs)
+    chex.assert_shape(critic.apply(cp, gs), (2, 3))
+
+
+def test_layer_norm_is_flax_layer_norm():
+    """Statistics as matrix-vector products change nothing but rounding: same parameters, same
+    outputs, including inputs with a large mean (where the fast variance loses digits)."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (7, 5, 13)) * 3.0 + jnp.arange(13.0)
+    ours, ref = LayerNorm(), nn.LayerNorm()
+    params = ours.init(jax.random.PRNGKey(1), x)
+    chex.assert_trees_all_equal_shapes_and_dtypes(params, ref.init(jax.random.PRNGKey(1), x))
+    params = jax.tree_util.tree_map(lambda p: p + jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+    chex.assert_trees_all_close(ours.apply(params, x), ref.apply(params, x), atol=2e-5)
+
+
+class _ConcatTorso(nn.Module):
+    hidden: tuple
+    feature_norm: bool
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.LayerNorm(name="LayerNorm_0")(x) if self.feature_norm else x
+        for j, h in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(x))
+        return x
+
+
+class _ConcatCritic(nn.Module):
+    """The critic as written before ``agent_first_layer``: flax's LayerNorm and MLP on ``[s; onehot(i)]``."""
+
+    hidden: tuple
+    feature_norm: bool
+
+    @nn.compact
+    def __call__(self, state, onehot):
+        x = _ConcatTorso(self.hidden, self.feature_norm, name="Torso_0")(jnp.concatenate([state, onehot], axis=-1))
+        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="Dense_0")(x)[..., 0]
+
+
+@pytest.mark.parametrize("hidden,feature_norm", [((16, 8), True), ((16,), False), ((), True)])
+def test_critic_is_an_mlp_on_state_and_agent_id(hidden, feature_norm):
+    """``Critic`` computes every agent's value from the state once; it must equal the MLP on each
+    concatenation ``[s; onehot(i)]`` with the same parameters (the same tree and initial values
+    from the same key), in values and in gradients."""
+    n, d_s = 3, 11
+    state = jax.random.normal(jax.random.PRNGKey(0), (4, 5, d_s)) * 4.0 + 2.0
+    onehot = jnp.broadcast_to(jnp.eye(n), state.shape[:-1] + (n, n))
+    states = jnp.broadcast_to(state[..., None, :], state.shape[:-1] + (n, d_s))
+    critic, ref = Critic(n_agents=n, hidden=hidden, feature_norm=feature_norm), _ConcatCritic(hidden, feature_norm)
+    params = critic.init(jax.random.PRNGKey(1), state)
+    chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(1), states, onehot))
+    params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+    reference = lambda p: ref.apply(p, states, onehot)  # noqa: E731
+    values = critic.apply(params, state)
+    chex.assert_shape(values, (4, 5, n))
+    chex.assert_trees_all_close(values, reference(params), atol=1e-4, rtol=1e-5)
+    assert float(jnp.abs(values[..., 0] - values[..., 1]).max()) > 1e-3  # the id matters
+    loss = lambda f: lambda p: jnp.sum(jnp.sin(f(p)))  # noqa: E731
+    chex.assert_trees_all_close(
+        jax.grad(loss(lambda p: critic.apply(p, state)))(params), jax.grad(loss(reference))(params), atol=1e-4, rtol=1e-4
+    )
+
+
+@pytest.mark.parametrize("hidden,feature_norm", [((16, 8), True), ((), True), ((16,), False)])
+def test_torso_is_flax_layer_norm_and_dense(hidden, feature_norm):
+    """``Torso`` folds its layer norm into the first layer; it must stay ``nn.LayerNorm`` then
+    ``nn.Dense`` layers: the same parameter tree and initial values, outputs and gradients."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (6, 4, 9)) * 2.0 + 1.0
+    ours, ref = Torso(hidden, "relu", feature_norm), _ConcatTorso(hidden, feature_norm)
+    params = ours.init(jax.random.PRNGKey(1), x)
+    chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(1), x))
+    params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+    chex.assert_trees_all_close(ours.apply(params, x), ref.apply(params, x), atol=1e-4, rtol=1e-5)
+    loss = lambda m: lambda p: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
+    chex.assert_trees_all_close(jax.grad(loss(ours))(params), jax.grad(loss(ref))(params), atol=1e-4, rtol=1e-4)

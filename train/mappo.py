@@ -68,25 +68,26 @@ def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> 
 
 
 class PPOBatch(NamedTuple):
-    """Real samples of one update as sequences of ``L`` steps (``L = 1`` feed-forward),
-    ``B = T / L * E * N`` sequences (every agent's own); ``S`` behaviour streams."""
+    """Real samples of one update as sequences of ``L`` steps of one env (``L = 1``
+    feed-forward): ``B = T / L * E`` sequences, each with its ``N`` agents; ``S`` behaviour
+    streams. Minibatches are drawn along ``B``, so an env step's agents stay together and the
+    critic reads its global state once (``nets.Critic``)."""
 
-    obs: jax.Array  # [L, B, d_obs]
+    obs: jax.Array  # [L, B, N, d_obs]
     gstate: jax.Array  # [L, B, d_s]
-    agent: jax.Array  # [L, B, N] one-hot agent id
-    action: jax.Array  # [L, B] int or [L, B, d_act] (continuous: the unclipped sample)
-    logp: jax.Array  # [S, L, B] behaviour log-probs (see ``ppo_ratio``)
-    adv: jax.Array  # [L, B]
-    ret: jax.Array  # [L, B] value targets (not normalised)
+    action: jax.Array  # [L, B, N] int or [L, B, N, d_act] (continuous: the unclipped sample)
+    logp: jax.Array  # [S, L, B, N] behaviour log-probs (see ``ppo_ratio``)
+    adv: jax.Array  # [L, B, N]
+    ret: jax.Array  # [L, B, N] value targets (not normalised)
     start: jax.Array  # [L, B] an episode starts at this step
-    hidden: jax.Array  # [S, B, h] recurrent state at each sequence start
+    hidden: jax.Array  # [S, B, N, h] recurrent state at each sequence start
 
     # the axis of the B sequences in each field (minibatches are drawn along it)
     SEQ_AXIS = {"logp": 2, "hidden": 1}
 
 
 # how PSE moves a minibatch (``pse.augment``): the behaviour log-probs and recurrent states keep
-# their own stream axis; advantages, targets, ids and starts are invariant
+# their own stream axis; advantages, targets and starts are invariant
 PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP}
 
 
@@ -123,6 +124,12 @@ class MAPPOConfig(RolloutBudget):
             raise ValueError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
         if self.activation not in ("relu", "tanh"):
             raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
+        sequences = self.rollout_len // self.seq_len * self.num_envs
+        if self.num_minibatches > sequences:
+            what = "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
+            raise ValueError(
+                f"num_minibatches ({self.num_minibatches}) exceeds the {sequences} env sequences of an update ({what})"
+            )
 
     @property
     def seq_len(self) -> int:
@@ -154,13 +161,14 @@ def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, weight, share, model: PPOMo
     obs, gstate, action, adv = aug.obs, aug.gstate, aug.action, aug.adv
     target = vnorm.normalize(aug.ret)
     L, B = obs.shape[1], obs.shape[2]
+    rows = G * B * n  # the actor's batch: every element's copy of every agent of every sequence
     _, logits = model.actor.apply(
         params["actor"],
-        mb.hidden.reshape(G * B, -1) if mb.hidden.shape[0] == G else jnp.tile(mb.hidden[0], (G, 1)),
-        jnp.moveaxis(obs, 0, 1).reshape(L, G * B, -1),
-        jnp.tile(mb.start, (1, G)),
+        mb.hidden.reshape(rows, -1) if mb.hidden.shape[0] == G else jnp.tile(mb.hidden[0].reshape(B * n, -1), (G, 1)),
+        jnp.moveaxis(obs, 0, 1).reshape(L, rows, -1),
+        jnp.broadcast_to(mb.start[:, None, :, None], (L, G, B, n)).reshape(L, rows),
     )
-    logits = jnp.moveaxis(logits.reshape(L, G, B, dist.size), 1, 0)  # [G, L, B, A]
+    logits = jnp.moveaxis(logits.reshape(L, G, B, n, dist.size), 1, 0)  # [G, L, B, N, A]
     log_std = params.get("log_std")
     logp = dist.log_prob(logits, log_std, action)
     ratio = ppo_ratio(logp, mb.logp, pcfg.transformed_ratio)
@@ -170,7 +178,7 @@ def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, weight, share, model: PPOMo
     per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
     pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
     entropy = dist.entropy(logits, log_std).mean()
-    v = model.critic.apply(params["critic"], gstate, jnp.broadcast_to(mb.agent, gstate.shape[:-1] + (n,)))
+    v = model.critic.apply(params["critic"], gstate)  # [G, L, B, N]
     v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
     if pcfg.mode == "pse":
         cons_pi = dist.consistency(group, logits[0], logits, log_std)
@@ -217,15 +225,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
-    critic = Critic(cfg.hidden, cfg.activation, cfg.feature_norm)
-    ids = jnp.eye(n, dtype=jnp.float32)
+    critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
     E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
     model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n)
-
-    def values(params, gstate):
-        """``[..., N]`` normalised values of global states ``[..., d_s]`` for every agent."""
-        gs = jnp.broadcast_to(gstate[..., None, :], gstate.shape[:-1] + (n, gstate.shape[-1]))
-        return critic.apply(params, gs, jnp.broadcast_to(ids, gs.shape[:-1] + (n,)))
 
     def lr_schedule(count):
         if not cfg.anneal_lr:
@@ -239,7 +241,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         k_actor, k_critic, k_env, k_measure, key = jax.random.split(key, 5)
         h0 = actor.initial_hidden((1, E * n))
         actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
-        critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n)))
+        critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)))
         params = {"actor": actor_params, "critic": critic_params}
         if not dist.discrete:  # state-independent log-std of the Gaussian policy
             params["log_std"] = jnp.full((n_act,), cfg.init_log_std, jnp.float32)
@@ -283,72 +285,76 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     # ------------------------------------------------------------------ loss
     # ------------------------------------------------------------------ update
     def to_sequences(x, lead=0):
-        """``[..., T, E, N, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E*N, ...]``."""
+        """``[..., T, E, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E, ...]``."""
         shape = x.shape
-        pre, rest = shape[:lead], shape[lead + 3 :]
-        x = x.reshape(pre + (T // L, L, E * n) + rest)
-        x = jnp.moveaxis(x, lead + 1, lead)  # [..., L, T/L, E*N, ...]
-        return x.reshape(pre + (L, T // L * E * n) + rest)
+        pre, rest = shape[:lead], shape[lead + 2 :]
+        x = x.reshape(pre + (T // L, L, E) + rest)
+        x = jnp.moveaxis(x, lead + 1, lead)  # [..., L, T/L, E, ...]
+        return x.reshape(pre + (L, T // L * E) + rest)
 
     def update(ls: LearnerState, step=None):
         """One update; ``step`` (optional) is ``ls.update`` known outside a vmap over seeds, so
         that the ``lax.cond`` of the adaptive remeasurement stays a branch instead of a select."""
         done = ls.update if step is None else step
         params = ls.train.params
-        envs, hidden, key, traj = rollout(
-            wrapped, ls.env_params, behaviour(params), ls.envs, ls.hidden, ls.key, T, keep_states=pcfg.adaptive
-        )
+        # the named scopes label the compiled program's parts in a profile (benchmarks/profile_update.py)
+        with jax.named_scope("rollout"):
+            envs, hidden, key, traj = rollout(
+                wrapped, ls.env_params, behaviour(params), ls.envs, ls.hidden, ls.key, T, keep_states=pcfg.adaptive
+            )
         ls = ls.replace(envs=envs, hidden=hidden, key=key)
-        value = ls.value_norm.denormalize(values(params["critic"], traj.gstate))
-        boot = ls.value_norm.denormalize(values(params["critic"], traj.next_gstate))
-        adv, ret = gae(
-            traj.reward, value, boot, traj.terminated[..., None], traj.done[..., None], cfg.gamma, cfg.gae_lambda
-        )
+        with jax.named_scope("gae"):
+            value = ls.value_norm.denormalize(critic.apply(params["critic"], traj.gstate))
+            boot = ls.value_norm.denormalize(critic.apply(params["critic"], traj.next_gstate))
+            adv, ret = gae(
+                traj.reward, value, boot, traj.terminated[..., None], traj.done[..., None], cfg.gamma, cfg.gae_lambda
+            )
         vnorm = ls.value_norm.update(ret) if cfg.value_norm else ls.value_norm
-        agents = lambda x: jnp.broadcast_to(x[..., None], x.shape + (n,))  # noqa: E731  [T,E] -> [T,E,N]
         data = PPOBatch(
             obs=to_sequences(traj.obs),
-            gstate=to_sequences(jnp.broadcast_to(traj.gstate[:, :, None], (T, E, n, env.state_dim))),
-            agent=to_sequences(jnp.broadcast_to(ids, (T, E, n, n))),
+            gstate=to_sequences(traj.gstate),
             action=to_sequences(traj.extra["action"]),
             logp=to_sequences(jnp.moveaxis(traj.extra["logp"], 1, 0), lead=1),
             adv=to_sequences(adv),
             ret=to_sequences(ret),
-            start=to_sequences(agents(traj.start)),
+            start=to_sequences(traj.start),
             hidden=to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
         )
-        num_seqs = T // L * E * n
+        num_seqs = T // L * E
         mb_size = num_seqs // cfg.num_minibatches
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
         trust, breaking = ls.trust, ls.breaking
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(ls.key)
-            trust, breaking = adaptive.remeasure(
-                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
-                traj.env_state, traj.action,
-            )
+            with jax.named_scope("adaptive"):
+                trust, breaking = adaptive.remeasure(
+                    env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
+                    traj.env_state, traj.action,
+                )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
 
         def epoch(carry, _):
             train, key = carry
             key, k_perm = jax.random.split(key)
-            # one minibatch of every sequence: its order cannot change the mean loss, so no shuffle
-            perm = None
-            if cfg.num_minibatches > 1:
-                perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
-
-            def split(x, ax):
+            def split(x, ax, perm):
                 x = x if perm is None else jnp.take(x, perm, axis=ax)
                 x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
                 return jnp.moveaxis(x, ax, 0)
 
-            mbs = PPOBatch(**{k: split(v, PPOBatch.SEQ_AXIS.get(k, 1)) for k, v in data._asdict().items()})
+            with jax.named_scope("shuffle"):
+                # one minibatch of every sequence: its order cannot change the mean loss, so no shuffle
+                perm = None
+                if cfg.num_minibatches > 1:
+                    perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
+                mbs = PPOBatch(**{k: split(v, PPOBatch.SEQ_AXIS.get(k, 1), perm) for k, v in data._asdict().items()})
 
             def minibatch(train, mb):
-                grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, weight, share, model, cfg)
-                stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
-                return train.apply_gradients(grads=grads), stats
+                with jax.named_scope("loss"):
+                    grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, weight, share, model, cfg)
+                with jax.named_scope("optimizer"):
+                    stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
+                    return train.apply_gradients(grads=grads), stats
 
             train, stats = jax.lax.scan(minibatch, train, mbs)
             return (train, key), stats
