@@ -39,7 +39,7 @@ class UsageError(Exception):
 class RunConfig:
     """What a training run is, beside the env, the algorithm and PSE."""
 
-    seeds: int = 4  # trained together as a vmap axis in one compiled call
+    seeds: int = 4  # trained together in one compiled call (see vmap_runs)
     seed: int = 0  # base seed; seed i uses PRNGKey(seed) split into `seeds` keys
     total_steps: Union[int, float] = 200_000  # env steps per seed (rounded up to whole chunks of log_every updates)
     log_every: int = 5  # updates per compiled chunk: one progress bar / CSV tick each
@@ -48,6 +48,7 @@ class RunConfig:
     resume: Optional[str] = None  # a run folder to continue (its saved config is used; total_steps may grow)
     progress: bool = True  # show a progress bar
     compile_cache: bool = False  # persistent XLA cache in ~/.cache/pse_jax (faster second start)
+    vmap_runs: Optional[int] = None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
 
     def __post_init__(self):
         t = self.total_steps
@@ -57,6 +58,8 @@ class RunConfig:
             raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
         if self.log_every < 1:
             raise ValueError(f"log_every must be a positive integer, got {self.log_every!r}")
+        if self.vmap_runs is not None and self.vmap_runs < 1:
+            raise ValueError(f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}")
 

@@ -48,6 +48,53 @@ def enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+# a gradient step reading at least this many network rows per run runs faster one run at a time
+# on the CPU than vmapped over several (benchmarks/vmap_block.py)
+SEQUENTIAL_ROWS = 8192
+
+
+def vmap_block(vmap_runs: int | None, learner, runs: int, sharded: bool) -> int:
+    """How many of a compiled call's ``runs`` advance together in one ``vmap``; the blocks run one
+    after another. ``vmap_runs`` if set; else on the CPU 1 when a gradient step of one run is
+    large (``learner.batch_rows >= SEQUENTIAL_ROWS``) and all of them when it is small, where a
+    vmap keeps both cores busy; all of them on an accelerator. Sharded runs are one vmap, which
+    XLA partitions over the devices (docs/design.md §14)."""
+    import jax
+
+    if sharded:
+        return runs
+    if vmap_runs is not None:
+        return min(vmap_runs, runs)
+    if jax.default_backend() == "cpu" and learner.batch_rows >= SEQUENTIAL_ROWS:
+        return 1
+    return runs
+
+
+def chunk_program(learner, chunk: int, runs: int, block: int):
+    """``states -> (states, metrics)``: ``chunk`` updates of every one of ``runs`` runs (the
+    function ``fit`` compiles), ``block`` runs vmapped together and the blocks in sequence
+    (``lax.map``). Every run has done the same number of updates, passed unbatched so that the
+    learners' ``lax.cond`` s stay branches under the vmap over runs (``train/learner.py``)."""
+    import jax
+
+    def chunk_fn(state, start):
+        def body(carry, _):
+            s, step = carry
+            s, metrics = learner.update(s, step)
+            return (s, step + 1), metrics
+
+        (state, _), metrics = jax.lax.scan(body, (state, start), None, chunk)
+        return state, metrics
+
+    def all_runs(states):
+        start = states.update[0]
+        if block >= runs:
+            return jax.vmap(chunk_fn, in_axes=(0, None))(states, start)
+        return jax.lax.map(lambda s: chunk_fn(s, start), states, batch_size=None if block == 1 else block)
+
+    return all_runs
+
+
 def group_updates(exp: Experiment) -> int:
     """Updates a run of ``exp`` does: its budget rounded up to whole chunks of ``log_every``."""
     return -(-exp.alg.num_updates // exp.run.log_every) * exp.run.log_every
@@ -115,21 +162,11 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     abstract = jax.eval_shape(init, keys, params)
     buffer_bytes = replay_memory(abstract, runs, out)
 
-    def chunk_fn(state, start):
-        def body(carry, _):
-            s, step = carry
-            s, metrics = learner.update(s, step)
-            return (s, step + 1), metrics
-
-        (state, _), metrics = jax.lax.scan(body, (state, start), None, chunk)
-        return state, metrics
-
-    # every run has done the same number of updates: passed unbatched, so that the learners'
-    # lax.cond s stay branches under the vmap over runs (train/learner.py)
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
     placement = dict(in_shardings=seed_sharding(), out_shardings=seed_sharding()) if shard else {}
-    step_chunk = jax.jit(lambda states: jax.vmap(chunk_fn, in_axes=(0, None))(states, states.update[0]), **placement)
+    block = vmap_block(exp.run.vmap_runs, learner, runs, shard)
+    step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), **placement)
     manager = store.checkpoint_manager()
     state = None
     if resuming:
@@ -140,17 +177,23 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             for folder in folders:
                 folder.truncate_metrics(done_step)
             print(f"resuming from update {done_step}", file=out, flush=True)
-    if state is None:
-        state = init(keys, params)
+    if state is None:  # initialised below, while the chunk compiles
         for folder in folders:
             if folder.metrics_path.exists():
                 folder.metrics_path.unlink()
 
+    # the chunk compiles (from the state's shapes) in a thread while the state is initialised
+    # and the random-policy yardstick measured: XLA compiles with the GIL released
+    def compile_chunk():
+        t0 = time.time()
+        return step_chunk.lower(abstract).compile(), time.time() - t0
+
+    compiling = _in_background(compile_chunk)
+    if state is None:
+        state = init(keys, params)
     random_fn = jax.jit(lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED)))
     random_metrics = [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in cells]
-    t0 = time.time()
-    compiled = step_chunk.lower(state).compile()
-    compile_time = time.time() - t0
+    compiled, compile_time = compiling()
 
     start_update = int(np.asarray(state.update)[0])
     metric_names = ["episode_return", env.task_metric, "episode_length"] if env.task_metric else ["episode_return"]
@@ -230,6 +273,32 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
         folder.write_summary(summary)
         summaries.append(summary)
     return summaries
+
+
+def _in_background(fn):
+    """Start ``fn()`` in a daemon thread (an interrupted process does not wait for it); returns
+    a function that waits for its result, or raises its exception."""
+    import threading
+
+    box = {}
+
+    def target():
+        try:
+            box["result"] = fn()
+        except BaseException as e:  # noqa: BLE001  handed to the waiting thread
+            box["error"] = e
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+
+    def wait():
+        while thread.is_alive():
+            thread.join(0.1)  # a short timeout keeps Ctrl-C responsive
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
+    return wait
 
 
 def _checkpoint_config(cells: list[Cell]) -> dict:

@@ -92,3 +92,23 @@ def test_bad_config_is_refused(env):
         MAPPOConfig(recurrent=True, rollout_len=25, chunk_len=10)
     with pytest.raises(ValueError, match="pse mode"):
         PSEConfig(mode="bogus")
+
+
+def test_runs_one_at_a_time_match_runs_vmapped(env):
+    """``fit``'s compiled chunk gives every run the same result whether the runs are vmapped
+    together or advanced one at a time (``lax.map``), to float rounding; and ``vmap_block``
+    picks one at a time only for large gradient steps, on the CPU, unsharded."""
+    from pse_jax.train import SEQUENTIAL_ROWS, chunk_program, vmap_block
+
+    cfg = MAPPOConfig(total_steps=80, pse=PSEConfig(mode="da"), **{**SMALL, "update_epochs": 1})
+    learner = make_learner(cfg, env)
+    assert learner.batch_rows == env.group().size * env.n_agents * 4 * 20 // 2
+    states = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), 3))
+    vmapped, one_at_a_time = (jax.jit(chunk_program(learner, 1, 3, b))(states) for b in (3, 1))
+    chex.assert_trees_all_close(one_at_a_time, vmapped, atol=1e-4, rtol=1e-4)
+    assert int(one_at_a_time[0].update[0]) == 1
+    big = learner._replace(batch_rows=SEQUENTIAL_ROWS)
+    assert vmap_block(None, big, 4, sharded=False) == (1 if jax.default_backend() == "cpu" else 4)
+    assert vmap_block(None, learner, 4, sharded=False) == 4
+    assert vmap_block(None, big, 4, sharded=True) == 4
+    assert vmap_block(2, learner, 4, sharded=False) == 2 and vmap_block(9, learner, 4, sharded=False) == 4

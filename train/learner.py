@@ -27,6 +27,10 @@ class Learner(NamedTuple):
     cfg: Any
     env: Environment
     greedy: Callable
+    # rows a gradient step's network passes read for one run (MAPPO: every agent's copy under
+    # every group element of a minibatch's samples); 0 when not counted. Decides how many runs
+    # a compiled call vmaps together (``pse_jax.train.vmap_block``).
+    batch_rows: int = 0
 
 
 def scan_updates(learner: Learner, num_updates: int) -> Callable:
