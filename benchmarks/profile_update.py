@@ -1,8 +1,9 @@
 """Where a training update spends its time: XLA's profiler on the trainer's compiled call.
 
 What is profiled: the call ``python -m pse_jax.train`` runs for a config — a ``lax.scan`` over
-``CHUNK`` updates, vmapped over the config's seeds (``pse_jax/train.py``) — compiled, run once
-to warm up, then once under ``jax.profiler.trace``. The trace's events on XLA's CPU threads
+``CHUNK`` updates of each of the config's seeds, vmapped or one at a time as the trainer
+decides (``pse_jax.train.chunk_program`` and ``vmap_block``) — compiled, run once to warm up,
+then once under ``jax.profiler.trace``. The trace's events on XLA's CPU threads
 are the compiled program's operations (fusions, matmuls, loops); each is attributed to a part of
 the update by the ``jax.named_scope`` its HLO instruction carries (``train/mappo.py``: rollout,
 gae, adaptive, shuffle, loss, optimizer) and, inside the loss, to the actor or critic and to the
@@ -31,6 +32,7 @@ from pathlib import Path
 import jax
 
 from pse_jax.experiment import build, compose
+from pse_jax.train import chunk_program, vmap_block
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
@@ -108,18 +110,10 @@ def profile(overrides: str) -> dict:
     init = jax.jit(jax.vmap(learner.init))
     state = init(jax.random.split(jax.random.PRNGKey(0), seeds))
 
-    def chunk(state, start):  # as pse_jax/train.py: the update count unbatched
-        def body(carry, _):
-            s, step = carry
-            s, metrics = learner.update(s, step)
-            return (s, step + 1), metrics
-
-        return jax.lax.scan(body, (state, start), None, CHUNK)[0][0]
-
-    run = jax.jit(lambda states: jax.vmap(chunk, in_axes=(0, None))(states, states.update[0]))
-    compiled = run.lower(state).compile()
+    block = vmap_block(None, learner, seeds, sharded=False)
+    compiled = jax.jit(chunk_program(learner, CHUNK, seeds, block)).lower(state).compile()
     scopes = instruction_scopes(compiled.as_text())
-    state = jax.block_until_ready(compiled(state))  # warm-up
+    state = jax.block_until_ready(compiled(state)[0])  # warm-up
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
             t = time.perf_counter()
@@ -142,6 +136,7 @@ def profile(overrides: str) -> dict:
     return {
         "overrides": overrides,
         "seeds": seeds,
+        "vmap_block": block,
         "env_steps_per_update": exp.alg.steps_per_update * seeds,
         "wall_ms_per_update": wall * 1e3 / CHUNK,
         "busy_ms_per_update": per_update(total),

@@ -172,3 +172,15 @@ def test_profile_parts_from_scope_names():
     assert part(prefix + "while/body/closed_call/jvp(loss)/jvp(jit(log_softmax))/exp") == "loss: augment, ratio, consistency forward"
     assert part(prefix + "while/body/closed_call/optimizer/add") == "optimizer"
     assert part(prefix + "add").startswith("other")
+
+
+@pytest.mark.slow
+def test_vmap_block_quick(tmp_path):
+    stdout, data = _run_quick(tmp_path, ["vmap_block"])["vmap_block"]
+    _check_machine(stdout, data)
+    assert data["benchmark"] == "vmap_block" and "one at a time" in stdout
+    for r in data["results"]:
+        assert r["vmapped_ms_per_update"] > 0 and r["one_at_a_time_ms_per_update"] > 0 and r["rows"] > 0
+        assert r["speedup_one_at_a_time"] == pytest.approx(r["vmapped_ms_per_update"] / r["one_at_a_time_ms_per_update"])
+        assert r["default_block"] == (1 if r["rows"] >= data["sequential_rows"] else r["runs"])
+        assert all(len(v) == data["repeats"] for v in r["update_s"].values())

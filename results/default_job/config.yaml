@@ -3,10 +3,11 @@ seed: 0
 total_steps: 200000
 log_every: 5
 checkpoint_every: 60.0
-out: null
+out: /tmp/u/dj_new3
 resume: null
-progress: true
+progress: false
 compile_cache: false
+vmap_runs: null
 env:
   name: wildlife
   size: 7
