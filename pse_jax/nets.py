@@ -86,13 +86,22 @@ class Torso(nn.Module):
     @nn.compact
     def __call__(self, x):
         act = ACTIVATIONS[self.activation]
-        norm = _NormParams(name="LayerNorm_0")(x.shape[-1]) if self.feature_norm else None
-        if norm is not None and not self.hidden:
+        norm, layers = _torso_params(self.hidden, self.feature_norm, x.shape[-1])
+        if norm is not None and not layers:
             return standardize(x)[0] * norm[0] + norm[1]
-        for j, h in enumerate(self.hidden):
-            kernel, bias = _Affine(h, True, nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(x.shape[-1])
+        for j, (kernel, bias) in enumerate(layers):
             x = act(norm_affine(x, norm, kernel, bias) if j == 0 and norm is not None else x @ kernel + bias)
         return x
+
+
+def _torso_params(hidden: Sequence[int], feature_norm: bool, features: int):
+    """``Torso``'s parameters on an input of ``features``, created in the calling module (as
+    ``nn.LayerNorm`` and ``nn.Dense`` children would be): the norm's ``(scale, bias)`` or
+    ``None``, and each hidden layer's ``(kernel, bias)``."""
+    norm = _NormParams(name="LayerNorm_0")(features) if feature_norm else None
+    widths = (features,) + tuple(hidden)
+    gain = nn.initializers.orthogonal(np.sqrt(2))
+    return norm, [_Affine(h, True, gain, name=f"Dense_{j}")(widths[j]) for j, h in enumerate(hidden)]
 
 
 class _Affine(nn.Module):
@@ -261,13 +270,7 @@ class _CriticTorso(nn.Module):
 
     @nn.compact
     def __call__(self, features: int):
-        norm = _NormParams(name="LayerNorm_0")(features) if self.feature_norm else None
-        widths = (features,) + tuple(self.hidden)
-        layers = [
-            _Affine(h, True, nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(widths[j])
-            for j, h in enumerate(self.hidden)
-        ]
-        return norm, layers
+        return _torso_params(self.hidden, self.feature_norm, features)
 
 
 class Critic(nn.Module):
