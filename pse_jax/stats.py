@@ -90,8 +90,14 @@ def variant(conf: dict) -> str:
 
 
 # Config fields that never make a facet: the variant (pse.*, alg.recurrent), the level, and
-# options that do not change what is trained
-NOT_FACETS = ("pse.", "alg.recurrent", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every")
+# options that do not change what is trained. A name ending in "." covers a section; any other
+# is one field (``env.noise`` is the level, ``env.noise_mean`` may be a facet).
+NOT_FACETS = ("pse.", "alg.recurrent", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every",
+              "vmap_runs")
+
+
+def _not_facet(key: str) -> bool:
+    return any(key.startswith(f) if f.endswith(".") else key == f for f in NOT_FACETS)
 
 
 def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
@@ -106,7 +112,7 @@ def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
         keys = sorted({k for i in members for k in flat[i]})
         varying = [
             k for k in keys
-            if k != level_key and not k.startswith(NOT_FACETS) and len({repr(flat[i].get(k)) for i in members}) > 1
+            if k != level_key and not _not_facet(k) and len({repr(flat[i].get(k)) for i in members}) > 1
         ]
         for i in members:
             out[i] = ", ".join(f"{k.split('.')[-1]}={flat[i].get(k)}" for k in varying)

@@ -117,6 +117,22 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
     assert "none (c4-none)" in names and "adaptive (d4-pse)" in names
 
 
+def test_a_noise_mean_axis_is_a_facet_not_the_level(tmp_path):
+    """An MPE sweep over ``env.noise`` and ``env.noise_mean``: the mean is a facet (its name starts
+    like the level's, which must not hide it), so each facet's ``none`` is its baseline."""
+    for mean in (None, 0.0):
+        for mode in ("none", "pse"):
+            path = tmp_path / "runs" / f"{mean}-{mode}"
+            fake_run(path, mode, [1.0, 1.2] if mode == "none" else [2.0, 2.2])
+            conf = yaml.safe_load((path / "config.yaml").read_text())
+            conf["env"]["noise_mean"] = mean
+            (path / "config.yaml").write_text(yaml.safe_dump(conf))
+    runs = stats.load_runs([tmp_path / "runs"])
+    assert sorted({r["facet"] for r in runs}) == ["noise_mean=0.0", "noise_mean=None"]
+    _, cells = stats.analyse(runs)
+    assert len([c for c in cells if "diff" in c]) == 2
+
+
 def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1])
     (tmp_path / "runs" / "a" / "metrics.csv").unlink()  # a results/ copy keeps only the small files
