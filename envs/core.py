@@ -245,9 +245,9 @@ class AutoReset:
     def step_envs(self, keys, state: AutoResetState, actions, params, reset_key, reset_chunk: int | None = None):
         """A batch of envs: env ``i`` steps with ``keys[i]`` and, where its episode ended, is reset
         with ``fold_in(reset_key, i)``; the results are ``vmap(step)``'s with those keys. Resets are
-        computed only where an episode ended: the done envs are reset ``reset_chunk`` at a time
-        (default ``ceil(E / 16)``) in a ``while_loop`` that stops when all are, and scattered in;
-        their keys are derived only for them (docs/design.md §14). One ``params`` for all."""
+        computed only where an episode ended (docs/design.md §14): when every env is done, all at
+        once; when some are, ``reset_chunk`` at a time (default ``ceil(E / 16)``), their indices
+        found and their keys derived only for them, and scattered in. One ``params`` for all."""
         num_envs = keys.shape[0]
         chunk = reset_chunk or -(-num_envs // 16)
         obs, env_state, reward, terminated, truncated, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
@@ -255,23 +255,36 @@ class AutoReset:
         )
         done = jnp.logical_or(terminated, truncated)
         stats = self._stats(state.stats, reward, info)
-
-        n_chunks = -(-num_envs // chunk)
-        # indices of the done envs first, then num_envs (out of bounds: dropped by the scatter)
-        order = jnp.nonzero(done, size=n_chunks * chunk, fill_value=num_envs)[0]
-
-        def reset_next(carry):
-            i, new_obs, new_state = carry
-            idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
-            keys_i = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(reset_key, jnp.minimum(idx, num_envs - 1))
-            r_obs, r_state = jax.vmap(self.env.reset, in_axes=(0, None))(keys_i, params)
-            put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
-            return i + 1, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
-
         n_done = done.sum()
-        _, new_obs, new_env_state = jax.lax.while_loop(
-            lambda c: c[0] * chunk < n_done, reset_next, (jnp.zeros((), jnp.int32), obs, env_state)
-        )
+        reset = jax.vmap(self.env.reset, in_axes=(0, None))
+        reset_keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))
+
+        # Each branch is a while loop that runs once or not at all, not a cond: under a vmap over
+        # runs a cond becomes a select and would compute both branches at every step.
+        def reset_all(carry):
+            return (False, *reset(reset_keys(reset_key, jnp.arange(num_envs)), params))
+
+        def reset_some(carry):
+            _, new_obs, new_state = carry
+            n_chunks = -(-num_envs // chunk)
+            # indices of the done envs first, then num_envs (out of bounds: dropped by the scatter)
+            order = jnp.nonzero(done, size=n_chunks * chunk, fill_value=num_envs)[0]
+
+            def reset_next(carry):
+                i, new_obs, new_state = carry
+                idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
+                r_obs, r_state = reset(reset_keys(reset_key, jnp.minimum(idx, num_envs - 1)), params)
+                put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
+                return i + 1, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
+
+            _, new_obs, new_state = jax.lax.while_loop(
+                lambda c: c[0] * chunk < n_done, reset_next, (jnp.zeros((), jnp.int32), new_obs, new_state)
+            )
+            return False, new_obs, new_state
+
+        carry = jax.lax.while_loop(lambda c: c[0], reset_all, (n_done == num_envs, obs, env_state))
+        carry = jax.lax.while_loop(lambda c: c[0], reset_some, ((n_done > 0) & (n_done < num_envs), *carry[1:]))
+        _, new_obs, new_env_state = carry
         new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
         out_info = self._info(obs, env_state, done, stats)
         return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info

@@ -188,9 +188,10 @@ def test_auto_reset_after_capture(short_env, wrapped, wstep):
 
 @pytest.mark.parametrize("name,chunk", [("wildlife", 2), ("predator_prey", None)])
 def test_step_envs_equals_vmapped_step(name, chunk):
-    """The batched step resets only the done envs, a chunk at a time; its observations, states,
-    episode statistics and final observations are those of ``vmap(step)``, also when more envs
-    end together than one chunk holds and under an outer vmap over two noise levels. A discrete
+    """The batched step resets only the done envs, all at once or a chunk at a time; its
+    observations, states, episode statistics and final observations are those of ``vmap(step)``,
+    also when more envs end together than one chunk holds and under an outer vmap over two noise
+    levels. A discrete
     env matches exactly; MPE's float dynamics to float32 rounding (XLA fuses them differently)."""
     from envs.core import make
 
@@ -216,7 +217,11 @@ def test_step_envs_equals_vmapped_step(name, chunk):
         return jax.lax.scan(body, (state, state), jax.random.split(key, 30))[1]
 
     ref, new = jax.jit(jax.vmap(both))(params, jax.random.split(jax.random.PRNGKey(3), 2))
-    assert int(ref[5]["done"].sum(-1).max()) > (chunk or 1)  # more envs ended together than a chunk holds
+    n_done = ref[5]["done"].sum(-1)
+    assert int(n_done.max()) > (chunk or 1)  # more envs ended together than a chunk holds
+    assert bool((n_done == num_envs).any())  # every env at once (the all-done path)
+    if name == "wildlife":
+        assert bool(((n_done > 0) & (n_done < num_envs)).any())  # and some of them (the chunked path)
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(ref)[0], jax.tree_util.tree_leaves(new)):
         if name == "wildlife" or not jnp.issubdtype(a.dtype, jnp.floating):
             np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
