@@ -154,12 +154,6 @@ class ParticleWorld(Environment):
         lim = self.half_width - radius
         return jax.random.uniform(key, (n, 2), minval=-lim, maxval=lim)
 
-    def unit_draws(self, key, *counts: int):
-        """Uniform ``[-1, 1)^2`` draws, ``[count, 2]`` for each count, from one draw of ``key``
-        rather than a split and a draw per kind of entity (docs/design.md §14)."""
-        u = jax.random.uniform(key, (sum(counts), 2), minval=-1.0, maxval=1.0)
-        return jnp.split(u, np.cumsum(counts)[:-1])
-
     def noisy(self, key, delta, params: MPEParams):
         """A displacement plus the Gaussian ground noise on each coordinate. Without variance the
         draw is skipped (it would be multiplied by zero); when the params are shared by a batch of
@@ -348,17 +342,14 @@ class PredatorPrey(ParticleWorld):
         """Obstacle centres stay this far inside: a particle pushed onto a rim stays in the arena."""
         return self.half_width - self.obstacle_radius - 2 * max(self.agent_radius, self.prey_radius)
 
-    obstacle_candidates = 16
-
-    def sample_obstacles(self, unit):
-        """Obstacle centres from ``unit`` draws ``[n_obstacles * obstacle_candidates, 2]`` in
-        ``[-1, 1)``: each the first of its candidates far enough from the ones before it
-        (``2 * (obstacle_radius + largest particle radius)``), so that a push out of one obstacle
-        cannot land in another. The rule depends on distances only, so a transformed layout is as
-        likely as the original."""
-        candidates = self.obstacle_candidates
+    def sample_obstacles(self, key, candidates: int = 16):
+        """Obstacle centres, each the first of ``candidates`` uniform draws far enough from the ones
+        before it (``2 * (obstacle_radius + largest particle radius)``), so that a push out of one
+        obstacle cannot land in another. The rule depends on distances only, so a transformed
+        layout is as likely as the original."""
+        lim = self.obstacle_limit
         sep = 2 * (self.obstacle_radius + max(self.agent_radius, self.prey_radius))
-        draws = self.obstacle_limit * unit.reshape(self.n_obstacles, candidates, 2)
+        draws = jax.random.uniform(key, (self.n_obstacles, candidates, 2), minval=-lim, maxval=lim)
         placed = jnp.zeros((self.n_obstacles, 2))
         for j in range(self.n_obstacles):
             d = jnp.linalg.norm(draws[j][:, None] - placed[None, :j], axis=-1)  # [C, j]
@@ -368,10 +359,10 @@ class PredatorPrey(ParticleWorld):
         return placed
 
     def reset(self, key, params):
-        unit_o, unit_a, unit_p = self.unit_draws(key, self.n_obstacles * self.obstacle_candidates, self.n_agents, 1)
-        obstacles = self.sample_obstacles(unit_o)
-        agents = self._keep_out((self.half_width - self.agent_radius) * unit_a, obstacles, self.agent_radius)
-        prey = self._keep_out((self.half_width - self.prey_radius) * unit_p, obstacles, self.prey_radius)[0]
+        k_o, k_a, k_p = jax.random.split(key, 3)
+        obstacles = self.sample_obstacles(k_o)
+        agents = self._keep_out(self.sample_positions(k_a, self.n_agents, self.agent_radius), obstacles, self.agent_radius)
+        prey = self._keep_out(self.sample_positions(k_p, 1, self.prey_radius), obstacles, self.prey_radius)[0]
         state = PreyState(agents=agents, prey=prey, prey_velocity=jnp.zeros(2), obstacles=obstacles, t=jnp.zeros((), jnp.int32))
         return self.observe(state), state
 
