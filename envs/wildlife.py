@@ -19,11 +19,15 @@ east leaves the agent where it was). ``slip="drift"`` (default) pushes along the
 *distribution* symmetric; it is kept for comparison.
 
 Observation of agent ``i`` (all in the torus frame, wrapped offsets in ``[-(n-1)/2, (n-1)/2]``),
-linear in C4 and D4 (the rules are reflection-symmetric too):
+linear in C4 and D4 (the rules are reflection-symmetric too). ``obs="full"`` (default):
   * ``poacher``: offset to the poacher, a 2-D vector;
   * ``others``: offsets to the other agents (in agent-index order), 2-D vectors;
   * ``grid``: an egocentric ``size x size`` image of the torus centred on the agent, two
     channels (poacher, other agents); rotations permute its cells about the centre.
+``obs="egocentric"`` (the input of the message-passing networks of supplement §8): the
+``others`` offsets, then the egocentric image of the poacher alone (one channel). The agent's
+own view shows no other agent; the offsets are what a message-passing network puts on the
+edges of the agent graph (relative positions), so that agents coordinate through messages.
 Global state: agents' and poacher's positions centred on the grid (``p - (n-1)/2``, 2-D vectors),
 absolute occupancy images (agents, poacher), and the fraction of the episode elapsed
 (invariant). The grid size must be odd so that the quarter turns map cells and wrapped offsets
@@ -43,6 +47,7 @@ from envs.core import Discrete, Environment, stack_params
 from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, planar_group
 
 SLIP_MODES = ("drift", "uniform")
+OBS_MODES = ("full", "egocentric")
 MAX_NOISE = 9
 
 
@@ -104,6 +109,7 @@ class WildlifeMonitoring(Environment):
     slip: str = "drift"
     noise: float = 0.0
     group_name: str = "c4"
+    obs: str = "full"
 
     metric_names = ("capture",)
     task_metric = "capture"
@@ -120,13 +126,15 @@ class WildlifeMonitoring(Environment):
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.slip not in SLIP_MODES:
             raise ValueError(f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}")
+        if self.obs not in OBS_MODES:
+            raise ValueError(f"unknown wildlife observation {self.obs!r}: choose one of {', '.join(OBS_MODES)}")
         make_params(self.noise)  # validates the level
         planar_group(self.group_name)  # validates the name
 
     # ------------------------------------------------------------------ sizes and layouts
     @property
     def obs_dim(self) -> int:
-        return 2 + 2 * (self.n_agents - 1) + 2 * self.size * self.size
+        return sum(block.dim for block in self.obs_layout())
 
     @property
     def state_dim(self) -> int:
@@ -137,9 +145,10 @@ class WildlifeMonitoring(Environment):
         return Discrete(5)
 
     def obs_layout(self):
-        return [Vec2("poacher")] + [Vec2(f"other{j}") for j in range(self.n_agents - 1)] + [
-            Grid("grid", self.size, channels=2)
-        ]
+        others = [Vec2(f"other{j}") for j in range(self.n_agents - 1)]
+        if self.obs == "egocentric":
+            return others + [Grid("poacher_view", self.size, channels=1)]
+        return [Vec2("poacher")] + others + [Grid("grid", self.size, channels=2)]
 
     def state_layout(self):
         return (
@@ -272,8 +281,11 @@ class WildlifeMonitoring(Environment):
             poacher = self._wrap(state.poacher - me)
             others = self._wrap(state.agents[oth] - me)
             ego = lambda cells: self._image((cells + c) % n)  # noqa: E731  (centred on the agent)
+            offsets = others.reshape(-1).astype(jnp.float32)
+            if self.obs == "egocentric":
+                return jnp.concatenate([offsets, ego(poacher[None])])
             grid = jnp.concatenate([ego(poacher[None]), ego(others)])
-            return jnp.concatenate([poacher.astype(jnp.float32), others.reshape(-1).astype(jnp.float32), grid])
+            return jnp.concatenate([poacher.astype(jnp.float32), offsets, grid])
 
         return jax.vmap(one)(idx, others_idx)
 
@@ -300,11 +312,13 @@ _W = WildlifeMonitoring  # its field defaults are the options' defaults
 
 def make_wildlife(
     size: int = _W.size, n_agents: int = _W.n_agents, max_steps: int = _W.max_steps, noise: float = _W.noise,
-    slip: str = _W.slip, group: str = _W.group_name,
+    slip: str = _W.slip, group: str = _W.group_name, obs: str = _W.obs,
 ) -> WildlifeMonitoring:
     """``env=wildlife``: ``noise`` is the slip level 0..9 (each move slips with probability
     noise/10); ``slip`` drift (a fixed direction: breaks the symmetry) or uniform (symmetric in
-    distribution); ``group`` trivial | c2 | c4 | d4."""
+    distribution); ``group`` trivial | c2 | c4 | d4; ``obs`` full | egocentric (the poacher's
+    image and the offsets to the other agents only, for message passing)."""
     return WildlifeMonitoring(
-        size=int(size), n_agents=int(n_agents), max_steps=int(max_steps), slip=slip, noise=float(noise), group_name=group
+        size=int(size), n_agents=int(n_agents), max_steps=int(max_steps), slip=slip, noise=float(noise),
+        group_name=group, obs=obs,
     )

@@ -13,14 +13,17 @@ from envs.core import AutoReset, Box, Discrete
 from envs.rollout import random_policy, reset_envs, rollout
 
 SLOW = {"formation"}  # MJX: a minute of compile for the rollout
-ENVS = [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in core.available()]
+VARIANTS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"})}  # other observations of an env
+ENVS = [pytest.param((n, {}), id=n, marks=pytest.mark.slow) if n in SLOW else pytest.param((n, {}), id=n)
+        for n in core.available()] + [pytest.param(v, id=k) for k, v in VARIANTS.items()]
 NUM_ENVS = 2
 
 
 @pytest.fixture(scope="module", params=ENVS)
 def trace(request):
     """A random-policy rollout one step past the time limit, with the states it visited."""
-    env = core.make(request.param)
+    name, options = request.param
+    env = core.make(name, **options)
     params = env.default_params()
     wrapped = AutoReset(env)
     policy = random_policy(env.action_space, NUM_ENVS, env.n_agents)

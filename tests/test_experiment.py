@@ -65,3 +65,10 @@ def test_resume_keeps_the_saved_config_and_lets_only_the_budget_grow():
         resume_config(saved, ["alg.lr=0.1"])
     with pytest.raises(UsageError, match="env.noise cannot change on resume"):
         resume_config(saved, ["env.noise=5"])
+
+
+def test_wildlife_observation_is_an_env_option():
+    exp = build(compose(["env=wildlife", "env.obs=egocentric"]))
+    n = exp.env.size
+    assert exp.env.obs == "egocentric" and exp.env.obs_dim == 2 * (exp.env.n_agents - 1) + n * n
+    assert exp.group.obs.shape[1:] == (exp.env.obs_dim, exp.env.obs_dim)

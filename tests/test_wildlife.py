@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from envs import core
-from envs.wildlife import WildlifeMonitoring, WildlifeState, distinct_cells, make_params
+from envs.wildlife import WildlifeMonitoring, WildlifeState, distinct_cells, make_params, make_wildlife
 
 STAY, UP, RIGHT, DOWN, LEFT = range(5)
 
@@ -485,3 +485,21 @@ def test_observation_hand_case(env):
     assert img[0].sum() == 3 and img[0, 0, 0] == img[0, 3, 0] == img[0, 0, 4] == 1
     assert img[1].sum() == 1 and img[1, 6, 6] == 1
     assert gs[-1] == pytest.approx(0.25)
+
+
+def test_egocentric_observation_holds_the_offsets_and_the_poacher_alone():
+    """``obs=egocentric``: wrapped offsets to the other agents, then a one-channel image of the
+    poacher centred on the agent (hand-computed for one state); no image of the other agents."""
+    env = make_wildlife(obs="egocentric")
+    n = env.size
+    assert env.obs_dim == 2 * (env.n_agents - 1) + n * n
+    state = WildlifeState(agents=jnp.array([[6, 1], [0, 0], [5, 6]], jnp.int32), poacher=jnp.array([4, 4], jnp.int32),
+                          t=jnp.zeros((), jnp.int32))
+    obs = np.asarray(env.observe(state))
+    np.testing.assert_array_equal(obs[0, :4], [1, -1, -1, -2])  # (0,0)-(6,1) and (5,6)-(6,1), wrapped
+    image = np.zeros((n, n))
+    image[3 - 2, 3 + 3] = 1.0  # the poacher at offset (-2, 3) from the centre cell (3, 3)
+    np.testing.assert_array_equal(obs[0, 4:].reshape(n, n), image)
+    assert obs[:, 4:].sum(axis=1).tolist() == [1.0, 1.0, 1.0]  # the poacher only, in every view
+    with pytest.raises(ValueError, match="unknown wildlife observation"):
+        make_wildlife(obs="pixels")
