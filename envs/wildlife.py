@@ -28,6 +28,8 @@ linear in C4 and D4 (the rules are reflection-symmetric too). ``obs="full"`` (de
 ``others`` offsets, then the egocentric image of the poacher alone (one channel). The agent's
 own view shows no other agent; the offsets are what a message-passing network puts on the
 edges of the agent graph (relative positions), so that agents coordinate through messages.
+Its global state is every agent's observation in agent order, then the time fraction: the
+graph a message-passing critic reads.
 Global state: agents' and poacher's positions centred on the grid (``p - (n-1)/2``, 2-D vectors),
 absolute occupancy images (agents, poacher), and the fraction of the episode elapsed
 (invariant). The grid size must be odd so that the quarter turns map cells and wrapped offsets
@@ -138,7 +140,7 @@ class WildlifeMonitoring(Environment):
 
     @property
     def state_dim(self) -> int:
-        return 2 * self.n_agents + 2 + 2 * self.size * self.size + 1
+        return sum(block.dim for block in self.state_layout())
 
     @property
     def action_space(self) -> Discrete:
@@ -151,6 +153,9 @@ class WildlifeMonitoring(Environment):
         return [Vec2("poacher")] + others + [Grid("grid", self.size, channels=2)]
 
     def state_layout(self):
+        if self.obs == "egocentric":  # every agent's observation, then the time
+            views = [dataclasses.replace(b, name=f"agent{i}.{b.name}") for i in range(self.n_agents) for b in self.obs_layout()]
+            return views + [Invariant("time", 1)]
         return (
             [Vec2(f"agent{j}") for j in range(self.n_agents)]
             + [Vec2("poacher")]
@@ -290,10 +295,12 @@ class WildlifeMonitoring(Environment):
         return jax.vmap(one)(idx, others_idx)
 
     def global_state(self, state: WildlifeState):
+        time = (state.t / self.max_steps).astype(jnp.float32)[None]
+        if self.obs == "egocentric":
+            return jnp.concatenate([self.observe(state).reshape(-1), time])
         c = (self.size - 1) / 2.0
         centred = jnp.concatenate([state.agents.reshape(-1), state.poacher]).astype(jnp.float32) - c
         images = jnp.concatenate([self._image(state.agents), self._image(state.poacher[None])])
-        time = (state.t / self.max_steps).astype(jnp.float32)[None]
         return jnp.concatenate([centred, images, time])
 
     def transform_state(self, state: WildlifeState, group: Group, g):

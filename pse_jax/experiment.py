@@ -309,6 +309,8 @@ def build(conf: dict) -> Experiment:
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
         env.group(alg.pse.group)  # builds and validates the group against the env's layout
+        if hasattr(module, "check_env"):  # what the algorithm's learner would refuse for this env
+            module.check_env(alg, env)
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
     return Experiment(conf=conf, run=run, env=env, env_params=env_params, alg=alg, module=module)

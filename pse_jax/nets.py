@@ -23,7 +23,8 @@ import numpy as np
 ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh}
 
 
-def _dense(features: int, gain: float) -> nn.Dense:
+def orthogonal_dense(features: int, gain: float) -> nn.Dense:
+    """A dense layer with orthogonal weights of ``gain`` and zero biases (MAPPO's initialisation)."""
     return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
@@ -233,7 +234,7 @@ class Actor(nn.Module):
         x = Torso(self.hidden, self.activation, self.feature_norm)(obs)
         if self.recurrent:
             hidden, x = ResetGRU(self.gru_features)(hidden, (x, resets))
-        logits = _dense(self.n_actions, 0.01)(x)
+        logits = orthogonal_dense(self.n_actions, 0.01)(x)
         return hidden, logits
 
     def initial_hidden(self, batch_shape) -> jax.Array:
@@ -318,7 +319,7 @@ class RecurrentQ(nn.Module):
     def __call__(self, hidden, obs, resets, next_obs=None):
         torso = Torso(self.hidden, self.activation, self.feature_norm)
         gru = ResetGRU(self.gru_features)
-        head = _dense(self.n_actions, 1.0)
+        head = orthogonal_dense(self.n_actions, 1.0)
         _, hs = gru(hidden, (torso(obs), resets))
         q = head(hs)
         if next_obs is None:
@@ -347,10 +348,10 @@ class MonotonicMixer(nn.Module):
         if self.feature_norm:  # global states hold raw positions (tens of units in the MPE arena)
             state = LayerNorm()(state)
         def hyper(out, gain=1.0):
-            return nn.Sequential([_dense(self.hyper_hidden, np.sqrt(2)), nn.relu, _dense(out, gain)])
+            return nn.Sequential([orthogonal_dense(self.hyper_hidden, np.sqrt(2)), nn.relu, orthogonal_dense(out, gain)])
 
         w1 = jnp.abs(hyper(n * self.embed)(state)).reshape(state.shape[:-1] + (n, self.embed))
-        b1 = _dense(self.embed, 1.0)(state)
+        b1 = orthogonal_dense(self.embed, 1.0)(state)
         # the output layer starts near zero, so that Q_tot starts near zero whatever the state scale
         w2 = jnp.abs(hyper(self.embed, self.out_gain)(state))
         v = hyper(1, self.out_gain)(state)[..., 0]
@@ -370,4 +371,4 @@ class ActionCritic(nn.Module):
     def __call__(self, global_state, joint_action, agent_onehot):
         x = jnp.concatenate([LayerNorm()(global_state), joint_action, agent_onehot], axis=-1)
         x = Torso(self.hidden, self.activation, feature_norm=False)(x)
-        return _dense(1, 1.0)(x)[..., 0]
+        return orthogonal_dense(1, 1.0)(x)[..., 0]

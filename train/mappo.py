@@ -42,6 +42,7 @@ from flax.training.train_state import TrainState
 from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
+from pse_jax.mpn import MPNActor, MPNCritic, graph_error
 from pse_jax.nets import Actor, Critic
 from pse_jax.symmetry import Group
 from train import adaptive
@@ -91,6 +92,9 @@ class PPOBatch(NamedTuple):
 PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP}
 
 
+NETWORKS = ("mlp", "mpn")
+
+
 @dataclasses.dataclass(frozen=True)
 class MAPPOConfig(RolloutBudget):
     total_steps: int = 200_000  # env steps per seed (one env step moves every agent)
@@ -116,6 +120,8 @@ class MAPPOConfig(RolloutBudget):
     gru_features: int = 64
     chunk_len: int = 10
     init_log_std: float = -0.5  # continuous actions: initial log-std of the Gaussian policy
+    network: str = "mlp"  # mlp | mpn (message passing over the agent graph, pse_jax.mpn)
+    mpn_rounds: int = 2  # network=mpn: rounds of message passing
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
@@ -124,6 +130,10 @@ class MAPPOConfig(RolloutBudget):
             raise ValueError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
         if self.activation not in ("relu", "tanh"):
             raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
+        if self.network not in NETWORKS:
+            raise ValueError(f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}")
+        if self.network == "mpn" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
+            raise ValueError("network=mpn is feed-forward (recurrent=false), with mpn_rounds >= 1 and hidden layers")
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:
             what = "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
@@ -212,6 +222,12 @@ class LearnerState:
     breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
 
 
+def check_env(cfg: MAPPOConfig, env: Environment) -> None:
+    """Refuse a config the env cannot serve (checked when a run's config is built)."""
+    if cfg.network == "mpn" and (why := graph_error(env)) is not None:
+        raise ValueError(f"alg.network=mpn needs the agent graph (env=wildlife env.obs=egocentric): {why}")
+
+
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
     pcfg = cfg.pse
     group = env.group(pcfg.group)
@@ -224,8 +240,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     n_act = dist.size
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
-    actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
-    critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
+    check_env(cfg, env)
+    if cfg.network == "mpn":
+        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm)
+        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm)
+    else:
+        actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
+        critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
     E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
     model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n)
 
