@@ -144,6 +144,9 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["pse.ratio=both"], "unknown pse.ratio 'both'"),
         (["pse.weight=adaptive", "pse.fade=2"], "pse.fade must be in [0, 1]"),
         (["pse=da", "pse.weight=adaptive"], "pse.weight=adaptive needs pse=pse"),
+        (["alg.num_envs=2", "alg.rollout_len=10"], "measures on pse.measure_samples=32 steps"),
+        (["env.obs=pixels"], "unknown wildlife observation 'pixels'"),
+        (["alg.network=mpn"], "alg.network=mpn needs the agent graph"),
         (["resume=/definitely/not/here"], "cannot resume"),
     ],
 )

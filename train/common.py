@@ -17,6 +17,13 @@ class RolloutBudget:
         for name in ("num_envs", "rollout_len") + names:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        pse = getattr(self, "pse", None)
+        if pse is not None and pse.adaptive and self.steps_per_update < pse.measure_samples:
+            raise ValueError(
+                f"the adaptive PSE measures on pse.measure_samples={pse.measure_samples} steps of each rollout, "
+                f"more than its num_envs x rollout_len = {self.steps_per_update}: lower pse.measure_samples or "
+                "enlarge the rollout"
+            )
 
     @property
     def steps_per_update(self) -> int:
