@@ -376,7 +376,8 @@ class PredatorPrey(ParticleWorld):
     def step(self, key, state: PreyState, actions, params: MPEParams):
         escape = self.prey_speed * self.escape_direction(state.prey, state.agents)
         moves = self.noisy(key, jnp.concatenate([self.agent_moves(actions), escape[None]]), params)  # one draw
-        agents = self._keep_out(self.clip_to_walls(state.agents + moves[:-1], self.agent_radius), state.obstacles, self.agent_radius)
+        agents = self.clip_to_walls(state.agents + moves[:-1], self.agent_radius)
+        agents = self._keep_out(agents, state.obstacles, self.agent_radius)
         prey = self.clip_to_walls(state.prey + moves[-1], self.prey_radius)
         prey = self._keep_out(prey[None], state.obstacles, self.prey_radius)[0]
         touching = jnp.linalg.norm(agents - prey, axis=-1) < self.agent_radius + self.prey_radius

@@ -154,7 +154,8 @@ class WildlifeMonitoring(Environment):
 
     def state_layout(self):
         if self.obs == "egocentric":  # every agent's observation, then the time
-            views = [dataclasses.replace(b, name=f"agent{i}.{b.name}") for i in range(self.n_agents) for b in self.obs_layout()]
+            view = self.obs_layout()
+            views = [dataclasses.replace(b, name=f"agent{i}.{b.name}") for i in range(self.n_agents) for b in view]
             return views + [Invariant("time", 1)]
         return (
             [Vec2(f"agent{j}") for j in range(self.n_agents)]

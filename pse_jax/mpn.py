@@ -97,7 +97,8 @@ class MPNActor(nn.Module):
     def __call__(self, hidden, obs, resets):
         L, R, d = obs.shape
         graphs = obs.reshape(L, R // self.n_agents, self.n_agents, d)
-        logits = MPN(self.n_agents, self.n_actions, self.hidden, self.rounds, self.activation, self.feature_norm)(graphs)
+        net = MPN(self.n_agents, self.n_actions, self.hidden, self.rounds, self.activation, self.feature_norm)
+        logits = net(graphs)
         return hidden, logits.reshape(L, R, self.n_actions)
 
     def initial_hidden(self, batch_shape) -> jax.Array:
@@ -119,5 +120,6 @@ class MPNCritic(nn.Module):
         views, time = global_state[..., :-1], global_state[..., -1:]
         graphs = views.reshape(views.shape[:-1] + (self.n_agents, -1))
         graphs = jnp.concatenate([graphs, jnp.broadcast_to(time[..., None, :], graphs.shape[:-1] + (1,))], axis=-1)
-        values = MPN(self.n_agents, 1, self.hidden, self.rounds, self.activation, self.feature_norm, head_gain=1.0)(graphs)
+        net = MPN(self.n_agents, 1, self.hidden, self.rounds, self.activation, self.feature_norm, head_gain=1.0)
+        values = net(graphs)
         return values[..., 0]
