@@ -10,10 +10,17 @@ update MLP; a linear head reads each node. Weights are shared by all agents, so 
 agents relabels the outputs. The critic reads the same graph from a global state that is every
 agent's observation followed by the time fraction (that env's global state), the time joining
 every node's input.
+
+``EQMPN`` (``alg.network=eqmpn``) is the same graph with every layer equivariant to the env's
+group (``pse_jax.equivariant``): node inputs in the rep the group's observation matrices give the
+view, edges in ``R_g``, hidden features ``channels`` copies of the regular representation,
+logits in the action rep ``K_g`` and values in the trivial one, so that
+``pi(K_g a | L_g o) = pi(a | o)`` and ``V(L_g s) = V(s)`` hold for any weights.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Sequence
 
@@ -22,8 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from pse_jax.nets import ACTIVATIONS, LayerNorm, orthogonal_dense
-from pse_jax.symmetry import Invariant, Vec2
+from pse_jax.equivariant import EquivariantDense, Rep, regular, rep, trivial
+from pse_jax.nets import ACTIVATIONS, LN_EPSILON, LayerNorm, orthogonal_dense
+from pse_jax.symmetry import Group, Invariant, Vec2
 
 
 def others(n_agents: int) -> np.ndarray:
@@ -80,11 +88,86 @@ class MPN(nn.Module):
         return orthogonal_dense(self.out, self.head_gain)(act(h))
 
 
+@dataclasses.dataclass(frozen=True)
+class GraphReps:
+    """The representations an ``EQMPN`` reads and writes: its node input's fields (in order), the
+    edge offsets', the regular rep of its hidden features and its output's."""
+
+    node: tuple[Rep, ...]
+    edge: Rep
+    hidden: Rep
+    out: Rep
+
+
+def graph_reps(group: Group, n_agents: int, output: str) -> GraphReps:
+    """The reps of an env's agent graph under ``group`` (``graph_error(env)`` must be ``None``):
+    the node view's from the observation matrices past the offsets, the edges' ``R_g``;
+    ``output`` is ``"policy"`` (logits in the action rep, node input the view) or ``"value"``
+    (one invariant, node input the view then the time)."""
+    k = 2 * (n_agents - 1)
+    obs = np.asarray(group.obs)
+    view = rep("view", obs[:, k:, k:])
+    node = (view,) if output == "policy" else (view, trivial(group.size))
+    out = rep("action", np.asarray(group.action)) if output == "policy" else trivial(group.size)
+    return GraphReps(node=node, edge=rep("offset", np.asarray(group.vec)), hidden=regular(np.asarray(group.table)),
+                     out=out)
+
+
+def equivariant_error(group: Group, hidden: Sequence[int]) -> str | None:
+    """Why an ``EQMPN`` of widths ``hidden`` cannot be built for ``group`` (``None`` if it can)."""
+    if not group.discrete:
+        return "its actions are continuous (EQ-MPN's logits permute by K_g)"
+    if any(w % group.size for w in hidden):
+        return f"every alg.hidden width must be a multiple of the group's {group.size} elements (got {list(hidden)})"
+    return None
+
+
+def rms_normalise(x, eps: float = LN_EPSILON):
+    """``x`` over its root mean square: a scale the group's orthogonal matrices do not change."""
+    return x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + eps)
+
+
+class EQMPN(nn.Module):
+    """``MPN`` with every layer equivariant (module docstring): widths ``hidden`` are features,
+    ``hidden[i] / |G|`` copies of the regular rep; ``feature_norm`` divides the view by its root
+    mean square (a learned per-feature scale would break the equivariance)."""
+
+    n_agents: int
+    reps: GraphReps
+    hidden: Sequence[int] = (64, 64)
+    rounds: int = 2
+    activation: str = "relu"
+    feature_norm: bool = True
+    head_gain: float = 0.01
+
+    @nn.compact
+    def __call__(self, obs):
+        act, gain, reg = ACTIVATIONS[self.activation], math.sqrt(2.0), self.reps.hidden
+        edges, h = split_graph(obs, self.n_agents)
+        if self.feature_norm:
+            h = rms_normalise(h)
+        fields = tuple((r, 1) for r in self.reps.node)
+        for features in self.hidden:
+            h = act(EquivariantDense(((reg, features // reg.dim),), fields, gain)(h))
+            fields = ((reg, features // reg.dim),)
+        senders = others(self.n_agents)
+        for _ in range(self.rounds):
+            h_j = h[..., senders, :]  # [..., N, N - 1, w]
+            h_i = jnp.broadcast_to(h[..., :, None, :], h_j.shape)
+            m = EquivariantDense(fields, fields + fields + ((self.reps.edge, 1),), gain)(
+                jnp.concatenate([h_i, h_j, edges], axis=-1))
+            m = EquivariantDense(fields, fields, gain)(act(m)).sum(axis=-2)
+            u = act(EquivariantDense(fields, fields + fields, gain)(jnp.concatenate([h, m], axis=-1)))
+            h = h + EquivariantDense(fields, fields, gain)(u)
+        return EquivariantDense(((self.reps.out, 1),), fields, self.head_gain)(act(h))
+
+
 class MPNActor(nn.Module):
     """MAPPO's actor as an MPN, with ``nets.Actor``'s interface: ``apply(params, hidden [R, 1],
     obs [L, R, d], resets [L, R]) -> (hidden, logits [L, R, A])``, the rows ``R`` agent-major
     innermost (``R = batch * N``, as every caller lays them out). Feed-forward: ``hidden`` and
-    ``resets`` pass through unused."""
+    ``resets`` pass through unused. With ``reps`` (``graph_reps(group, N, "policy")``) it is an
+    ``EQMPN``."""
 
     n_agents: int
     n_actions: int
@@ -92,12 +175,16 @@ class MPNActor(nn.Module):
     rounds: int = 2
     activation: str = "relu"
     feature_norm: bool = True
+    reps: GraphReps | None = None
 
     @nn.compact
     def __call__(self, hidden, obs, resets):
         L, R, d = obs.shape
         graphs = obs.reshape(L, R // self.n_agents, self.n_agents, d)
-        net = MPN(self.n_agents, self.n_actions, self.hidden, self.rounds, self.activation, self.feature_norm)
+        if self.reps is None:
+            net = MPN(self.n_agents, self.n_actions, self.hidden, self.rounds, self.activation, self.feature_norm)
+        else:
+            net = EQMPN(self.n_agents, self.reps, self.hidden, self.rounds, self.activation, self.feature_norm)
         logits = net(graphs)
         return hidden, logits.reshape(L, R, self.n_actions)
 
@@ -107,19 +194,24 @@ class MPNActor(nn.Module):
 
 class MPNCritic(nn.Module):
     """MAPPO's critic as an MPN, with ``nets.Critic``'s interface: ``global_state [..., d_s] ->
-    values [..., N]``, the state being every agent's observation then the time fraction."""
+    values [..., N]``, the state being every agent's observation then the time fraction. With
+    ``reps`` (``graph_reps(group, N, "value")``) it is an ``EQMPN`` (invariant values)."""
 
     n_agents: int
     hidden: Sequence[int] = (64, 64)
     rounds: int = 2
     activation: str = "relu"
     feature_norm: bool = True
+    reps: GraphReps | None = None
 
     @nn.compact
     def __call__(self, global_state):
         views, time = global_state[..., :-1], global_state[..., -1:]
         graphs = views.reshape(views.shape[:-1] + (self.n_agents, -1))
         graphs = jnp.concatenate([graphs, jnp.broadcast_to(time[..., None, :], graphs.shape[:-1] + (1,))], axis=-1)
-        net = MPN(self.n_agents, 1, self.hidden, self.rounds, self.activation, self.feature_norm, head_gain=1.0)
+        if self.reps is None:
+            net = MPN(self.n_agents, 1, self.hidden, self.rounds, self.activation, self.feature_norm, head_gain=1.0)
+        else:
+            net = EQMPN(self.n_agents, self.reps, self.hidden, self.rounds, self.activation, self.feature_norm, 1.0)
         values = net(graphs)
         return values[..., 0]

@@ -9,7 +9,8 @@ import pytest
 
 from envs.wildlife import WildlifeState, make_wildlife
 from pse_jax.experiment import UsageError, build, compose
-from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error
+from pse_jax.equivariant import Rep, equivariant_basis, trivial
+from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error, graph_reps
 
 ENV = make_wildlife(obs="egocentric")
 N = ENV.n_agents
@@ -66,3 +67,90 @@ def test_mappo_refuses_mpn_without_the_agent_graph_or_with_a_gru():
         build(compose(["env=wildlife", "alg.network=mpn"]))
     with pytest.raises(UsageError, match="feed-forward"):
         build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=mpn", "alg.recurrent=true"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# EQ-MPN: equivariant for every element at initialisation and after training; the MPN is not
+# ---------------------------------------------------------------------------------------------
+
+
+def _equivariance_errors(actor, critic, params, env):
+    """Max ``|logits(L_g o) - K_g logits(o)|`` and ``|V(L_g s) - V(s)|`` over every element ``g``
+    of ``env``'s group, on random observations and states (4 graphs)."""
+    group, n = env.group(), env.n_agents
+    obs = jax.random.normal(jax.random.PRNGKey(3), (4, n, env.obs_dim))
+    gstate = jax.random.normal(jax.random.PRNGKey(4), (4, env.state_dim))
+    h, resets = jnp.zeros((4 * n, 1)), jnp.zeros((1, 4 * n), bool)
+
+    def logits(o):
+        return actor.apply(params["actor"], h, o.reshape(1, 4 * n, -1), resets)[1].reshape(4, n, -1)
+
+    moved_obs = jnp.einsum("gij,enj->geni", group.obs, obs)
+    moved_logits = jax.vmap(logits)(moved_obs)
+    want_logits = jnp.einsum("gij,enj->geni", group.action, logits(obs))
+    values = jax.vmap(lambda s: critic.apply(params["critic"], s))(jnp.einsum("gij,ej->gei", group.state, gstate))
+    return float(jnp.abs(moved_logits - want_logits).max()), float(jnp.abs(values - values[0]).max())
+
+
+def _init(actor, critic, env):
+    n = env.n_agents
+    return {"actor": actor.init(jax.random.PRNGKey(0), jnp.zeros((n, 1)), jnp.zeros((1, n, env.obs_dim)),
+                                jnp.zeros((1, n), bool)),
+            "critic": critic.init(jax.random.PRNGKey(1), jnp.zeros((env.state_dim,)))}
+
+
+@pytest.mark.parametrize("group", ["c4", "d4"])
+def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
+    env = make_wildlife(obs="egocentric", group=group)
+    g = env.group()
+    eq_actor = MPNActor(N, 5, reps=graph_reps(g, N, "policy"))
+    eq_critic = MPNCritic(N, reps=graph_reps(g, N, "value"))
+    pi_err, v_err = _equivariance_errors(eq_actor, eq_critic, _init(eq_actor, eq_critic, env), env)
+    assert pi_err < 1e-5 and v_err < 1e-4
+    actor, critic = MPNActor(N, 5), MPNCritic(N)
+    pi_err, v_err = _equivariance_errors(actor, critic, _init(actor, critic, env), env)
+    assert pi_err > 1e-3 and v_err > 1e-2
+
+
+def test_eqmpn_stays_equivariant_after_training_steps():
+    exp = build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=eqmpn", "pse=none", "alg.num_envs=4",
+                         "alg.rollout_len=10", "alg.lr=0.01", "total_steps=120", "seeds=1"]))
+    learner = exp.learner()
+    state = learner.init(jax.random.PRNGKey(0))
+    start = state.train.params
+    update = jax.jit(learner.update)
+    for _ in range(3):
+        state, _ = update(state)
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), start, state.train.params)
+    assert max(jax.tree.leaves(moved)) > 1e-3  # the weights did change
+    g = exp.env.group()  # the networks the learner built (default widths, rounds and activation)
+    actor, critic = MPNActor(N, 5, reps=graph_reps(g, N, "policy")), MPNCritic(N, reps=graph_reps(g, N, "value"))
+    pi_err, v_err = _equivariance_errors(actor, critic, state.train.params, exp.env)
+    assert pi_err < 1e-5 and v_err < 1e-4
+
+
+def _char_dim(out: Rep, inp: Rep) -> int:
+    """Schur: ``dim Hom_G(inp, out) = mean_g tr out(g) tr inp(g)`` for real orthogonal reps."""
+    return int(round(np.mean(np.trace(out.mats, axis1=1, axis2=2) * np.trace(inp.mats, axis1=1, axis2=2))))
+
+
+@pytest.mark.parametrize("group", ["c4", "d4"])
+def test_equivariant_basis_has_the_dimension_the_characters_give_and_commutes(group):
+    g = make_wildlife(obs="egocentric", group=group).group()
+    reps = graph_reps(g, N, "policy")
+    pairs = [(reps.hidden, reps.node[0]), (reps.hidden, reps.hidden), (reps.hidden, reps.edge),
+             (reps.out, reps.hidden), (trivial(g.size), reps.hidden)]
+    for out, inp in pairs:
+        basis = equivariant_basis(out, inp)
+        assert len(basis) == _char_dim(out, inp) > 0
+        np.testing.assert_allclose(np.einsum("gij,kjl->gkil", out.mats, basis),
+                                   np.einsum("kij,gjl->gkil", basis, inp.mats), atol=1e-9)
+        np.testing.assert_allclose(np.einsum("kij,lij->kl", basis, basis), np.eye(len(basis)), atol=1e-9)
+    # by hand: the maps from the regular rep to an invariant are multiples of the sum
+    (only,) = equivariant_basis(trivial(g.size), reps.hidden)
+    np.testing.assert_allclose(np.abs(only), np.full((1, g.size), 1 / np.sqrt(g.size)), atol=1e-9)
+
+
+def test_mappo_refuses_eqmpn_widths_the_group_does_not_divide():
+    with pytest.raises(UsageError, match="multiple of the group's 8 elements"):
+        build(compose(["env=wildlife", "env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"]))

@@ -42,7 +42,7 @@ from flax.training.train_state import TrainState
 from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
-from pse_jax.mpn import MPNActor, MPNCritic, graph_error
+from pse_jax.mpn import MPNActor, MPNCritic, equivariant_error, graph_error, graph_reps
 from pse_jax.nets import Actor, Critic
 from pse_jax.symmetry import Group
 from train import adaptive
@@ -92,7 +92,7 @@ class PPOBatch(NamedTuple):
 PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP}
 
 
-NETWORKS = ("mlp", "mpn")
+NETWORKS = ("mlp", "mpn", "eqmpn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,8 +120,8 @@ class MAPPOConfig(RolloutBudget):
     gru_features: int = 64
     chunk_len: int = 10
     init_log_std: float = -0.5  # continuous actions: initial log-std of the Gaussian policy
-    network: str = "mlp"  # mlp | mpn (message passing over the agent graph, pse_jax.mpn)
-    mpn_rounds: int = 2  # network=mpn: rounds of message passing
+    network: str = "mlp"  # mlp | mpn (message passing over the agent graph) | eqmpn (equivariant MPN), pse_jax.mpn
+    mpn_rounds: int = 2  # network=mpn|eqmpn: rounds of message passing
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
@@ -132,8 +132,9 @@ class MAPPOConfig(RolloutBudget):
             raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
         if self.network not in NETWORKS:
             raise ValueError(f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}")
-        if self.network == "mpn" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
-            raise ValueError("network=mpn is feed-forward (recurrent=false), with mpn_rounds >= 1 and hidden layers")
+        if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
+            raise ValueError(f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
+                             "hidden layers")
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:
             what = "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
@@ -224,8 +225,12 @@ class LearnerState:
 
 def check_env(cfg: MAPPOConfig, env: Environment) -> None:
     """Refuse a config the env cannot serve (checked when a run's config is built)."""
-    if cfg.network == "mpn" and (why := graph_error(env)) is not None:
-        raise ValueError(f"alg.network=mpn needs the agent graph (env=wildlife env.obs=egocentric): {why}")
+    if cfg.network == "mlp":
+        return
+    if (why := graph_error(env)) is not None:
+        raise ValueError(f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}")
+    if cfg.network == "eqmpn" and (why := equivariant_error(env.group(cfg.pse.group), cfg.hidden)) is not None:
+        raise ValueError(f"alg.network=eqmpn cannot be built for this env's group: {why}")
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
@@ -241,9 +246,11 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     check_env(cfg, env)
-    if cfg.network == "mpn":
-        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm)
-        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm)
+    if cfg.network in ("mpn", "eqmpn"):
+        eq = cfg.network == "eqmpn"
+        policy_reps, value_reps = (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
+        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy_reps)
+        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value_reps)
     else:
         actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
         critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
