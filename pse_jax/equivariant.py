@@ -84,7 +84,8 @@ def equivariant_basis(out: Rep, inp: Rep) -> np.ndarray:
     """``(r, d_out, d_in)``: an orthonormal basis (in the Frobenius inner product) of the ``W``
     with ``out(g) W = W inp(g)`` for every element, ``r`` possibly 0."""
     if out.size != inp.size:
-        raise ValueError(f"representations of different groups: {out.name} has {out.size} elements, {inp.name} {inp.size}")
+        raise ValueError(f"representations of different groups: {out.name} has {out.size} elements, "
+                         f"{inp.name} {inp.size}")
     a, b = out.dim, inp.dim
     # row-major vec(A W B) = kron(A, B^T) vec(W); averaged over g (and so over g^-1) with A = out^T, B = inp
     projector = np.einsum("gij,gkl->ikjl", out.mats, inp.mats).reshape(a * b, a * b) / out.size

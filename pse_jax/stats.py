@@ -11,7 +11,9 @@ groups them by env, noise level and PSE variant, and writes
   how many did is shown), and the difference to ``pse=none`` at the same env and level with its
   interval, marked when the interval includes zero;
 * ``levels.png``: final return against noise level, one line per variant, 95 % bands;
-* ``curves.png``: learning curves, one panel per level, 95 % bands.
+* ``curves.png``: learning curves, one panel per level, 95 % bands;
+* with ``--metrics capture,episode_length``: ``levels_<key>.png`` and ``curves_<key>.png`` of
+  those logged keys as well.
 
 Runs of one env and algorithm whose configs differ in more than the noise level and the PSE
 variant (``env.group``, ``env.noise_mean``, a network size) are told apart by a *facet* naming
@@ -70,8 +72,8 @@ def variant(conf: dict) -> str:
     """The PSE variant of a run config: ``none``, ``da``, ``fixed`` (PSE at a fixed consistency
     weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
     when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE),
-    with ``-gru`` for a recurrent policy. Fields a config leaves out take ``PSEConfig``'s
-    defaults."""
+    with ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` for a message-passing network
+    (``none-eqmpn`` is EQ-MPN alone). Fields a config leaves out take ``PSEConfig``'s defaults."""
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse":
@@ -86,13 +88,15 @@ def variant(conf: dict) -> str:
         name = "transformed" if name == "fixed" else f"{name}-transformed"
     if conf["alg"].get("recurrent"):
         name += "-gru"
+    if conf["alg"].get("network", "mlp") != "mlp":
+        name += f"-{conf['alg']['network']}"
     return name
 
 
-# Config fields that never make a facet: the variant (pse.*, alg.recurrent), the level, and
+# Config fields that never make a facet: the variant (pse.*, alg.recurrent, alg.network), the level, and
 # options that do not change what is trained. A name ending in "." covers a section; any other
 # is one field (``env.noise`` is the level, ``env.noise_mean`` may be a facet).
-NOT_FACETS = ("pse.", "alg.recurrent", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every",
+NOT_FACETS = ("pse.", "alg.recurrent", "alg.network", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every",
               "vmap_runs")
 
 
@@ -158,8 +162,9 @@ def disambiguate(runs: list[dict]) -> list[dict]:
     return runs
 
 
-def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[dict]]:
-    """``(per-seed rows, per-cell rows)`` for runs grouped by ``(env, alg, facet, level)``."""
+def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[dict], list[dict]]:
+    """``(per-seed rows, per-cell rows)`` for runs grouped by ``(env, alg, facet, level)``; each
+    cell's ``"metrics"`` holds the final value's mean interval of every logged key in ``metrics``."""
     groups = defaultdict(list)
     for r in runs:
         groups[(r["env"], r["alg"], r.get("facet", ""), r["level"])].append(r)
@@ -192,6 +197,7 @@ def analyse(runs: list[dict], baseline: str = "none") -> tuple[list[dict], list[
                 "reached": int(np.sum(~np.isnan(reach))), "budget": budget,
                 "task_metric": metric, "task": mean_interval(task) if metric else None,
                 "steps_per_s": r["summary"].get("env_steps_per_s"), "name": r["name"],
+                "metrics": {k: mean_interval(final_stats(r["rows"], k)["per_seed"]) for k in metrics},
             }
             if base is not None and r["variant"] != baseline:
                 cell["diff"] = difference_interval(final, base)
@@ -253,9 +259,9 @@ def _title(panel: tuple) -> str:
     return f"{env} ({alg})" + (f"\n{facet}" if facet else "")
 
 
-def plot_levels(cells: list[dict], path, level_name: str = "noise level") -> None:
-    """Final return against the level, one line per variant with its 95 % band, one panel per
-    env, algorithm and facet."""
+def plot_levels(cells: list[dict], path, level_name: str = "noise level", key: str | None = None) -> None:
+    """Final return (or the final value of ``key``, one of ``analyse``'s ``metrics``) against the
+    level, one line per variant with its 95 % band, one panel per env, algorithm and facet."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -266,14 +272,14 @@ def plot_levels(cells: list[dict], path, level_name: str = "noise level") -> Non
     for ax, panel in zip(axes[0], panels):
         cs = [c for c in cells if (c["env"], c["alg"], c.get("facet", "")) == panel]
         for v in sorted({c["variant"] for c in cs}, key=_order):
-            pts = sorted((c["level"], c["return"]) for c in cs if c["variant"] == v)
+            pts = sorted((c["level"], c["metrics"][key] if key else c["return"]) for c in cs if c["variant"] == v)
             lv = [p[0] for p in pts]
             m, lo, hi = (np.array([p[1][i] for p in pts]) for i in range(3))
             (line,) = ax.plot(lv, m, marker="o", label=v)
             ax.fill_between(lv, lo, hi, color=line.get_color(), alpha=0.15)
         ax.set_title(_title(panel), fontsize=10)
         ax.set_xlabel(level_name)
-        ax.set_ylabel("final return (95 % CI over seeds)")
+        ax.set_ylabel(f"final {(key or 'return').replace('_', ' ')} (95 % CI over seeds)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -317,11 +323,15 @@ def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level
 
 
 def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name: str = "noise level",
-                 extra_fields: dict | None = None, levels_file: str = "levels.png") -> str:
-    """``cells.csv``, ``table.md``, ``levels_file`` and ``curves.png`` of ``runs`` in ``out``;
+                 extra_fields: dict | None = None, levels_file: str = "levels.png", metrics=()) -> str:
+    """``cells.csv``, ``table.md``, ``levels_file`` and ``curves.png`` of ``runs`` in ``out``, and
+    ``levels_<key>.png`` and ``curves_<key>.png`` for each logged key in ``metrics``;
     ``extra_fields``: per run name, columns added to its ``cells.csv`` rows (a sweep's swept
     fields). Returns the table."""
-    seed_rows, cells = analyse(runs, baseline)
+    missing = [k for k in metrics if any(r["rows"] and k not in r["rows"][0] for r in runs)]
+    if missing:
+        raise ValueError(f"metric {missing[0]!r} is not in every run's metrics.csv")
+    seed_rows, cells = analyse(runs, baseline, metrics)
     if extra_fields:
         names = {(r["env"], r["alg"], r.get("facet", ""), r["level"], r["variant"]): r["name"] for r in runs}
         for row in seed_rows:
@@ -337,6 +347,9 @@ def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name
     (out / "table.md").write_text(table)
     plot_levels(cells, out / levels_file, level_name)
     plot_level_curves(runs, out / "curves.png", level_name=level_name.replace(" level", ""))
+    for key in metrics:
+        plot_levels(cells, out / f"levels_{key}.png", level_name, key)
+        plot_level_curves(runs, out / f"curves_{key}.png", key, level_name.replace(" level", ""))
     return table
 
 
@@ -345,7 +358,10 @@ def main(argv=None) -> int:
     parser.add_argument("roots", nargs="+", help="folders holding finished run folders (searched recursively)")
     parser.add_argument("--out", required=True, help="folder for cells.csv, table.md, levels.png and curves.png")
     parser.add_argument("--baseline", default="none", help="variant the differences are taken to (default: none)")
+    parser.add_argument("--metrics", default="", help="logged keys, comma-separated, that also get a levels_<key>.png "
+                                                      "and a curves_<key>.png (e.g. capture,episode_length)")
     args = parser.parse_args(argv)
+    metrics = tuple(k for k in args.metrics.split(",") if k)
     runs = load_runs(args.roots)
     if not runs:
         print(f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}", file=sys.stderr)
@@ -356,7 +372,11 @@ def main(argv=None) -> int:
               f"small files: point stats at the run folders the sweep or train wrote)", file=sys.stderr)
         return 2
     out = Path(args.out)
-    table = write_report(runs, out, args.baseline)
+    try:
+        table = write_report(runs, out, args.baseline, metrics=metrics)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(table)
     print(f"{len(runs)} runs | {out / 'cells.csv'} | {out / 'table.md'} | {out / 'levels.png'} | {out / 'curves.png'}")
     return 0

@@ -252,7 +252,9 @@ def report(root: Path) -> str:
                     writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
                     writer.writeheader()
                 writer.writerow(row)
-    return write_report(runs, root, level_name=level, extra_fields=extra, levels_file="sweep.png")
+    variants = sorted({r["variant"] for r in runs})  # pse=none of the sweep's network: none, none-mpn, ...
+    baseline = "none" if "none" in variants else next((v for v in variants if v.startswith("none-")), "none")
+    return write_report(runs, root, baseline, level_name=level, extra_fields=extra, levels_file="sweep.png")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -58,6 +58,9 @@ def test_variant_names():
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive-fade0"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
     assert stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}}) == "da-gru"
+    assert stats.variant({"alg": {"network": "mlp"}, "pse": {"mode": "none"}}) == "none"
+    assert stats.variant({"alg": {"network": "eqmpn"}, "pse": {"mode": "none"}}) == "none-eqmpn"
+    assert stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse"}}) == "adaptive-mpn"
 
 
 def fake_run(path, mode, finals, level=0.0, updates=10):
@@ -93,6 +96,29 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     assert (tmp_path / "out" / "levels.png").exists() and (tmp_path / "out" / "curves.png").exists()
     assert stats.main([str(tmp_path / "nothing"), "--out", str(tmp_path / "o2")]) == 2
     assert "no finished run folder" in capsys.readouterr().err
+
+
+def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_path, capsys):
+    """MPN, EQ-MPN and MPN with PSE land in one table (the network is part of the variant, not a
+    facet), differences go to ``--baseline``, and ``--metrics`` draws the named keys too."""
+    for name, network, mode, finals in [("m", "mpn", "none", [1.0, 1.1]), ("e", "eqmpn", "none", [0.5, 0.6]),
+                                        ("p", "mpn", "pse", [2.0, 2.1])]:
+        fake_run(tmp_path / "runs" / name, mode, finals)
+        conf_path = tmp_path / "runs" / name / "config.yaml"
+        conf = yaml.safe_load(conf_path.read_text())
+        conf["alg"]["network"] = network
+        conf_path.write_text(yaml.safe_dump(conf))
+    out = tmp_path / "out"
+    argv = [str(tmp_path / "runs"), "--out", str(out), "--baseline", "none-mpn", "--metrics", "capture"]
+    assert stats.main(argv) == 0
+    table = (out / "table.md").read_text()
+    assert table.count("### ") == 1
+    lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
+    assert set(lines) == {"`none-mpn`", "`none-eqmpn`", "`adaptive-mpn`"}
+    assert "+1.000" in lines["`adaptive-mpn`"] and "-0.500" in lines["`none-eqmpn`"]
+    assert (out / "levels_capture.png").exists() and (out / "curves_capture.png").exists()
+    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--metrics", "nope"]) == 2
+    assert "metric 'nope' is not in every run" in capsys.readouterr().err
 
 
 def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):

@@ -248,9 +248,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     check_env(cfg, env)
     if cfg.network in ("mpn", "eqmpn"):
         eq = cfg.network == "eqmpn"
-        policy_reps, value_reps = (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
-        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy_reps)
-        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value_reps)
+        policy, value = (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
+        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy)
+        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value)
     else:
         actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
         critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
