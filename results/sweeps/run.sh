@@ -18,8 +18,14 @@ declare -A SWEEP=(
   [offpolicy-navigation]="env=cooperative_navigation alg=qmix,maddpg env.noise=0,2 pse=none,da,pse"
   # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
   [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
+  # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
+  [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none,pse"
+  [figure3-eqmpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=eqmpn pse=none"
+  [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
+  [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
-sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife offpolicy-navigation"}
+sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife
+  offpolicy-navigation figure3-5x5-mpn figure3-5x5-eqmpn figure3-mpn figure3-eqmpn"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -39,3 +45,13 @@ for name in $sweeps; do
     cp "$cell"/{config.yaml,summary.json} "$keep/cells/$(basename "$cell")/"
   done
 done
+
+# Figure 3 in one table and figure: the four sweeps' cells, differences to the plain MPN
+figure3="figure3-mpn figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
+ready=1
+for name in $figure3; do [ -f "results/sweeps/$name/table.md" ] || ready=0; done
+if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
+  # shellcheck disable=SC2046
+  $PY -m pse_jax.stats $(printf 'runs/sweeps/%s ' $figure3) --out results/figure3 --baseline none-mpn \
+    --metrics capture,episode_length
+fi
