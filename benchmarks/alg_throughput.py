@@ -16,7 +16,12 @@ their gradient steps), then all are timed interleaved, one update each per round
 ``repeats`` rounds on the same input state (``block_until_ready``), so that all see the same
 machine load; the median is reported.
 
-    python benchmarks/alg_throughput.py [--quick] [--out PATH]
+``--networks`` times MAPPO's networks instead, side by side on the input they are built for
+(wildlife's egocentric observation, ``env.obs=egocentric``): the MLP, the MPN and the EQ-MPN
+(``alg.network=mlp|mpn|eqmpn``), each with ``pse=none`` and ``pse=pse``; it writes
+``results/network_throughput.json``.
+
+    python benchmarks/alg_throughput.py [--quick] [--networks] [--out PATH]
 """
 
 from __future__ import annotations
@@ -37,21 +42,29 @@ from _common import machine, print_machine, table  # benchmarks/ is on sys.path 
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "alg_throughput.json"
+NETWORKS_OUT = HERE / "results" / "network_throughput.json"
 
 CHUNK = 5  # updates per compiled call
 VARIANTS = {"mappo": ("mappo", {}), "mappo-gru": ("mappo", {"recurrent": True}), "qmix": ("qmix", {}),
-            "maddpg": ("maddpg", {})}
+            "maddpg": ("maddpg", {}), "mappo-mpn": ("mappo", {"network": "mpn"}),
+            "mappo-eqmpn": ("mappo", {"network": "eqmpn"})}
+ENVS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"})}  # a name: (registered env, its options)
 FULL = dict(envs=("wildlife", "cooperative_navigation"), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none", "pse"),
             repeats=7, overrides={})
 QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none",), repeats=2,
              overrides={"mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
                         "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
                         "maddpg": dict(num_envs=2, batch_size=32, grad_steps=1)})
+NETWORK_GRID = dict(envs=("wildlife-egocentric",), algs=("mappo", "mappo-mpn", "mappo-eqmpn"), modes=("none", "pse"),
+                    repeats=7, overrides={})
+NETWORK_QUICK = dict(envs=("wildlife-egocentric",), algs=("mappo-mpn", "mappo-eqmpn"), modes=("none",), repeats=2,
+                     overrides={"mappo": dict(num_envs=2, rollout_len=20, update_epochs=1)})
 
 
 class Bench:
     def __init__(self, env_name: str, alg: str, mode: str, overrides: dict):
-        env = make(env_name)
+        registered, options = ENVS.get(env_name, (env_name, {}))
+        env = make(registered, **options)
         name, variant = VARIANTS[alg]
         config_cls, module = algorithm(name)
         self.cfg = config_cls(pse=PSEConfig(mode=mode, weight=0.1), **variant, **overrides)  # fixed-weight PSE
@@ -95,9 +108,12 @@ class Bench:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)")
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
+    ap.add_argument("--networks", action="store_true", help="MAPPO's MLP, MPN and EQ-MPN on wildlife's egocentric input")
+    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, {NETWORKS_OUT} with --networks)")
     args = ap.parse_args(argv)
-    cfg = QUICK if args.quick else FULL
+    cfg = (NETWORK_QUICK if args.quick else NETWORK_GRID) if args.networks else (QUICK if args.quick else FULL)
+    name = "network_throughput" if args.networks else "alg_throughput"
+    args.out = args.out or str(NETWORKS_OUT if args.networks else DEFAULT_OUT)
     info = machine()
     print_machine(info)
     benches = []
@@ -122,7 +138,7 @@ def main(argv=None) -> int:
                   "-" if r["mode"] == "none" else f"{r['pse_over_none_time']:.2f}x"] for r in rows]))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "alg_throughput", "quick": args.quick, "machine": info,
+    out.write_text(json.dumps({"benchmark": name, "quick": args.quick, "machine": info,
                                "config": {k: v for k, v in cfg.items()}, "results": rows}, indent=2) + "\n")
     print(f"\nwrote {out}")
     return 0

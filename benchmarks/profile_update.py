@@ -14,7 +14,9 @@ The time per part is *busy* time summed over XLA's threads (two on this machine)
 add up to more than the wall time of an update when both cores work. The wall time per update is
 the profiled call's, divided by ``CHUNK``.
 
-    python benchmarks/profile_update.py [--quick] [--out PATH]
+    python benchmarks/profile_update.py [--quick] [--config "OVERRIDES" ...] [--out PATH]
+
+``--config`` profiles the given train overrides instead of the stored set (repeatable).
 """
 
 from __future__ import annotations
@@ -148,11 +150,13 @@ def profile(overrides: str) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one small config (< 1 min)")
+    ap.add_argument("--config", action="append", default=[], metavar="OVERRIDES",
+                    help='train overrides to profile instead of the stored set, e.g. "env=wildlife pse=none"')
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     info = machine()
     print_machine(info)
-    configs = QUICK if args.quick else dict(CONFIGS)
+    configs = {c: c for c in args.config} if args.config else QUICK if args.quick else dict(CONFIGS)
     try:
         import jaxmarl  # noqa: F401
     except ImportError:

@@ -128,6 +128,22 @@ def test_alg_throughput_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_network_throughput_quick(tmp_path):
+    out = tmp_path / "network_throughput.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "alg_throughput.py"), "--networks", "--quick", "--out", str(out)],
+        capture_output=True, text=True, cwd=ROOT, timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    data = json.loads(out.read_text())
+    _check_machine(proc.stdout, data)
+    assert data["benchmark"] == "network_throughput"
+    assert {(r["env"], r["alg"]) for r in data["results"]} == {("wildlife-egocentric", "mappo-mpn"),
+                                                               ("wildlife-egocentric", "mappo-eqmpn")}
+    assert all(r["steps_per_s"] > 0 for r in data["results"])
+
+
+@pytest.mark.slow
 def test_sweep_cli_benchmark_quick(tmp_path):
     out = tmp_path / "sweep_cli.json"
     proc = subprocess.run(
