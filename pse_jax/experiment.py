@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import math
 import types
 import typing
 from dataclasses import field
@@ -52,7 +53,7 @@ class RunConfig:
 
     def __post_init__(self):
         t = self.total_steps
-        if t <= 0 or float(t) != int(t):
+        if not math.isfinite(t) or t <= 0 or float(t) != int(t):
             raise ValueError(f"total_steps must be a positive whole number of env steps, got {t!r}")
         if self.seeds < 1:
             raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")

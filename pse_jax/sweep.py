@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
-from pse_jax.train import Cell, fit, group_steps, group_updates
+from pse_jax.train import Cell, TrainingFault, fit, group_steps, group_updates
 
 SWEEP_FILE = "sweep.yaml"
 NOT_SWEPT = ("out", "resume", "progress", "checkpoint_every", "compile_cache")  # options of the sweep itself
@@ -297,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except TrainingFault as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         hint = f": continue with  python -m pse_jax.sweep resume={root}" if root else ""
         print(f"\ninterrupted{hint}", file=sys.stderr)

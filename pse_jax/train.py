@@ -81,6 +81,8 @@ def chunk_program(learner, chunk: int, runs: int, block: int):
         def body(carry, _):
             s, step = carry
             s, metrics = learner.update(s, step)
+            if learner.params is not None:
+                metrics = {**metrics, PARAMS_FINITE: all_finite(learner.params(s))}
             return (s, step + 1), metrics
 
         (state, _), metrics = jax.lax.scan(body, (state, start), None, chunk)
@@ -93,6 +95,47 @@ def chunk_program(learner, chunk: int, runs: int, block: int):
         return jax.lax.map(lambda s: chunk_fn(s, start), states, batch_size=None if block == 1 else block)
 
     return all_runs
+
+
+PARAMS_FINITE = "params_finite"  # a chunk's per-update flag (not logged): every trained parameter is finite
+EPISODE_KEYS = ("episode_return", "episode_length", "episodes")  # nan in an update where no episode ended
+
+
+def all_finite(tree):
+    """One bool: every floating-point leaf of ``tree`` is finite (no NaN, no inf)."""
+    import jax
+    import jax.numpy as jnp
+
+    leaves = [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+class TrainingFault(RuntimeError):
+    """A run diverged (NaN or inf in a loss, a gradient norm or the parameters): the message is
+    the one line the CLIs print."""
+
+
+def first_fault(metrics: dict, unchecked=()) -> tuple[int, int, str, float] | None:
+    """The first ``(update index in the chunk, run, metric, value)`` at which a chunk's metrics
+    ``{name: [runs, chunk]}`` hold a NaN or inf, in update order (``None`` if none). Episode
+    metrics and ``unchecked`` (the env's own, nan when no episode ended) are not checked; nor,
+    except for the parameters' flag, is an update that took no gradient step (``gradient_steps``
+    0: the off-policy learners before ``learning_starts``, whose losses are nan by design)."""
+    import numpy as np
+
+    skip = set(EPISODE_KEYS) | set(unchecked) | {"update", "env_steps"}
+    arrays = {k: np.asarray(v) for k, v in metrics.items() if k not in skip}
+    runs, chunk = np.asarray(metrics["update"]).shape
+    learned = np.asarray(metrics["gradient_steps"]) > 0 if "gradient_steps" in metrics else np.ones((runs, chunk), bool)
+    for u in range(chunk):
+        for r in range(runs):
+            for name, values in arrays.items():
+                if name == PARAMS_FINITE:
+                    if not values[r, u]:
+                        return u, r, "a parameter", float("nan")
+                elif learned[r, u] and not np.isfinite(values[r, u]):
+                    return u, r, name, float(values[r, u])
+    return None
 
 
 def group_updates(exp: Experiment) -> int:
@@ -215,12 +258,18 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             metrics = jax.device_get(metrics)
             jax.block_until_ready(new_state)
             train_time += time.time() - t
-            state = new_state
             latest = []
             for c, folder in enumerate(folders):
                 rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk)
                 folder.append_metrics(rows)
                 latest += rows[-seeds:]
+            fault = first_fault(metrics, env.metric_names)
+            if fault is not None:  # keep the state before this chunk, the last one known good
+                good = int(np.asarray(state.update)[0])
+                if good != saved:
+                    store.save_checkpoint(manager, good, state, _checkpoint_config(cells))
+                raise TrainingFault(_fault_message(fault, good, cells, seeds, metrics, store.path))
+            state = new_state
             done = int(np.asarray(state.update)[0])
             if done >= total_updates or time.time() - last_save >= exp.run.checkpoint_every:
                 store.save_checkpoint(manager, done, state, _checkpoint_config(cells))
@@ -273,6 +322,19 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
         folder.write_summary(summary)
         summaries.append(summary)
     return summaries
+
+
+def _fault_message(fault, good: int, cells: list[Cell], seeds: int, metrics: dict, store: Path) -> str:
+    import numpy as np
+
+    u, r, name, value = fault
+    update = int(np.asarray(metrics["update"])[r, u])
+    where = f"seed {r % seeds}" + (f" of cell {cells[r // seeds].folder.name}" if len(cells) > 1 else "")
+    what = "became NaN or inf" if name == "a parameter" else f"is {value}"
+    kept = f"the last good checkpoint is update {good} in {store / 'checkpoints'}" if good else \
+        "no checkpoint kept (it diverged in its first chunk)"
+    return (f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds the chunk "
+            "that diverged (lower alg.lr, check alg.gamma)")
 
 
 def _in_background(fn):
@@ -377,7 +439,7 @@ def _rows(metrics: dict, seeds: int, chunk: int) -> list[dict]:
     """CSV rows ``(seed, update, ...)`` from chunk metrics ``{name: [seeds, chunk]}``."""
     import numpy as np
 
-    names = sorted(k for k in metrics if k not in ("env_steps", "update"))
+    names = sorted(k for k in metrics if k not in ("env_steps", "update", PARAMS_FINITE))
     rows = []
     for u in range(chunk):
         for s in range(seeds):
@@ -442,6 +504,9 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except TrainingFault as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         # Every finished chunk is already checkpointed (Orbax finalises a step atomically).
         hint = f": continue with  python -m pse_jax.train resume={run_dir}" if run_dir else ""

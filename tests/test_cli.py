@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pse_jax.train import main
@@ -148,6 +149,16 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["env.obs=pixels"], "unknown wildlife observation 'pixels'"),
         (["alg.network=mpn"], "alg.network=mpn needs the agent graph"),
         (["resume=/definitely/not/here"], "cannot resume"),
+        (["total_steps=inf"], "total_steps must be a positive whole number"),
+        (["alg.lr=-1"], "lr must be a finite number > 0"),
+        (["alg=qmix", "alg.lr=0"], "lr must be a finite number > 0"),
+        (["alg.gamma=2"], "gamma must be in (0, 1]"),
+        (["alg=maddpg", "alg.gamma=0"], "gamma must be in (0, 1]"),
+        (["alg.hidden=[0]"], "hidden widths must be whole numbers >= 1"),
+        (["alg.hidden=[-5]"], "hidden widths must be whole numbers >= 1"),
+        (["alg.num_minibatches=5000"], "num_minibatches (5000) exceeds"),
+        (["seed=abc"], "could not be converted to Integer"),
+        (["env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"], "multiple of the group's 8"),
     ],
 )
 def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
@@ -155,6 +166,41 @@ def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("alg", ["mappo", pytest.param("qmix", marks=pytest.mark.slow)])
+def test_a_diverging_run_stops_with_one_line_and_keeps_the_last_good_checkpoint(alg, tmp_path, capsys):
+    """``alg.lr=1e3`` turns the losses nan within a few updates: the run stops at the end of
+    that chunk (exit 3, one line naming the update and the metric), writes no summary with a
+    finite-looking return, keeps no checkpoint of the diverged state, and leaves the rows."""
+    out = tmp_path / "run"
+    tiny = TINY if alg == "mappo" else [*_off_policy_tiny("qmix"), "log_every=5"]
+    argv = ["alg.lr=1e3", "total_steps=4000", f"out={out}", *tiny] + (["alg.num_envs=8"] if alg == "mappo" else [])
+    assert main(argv) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: training diverged at update "), err
+    assert not (out / "summary.json").exists()
+    assert _rows(out), "the chunk that diverged is kept in metrics.csv"
+    steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
+    first_bad = int(err[0].split("update ")[1].split()[0])
+    assert all(s < first_bad for s in steps)
+
+
+def test_first_fault_skips_episode_metrics_and_updates_without_gradient_steps():
+    from pse_jax.train import PARAMS_FINITE, first_fault
+
+    nan = float("nan")
+    base = {"update": np.array([[1, 2, 3]] * 2), "env_steps": np.zeros((2, 3)),
+            "episode_return": np.full((2, 3), nan), "capture": np.full((2, 3), nan)}
+    assert first_fault({**base, "td_loss": np.ones((2, 3))}, ("capture",)) is None
+    # before learning_starts the losses are nan by design; after, a nan is a fault
+    losses = np.array([[nan, 1.0, 1.0], [nan, 1.0, np.inf]])
+    steps = np.array([[0, 1, 1], [0, 1, 1]])
+    assert first_fault({**base, "td_loss": losses, "gradient_steps": steps}, ("capture",)) == (2, 1, "td_loss", np.inf)
+    assert first_fault({**base, "td_loss": losses}, ("capture",))[:3] == (0, 0, "td_loss")
+    # a parameter that is no longer finite, even where no loss shows it
+    flags = np.array([[True, False, False], [True, True, True]])
+    assert first_fault({**base, PARAMS_FINITE: flags}, ("capture",))[:3] == (1, 0, "a parameter")
 
 
 OFF_POLICY_TINY = {

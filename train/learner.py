@@ -31,6 +31,9 @@ class Learner(NamedTuple):
     # every group element of a minibatch's samples); 0 when not counted. Decides how many runs
     # a compiled call vmaps together (``pse_jax.train.vmap_block``).
     batch_rows: int = 0
+    # ``params(state)``: the trained parameters of a state, checked for NaN and inf after every
+    # update (``pse_jax.train.first_fault``); ``None``: not checked
+    params: Callable | None = None
 
 
 def scan_updates(learner: Learner, num_updates: int) -> Callable:

@@ -409,4 +409,5 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return actor.initial_hidden((n,)), act
 
     rows = G * n * L * (T // L * E // cfg.num_minibatches)
-    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy, batch_rows=rows)
+    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy, batch_rows=rows,
+                   params=lambda ls: ls.train.params)

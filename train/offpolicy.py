@@ -217,4 +217,5 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
 
-    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=lambda ls: alg.greedy(ls.params))
+    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=lambda ls: alg.greedy(ls.params),
+                   params=lambda ls: ls.params)
