@@ -35,7 +35,8 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     learner = exp.learner()
     keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
     folder = RunFolder(run_dir)
-    step, state = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(jax.vmap(learner.init), keys))
+    abstract = jax.eval_shape(jax.vmap(learner.init), keys)
+    step, state, _ = folder.restore_checkpoint(folder.checkpoint_manager(), abstract)
     if state is None:
         raise UsageError(f"{run_dir} has no checkpoint yet")
     carry, act = learner.greedy(jax.tree_util.tree_map(lambda x: x[seed_index], state))

@@ -25,6 +25,7 @@ METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
 CONFIG_FILE = "config.yaml"
 CURVES_FILE = "curves.png"
+LOCK_FILE = ".lock"
 
 
 class RunFolder:
@@ -83,18 +84,60 @@ class RunFolder:
         )
         manager.wait_until_finished()
 
-    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None):
-        """``(step, state)`` of the latest (or given) checkpoint; ``(None, None)`` when there is none."""
+    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None, warn=warnings.warn):
+        """``(step, state, saved json)`` of the latest (or given) checkpoint, ``(None, None, None)``
+        when there is none. A latest checkpoint that cannot be read (a truncated data file, a
+        broken manifest) is skipped for the one before it, said through ``warn(message)``;
+        ``CheckpointError`` when none can be read."""
         import orbax.checkpoint as ocp
 
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            return None, None
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore()),
-        )
-        return step, restored["state"]
+        steps = sorted(manager.all_steps(), reverse=True) if step is None else [step]
+        if not steps:
+            return None, None, None
+        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore())
+        failures = []
+        for s in steps:
+            try:
+                restored = manager.restore(s, args=args)
+            except Exception as e:  # noqa: BLE001  tensorstore/orbax raise many kinds on a damaged step
+                failures.append(f"update {s} ({type(e).__name__})")
+                continue
+            if failures:
+                warn(f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be read: "
+                     f"resuming from update {s} instead")
+            return s, restored["state"], restored["config"]
+        manager.close()
+        raise CheckpointError(f"no checkpoint in {self.path / 'checkpoints'} can be read: {', '.join(failures)}")
+
+    # ------------------------------------------------------------------ lock
+    def lock(self):
+        """Hold ``<run>/.lock`` (``flock``, released when the process ends, even by kill -9);
+        ``RunFolderBusy`` when another process holds it."""
+        import fcntl
+
+        self.path.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path / LOCK_FILE, "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            pid = handle.read().strip() or "?"
+            handle.close()
+            raise RunFolderBusy(f"{self.path} is being trained by another process (pid {pid}): wait for it or "
+                                "stop it before resuming") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        return handle  # the lock lasts as long as the handle stays open
+
+
+class CheckpointError(RuntimeError):
+    """No checkpoint of a run folder can be read."""
+
+
+class RunFolderBusy(RuntimeError):
+    """Another process trains in this run folder."""
 
 
 def _number(v: str):

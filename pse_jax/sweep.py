@@ -36,7 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
-from pse_jax.train import Cell, TrainingFault, fit, group_steps, group_updates
+from pse_jax.runs import CheckpointError, RunFolderBusy
+from pse_jax.train import Cell, TrainingFault, check_new_folder, fit, group_steps, group_updates
 
 SWEEP_FILE = "sweep.yaml"
 NOT_SWEPT = ("out", "resume", "progress", "checkpoint_every", "compile_cache")  # options of the sweep itself
@@ -179,10 +180,20 @@ def group_label(plan: Plan, members: list[int]) -> str:
 
 
 def run(plan: Plan, root: Path, resuming: bool, out=sys.stdout) -> None:
+    """Train every group of ``plan`` not yet done into ``root`` (locked meanwhile), then report."""
+    from pse_jax.runs import RunFolder
+
+    lock = RunFolder(root).lock()  # held while this process trains the sweep
+    try:
+        _run(plan, root, resuming, out)
+    finally:
+        lock.close()
+
+
+def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
     import yaml
     from tqdm import tqdm
 
-    root.mkdir(parents=True, exist_ok=True)
     record = {
         "command": "python -m pse_jax.sweep " + " ".join(plan.argv),
         "argv": plan.argv,
@@ -289,15 +300,12 @@ def main(argv: list[str] | None = None) -> int:
             rest = [a for a in argv if not a.startswith("out=")]
             plan = make_plan(rest)  # validated before the file system is touched
             root = Path(out_dir) if out_dir else default_sweep_dir(plan)
-            if (root / SWEEP_FILE).exists():
-                raise UsageError(f"{root} already holds a sweep: pick another out= or resume={root}")
-            if root.exists() and any(root.iterdir()):
-                raise UsageError(f"{root} exists and is not empty: pick another out=")
+            check_new_folder(root, "sweep")
             run(plan.at(root), root, resuming=False)
-    except UsageError as e:
+    except (UsageError, RunFolderBusy) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except TrainingFault as e:
+    except (TrainingFault, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

@@ -18,6 +18,7 @@ import warnings
 from pathlib import Path
 
 from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
+from pse_jax.runs import CheckpointError, RunFolderBusy
 
 RANDOM_BASELINE_SEED = 12345  # the random-policy yardstick in every summary: one fixed draw for all runs
 
@@ -150,6 +151,22 @@ def group_steps(cells: list[Cell]) -> int:
 
 
 def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None) -> list[dict]:
+    """``_fit`` holding the lock of every folder it writes (``RunFolder.lock``): a second process
+    on the same run folder is refused (``RunFolderBusy``) before anything is written."""
+    from pse_jax.runs import RunFolder
+
+    paths = {str(p): p for p in [checkpoint_dir, *(c.folder for c in cells)]}
+    locks = []
+    try:
+        for p in paths.values():
+            locks.append(RunFolder(p).lock())
+        return _fit(cells, checkpoint_dir, resuming, out, bar)
+    finally:
+        for handle in locks:
+            handle.close()
+
+
+def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None) -> list[dict]:
     """Train every cell of a group for every seed in one compiled call per chunk; ``-> summaries``.
 
     The cells share all static config (algorithm, network, group, budget, seeds) and differ only
@@ -167,7 +184,7 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
 
     from envs.core import stack_params
     from envs.rollout import random_policy_metrics
-    from pse_jax.runs import CONFIG_FILE, CURVES_FILE, RunFolder, final_stats, plot_curves
+    from pse_jax.runs import CONFIG_FILE, CURVES_FILE, SUMMARY_FILE, RunFolder, final_stats, plot_curves
     from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
 
     exp = cells[0].exp
@@ -175,9 +192,6 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     if exp.run.compile_cache:
         enable_compile_cache()
     folders = [RunFolder(c.folder) for c in cells]
-    for cell, folder in zip(cells, folders):
-        folder.path.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
     store = RunFolder(checkpoint_dir)
 
     num_cells, seeds, chunk = len(cells), exp.run.seeds, exp.run.log_every
@@ -210,16 +224,29 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     placement = dict(in_shardings=seed_sharding(), out_shardings=seed_sharding()) if shard else {}
     block = vmap_block(exp.run.vmap_runs, learner, runs, shard)
     step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), **placement)
-    manager = store.checkpoint_manager()
-    state = None
+    if resuming and not (store.path / "checkpoints").is_dir() and any(f.read_metrics() for f in folders):
+        raise UsageError(f"cannot resume {store.path}: its metrics.csv has rows but its checkpoints/ folder is "
+                         "missing: start a new run with another out=")
+    manager = store.checkpoint_manager()  # creates checkpoints/ (empty until the first save)
+    state, timing = None, {}
     if resuming:
-        done_step, state = store.restore_checkpoint(manager, abstract)
+        done_step, state, saved = store.restore_checkpoint(
+            manager, abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
+        if state is not None and done_step > total_updates:
+            raise UsageError(f"cannot resume {store.path} with total_steps={exp.run.total_steps}: it has done "
+                             f"{done_step} updates ({done_step * steps_per_update:,} env steps per seed) already")
+        if state is not None and done_step == total_updates and all((f.path / SUMMARY_FILE).exists() for f in folders):
+            print(f"{store.path} is finished (update {done_step}): nothing left to train", file=out, flush=True)
+            return [f.read_summary() for f in folders]
+        timing = (saved or {}).get("timing", {})
         if state is not None and shard:
             state = shard_seeds(state)
         if state is not None:
             for folder in folders:
                 folder.truncate_metrics(done_step)
             print(f"resuming from update {done_step}", file=out, flush=True)
+    for cell, folder in zip(cells, folders):  # the config trained from here on (total_steps may have grown)
+        OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
     if state is None:  # initialised below, while the chunk compiles
         for folder in folders:
             if folder.metrics_path.exists():
@@ -246,7 +273,15 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
         bar = tqdm(total=group_steps(cells), unit="step", unit_scale=True, disable=not exp.run.progress,
                    file=sys.stderr, dynamic_ncols=True)
     bar.update(start_update * runs * steps_per_update)  # what a resumed run has done already
-    train_time, steps_done = 0.0, 0
+    # totals over every segment of a resumed run (kept in each checkpoint)
+    train_time, steps_done = timing.get("train_time_s", 0.0), timing.get("env_steps", 0)
+    compile_time += timing.get("compile_time_s", 0.0)
+    segments = timing.get("segments", 0) + 1
+
+    def checkpoint_json():
+        return {**_checkpoint_config(cells), "timing": {"train_time_s": train_time, "compile_time_s": compile_time,
+                                                        "env_steps": steps_done, "segments": segments}}
+
     saved, last_save = start_update, time.time()
     stop = _GracefulStop()
     try:
@@ -257,7 +292,7 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             new_state, metrics = compiled(state)
             metrics = jax.device_get(metrics)
             jax.block_until_ready(new_state)
-            train_time += time.time() - t
+            elapsed = time.time() - t
             latest = []
             for c, folder in enumerate(folders):
                 rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk)
@@ -267,14 +302,15 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             if fault is not None:  # keep the state before this chunk, the last one known good
                 good = int(np.asarray(state.update)[0])
                 if good != saved:
-                    store.save_checkpoint(manager, good, state, _checkpoint_config(cells))
+                    store.save_checkpoint(manager, good, state, checkpoint_json())
                 raise TrainingFault(_fault_message(fault, good, cells, seeds, metrics, store.path))
             state = new_state
+            train_time += elapsed
+            steps_done += steps_per_chunk
             done = int(np.asarray(state.update)[0])
             if done >= total_updates or time.time() - last_save >= exp.run.checkpoint_every:
-                store.save_checkpoint(manager, done, state, _checkpoint_config(cells))
+                store.save_checkpoint(manager, done, state, checkpoint_json())
                 saved, last_save = done, time.time()
-            steps_done += steps_per_chunk
             with warnings.catch_warnings():  # no episode finished yet in this chunk
                 warnings.simplefilter("ignore", RuntimeWarning)
                 shown = {k: np.nanmean([r[k] for r in latest]) for k in metric_names}
@@ -283,7 +319,7 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
     except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
         done = int(np.asarray(state.update)[0])
         if done != saved:
-            store.save_checkpoint(manager, done, state, _checkpoint_config(cells))
+            store.save_checkpoint(manager, done, state, checkpoint_json())
         raise
     finally:
         stop.restore()
@@ -311,6 +347,7 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             "wall_time_s": train_time + compile_time,
             "compile_time_s": compile_time,
             "train_time_s": train_time,
+            "segments": segments,  # processes that trained it (a resumed run: more than 1); times are their sums
             "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
             "replay_buffer_bytes_per_seed": buffer_bytes,
             "run_dir": str(folder.path),
@@ -473,6 +510,21 @@ def _print_summary(summary: dict, names: list[str], out) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
+def check_new_folder(path: Path, what: str) -> None:
+    """Refuse (``UsageError``) a new run's or sweep's folder that is a file, holds anything, or
+    cannot be created; creates it (empty) otherwise."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"out={path} is a file, not a folder: pick another out=")
+    if path.is_dir() and any(path.iterdir()):
+        if (path / "config.yaml").exists() or (path / "sweep.yaml").exists():
+            raise UsageError(f"{path} already holds a {what}: pick another out= or resume={path}")
+        raise UsageError(f"{path} exists and is not empty (not a {what} folder): pick another out=")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the {what} folder {path}: {e.strerror}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     run_dir = None
@@ -498,13 +550,12 @@ def main(argv: list[str] | None = None) -> int:
         else:
             exp = build(compose(argv))  # validated before the file system is touched
             run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
-            if (run_dir / "metrics.csv").exists():
-                raise UsageError(f"run folder {run_dir} already holds a run: pick another out= or resume={run_dir}")
+            check_new_folder(run_dir, "run")
             run(exp, run_dir, resuming=False)
-    except UsageError as e:
+    except (UsageError, RunFolderBusy) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except TrainingFault as e:
+    except (TrainingFault, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

@@ -46,10 +46,11 @@ def test_cli_end_to_end(tmp_path):
 
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory):
-    """An uninterrupted run and one stopped after one update, then resumed to the same budget."""
+    """An uninterrupted run (a checkpoint after every update, the last two kept) and one stopped
+    after one update, then resumed to the same budget."""
     root = tmp_path_factory.mktemp("runs")
     full, part = root / "full", root / "part"
-    assert main(["total_steps=300", f"out={full}", *TINY]) == 0
+    assert main(["total_steps=300", "checkpoint_every=0", f"out={full}", *TINY]) == 0
     assert main(["total_steps=100", f"out={part}", *TINY]) == 0
     assert len(_rows(part)) == 2
     assert main([f"resume={part}", "total_steps=300"]) == 0
@@ -73,6 +74,104 @@ def test_resume_matches_uninterrupted_run(two_runs):
     assert len(a) == len(b) == 6
     for x, y in zip(a, b):
         assert x["episode_return"] == y["episode_return"] and x["pg_loss"] == y["pg_loss"]
+
+
+def test_a_resumed_run_sums_its_segments_timings(two_runs):
+    """``part`` trained in two processes: its summary's times and rate cover both segments."""
+    _, part = two_runs
+    summary = json.loads((part / "summary.json").read_text())
+    assert summary["segments"] == 2
+    assert summary["env_steps_per_s"] * summary["train_time_s"] == pytest.approx(3 * 100 * 2)  # every update, seed
+    assert summary["wall_time_s"] == pytest.approx(summary["train_time_s"] + summary["compile_time_s"])
+
+
+def _copy(run, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(run, tmp_path / run.name))
+
+
+def _files(run):
+    return {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != ".lock"}
+
+
+def test_resuming_a_finished_run_changes_nothing(two_runs, tmp_path):
+    run = _copy(two_runs[0], tmp_path)
+    before = _files(run)
+    assert main([f"resume={run}"]) == 0
+    assert _files(run) == before  # config, metrics, curves and the summary's timings as they were
+
+
+@pytest.mark.parametrize("damage, message", [
+    (["total_steps=100"], "it has done 3 updates"),
+    ("checkpoints", "its checkpoints/ folder is missing"),
+])
+def test_resume_refusals_leave_the_run_as_it_was(damage, message, two_runs, tmp_path, capsys):
+    import shutil
+
+    run = _copy(two_runs[0], tmp_path)
+    if damage == "checkpoints":
+        shutil.rmtree(run / "checkpoints")
+        damage = []
+    before = _files(run)
+    assert main([f"resume={run}", *damage]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert _files(run) == before
+
+
+def test_a_busy_run_folder_is_refused(two_runs, tmp_path, capsys):
+    from pse_jax.runs import RunFolder
+
+    run = _copy(two_runs[0], tmp_path)
+    held = RunFolder(run).lock()  # as a training process holds it
+    try:
+        assert main([f"resume={run}", "total_steps=400"]) == 2
+        assert "is being trained by another process" in capsys.readouterr().err
+    finally:
+        held.close()
+    assert len(_rows(run)) == 6
+
+
+def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.yaml").write_text("my own\n")
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("x")
+    (tmp_path / "a_file").write_text("x")
+    for out, message in [(mine, "already holds a run"), (tmp_path / "notes", "is not empty (not a run folder)"),
+                         (tmp_path / "a_file", "is a file"), (tmp_path / "a_file" / "sub", "cannot create")]:
+        assert main([f"out={out}", *TINY]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert (mine / "config.yaml").read_text() == "my own\n" and len(list(tmp_path.iterdir())) == 3
+
+
+@pytest.mark.parametrize("damage", [pytest.param("data", marks=pytest.mark.slow), "manifest"])
+def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(damage, two_runs, tmp_path, capsys):
+    """``full`` keeps checkpoints 2 and 3; the latest's data files (or its manifest) truncated
+    to 0 bytes: resume warns, retrains update 3 from checkpoint 2 and ends as it was; with both
+    damaged it is one line and a non-zero exit."""
+    full, _ = two_runs
+    run = _copy(full, tmp_path)
+    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [2, 3]
+    pattern = "**/d/*" if damage == "data" else "**/manifest.ocdbt"
+    for f in (run / "checkpoints" / "3" / "state").glob(pattern):
+        f.write_bytes(b"")
+    (run / "summary.json").unlink()  # so that resume has update 3 to redo
+    assert main([f"resume={run}"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: checkpoint update 3" in err and "resuming from update 2 instead" in err
+    assert _rows(run) == _rows(full)
+    if damage == "manifest":
+        for step in ("2", "3"):
+            for f in (run / "checkpoints" / step / "state").glob(pattern):
+                f.write_bytes(b"")
+        (run / "summary.json").unlink()
+        assert main([f"resume={run}"]) == 3
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "no checkpoint in" in err[0] and "can be read" in err[0], err
 
 
 def test_compare_draws_one_figure_and_a_table(two_runs, tmp_path, capsys):

@@ -75,7 +75,7 @@ def test_checkpoint_round_trip_continues_identically(env, tmp_path):
     folder = RunFolder(tmp_path)
     manager = folder.checkpoint_manager()
     folder.save_checkpoint(manager, 1, state, {"note": "test"})
-    step, restored = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(init, keys))
+    step, restored, _ = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(init, keys))
     assert step == 1
     chex.assert_trees_all_equal(jax.device_get(state), jax.device_get(restored))
 
