@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group, build_group, move_action_matrix
 
 # ----------------------------------------------------------------------------------------------
@@ -349,7 +350,7 @@ def factory(name: str) -> Callable[..., Environment]:
     import importlib
 
     if name not in _REGISTRY:
-        raise ValueError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
+        raise ConfigError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
     target = _REGISTRY[name][0]
     if isinstance(target, str):
         module, _, attr = target.partition(":")
@@ -363,5 +364,5 @@ def make(name: str, **kwargs) -> Environment:
     accepted = inspect.signature(build).parameters
     unknown = sorted(set(kwargs) - set(accepted))
     if unknown:
-        raise ValueError(f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}")
+        raise ConfigError(f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}")
     return build(**kwargs)

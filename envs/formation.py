@@ -35,6 +35,7 @@ import numpy as np
 from flax import struct
 
 from envs.core import Box, Environment, run_defaults, stack_params
+from pse_jax.errors import ConfigError, MissingExtra
 from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
 
 MJX_EXTRA_HINT = 'the formation env needs MuJoCo MJX: pip install -e ".[mjx]"'
@@ -75,7 +76,7 @@ def _import_mjx():
         with contextlib.redirect_stdout(io.StringIO()):
             from mujoco import mjx
     except ImportError as err:  # pragma: no cover - exercised by the no-mujoco test via monkeypatch
-        raise ImportError(MJX_EXTRA_HINT) from err
+        raise MissingExtra(MJX_EXTRA_HINT) from err
     return mujoco, mjx
 
 
@@ -92,7 +93,7 @@ class FormationParams:
 
 def make_params(noise: float = 0.0, terrain_seed: int | None = None) -> FormationParams:
     if noise < 0:
-        raise ValueError(f"formation noise (terrain height, cm) must be >= 0, got {noise}")
+        raise ConfigError(f"formation noise (terrain height, cm) must be >= 0, got {noise}")
     seed = -1 if terrain_seed is None else int(terrain_seed)
     return FormationParams(noise=jnp.asarray(noise, jnp.float32), terrain_seed=jnp.asarray(seed, jnp.int32))
 
@@ -185,19 +186,19 @@ class FormationChange(Environment):
 
     def __post_init__(self):
         if self.n_agents < 1:
-            raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
+            raise ConfigError(f"n_agents must be >= 1, got {self.n_agents}")
         if self.n_obstacles < 0:
-            raise ValueError(f"n_obstacles must be >= 0, got {self.n_obstacles}")
+            raise ConfigError(f"n_obstacles must be >= 0, got {self.n_obstacles}")
         if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.grid < 8:
-            raise ValueError(f"grid must be >= 8 vertices per side, got {self.grid}")
+            raise ConfigError(f"grid must be >= 8 vertices per side, got {self.grid}")
         if self.spawn_half + BODY_RADIUS >= self.half_width - 2 * self.cell:
-            raise ValueError("spawn_half leaves no room between the spawn square and the wall")
+            raise ConfigError("spawn_half leaves no room between the spawn square and the wall")
         if self.formation_radius >= self.spawn_half:
-            raise ValueError("formation_radius must be smaller than spawn_half")
+            raise ConfigError("formation_radius must be smaller than spawn_half")
         if self.substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+            raise ConfigError(f"substeps must be >= 1, got {self.substeps}")
         planar_group(self.group_name)
         make_params(self.noise, self.terrain_seed)
         _import_mjx()  # a clear error now rather than at the first step

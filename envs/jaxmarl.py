@@ -24,6 +24,7 @@ import numpy as np
 from flax import struct
 
 from envs.core import Discrete, Environment
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group, Invariant, build_group, move_action_matrix
 
 
@@ -38,7 +39,7 @@ def _load(scenario: str, kwargs: dict):
     try:
         import jaxmarl
     except ImportError:
-        raise ValueError('env=jaxmarl needs the jaxmarl package: pip install -e ".[bench]"') from None
+        raise ConfigError('env=jaxmarl needs the jaxmarl package: pip install -e ".[bench]"') from None
     return jaxmarl.make(scenario, **kwargs)
 
 
@@ -57,12 +58,12 @@ class JaxMARLAdapter(Environment):
         agents = list(inner.agents)
         spaces = [inner.action_space(a) for a in agents]
         if not all(hasattr(s, "n") for s in spaces) or len({s.n for s in spaces}) != 1:
-            raise ValueError(f"{self.scenario}: the adapter needs the same discrete action space for every agent")
+            raise ConfigError(f"{self.scenario}: the adapter needs the same discrete action space for every agent")
         dims = {int(np.prod(inner.observation_space(a).shape)) for a in agents}
         if len(dims) != 1:
-            raise ValueError(f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter needs homogeneous agents")
+            raise ConfigError(f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter needs homogeneous agents")
         if self.group_name != "trivial" and (self.obs_layout_blocks is None or self.moves is None):
-            raise ValueError("a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks and moves")
+            raise ConfigError("a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks and moves")
         object.__setattr__(self, "_inner", inner)
         object.__setattr__(self, "_agents", agents)
         object.__setattr__(self, "_n_actions", spaces[0].n)

@@ -31,6 +31,7 @@ import numpy as np
 from flax import struct
 
 from envs.core import Box, Discrete, Environment, stack_params
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
 
 # stay, up, down, left, right (supplement §4.1)
@@ -48,9 +49,9 @@ def make_params(noise: float = 0.0, noise_mean: float | None = None, noise_var: 
     mean = noise if noise_mean is None else noise_mean
     var = noise if noise_var is None else noise_var
     if noise < 0:
-        raise ValueError(f"MPE noise intensity must be >= 0, got {noise}")
+        raise ConfigError(f"MPE noise intensity must be >= 0, got {noise}")
     if var < 0:
-        raise ValueError(f"MPE noise variance must be >= 0, got {var}")
+        raise ConfigError(f"MPE noise variance must be >= 0, got {var}")
     return MPEParams(noise_mean=jnp.asarray(mean, jnp.float32), noise_var=jnp.asarray(var, jnp.float32))
 
 
@@ -86,13 +87,13 @@ class ParticleWorld(Environment):
 
     def __post_init__(self):
         if getattr(self, "obstacle_limit", 1.0) <= 0:
-            raise ValueError("obstacles do not fit: half_width must exceed obstacle_radius + 2 * particle radius")
+            raise ConfigError("obstacles do not fit: half_width must exceed obstacle_radius + 2 * particle radius")
         if self.n_agents < 1:
-            raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
+            raise ConfigError(f"n_agents must be >= 1, got {self.n_agents}")
         if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.half_width <= 2 * self.agent_radius:
-            raise ValueError("half_width must exceed twice the agent radius")
+            raise ConfigError("half_width must exceed twice the agent radius")
         planar_group(self.group_name)
         make_params(self.noise, self.noise_mean, self.noise_var)
 
@@ -417,7 +418,7 @@ class PredatorPrey(ParticleWorld):
 
 def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions):
     if actions not in ("discrete", "continuous"):
-        raise ValueError(f"actions must be discrete or continuous, got {actions!r}")
+        raise ConfigError(f"actions must be discrete or continuous, got {actions!r}")
     return dict(
         continuous=actions == "continuous",
         n_agents=int(n_agents), max_steps=int(max_steps), noise=float(noise),

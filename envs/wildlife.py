@@ -46,6 +46,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import Discrete, Environment, stack_params
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import MOVES_5, Grid, Group, Invariant, Vec2, planar_group
 
 SLIP_MODES = ("drift", "uniform")
@@ -93,9 +94,9 @@ def distinct_cells(key, num_cells: int, k: int) -> jax.Array:
 
 def make_params(noise: float = 0.0, poacher_move_prob: float = 0.8, drift=(1, 0)) -> WildlifeParams:
     if not 0 <= noise <= MAX_NOISE:
-        raise ValueError(f"wildlife noise level must be in [0, {MAX_NOISE}], got {noise}")
+        raise ConfigError(f"wildlife noise level must be in [0, {MAX_NOISE}], got {noise}")
     if not 0.0 <= poacher_move_prob <= 1.0:
-        raise ValueError(f"poacher_move_prob must be in [0, 1], got {poacher_move_prob}")
+        raise ConfigError(f"poacher_move_prob must be in [0, 1], got {poacher_move_prob}")
     return WildlifeParams(
         noise=jnp.asarray(noise, jnp.float32),
         poacher_move_prob=jnp.asarray(poacher_move_prob, jnp.float32),
@@ -121,15 +122,15 @@ class WildlifeMonitoring(Environment):
 
     def __post_init__(self):
         if self.size < 3 or self.size % 2 == 0:
-            raise ValueError(f"wildlife grid size must be odd and >= 3 (C4 acts on its cells), got {self.size}")
+            raise ConfigError(f"wildlife grid size must be odd and >= 3 (C4 acts on its cells), got {self.size}")
         if not 2 <= self.n_agents < self.size * self.size:
-            raise ValueError(f"wildlife needs 2 <= n_agents < size^2, got {self.n_agents}")
+            raise ConfigError(f"wildlife needs 2 <= n_agents < size^2, got {self.n_agents}")
         if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.slip not in SLIP_MODES:
-            raise ValueError(f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}")
+            raise ConfigError(f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}")
         if self.obs not in OBS_MODES:
-            raise ValueError(f"unknown wildlife observation {self.obs!r}: choose one of {', '.join(OBS_MODES)}")
+            raise ConfigError(f"unknown wildlife observation {self.obs!r}: choose one of {', '.join(OBS_MODES)}")
         make_params(self.noise)  # validates the level
         planar_group(self.group_name)  # validates the name
 

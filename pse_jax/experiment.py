@@ -23,6 +23,8 @@ import typing
 from dataclasses import field
 from typing import Any, List, Optional, Tuple, Union
 
+from pse_jax.errors import ConfigError
+
 GROUPS = ("env", "alg", "pse")
 PSE_MODES = {  # the pse group: what each mode sets on top of PSEConfig's defaults
     "none": {"mode": "none", "weight": 0.0, "value_weight": 0.0},
@@ -54,15 +56,15 @@ class RunConfig:
     def __post_init__(self):
         t = self.total_steps
         if not math.isfinite(t) or t <= 0 or float(t) != int(t):
-            raise ValueError(f"total_steps must be a positive whole number of env steps, got {t!r}")
+            raise ConfigError(f"total_steps must be a positive whole number of env steps, got {t!r}")
         if self.seeds < 1:
-            raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
+            raise ConfigError(f"seeds must be a positive integer, got {self.seeds!r}")
         if self.log_every < 1:
-            raise ValueError(f"log_every must be a positive integer, got {self.log_every!r}")
+            raise ConfigError(f"log_every must be a positive integer, got {self.log_every!r}")
         if self.vmap_runs is not None and self.vmap_runs < 1:
-            raise ValueError(f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}")
+            raise ConfigError(f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}")
         if self.checkpoint_every < 0:
-            raise ValueError(f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}")
+            raise ConfigError(f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,10 +223,33 @@ def compose(overrides: list[str], config_name: str = "train") -> dict:
         with initialize(version_base=None, config_path=None):
             cfg = hydra_compose(config_name=config_name, overrides=list(overrides))
     except (HydraException, OmegaConfBaseException) as e:
-        raise UsageError(_one_line(e)) from None
+        raise UsageError(_unknown_key(overrides, config_name) or _one_line(e)) from None
     conf = OmegaConf.to_container(cfg, resolve=True)
     conf.pop("defaults", None)
     return conf
+
+
+def _unknown_key(overrides: list[str], config_name: str) -> str | None:
+    """For the first override naming an option that does not exist: the line saying so, with the
+    closest valid names and the options of its section (``None`` when every key exists)."""
+    import difflib
+
+    choices = [o for o in overrides if o.partition("=")[0] in GROUPS]
+    try:
+        base = flatten(compose(choices, config_name))
+    except UsageError:
+        return None
+    for o in overrides:
+        key = o.partition("=")[0].lstrip("+~")
+        if key in GROUPS or key in base or any(k.startswith(key + ".") for k in base):
+            continue
+        section, _, leaf = key.rpartition(".")
+        names = sorted(k.rpartition(".")[2] for k in base if k.rpartition(".")[0] == section)
+        near = [f"{section}.{n}" if section else n for n in difflib.get_close_matches(leaf, names, n=2)]
+        hint = f"did you mean {' or '.join(near)}? " if near else ""
+        where = f"the {section} options" if section else "the top-level options"
+        return f"unknown option {key}: {hint}({where}: {', '.join(names)})"
+    return None
 
 
 def _one_line(e: Exception) -> str:
@@ -290,7 +315,7 @@ def make_env(env_conf: dict):
     try:
         env = core.make(name, **kwargs)
         return env, env.default_params()
-    except (ValueError, TypeError) as e:
+    except ConfigError as e:
         raise UsageError(str(e)) from None
 
 
@@ -306,12 +331,15 @@ def build(conf: dict) -> Experiment:
         alg_kw = dict(conf["alg"])
         config_cls, module = algorithm(alg_kw.pop("name"))
         if conf["pse"]["mode"] != "pse" and conf["pse"]["weight"] == "adaptive":
-            raise ValueError(f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}")
+            raise ConfigError(f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}")
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
-        env.group(alg.pse.group)  # builds and validates the group against the env's layout
+        group = env.group(alg.pse.group)  # builds and validates the group against the env's layout
+        if alg.pse.mode != "none" and group.size == 1:
+            raise ConfigError(f"pse={alg.pse.mode} needs a group with more than one element, and this one is the "
+                             "identity alone (nothing to augment with): use pse=none, or another env.group / pse.group")
         if hasattr(module, "check_env"):  # what the algorithm's learner would refuse for this env
             module.check_env(alg, env)
-    except (ValueError, TypeError) as e:
+    except ConfigError as e:
         raise UsageError(str(e)) from None
     return Experiment(conf=conf, run=run, env=env, env_params=env_params, alg=alg, module=module)

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group
 
 # ----------------------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ def consistency_weight(schedule: str, start: float, end: float, progress: jax.Ar
         return start + (end - start) * progress
     if schedule == "cosine":
         return end + 0.5 * (start - end) * (1.0 + jnp.cos(math.pi * progress))
-    raise ValueError(f"unknown consistency schedule {schedule!r}: choose one of {', '.join(SCHEDULES)}")
+    raise ConfigError(f"unknown consistency schedule {schedule!r}: choose one of {', '.join(SCHEDULES)}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -240,22 +241,22 @@ class PSEConfig:
 
     def __post_init__(self):
         if self.mode not in MODES:
-            raise ValueError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
+            raise ConfigError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.ratio not in RATIOS:
-            raise ValueError(f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}")
+            raise ConfigError(f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}")
         if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}")
+            raise ConfigError(f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}")
         if isinstance(self.weight, str):
             if self.weight != "adaptive":
-                raise ValueError(f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}")
+                raise ConfigError(f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}")
         elif self.weight < 0:
-            raise ValueError("consistency weights must be >= 0")
+            raise ConfigError("consistency weights must be >= 0")
         if self.weight_end < 0 or self.value_weight < 0 or self.adaptive_max < 0:
-            raise ValueError("consistency weights must be >= 0")
+            raise ConfigError("consistency weights must be >= 0")
         if self.adaptive_scale <= 0 or self.remeasure_every < 1 or self.measure_samples < 2:
-            raise ValueError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
+            raise ConfigError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
         if not 0 <= self.fade <= 1:
-            raise ValueError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
+            raise ConfigError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
 
     @property
     def augments(self) -> bool:

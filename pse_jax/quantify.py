@@ -368,6 +368,7 @@ def main(argv=None) -> int:
     import time
     from pathlib import Path
 
+    from pse_jax.errors import ConfigError
     from pse_jax.experiment import UsageError, compose, make_env
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -383,9 +384,12 @@ def main(argv=None) -> int:
         if not 0 < conf["gamma"] < 1:
             raise UsageError(f"gamma must be in (0, 1), got {conf['gamma']}")
         try:
-            env.noise_sweeps(levels[:1])  # validates the levels (e.g. a wildlife level above 9)
-        except ValueError as e:
+            env.noise_sweeps(levels)  # validates every level (e.g. a wildlife level above 9)
+        except ConfigError as e:
             raise UsageError(str(e)) from None
+        except NotImplementedError:
+            raise UsageError(f"env {conf['env']['name']!r} declares no noise model to sweep: quantify needs "
+                             "env=wildlife, cooperative_navigation, predator_prey or formation") from None
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
+from pse_jax.errors import ConfigError
 from pse_jax.runs import CheckpointError, RunFolderBusy
 from pse_jax.train import Cell, TrainingFault, check_new_folder, fit, group_steps, group_updates
 
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             root = Path(out_dir) if out_dir else default_sweep_dir(plan)
             check_new_folder(root, "sweep")
             run(plan.at(root), root, resuming=False)
-    except (UsageError, RunFolderBusy) as e:
+    except (UsageError, RunFolderBusy, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (TrainingFault, CheckpointError) as e:

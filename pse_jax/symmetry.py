@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pse_jax.errors import ConfigError
+
 # ----------------------------------------------------------------------------------------------
 # Planar groups
 # ----------------------------------------------------------------------------------------------
@@ -33,7 +35,7 @@ _ROT90 = np.array([[0, -1], [1, 0]], dtype=np.int64)  # counter-clockwise quarte
 _FLIP = np.array([[1, 0], [0, -1]], dtype=np.int64)  # reflection across the x axis
 
 
-class GroupError(ValueError):
+class GroupError(ConfigError):
     """A group or a layout that does not fit: raised with a message that says what is wrong."""
 
 

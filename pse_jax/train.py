@@ -18,7 +18,8 @@ import warnings
 from pathlib import Path
 
 from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
-from pse_jax.runs import CheckpointError, RunFolderBusy
+from pse_jax.errors import ConfigError
+from pse_jax.runs import LOCK_FILE, CheckpointError, RunFolderBusy
 
 RANDOM_BASELINE_SEED = 12345  # the random-policy yardstick in every summary: one fixed draw for all runs
 
@@ -510,6 +511,22 @@ def _print_summary(summary: dict, names: list[str], out) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
+def read_saved_config(path: Path) -> dict:
+    """A run folder's ``config.yaml`` as a dict; ``UsageError`` when it is not one this CLI wrote."""
+    import yaml
+
+    try:
+        saved = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise UsageError(f"cannot resume {path.parent}: its config.yaml is not valid YAML ({type(e).__name__})") from None
+    needed = {"env": "name", "alg": "name", "pse": "mode"}  # what resume_config chooses the groups by
+    missing = [f"{k}.{v}" for k, v in needed.items()
+               if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]]
+    if missing:
+        raise UsageError(f"cannot resume {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)")
+    return saved
+
+
 def check_new_folder(path: Path, what: str) -> None:
     """Refuse (``UsageError``) a new run's or sweep's folder that is a file, holds anything, or
     cannot be created; creates it (empty) otherwise."""
@@ -526,8 +543,10 @@ def check_new_folder(path: Path, what: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import shutil
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    run_dir = None
+    run_dir = new_folder = None
     try:
         if "--help" in argv or "-h" in argv:
             print(__doc__.strip())
@@ -545,13 +564,19 @@ def main(argv: list[str] | None = None) -> int:
             saved = run_dir / "config.yaml"
             if not saved.exists():
                 raise UsageError(f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)")
-            exp = build(resume_config(yaml.safe_load(saved.read_text()), argv))
+            exp = build(resume_config(read_saved_config(saved), argv))
             run(exp, run_dir, resuming=True)
         else:
             exp = build(compose(argv))  # validated before the file system is touched
             run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
             check_new_folder(run_dir, "run")
+            new_folder = run_dir
             run(exp, run_dir, resuming=False)
+    except ConfigError as e:  # found when the learner was built: nothing trained, nothing kept
+        if new_folder is not None and {p.name for p in new_folder.iterdir()} <= {LOCK_FILE}:
+            shutil.rmtree(new_folder)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (UsageError, RunFolderBusy) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

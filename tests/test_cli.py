@@ -235,7 +235,9 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["env=cooperative_navigation", "env.noise=-1"], "noise intensity must be >= 0"),
         (["env=predator_prey", "env.noise_var=-2"], "noise variance must be >= 0"),
         (["alg.lr=fast"], "Value 'fast' of type 'str' could not be converted to Float"),
-        (["alg.bogus=1"], "Key 'bogus' not in"),
+        (["alg.bogus=1"], "unknown option alg.bogus: (the alg options: activation,"),
+        (["alg.lrr=1"], "unknown option alg.lrr: did you mean alg.lr?"),
+        (["totl_steps=5"], "unknown option totl_steps: did you mean total_steps?"),
         (["seeds=true"], "could not be converted to Integer"),
         (["progress=maybe"], "is not a valid bool"),
         (["total_steps=2.5"], "total_steps must be a positive whole number"),
@@ -249,6 +251,8 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["alg.network=mpn"], "alg.network=mpn needs the agent graph"),
         (["resume=/definitely/not/here"], "cannot resume"),
         (["total_steps=inf"], "total_steps must be a positive whole number"),
+        (["env.group=trivial"], "pse=pse needs a group with more than one element"),
+        (["pse=da", "pse.group=trivial"], "pse=da needs a group with more than one element"),
         (["alg.lr=-1"], "lr must be a finite number > 0"),
         (["alg=qmix", "alg.lr=0"], "lr must be a finite number > 0"),
         (["alg.gamma=2"], "gamma must be in (0, 1]"),
@@ -346,3 +350,57 @@ def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
 def test_replay_that_cannot_fit_is_refused(capsys, tmp_path):
     assert main(["alg=maddpg", "alg.buffer_size=2000000000", "seeds=8", f"out={tmp_path / 'r'}"]) == 2
     assert "lower alg.buffer_size or seeds" in capsys.readouterr().err
+
+
+def test_a_config_error_found_while_building_the_learner_is_one_line_and_leaves_nothing(capsys, tmp_path):
+    out = tmp_path / "q"
+    argv = ["env=cooperative_navigation", "env.actions=continuous", "alg=qmix", "alg.action_step=0.3", f"out={out}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: action_step 0.3 does not divide the action range [-1.0, 1.0] evenly"]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("env: [unclosed\n", "is not valid YAML"),
+    ("hello: 1\n", "has no env.name"),
+    ("env: {name: wildlife}\nalg: {name: mappo}\n", "has no pse.mode"),
+])
+def test_resume_of_a_broken_config_is_one_line(text, message, capsys, tmp_path):
+    (tmp_path / "config.yaml").write_text(text)
+    assert main([f"resume={tmp_path}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert (tmp_path / "config.yaml").read_text() == text
+
+
+def test_an_internal_error_keeps_its_traceback(monkeypatch, tmp_path):
+    """Only configuration errors are usage errors: a plain ValueError from inside the code (a
+    bug) is not turned into exit 2 and one line."""
+    import functools
+
+    import envs.core
+    from envs.wildlife import make_wildlife
+
+    @functools.wraps(make_wildlife)  # the same options, so that only the raise differs
+    def broken(*args, **kwargs):
+        raise ValueError("a bug, not a bad option")
+
+    monkeypatch.setitem(envs.core._REGISTRY, "wildlife", (broken, None))
+    with pytest.raises(ValueError, match="a bug"):
+        main(["env=wildlife", f"out={tmp_path / 'x'}"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["levels=[0,12]"], "noise level must be in [0, 9], got 12.0"),
+    (["levels=5"], "is not a ListConfig"),
+    (["env=jaxmarl", "levels=[0]"], "env 'jaxmarl'"),
+])
+def test_quantify_bad_levels_are_one_line(args, message, capsys, tmp_path):
+    from pse_jax import quantify
+
+    if "env=jaxmarl" in args:
+        pytest.importorskip("jaxmarl")
+    assert quantify.main(args + [f"out={tmp_path / 'q'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err

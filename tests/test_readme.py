@@ -13,3 +13,19 @@ def test_every_result_path_in_the_readme_exists():
     assert paths, "the README names no result files"
     missing = sorted(p for p in paths if not (ROOT / p).exists())
     assert not missing, f"README points to result files that are not in the repository: {missing}"
+
+
+def test_the_readmes_example_errors_are_what_the_cli_prints(capsys):
+    """Each ``$ python -m pse_jax.train ...`` line of the README followed by an ``error:`` line:
+    the CLI exits with status 2 and prints exactly that line."""
+    import shlex
+
+    from pse_jax.train import main
+
+    lines = (ROOT / "README.md").read_text().splitlines()
+    examples = [(a[len("$ python -m pse_jax.train "):], b) for a, b in zip(lines, lines[1:])
+                if a.startswith("$ python -m pse_jax.train ") and b.startswith("error: ")]
+    assert len(examples) >= 3
+    for args, expected in examples:
+        assert main(shlex.split(args)) == 2, args
+        assert capsys.readouterr().err.strip() == expected, args

@@ -4,6 +4,7 @@ them, and ``make_learner`` / ``make_train`` here pick the module from the config
 
 import importlib
 
+from pse_jax.errors import ConfigError
 from train.learner import Learner, scan_updates
 
 ALGORITHMS = {
@@ -16,7 +17,7 @@ ALGORITHMS = {
 def algorithm(name: str):
     """``(ConfigClass, module)`` of a registered algorithm."""
     if name not in ALGORITHMS:
-        raise ValueError(f"unknown alg {name!r}: available algorithms are {', '.join(sorted(ALGORITHMS))}")
+        raise ConfigError(f"unknown alg {name!r}: available algorithms are {', '.join(sorted(ALGORITHMS))}")
     module_name, config_name = ALGORITHMS[name]
     module = importlib.import_module(module_name)
     return getattr(module, config_name), module

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from pse_jax.errors import ConfigError
+
 
 class RolloutBudget:
     """What every algorithm config shares: a budget of ``total_steps`` env steps per seed spent in
@@ -17,20 +19,20 @@ class RolloutBudget:
         """Counts >= 1 (``names`` besides the rollout's), a finite positive budget and learning
         rate, a discount in (0, 1] and hidden widths >= 1: a ``ValueError`` naming the field."""
         if not (isinstance(self.total_steps, int) and self.total_steps > 0):
-            raise ValueError(f"total_steps must be a whole number > 0, got {self.total_steps}")
+            raise ConfigError(f"total_steps must be a whole number > 0, got {self.total_steps}")
         for name in ("num_envs", "rollout_len") + names:
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
+            raise ConfigError(f"lr must be a finite number > 0, got {self.lr}")
         if not 0 < self.gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+            raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
         hidden = getattr(self, "hidden", ())
         if any(not isinstance(w, int) or w < 1 for w in hidden):
-            raise ValueError(f"hidden widths must be whole numbers >= 1, got {list(hidden)}")
+            raise ConfigError(f"hidden widths must be whole numbers >= 1, got {list(hidden)}")
         pse = getattr(self, "pse", None)
         if pse is not None and pse.adaptive and self.steps_per_update < pse.measure_samples:
-            raise ValueError(
+            raise ConfigError(
                 f"the adaptive PSE measures on pse.measure_samples={pse.measure_samples} steps of each rollout, "
                 f"more than its num_envs x rollout_len = {self.steps_per_update}: lower pse.measure_samples or "
                 "enlarge the rollout"

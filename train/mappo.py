@@ -42,6 +42,7 @@ from flax.training.train_state import TrainState
 from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
+from pse_jax.errors import ConfigError
 from pse_jax.mpn import MPNActor, MPNCritic, equivariant_error, graph_error, graph_reps
 from pse_jax.nets import Actor, Critic
 from pse_jax.symmetry import Group
@@ -127,18 +128,18 @@ class MAPPOConfig(RolloutBudget):
     def __post_init__(self):
         self.check_counts("update_epochs", "num_minibatches", "chunk_len")
         if self.recurrent and self.rollout_len % self.chunk_len:
-            raise ValueError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
+            raise ConfigError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
         if self.activation not in ("relu", "tanh"):
-            raise ValueError(f"unknown activation {self.activation!r}: choose relu or tanh")
+            raise ConfigError(f"unknown activation {self.activation!r}: choose relu or tanh")
         if self.network not in NETWORKS:
-            raise ValueError(f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}")
+            raise ConfigError(f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}")
         if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
-            raise ValueError(f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
+            raise ConfigError(f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
                              "hidden layers")
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:
             what = "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
-            raise ValueError(
+            raise ConfigError(
                 f"num_minibatches ({self.num_minibatches}) exceeds the {sequences} env sequences of an update ({what})"
             )
 
@@ -228,9 +229,9 @@ def check_env(cfg: MAPPOConfig, env: Environment) -> None:
     if cfg.network == "mlp":
         return
     if (why := graph_error(env)) is not None:
-        raise ValueError(f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}")
+        raise ConfigError(f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}")
     if cfg.network == "eqmpn" and (why := equivariant_error(env.group(cfg.pse.group), cfg.hidden)) is not None:
-        raise ValueError(f"alg.network=eqmpn cannot be built for this env's group: {why}")
+        raise ConfigError(f"alg.network=eqmpn cannot be built for this env's group: {why}")
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:

@@ -22,6 +22,7 @@ from flax import struct
 from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
+from pse_jax.errors import ConfigError
 from train import adaptive, replay
 from train.common import RolloutBudget
 from train.learner import Learner
@@ -49,9 +50,9 @@ class OffPolicyConfig(RolloutBudget):
     def __post_init__(self):
         self.check_counts("buffer_size", "batch_size", "grad_steps")
         if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+            raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
         if self.target_period < 0 or self.learning_starts < 0:
-            raise ValueError("target_period and learning_starts must be >= 0")
+            raise ConfigError("target_period and learning_starts must be >= 0")
 
 
 class Algorithm(NamedTuple):
@@ -129,7 +130,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     rows = E * group.size if pcfg.augments else E
     buffer = replay.make_buffer(cfg.buffer_size, rows, cfg.batch_size, alg.seq_len)
     if cfg.learning_starts * rows > cfg.buffer_size:
-        raise ValueError(f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer")
+        raise ConfigError(f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer")
     tx = alg.optimizer or optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=cfg.adam_eps)
     )

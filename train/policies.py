@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from envs.core import Box, Discrete
 from pse_jax import pse as P
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group
 
 
@@ -65,4 +66,4 @@ def distribution(space) -> Distribution:
         return Distribution(True, space.n)
     if isinstance(space, Box):
         return Distribution(False, int(space.shape[-1]), float(space.low), float(space.high))
-    raise ValueError(f"unsupported action space {space!r}")
+    raise ConfigError(f"unsupported action space {space!r}")

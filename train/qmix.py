@@ -38,6 +38,7 @@ import optax
 from envs.core import Box, Discrete, Environment
 from envs.discretised import Discretised
 from pse_jax import pse as P
+from pse_jax.errors import ConfigError
 from pse_jax.nets import MonotonicMixer, RecurrentQ
 from pse_jax.symmetry import Group
 from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
@@ -67,9 +68,9 @@ class QMIXConfig(OffPolicyConfig):
     def __post_init__(self):
         super().__post_init__()
         if not 0 <= self.burn_in < self.seq_len:
-            raise ValueError(f"burn_in ({self.burn_in}) must be in [0, seq_len={self.seq_len})")
+            raise ConfigError(f"burn_in ({self.burn_in}) must be in [0, seq_len={self.seq_len})")
         if not (0 <= self.eps_end <= self.eps_start <= 1 and 0 < self.eps_anneal <= 1):
-            raise ValueError("need 0 <= eps_end <= eps_start <= 1 and 0 < eps_anneal <= 1")
+            raise ConfigError("need 0 <= eps_end <= eps_start <= 1 and 0 < eps_anneal <= 1")
 
 
 def epsilon(cfg: QMIXConfig, progress):
@@ -144,7 +145,7 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
 
 def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
     if not isinstance(env.action_space, Discrete):
-        raise ValueError("QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised")
+        raise ConfigError("QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised")
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     n, n_act, E = env.n_agents, env.action_space.n, cfg.num_envs

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from pse_jax import pse as P
+from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group
 from envs.rollout import Step
 
@@ -75,7 +76,7 @@ def make_buffer(capacity: int, rows: int, batch_size: int, seq_len: int):
     """
     length = capacity // rows
     if length < seq_len + 1:
-        raise ValueError(
+        raise ConfigError(
             f"buffer_size {capacity} over {rows} streams leaves {length} steps per stream, fewer than "
             f"a sampled sequence needs ({seq_len + 1}): raise buffer_size"
         )
