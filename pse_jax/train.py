@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
 from pse_jax.errors import ConfigError
-from pse_jax.runs import LOCK_FILE, CheckpointError, RunFolderBusy
+from pse_jax.runs import CheckpointError, RunFolderBusy
 
 RANDOM_BASELINE_SEED = 12345  # the random-policy yardstick in every summary: one fixed draw for all runs
 
@@ -219,6 +219,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed)
     abstract = jax.eval_shape(init, keys, params)
     buffer_bytes = replay_memory(abstract, runs, out)
+    check_memory("the learner states (a chunk's input and output)", 2 * tree_bytes(abstract), runs)
 
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
@@ -261,10 +262,17 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
 
     compiling = _in_background(compile_chunk)
     if state is None:
-        state = init(keys, params)
+        init_compiled = init.lower(keys, params).compile()
+        try:
+            check_memory("initialising the learners", _planned_bytes(init_compiled), runs)
+        except UsageError:
+            compiling()  # an XLA compile must not be running when the interpreter exits
+            raise
+        state = init_compiled(keys, params)
     random_fn = jax.jit(lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED)))
     random_metrics = [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in cells]
     compiled, compile_time = compiling()
+    check_memory("a compiled chunk's buffers", _planned_bytes(compiled), runs)
 
     start_update = int(np.asarray(state.update)[0])
     metric_names = ["episode_return", env.task_metric, "episode_length"] if env.task_metric else ["episode_return"]
@@ -452,6 +460,48 @@ class _GracefulStop:
             self._previous = None
 
 
+MEMORY_SHARE = 0.8  # of the machine's memory a run may plan to use
+
+
+def physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def tree_bytes(tree) -> int:
+    """Bytes of every array leaf of ``tree`` (concrete or ``ShapeDtypeStruct``)."""
+    import jax
+    import numpy as np
+
+    leaves = jax.tree_util.tree_leaves(tree)
+    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize for x in leaves))
+
+
+def check_memory(what: str, total: int, runs: int) -> None:
+    """Refuse (``UsageError``) a plan of ``total`` bytes for ``runs`` runs that does not fit in
+    ``MEMORY_SHARE`` of this machine's memory, naming how many runs would."""
+    physical = physical_memory()
+    if not physical or total <= MEMORY_SHARE * physical:
+        return
+    per_run = total / runs
+    fits = int(MEMORY_SHARE * physical // per_run)
+    raise UsageError(
+        f"{what} would take about {total / 2**30:.1f} GiB for {runs} runs ({per_run / 2**20:.1f} MiB each), more than "
+        f"{MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at most {fits} runs fit at once "
+        "(lower seeds, or the cells of a sweep group, or the rollout: alg.num_envs, alg.rollout_len)"
+    )
+
+
+def _planned_bytes(compiled) -> int:
+    """XLA's memory plan of a compiled call: its arguments, outputs and temporaries (0 if unknown)."""
+    use = compiled.memory_analysis()
+    if use is None:
+        return 0
+    return use.argument_size_in_bytes + use.output_size_in_bytes + use.temp_size_in_bytes
+
+
 def replay_memory(abstract_state, seeds: int, out) -> int | None:
     """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in memory."""
     if not hasattr(abstract_state, "buffer"):
@@ -460,11 +510,8 @@ def replay_memory(abstract_state, seeds: int, out) -> int | None:
 
     per_seed = buffer_bytes(abstract_state.buffer) // seeds
     total = per_seed * seeds
-    try:
-        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        physical = None
-    if physical and total > 0.8 * physical:
+    physical = physical_memory()
+    if physical and total > MEMORY_SHARE * physical:
         raise UsageError(
             f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed x {seeds} seeds), "
             f"more than this machine's {physical / 2**30:.0f} GiB allows: lower alg.buffer_size or seeds"
@@ -518,7 +565,8 @@ def read_saved_config(path: Path) -> dict:
     try:
         saved = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
-        raise UsageError(f"cannot resume {path.parent}: its config.yaml is not valid YAML ({type(e).__name__})") from None
+        why = type(e).__name__
+        raise UsageError(f"cannot resume {path.parent}: its config.yaml is not valid YAML ({why})") from None
     needed = {"env": "name", "alg": "name", "pse": "mode"}  # what resume_config chooses the groups by
     missing = [f"{k}.{v}" for k, v in needed.items()
                if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]]
@@ -572,12 +620,12 @@ def main(argv: list[str] | None = None) -> int:
             check_new_folder(run_dir, "run")
             new_folder = run_dir
             run(exp, run_dir, resuming=False)
-    except ConfigError as e:  # found when the learner was built: nothing trained, nothing kept
-        if new_folder is not None and {p.name for p in new_folder.iterdir()} <= {LOCK_FILE}:
-            shutil.rmtree(new_folder)
+    except (UsageError, ConfigError) as e:  # a new run refused before training leaves no folder behind
+        if new_folder is not None and new_folder.is_dir() and not (new_folder / "metrics.csv").exists():
+            shutil.rmtree(new_folder)  # it was empty or absent (check_new_folder): all in it is ours
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except (UsageError, RunFolderBusy) as e:
+    except RunFolderBusy as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (TrainingFault, CheckpointError) as e:
