@@ -80,6 +80,7 @@ def test_benchmark_scripts_quick(tmp_path):
     assert all(v for k, v in checks.items() if k.endswith("equals_concrete_seed_run"))
 
 
+@pytest.mark.slow  # the env and sweep benchmarks' quick runs stay in the default suite
 def test_train_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["train_throughput"])["train_throughput"]
     _check_machine(stdout, data)

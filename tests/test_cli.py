@@ -57,6 +57,7 @@ def two_runs(tmp_path_factory):
     return full, part
 
 
+@pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
 def test_cli_shards_seeds_over_devices(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     proc = subprocess.run(
@@ -320,6 +321,7 @@ def _off_policy_tiny(alg):
     ]
 
 
+@pytest.mark.slow  # QMIX's learner is tested in tests/test_offpolicy.py; the CLI path is MAPPO's
 def test_qmix_from_the_cli(tmp_path):
     out = tmp_path / "q"
     assert main(["env=cooperative_navigation", "total_steps=200", f"out={out}", *_off_policy_tiny("qmix")]) == 0
@@ -329,6 +331,7 @@ def test_qmix_from_the_cli(tmp_path):
     assert {"td_loss", "q_tot", "epsilon", "consistency", "landmarks_covered"} <= set(rows[0])
 
 
+@pytest.mark.slow  # MAPPO's resume equality (test_resume_matches_uninterrupted_run) stays in the default suite
 def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
     """Replay buffers are part of the checkpoint: a resumed MADDPG run continues exactly."""
     alg = "maddpg"

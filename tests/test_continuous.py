@@ -101,7 +101,7 @@ def test_equivariant_gaussian_policy_scores_exactly_zero(env):
     assert float(dist.consistency(group, out, raw, iso, jnp.zeros(group.size))) == 0.0
 
 
-@pytest.mark.parametrize("mode", ["none", "pse"])
+@pytest.mark.parametrize("mode", [pytest.param("none", marks=pytest.mark.slow), "pse"])
 def test_mappo_gaussian_update_runs(env, mode):
     cfg = MAPPOConfig(total_steps=80, num_envs=4, rollout_len=20, hidden=(32, 32), pse=PSEConfig(mode=mode, weight=0.1))
     learner = mappo_learner(cfg, env)

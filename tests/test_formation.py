@@ -187,6 +187,7 @@ def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
     assert hf[env.grid // 2, env.grid // 2] == a[env.grid // 2, env.grid // 2]
 
 
+@pytest.mark.slow
 def test_batched_terrain_is_per_env(env):
     """``vmap`` over envs with different terrains: only ``hfield_data`` is batched, and every
     robot rides on its own env's terrain (the same as the unbatched step)."""
@@ -374,6 +375,7 @@ def test_without_mujoco_the_registry_works_and_make_names_the_extra(monkeypatch)
 # ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_render_episode_writes_a_gif(env, tmp_path):
     pytest.importorskip("matplotlib")
     from PIL import Image

@@ -21,8 +21,15 @@ def env():
     return core.make("wildlife")
 
 
-@pytest.mark.parametrize("mode", ["none", "da", "pse"])
-@pytest.mark.parametrize("recurrent", [False, True])
+# pse augments and adds the consistency loss on top of what none and da do: the default suite
+# runs pse (feed-forward and GRU), -m slow the rest of the grid
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("mode, recurrent", [
+    pytest.param("none", False, marks=_SLOW), pytest.param("da", False, marks=_SLOW), ("pse", False),
+    pytest.param("none", True, marks=_SLOW), pytest.param("da", True, marks=_SLOW), ("pse", True),
+])
 def test_update_runs_and_is_finite(env, mode, recurrent):
     cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode, weight=0.1), **SMALL)
     learner = make_learner(cfg, env)
@@ -64,6 +71,7 @@ def test_pse_mappo_learns_on_a_tiny_budget(env):
     assert final_length < 0.6 * float(rand["episode_length"]), (final_length, rand["episode_length"])
 
 
+@pytest.mark.slow  # the CLI's resume tests (tests/test_cli.py) round-trip checkpoints in the default suite
 def test_checkpoint_round_trip_continues_identically(env, tmp_path):
     cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse", weight=0.1), **SMALL)
     learner = make_learner(cfg, env)

@@ -99,7 +99,7 @@ def _init(actor, critic, env):
             "critic": critic.init(jax.random.PRNGKey(1), jnp.zeros((env.state_dim,)))}
 
 
-@pytest.mark.parametrize("group", ["c4", "d4"])
+@pytest.mark.parametrize("group", [pytest.param("c4", marks=pytest.mark.slow), "d4"])  # C4 is D4's subgroup
 def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     env = make_wildlife(obs="egocentric", group=group)
     g = env.group()

@@ -189,7 +189,11 @@ SMALL_MADDPG = dict(num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, lea
                     hidden=(16, 16))
 
 
-@pytest.mark.parametrize("alg, mode", [("qmix", "none"), ("qmix", "da"), ("qmix", "pse"), ("maddpg", "none"), ("maddpg", "pse")])
+# pse's update holds none's and da's; those run with -m slow
+@pytest.mark.parametrize("alg, mode", [
+    pytest.param("qmix", "none", marks=pytest.mark.slow), pytest.param("qmix", "da", marks=pytest.mark.slow),
+    ("qmix", "pse"), pytest.param("maddpg", "none", marks=pytest.mark.slow), ("maddpg", "pse"),
+])
 def test_update_runs_and_is_finite(wildlife, alg, mode):
     make, small, cfg_cls = {
         "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)
@@ -256,7 +260,8 @@ def test_maddpg_learns_wildlife(wildlife):
     assert got > rand + 0.1, (got, rand)
 
 
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+# QMIX's learning check in the default suite is wildlife's (test_qmix_learns_wildlife_on_a_tiny_budget)
+@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), "maddpg"])
 def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
     """Return clearly above the random policy's within 16k (QMIX) or 30k (MADDPG) steps, PSE on."""
     if alg == "qmix":

@@ -29,3 +29,16 @@ def test_the_readmes_example_errors_are_what_the_cli_prints(capsys):
     for args, expected in examples:
         assert main(shlex.split(args)) == 2, args
         assert capsys.readouterr().err.strip() == expected, args
+
+
+def test_every_row_of_what_happens_when_names_a_test_that_exists():
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## What happens when...", 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith(("| when", "|---"))]
+    assert len(rows) >= 30
+    sources = "\n".join(p.read_text() for p in (ROOT / "tests").glob("test_*.py"))
+    for row in rows:
+        names = re.findall(r"(test_[a-z0-9_]+)`", row.split("|")[-2])
+        assert names, row
+        for name in names:
+            assert f"def {name}(" in sources, f"README row names a test that does not exist: {name}"
