@@ -1,0 +1,17 @@
+command: python -m pse_jax.sweep env=wildlife env.size=5 env.obs=egocentric env.noise=0
+  alg.network=eqmpn pse=none seeds=8 progress=false
+argv:
+- env=wildlife
+- env.size=5
+- env.obs=egocentric
+- env.noise=0
+- alg.network=eqmpn
+- pse=none
+- seeds=8
+- progress=false
+swept: {}
+level_key: env.noise
+cells:
+- name: single
+  group: 0
+  values: {}
