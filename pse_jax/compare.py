@@ -34,6 +34,10 @@ def main(argv=None) -> int:
     parser.add_argument("runs", nargs="+", help="run folders (python -m pse_jax.train) or sweep folders (python -m pse_jax.sweep)")
     parser.add_argument("--out", default="comparison.png", help="figure path (default: comparison.png)")
     args = parser.parse_args(argv)
+    out_dir = Path(args.out).parent
+    if not out_dir.is_dir():
+        print(f"error: --out {args.out}: its folder {out_dir} does not exist", file=sys.stderr)
+        return 2
 
     loaded = []
     for arg in args.runs:

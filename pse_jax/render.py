@@ -18,14 +18,14 @@ from pse_jax.experiment import UsageError
 
 def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, episode_seed: int = 0) -> Path:
     import jax
-    import yaml
 
     from pse_jax.experiment import build, resume_config
     from pse_jax.runs import CONFIG_FILE, RunFolder
+    from pse_jax.train import read_saved_config
 
     if not (run_dir / CONFIG_FILE).exists():
         raise UsageError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
-    saved = yaml.safe_load((run_dir / CONFIG_FILE).read_text())
+    saved = read_saved_config(run_dir / CONFIG_FILE)
     if saved["env"]["name"] != "formation":
         raise UsageError(f"only formation runs can be drawn; {run_dir} is a {saved['env']['name']} run")
     exp = build(resume_config(saved, []))

@@ -566,12 +566,12 @@ def read_saved_config(path: Path) -> dict:
         saved = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         why = type(e).__name__
-        raise UsageError(f"cannot resume {path.parent}: its config.yaml is not valid YAML ({why})") from None
+        raise UsageError(f"cannot read {path.parent}: its config.yaml is not valid YAML ({why})") from None
     needed = {"env": "name", "alg": "name", "pse": "mode"}  # what resume_config chooses the groups by
     missing = [f"{k}.{v}" for k, v in needed.items()
                if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]]
     if missing:
-        raise UsageError(f"cannot resume {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)")
+        raise UsageError(f"cannot read {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)")
     return saved
 
 

@@ -1,6 +1,6 @@
 """The benchmark scripts run (``--quick``), print their table and write JSON with the expected keys.
 
-Both scripts run at once in two subprocesses (each is mostly single-threaded XLA compilation).
+Several scripts named at once run in parallel subprocesses (each is mostly single-threaded XLA compilation).
 """
 
 import importlib.util
@@ -40,7 +40,7 @@ def _check_machine(stdout, data):
 
 
 def test_benchmark_scripts_quick(tmp_path):
-    runs = _run_quick(tmp_path, ["env_throughput", "sweep_scaling"])
+    runs = _run_quick(tmp_path, ["env_throughput"])
 
     stdout, data = runs["env_throughput"]
     _check_machine(stdout, data)
@@ -62,6 +62,10 @@ def test_benchmark_scripts_quick(tmp_path):
         assert all(p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
                    for p in data["jaxmarl"]["pairs"])
 
+
+@pytest.mark.slow  # the sweep CLI and tests/test_sweep.py cover vmapped seeds and levels in the default suite
+def test_sweep_scaling_quick(tmp_path):
+    runs = _run_quick(tmp_path, ["sweep_scaling"])
     stdout, data = runs["sweep_scaling"]
     _check_machine(stdout, data)
     assert "seq/vmap" in stdout and "vmap compile s" in stdout
@@ -80,7 +84,7 @@ def test_benchmark_scripts_quick(tmp_path):
     assert all(v for k, v in checks.items() if k.endswith("equals_concrete_seed_run"))
 
 
-@pytest.mark.slow  # the env and sweep benchmarks' quick runs stay in the default suite
+@pytest.mark.slow  # the env benchmark's quick run stays in the default suite
 def test_train_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["train_throughput"])["train_throughput"]
     _check_machine(stdout, data)

@@ -46,14 +46,18 @@ def test_cli_end_to_end(tmp_path):
 
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory):
-    """An uninterrupted run (a checkpoint after every update, the last two kept) and one stopped
-    after one update, then resumed to the same budget."""
+    """An uninterrupted run of 3 updates (a checkpoint after every update, the last two kept), and
+    a copy of it as a run stopped after update 2 (its last checkpoint and summary gone, the rows of
+    update 3 still in its CSV), then resumed to the same budget."""
+    import shutil
+
     root = tmp_path_factory.mktemp("runs")
     full, part = root / "full", root / "part"
     assert main(["total_steps=300", "checkpoint_every=0", f"out={full}", *TINY]) == 0
-    assert main(["total_steps=100", f"out={part}", *TINY]) == 0
-    assert len(_rows(part)) == 2
-    assert main([f"resume={part}", "total_steps=300"]) == 0
+    shutil.copytree(full, part)
+    shutil.rmtree(part / "checkpoints" / "3")
+    (part / "summary.json").unlink()
+    assert main([f"resume={part}"]) == 0
     return full, part
 
 
@@ -184,6 +188,8 @@ def test_compare_draws_one_figure_and_a_table(two_runs, tmp_path, capsys):
     assert fig.stat().st_size > 0
     assert "full" in out and "part" in out and "random policy" in out
     assert compare([str(tmp_path)]) == 2  # not a run folder
+    assert compare([str(p) for p in two_runs] + ["--out", str(tmp_path / "missing" / "cmp.png")]) == 2
+    assert "does not exist" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -215,10 +221,9 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     assert f"resume={out}" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
     assert steps, "no checkpoint left"
-    # the run continues from the last checkpoint, with the CSV cut back to it
-    assert main([f"resume={out}", "total_steps=" + str((max(steps) + 1) * 100)]) == 0
-    updates = [int(r["update"]) for r in _rows(out)]
-    assert sorted(set(updates)) == list(range(1, max(steps) + 2))
+    # every row up to the checkpoint is there (a resume cuts the CSV back to it: two_runs)
+    updates = {int(r["update"]) for r in _rows(out)}
+    assert set(range(1, max(steps) + 1)) <= updates
 
 
 @pytest.mark.parametrize(
@@ -408,3 +413,12 @@ def test_quantify_bad_levels_are_one_line(args, message, capsys, tmp_path):
     assert quantify.main(args + [f"out={tmp_path / 'q'}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_render_of_a_folder_with_a_bogus_config_is_one_line(capsys, tmp_path):
+    from pse_jax.render import main as render
+
+    (tmp_path / "config.yaml").write_text("env: [unclosed\n")
+    assert render([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not valid YAML" in err[0], err

@@ -759,7 +759,8 @@ LEARN = {
 }
 
 
-@pytest.mark.parametrize("name", TASKS)
+# predator-prey's learning is the sweep's (results/sweeps/predator-prey); navigation's stays here
+@pytest.mark.parametrize("name", ["cooperative_navigation", pytest.param("predator_prey", marks=pytest.mark.slow)])
 def test_pse_mappo_learns_on_a_tiny_budget(name):
     env = core.make(name)
     budget, margin = LEARN[name]

@@ -328,7 +328,9 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
 
 
 # QMIX's variant compiles for ~65 s on 2 cores: slow; MADDPG's covers the shared off-policy path
-@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), "maddpg"])
+# test_distrusted_copies_drop_out_of_the_td_loss checks the off-policy weights in the default suite
+@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow),
+                                 pytest.param("maddpg", marks=pytest.mark.slow)])
 def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
     """Drift 8 on wildlife under D4: the quarter turns lose their trust, the reflection f keeps it."""
     env = core.make("wildlife", group="d4", noise=8)
