@@ -102,6 +102,7 @@ def test_bad_config_is_refused(env):
         PSEConfig(mode="bogus")
 
 
+@pytest.mark.slow
 def test_runs_one_at_a_time_match_runs_vmapped(env):
     """``fit``'s compiled chunk gives every run the same result whether the runs are vmapped
     together or advanced one at a time (``lax.map``), to float rounding; and ``vmap_block``

@@ -54,6 +54,7 @@ def test_graph_error_accepts_only_the_agent_graph():
     assert "offsets" in graph_error(make_wildlife())  # the full observation starts with the poacher
 
 
+@pytest.mark.slow  # EQ-MPN's training test runs MAPPO through the same MPNActor and MPNCritic
 def test_mappo_with_mpn_runs_an_update():
     exp = build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=mpn", "pse=none", "alg.num_envs=2",
                          "alg.rollout_len=10", "alg.num_minibatches=1", "total_steps=40", "seeds=1"]))

@@ -247,6 +247,7 @@ def _learns(train_fn, cfg, env, metric, key=0):
     return float(np.nanmean(m[metric][-5:])), float(rand[metric])
 
 
+@pytest.mark.slow  # ~50 s of QMIX compiling; QMIX's updates are checked in the default suite, MADDPG's learning too
 def test_qmix_learns_wildlife_on_a_tiny_budget(wildlife):
     """Capture rate clearly above the random policy's within 15k steps (PSE on)."""
     got, rand = _learns(make_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture")
@@ -260,7 +261,7 @@ def test_maddpg_learns_wildlife(wildlife):
     assert got > rand + 0.1, (got, rand)
 
 
-# QMIX's learning check in the default suite is wildlife's (test_qmix_learns_wildlife_on_a_tiny_budget)
+# QMIX's learning checks (this one and test_qmix_learns_wildlife_on_a_tiny_budget) run with -m slow
 @pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), "maddpg"])
 def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
     """Return clearly above the random policy's within 16k (QMIX) or 30k (MADDPG) steps, PSE on."""
