@@ -126,18 +126,17 @@ def first_fault(metrics: dict, unchecked=()) -> tuple[int, int, str, float] | No
     import numpy as np
 
     skip = set(EPISODE_KEYS) | set(unchecked) | {"update", "env_steps"}
-    arrays = {k: np.asarray(v) for k, v in metrics.items() if k not in skip}
     runs, chunk = np.asarray(metrics["update"]).shape
     learned = np.asarray(metrics["gradient_steps"]) > 0 if "gradient_steps" in metrics else np.ones((runs, chunk), bool)
-    for u in range(chunk):
-        for r in range(runs):
-            for name, values in arrays.items():
-                if name == PARAMS_FINITE:
-                    if not values[r, u]:
-                        return u, r, "a parameter", float("nan")
-                elif learned[r, u] and not np.isfinite(values[r, u]):
-                    return u, r, name, float(values[r, u])
-    return None
+    names = [k for k in metrics if k not in skip]
+    bad = np.stack([~np.asarray(metrics[k], bool) if k == PARAMS_FINITE
+                    else learned & ~np.isfinite(np.asarray(metrics[k], np.float64)) for k in names])  # [K, runs, chunk]
+    if not bad.any():
+        return None
+    k, r, u = min(zip(*np.nonzero(bad)), key=lambda i: (i[2], i[1], i[0]))  # update order, then run, then metric
+    if names[k] == PARAMS_FINITE:
+        return int(u), int(r), "a parameter", float("nan")
+    return int(u), int(r), names[k], float(np.asarray(metrics[names[k]])[r, u])
 
 
 def group_updates(exp: Experiment) -> int:
