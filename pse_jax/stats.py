@@ -1,8 +1,9 @@
 """Comparisons as statistics: 95 % intervals over seeds, differences to a baseline, and env
 steps to a threshold, from finished run folders.
 
-``python -m pse_jax.stats ROOT [ROOT ...] --out DIR`` reads every run folder under the roots,
-groups them by env, noise level and PSE variant, and writes
+``python -m pse_jax.stats ROOT [ROOT ...] --out DIR`` reads every run folder under the roots
+(a sweep kept under ``results/sweeps/`` is read from its small files: each cell's summary and
+config, and the rows of its tidy ``metrics.csv.gz``), groups them by env, noise level and PSE variant, and writes
 
 * ``cells.csv``: one row per run and seed — final return, final task metric, env steps to the
   threshold;
@@ -138,13 +139,35 @@ def load_runs(roots, level_key: str = "env.noise") -> list[dict]:
     return disambiguate(runs)
 
 
+def kept_rows(cell: Path) -> list[dict]:
+    """The metrics rows of one cell of a sweep kept under ``results/`` (``cells/<cell>/`` holds only
+    its config and summary; the rows are in the sweep's tidy ``metrics.csv.gz``, two levels up),
+    without the tidy file's ``cell`` and swept-field columns; ``[]`` when ``cell`` is not laid out
+    that way."""
+    import gzip
+
+    import yaml
+
+    from pse_jax.runs import _number
+
+    sweep = cell.parent.parent
+    tidy, record = sweep / "metrics.csv.gz", sweep / "sweep.yaml"
+    if cell.parent.name != "cells" or not (tidy.exists() and record.exists()):
+        return []
+    drop = {"cell", *yaml.safe_load(record.read_text()).get("swept", [])}
+    with gzip.open(tidy, "rt", newline="") as f:
+        return [{k: _number(v) for k, v in row.items() if k not in drop}
+                for row in csv.DictReader(f) if row["cell"] == cell.name]
+
+
 def run_record(path: Path, conf: dict, level_key: str = "env.noise") -> dict:
-    """What ``analyse`` needs of one run folder (its facet is set by the caller)."""
+    """What ``analyse`` needs of one run folder, or of one cell of a sweep kept under ``results/``
+    (its facet is set by the caller)."""
     folder = RunFolder(path)
     level = flatten(conf).get(level_key, 0)
     return {
         "name": folder.path.name, "env": conf["env"]["name"], "level": float(level if level is not None else math.nan),
-        "variant": variant(conf), "rows": folder.read_metrics(), "summary": folder.read_summary(),
+        "variant": variant(conf), "rows": folder.read_metrics() or kept_rows(folder.path), "summary": folder.read_summary(),
         "alg": conf["alg"]["name"], "total_steps": int(conf["total_steps"]), "conf": conf, "facet": "",
     }
 
@@ -368,8 +391,8 @@ def main(argv=None) -> int:
         return 2
     empty = [r["name"] for r in runs if not r["rows"]]
     if empty:
-        print(f"error: {empty[0]} has a summary.json but no metrics.csv rows (a results/ copy keeps only the "
-              f"small files: point stats at the run folders the sweep or train wrote)", file=sys.stderr)
+        print(f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a kept sweep "
+              f"(cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)", file=sys.stderr)
         return 2
     out = Path(args.out)
     try:

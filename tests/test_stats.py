@@ -161,6 +161,6 @@ def test_a_noise_mean_axis_is_a_facet_not_the_level(tmp_path):
 
 def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1])
-    (tmp_path / "runs" / "a" / "metrics.csv").unlink()  # a results/ copy keeps only the small files
+    (tmp_path / "runs" / "a" / "metrics.csv").unlink()  # and not a cell of a kept sweep either
     assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
-    assert "no metrics.csv rows" in capsys.readouterr().err
+    assert "no metrics.csv rows, and is not a cell of a kept sweep" in capsys.readouterr().err

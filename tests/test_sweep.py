@@ -121,6 +121,27 @@ def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep,
     assert sweep.main([f"resume={tmp_path}"]) == 2  # not a sweep folder
 
 
+def test_stats_reads_a_sweep_kept_under_results(small_sweep, tmp_path):
+    """A kept sweep (results/sweeps/run.sh keeps sweep.yaml, the tidy metrics gzipped and each
+    cell's config and summary) gives the same statistics as the sweep folder it was kept from."""
+    import gzip
+
+    from pse_jax import stats
+
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    shutil.copy(small_sweep / "sweep.yaml", kept)
+    (kept / "metrics.csv.gz").write_bytes(gzip.compress((small_sweep / "metrics.csv").read_bytes()))
+    for cell in (small_sweep / "cells").iterdir():
+        (kept / "cells" / cell.name).mkdir(parents=True)
+        for name in ("config.yaml", "summary.json"):
+            shutil.copy(cell / name, kept / "cells" / cell.name)
+    assert stats.main([str(small_sweep), "--out", str(tmp_path / "a")]) == 0
+    assert stats.main([str(kept), "--out", str(tmp_path / "b")]) == 0
+    assert (tmp_path / "a" / "cells.csv").read_text() == (tmp_path / "b" / "cells.csv").read_text()
+    assert (tmp_path / "a" / "table.md").read_text() == (tmp_path / "b" / "table.md").read_text()
+
+
 def test_compare_takes_sweep_folders(small_sweep, tmp_path, capsys):
     from pse_jax.compare import main as compare
 

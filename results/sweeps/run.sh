@@ -46,12 +46,12 @@ for name in $sweeps; do
   done
 done
 
-# Figure 3 in one table and figure: the four sweeps' cells, differences to the plain MPN
+# Figure 3 in one table and figure: the four kept sweeps' cells, differences to the plain MPN
 figure3="figure3-mpn figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
 ready=1
 for name in $figure3; do [ -f "results/sweeps/$name/table.md" ] || ready=0; done
 if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
   # shellcheck disable=SC2046
-  $PY -m pse_jax.stats $(printf 'runs/sweeps/%s ' $figure3) --out results/figure3 --baseline none-mpn \
+  $PY -m pse_jax.stats $(printf 'results/sweeps/%s ' $figure3) --out results/figure3 --baseline none-mpn \
     --metrics capture,episode_length
 fi
