@@ -18,6 +18,7 @@ import functools
 import math
 from typing import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
@@ -104,31 +105,47 @@ class EquivariantDense(nn.Module):
     in_fields: Fields
     gain: float = 1.0
 
-    @nn.compact
-    def __call__(self, x):
+    def setup(self):
         fan_in = sum(m * r.dim for r, m in self.in_fields)
-        if x.shape[-1] != fan_in:
-            raise ValueError(f"EquivariantDense: input has {x.shape[-1]} features, its fields {fan_in}")
+        coefficients, bias_coefficients = {}, {}
+        for o, (ro, mo) in enumerate(self.out_fields):
+            for i, (ri, mi) in enumerate(self.in_fields):
+                basis = equivariant_basis(ro, ri)
+                if len(basis):
+                    std = self.gain * math.sqrt(ro.dim * ri.dim / (len(basis) * fan_in))
+                    coefficients[f"w{o}_{i}"] = self.param(f"w{o}_{i}", nn.initializers.normal(std),
+                                                           (mo, mi, len(basis)), jnp.float32)
+            if len(equivariant_basis(ro, trivial(ro.size))):
+                bias_coefficients[f"b{o}"] = self.param(f"b{o}", nn.initializers.zeros,
+                                                        (mo, len(equivariant_basis(ro, trivial(ro.size)))), jnp.float32)
+        self.coefficients, self.bias_coefficients = coefficients, bias_coefficients
+
+    def weights(self) -> tuple[jax.Array, jax.Array]:
+        """``(W [d_in, d_out], b [d_out])`` of ``x @ W + b`` (as a dense layer's kernel and bias)."""
         rows, biases = [], []
         for o, (ro, mo) in enumerate(self.out_fields):
             cols = []
             for i, (ri, mi) in enumerate(self.in_fields):
-                basis = equivariant_basis(ro, ri)
-                if len(basis) == 0:
+                if f"w{o}_{i}" not in self.coefficients:
                     cols.append(jnp.zeros((mo * ro.dim, mi * ri.dim), jnp.float32))
                     continue
-                std = self.gain * math.sqrt(ro.dim * ri.dim / (len(basis) * fan_in))
-                coef = self.param(f"w{o}_{i}", nn.initializers.normal(std), (mo, mi, len(basis)), jnp.float32)
-                block = jnp.einsum("oik,kab->oaib", coef, jnp.asarray(basis, jnp.float32))
+                block = jnp.einsum("oik,kab->oaib", self.coefficients[f"w{o}_{i}"],
+                                   jnp.asarray(equivariant_basis(ro, ri), jnp.float32))
                 cols.append(block.reshape(mo * ro.dim, mi * ri.dim))
             rows.append(jnp.concatenate(cols, axis=1))
-            invariant = equivariant_basis(ro, trivial(ro.size))[..., 0]  # (r, d)
-            if len(invariant):
-                coef = self.param(f"b{o}", nn.initializers.zeros, (mo, len(invariant)), jnp.float32)
-                biases.append((coef @ jnp.asarray(invariant, jnp.float32)).reshape(-1))
+            if f"b{o}" in self.bias_coefficients:
+                invariant = equivariant_basis(ro, trivial(ro.size))[..., 0]  # (r, d)
+                biases.append((self.bias_coefficients[f"b{o}"] @ jnp.asarray(invariant, jnp.float32)).reshape(-1))
             else:
                 biases.append(jnp.zeros((mo * ro.dim,), jnp.float32))
-        return x @ jnp.concatenate(rows, axis=0).T + jnp.concatenate(biases)
+        return jnp.concatenate(rows, axis=0).T, jnp.concatenate(biases)
+
+    def __call__(self, x):
+        fan_in = sum(m * r.dim for r, m in self.in_fields)
+        if x.shape[-1] != fan_in:
+            raise ValueError(f"EquivariantDense: input has {x.shape[-1]} features, its fields {fan_in}")
+        kernel, bias = self.weights()
+        return x @ kernel + bias
 
 
 def field_dim(fields: Fields) -> int:

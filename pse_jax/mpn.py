@@ -56,10 +56,39 @@ def graph_error(env) -> str | None:
     return None
 
 
+class DenseWeights(nn.Module):
+    """The kernel ``[fan_in, features]`` and bias of an ``orthogonal_dense`` layer, with its
+    parameter names, shapes and initialisation, returned instead of applied."""
+
+    features: int
+    gain: float
+
+    @nn.compact
+    def __call__(self, fan_in: int):
+        kernel = self.param("kernel", nn.initializers.orthogonal(self.gain), (fan_in, self.features), jnp.float32)
+        return kernel, self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+
+
+def message_sum(first, second, h, edges, act):
+    """``sum_j second(act(first([h_i, h_j, e_ij])))`` over each node's ``N - 1`` senders, as
+    ``h [..., N, w]`` and ``edges [..., N, N - 1, e]`` give them, for ``first = (W [2w + e, w'],
+    b)`` and ``second = (V, c)``: ``[..., N, w'']``. The same sum as the concatenated layers
+    computes, with ``W``'s receiver and sender blocks applied once per node rather than once per
+    edge, and ``V`` once per node after the sum (it is linear: ``sum_j (V m_j + c) = V sum_j m_j +
+    (N - 1) c``)."""
+    (w_in, b_in), (w_out, b_out) = first, second
+    width, n = h.shape[-1], h.shape[-2]
+    receiver, sender = h @ w_in[:width], h @ w_in[width:2 * width]
+    m = act(receiver[..., :, None, :] + sender[..., others(n), :] + edges @ w_in[2 * width:] + b_in)
+    return m.sum(axis=-2) @ w_out + (n - 1) * b_out
+
+
 class MPN(nn.Module):
     """``obs [..., N, d] -> [..., N, out]`` (module docstring): the node encoder is ``hidden``'s
     MLP on the (layer-normalised with ``feature_norm``) view, the messages and updates are
-    two-layer MLPs of width ``hidden[-1]``, the head is linear with gain ``head_gain``."""
+    two-layer MLPs of width ``hidden[-1]``, the head is linear with gain ``head_gain``. Layers
+    are named as ``nn.Dense`` names them in order (``Dense_0``, ...), the message layers
+    included, which ``message_sum`` applies in parts."""
 
     n_agents: int
     out: int
@@ -72,20 +101,22 @@ class MPN(nn.Module):
     @nn.compact
     def __call__(self, obs):
         act, gain = ACTIVATIONS[self.activation], math.sqrt(2.0)
-        width = self.hidden[-1]
+        width, names = self.hidden[-1], (f"Dense_{i}" for i in range(len(self.hidden) + 4 * self.rounds + 1))
+
+        def dense(features, g=gain):
+            return nn.Dense(features, kernel_init=nn.initializers.orthogonal(g), bias_init=nn.initializers.zeros,
+                            name=next(names))
+
         edges, h = split_graph(obs, self.n_agents)
         if self.feature_norm:
             h = LayerNorm()(h)
         for features in self.hidden:
-            h = act(orthogonal_dense(features, gain)(h))
-        senders = others(self.n_agents)
+            h = act(dense(features)(h))
         for _ in range(self.rounds):
-            h_j = h[..., senders, :]  # [..., N, N - 1, w]
-            h_i = jnp.broadcast_to(h[..., :, None, :], h_j.shape)
-            m = act(orthogonal_dense(width, gain)(jnp.concatenate([h_i, h_j, edges], axis=-1)))
-            m = orthogonal_dense(width, gain)(m).sum(axis=-2)
-            h = h + orthogonal_dense(width, gain)(act(orthogonal_dense(width, gain)(jnp.concatenate([h, m], axis=-1))))
-        return orthogonal_dense(self.out, self.head_gain)(act(h))
+            first = DenseWeights(width, gain, name=next(names))(2 * width + edges.shape[-1])
+            m = message_sum(first, DenseWeights(width, gain, name=next(names))(width), h, edges, act)
+            h = h + dense(width)(act(dense(width)(jnp.concatenate([h, m], axis=-1))))
+        return dense(self.out, self.head_gain)(act(h))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,13 +181,9 @@ class EQMPN(nn.Module):
         for features in self.hidden:
             h = act(EquivariantDense(((reg, features // reg.dim),), fields, gain)(h))
             fields = ((reg, features // reg.dim),)
-        senders = others(self.n_agents)
         for _ in range(self.rounds):
-            h_j = h[..., senders, :]  # [..., N, N - 1, w]
-            h_i = jnp.broadcast_to(h[..., :, None, :], h_j.shape)
-            m = EquivariantDense(fields, fields + fields + ((self.reps.edge, 1),), gain)(
-                jnp.concatenate([h_i, h_j, edges], axis=-1))
-            m = EquivariantDense(fields, fields, gain)(act(m)).sum(axis=-2)
+            first = EquivariantDense(fields, fields + fields + ((self.reps.edge, 1),), gain).weights()
+            m = message_sum(first, EquivariantDense(fields, fields, gain).weights(), h, edges, act)
             u = act(EquivariantDense(fields, fields + fields, gain)(jnp.concatenate([h, m], axis=-1)))
             h = h + EquivariantDense(fields, fields, gain)(u)
         return EquivariantDense(((self.reps.out, 1),), fields, self.head_gain)(act(h))

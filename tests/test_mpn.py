@@ -10,7 +10,7 @@ import pytest
 from envs.wildlife import WildlifeState, make_wildlife
 from pse_jax.experiment import UsageError, build, compose
 from pse_jax.equivariant import Rep, equivariant_basis, trivial
-from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error, graph_reps
+from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error, graph_reps, message_sum, others
 
 ENV = make_wildlife(obs="egocentric")
 N = ENV.n_agents
@@ -47,6 +47,24 @@ def test_messages_carry_the_other_agents_views_and_the_offsets():
     other_edge = obs.at[0, 0].add(1.0)
     assert not np.allclose(net.apply(params, other_view)[0], out[0], atol=1e-4)
     assert not np.allclose(net.apply(params, other_edge)[0], out[0], atol=1e-4)
+
+
+@pytest.mark.parametrize("n_agents", [2, 4])
+def test_message_sum_is_the_concatenated_layers_summed_over_senders(n_agents):
+    """``message_sum`` applies the message layers in parts; the plain form concatenates
+    ``[h_i, h_j, e_ij]`` for every edge, applies both layers and sums over the senders."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    w, e, out = 8, 2, 5
+    h = jax.random.normal(keys[0], (3, n_agents, w))
+    edges = jax.random.normal(keys[1], (3, n_agents, n_agents - 1, e))
+    first = jax.random.normal(keys[2], (2 * w + e, w)), jax.random.normal(keys[3], (w,))
+    second = jax.random.normal(keys[4], (w, out)), jax.random.normal(keys[5], (out,))
+    senders = others(n_agents)
+    plain = jnp.stack([
+        sum(jax.nn.relu(jnp.concatenate([h[:, i], h[:, j], edges[:, i, k]], -1) @ first[0] + first[1]) @ second[0]
+            + second[1] for k, j in enumerate(senders[i]))
+        for i in range(n_agents)], axis=1)
+    np.testing.assert_allclose(message_sum(first, second, h, edges, jax.nn.relu), plain, rtol=1e-5, atol=1e-4)
 
 
 def test_graph_error_accepts_only_the_agent_graph():

@@ -19,13 +19,17 @@ declare -A SWEEP=(
   # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
   [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
   # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
-  [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none,pse"
+  # (MPN-PSE costs ~4x the MPN: its levels are two sweeps, each short enough for one sitting)
+  [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none"
+  [figure3-mpn-pse-low]="env=wildlife env.obs=egocentric env.noise=0,2 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-high]="env=wildlife env.obs=egocentric env.noise=4,6,8 alg.network=mpn pse=pse"
   [figure3-eqmpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=eqmpn pse=none"
   [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife
-  offpolicy-navigation figure3-5x5-mpn figure3-5x5-eqmpn figure3-mpn figure3-eqmpn"}
+  offpolicy-navigation figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-low
+  figure3-mpn-pse-high"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -47,7 +51,7 @@ for name in $sweeps; do
 done
 
 # Figure 3 in one table and figure: the four kept sweeps' cells, differences to the plain MPN
-figure3="figure3-mpn figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
+figure3="figure3-mpn figure3-mpn-pse-low figure3-mpn-pse-high figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
 ready=1
 for name in $figure3; do [ -f "results/sweeps/$name/table.md" ] || ready=0; done
 if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
