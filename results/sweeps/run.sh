@@ -14,8 +14,11 @@ declare -A SWEEP=(
   [wildlife-d4]="env=wildlife env.group=d4 env.noise=0,3,6,9 pse=none,da,pse"
   [navigation]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
   [predator-prey]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
-  [offpolicy-wildlife]="env=wildlife alg=qmix,maddpg env.noise=0,6 pse=none,da,pse"
-  [offpolicy-navigation]="env=cooperative_navigation alg=qmix,maddpg env.noise=0,2 pse=none,da,pse"
+  # (one algorithm per sweep, each short enough for one sitting: QMIX with PSE is the costliest)
+  [offpolicy-wildlife-qmix]="env=wildlife alg=qmix env.noise=0,6 pse=none,da,pse"
+  [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=none,da,pse"
+  [offpolicy-navigation-qmix]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none,da,pse"
+  [offpolicy-navigation-maddpg]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=none,da,pse"
   # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
   [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
   # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
@@ -27,8 +30,8 @@ declare -A SWEEP=(
   [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
-sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife
-  offpolicy-navigation figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-low
+sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife-maddpg
+  offpolicy-navigation-maddpg offpolicy-wildlife-qmix offpolicy-navigation-qmix figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-low
   figure3-mpn-pse-high"}
 
 for name in $sweeps; do
