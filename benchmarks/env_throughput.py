@@ -169,6 +169,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer steps (< 1 min)")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
+    ap.add_argument("--no-jaxmarl", action="store_true", help="leave out env=jaxmarl and the JaxMARL comparison "
+                                                              "even when jaxmarl is installed (its envs take minutes to compile)")
     args = ap.parse_args(argv)
     cfg = QUICK if args.quick else FULL
     info = machine()
@@ -176,8 +178,9 @@ def main(argv=None) -> int:
     print(f"mode: {'quick' if args.quick else 'full'}; sizes {list(cfg['sizes'])}; median of {cfg['repeats']} calls; "
           f"one env step = every agent of one env acting once", flush=True)
 
+    envs = tuple(n for n in benchmark_envs() if not (args.no_jaxmarl and n == "jaxmarl"))
     results = []
-    for name in benchmark_envs():
+    for name in envs:
         for n in cfg["sizes"]:
             results.append(bench(name, n, cfg))
             r = results[-1]
@@ -198,6 +201,10 @@ def main(argv=None) -> int:
         print('\njaxmarl is not installed (pip install -e ".[bench]"): skipping the JaxMARL comparison')
         comparison["reason"] = "jaxmarl not installed"
     else:
+        if args.no_jaxmarl:
+            print("\nJaxMARL comparison skipped (--no-jaxmarl)")
+            comparison["reason"] = "skipped (--no-jaxmarl)"
+    if comparison.get("reason") is None:
         comparison = {"available": True, "version": getattr(jaxmarl, "__version__", "unknown"), "pairs": []}
         for ours_name, their_name in THEIRS.items():
             for n in cfg["sizes"]:
@@ -228,7 +235,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
-        "benchmark": "env_throughput", "quick": args.quick, "machine": info, "config": {**cfg, "sizes": list(cfg["sizes"])},
+        "benchmark": "env_throughput", "quick": args.quick, "machine": info, "config": {**cfg, "sizes": list(cfg["sizes"]), "envs": list(envs)},
         "results": results, "jaxmarl": comparison,
     }, indent=2) + "\n")
     print(f"\nwrote {out}")

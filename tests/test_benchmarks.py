@@ -16,12 +16,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import benchmark_envs  # noqa: E402
 
 
-def _run_quick(tmp_path, names):
+def _run_quick(tmp_path, names, extra=()):
     procs = {}
     for name in names:
         out = tmp_path / f"{name}.json"
         procs[name] = (out, subprocess.Popen(
-            [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out)],
+            [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out), *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
         ))
     done = {}
@@ -39,28 +39,40 @@ def _check_machine(stdout, data):
     assert data["quick"] is True
 
 
-def test_benchmark_scripts_quick(tmp_path):
-    runs = _run_quick(tmp_path, ["env_throughput"])
-
-    stdout, data = runs["env_throughput"]
+def _check_env_throughput(stdout, data):
     _check_machine(stdout, data)
     assert "env steps/s" in stdout and "compile s" in stdout
     assert data["benchmark"] == "env_throughput"
     seen = {(r["env"], r["num_envs"]) for r in data["results"]}
-    assert seen == {(e, n) for e in benchmark_envs() for n in data["config"]["sizes"]}
+    assert seen == {(e, n) for e in data["config"]["envs"] for n in data["config"]["sizes"]}
+    assert set(data["config"]["envs"]) == set(benchmark_envs()) - ({"jaxmarl"} if "--no-jaxmarl" in stdout else set())
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
         assert r["raw_step"]["steps_per_s"] > 0 and len(r["raw_step"]["call_s"]) == data["config"]["repeats"]
         assert r["auto_reset_cost"] == pytest.approx(r["raw_step"]["steps_per_s"] / r["steps_per_s"] - 1)
         assert f"{r['env']}" in stdout
     assert "reset cost" in stdout
+
+
+def test_benchmark_scripts_quick(tmp_path):
+    stdout, data = _run_quick(tmp_path, ["env_throughput"], ["--no-jaxmarl"])["env_throughput"]
+    _check_env_throughput(stdout, data)
+    assert data["jaxmarl"]["available"] is False
     if importlib.util.find_spec("jaxmarl") is None:
         assert "jaxmarl is not installed" in stdout and 'pip install -e ".[bench]"' in stdout
-        assert data["jaxmarl"]["available"] is False
     else:
-        assert data["jaxmarl"]["available"] is True and "dynamics differ" in stdout
-        assert all(p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
-                   for p in data["jaxmarl"]["pairs"])
+        assert "JaxMARL comparison skipped (--no-jaxmarl)" in stdout
+
+
+@pytest.mark.slow  # JaxMARL's two MPE envs take minutes to compile
+def test_env_throughput_against_jaxmarl(tmp_path):
+    pytest.importorskip("jaxmarl")
+    stdout, data = _run_quick(tmp_path, ["env_throughput"])["env_throughput"]
+    _check_env_throughput(stdout, data)
+    assert data["jaxmarl"]["available"] is True and "dynamics differ" in stdout
+    assert {p["num_envs"] for p in data["jaxmarl"]["pairs"]} == set(data["config"]["sizes"])
+    assert all(p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
+               for p in data["jaxmarl"]["pairs"])
 
 
 @pytest.mark.slow  # the sweep CLI and tests/test_sweep.py cover vmapped seeds and levels in the default suite
