@@ -51,7 +51,9 @@ CONFIGS = {
 }
 QUICK = {"env=wildlife pse=none alg.num_envs=4 (1 seed)": "env=wildlife pse=none seeds=1 alg.num_envs=4 alg.rollout_len=20"}
 
-SCOPES = ("rollout", "gae", "adaptive", "shuffle", "optimizer")
+SCOPES = ("rollout", "gae", "adaptive", "shuffle", "replay", "sample", "optimizer")  # MAPPO's; the off-policy update's
+NETWORKS = {"Actor": "actor", "Critic": "critic", "RecurrentQ": "agent Q", "MonotonicMixer": "mixer",
+            "ActionCritic": "Q critic"}  # the loss's flax modules, by the names their scopes carry
 
 
 def part(op_name: str) -> str:
@@ -61,7 +63,7 @@ def part(op_name: str) -> str:
         if any(s == scope or s.endswith(f"({scope})") for s in scopes):
             return scope
     if any(s == "loss" or s.endswith("(loss)") for s in scopes):
-        net = "actor" if "Actor" in op_name else "critic" if "Critic" in op_name else "augment, ratio, consistency"
+        net = next((v for k, v in NETWORKS.items() if re.search(rf"\b{k}\b", op_name)), "augment, ratio, consistency")
         return f"loss: {net} {'backward' if 'transpose(' in op_name else 'forward'}"
     return "other (loop control, metrics, carry copies)"
 
@@ -128,7 +130,7 @@ def profile(overrides: str) -> dict:
             if "Eigen" not in line.name:  # XLA's CPU worker threads
                 continue
             for event in line.events:
-                if event.name.startswith(("ThunkExecutor", "while", "conditional", "call", "end: ")):
+                if event.name.startswith(("ThunkExecutor", "while", "conditional", "cond.", "call", "end: ")):
                     continue  # containers (their bodies are counted) and the ends of asynchronous ones
                 op_name = scopes.get(event.name, "")
                 busy[part(op_name)] += event.duration_ns

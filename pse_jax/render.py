@@ -19,8 +19,8 @@ from pse_jax.experiment import UsageError
 def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, episode_seed: int = 0) -> Path:
     import jax
 
-    from pse_jax.experiment import build, resume_config
-    from pse_jax.runs import CONFIG_FILE, RunFolder
+    from pse_jax.runs import CONFIG_FILE
+    from pse_jax.trained import load_trained
     from pse_jax.train import read_saved_config
 
     if not (run_dir / CONFIG_FILE).exists():
@@ -28,25 +28,14 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     saved = read_saved_config(run_dir / CONFIG_FILE)
     if saved["env"]["name"] != "formation":
         raise UsageError(f"only formation runs can be drawn; {run_dir} is a {saved['env']['name']} run")
-    exp = build(resume_config(saved, []))
-    env, env_params, seeds = exp.env, exp.env_params, exp.run.seeds
-    if not 0 <= seed_index < seeds:
-        raise UsageError(f"seed index must be in [0, {seeds}), got {seed_index}")
-    learner = exp.learner()
-    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
-    folder = RunFolder(run_dir)
-    abstract = jax.eval_shape(jax.vmap(learner.init), keys)
-    step, state, _ = folder.restore_checkpoint(folder.checkpoint_manager(), abstract)
-    if state is None:
-        raise UsageError(f"{run_dir} has no checkpoint yet")
-    carry, act = learner.greedy(jax.tree_util.tree_map(lambda x: x[seed_index], state))
+    run = load_trained(run_dir)
+    carry, act = run.learner.greedy(run.seed_state(seed_index))
     from envs.formation_render import render_episode
 
-    out = out or run_dir / f"episode-update{step}-seed{seed_index}.gif"
-    rewards = render_episode(
-        env, env_params, lambda c, k, obs: act(c, obs), jax.random.PRNGKey(episode_seed), out, policy_carry=carry
-    )
-    print(f"update {step}, seed {seed_index}: episode return {rewards.mean(axis=1).sum():.2f} -> {out}")
+    out = out or run_dir / f"episode-update{run.update}-seed{seed_index}.gif"
+    rewards = render_episode(run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs),
+                             jax.random.PRNGKey(episode_seed), out, policy_carry=carry)
+    print(f"update {run.update}, seed {seed_index}: episode return {rewards.mean(axis=1).sum():.2f} -> {out}")
     return out
 
 

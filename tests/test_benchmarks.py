@@ -202,6 +202,9 @@ def test_profile_parts_from_scope_names():
     assert part(prefix + "rollout/while/body/closed_call/Actor/Torso_0/dot_general") == "rollout"
     assert part(prefix + "while/body/closed_call/loss/jvp(Actor)/Torso_0/mul") == "loss: actor forward"
     assert part(prefix + "while/body/closed_call/loss/transpose(jvp(Critic))/select_n") == "loss: critic backward"
+    assert part(prefix + "while/body/loss/jvp(RecurrentQ)/dot_general") == "loss: agent Q forward"
+    assert part(prefix + "while/body/loss/transpose(jvp(ActionCritic))/add") == "loss: Q critic backward"
+    assert part(prefix + "while/body/cond/branch_1_fun/while/body/sample/gather") == "sample"
     assert part(prefix + "while/body/closed_call/jvp(loss)/jvp(jit(log_softmax))/exp") == "loss: augment, ratio, consistency forward"
     assert part(prefix + "while/body/closed_call/optimizer/add") == "optimizer"
     assert part(prefix + "add").startswith("other")

@@ -19,7 +19,8 @@ class Learner(NamedTuple):
     vmap over seeds a ``lax.cond`` on the state's own batched counter becomes a select that runs
     both branches (the adaptive remeasurement every update instead of every tenth). ``greedy(state)
     -> (carry, act)`` is the trained policy without exploration for one env, from a single
-    seed's state: ``act(carry, obs[N, d]) -> (carry, env actions)``.
+    seed's state: ``act(carry, obs[N, d]) -> (carry, env actions)``; ``explore`` (below) is the
+    same with exploration.
     """
 
     init: Callable
@@ -34,6 +35,10 @@ class Learner(NamedTuple):
     # ``params(state)``: the trained parameters of a state, checked for NaN and inf after every
     # update (``pse_jax.train.first_fault``); ``None``: not checked
     params: Callable | None = None
+    # ``explore(state) -> (carry, act)``: the policy as it acts in training, for one env, from a
+    # single seed's state: ``act(carry, key, obs[N, d]) -> (carry, env actions)`` (sampled from
+    # the policy, QMIX's final epsilon, MADDPG's exploration noise); ``None``: not available
+    explore: Callable | None = None
 
 
 def scan_updates(learner: Learner, num_updates: int) -> Callable:

@@ -154,17 +154,20 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
             "critic": model.critic.init(k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))),
         }
 
+    def sample(params, key, obs):
+        out = actor_out(model, params["actor"], obs)
+        if discrete:
+            return jax.random.categorical(key, out).astype(jnp.int32)
+        return jnp.clip(jnp.tanh(out) + cfg.explore_std * jax.random.normal(key, out.shape), -1.0, 1.0)
+
     def policy(params, progress):
         def act(carry, key, obs, starts):
-            out = actor_out(model, params["actor"], obs)
-            if discrete:
-                action = jax.random.categorical(key, out).astype(jnp.int32)
-            else:
-                noise = cfg.explore_std * jax.random.normal(key, out.shape)
-                action = jnp.clip(jnp.tanh(out) + noise, -1.0, 1.0)
-            return carry, action, {}
+            return carry, sample(params, key, obs), {}
 
         return act
+
+    def explore(params):
+        return jnp.zeros(()), lambda carry, key, obs: (carry, sample(params, key, obs))
 
     part = lambda name: optax.chain(  # noqa: E731
         optax.clip_by_global_norm(cfg.max_grad_norm),
@@ -186,6 +189,7 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
         init_params=init_params,
         init_carry=lambda: jnp.zeros(()),
         greedy=greedy,
+        explore=explore,
         policy=policy,
         loss=functools.partial(maddpg_loss, model=model, cfg=cfg),
         seq_len=1,

@@ -409,6 +409,16 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
         return actor.initial_hidden((n,)), act
 
+    def explore(ls: LearnerState):
+        """The trained policy as it acts in training (sampled) for one env, from a single seed's state."""
+        params = ls.train.params
+
+        def act(hidden, key, obs):
+            hidden, out = actor.apply(params["actor"], hidden, obs[None], jnp.zeros((1, n), bool))
+            return hidden, dist.env_action(dist.sample(key, out[0], params.get("log_std")))
+
+        return actor.initial_hidden((n,)), act
+
     rows = G * n * L * (T // L * E // cfg.num_minibatches)
     return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy, batch_rows=rows,
-                   params=lambda ls: ls.train.params)
+                   params=lambda ls: ls.train.params, explore=explore)

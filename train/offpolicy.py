@@ -67,7 +67,8 @@ class Algorithm(NamedTuple):
     ``Transition.element`` (``sample_weights``); ``seq_len``: sampled sequence length;
     ``discrete``: actions stored as integers; ``greedy(params) -> (carry, act)``: the policy
     without exploration for one env, ``act(carry, obs[N, d]) -> (carry, env actions)``;
-    ``optimizer``: optional ``optax`` transformation (default: clipped Adam with ``cfg.lr``).
+    ``explore(params) -> (carry, act)``: the same as it explores at the end of training,
+    ``act(carry, key, obs[N, d])``; ``optimizer``: optional ``optax`` transformation (default: clipped Adam with ``cfg.lr``).
     """
 
     init_params: Callable
@@ -77,6 +78,7 @@ class Algorithm(NamedTuple):
     seq_len: int
     discrete: bool
     greedy: Callable
+    explore: Callable
     optimizer: Any = None
 
 
@@ -158,13 +160,16 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     def gradient_step(carry, key, weight, share):
         params, target, opt_state, steps, buffer_state = carry
         k_sample, k_loss = jax.random.split(key)
-        batch = buffer.sample(buffer_state, k_sample).experience
-        grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight, share)
-        stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        steps = steps + 1
-        target = target_update(cfg, params, target, steps)
+        with jax.named_scope("sample"):
+            batch = buffer.sample(buffer_state, k_sample).experience
+        with jax.named_scope("loss"):
+            grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight, share)
+        with jax.named_scope("optimizer"):
+            stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            steps = steps + 1
+            target = target_update(cfg, params, target, steps)
         return (params, target, opt_state, steps, buffer_state), stats
 
     def update(ls: OffPolicyState, step=None):
@@ -173,20 +178,23 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         of selects that compute both sides."""
         done = ls.update if step is None else step
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
-        envs, carry, key, steps = rollout(
-            wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T,
-            keep_states=pcfg.adaptive,
-        )
-        buffer_state = replay.add_rollout(
-            buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
-        )
+        with jax.named_scope("rollout"):
+            envs, carry, key, steps = rollout(
+                wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T,
+                keep_states=pcfg.adaptive,
+            )
+        with jax.named_scope("replay"):
+            buffer_state = replay.add_rollout(
+                buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
+            )
         trust, breaking = ls.trust, ls.breaking
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(key)
-            trust, breaking = adaptive.remeasure(
-                env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
-                steps.env_state, steps.action,
-            )
+            with jax.named_scope("adaptive"):
+                trust, breaking = adaptive.remeasure(
+                    env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
+                    steps.env_state, steps.action,
+                )
         weight, share = pcfg.element_weights(progress, trust)
         if pcfg.mode != "pse":
             weight = jnp.zeros_like(weight)
@@ -219,4 +227,4 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         return ls, metrics
 
     return Learner(init=init, update=update, cfg=cfg, env=env, greedy=lambda ls: alg.greedy(ls.params),
-                   params=lambda ls: ls.params)
+                   params=lambda ls: ls.params, explore=lambda ls: alg.explore(ls.params))

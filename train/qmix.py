@@ -182,10 +182,23 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
         return h0(n), act
 
+    def explore(params):
+        eps = epsilon(cfg, 1.0)
+
+        def act(hidden, key, obs):
+            hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
+            k_explore, k_random = jax.random.split(key)
+            a = jnp.argmax(q[0], -1)
+            a = jnp.where(jax.random.uniform(k_explore, a.shape) < eps, env.action_space.sample(k_random, a.shape), a)
+            return hs[0], env.continuous(a) if isinstance(env, Discretised) else a
+
+        return h0(n), act
+
     return Algorithm(
         init_params=init_params,
         init_carry=lambda: h0(E * n),
         greedy=greedy,
+        explore=explore,
         policy=policy,
         loss=functools.partial(qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act), cfg=cfg),
         seq_len=cfg.seq_len,

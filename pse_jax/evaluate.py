@@ -1,0 +1,163 @@
+"""``python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true] [env.noise=5 ...]``: a trained
+policy on fresh episodes.
+
+Restores every seed's policy from the run's latest good checkpoint and runs ``episodes``
+episodes per seed, all seeds and episodes in one jitted, vmapped call: ``episodes`` envs per
+seed, each counted for its first episode only (every env finishes one within the time limit).
+``greedy=true`` (the default) acts without exploration (``Learner.greedy``: the most likely
+action, the Gaussian mean, QMIX's argmax); ``greedy=false`` samples as in training
+(``Learner.explore``: the policy's distribution, QMIX's final epsilon, MADDPG's exploration
+noise). ``env.<field>=<value>`` evaluates under other env parameters than the run trained with
+(robustness: trained at noise 0, evaluated at noise 5), as long as the networks can read the
+env (same agents, observation, state and actions).
+
+Prints per seed and over seeds (mean and 95 % t-interval, ``pse_jax.intervals``) the episode
+return, length and the task's metrics, and writes them to ``RUN/eval/<name>.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from pse_jax.experiment import UsageError
+
+OPTIONS = {"episodes": 1000, "greedy": True, "seed": 0}  # the defaults; env.<field>= overrides besides
+USAGE = "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] [env.<field>=<value> ...]"
+
+
+def parse(argv: list[str]) -> tuple[Path, dict, list[str]]:
+    """``(run folder, options, env overrides)`` from the command line; ``UsageError`` for bad input."""
+    if not argv or argv[0].startswith("-") or "=" in argv[0]:
+        raise UsageError(f"the first argument is the run folder ({USAGE})")
+    options, env = dict(OPTIONS), []
+    for arg in argv[1:]:
+        key, eq, value = arg.partition("=")
+        if not eq:
+            raise UsageError(f"{arg!r} is not key=value ({USAGE})")
+        if key.startswith("env."):
+            env.append(arg)
+        elif key == "greedy":
+            if value.lower() not in ("true", "false"):
+                raise UsageError(f"greedy must be true or false, got {value!r}")
+            options["greedy"] = value.lower() == "true"
+        elif key in ("episodes", "seed"):
+            try:
+                options[key] = int(value)
+            except ValueError:
+                raise UsageError(f"{key} must be a whole number, got {value!r}") from None
+            if key == "episodes" and options[key] < 1:
+                raise UsageError(f"episodes must be >= 1, got {options[key]}")
+        else:
+            raise UsageError(f"unknown option {key!r}: choose from {', '.join(OPTIONS)} or env.<field> ({USAGE})")
+    return Path(argv[0]), options, env
+
+
+def episode_program(learner, env, env_params, episodes: int, greedy: bool):
+    """``run(state, key) -> {metric: [episodes]}`` for one seed's learner state: ``episodes``
+    envs from their first reset to the end of their first episode (``env.max_steps`` steps, the
+    time limit), the policy vmapped over the envs."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.core import AutoReset
+    from envs.rollout import reset_envs, rollout
+
+    wrapped = AutoReset(env)
+
+    def run(state, key):
+        if greedy:
+            carry, act = learner.greedy(state)
+            step = jax.vmap(act)
+        else:
+            carry, act = learner.explore(state)
+            step = jax.vmap(act)
+        carry = jax.tree_util.tree_map(lambda c: jnp.broadcast_to(c, (episodes,) + c.shape), carry)
+
+        def policy(carry, key, obs, starts):
+            if greedy:
+                carry, action = step(carry, obs)
+            else:
+                carry, action = step(carry, jax.random.split(key, episodes), obs)
+            return carry, action, None
+
+        k_reset, k_run = jax.random.split(key)
+        envs = reset_envs(wrapped, k_reset, env_params, episodes)
+        *_, steps = rollout(wrapped, env_params, policy, envs, carry, k_run, env.max_steps)
+        done = steps.info["done"]  # [T, E]
+        first = jnp.argmax(done, axis=0)  # each env's first episode end
+        at = lambda x: jnp.take_along_axis(x, first[None], axis=0)[0]  # noqa: E731
+        ep = steps.info["episode"]
+        out = {"episode_return": at(ep.episode_return), "episode_length": at(ep.episode_length).astype(jnp.float32)}
+        out.update({k: at(v) for k, v in ep.metrics.items()})
+        out["finished"] = done.any(axis=0)
+        return out
+
+    return run
+
+
+def evaluate(run_dir: Path, episodes: int = 1000, greedy: bool = True, seed: int = 0,
+             env_overrides: list[str] = (), out=None) -> dict:
+    """Evaluate every seed of the run in ``run_dir`` (module docstring); returns what it writes."""
+    out = out or sys.stdout
+    import jax
+    import numpy as np
+
+    from pse_jax.intervals import mean_interval
+    from pse_jax.trained import env_under, load_trained
+
+    run = load_trained(run_dir)
+    if not greedy and run.learner.explore is None:
+        raise UsageError(f"greedy=false: the {run.exp.conf['alg']['name']} learner has no exploring policy to sample")
+    env, env_params, applied = env_under(run, list(env_overrides))
+    program = jax.jit(jax.vmap(episode_program(run.learner, env, env_params, episodes, greedy)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), run.seeds)
+    print(f"pse_jax evaluate: {run_dir} at update {run.update}, {run.seeds} seeds x {episodes} episodes, "
+          f"{'greedy' if greedy else 'exploring'} policy" + (f", {' '.join(applied)}" if applied else ""),
+          file=out, flush=True)
+    per_episode = jax.tree_util.tree_map(np.asarray, program(run.states, keys))
+    if not per_episode.pop("finished").all():
+        raise RuntimeError("an evaluation env did not finish its episode within the time limit")
+    per_seed = {k: v.mean(axis=1) for k, v in per_episode.items()}
+    over = {}
+    for k, v in per_seed.items():
+        mean, low, high = mean_interval(v)
+        over[k] = {"mean": mean, "ci95": [low, high]}
+    name = "-".join(["greedy" if greedy else "explore", *applied, f"episodes{episodes}", f"seed{seed}"])
+    record = {
+        "run": str(run_dir), "update": run.update, "seeds": run.seeds, "episodes_per_seed": episodes,
+        "policy": "greedy" if greedy else "explore", "env_overrides": applied, "seed": seed,
+        "per_seed": {k: v.tolist() for k, v in per_seed.items()},
+        "over_seeds": over, "interval": "95 % Student-t interval of the mean over seeds",
+    }
+    path = Path(run_dir) / "eval" / f"{name}.json"
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(path)
+    width = max(len(k) for k in over)
+    for k, v in over.items():
+        lo, hi = v["ci95"]
+        print(f"  {k:<{width}}  {v['mean']:9.3f}  [{lo:.3f}, {hi:.3f}]   per seed: "
+              + " ".join(f"{x:.3f}" for x in per_seed[k]), file=out)
+    print(f"-> {path}", file=out, flush=True)
+    return record
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        return 0
+    try:
+        run_dir, options, env = parse(argv)
+        evaluate(run_dir, options["episodes"], options["greedy"], options["seed"], env)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

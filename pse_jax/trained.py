@@ -1,0 +1,88 @@
+"""A run folder loaded back for what comes after training (``evaluate``, ``render``): its saved
+config, its learner and every seed's state from the latest good checkpoint; and the env a
+trained policy is run in, the run's own or the same env under other env parameters."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from pse_jax.experiment import Experiment, UsageError
+
+
+@dataclasses.dataclass
+class TrainedRun:
+    path: Path
+    exp: Experiment  # the run's own config, rebuilt
+    learner: Any  # train.learner.Learner
+    states: Any  # every seed's learner state, seeds the leading axis
+    update: int  # the checkpoint's update count
+
+    @property
+    def seeds(self) -> int:
+        return self.exp.run.seeds
+
+    def seed_state(self, index: int):
+        """One seed's learner state (``UsageError`` for an index the run does not have)."""
+        import jax
+
+        if not (isinstance(index, int) and 0 <= index < self.seeds):
+            raise UsageError(f"seed index must be in [0, {self.seeds}) for {self.path}, got {index}")
+        return jax.tree_util.tree_map(lambda x: x[index], self.states)
+
+
+def load_trained(run_dir: Path) -> TrainedRun:
+    """The run in ``run_dir`` at its latest good checkpoint; ``UsageError`` when it is not a run
+    folder or has no checkpoint yet."""
+    import jax
+
+    from pse_jax.experiment import build, resume_config
+    from pse_jax.runs import CONFIG_FILE, RunFolder
+    from pse_jax.train import read_saved_config
+
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG_FILE).exists():
+        raise UsageError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    exp = build(resume_config(read_saved_config(run_dir / CONFIG_FILE), []))
+    learner = exp.learner()
+    folder = RunFolder(run_dir)
+    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), exp.run.seeds)
+    if not (run_dir / "checkpoints").is_dir():
+        raise UsageError(f"{run_dir} has no checkpoint yet (no checkpoints/ folder)")
+    abstract = jax.eval_shape(jax.vmap(learner.init), keys)
+    manager = folder.checkpoint_manager()
+    try:
+        update, states, _ = folder.restore_checkpoint(manager, abstract)
+    finally:
+        manager.close()
+    if states is None:
+        raise UsageError(f"{run_dir} has no checkpoint yet")
+    return TrainedRun(path=run_dir, exp=exp, learner=learner, states=states, update=int(update))
+
+
+def env_under(run: TrainedRun, overrides: list[str]):
+    """``(env, env_params, overrides applied)``: the run's env, with ``env.*`` ``overrides``
+    (``env.noise=5``) applied to its saved config; ``UsageError`` for any other key, or for one
+    that changes what the trained networks read or write (observation, state, agents, actions)."""
+    from pse_jax.experiment import build, compose, flatten, _override_value
+
+    bad = [o for o in overrides if not o.startswith("env.") or "=" not in o or o.startswith("env.name=")]
+    if bad:
+        raise UsageError(f"only env parameters can be changed for a trained policy (env.<field>=<value>), got {bad[0]!r}")
+    if not overrides:
+        return run.exp.env, run.exp.env_params, []
+    saved = run.exp.conf
+    changed = {o.partition("=")[0] for o in overrides}
+    choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
+    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items()
+              if k.split(".")[-1] != "name" and k not in changed and not k.startswith(("pse.mode", "resume"))]
+    exp = build(compose(choices + values + list(overrides)))
+    env, trained = exp.env, run.exp.env
+    for what in ("n_agents", "obs_dim", "state_dim"):
+        if getattr(env, what) != getattr(trained, what):
+            raise UsageError(f"{' '.join(overrides)} changes the env's {what} ({getattr(trained, what)} -> "
+                             f"{getattr(env, what)}): the trained networks cannot read it")
+    if env.action_space != trained.action_space:
+        raise UsageError(f"{' '.join(overrides)} changes the env's actions: the trained networks cannot act in it")
+    return env, exp.env_params, list(overrides)

@@ -1,0 +1,116 @@
+"""``python -m pse_jax.evaluate``: every seed's trained policy on fresh episodes, each env counted
+for its first episode, under the run's env or other env parameters; bad input is one line."""
+
+import json
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.core import AutoReset
+from envs.mpe import make_cooperative_navigation, make_params
+from pse_jax.evaluate import episode_program, main as evaluate
+from pse_jax.train import main as train
+
+TINY = ["seeds=2", "total_steps=200", "alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=1", "progress=false"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "run"
+    assert train(["env=wildlife", "pse=none", f"out={out}", *TINY]) == 0
+    return out
+
+
+def test_each_env_counts_its_first_episode_with_the_env_own_return():
+    """A constant policy on cooperative navigation (no early termination, deterministic at noise
+    0): every episode lasts the time limit, and its return is the mean over agents of the rewards
+    summed from the env's own reset, replayed here step by step."""
+    env, params, E = make_cooperative_navigation(), make_params(0.0), 5
+    action = jnp.full((env.n_agents,), 2, jnp.int32)
+    learner = types.SimpleNamespace(greedy=lambda state: (jnp.zeros(()), lambda c, obs: (c, action)))
+    key = jax.random.PRNGKey(4)
+    out = jax.jit(episode_program(learner, env, params, E, greedy=True))(None, key)
+    assert bool(out["finished"].all())
+    np.testing.assert_array_equal(out["episode_length"], np.full(E, env.max_steps))
+    wrapped = AutoReset(env)
+    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(jax.random.split(key)[0], E), params)
+    state, total = state.env_state, np.zeros(E)
+    for t in range(env.max_steps):
+        _, state, reward, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(jax.random.PRNGKey(t), E), state, jnp.broadcast_to(action, (E, env.n_agents)), params)
+        total += np.asarray(reward).mean(axis=1)
+    np.testing.assert_allclose(out["episode_return"], total, rtol=1e-5, atol=1e-4)
+
+
+def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys):
+    assert evaluate([str(run), "episodes=16"]) == 0
+    record = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
+    assert record["seeds"] == 2 and record["episodes_per_seed"] == 16 and record["policy"] == "greedy"
+    for key in ("episode_return", "episode_length", "capture"):
+        per_seed, over = record["per_seed"][key], record["over_seeds"][key]
+        assert len(per_seed) == 2
+        assert over["mean"] == pytest.approx(np.mean(per_seed), rel=1e-6)
+        low, high = over["ci95"]
+        assert low <= over["mean"] <= high
+    assert all(0 <= c <= 1 for c in record["per_seed"]["capture"])
+    assert all(1 <= n <= 100 for n in record["per_seed"]["episode_length"])
+    assert "greedy-episodes16-seed0.json" in capsys.readouterr().out
+    assert evaluate([str(run), "episodes=16"]) == 0  # the same call, the same numbers
+    assert json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"] == record["per_seed"]
+
+
+def test_evaluate_under_other_env_params_and_exploring(run):
+    assert evaluate([str(run), "episodes=16", "greedy=false", "env.noise=9"]) == 0
+    record = json.loads((run / "eval" / "explore-env.noise=9-episodes16-seed0.json").read_text())
+    assert record["env_overrides"] == ["env.noise=9"] and record["policy"] == "explore"
+    if not (run / "eval" / "greedy-episodes16-seed0.json").exists():  # written by the test above
+        assert evaluate([str(run), "episodes=16"]) == 0
+    greedy = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
+    assert record["per_seed"]["episode_return"] != greedy["per_seed"]["episode_return"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["episodes=0"], "episodes must be >= 1"),
+    (["greedy=maybe"], "greedy must be true or false"),
+    (["alg.lr=1"], "unknown option 'alg.lr'"),
+    (["episodes"], "is not key=value"),
+    (["env.size=5"], "changes the env's obs_dim"),
+    (["env.noise=99"], "noise"),
+])
+def test_bad_input_is_one_line(run, args, message, capsys):
+    assert evaluate([str(run), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+
+
+def test_a_folder_without_a_checkpoint_is_one_line(run, tmp_path, capsys):
+    (tmp_path / "config.yaml").write_text((run / "config.yaml").read_text())
+    assert evaluate([str(tmp_path)]) == 2
+    assert evaluate([str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "has no checkpoint yet" in err[0] and "is not a run folder" in err[1], err
+    assert not (tmp_path / "eval").exists()
+
+
+@pytest.mark.slow  # three more learners to compile; MAPPO's discrete policy is evaluated above
+@pytest.mark.parametrize("overrides", [
+    ["env=wildlife", "alg=qmix"],
+    ["env=cooperative_navigation", "env.actions=continuous", "alg=maddpg"],
+    ["env=cooperative_navigation", "env.actions=continuous"],
+])
+def test_every_learner_has_a_greedy_and_an_exploring_policy(overrides):
+    """QMIX (epsilon), MADDPG's Gaussian exploration and MAPPO's Gaussian policy: both policies
+    finish every episode, and exploring differs from greedy."""
+    from pse_jax.experiment import build, compose
+
+    exp = build(compose(overrides))
+    learner = exp.learner()
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
+    out = {g: jax.jit(episode_program(learner, exp.env, exp.env_params, 8, g))(state, jax.random.PRNGKey(1))
+           for g in (True, False)}
+    for g in out.values():
+        assert bool(g["finished"].all()) and np.isfinite(np.asarray(g["episode_return"])).all()
+    assert not np.allclose(out[True]["episode_return"], out[False]["episode_return"])
