@@ -1,5 +1,7 @@
-"""``python -m pse_jax.evaluate``: every seed's trained policy on fresh episodes, each env counted
-for its first episode, under the run's env or other env parameters; bad input is one line."""
+"""After training: ``python -m pse_jax.evaluate`` (every seed's trained policy on fresh episodes,
+each env counted for its first episode, under the run's env or other env parameters) and
+``python -m pse_jax.render`` (a GIF, two runs side by side, a strip of frames); bad input is one
+line."""
 
 import json
 import types
@@ -114,3 +116,82 @@ def test_every_learner_has_a_greedy_and_an_exploring_policy(overrides):
     for g in out.values():
         assert bool(g["finished"].all()) and np.isfinite(np.asarray(g["episode_return"])).all()
     assert not np.allclose(out[True]["episode_return"], out[False]["episode_return"])
+
+
+# ----------------------------------------------------------------------------------------------
+# render
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("task", ["wildlife", "cooperative_navigation", "predator_prey"])
+def test_every_drawn_task_draws_its_state(task, tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs import core
+    from pse_jax.drawing import draw_state
+
+    env = core.make(task)
+    _, state = env.reset(jax.random.PRNGKey(0), env.default_params())
+    fig, ax = plt.subplots()
+    draw_state(ax, task, env, jax.tree_util.tree_map(np.asarray, state))
+    assert len(ax.patches) >= env.n_agents  # a disc per agent, at least
+    fig.savefig(tmp_path / "state.png")
+    plt.close(fig)
+
+
+def test_render_draws_a_gif_of_the_whole_episode_and_a_strip(run, tmp_path, capsys):
+    from PIL import Image
+
+    from pse_jax.render import main as render
+
+    assert render([str(run), "--out", str(tmp_path / "ep.gif")]) == 0
+    steps = int(capsys.readouterr().out.split(" steps,")[0].rsplit(" ", 1)[-1])
+    with Image.open(tmp_path / "ep.gif") as gif:
+        assert gif.n_frames == steps + 1  # the start, then every step to the episode's end
+    assert render([str(run), "--frames", "4", "--out", str(tmp_path / "strip.png")]) == 0
+    with Image.open(tmp_path / "strip.png") as strip:
+        assert strip.width > 3 * strip.height  # four frames in a row
+
+
+def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys):
+    """The run beside itself: the same start and policy give the same episode in both panels;
+    another episode seed starts elsewhere."""
+    import shutil
+
+    import yaml
+
+    from pse_jax.drawing import episode, first_frame_equal
+    from pse_jax.render import main as render
+    from pse_jax.trained import load_trained
+
+    assert render([str(run), "--compare", str(run), "--seed-index", "1", "--out", str(tmp_path / "c.gif")]) == 0
+    left, right = [ln for ln in capsys.readouterr().out.splitlines() if "update " in ln]
+    assert left == right
+    trained = load_trained(run)
+    carry, act = trained.learner.greedy(trained.seed_state(1))
+    env, params = trained.exp.env, trained.exp.env_params
+    starts = [episode(env, params, act, carry, jax.random.PRNGKey(s)) for s in (0, 4)]
+    assert not first_frame_equal(*starts)
+    other = tmp_path / "other"
+    shutil.copytree(run, other)
+    conf = yaml.safe_load((other / "config.yaml").read_text())
+    conf["env"]["noise"] = 3
+    (other / "config.yaml").write_text(yaml.safe_dump(conf))
+    assert render([str(run), "--compare", str(other)]) == 2
+    assert "needs a run of the same env config" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--frames", "0"], "--frames must be >= 1"),
+    (["--seed-index", "5"], "seed index must be in [0, 2)"),
+    (["--out", "/nonexistent/x.gif"], "is not a folder"),
+])
+def test_render_bad_input_is_one_line(run, args, message, capsys):
+    from pse_jax.render import main as render
+
+    assert render([str(run), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
