@@ -30,7 +30,7 @@ import numpy as np
 from flax import linen as nn
 
 from pse_jax.equivariant import EquivariantDense, Rep, regular, rep, trivial
-from pse_jax.nets import ACTIVATIONS, LN_EPSILON, LayerNorm, orthogonal_dense
+from pse_jax.nets import ACTIVATIONS, LN_EPSILON, DenseParams, LayerNorm, orthogonal_dense
 from pse_jax.symmetry import Group, Invariant, Vec2
 
 
@@ -56,19 +56,6 @@ def graph_error(env) -> str | None:
     return None
 
 
-class DenseWeights(nn.Module):
-    """The kernel ``[fan_in, features]`` and bias of an ``orthogonal_dense`` layer, with its
-    parameter names, shapes and initialisation, returned instead of applied."""
-
-    features: int
-    gain: float
-
-    @nn.compact
-    def __call__(self, fan_in: int):
-        kernel = self.param("kernel", nn.initializers.orthogonal(self.gain), (fan_in, self.features), jnp.float32)
-        return kernel, self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
-
-
 def message_sum(first, second, h, edges, act):
     """``sum_j second(act(first([h_i, h_j, e_ij])))`` over each node's ``N - 1`` senders, as
     ``h [..., N, w]`` and ``edges [..., N, N - 1, e]`` give them, for ``first = (W [2w + e, w'],
@@ -88,7 +75,7 @@ class MPN(nn.Module):
     MLP on the (layer-normalised with ``feature_norm``) view, the messages and updates are
     two-layer MLPs of width ``hidden[-1]``, the head is linear with gain ``head_gain``. Layers
     are named as ``nn.Dense`` names them in order (``Dense_0``, ...), the message layers
-    included, which ``message_sum`` applies in parts."""
+    included, whose parameters (``nets.DenseParams``) ``message_sum`` applies in parts."""
 
     n_agents: int
     out: int
@@ -113,8 +100,9 @@ class MPN(nn.Module):
         for features in self.hidden:
             h = act(dense(features)(h))
         for _ in range(self.rounds):
-            first = DenseWeights(width, gain, name=next(names))(2 * width + edges.shape[-1])
-            m = message_sum(first, DenseWeights(width, gain, name=next(names))(width), h, edges, act)
+            orth = nn.initializers.orthogonal(gain)
+            first = DenseParams(width, True, orth, name=next(names))(2 * width + edges.shape[-1])
+            m = message_sum(first, DenseParams(width, True, orth, name=next(names))(width), h, edges, act)
             h = h + dense(width)(act(dense(width)(jnp.concatenate([h, m], axis=-1))))
         return dense(self.out, self.head_gain)(act(h))
 

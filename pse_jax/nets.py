@@ -102,10 +102,10 @@ def _torso_params(hidden: Sequence[int], feature_norm: bool, features: int):
     norm = _NormParams(name="LayerNorm_0")(features) if feature_norm else None
     widths = (features,) + tuple(hidden)
     gain = nn.initializers.orthogonal(np.sqrt(2))
-    return norm, [_Affine(h, True, gain, name=f"Dense_{j}")(widths[j]) for j, h in enumerate(hidden)]
+    return norm, [DenseParams(h, True, gain, name=f"Dense_{j}")(widths[j]) for j, h in enumerate(hidden)]
 
 
-class _Affine(nn.Module):
+class DenseParams(nn.Module):
     """The kernel (and bias) of an ``nn.Dense`` of the same name, created as it creates them
     (same shapes, initialisers and PRNG streams) but returned rather than applied."""
 
@@ -130,8 +130,8 @@ class _GRUWeights(nn.Module):
     def __call__(self, in_features: int):
         h = self.features
         lecun, orth = nn.initializers.lecun_normal(), nn.initializers.orthogonal()
-        inp = [_Affine(h, True, lecun, name=g)(in_features) for g in ("ir", "iz", "in")]
-        rec = [_Affine(h, g == "hn", orth, name=g)(h) for g in ("hr", "hz", "hn")]
+        inp = [DenseParams(h, True, lecun, name=g)(in_features) for g in ("ir", "iz", "in")]
+        rec = [DenseParams(h, g == "hn", orth, name=g)(h) for g in ("hr", "hz", "hn")]
         w_i = jnp.concatenate([k for k, _ in inp], axis=1)
         b_i = jnp.concatenate([b for _, b in inp])
         w_h = jnp.concatenate([k for k, _ in rec], axis=1)
@@ -293,7 +293,7 @@ class Critic(nn.Module):
         n = self.n_agents
         norm, layers = _CriticTorso(self.hidden, self.feature_norm, name="Torso_0")(global_state.shape[-1] + n)
         width = self.hidden[-1] if self.hidden else global_state.shape[-1] + n
-        affines = layers + [_Affine(1, True, nn.initializers.orthogonal(1.0), name="Dense_0")(width)]
+        affines = layers + [DenseParams(1, True, nn.initializers.orthogonal(1.0), name="Dense_0")(width)]
         x = agent_first_layer(global_state, n, *affines[0], norm)
         for kernel, bias in affines[1:]:
             x = ACTIVATIONS[self.activation](x) @ kernel + bias
