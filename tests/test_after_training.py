@@ -195,3 +195,72 @@ def test_render_bad_input_is_one_line(run, args, message, capsys):
     assert render([str(run), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+# ----------------------------------------------------------------------------------------------
+# export
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_exported_equals_greedy(trained, state, folder, steps=3, batch=5):
+    """The jax.export artifact and the numpy forward pass act as ``learner.greedy`` does, on a
+    batch of observations, over a few steps (a recurrent state carried through)."""
+    import importlib.util
+
+    from jax import export
+
+    spec = json.loads((folder / "policy.json").read_text())
+    policy = export.deserialize(bytearray((folder / "policy.jax").read_bytes()))
+    module = importlib.util.spec_from_file_location("forward", folder / "forward.py")
+    forward = importlib.util.module_from_spec(module)
+    module.loader.exec_module(forward)
+    numpy_policy = forward.Policy(folder)
+    carry0, act = trained.learner.greedy(state)
+    greedy = jax.jit(jax.vmap(act))
+    env = trained.exp.env
+    c_ref = jnp.broadcast_to(carry0, (batch,) + carry0.shape)
+    c_jax = np.zeros([batch] + spec["carry"]["shape"][1:], spec["carry"]["dtype"])
+    c_np = numpy_policy.initial_carry(batch)
+    for t in range(steps):
+        obs = jax.random.normal(jax.random.PRNGKey(t), (batch, env.n_agents, env.obs_dim))
+        c_ref, a_ref = greedy(c_ref, obs)
+        c_jax, a_jax = policy.call(c_jax, np.asarray(obs))
+        c_np, a_np = numpy_policy(c_np, np.asarray(obs))
+        np.testing.assert_array_equal(np.asarray(a_jax), np.asarray(a_ref))
+        if np.issubdtype(np.asarray(a_ref).dtype, np.integer):
+            np.testing.assert_array_equal(a_np, np.asarray(a_ref))
+        else:
+            np.testing.assert_allclose(a_np, np.asarray(a_ref), rtol=1e-4, atol=1e-5)
+
+
+def test_export_of_a_run_acts_as_its_greedy_policy(run, tmp_path, capsys):
+    from pse_jax.export import main as export_main
+    from pse_jax.trained import load_trained
+
+    out = tmp_path / "policy"
+    assert export_main([str(run), "--out", str(out), "--seed-index", "1"]) == 0
+    assert {p.name for p in out.iterdir()} == {"policy.jax", "policy.json", "weights.npz", "forward.py"}
+    trained = load_trained(run)
+    _check_exported_equals_greedy(trained, trained.seed_state(1), out)
+    assert export_main([str(run), "--out", str(out)]) == 2  # not an empty folder
+    assert export_main([str(run), "--out", str(tmp_path / "p2"), "--seed-index", "7"]) == 2
+    assert not (tmp_path / "p2").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "is not an empty folder" in err[0] and "seed index must be in [0, 2)" in err[1], err
+
+
+@pytest.mark.parametrize("overrides", [
+    ["env=wildlife", "pse=none", "alg.recurrent=true", "alg.gru_features=16"],  # the GRU
+    ["env=cooperative_navigation", "pse=none", "env.actions=continuous"],  # the Gaussian policy's mean
+])
+def test_exported_gru_and_gaussian_policies_act_as_greedy(overrides, tmp_path):
+    from pse_jax.experiment import build, compose
+    from pse_jax.export import write_export
+    from pse_jax.trained import TrainedRun
+
+    exp = build(compose(overrides + ["seeds=1"]))
+    learner = exp.learner()
+    states = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), 1))
+    trained = TrainedRun(path=tmp_path, exp=exp, learner=learner, states=states, update=0)
+    write_export(trained, 0, tmp_path / "policy")
+    _check_exported_equals_greedy(trained, trained.seed_state(0), tmp_path / "policy")
