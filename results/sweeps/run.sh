@@ -22,17 +22,20 @@ declare -A SWEEP=(
   # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
   [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
   # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
-  # (MPN-PSE costs ~4x the MPN: its levels are two sweeps, each short enough for one sitting)
+  # (MPN-PSE costs ~4x the MPN, ~35 min per level on 2 cores: one sweep per level)
   [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none"
-  [figure3-mpn-pse-low]="env=wildlife env.obs=egocentric env.noise=0,2 alg.network=mpn pse=pse"
-  [figure3-mpn-pse-high]="env=wildlife env.obs=egocentric env.noise=4,6,8 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-0]="env=wildlife env.obs=egocentric env.noise=0 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-2]="env=wildlife env.obs=egocentric env.noise=2 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-4]="env=wildlife env.obs=egocentric env.noise=4 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-6]="env=wildlife env.obs=egocentric env.noise=6 alg.network=mpn pse=pse"
+  [figure3-mpn-pse-8]="env=wildlife env.obs=egocentric env.noise=8 alg.network=mpn pse=pse"
   [figure3-eqmpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=eqmpn pse=none"
   [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife-maddpg
-  offpolicy-navigation-maddpg offpolicy-wildlife-qmix offpolicy-navigation-qmix figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-low
-  figure3-mpn-pse-high"}
+  offpolicy-navigation-maddpg offpolicy-wildlife-qmix offpolicy-navigation-qmix figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
+  figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -54,7 +57,8 @@ for name in $sweeps; do
 done
 
 # Figure 3 in one table and figure: the four kept sweeps' cells, differences to the plain MPN
-figure3="figure3-mpn figure3-mpn-pse-low figure3-mpn-pse-high figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
+figure3="figure3-mpn figure3-mpn-pse-0 figure3-mpn-pse-2 figure3-mpn-pse-4 figure3-mpn-pse-6 figure3-mpn-pse-8
+  figure3-eqmpn figure3-5x5-mpn figure3-5x5-eqmpn"
 ready=1
 for name in $figure3; do [ -f "results/sweeps/$name/table.md" ] || ready=0; done
 if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
