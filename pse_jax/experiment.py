@@ -31,7 +31,7 @@ PSE_MODES = {  # the pse group: what each mode sets on top of PSEConfig's defaul
     "da": {"mode": "da", "weight": 0.0, "value_weight": 0.0},
     "pse": {"mode": "pse"},
 }
-RESUMABLE = ("total_steps", "progress", "checkpoint_every")  # what may change when a run is resumed
+RESUMABLE = ("total_steps", "progress", "checkpoint_every", "logger")  # what may change when a run is resumed
 
 
 class UsageError(Exception):
@@ -52,6 +52,7 @@ class RunConfig:
     progress: bool = True  # show a progress bar
     compile_cache: bool = False  # persistent XLA cache in ~/.cache/pse_jax (faster second start)
     vmap_runs: Optional[int] = None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
+    logger: str = "csv"  # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/ (pse_jax.tensorboard)
 
     def __post_init__(self):
         t = self.total_steps
@@ -65,6 +66,12 @@ class RunConfig:
             raise ConfigError(f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}")
         if self.checkpoint_every < 0:
             raise ConfigError(f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}")
+        from pse_jax.tensorboard import LOGGERS, check_available
+
+        if self.logger not in LOGGERS:
+            raise ConfigError(f"logger must be one of {', '.join(LOGGERS)}, got {self.logger!r}")
+        if self.logger == "tensorboard":
+            check_available()
 
 
 @dataclasses.dataclass(frozen=True)

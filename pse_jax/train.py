@@ -186,6 +186,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     from envs.rollout import random_policy_metrics
     from pse_jax.runs import CONFIG_FILE, CURVES_FILE, SUMMARY_FILE, RunFolder, final_stats, plot_curves
     from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
+    from pse_jax.tensorboard import EventLog
 
     exp = cells[0].exp
     env, alg_cfg = exp.env, exp.alg
@@ -292,6 +293,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
 
     saved, last_save = start_update, time.time()
     stop = _GracefulStop()
+    events = [EventLog(f.path) for f in folders] if exp.run.logger == "tensorboard" else None
     try:
         while int(np.asarray(state.update)[0]) < total_updates:
             if stop.requested:
@@ -305,6 +307,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             for c, folder in enumerate(folders):
                 rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk)
                 folder.append_metrics(rows)
+                if events is not None:
+                    events[c].write(rows)
                 latest += rows[-seeds:]
             fault = first_fault(metrics, env.metric_names)
             if fault is not None:  # keep the state before this chunk, the last one known good
@@ -333,6 +337,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
         stop.restore()
         if own_bar:
             bar.close()
+        for log in events or ():
+            log.close()
 
     summaries = []
     for cell, folder, rand in zip(cells, folders, random_metrics):

@@ -22,7 +22,7 @@ TINY = ["seeds=2", "total_steps=200", "alg.num_envs=4", "alg.rollout_len=25", "a
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval") / "run"
-    assert train(["env=wildlife", "pse=none", f"out={out}", *TINY]) == 0
+    assert train(["env=wildlife", "pse=none", "logger=tensorboard", f"out={out}", *TINY]) == 0
     return out
 
 
@@ -264,3 +264,43 @@ def test_exported_gru_and_gaussian_policies_act_as_greedy(overrides, tmp_path):
     trained = TrainedRun(path=tmp_path, exp=exp, learner=learner, states=states, update=0)
     write_export(trained, 0, tmp_path / "policy")
     _check_exported_equals_greedy(trained, trained.seed_state(0), tmp_path / "policy")
+
+
+# ----------------------------------------------------------------------------------------------
+# logger=tensorboard
+# ----------------------------------------------------------------------------------------------
+
+
+def _scalars(event_dir):
+    """``{tag: [(step, value)]}`` of the event files in ``event_dir`` (TFRecord framing: length,
+    its CRC, the serialized Event, its CRC)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out = {}
+    for path in sorted(event_dir.iterdir()):
+        data, i = path.read_bytes(), 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            for v in event.summary.value:
+                out.setdefault(v.tag, []).append((event.step, v.simple_value))
+    return out
+
+
+def test_tensorboard_events_hold_the_csv_columns_per_seed(run):
+    """The shared run trained with ``logger=tensorboard``."""
+    import csv
+
+    out = run
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    for seed in (0, 1):
+        scalars = _scalars(out / "tensorboard" / f"seed{seed}")
+        mine = [r for r in rows if int(r["seed"]) == seed]
+        assert set(scalars) == {k for k in mine[0] if k not in ("seed", "update", "env_steps")}
+        for name, points in scalars.items():
+            expected = [(int(r["env_steps"]), float(r[name])) for r in mine if np.isfinite(float(r[name]))]
+            assert [s for s, _ in points] == [s for s, _ in expected], name
+            np.testing.assert_allclose([v for _, v in points], [v for _, v in expected], rtol=1e-6, err_msg=name)
