@@ -249,7 +249,6 @@ def test_export_of_a_run_acts_as_its_greedy_policy(run, tmp_path, capsys):
     assert len(err) == 2 and "is not an empty folder" in err[0] and "seed index must be in [0, 2)" in err[1], err
 
 
-@pytest.mark.slow  # two more learners to compile; the MLP's export is checked in the default run
 @pytest.mark.parametrize("overrides", [
     ["env=wildlife", "pse=none", "alg.recurrent=true", "alg.gru_features=16"],  # the GRU
     ["env=cooperative_navigation", "pse=none", "env.actions=continuous"],  # the Gaussian policy's mean
