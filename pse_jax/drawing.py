@@ -4,7 +4,8 @@ of two policies on the same seeded episode, or a strip of still frames.
 
 The wildlife torus is a grid with the drones (numbered discs) and the poacher (a red star);
 the MPE arena shows the agents (numbered discs of their radius), cooperative navigation's
-landmarks (crosses) and predator-prey's prey (red) and obstacles (grey). Formation change has
+landmarks (crosses) and predator-prey's prey (red) and obstacles (grey). The poacher and the
+prey are drawn above the agents that reach them. Formation change has
 its own drawing with the terrain (``envs.formation_render``).
 """
 
@@ -64,7 +65,7 @@ def draw_state(ax, task: str, env, state) -> None:
         n = env.size
         for k in range(n + 1):
             ax.axhline(k - 0.5, color="0.85", lw=0.8), ax.axvline(k - 0.5, color="0.85", lw=0.8)
-        ax.plot(*state.poacher[::-1], marker="*", ms=16, color="tab:red", zorder=3)
+        ax.plot(*state.poacher[::-1], marker="*", ms=16, color="tab:red", mec="k", zorder=6)  # above the drones
         for i, (r, c) in enumerate(np.asarray(state.agents)):
             ax.add_patch(Circle((c, r), 0.35, color=colours[i], zorder=4))
             ax.text(c, r, str(i), ha="center", va="center", color="white", fontsize=8, zorder=5)
@@ -78,7 +79,7 @@ def draw_state(ax, task: str, env, state) -> None:
         else:
             for o in np.asarray(state.obstacles):
                 ax.add_patch(Circle(o, env.obstacle_radius, color="0.6"))
-            ax.add_patch(Circle(np.asarray(state.prey), env.prey_radius, color="tab:red"))
+            ax.add_patch(Circle(np.asarray(state.prey), env.prey_radius, fc=(0.84, 0.15, 0.16, 0.55), ec="k", zorder=6))
         for i, p in enumerate(np.asarray(state.agents)):
             ax.add_patch(Circle(p, env.agent_radius, color=colours[i], zorder=4))
             ax.text(*p, str(i), ha="center", va="center", color="white", fontsize=7, zorder=5)
