@@ -64,6 +64,7 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys):
     assert json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"] == record["per_seed"]
 
 
+@pytest.mark.slow  # another compile of the evaluation; the default run checks the greedy one
 def test_evaluate_under_other_env_params_and_exploring(run):
     assert evaluate([str(run), "episodes=16", "greedy=false", "env.noise=9"]) == 0
     record = json.loads((run / "eval" / "explore-env.noise=9-episodes16-seed0.json").read_text())
@@ -156,6 +157,7 @@ def test_render_draws_a_gif_of_the_whole_episode_and_a_strip(run, tmp_path, caps
         assert strip.width > 3 * strip.height  # four frames in a row
 
 
+@pytest.mark.slow  # three more episode compiles; the default run draws one run
 def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys):
     """The run beside itself: the same start and policy give the same episode in both panels;
     another episode seed starts elsewhere."""
@@ -249,6 +251,7 @@ def test_export_of_a_run_acts_as_its_greedy_policy(run, tmp_path, capsys):
     assert len(err) == 2 and "is not an empty folder" in err[0] and "seed index must be in [0, 2)" in err[1], err
 
 
+@pytest.mark.slow  # two more learners to compile; the MLP's export is checked in the default run
 @pytest.mark.parametrize("overrides", [
     ["env=wildlife", "pse=none", "alg.recurrent=true", "alg.gru_features=16"],  # the GRU
     ["env=cooperative_navigation", "pse=none", "env.actions=continuous"],  # the Gaussian policy's mean
