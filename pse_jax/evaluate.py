@@ -67,12 +67,8 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
     wrapped = AutoReset(env)
 
     def run(state, key):
-        if greedy:
-            carry, act = learner.greedy(state)
-            step = jax.vmap(act)
-        else:
-            carry, act = learner.explore(state)
-            step = jax.vmap(act)
+        carry, act = (learner.greedy if greedy else learner.explore)(state)
+        step = jax.vmap(act)
         carry = jax.tree_util.tree_map(lambda c: jnp.broadcast_to(c, (episodes,) + c.shape), carry)
 
         def policy(carry, key, obs, starts):

@@ -270,13 +270,19 @@ def _one_line(e: Exception) -> str:
     return first
 
 
+def saved_overrides(saved: dict, leave_out=()) -> list[str]:
+    """The overrides that compose a run folder's saved config again: its group choices, then
+    every saved value but those of the keys in ``leave_out``."""
+    choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
+    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items()
+              if k.split(".")[-1] != "name" and k not in ("pse.mode", "resume") and k not in leave_out]
+    return choices + values
+
+
 def resume_config(saved: dict, overrides: list[str]) -> dict:
     """A run folder's saved config under new ``overrides``: composed like a new run from the saved
     choices and values, then only ``RESUMABLE`` fields may differ from what was saved."""
-    choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
-    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items() if k.split(".")[-1] != "name"]
-    values = [v for v in values if not v.startswith(("pse.mode=", "resume="))]
-    conf = compose(choices + values + [o for o in overrides if not o.startswith("resume=")])
+    conf = compose(saved_overrides(saved) + [o for o in overrides if not o.startswith("resume=")])
     before, after = flatten(saved), flatten(conf)
     for key in sorted(set(before) | set(after)):
         if key not in RESUMABLE + ("resume",) and before.get(key) != after.get(key):

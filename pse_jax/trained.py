@@ -65,19 +65,15 @@ def env_under(run: TrainedRun, overrides: list[str]):
     """``(env, env_params, overrides applied)``: the run's env, with ``env.*`` ``overrides``
     (``env.noise=5``) applied to its saved config; ``UsageError`` for any other key, or for one
     that changes what the trained networks read or write (observation, state, agents, actions)."""
-    from pse_jax.experiment import build, compose, flatten, _override_value
+    from pse_jax.experiment import build, compose, saved_overrides
 
     bad = [o for o in overrides if not o.startswith("env.") or "=" not in o or o.startswith("env.name=")]
     if bad:
         raise UsageError(f"only env parameters can be changed for a trained policy (env.<field>=<value>), got {bad[0]!r}")
     if not overrides:
         return run.exp.env, run.exp.env_params, []
-    saved = run.exp.conf
     changed = {o.partition("=")[0] for o in overrides}
-    choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
-    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items()
-              if k.split(".")[-1] != "name" and k not in changed and not k.startswith(("pse.mode", "resume"))]
-    exp = build(compose(choices + values + list(overrides)))
+    exp = build(compose(saved_overrides(run.exp.conf, leave_out=changed) + list(overrides)))
     env, trained = exp.env, run.exp.env
     for what in ("n_agents", "obs_dim", "state_dim"):
         if getattr(env, what) != getattr(trained, what):

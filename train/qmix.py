@@ -73,6 +73,13 @@ class QMIXConfig(OffPolicyConfig):
             raise ConfigError("need 0 <= eps_end <= eps_start <= 1 and 0 < eps_anneal <= 1")
 
 
+def epsilon_greedy(q, key, eps, space):
+    """``argmax q`` over the last axis, replaced by a uniformly random action with probability ``eps``."""
+    k_explore, k_random = jax.random.split(key)
+    greedy = jnp.argmax(q, axis=-1)
+    return jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, space.sample(k_random, greedy.shape), greedy)
+
+
 def epsilon(cfg: QMIXConfig, progress):
     return optax.linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_anneal)(progress)
 
@@ -166,10 +173,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         def act(hidden, key, obs, starts):
             resets = jnp.broadcast_to(starts[:, None], (E, n)).reshape(1, E * n)
             hs, q, _ = qnet.apply(params["agent"], hidden, obs.reshape(1, E * n, -1), resets)
-            k_explore, k_random = jax.random.split(key)
-            greedy = jnp.argmax(q[0], axis=-1)
-            random = env.action_space.sample(k_random, greedy.shape)
-            action = jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, random, greedy)
+            action = epsilon_greedy(q[0], key, eps, env.action_space)
             return hs[0], action.reshape(E, n).astype(jnp.int32), {"epsilon": eps}
 
         return act
@@ -187,9 +191,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
         def act(hidden, key, obs):
             hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
-            k_explore, k_random = jax.random.split(key)
-            a = jnp.argmax(q[0], -1)
-            a = jnp.where(jax.random.uniform(k_explore, a.shape) < eps, env.action_space.sample(k_random, a.shape), a)
+            a = epsilon_greedy(q[0], key, eps, env.action_space)
             return hs[0], env.continuous(a) if isinstance(env, Discretised) else a
 
         return h0(n), act
