@@ -2,15 +2,17 @@
 
 JaxMARL keeps per-agent dicts and one ``done`` flag and resets inside ``step``; here the dicts are
 stacked on a leading agent axis, the env is stepped with ``step_env`` (our ``AutoReset`` does the
-resets, keeping the final observation), and its ``done`` becomes ``truncated`` when
-``done_is_truncation`` (JaxMARL's MPE episodes end only at the time limit) and ``terminated``
-otherwise. The global state is the concatenation of every agent's observation (JaxMARL's usual
+resets, keeping the final observation), and the adapter counts the steps itself: an episode is
+truncated after ``max_steps`` (the inner env's ``max_steps``) steps. With ``done_is_truncation``
+(JaxMARL's MPE episodes end only at the time limit) the inner ``done`` is not used — JaxMARL's MPE
+raises it one step late, after ``max_steps + 1`` steps; otherwise it becomes ``terminated``. The global state is the concatenation of every agent's observation (JaxMARL's usual
 ``world_state``). Actions must be discrete and every agent must have the same observation size.
 
 The group is the identity unless the user declares one: ``obs_layout``/``state_layout`` (lists of
 ``pse_jax.symmetry`` blocks) and ``moves`` (displacement of each action) build it like any other
-env. ``transform_state`` of JaxMARL's internal state is not available (PSE's augmentation acts on
-observation and state vectors and does not need it; ``pse_jax.quantify`` does).
+env. ``transform_state`` of JaxMARL's internal state is the identity for the trivial group and
+not available for any other (PSE's augmentation acts on observation and state vectors and does
+not need it; ``pse_jax.quantify`` does).
 """
 
 from __future__ import annotations
@@ -33,6 +35,14 @@ class JaxMARLParams:
     """JaxMARL envs take no params pytree; kept for the interface (noise sweeps are not offered)."""
 
     unused: jax.Array
+
+
+@struct.dataclass
+class JaxMARLState:
+    """The inner env's state and the steps taken in this episode (the adapter's time limit)."""
+
+    inner: Any
+    t: jax.Array
 
 
 def _load(scenario: str, kwargs: dict):
@@ -105,6 +115,8 @@ class JaxMARLAdapter(Environment):
         return build_group(name, self.obs_layout(), self.state_layout(), actions, self.obs_dim, self.state_dim)
 
     def transform_state(self, state, group: Group, g):
+        if group.size == 1:
+            return state
         raise NotImplementedError("transform_state is not available for JaxMARL's internal state")
 
     def default_params(self) -> JaxMARLParams:
@@ -115,20 +127,20 @@ class JaxMARLAdapter(Environment):
         return jnp.stack([d[a].reshape(-1) for a in self._agents])
 
     def reset(self, key, params):
-        obs, state = self._inner.reset(key)
-        return self._stack(obs), state
+        obs, inner = self._inner.reset(key)
+        return self._stack(obs), JaxMARLState(inner=inner, t=jnp.zeros((), jnp.int32))
 
     def step(self, key, state, actions, params):
         act = {a: actions[i] for i, a in enumerate(self._agents)}
-        obs, state, rewards, dones, _ = self._inner.step_env(key, state, act)
-        done = dones["__all__"]
-        terminated = jnp.logical_and(done, not self.done_is_truncation)
-        truncated = jnp.logical_and(done, self.done_is_truncation)
+        obs, inner, rewards, dones, _ = self._inner.step_env(key, state.inner, act)
+        t = state.t + 1
+        terminated = jnp.logical_and(dones["__all__"], not self.done_is_truncation)
+        truncated = jnp.logical_and(t >= self.max_steps, jnp.logical_not(terminated))
         reward = jnp.stack([rewards[a] for a in self._agents]).astype(jnp.float32)
-        return self._stack(obs), state, reward, terminated, truncated, {"metrics": {}}
+        return self._stack(obs), JaxMARLState(inner=inner, t=t), reward, terminated, truncated, {"metrics": {}}
 
     def observe(self, state):
-        return self._stack(self._inner.get_obs(state))
+        return self._stack(self._inner.get_obs(state.inner))
 
     def global_state(self, state):
         return self.observe(state).reshape(-1)

@@ -34,7 +34,7 @@ def test_adapter_stacks_agents(env):
     chex.assert_shape(reward, (3,))
     assert not bool(term) and not bool(trunc)
     # the same step through JaxMARL's own dicts
-    ref_obs, _, ref_rew, _, _ = env._inner.step_env(jax.random.PRNGKey(1), state, {a: actions[i] for i, a in enumerate(env._agents)})
+    ref_obs, _, ref_rew, _, _ = env._inner.step_env(jax.random.PRNGKey(1), state.inner, {a: actions[i] for i, a in enumerate(env._agents)})
     np.testing.assert_allclose(obs2[1], ref_obs["agent_1"], rtol=1e-6)
     np.testing.assert_allclose(reward[2], ref_rew["agent_2"], rtol=1e-6)
     assert env.group().size == 1
@@ -42,6 +42,8 @@ def test_adapter_stacks_agents(env):
 
 @needs_jaxmarl
 def test_episode_ends_at_the_time_limit_as_truncation(env):
+    """After ``max_steps`` (25, the MPE limit) steps exactly: JaxMARL's own ``done`` comes a step later."""
+    assert env.max_steps == 25
     wrapped = core.AutoReset(env)
     params = env.default_params()
     _, state = wrapped.reset(jax.random.PRNGKey(0), params)
@@ -51,7 +53,7 @@ def test_episode_ends_at_the_time_limit_as_truncation(env):
         _, state, _, term, trunc, info = step(jax.random.PRNGKey(t), state, np.zeros(3, np.int32), params)
         truncs.append(bool(trunc))
         assert not bool(term)
-    assert truncs.index(True) in (env.max_steps - 1, env.max_steps)
+    assert truncs.index(True) == env.max_steps - 1 and truncs[env.max_steps] is False
 
 
 @needs_jaxmarl
