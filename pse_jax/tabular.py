@@ -18,13 +18,14 @@ With ``f = V*`` the proof closes: ``|Q*(s,a) - Q*(gs,ga)| <= eps + gamma (delta 
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.wildlife import WildlifeMonitoring, WildlifeState
+from envs.wildlife import WildlifeMonitoring, WildlifeState, make_params
 
 
 class TabularCheck(NamedTuple):
@@ -89,17 +90,38 @@ def check_proposition1(
     size: int = 5, n_agents: int = 2, noise: float = 3.0, slip: str = "drift", gamma: float = 0.9,
     group: str = "c4", tol: float = 1e-7, max_iterations: int = 2000,
 ) -> TabularCheck:
-    env = WildlifeMonitoring(size=size, n_agents=n_agents, slip=slip, noise=noise, group_name=group)
-    params = env.default_params()
+    params = make_params(noise)  # validates the level
+    gap, eps, delta, iterations = jax.device_get(
+        _compiled_check(size, n_agents, slip, group, gamma, tol, max_iterations)(params)
+    )
+    bound = (float(eps) + gamma * float(delta)) / (1.0 - gamma)
+    return TabularCheck(
+        gap=float(gap), eps=float(eps), delta=float(delta), bound=bound,
+        tightness=float(gap) / bound if bound > 0 else float("nan"), iterations=int(iterations),
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_check(size: int, n_agents: int, slip: str, group: str, gamma: float, tol: float, max_iterations: int):
+    """``params -> (gap, eps, delta, iterations)`` jitted once per instance: the noise level is an
+    argument, so every level of a check shares one compile."""
+    env = WildlifeMonitoring(size=size, n_agents=n_agents, slip=slip, group_name=group)
     G = env.group()
     states = enumerate_states(env)
     actions = joint_actions(env)
-    nxt, rew, term, probs = jax.jit(lambda: transition_table(env, params, states, actions))()
-    R = jnp.einsum("sao,o->sa", rew, probs)
-    cont = (1.0 - term.astype(jnp.float32)) * probs  # [S, A, O]
+    # index maps of every group element on states and joint actions (constants of the instance)
+    perm_states = jnp.stack([state_index(env, env.transform_state(states, G, g)) for g in range(G.size)])
+    perm_actions = jnp.stack([
+        state_index_actions(G.action_perm[g][actions], env.action_space.n) for g in range(G.size)
+    ])
+    inverse = np.asarray(G.inverse)
 
     @jax.jit
-    def value_iteration():
+    def check(params):
+        nxt, rew, term, probs = transition_table(env, params, states, actions)
+        R = jnp.einsum("sao,o->sa", rew, probs)
+        cont = (1.0 - term.astype(jnp.float32)) * probs  # [S, A, O]
+
         def body(carry):
             q, _, it = carry
             v = q.max(axis=1)
@@ -109,31 +131,19 @@ def check_proposition1(
         def cond(carry):
             return jnp.logical_and(carry[1] > tol, carry[2] < max_iterations)
 
-        return jax.lax.while_loop(cond, body, (jnp.zeros_like(R), jnp.inf, 0))
+        q, _, iterations = jax.lax.while_loop(cond, body, (jnp.zeros_like(R), jnp.asarray(jnp.inf, R.dtype), 0))
+        v = q.max(axis=1)
+        expected_next = jnp.einsum("sao,sao->sa", cont, v[nxt])  # E (1 - term) V*(s')
+        gap = eps = delta = jnp.zeros(())
+        for g in range(G.size):
+            gs, ga, inv = perm_states[g], perm_actions[g], perm_states[inverse[g]]
+            gap = jnp.maximum(gap, jnp.abs(q - q[gs][:, ga]).max())
+            eps = jnp.maximum(eps, jnp.abs(R - R[gs][:, ga]).max())
+            moved_back = jnp.einsum("sao,sao->sa", cont[gs][:, ga], v[inv[nxt[gs][:, ga]]])
+            delta = jnp.maximum(delta, jnp.abs(expected_next - moved_back).max())
+        return gap, eps, delta, iterations
 
-    q, _, iterations = value_iteration()
-    v = q.max(axis=1)
-    expected_next = jnp.einsum("sao,sao->sa", cont, v[nxt])  # E (1 - term) V*(s')
-
-    # index maps of every group element on states and joint actions
-    perm_states = jnp.stack([state_index(env, env.transform_state(states, G, g)) for g in range(G.size)])
-    perm_actions = jnp.stack([
-        state_index_actions(G.action_perm[g][actions], env.action_space.n) for g in range(G.size)
-    ])
-    gap = eps = delta = 0.0
-    for g in range(G.size):
-        gs, ga = perm_states[g], perm_actions[g]
-        inv = perm_states[int(G.inverse[g])]
-        q_g = q[gs][:, ga]
-        gap = max(gap, float(jnp.abs(q - q_g).max()))
-        eps = max(eps, float(jnp.abs(R - R[gs][:, ga]).max()))
-        moved_back = jnp.einsum("sao,sao->sa", cont[gs][:, ga], v[inv[nxt[gs][:, ga]]])
-        delta = max(delta, float(jnp.abs(expected_next - moved_back).max()))
-    bound = (eps + gamma * delta) / (1.0 - gamma)
-    return TabularCheck(
-        gap=gap, eps=eps, delta=delta, bound=bound,
-        tightness=gap / bound if bound > 0 else float("nan"), iterations=int(iterations),
-    )
+    return check
 
 
 def state_index_actions(actions: jax.Array, n_act: int) -> jax.Array:

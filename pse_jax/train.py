@@ -203,7 +203,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     learner = exp.learner()  # its update steps the envs with the params kept in the state
     seed_keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
     keys = jnp.tile(seed_keys, (num_cells, 1))
-    params = stack_params([c.exp.env_params for c in cells for _ in range(seeds)])
+    per_cell = stack_params([c.exp.env_params for c in cells])  # run i: cell i // seeds, seed i % seeds
+    params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), per_cell)
     shard = jax.device_count() > 1 and can_shard(runs)
     what = f"{seeds} seeds" if num_cells == 1 else f"{runs} runs ({num_cells} cells x {seeds} seeds)"
     if shard:  # JAX's SPMD over the run axis: the same jitted program, partitioned by its inputs

@@ -1,5 +1,19 @@
-"""Shared test setup: run from the repo root so relative run folders land in tmp dirs."""
+"""Shared test setup, for every xdist worker and every CLI subprocess the tests start (they
+inherit the environment):
+
+- one persistent XLA compilation cache for the whole run, so that a program one test compiled is
+  loaded, not compiled again, by the next (most of the suite's time is XLA compiling the same tiny
+  configurations);
+- XLA's backend optimisation level 0: the tests' programs run a few updates of tiny
+  configurations, so compiling them is most of their cost and running them a little of it
+  (the library's own runs, benchmarks and result files keep XLA's default level).
+"""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()

@@ -63,7 +63,7 @@ def two_runs(tmp_path_factory):
 
 @pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
 def test_cli_shards_seeds_over_devices(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
     proc = subprocess.run(
         [sys.executable, "-m", "pse_jax.train", "total_steps=100", f"out={tmp_path / 'run'}", *TINY],
         capture_output=True, text=True, timeout=600, env=env,

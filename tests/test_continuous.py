@@ -105,7 +105,7 @@ def test_equivariant_gaussian_policy_scores_exactly_zero(env):
 def test_mappo_gaussian_update_runs(env, mode):
     cfg = MAPPOConfig(total_steps=80, num_envs=4, rollout_len=20, hidden=(32, 32), pse=PSEConfig(mode=mode, weight=0.1))
     learner = mappo_learner(cfg, env)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     chex.assert_shape(state.train.params["log_std"], (2,))
     state, m = jax.jit(learner.update)(state)
     assert np.isfinite(m["pg_loss"]) and np.isfinite(m["entropy"])
@@ -126,7 +126,7 @@ def test_maddpg_continuous_update_runs(env):
         buffer_size=400, hidden=(16, 16), pse=PSEConfig(mode="pse", weight=0.1),
     )
     learner = maddpg_learner(cfg, env)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     assert state.buffer.experience.action.dtype == jnp.float32
     update = jax.jit(learner.update)
     state, _ = update(state)
@@ -164,6 +164,7 @@ def test_discretised_rejects_a_group_that_leaves_the_grid(env):
         grid_permutations(action_grid(env.action_space, 0.2), np.stack([np.eye(2), rot45]))
 
 
+@pytest.mark.slow  # the action grid and its group are checked in the default suite (test_discretised_grid_and_group)
 def test_qmix_runs_continuous_tasks_on_the_action_grid(env):
     cfg = QMIXConfig(
         total_steps=40, num_envs=2, rollout_len=10, batch_size=4, seq_len=10, burn_in=2, grad_steps=1,
@@ -171,7 +172,7 @@ def test_qmix_runs_continuous_tasks_on_the_action_grid(env):
     )
     learner = qmix_learner(cfg, env)
     assert isinstance(learner.env, Discretised) and learner.env.action_space.n == 121
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     update = jax.jit(learner.update)
     state, _ = update(state)
     state, m = update(state)

@@ -33,7 +33,7 @@ _SLOW = pytest.mark.slow
 def test_update_runs_and_is_finite(env, mode, recurrent):
     cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode, weight=0.1), **SMALL)
     learner = make_learner(cfg, env)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     G = env.group().size
     # eq. 5 needs no transformed behaviour streams, except for a GRU's transformed histories
     streams = G if mode != "none" and recurrent else 1
@@ -49,6 +49,7 @@ def test_update_runs_and_is_finite(env, mode, recurrent):
     assert int(metrics["env_steps"]) == cfg.steps_per_update
 
 
+@pytest.mark.slow  # every CLI test trains its seeds as one vmap (tests/test_cli.py)
 def test_make_train_vmaps_over_seeds(env):
     cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse", weight=0.1), **SMALL)
     train = jax.jit(jax.vmap(make_train(cfg, env)))

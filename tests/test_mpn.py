@@ -131,11 +131,12 @@ def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     assert pi_err > 1e-3 and v_err > 1e-2
 
 
+@pytest.mark.slow  # equivariance at initialisation stays in the default suite (the weights are basis coefficients)
 def test_eqmpn_stays_equivariant_after_training_steps():
     exp = build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=eqmpn", "pse=none", "alg.num_envs=4",
                          "alg.rollout_len=10", "alg.lr=0.01", "total_steps=120", "seeds=1"]))
     learner = exp.learner()
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     start = state.train.params
     update = jax.jit(learner.update)
     for _ in range(3):

@@ -200,7 +200,7 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     }[alg]
     cfg = cfg_cls(total_steps=60, pse=PSEConfig(mode=mode, weight=0.1), **small)
     learner = make(cfg, wildlife)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     G = wildlife.group().size if mode != "none" else 1
     chex.assert_shape(state.buffer.experience.obs, (2 * G, 400 // (2 * G), wildlife.n_agents, wildlife.obs_dim))
     update = jax.jit(learner.update)
@@ -221,7 +221,7 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
 def test_learning_waits_for_the_buffer(wildlife):
     cfg = MADDPGConfig(total_steps=200, pse=PSEConfig(mode="none"), **dict(SMALL_MADDPG, learning_starts=30))
     learner = maddpg_learner(cfg, wildlife)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     update = jax.jit(learner.update)
     counts = []
     for _ in range(4):
@@ -307,7 +307,7 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
         cfg = MADDPGConfig(hidden=(16,), pse=pcfg)
         algo = maddpg_algorithm(cfg, wildlife)
         key_stat = "critic_loss"
-    params = algo.init_params(jax.random.PRNGKey(0))
+    params = jax.jit(algo.init_params)(jax.random.PRNGKey(0))
     L = algo.seq_len
     k_o, k_a, k_r = jax.random.split(jax.random.PRNGKey(1), 3)
     ex = replay.example(wildlife, True)
@@ -320,11 +320,12 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     G = wildlife.group().size
     share = jnp.zeros(G).at[0].set(1.0)
     zero = jnp.zeros(G)
-    _, both = algo.loss(params, params, batch, jax.random.PRNGKey(2), zero, share)
+    loss = jax.jit(algo.loss)
+    _, both = loss(params, params, batch, jax.random.PRNGKey(2), zero, share)
     real = jax.tree_util.tree_map(lambda x: x[:1], batch)
-    _, alone = algo.loss(params, params, real, jax.random.PRNGKey(2), zero, jnp.ones(G))
+    _, alone = loss(params, params, real, jax.random.PRNGKey(2), zero, jnp.ones(G))
     np.testing.assert_allclose(float(both[key_stat]), float(alone[key_stat]), rtol=1e-5)
-    _, full = algo.loss(params, params, batch, jax.random.PRNGKey(2), zero, jnp.ones(G))
+    _, full = loss(params, params, batch, jax.random.PRNGKey(2), zero, jnp.ones(G))
     assert abs(float(full[key_stat]) - float(alone[key_stat])) > 1e-4  # the copy's row does count at full trust
 
 
@@ -344,7 +345,7 @@ def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
         cfg = MADDPGConfig(total_steps=200, num_envs=2, rollout_len=50, buffer_size=1600, learning_starts=20,
                            batch_size=16, hidden=(16,), pse=pcfg)
         learner = maddpg_learner(cfg, env)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     chex.assert_shape(state.trust, (8,))
     state, m = jax.jit(learner.update)(state)
     state, m = jax.jit(learner.update)(state)

@@ -142,10 +142,10 @@ def test_measure_exact_symmetry_deterministic_navigation():
 @pytest.mark.parametrize(
     "make_env, params",
     [
-        (nav, mpe.make_params(0.0, 0.0, 2.0)),  # zero mean, variance 2: rough but flat ground
-        (functools.partial(wild, "uniform"), wildlife.make_params(6)),  # uniform slip
+        pytest.param(nav, mpe.make_params(0.0, 0.0, 2.0), id="navigation-isotropic"),  # zero mean, variance 2: rough but flat ground
+        # uniform slip (-m slow: test_proposition1_uniform_slip_is_symmetric_in_distribution checks it exactly, also slow)
+        pytest.param(functools.partial(wild, "uniform"), wildlife.make_params(6), id="wildlife-uniform-slip", marks=pytest.mark.slow),
     ],
-    ids=["navigation-isotropic", "wildlife-uniform-slip"],
 )
 def test_measure_zero_mean_noise_is_symmetric_in_distribution(make_env, params):
     b = measured(make_env(), params)
@@ -198,7 +198,7 @@ def test_measure_with_given_states_and_no_permutations():
     n = NUM_SAMPLES
     # measure samples its states with the first of five subkeys: pass those very states in
     k_s, k_a = jax.random.split(KEY, 5)[:2]
-    states = quantify.sample_states(env, params, k_s, n)
+    states = jax.jit(lambda p, k: quantify.sample_states(env, p, k, n))(params, k_s)
     actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
     fn = jax.jit(
         lambda p, k, s, a: quantify.measure(env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0)
@@ -221,6 +221,7 @@ def test_measure_with_given_states_and_no_permutations():
 # ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # quantify.sweep's per-element levels stay in the default suite (wildlife_d4_drift, the CLI test)
 def test_sweep_wildlife_drift_levels_in_one_call():
     levels = [0, 3, 6, 9]
     label, env, stacked = wild().noise_sweeps(levels)[0]

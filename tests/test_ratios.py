@@ -111,7 +111,9 @@ def wildlife():
     return core.make("wildlife")
 
 
-@pytest.mark.parametrize("mode", ["none", "da", "pse", "pse-transformed"])
+# none's and da's ratios are the learner's plain PPO ratio (also checked by hand above): -m slow
+@pytest.mark.parametrize("mode", [pytest.param("none", marks=pytest.mark.slow), pytest.param("da", marks=pytest.mark.slow),
+                                  "pse", "pse-transformed"])
 def test_learner_first_step_ratios(wildlife, mode):
     """One epoch of one minibatch: the only gradient step is taken at the behaviour parameters.
     There the real ratio is exactly 1, so is the transformed ablation's; eq. 5's ratio of an image
@@ -121,7 +123,7 @@ def test_learner_first_step_ratios(wildlife, mode):
         total_steps=40, num_envs=2, rollout_len=20, update_epochs=1, num_minibatches=1, hidden=(16,), pse=pcfg
     )
     learner = make_learner(cfg, wildlife)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     streams = wildlife.group().size if pcfg.transformed_ratio else 1  # feed-forward: no streams for eq. 5
     assert state.hidden.shape[0] == streams
     _, m = jax.jit(learner.update)(state)

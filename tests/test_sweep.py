@@ -156,7 +156,7 @@ def test_sweep_shards_runs_over_devices(tmp_path):
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
     proc = subprocess.run(
         [sys.executable, "-m", "pse_jax.sweep", "env=wildlife", "env.noise=0,9", f"out={tmp_path / 'sw'}", *TINY],
         capture_output=True, text=True, timeout=600, env=env,
