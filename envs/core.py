@@ -66,6 +66,9 @@ class Environment(abc.ABC):
     metric_names: Tuple[str, ...] = ()
     # The metric whose episode mean is the task's headline number (capture rate, ...).
     task_metric: str = ""
+    # Metrics counted per step whose share of the episode's steps is also reported (evaluate:
+    # ``<name>_rate``, e.g. formation's risky-state rate).
+    rate_metrics: Tuple[str, ...] = ()
 
     @abc.abstractmethod
     def default_params(self) -> Any: ...
@@ -137,6 +140,7 @@ class Wrapper(Environment):
     action_space = property(lambda self: self.env.action_space)
     metric_names = property(lambda self: self.env.metric_names)
     task_metric = property(lambda self: self.env.task_metric)
+    rate_metrics = property(lambda self: self.env.rate_metrics)
     noise_levels = property(lambda self: self.env.noise_levels)
     param_fields = property(lambda self: self.env.param_fields)
     moves = property(lambda self: self.env.moves)

@@ -181,6 +181,7 @@ class FormationChange(Environment):
 
     metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations")
     task_metric = "final_distance"
+    rate_metrics = ("risky_states",)  # the supplement's risky-state rate: share of steps with two robots < 5 cm apart
     noise_levels = (0.0, 0.5, 1.0, 2.0, 4.0)
     param_fields = ("noise", "terrain_seed")
 

@@ -12,7 +12,9 @@ noise). ``env.<field>=<value>`` evaluates under other env parameters than the ru
 env (same agents, observation, state and actions).
 
 Prints per seed and over seeds (mean and 95 % t-interval, ``pse_jax.intervals``) the episode
-return, length and the task's metrics, and writes them to ``RUN/eval/<name>.json``.
+return, length and the task's metrics, and writes them to ``RUN/eval/<name>.json``. A metric the
+env counts per step (``Environment.rate_metrics``) is also given as its share of the episode's
+steps, ``<name>_rate``: formation's ``risky_states_rate`` is the supplement's risky-state rate.
 """
 
 from __future__ import annotations
@@ -87,6 +89,7 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
         ep = steps.info["episode"]
         out = {"episode_return": at(ep.episode_return), "episode_length": at(ep.episode_length).astype(jnp.float32)}
         out.update({k: at(v) for k, v in ep.metrics.items()})
+        out.update({f"{k}_rate": out[k] / out["episode_length"] for k in env.rate_metrics})
         out["finished"] = done.any(axis=0)
         return out
 

@@ -47,7 +47,11 @@ def test_each_env_counts_its_first_episode_with_the_env_own_return():
     np.testing.assert_allclose(out["episode_return"], total, rtol=1e-5, atol=1e-4)
 
 
-def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys):
+def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatch):
+    from envs.wildlife import WildlifeMonitoring
+
+    # a metric counted per step is also given per step of the episode (formation's risky states)
+    monkeypatch.setattr(WildlifeMonitoring, "rate_metrics", ("capture",))
     assert evaluate([str(run), "episodes=16"]) == 0
     record = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
     assert record["seeds"] == 2 and record["episodes_per_seed"] == 16 and record["policy"] == "greedy"
@@ -59,6 +63,8 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys):
         assert low <= over["mean"] <= high
     assert all(0 <= c <= 1 for c in record["per_seed"]["capture"])
     assert all(1 <= n <= 100 for n in record["per_seed"]["episode_length"])
+    for rate, capture in zip(record["per_seed"]["capture_rate"], record["per_seed"]["capture"]):
+        assert 0 <= rate <= capture and (rate > 0) == (capture > 0)  # one capture step per episode of >= 1 steps
     assert "greedy-episodes16-seed0.json" in capsys.readouterr().out
     assert evaluate([str(run), "episodes=16"]) == 0  # the same call, the same numbers
     assert json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"] == record["per_seed"]

@@ -467,3 +467,10 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     assert render([str(out), "--out", str(gif)]) == 0
     assert gif.stat().st_size > 0
     assert render([str(tmp_path)]) == 2  # not a run folder
+    # evaluate reports the risky-state rate: risky steps over the episode's steps, per seed
+    from pse_jax.evaluate import evaluate
+
+    record = evaluate(out, episodes=2)
+    rate, count, length = (record["per_seed"][k][0] for k in ("risky_states_rate", "risky_states", "episode_length"))
+    assert length == core.make("formation").max_steps and 0.0 <= rate <= 1.0
+    assert rate == pytest.approx(count / length)
