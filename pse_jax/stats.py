@@ -98,7 +98,7 @@ def variant(conf: dict) -> str:
 # options that do not change what is trained. A name ending in "." covers a section; any other
 # is one field (``env.noise`` is the level, ``env.noise_mean`` may be a facet).
 NOT_FACETS = ("pse.", "alg.recurrent", "alg.network", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every",
-              "vmap_runs")
+              "vmap_runs", "logger")
 
 
 def _not_facet(key: str) -> bool:

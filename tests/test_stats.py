@@ -100,13 +100,15 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
 
 def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_path, capsys):
     """MPN, EQ-MPN and MPN with PSE land in one table (the network is part of the variant, not a
-    facet), differences go to ``--baseline``, and ``--metrics`` draws the named keys too."""
+    facet, and neither is the logger), differences go to ``--baseline``, and ``--metrics`` draws the named keys too."""
     for name, network, mode, finals in [("m", "mpn", "none", [1.0, 1.1]), ("e", "eqmpn", "none", [0.5, 0.6]),
                                         ("p", "mpn", "pse", [2.0, 2.1])]:
         fake_run(tmp_path / "runs" / name, mode, finals)
         conf_path = tmp_path / "runs" / name / "config.yaml"
         conf = yaml.safe_load(conf_path.read_text())
         conf["alg"]["network"] = network
+        if mode == "pse":
+            conf["logger"] = "csv"  # a run made after the logger option existed: not a facet either
         conf_path.write_text(yaml.safe_dump(conf))
     out = tmp_path / "out"
     argv = [str(tmp_path / "runs"), "--out", str(out), "--baseline", "none-mpn", "--metrics", "capture"]
