@@ -5,8 +5,9 @@ stacked on a leading agent axis, the env is stepped with ``step_env`` (our ``Aut
 resets, keeping the final observation), and the adapter counts the steps itself: an episode is
 truncated after ``max_steps`` (the inner env's ``max_steps``) steps. With ``done_is_truncation``
 (JaxMARL's MPE episodes end only at the time limit) the inner ``done`` is not used — JaxMARL's MPE
-raises it one step late, after ``max_steps + 1`` steps; otherwise it becomes ``terminated``. The global state is the concatenation of every agent's observation (JaxMARL's usual
-``world_state``). Actions must be discrete and every agent must have the same observation size.
+raises it one step late, after ``max_steps + 1`` steps; otherwise it becomes ``terminated``. The
+global state is the concatenation of every agent's observation (JaxMARL's usual ``world_state``).
+Actions must be discrete and every agent must have the same observation size.
 
 The group is the identity unless the user declares one: ``obs_layout``/``state_layout`` (lists of
 ``pse_jax.symmetry`` blocks) and ``moves`` (displacement of each action) build it like any other
