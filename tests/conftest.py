@@ -4,9 +4,11 @@ inherit the environment):
 - one persistent XLA compilation cache for the whole run, so that a program one test compiled is
   loaded, not compiled again, by the next (most of the suite's time is XLA compiling the same tiny
   configurations);
-- XLA's backend optimisation level 0: the tests' programs run a few updates of tiny
-  configurations, so compiling them is most of their cost and running them a little of it
-  (the library's own runs, benchmarks and result files keep XLA's default level).
+- in the default run (``-m 'not slow'``), XLA's backend optimisation level 0: its tests run a few
+  updates of tiny configurations, so compiling them is most of their cost and running them a
+  little of it. ``-m slow`` keeps XLA's default level: its MJX rollouts and longer trainings are
+  mostly running time, which level 0 makes many times slower. (The library's own runs,
+  benchmarks and result files always use the default level.)
 """
 
 import os
@@ -15,5 +17,10 @@ from pathlib import Path
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+
+def pytest_configure(config):
+    # before any test module imports jax (XLA reads its flags when the backend starts)
+    default_run = "not slow" in (config.getoption("markexpr") or "")
+    if default_run and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
