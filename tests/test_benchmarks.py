@@ -54,6 +54,7 @@ def _check_env_throughput(stdout, data):
     assert "reset cost" in stdout
 
 
+@pytest.mark.slow  # ~25 s of compiling three envs; the other benchmark scripts' quick runs are slow too
 def test_benchmark_scripts_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["env_throughput"], ["--no-jaxmarl"])["env_throughput"]
     _check_env_throughput(stdout, data)

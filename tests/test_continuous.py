@@ -22,6 +22,7 @@ from train.mappo import make_learner as mappo_learner
 from train.policies import distribution
 from train.qmix import QMIXConfig
 from train.qmix import make_learner as qmix_learner
+from xla_options import RUNTIME_HEAVY
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +115,7 @@ def test_mappo_gaussian_update_runs(env, mode):
 
 def test_mappo_gaussian_learns_on_a_tiny_budget(env):
     cfg = MAPPOConfig(total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1))
-    _, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
+    _, m = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(0))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     got = float(np.nanmean(m["episode_return"][-5:]))
     assert got > float(rand["episode_return"]) + 10.0, (got, rand["episode_return"])

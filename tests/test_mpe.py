@@ -759,8 +759,11 @@ LEARN = {
 }
 
 
-# predator-prey's learning is the sweep's (results/sweeps/predator-prey); navigation's stays here
-@pytest.mark.parametrize("name", ["cooperative_navigation", pytest.param("predator_prey", marks=pytest.mark.slow)])
+# -m slow: the default suite's learning checks are MAPPO-PSE on wildlife (tests/test_mappo.py) and on
+# continuous navigation (tests/test_continuous.py); the sweeps (results/sweeps/navigation, predator-prey)
+# are the record of learning on these tasks
+@pytest.mark.parametrize("name", [pytest.param("cooperative_navigation", marks=pytest.mark.slow),
+                                  pytest.param("predator_prey", marks=pytest.mark.slow)])
 def test_pse_mappo_learns_on_a_tiny_budget(name):
     env = core.make(name)
     budget, margin = LEARN[name]

@@ -23,6 +23,7 @@ from train.offpolicy import OffPolicyConfig, episode_end, sample_weights, target
 from train.qmix import QMIXConfig, td_targets
 from train.qmix import make_algorithm as qmix_algorithm
 from train.qmix import make_learner as qmix_learner
+from xla_options import RUNTIME_HEAVY
 
 
 @pytest.fixture(scope="module")
@@ -242,12 +243,12 @@ def test_bad_configs_are_refused(wildlife):
 
 
 def _learns(train_fn, cfg, env, metric, key=0):
-    _, m = jax.jit(train_fn(cfg, env))(jax.random.PRNGKey(key))
+    _, m = jax.jit(train_fn(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(key))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     return float(np.nanmean(m[metric][-5:])), float(rand[metric])
 
 
-@pytest.mark.slow  # ~50 s of QMIX compiling; QMIX's updates are checked in the default suite, MADDPG's learning too
+@pytest.mark.slow  # ~50 s of QMIX compiling; QMIX's updates are checked in the default suite
 def test_qmix_learns_wildlife_on_a_tiny_budget(wildlife):
     """Capture rate clearly above the random policy's within 15k steps (PSE on)."""
     got, rand = _learns(make_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture")
@@ -261,8 +262,8 @@ def test_maddpg_learns_wildlife(wildlife):
     assert got > rand + 0.1, (got, rand)
 
 
-# QMIX's learning checks (this one and test_qmix_learns_wildlife_on_a_tiny_budget) run with -m slow
-@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), "maddpg"])
+# the off-policy learning checks run with -m slow (~35 s each); their updates are checked by default
+@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), pytest.param("maddpg", marks=pytest.mark.slow)])
 def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
     """Return clearly above the random policy's within 16k (QMIX) or 30k (MADDPG) steps, PSE on."""
     if alg == "qmix":

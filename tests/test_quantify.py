@@ -315,6 +315,7 @@ def test_pooled_hand_case():
     assert G == exact.shape[0]
 
 
+@pytest.mark.slow  # ~30 s: two D4 sweeps compiled; measure and sweep are checked in-process by default
 def test_quantify_cli_prints_elements_and_writes_them(tmp_path, capsys):
     rc = quantify.main([
         "env=wildlife", "env.group=d4", "levels=[0,6]", "num_samples=16", "samples=8", "permutations=20",
