@@ -97,7 +97,7 @@ def test_sweep_scaling_quick(tmp_path):
     assert all(v for k, v in checks.items() if k.endswith("equals_concrete_seed_run"))
 
 
-@pytest.mark.slow  # the env benchmark's quick run stays in the default suite
+@pytest.mark.slow  # every benchmark script's quick run is behind slow (minutes of compiling in all)
 def test_train_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["train_throughput"])["train_throughput"]
     _check_machine(stdout, data)
