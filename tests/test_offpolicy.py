@@ -23,7 +23,6 @@ from train.offpolicy import OffPolicyConfig, episode_end, sample_weights, target
 from train.qmix import QMIXConfig, td_targets
 from train.qmix import make_algorithm as qmix_algorithm
 from train.qmix import make_learner as qmix_learner
-from xla_options import RUNTIME_HEAVY
 
 
 @pytest.fixture(scope="module")
@@ -243,7 +242,7 @@ def test_bad_configs_are_refused(wildlife):
 
 
 def _learns(train_fn, cfg, env, metric, key=0):
-    _, m = jax.jit(train_fn(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(key))
+    _, m = jax.jit(train_fn(cfg, env))(jax.random.PRNGKey(key))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     return float(np.nanmean(m[metric][-5:])), float(rand[metric])
 
