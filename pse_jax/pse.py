@@ -303,7 +303,7 @@ def element_trust(trust: jax.Array, progress, fade: float) -> jax.Array:
     return trust + (1.0 - trust) * early
 
 
-def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float):
+def adaptive_trust(eps, eps_se, mmd2, mmd2_se, reward_scale, gamma: float, scale: float):
     """How much to trust the symmetry, in ``(0, 1]``, from measured breaking (Proposition 1).
 
     Proposition 1 bounds the value error of assuming symmetry by ``(eps + gamma delta)/(1-gamma)``,
@@ -311,13 +311,15 @@ def adaptive_trust(eps, mmd2, mmd2_se, reward_scale, gamma: float, scale: float)
     of next states; a value function of range ``V ~ R/(1-gamma)`` changes its expectation by about
     ``V * MMD`` (for functions in the kernel's RKHS), so relative to the value scale ``V`` the
     bound reads ``rho = eps / R + gamma * delta / (1 - gamma)``, with ``R`` the scale of per-step
-    rewards. The ``1/(1 - gamma)`` amplifies estimation noise a hundredfold, so only breaking that
-    is statistically there counts: ``delta`` is the root of a 3-standard-error lower confidence
-    bound of the mean MMD^2 (zero when that bound is negative; ``eps`` is already corrected for
-    its noise floor). The trust is ``1 / (1 + rho / scale)``: 1 for an exact symmetry, 1/2 when
-    the bound equals ``scale`` value ranges, and towards 0 as breaking compounds over the horizon.
+    rewards. Only breaking that is statistically there counts (the ``1/(1 - gamma)`` amplifies
+    estimation noise a hundredfold): ``delta`` is the root of a 3-standard-error lower confidence
+    bound of the mean MMD^2, ``eps`` (already less its noise floor) enters as its own
+    3-standard-error lower bound ``eps - 3 eps_se``; both are zero when their bound is negative.
+    The trust is ``1 / (1 + rho / scale)``: 1 for an exact symmetry, 1/2 when the bound equals
+    ``scale`` value ranges, and towards 0 as breaking compounds over the horizon.
     """
     delta_eff = jnp.sqrt(jnp.maximum(mmd2 - 3.0 * mmd2_se, 0.0))
-    rho = jnp.maximum(eps, 0.0) / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
+    eps_eff = jnp.maximum(eps - 3.0 * eps_se, 0.0)
+    rho = eps_eff / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
     return 1.0 / (1.0 + rho / scale)
 

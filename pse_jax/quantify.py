@@ -43,6 +43,7 @@ class Breaking(NamedTuple):
     eps_mean: jax.Array  # mean reward gap less its sampling-noise floor, floored at 0
     eps_max: jax.Array  # largest raw gap of one triple (noise included)
     eps_floor: jax.Array  # mean gap between two independent estimates of the same R(s, a)
+    eps_se: jax.Array  # standard error of the mean of (gap - floor) over triples: eps_mean's noise
     delta: jax.Array
     delta_se: jax.Array
     mmd2: jax.Array  # mean unbiased MMD^2 over triples (the permutation test's statistic)
@@ -170,6 +171,7 @@ def _element_breaking(eps, floor, rewards, x, y, bandwidth, key, num_permutation
         eps_mean=eps_mean,
         eps_max=eps.max(),
         eps_floor=floor.mean(),
+        eps_se=(eps - floor).std() / jnp.sqrt(n),
         delta=delta,
         delta_se=jnp.sqrt(jnp.maximum(stat + stat_se, 0.0)) - delta,
         mmd2=stat,
@@ -237,10 +239,10 @@ def pooled(b: Breaking) -> Breaking:
     out = jax.tree_util.tree_map(lambda x: x.mean(-1), rest)
     # the elements share their (s, a) side's samples, so their estimates are correlated: the mean
     # of their standard errors bounds the standard error of their mean from above
-    mmd2_se = rest.mmd2_se.mean(-1)
+    mmd2_se, eps_se = rest.mmd2_se.mean(-1), rest.eps_se.mean(-1)
     delta = jnp.sqrt(jnp.maximum(out.mmd2, 0.0))
     return out._replace(
-        eps_max=rest.eps_max.max(-1), p_value=rest.p_value.min(-1), delta=delta, mmd2_se=mmd2_se,
+        eps_max=rest.eps_max.max(-1), p_value=rest.p_value.min(-1), delta=delta, mmd2_se=mmd2_se, eps_se=eps_se,
         delta_se=jnp.sqrt(jnp.maximum(out.mmd2 + mmd2_se, 0.0)) - delta,
     )
 
@@ -272,7 +274,7 @@ def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
 # Command line
 # ----------------------------------------------------------------------------------------------
 
-FIELDS = ("eps_mean", "eps_floor", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
+FIELDS = ("eps_mean", "eps_floor", "eps_se", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
 
 
 def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99, group=None):

@@ -350,9 +350,9 @@ def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
     state, m = jax.jit(learner.update)(state)
     state, m = jax.jit(learner.update)(state)
     assert float(state.trust[0]) == 1.0
-    # f is exact: its trust is 1 less the noise of 16 measured samples (0.73 and above in the
-    # draws seen), far above the broken quarter turns'
-    assert float(m["trust_f"]) > 0.6, m["trust_f"]
+    # f is exact: its reward gap and MMD^2 stay within 3 standard errors of zero, so its trust is
+    # 1 (in every draw seen), far above the broken quarter turns'
+    assert float(m["trust_f"]) > 0.9, m["trust_f"]
     for g in ("r90", "r180", "r270"):
         assert float(m[f"trust_{g}"]) < 0.3, (g, m[f"trust_{g}"])
     for k in ("consistency", "consistency_weight", "symmetry_trust"):

@@ -298,7 +298,7 @@ def test_pooled_hand_case():
     G = 3
     z = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
     b = quantify.Breaking(
-        eps_mean=z(0.0, 0.0, 0.4), eps_max=z(0.0, 1.0, 3.0), eps_floor=z(0.1, 0.1, 0.3),
+        eps_mean=z(0.0, 0.0, 0.4), eps_max=z(0.0, 1.0, 3.0), eps_floor=z(0.1, 0.1, 0.3), eps_se=z(0.01, 0.02, 0.04),
         delta=z(0.0, 0.5, 0.1), delta_se=z(0.1, 0.1, 0.1), mmd2=z(0.0, 0.25, 0.01), mmd2_se=z(0.01, 0.03, 0.04),
         p_value=z(0.8, 0.01, 0.3), bound=z(0.0, 10.0, 5.0), bandwidth=z(2.0, 2.0, 2.0), reward_std=z(1.0, 1.0, 1.0),
     )
@@ -306,6 +306,7 @@ def test_pooled_hand_case():
     assert p.eps_mean == pytest.approx(0.2) and p.eps_max == pytest.approx(3.0)  # identity left out
     assert p.mmd2 == pytest.approx(0.13) and p.delta == pytest.approx(math.sqrt(0.13))
     assert p.mmd2_se == pytest.approx(0.035)  # correlated elements: the mean s.e. (an upper bound)
+    assert p.eps_se == pytest.approx(0.03)
     assert p.p_value == pytest.approx(0.01) and p.bound == pytest.approx(7.5)
     exact = np.asarray(quantify.exact_elements(b))
     # element 1: MMD² 0.25 > 3 x 0.03; element 2: MMD² within 3 s.e. but eps 0.4 > 0.1 x reward spread
@@ -439,8 +440,9 @@ def test_noise_outcomes_match_sampled_next_states(slip):
 # ----------------------------------------------------------------------------------------------
 
 
-def trust(eps=0.0, mmd2=0.0, se=1e-6, reward=1.0, gamma=0.9, scale=1.0):
-    return float(adaptive_trust(jnp.float32(eps), jnp.float32(mmd2), jnp.float32(se), jnp.float32(reward), gamma, scale))
+def trust(eps=0.0, mmd2=0.0, se=1e-6, reward=1.0, gamma=0.9, scale=1.0, eps_se=0.0):
+    f = jnp.float32
+    return float(adaptive_trust(f(eps), f(eps_se), f(mmd2), f(se), f(reward), gamma, scale))
 
 
 def test_adaptive_trust_hand_cases():
@@ -453,6 +455,13 @@ def test_adaptive_trust_hand_cases():
     assert trust(mmd2=0.04 + 3e-3, se=1e-3, scale=1.8) == pytest.approx(0.5, rel=1e-4)
     # both terms: 0.5 / 2 + 1.8 = 2.05
     assert trust(eps=0.5, reward=2.0, mmd2=0.043, se=1e-3, scale=2.05) == pytest.approx(0.5, rel=1e-4)
+
+
+def test_adaptive_trust_ignores_eps_within_three_standard_errors():
+    assert trust(eps=0.29, eps_se=0.1) == 1.0
+    # eps 0.6 less 3 x 0.1 leaves 0.3 = scale -> 1/2
+    assert trust(eps=0.6, eps_se=0.1, scale=0.3) == pytest.approx(0.5, rel=1e-5)
+    assert trust(eps=0.6, eps_se=0.0) < trust(eps=0.6, eps_se=0.1) < 1.0
 
 
 def test_adaptive_trust_ignores_mmd2_within_three_standard_errors():

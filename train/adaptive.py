@@ -41,7 +41,7 @@ def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key
         env, env_params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
         samples=NEXT_STATES, num_permutations=0, gamma=gamma,
     )
-    trust = P.adaptive_trust(b.eps_mean, b.mmd2, b.mmd2_se, b.reward_std, gamma, pcfg.adaptive_scale)
+    trust = P.adaptive_trust(b.eps_mean, b.eps_se, b.mmd2, b.mmd2_se, b.reward_std, gamma, pcfg.adaptive_scale)
     return trust.at[0].set(1.0), jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se], axis=-1)
 
 
