@@ -256,7 +256,8 @@ def test_qmix_learns_wildlife_on_a_tiny_budget(wildlife):
 
 @pytest.mark.slow
 def test_maddpg_learns_wildlife(wildlife):
-    """MADDPG is slow to start on wildlife (capture dips below random first): 120k steps."""
+    """Capture clearly above random within 120k steps (8 seeds at the default 8 gradient steps per
+    update: 1.000 [1.000, 1.000]; at 2 they stayed near random, results/maddpg-grad-steps/)."""
     got, rand = _learns(make_train, MADDPGConfig(total_steps=120_000), wildlife, "capture")
     assert got > rand + 0.1, (got, rand)
 

@@ -45,7 +45,7 @@ class MADDPGConfig(OffPolicyConfig):
     rollout_len: int = 25
     buffer_size: int = 100_000
     batch_size: int = 256
-    grad_steps: int = 2
+    grad_steps: int = 8  # one gradient step per 25 env steps (2 left wildlife near random: docs/design.md §12)
     learning_starts: int = 50
     lr: float = 1e-3  # critic
     actor_lr: float = 1e-3
