@@ -1,7 +1,8 @@
-"""Top-down drawings of formation-change episodes, saved as animated GIFs.
+"""Top-down drawings of formation-change episodes: animated GIFs and still-frame strips.
 
-``render_episode`` rolls one episode on the device (``lax.scan`` over ``env.step``, one compile)
-and only then draws it on the host with matplotlib: the terrain as a grey-scale image (the
+``episode`` rolls one episode on the device (``lax.scan`` over ``env.step``, one compile); the
+host then draws it with matplotlib (``save_gif``, ``save_strip``, one panel or row per episode, so
+two policies can be drawn side by side on the same seeded start): the terrain as a grey-scale image (the
 walls and obstacle columns of the heightfield included), the obstacles' keep-out circles, each
 robot's goal (a cross in its colour), the robot (a disc of its body radius with a heading tick)
 and its trail. ``greedy_policy`` steers every robot straight at its goal from its observation;
@@ -11,6 +12,7 @@ it is a baseline to look at and a policy for tests.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -68,47 +70,105 @@ def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_ca
     return jax.tree_util.tree_map(lambda x: x[0], states), pos, head, trace.reward[:, 0]
 
 
-def render_episode(env: FormationChange, env_params, policy, key, path, steps: int | None = None,
-                   max_frames: int = 60, fps: int = 10, policy_carry=None):
-    """Roll one episode with ``policy(key, obs[n, 8]) -> actions[n, 2]`` (or a recurrent policy
-    with its ``policy_carry``, see ``rollout``) and save it as a GIF at ``path``; returns the
-    episode's rewards ``[steps, n]`` (numpy)."""
+class FormationEpisode(NamedTuple):
+    """One rolled-out episode, on the host: what the drawings need."""
+
+    pos: np.ndarray  # [steps + 1, n, 2] robot positions
+    head: np.ndarray  # [steps + 1, n, 2] unit headings
+    reward: np.ndarray  # [steps, n]
+    hfield: np.ndarray  # the episode's heightfield image
+    goals: np.ndarray  # [n, 2]
+    obstacles: np.ndarray  # [k, 2]
+
+    @property
+    def steps(self) -> int:
+        return self.reward.shape[0]
+
+
+def episode(env: FormationChange, env_params, policy, key, steps: int | None = None, policy_carry=None):
+    """``FormationEpisode`` of one episode of ``policy`` (see ``rollout``), ``env.max_steps`` long
+    by default; the same ``key`` gives the same start (terrain, robots, goals) to any policy."""
+    steps = int(steps or env.max_steps)
+    first, pos, head, reward = jax.jit(rollout, static_argnums=(0, 2, 4))(env, env_params, policy, key, steps, policy_carry)
+    return FormationEpisode(
+        np.asarray(pos), np.asarray(head), np.asarray(reward),
+        np.asarray(env.hfield(first.terrain, first.obstacles)), np.asarray(first.goals), np.asarray(first.obstacles),
+    )
+
+
+def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
+    """Draw ``ep``'s terrain, keep-out circles and goals on ``ax``; returns ``draw(t)``, which puts
+    the robots, their trails and the title at step ``t`` and returns the artists it changed."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
+    w = env.half_width
+    ax.imshow(ep.hfield, origin="lower", extent=(-w, w, -w, w), cmap="Greys", vmin=0.0, vmax=env.wall_height)
+    for o in ep.obstacles:
+        ax.add_patch(Circle(o, env.avoid_radius, fill=False, ls="--", color="tab:red"))
+    colours = plt.cm.tab10(np.arange(env.n_agents) % 10)
+    ax.scatter(ep.goals[:, 0], ep.goals[:, 1], marker="x", s=80, c=colours)
+    trails = [ax.plot([], [], "-", color=c, lw=1)[0] for c in colours]
+    bodies = [ax.add_patch(Circle((0, 0), BODY_RADIUS, color=c)) for c in colours]
+    ticks = [ax.plot([], [], "k-", lw=2)[0] for _ in colours]
+    title = ax.set_title("", fontsize=9)
+    ax.set_xlim(-w, w), ax.set_ylim(-w, w), ax.set_aspect("equal")
+
+    def draw(t):
+        t = min(t, ep.steps)
+        for i in range(env.n_agents):
+            trails[i].set_data(ep.pos[: t + 1, i, 0], ep.pos[: t + 1, i, 1])
+            bodies[i].center = ep.pos[t, i]
+            tip = ep.pos[t, i] + 1.5 * BODY_RADIUS * ep.head[t, i]
+            ticks[i].set_data([ep.pos[t, i, 0], tip[0]], [ep.pos[t, i, 1], tip[1]])
+        title.set_text(f"{label}step {t}/{ep.steps}  return {ep.reward[:t].mean(axis=1).sum():.1f}")
+        return trails + bodies + ticks + [title]
+
+    return draw
+
+
+def save_gif(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path,
+             max_frames: int = 60, fps: int = 10) -> None:
+    """Every episode in its own panel, side by side, at most ``max_frames`` frames, as a GIF."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
-    from matplotlib.patches import Circle
 
-    steps = int(steps or env.max_steps)
-    first, pos, head, reward = jax.jit(rollout, static_argnums=(0, 2, 4))(env, env_params, policy, key, steps, policy_carry)
-    pos, head, reward = np.asarray(pos), np.asarray(head), np.asarray(reward)
-    hfield = np.asarray(env.hfield(first.terrain, first.obstacles))
-    goals, obstacles = np.asarray(first.goals), np.asarray(first.obstacles)
-
-    fig, ax = plt.subplots(figsize=(5, 5))
-    w = env.half_width
-    ax.imshow(hfield, origin="lower", extent=(-w, w, -w, w), cmap="Greys", vmin=0.0, vmax=env.wall_height)
-    for o in obstacles:
-        ax.add_patch(Circle(o, env.avoid_radius, fill=False, ls="--", color="tab:red"))
-    colours = plt.cm.tab10(np.arange(env.n_agents) % 10)
-    ax.scatter(goals[:, 0], goals[:, 1], marker="x", s=80, c=colours)
-    trails = [ax.plot([], [], "-", color=c, lw=1)[0] for c in colours]
-    bodies = [ax.add_patch(Circle((0, 0), BODY_RADIUS, color=c)) for c in colours]
-    ticks = [ax.plot([], [], "k-", lw=2)[0] for _ in colours]
-    title = ax.set_title("")
-    ax.set_xlim(-w, w), ax.set_ylim(-w, w), ax.set_aspect("equal")
+    fig, axes = plt.subplots(1, len(episodes), figsize=(5 * len(episodes), 5), squeeze=False)
+    draws = [_panel(ax, env, ep, label) for ax, (label, ep) in zip(axes[0], episodes)]
+    steps = max(ep.steps for _, ep in episodes)
     frames = np.unique(np.linspace(0, steps, min(max_frames, steps + 1)).round().astype(int))
-
-    def draw(t):
-        for i in range(env.n_agents):
-            trails[i].set_data(pos[: t + 1, i, 0], pos[: t + 1, i, 1])
-            bodies[i].center = pos[t, i]
-            tip = pos[t, i] + 1.5 * BODY_RADIUS * head[t, i]
-            ticks[i].set_data([pos[t, i, 0], tip[0]], [pos[t, i, 1], tip[1]])
-        title.set_text(f"step {t}/{steps}  return {reward[:t].mean(axis=1).sum():.1f}")
-        return trails + bodies + ticks + [title]
-
-    FuncAnimation(fig, draw, frames=frames).save(str(path), writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, lambda t: sum((d(t) for d in draws), []), frames=frames).save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)
-    return reward
+
+
+def save_strip(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path, frames: int) -> None:
+    """``frames`` still frames of each episode, evenly spaced from its start to its end, one row per
+    episode, as one image at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(episodes), frames, figsize=(2.4 * frames, 2.6 * len(episodes)), squeeze=False)
+    for row, (label, ep) in zip(axes, episodes):
+        for ax, t in zip(row, np.linspace(0, ep.steps, frames).round().astype(int)):
+            _panel(ax, env, ep)(int(t))
+            ax.title.set_fontsize(7)
+            ax.set_xticks([]), ax.set_yticks([])
+        row[0].set_ylabel(label.rstrip(": "), fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def render_episode(env: FormationChange, env_params, policy, key, path, steps: int | None = None,
+                   max_frames: int = 60, fps: int = 10, policy_carry=None):
+    """Roll one episode with ``policy(key, obs[n, 8]) -> actions[n, 2]`` (or a recurrent policy
+    with its ``policy_carry``, see ``rollout``) and save it as a GIF at ``path``; returns the
+    episode's rewards ``[steps, n]`` (numpy)."""
+    ep = episode(env, env_params, policy, key, steps, policy_carry)
+    save_gif(env, [("", ep)], path, max_frames, fps)
+    return ep.reward

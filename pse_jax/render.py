@@ -6,7 +6,7 @@ Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by defaul
 ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
 draws a second run's policy beside it on the same seeded episode (the same start; a run of the
 same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formation change by
-``envs.formation_render`` (a GIF with the terrain; no ``--compare`` or ``--frames`` there).
+``envs.formation_render`` (with the terrain).
 """
 
 from __future__ import annotations
@@ -35,18 +35,14 @@ def _label(run) -> str:
 
 def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, episode_seed: int = 0,
                compare: Path | None = None, frames: int | None = None) -> Path:
-    from pse_jax.drawing import DRAWN, save_gif, save_strip
+    from pse_jax.drawing import DRAWN
     from pse_jax.trained import load_trained
 
     if frames is not None and frames < 1:
         raise UsageError(f"--frames must be >= 1, got {frames}")
     run = load_trained(run_dir)
     task = run.exp.conf["env"]["name"]
-    if task == "formation":
-        if compare is not None or frames is not None:
-            raise UsageError("--compare and --frames draw wildlife and MPE runs; a formation run is drawn as a GIF")
-        return _render_formation(run, out, seed_index, episode_seed)
-    if task not in DRAWN:
+    if task not in DRAWN + ("formation",):
         raise UsageError(f"{task} runs have no drawing (drawn: {', '.join(DRAWN + ('formation',))})")
     runs = [run]
     if compare is not None:
@@ -54,11 +50,16 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
         if other.exp.conf["env"] != run.exp.conf["env"]:
             raise UsageError(f"--compare needs a run of the same env config: {compare} differs from {run_dir} in env")
         runs.append(other)
-    episodes = [(_label(r), _policy_episode(r, seed_index, episode_seed)) for r in runs]
     kind = "strip.png" if frames is not None else "episode.gif"
     out = Path(out) if out is not None else run_dir / f"{kind.split('.')[0]}-update{run.update}-seed{seed_index}.{kind.split('.')[1]}"
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
+    if task == "formation":
+        _render_formation(runs, out, seed_index, episode_seed, frames)
+        return out
+    from pse_jax.drawing import save_gif, save_strip
+
+    episodes = [(_label(r), _policy_episode(r, seed_index, episode_seed)) for r in runs]
     if frames is not None:
         save_strip(task, run.exp.env, episodes, out, frames)
     else:
@@ -70,17 +71,25 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     return out
 
 
-def _render_formation(run, out, seed_index: int, episode_seed: int) -> Path:
+def _render_formation(runs, out: Path, seed_index: int, episode_seed: int, frames: int | None) -> None:
     import jax
 
-    from envs.formation_render import render_episode
+    from envs import formation_render as fr
 
-    carry, act = run.learner.greedy(run.seed_state(seed_index))
-    out = out or run.path / f"episode-update{run.update}-seed{seed_index}.gif"
-    rewards = render_episode(run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs),
-                             jax.random.PRNGKey(episode_seed), out, policy_carry=carry)
-    print(f"update {run.update}, seed {seed_index}: episode return {rewards.mean(axis=1).sum():.2f} -> {out}")
-    return out
+    episodes = []
+    for r in runs:
+        carry, act = r.learner.greedy(r.seed_state(seed_index))
+        ep = fr.episode(r.exp.env, r.exp.env_params, lambda c, k, obs, act=act: act(c, obs),
+                        jax.random.PRNGKey(episode_seed), policy_carry=carry)
+        episodes.append((_label(r), ep))
+    env = runs[0].exp.env
+    if frames is not None:
+        fr.save_strip(env, episodes, out, frames)
+    else:
+        fr.save_gif(env, episodes, out)
+    for (label, ep), r in zip(episodes, runs):
+        print(f"{label}update {r.update}, seed {seed_index}: episode return {ep.reward.mean(axis=1).sum():.2f}")
+    print(f"-> {out}")
 
 
 def main(argv: list[str] | None = None) -> int:

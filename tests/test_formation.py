@@ -390,6 +390,32 @@ def test_render_episode_writes_a_gif(env, tmp_path):
         assert im.format == "GIF" and im.n_frames == 8
 
 
+@pytest.mark.slow
+def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
+    """render --compare / --frames for formation: both episodes start alike; the GIF has a panel
+    per policy, the strip a row per policy."""
+    pytest.importorskip("matplotlib")
+    from PIL import Image
+
+    from envs import formation_render as fr
+
+    key, params = jax.random.PRNGKey(3), make_params(2.0)
+    a = fr.episode(env, params, fr.greedy_policy, key, steps=20)
+    b = fr.episode(env, params, fr.random_policy, key, steps=20)
+    np.testing.assert_array_equal(a.pos[0], b.pos[0])
+    np.testing.assert_array_equal(a.goals, b.goals)
+    assert not np.array_equal(a.pos[-1], b.pos[-1])
+    fr.save_gif(env, [("greedy: ", a)], tmp_path / "one.gif", max_frames=5)
+    fr.save_gif(env, [("greedy: ", a), ("random: ", b)], tmp_path / "two.gif", max_frames=5)
+    with Image.open(tmp_path / "one.gif") as one, Image.open(tmp_path / "two.gif") as two:
+        assert two.n_frames == one.n_frames == 5
+        assert two.size[0] == pytest.approx(2 * one.size[0], rel=0.05) and two.size[1] == one.size[1]
+    fr.save_strip(env, [("greedy: ", a)], tmp_path / "row.png", frames=4)
+    fr.save_strip(env, [("greedy: ", a), ("random: ", b)], tmp_path / "rows.png", frames=4)
+    with Image.open(tmp_path / "row.png") as row, Image.open(tmp_path / "rows.png") as rows:
+        assert rows.size[0] == row.size[0] and rows.size[1] == pytest.approx(2 * row.size[1], rel=0.1)
+
+
 # ----------------------------------------------------------------------------------------------
 # Slow: long random rollouts, the batched-Cholesky hang
 # ----------------------------------------------------------------------------------------------
@@ -467,6 +493,9 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     assert render([str(out), "--out", str(gif)]) == 0
     assert gif.stat().st_size > 0
     assert render([str(tmp_path)]) == 2  # not a run folder
+    strip = tmp_path / "strip.png"
+    assert render([str(out), "--compare", str(out), "--frames", "3", "--out", str(strip)]) == 0
+    assert strip.stat().st_size > 0
     # evaluate reports the risky-state rate: risky steps over the episode's steps, per seed
     from pse_jax.evaluate import evaluate
 
