@@ -140,7 +140,8 @@ def save_gif(env: FormationChange, episodes: list[tuple[str, FormationEpisode]],
     draws = [_panel(ax, env, ep, label) for ax, (label, ep) in zip(axes[0], episodes)]
     steps = max(ep.steps for _, ep in episodes)
     frames = np.unique(np.linspace(0, steps, min(max_frames, steps + 1)).round().astype(int))
-    FuncAnimation(fig, lambda t: sum((d(t) for d in draws), []), frames=frames).save(str(path), writer=PillowWriter(fps=fps))
+    animation = FuncAnimation(fig, lambda t: sum((d(t) for d in draws), []), frames=frames)
+    animation.save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)
 
 
