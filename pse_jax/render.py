@@ -12,6 +12,7 @@ same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formatio
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -19,12 +20,20 @@ from pse_jax.experiment import UsageError
 
 
 def _policy_episode(run, seed_index: int, episode_seed: int):
+    """One seeded episode of the run's greedy policy, and a line saying how it went."""
     import jax
 
+    carry, act = run.learner.greedy(run.seed_state(seed_index))
+    key = jax.random.PRNGKey(episode_seed)
+    if run.exp.conf["env"]["name"] == "formation":
+        from envs.formation_render import episode
+
+        ep = episode(run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs), key, policy_carry=carry)
+        return ep, f"episode return {ep.reward.mean(axis=1).sum():.2f}"
     from pse_jax.drawing import episode
 
-    carry, act = run.learner.greedy(run.seed_state(seed_index))
-    return episode(run.exp.env, run.exp.env_params, act, carry, jax.random.PRNGKey(episode_seed))
+    ep = episode(run.exp.env, run.exp.env_params, act, carry, key)
+    return ep, f"{ep.length} steps, episode return {ep.rewards.sum():.2f}"
 
 
 def _label(run) -> str:
@@ -55,41 +64,24 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
     if task == "formation":
-        _render_formation(runs, out, seed_index, episode_seed, frames)
-        return out
-    from pse_jax.drawing import save_gif, save_strip
+        from envs import formation_render as fr
 
-    episodes = [(_label(r), _policy_episode(r, seed_index, episode_seed)) for r in runs]
-    if frames is not None:
-        save_strip(task, run.exp.env, episodes, out, frames)
+        save_gif, save_strip = functools.partial(fr.save_gif, run.exp.env), functools.partial(fr.save_strip, run.exp.env)
     else:
-        save_gif(task, run.exp.env, episodes, out)
-    for label, ep in episodes:
-        print(f"{label}update {run.update}, seed {seed_index}: {ep.length} steps, episode return "
-              f"{ep.rewards.sum():.2f}")
+        from pse_jax import drawing
+
+        save_gif = functools.partial(drawing.save_gif, task, run.exp.env)
+        save_strip = functools.partial(drawing.save_strip, task, run.exp.env)
+    drawn = [(r, _label(r), *_policy_episode(r, seed_index, episode_seed)) for r in runs]
+    episodes = [(label, ep) for _, label, ep, _ in drawn]
+    if frames is not None:
+        save_strip(episodes, out, frames)
+    else:
+        save_gif(episodes, out)
+    for r, label, _, how in drawn:
+        print(f"{label}update {r.update}, seed {seed_index}: {how}")
     print(f"-> {out}")
     return out
-
-
-def _render_formation(runs, out: Path, seed_index: int, episode_seed: int, frames: int | None) -> None:
-    import jax
-
-    from envs import formation_render as fr
-
-    episodes = []
-    for r in runs:
-        carry, act = r.learner.greedy(r.seed_state(seed_index))
-        ep = fr.episode(r.exp.env, r.exp.env_params, lambda c, k, obs, act=act: act(c, obs),
-                        jax.random.PRNGKey(episode_seed), policy_carry=carry)
-        episodes.append((_label(r), ep))
-    env = runs[0].exp.env
-    if frames is not None:
-        fr.save_strip(env, episodes, out, frames)
-    else:
-        fr.save_gif(env, episodes, out)
-    for (label, ep), r in zip(episodes, runs):
-        print(f"{label}update {r.update}, seed {seed_index}: episode return {ep.reward.mean(axis=1).sum():.2f}")
-    print(f"-> {out}")
 
 
 def main(argv: list[str] | None = None) -> int:
