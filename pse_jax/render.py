@@ -66,7 +66,8 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     if task == "formation":
         from envs import formation_render as fr
 
-        save_gif, save_strip = functools.partial(fr.save_gif, run.exp.env), functools.partial(fr.save_strip, run.exp.env)
+        save_gif = functools.partial(fr.save_gif, run.exp.env)
+        save_strip = functools.partial(fr.save_strip, run.exp.env)
     else:
         from pse_jax import drawing
 
