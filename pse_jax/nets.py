@@ -303,10 +303,8 @@ class Critic(nn.Module):
 class RecurrentQ(nn.Module):
     """QMIX's shared agent network: ``obs -> MLP -> GRU -> Q-values``.
 
-    ``apply(params, hidden [B, h], obs [L, B, d], resets [L, B], next_obs=None)`` returns
-    ``(hidden_seq [L, B, h], q [L, B, A], q_next)``: ``hidden_seq[t]`` is the state after reading
-    ``obs[t]``; ``q_next[t]`` (when ``next_obs`` is given) the Q-values of ``next_obs[t]`` read one
-    step on from ``hidden_seq[t]`` — the bootstrap of step ``t`` even where the env reset after it.
+    ``apply(params, hidden [B, h], obs [L, B, d], resets [L, B])`` returns
+    ``(hidden_seq [L, B, h], q [L, B, A])``: ``hidden_seq[t]`` is the state after reading ``obs[t]``.
     """
 
     n_actions: int
@@ -316,18 +314,9 @@ class RecurrentQ(nn.Module):
     feature_norm: bool = True
 
     @nn.compact
-    def __call__(self, hidden, obs, resets, next_obs=None):
-        torso = Torso(self.hidden, self.activation, self.feature_norm)
-        gru = ResetGRU(self.gru_features)
-        head = orthogonal_dense(self.n_actions, 1.0)
-        _, hs = gru(hidden, (torso(obs), resets))
-        q = head(hs)
-        if next_obs is None:
-            return hs, q, None
-        L, B = obs.shape[:2]
-        flat = hs.reshape(L * B, -1)
-        _, hn = gru(flat, (torso(next_obs).reshape(1, L * B, -1), jnp.zeros((1, L * B), bool)))
-        return hs, q, head(hn).reshape(L, B, -1)
+    def __call__(self, hidden, obs, resets):
+        _, hs = ResetGRU(self.gru_features)(hidden, (Torso(self.hidden, self.activation, self.feature_norm)(obs), resets))
+        return hs, orthogonal_dense(self.n_actions, 1.0)(hs)
 
 
 class MonotonicMixer(nn.Module):

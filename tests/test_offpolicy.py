@@ -157,6 +157,35 @@ def test_buffer_insert_and_sample_with_vmapped_seeds(wildlife):
     assert replay.buffer_bytes(jax.eval_shape(lambda: per_seed)) == replay.buffer_bytes(per_seed)
 
 
+def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
+    """``agent_q``'s ``q_next`` (one pass over the sequence, plus one step at the time-limit ends)
+    equals reading every ``next_obs[t]`` one step on from the state after ``obs[t]``, wherever a
+    target uses it: with 5-step episodes a 12-step window holds up to 3 time limits (the budget);
+    the second window ends in a capture."""
+    from pse_jax.nets import RecurrentQ
+    from train.qmix import QMIXModel, agent_q
+
+    env = core.make("wildlife", max_steps=5)
+    n, A, L, E = env.n_agents, env.action_space.n, 12, 4
+    tr = replay.transitions(_steps(env, 30, E, jax.random.PRNGKey(3)))
+    qnet = RecurrentQ(A, (16,), 16)
+    params = qnet.init(jax.random.PRNGKey(0), jnp.zeros((n, 16)), jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool))
+    model = QMIXModel(qnet, MonotonicMixer(8), env.group(), n, A, env.max_steps)
+    fast = jax.jit(lambda p, b, fresh: agent_q(model, p, b.obs, b.start, b.next_obs, fresh))
+    step = lambda h, o: qnet.apply(params, h, o[None], jnp.zeros((1, E * n), bool))[1][0]  # noqa: E731
+    for t0, time_limits in ((14, 3), (17, 2)):
+        b = jax.tree_util.tree_map(lambda x: x[t0:t0 + L], tr)  # [L, E, ...] consecutive steps
+        fresh = b.done & ~b.terminated
+        assert int(fresh[:-1].sum(0).max()) == time_limits and bool(b.terminated.any()) == (t0 == 17)
+        q, q_next = fast(params, b, fresh)
+        resets = jnp.broadcast_to(b.start[..., None], (L, E, n)).reshape(L, E * n)
+        hs, q_ref = qnet.apply(params, jnp.zeros((E * n, 16)), b.obs.reshape(L, E * n, -1), resets)
+        next_ref = jax.vmap(step)(hs, b.next_obs.reshape(L, E * n, -1)).reshape(L, E, n, A)
+        np.testing.assert_allclose(q, q_ref.reshape(L, E, n, A), atol=1e-5)
+        used = np.asarray(~b.terminated)  # a terminal step's bootstrap is multiplied by zero
+        np.testing.assert_allclose(np.asarray(q_next)[used], np.asarray(next_ref)[used], atol=1e-5)
+
+
 def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
     group = wildlife.group()
     T, E = 10, 2

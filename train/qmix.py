@@ -97,18 +97,43 @@ class QMIXModel(NamedTuple):
     group: Group
     n_agents: int
     n_actions: int
+    max_steps: int  # the env's time limit: time-limit ends in a sequence are at least this far apart
 
 
-def agent_q(model: QMIXModel, params, obs, start, next_obs=None):
-    """``q [L, B, N, A]`` (and ``q_next``) of time-major sequences ``obs [L, B, N, d]``; the GRU
-    starts from zero and is reset where ``start [L, B]``."""
+def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
+    """``q [L, B, N, A]`` of time-major sequences ``obs [L, B, N, d]`` (the GRU starts from zero
+    and is reset where ``start [L, B]``) and, given ``next_obs``, ``q_next [L, B, N, A]``: the
+    Q-values of ``next_obs[t]`` read one step on from the state after ``obs[t]``.
+
+    One pass over the sequence extended by ``next_obs[-1]`` gives ``q_next[t] = q[t + 1]`` wherever
+    step ``t + 1`` continues step ``t``'s episode (replay sequences are consecutive steps).
+    ``fresh [L, B]`` marks the steps after which an episode ended and whose bootstrap is used (a
+    time limit, when it bootstraps): they are read from their own state in one more step, batched
+    over at most ``B ceil((L - 1) / max_steps)`` of them (time limits are ``max_steps`` apart).
+    At the other ended steps ``q_next`` is the next episode's first Q, which a target multiplies
+    by zero.
+    """
     n, L, B = model.n_agents, obs.shape[0], obs.shape[1]
-    flat = lambda x: None if x is None else x.reshape(L, B * n, -1)  # noqa: E731
-    resets = jnp.broadcast_to(start[..., None], (L, B, n)).reshape(L, B * n)
-    h0 = jnp.zeros((B * n, model.qnet.gru_features), jnp.float32)
-    _, q, q_next = model.qnet.apply(params, h0, flat(obs), resets, flat(next_obs))
-    unflat = lambda x: None if x is None else x.reshape(L, B, n, model.n_actions)  # noqa: E731
-    return unflat(q), unflat(q_next)
+    h = model.qnet.gru_features
+    ext = obs if next_obs is None else jnp.concatenate([obs, next_obs[-1:]])
+    start_ext = start if next_obs is None else jnp.concatenate([start, jnp.zeros_like(start[:1])])
+    T = ext.shape[0]
+    resets = jnp.broadcast_to(start_ext[..., None], (T, B, n)).reshape(T, B * n)
+    h0 = jnp.zeros((B * n, h), jnp.float32)
+    hs, q = model.qnet.apply(params, h0, ext.reshape(T, B * n, -1), resets)
+    q = q.reshape(T, B, n, model.n_actions)
+    if next_obs is None:
+        return q, None
+    q_next = jax.lax.stop_gradient(q[1:])
+    budget = B * -(-(L - 1) // model.max_steps)
+    if fresh is not None and budget > 0:
+        # (t, b) of the fresh steps before the last (the last one's next obs is in the extension)
+        t, b = jnp.nonzero(fresh.at[-1].set(False), size=budget, fill_value=L)
+        h_t = jax.lax.stop_gradient(hs.reshape(T, B, n, h))[t, b].reshape(1, budget * n, h)
+        o_t = next_obs[jnp.minimum(t, L - 1), b].reshape(1, budget * n, -1)
+        _, q_t = model.qnet.apply(jax.lax.stop_gradient(params), h_t[0], o_t, jnp.zeros((1, budget * n), bool))
+        q_next = q_next.at[t, b].set(q_t.reshape(budget, n, model.n_actions), mode="drop")
+    return q[:L], q_next
 
 
 def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: QMIXConfig):
@@ -119,13 +144,15 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     group, mixer = model.group, model.mixer
     b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
     w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
-    q, q_next = agent_q(model, params["agent"], b.obs, b.start, b.next_obs)
-    _, tq_next = agent_q(model, target["agent"], b.obs, b.start, b.next_obs)
+    end = episode_end(cfg, b)
+    fresh = b.done & ~end  # ended here, and the target bootstraps from the final obs
+    q, q_next = agent_q(model, params["agent"], b.obs, b.start, b.next_obs, fresh)
+    _, tq_next = agent_q(model, target["agent"], b.obs, b.start, b.next_obs, fresh)
     take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
     q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
     a_star = jnp.argmax(q_next if cfg.double_q else tq_next, axis=-1)
     next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
-    y = td_targets(b.reward.mean(-1), episode_end(cfg, b), next_q_tot, cfg.gamma)
+    y = td_targets(b.reward.mean(-1), end, next_q_tot, cfg.gamma)
     mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
     td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
     if cfg.pse.mode == "pse" and group.size > 1:
@@ -172,7 +199,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
         def act(hidden, key, obs, starts):
             resets = jnp.broadcast_to(starts[:, None], (E, n)).reshape(1, E * n)
-            hs, q, _ = qnet.apply(params["agent"], hidden, obs.reshape(1, E * n, -1), resets)
+            hs, q = qnet.apply(params["agent"], hidden, obs.reshape(1, E * n, -1), resets)
             action = epsilon_greedy(q[0], key, eps, env.action_space)
             return hs[0], action.reshape(E, n).astype(jnp.int32), {"epsilon": eps}
 
@@ -180,7 +207,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
     def greedy(params):
         def act(hidden, obs):
-            hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
+            hs, q = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
             a = jnp.argmax(q[0], -1)
             return hs[0], env.continuous(a) if isinstance(env, Discretised) else a
 
@@ -190,7 +217,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         eps = epsilon(cfg, 1.0)
 
         def act(hidden, key, obs):
-            hs, q, _ = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
+            hs, q = qnet.apply(params["agent"], hidden, obs[None], jnp.zeros((1, n), bool))
             a = epsilon_greedy(q[0], key, eps, env.action_space)
             return hs[0], env.continuous(a) if isinstance(env, Discretised) else a
 
@@ -202,7 +229,7 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         greedy=greedy,
         explore=explore,
         policy=policy,
-        loss=functools.partial(qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act), cfg=cfg),
+        loss=functools.partial(qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act, env.max_steps), cfg=cfg),
         seq_len=cfg.seq_len,
         discrete=True,
     )
