@@ -251,10 +251,12 @@ class AutoReset:
         """A batch of envs: env ``i`` steps with ``keys[i]`` and, where its episode ended, is reset
         with ``fold_in(reset_key, i)``; the results are ``vmap(step)``'s with those keys. Resets are
         computed only where an episode ended (docs/design.md §14): when every env is done, all at
-        once; when some are, ``reset_chunk`` at a time (default ``ceil(E / 16)``), their indices
-        found and their keys derived only for them, and scattered in. One ``params`` for all."""
+        once; when some are, their indices are found and the resets computed for them in chunks of
+        ``16 * reset_chunk`` while that many are left, then of ``reset_chunk`` (default
+        ``ceil(E / 256)``), and scattered in. One ``params`` for all."""
         num_envs = keys.shape[0]
-        chunk = reset_chunk or -(-num_envs // 16)
+        small = reset_chunk or -(-num_envs // 256)
+        big = 16 * small
         obs, env_state, reward, terminated, truncated, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
             keys, state.env_state, actions, params
         )
@@ -271,20 +273,23 @@ class AutoReset:
 
         def reset_some(carry):
             _, new_obs, new_state = carry
-            n_chunks = -(-num_envs // chunk)
-            # indices of the done envs first, then num_envs (out of bounds: dropped by the scatter)
-            order = jnp.nonzero(done, size=n_chunks * chunk, fill_value=num_envs)[0]
+            # indices of the done envs first, then num_envs (out of bounds: dropped by the scatter);
+            # long enough that no chunk's slice runs past the end
+            order = jnp.nonzero(done, size=num_envs + big, fill_value=num_envs)[0]
 
-            def reset_next(carry):
-                i, new_obs, new_state = carry
-                idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
-                r_obs, r_state = reset(reset_keys(reset_key, jnp.minimum(idx, num_envs - 1)), params)
-                put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
-                return i + 1, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
+            def reset_chunk_of(size):
+                def reset_next(carry):
+                    start, new_obs, new_state = carry
+                    idx = jax.lax.dynamic_slice_in_dim(order, start, size)
+                    r_obs, r_state = reset(reset_keys(reset_key, jnp.minimum(idx, num_envs - 1)), params)
+                    put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
+                    return start + size, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
 
-            _, new_obs, new_state = jax.lax.while_loop(
-                lambda c: c[0] * chunk < n_done, reset_next, (jnp.zeros((), jnp.int32), new_obs, new_state)
-            )
+                return reset_next
+
+            carry = (jnp.zeros((), jnp.int32), new_obs, new_state)
+            carry = jax.lax.while_loop(lambda c: c[0] + big <= n_done, reset_chunk_of(big), carry)
+            _, new_obs, new_state = jax.lax.while_loop(lambda c: c[0] < n_done, reset_chunk_of(small), carry)
             return False, new_obs, new_state
 
         carry = jax.lax.while_loop(lambda c: c[0], reset_all, (n_done == num_envs, obs, env_state))

@@ -186,23 +186,27 @@ def test_auto_reset_after_capture(short_env, wrapped, wstep):
     assert float(state.stats.metrics["capture"]) == 0.0
 
 
-@pytest.mark.parametrize("name,chunk", [("wildlife", 2), ("predator_prey", None)])
+@pytest.mark.parametrize("name,chunk", [("wildlife", 1), ("predator_prey", None)])
 def test_step_envs_equals_vmapped_step(name, chunk):
     """The batched step resets only the done envs, all at once or a chunk at a time; its
     observations, states, episode statistics and final observations are those of ``vmap(step)``,
-    also when more envs end together than one chunk holds and under an outer vmap over two noise
-    levels. A discrete
-    env matches exactly; MPE's float dynamics to float32 rounding (XLA fuses them differently)."""
+    also when more envs end together than a large chunk (16 small ones) holds and under an outer
+    vmap over two noise levels. Wildlife's envs start at staggered times, half of them together.
+    A discrete env matches exactly; MPE's float dynamics to float32 rounding (XLA fuses them
+    differently)."""
     from envs.core import make
 
     options = {"max_steps": 4} if name == "wildlife" else {}  # synchronised time limits
     env = make(name, **options)
-    wrapped, num_envs = AutoReset(env), 7
+    wrapped, num_envs = AutoReset(env), 40 if name == "wildlife" else 7
     params = [make(name, noise=level, **options).default_params() for level in (0.0, 3.0)]
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *params)
 
     def both(params, key):
         obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+        if name == "wildlife":  # half start together, the others 1-3 steps into their episodes
+            t = jnp.where(jnp.arange(num_envs) < 20, 0, jnp.arange(num_envs) % 4).astype(jnp.int32)
+            state = state.replace(env_state=state.env_state.replace(t=t))
 
         def body(carry, k):
             ref, new = carry
@@ -218,10 +222,10 @@ def test_step_envs_equals_vmapped_step(name, chunk):
 
     ref, new = jax.jit(jax.vmap(both))(params, jax.random.split(jax.random.PRNGKey(3), 2))
     n_done = ref[5]["done"].sum(-1)
-    assert int(n_done.max()) > (chunk or 1)  # more envs ended together than a chunk holds
-    assert bool((n_done == num_envs).any())  # every env at once (the all-done path)
-    if name == "wildlife":
-        assert bool(((n_done > 0) & (n_done < num_envs)).any())  # and some of them (the chunked path)
+    if name == "wildlife":  # some of them, more than a large chunk (16) holds: both chunk sizes
+        assert bool(((n_done > 16) & (n_done < num_envs)).any()) and bool(((n_done > 0) & (n_done < 16)).any())
+    else:
+        assert bool((n_done == num_envs).any())  # every env at once (the all-done path)
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(ref)[0], jax.tree_util.tree_leaves(new)):
         if name == "wildlife" or not jnp.issubdtype(a.dtype, jnp.floating):
             np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
