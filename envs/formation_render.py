@@ -1,7 +1,7 @@
 """Top-down drawings of formation-change episodes: animated GIFs and still-frame strips.
 
 ``episode`` rolls one episode on the device (``lax.scan`` over ``env.step``, one compile); the
-host then draws it with matplotlib (``save_gif``, ``save_strip``, one panel or row per episode, so
+host then draws it with matplotlib (``save_movie``, ``save_strip``, one panel or row per episode, so
 two policies can be drawn side by side on the same seeded start): the terrain as a grey-scale image (the
 walls and obstacle columns of the heightfield included), the obstacles' keep-out circles, each
 robot's goal (a cross in its colour), the robot (a disc of its body radius with a heading tick)
@@ -127,9 +127,10 @@ def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     return draw
 
 
-def save_gif(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path,
-             max_frames: int = 60, fps: int = 10) -> None:
-    """Every episode in its own panel, side by side, at most ``max_frames`` frames, as a GIF."""
+def save_movie(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path,
+               max_frames: int = 60, fps: int = 10, writer=None) -> None:
+    """Every episode in its own panel, side by side, at most ``max_frames`` frames, as a movie
+    written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,7 +142,7 @@ def save_gif(env: FormationChange, episodes: list[tuple[str, FormationEpisode]],
     steps = max(ep.steps for _, ep in episodes)
     frames = np.unique(np.linspace(0, steps, min(max_frames, steps + 1)).round().astype(int))
     animation = FuncAnimation(fig, lambda t: sum((d(t) for d in draws), []), frames=frames)
-    animation.save(str(path), writer=PillowWriter(fps=fps))
+    animation.save(str(path), writer=(writer or PillowWriter)(fps=fps))
     plt.close(fig)
 
 
@@ -171,5 +172,5 @@ def render_episode(env: FormationChange, env_params, policy, key, path, steps: i
     with its ``policy_carry``, see ``rollout``) and save it as a GIF at ``path``; returns the
     episode's rewards ``[steps, n]`` (numpy)."""
     ep = episode(env, env_params, policy, key, steps, policy_carry)
-    save_gif(env, [("", ep)], path, max_frames, fps)
+    save_movie(env, [("", ep)], path, max_frames, fps)
     return ep.reward

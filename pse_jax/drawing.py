@@ -91,8 +91,9 @@ def _title(label: str, ep: Episode, t: int) -> str:
     return f"{label}step {min(t, ep.length)}/{ep.length}  return {ep.rewards[:t].sum():.2f}"
 
 
-def save_gif(task: str, env, episodes: list[tuple[str, Episode]], path, fps: int = 4) -> None:
-    """Every episode in its own panel, frame ``t`` of each side by side, as a GIF at ``path``."""
+def save_movie(task: str, env, episodes: list[tuple[str, Episode]], path, fps: int = 4, writer=None) -> None:
+    """Every episode in its own panel, frame ``t`` of each side by side, as a movie at ``path``
+    written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,7 +110,7 @@ def save_gif(task: str, env, episodes: list[tuple[str, Episode]], path, fps: int
             ax.set_title(_title(label, ep, t), fontsize=9)
         return []
 
-    FuncAnimation(fig, draw, frames=frames).save(str(path), writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, draw, frames=frames).save(str(path), writer=(writer or PillowWriter)(fps=fps))
     plt.close(fig)
 
 

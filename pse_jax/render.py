@@ -2,8 +2,9 @@
 
 Rebuilds the run's learner from its saved ``config.yaml``, restores the latest good checkpoint,
 takes one seed's policy without exploration (``learner.greedy``: the most likely action, the
-Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by default, or with
-``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
+Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by default, an MP4 with
+``--out NAME.mp4`` (needs ffmpeg: on the path, or the ``video`` extra's ``imageio-ffmpeg``), or
+with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
 draws a second run's policy beside it on the same seeded episode (the same start; a run of the
 same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formation change by
 ``envs.formation_render`` (with the terrain).
@@ -36,6 +37,28 @@ def _policy_episode(run, seed_index: int, episode_seed: int):
     return ep, f"{ep.length} steps, episode return {ep.rewards.sum():.2f}"
 
 
+def movie_writer(path: Path):
+    """The matplotlib animation writer class for a movie at ``path``: Pillow for ``.gif``, ffmpeg
+    for ``.mp4`` (the system's, else ``imageio-ffmpeg``'s binary)."""
+    import matplotlib
+    from matplotlib import animation
+
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        return animation.PillowWriter
+    if suffix != ".mp4":
+        raise UsageError(f"cannot write {path}: a movie is .gif or .mp4 (--frames writes a still strip, .png)")
+    if not animation.writers.is_available("ffmpeg"):
+        try:
+            import imageio_ffmpeg
+
+            matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError):
+            raise UsageError(f"cannot write {path}: an MP4 needs ffmpeg (install it, or pip install -e \".[video]\"); "
+                             "a .gif needs nothing") from None
+    return animation.FFMpegWriter
+
+
 def _label(run) -> str:
     conf = run.exp.conf
     network = conf["alg"].get("network", "mlp")
@@ -63,22 +86,23 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     out = Path(out) if out is not None else run_dir / f"{kind.split('.')[0]}-update{run.update}-seed{seed_index}.{kind.split('.')[1]}"
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
+    writer = movie_writer(out) if frames is None else None
     if task == "formation":
         from envs import formation_render as fr
 
-        save_gif = functools.partial(fr.save_gif, run.exp.env)
+        save_movie = functools.partial(fr.save_movie, run.exp.env, writer=writer)
         save_strip = functools.partial(fr.save_strip, run.exp.env)
     else:
         from pse_jax import drawing
 
-        save_gif = functools.partial(drawing.save_gif, task, run.exp.env)
+        save_movie = functools.partial(drawing.save_movie, task, run.exp.env, writer=writer)
         save_strip = functools.partial(drawing.save_strip, task, run.exp.env)
     drawn = [(r, _label(r), *_policy_episode(r, seed_index, episode_seed)) for r in runs]
     episodes = [(label, ep) for _, label, ep, _ in drawn]
     if frames is not None:
         save_strip(episodes, out, frames)
     else:
-        save_gif(episodes, out)
+        save_movie(episodes, out)
     for r, label, _, how in drawn:
         print(f"{label}update {r.update}, seed {seed_index}: {how}")
     print(f"-> {out}")
@@ -88,7 +112,7 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train")
-    ap.add_argument("--out", type=Path, default=None, help="GIF or PNG path (default: in the run folder)")
+    ap.add_argument("--out", type=Path, default=None, help="GIF, MP4 or (with --frames) PNG path (default: a GIF in the run folder)")
     ap.add_argument("--compare", type=Path, default=None, help="a second run folder, drawn beside on the same episode")
     ap.add_argument("--frames", type=int, default=None, help="a strip of this many still frames (PNG) instead of a GIF")
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to draw")

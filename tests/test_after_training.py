@@ -1,6 +1,6 @@
 """After training: ``python -m pse_jax.evaluate`` (every seed's trained policy on fresh episodes,
 each env counted for its first episode, under the run's env or other env parameters) and
-``python -m pse_jax.render`` (a GIF, two runs side by side, a strip of frames); bad input is one
+``python -m pse_jax.render`` (a GIF or an MP4, two runs side by side, a strip of frames); bad input is one
 line."""
 
 import json
@@ -161,6 +161,11 @@ def test_render_draws_a_gif_of_the_whole_episode_and_a_strip(run, tmp_path, caps
     assert render([str(run), "--frames", "4", "--out", str(tmp_path / "strip.png")]) == 0
     with Image.open(tmp_path / "strip.png") as strip:
         assert strip.width > 3 * strip.height  # four frames in a row
+    import imageio_ffmpeg  # the dev extra holds the video extra
+
+    assert render([str(run), "--out", str(tmp_path / "ep.mp4")]) == 0
+    assert (tmp_path / "ep.mp4").read_bytes()[4:8] == b"ftyp"  # an MP4 container
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "ep.mp4"))[0] == steps + 1
 
 
 @pytest.mark.slow  # three more episode compiles; the default run draws one run
@@ -196,6 +201,7 @@ def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys
     (["--frames", "0"], "--frames must be >= 1"),
     (["--seed-index", "5"], "seed index must be in [0, 2)"),
     (["--out", "/nonexistent/x.gif"], "is not a folder"),
+    (["--out", "episode.avi"], "a movie is .gif or .mp4"),
 ])
 def test_render_bad_input_is_one_line(run, args, message, capsys):
     from pse_jax.render import main as render

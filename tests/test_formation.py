@@ -405,8 +405,8 @@ def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
     np.testing.assert_array_equal(a.pos[0], b.pos[0])
     np.testing.assert_array_equal(a.goals, b.goals)
     assert not np.array_equal(a.pos[-1], b.pos[-1])
-    fr.save_gif(env, [("greedy: ", a)], tmp_path / "one.gif", max_frames=5)
-    fr.save_gif(env, [("greedy: ", a), ("random: ", b)], tmp_path / "two.gif", max_frames=5)
+    fr.save_movie(env, [("greedy: ", a)], tmp_path / "one.gif", max_frames=5)
+    fr.save_movie(env, [("greedy: ", a), ("random: ", b)], tmp_path / "two.gif", max_frames=5)
     with Image.open(tmp_path / "one.gif") as one, Image.open(tmp_path / "two.gif") as two:
         assert two.n_frames == one.n_frames == 5
         assert two.size[0] == pytest.approx(2 * one.size[0], rel=0.05) and two.size[1] == one.size[1]
