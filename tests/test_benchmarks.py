@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -221,3 +222,35 @@ def test_vmap_block_quick(tmp_path):
         assert r["speedup_one_at_a_time"] == pytest.approx(r["vmapped_ms_per_update"] / r["one_at_a_time_ms_per_update"])
         assert r["default_block"] == (1 if r["rows"] >= data["sequential_rows"] else r["runs"])
         assert all(len(v) == data["repeats"] for v in r["update_s"].values())
+
+
+@pytest.mark.slow  # ~45 s: one MJX compile, then 4 episodes of 150 steps on flat and on rough ground
+def test_formation_scripted_quick(tmp_path):
+    pytest.importorskip("mujoco.mjx")
+    stdout, data = _run_quick(tmp_path, ["formation_scripted"])["formation_scripted"]
+    _check_machine(stdout, data)
+    assert data["benchmark"] == "formation_scripted" and "Straight-line lower bound" in stdout
+    cfg = data["config"]
+    assert cfg["controller"]["stop_radius"] < cfg["env_goal_tolerance"]
+    flat = data["terrains"]["flat"]
+    assert len(data["terrains"]) == 2 and {t["noise"] for t in data["terrains"].values()} == {0.0, cfg["noise"]}
+    for t in data["terrains"].values():
+        assert {(r["horizon"], r["tolerance"]) for r in t["results"]} == {
+            (h, tol) for h in cfg["horizons"] for tol in cfg["tolerances"]}
+        for r in t["results"]:
+            assert 0 <= r["formation_rate"] <= r["robots_within"] <= 1 and r["formation_rate"] <= r["ever_formed"]
+            assert 0 <= r["risky_rate"] <= 1 and r["final_distance"] >= 0
+        last = [r for r in t["results"] if r["horizon"] == max(cfg["horizons"])]
+        ep = t["episodes"]
+        assert all(r["final_distance"] == pytest.approx(np.mean(ep["final_distance"]), abs=1e-3) for r in last)
+        assert t["results"][0]["initial_distance"] == pytest.approx(np.mean(ep["initial_distance"]), abs=1e-3)
+        # no episode forms sooner than its farthest robot can drive there at top speed
+        v = cfg["top_speed_m_per_step"]
+        for d0, first in zip(ep["initial_distance"], ep["first_formed_step"]):
+            assert first is None or first >= (max(d0) - cfg["env_goal_tolerance"]) / v - 1
+    # right wheel faster turns the robot counter-clockwise, as the controller assumes
+    assert flat["sign_check_right_faster_turns_ccw"]["agree_first_10_steps"] > 0.95
+    # on flat ground every robot of every episode ends closer to its goal than it started
+    assert flat["robots_closer_than_start"] == 1.0
+    d0, d1 = np.asarray(flat["episodes"]["initial_distance"]), np.asarray(flat["episodes"]["final_distance"])
+    assert d0.shape == (cfg["num_envs"], 4) and np.all(d1 < d0) and d1.mean() < 0.5 * d0.mean()
