@@ -45,7 +45,7 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "env_throughput.json"
 THEIRS = {"cooperative_navigation": "MPE_simple_spread_v3", "predator_prey": "MPE_simple_tag_v3"}
 
-FULL = dict(sizes=(1, 64, 1024, 8192), work=2**18, min_t=32, max_t=1000, repeats=5)
+FULL = dict(sizes=(1, 64, 1024, 8192), work=2**18, min_t=32, max_t=1000, repeats=7)
 QUICK = dict(sizes=(256,), work=2**13, min_t=16, max_t=100, repeats=3)
 
 
