@@ -69,6 +69,9 @@ class Environment(abc.ABC):
     # Metrics counted per step whose share of the episode's steps is also reported (evaluate:
     # ``<name>_rate``, e.g. formation's risky-state rate).
     rate_metrics: Tuple[str, ...] = ()
+    # envs of the random-policy yardstick every summary reports (``random_policy_metrics``), each
+    # run for four episodes
+    random_baseline_envs: int = 64
 
     @abc.abstractmethod
     def default_params(self) -> Any: ...
@@ -141,6 +144,7 @@ class Wrapper(Environment):
     metric_names = property(lambda self: self.env.metric_names)
     task_metric = property(lambda self: self.env.task_metric)
     rate_metrics = property(lambda self: self.env.rate_metrics)
+    random_baseline_envs = property(lambda self: self.env.random_baseline_envs)
     noise_levels = property(lambda self: self.env.noise_levels)
     param_fields = property(lambda self: self.env.param_fields)
     moves = property(lambda self: self.env.moves)

@@ -158,7 +158,10 @@ class FormationChange(Environment):
 
     n_agents: int = 4
     n_obstacles: int = 2
-    max_steps: int = 200
+    # 20 s: at 10 s the farthest robot of 31 % of episodes cannot reach its goal even at full speed
+    # in a straight line (benchmarks/formation_scripted.py, docs/design.md §11)
+    max_steps: int = 400
+    random_baseline_envs = 16  # the random-policy yardstick's batch: MJX steps are costly on a CPU
     noise: float = 0.0
     terrain_seed: int | None = None
     group_name: str = "d4"

@@ -115,10 +115,11 @@ def episode_metrics(info, metric_names) -> dict:
     return out
 
 
-def random_policy_metrics(env, env_params, key, num_envs: int = 64, num_steps: int | None = None):
+def random_policy_metrics(env, env_params, key, num_envs: int | None = None, num_steps: int | None = None):
     """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
-    every summary reports."""
+    every summary reports; by default ``env.random_baseline_envs`` envs for ``4 * max_steps`` steps."""
     wrapped = AutoReset(env)
+    num_envs = num_envs or env.random_baseline_envs
     k_reset, key = jax.random.split(key)
     envs = reset_envs(wrapped, k_reset, env_params, num_envs)
     policy = random_policy(env.action_space, num_envs, env.n_agents)

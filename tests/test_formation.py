@@ -503,3 +503,14 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     rate, count, length = (record["per_seed"][k][0] for k in ("risky_states_rate", "risky_states", "episode_length"))
     assert length == core.make("formation").max_steps and 0.0 <= rate <= 1.0
     assert rate == pytest.approx(count / length)
+
+
+def test_time_limit_and_baseline_batch_follow_the_scripted_measurement():
+    """20 s episodes (the farthest robot needs up to ~11 s in a straight line, docs/design.md §11)
+    and a 16-env random yardstick, also seen through the QMIX action grid."""
+    from envs.discretised import Discretised
+
+    env = core.make("formation")
+    assert env.max_steps * 0.05 == pytest.approx(20.0)
+    assert env.random_baseline_envs == 16 == Discretised(env, 0.2).random_baseline_envs
+    assert core.make("wildlife").random_baseline_envs == 64
