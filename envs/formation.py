@@ -181,6 +181,9 @@ class FormationChange(Environment):
     solver_iterations: int = 4
     ls_iterations: int = 8
     candidates: int = 16
+    # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped
+    # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
+    start_clearance: float = 0.0005
 
     metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations")
     task_metric = "final_distance"
@@ -380,7 +383,7 @@ class FormationChange(Environment):
         # the highest vertex under the robot's footprint, so no wheel starts inside the ground
         offsets = jnp.asarray([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], jnp.float32) * BODY_RADIUS
         ground = jax.vmap(lambda o: self.ground_height(terrain, xy + o))(offsets).max(axis=0)
-        z = ground + WHEEL_RADIUS + 0.002
+        z = ground + WHEEL_RADIUS + self.start_clearance
         quat = jnp.stack([jnp.cos(heading / 2), jnp.zeros_like(heading), jnp.zeros_like(heading), jnp.sin(heading / 2)], -1)
         per = jnp.concatenate([xy, z[:, None], quat, jnp.zeros((self.n_agents, 2))], axis=1)
         return per.reshape(-1)

@@ -514,3 +514,32 @@ def test_time_limit_and_baseline_batch_follow_the_scripted_measurement():
     assert env.max_steps * 0.05 == pytest.approx(20.0)
     assert env.random_baseline_envs == 16 == Discretised(env, 0.2).random_baseline_envs
     assert core.make("wildlife").random_baseline_envs == 64
+
+
+@pytest.mark.slow  # one MJX compile of 64 envs
+def test_robots_driving_off_a_rough_map_stay_upright():
+    """64 episodes on the fixed 2 cm map, every robot turning toward its goal and driving from
+    the first step: none tips over in 10 steps (from a 2 mm start clearance, 8 of 256 did)."""
+    from envs.formation import OBS_GOAL, OBS_HEADING, make_params
+
+    env, params, n = core.make("formation"), make_params(2.0, 0), 64
+
+    def drive(obs):  # turn toward the goal, drive when facing it (benchmarks/formation_scripted.py)
+        heading, goal = obs[..., OBS_HEADING], obs[..., OBS_GOAL]
+        err = jnp.arctan2(heading[..., 0] * goal[..., 1] - heading[..., 1] * goal[..., 0], (heading * goal).sum(-1))
+        turn, forward = jnp.clip(2.0 * err, -1, 1), jnp.maximum(jnp.cos(err), 0.0)
+        return jnp.clip(jnp.stack([forward - turn, forward + turn], -1), -1, 1)
+
+    @jax.jit
+    def lowest_up(keys):
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+        def body(carry, k):
+            obs, state = carry
+            obs, state, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k, n), state, drive(obs), params)
+            q = state.qpos.reshape(n, env.n_agents, 9)
+            return (obs, state), 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)  # the chassis' up-axis z
+
+        return jax.lax.scan(body, (obs, state), jax.random.split(jax.random.PRNGKey(1), 10))[1].min()
+
+    assert float(lowest_up(jax.random.split(jax.random.PRNGKey(0), n))) > 0.5
