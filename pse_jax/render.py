@@ -37,6 +37,9 @@ def _policy_episode(run, seed_index: int, episode_seed: int):
     return ep, f"{ep.length} steps, episode return {ep.rewards.sum():.2f}"
 
 
+STILL_SUFFIXES = (".png", ".pdf", ".svg", ".jpg")
+
+
 def movie_writer(path: Path):
     """The matplotlib animation writer class for a movie at ``path``: Pillow for ``.gif``, ffmpeg
     for ``.mp4`` (the system's, else ``imageio-ffmpeg``'s binary)."""
@@ -86,6 +89,8 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     out = Path(out) if out is not None else run_dir / f"{kind.split('.')[0]}-update{run.update}-seed{seed_index}.{kind.split('.')[1]}"
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
+    if frames is not None and out.suffix.lower() not in STILL_SUFFIXES:
+        raise UsageError(f"cannot write {out}: a strip of frames is one of {', '.join(STILL_SUFFIXES)}")
     writer = movie_writer(out) if frames is None else None
     if task == "formation":
         from envs import formation_render as fr

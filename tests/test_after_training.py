@@ -202,6 +202,7 @@ def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys
     (["--seed-index", "5"], "seed index must be in [0, 2)"),
     (["--out", "/nonexistent/x.gif"], "is not a folder"),
     (["--out", "episode.avi"], "a movie is .gif or .mp4"),
+    (["--frames", "4", "--out", "strip.mp4"], "a strip of frames is one of .png"),
 ])
 def test_render_bad_input_is_one_line(run, args, message, capsys):
     from pse_jax.render import main as render
