@@ -473,7 +473,8 @@ def test_batched_mjx_step_does_not_hang():
 
 @pytest.mark.slow
 def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
-    """PSE-MAPPO trains on formation from the CLI; the checkpoint renders as a GIF."""
+    """PSE-MAPPO trains on formation from the CLI (50-step episodes: most of the time is MJX
+    compiles); the checkpoint renders as a GIF and evaluate reads the run's own time limit."""
     import csv
     import json
 
@@ -481,7 +482,7 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     from pse_jax.train import main as train
 
     out = tmp_path / "run"
-    args = ["env=formation", "total_steps=40", "seeds=1", "alg.num_envs=2", "alg.rollout_len=20",
+    args = ["env=formation", "env.max_steps=50", "total_steps=40", "seeds=1", "alg.num_envs=2", "alg.rollout_len=20",
             "alg.update_epochs=1", "alg.hidden=[16,16]", "log_every=1", "progress=false", f"out={out}"]
     assert train(args) == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -501,7 +502,7 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
 
     record = evaluate(out, episodes=2)
     rate, count, length = (record["per_seed"][k][0] for k in ("risky_states_rate", "risky_states", "episode_length"))
-    assert length == core.make("formation").max_steps and 0.0 <= rate <= 1.0
+    assert length == 50 and 0.0 <= rate <= 1.0  # the run's own time limit
     assert rate == pytest.approx(count / length)
 
 
