@@ -472,6 +472,7 @@ def test_batched_mjx_step_does_not_hang():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # six MJX compiles (train, yardstick, render, strip, evaluate): ~7 min alone
 def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     """PSE-MAPPO trains on formation from the CLI (50-step episodes: most of the time is MJX
     compiles); the checkpoint renders as a GIF and evaluate reads the run's own time limit."""
