@@ -42,7 +42,8 @@ def random_policy(key, obs):
 
 def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_carry=None):
     """One episode of ``steps`` control steps (``envs.rollout.rollout`` on one env): the first
-    state and per-step positions, headings ``[steps + 1, n, 2]`` and rewards ``[steps, n]``.
+    state, per-step positions, headings ``[steps + 1, n, 2]``, rewards ``[steps, n]`` and MuJoCo
+    ``qpos [steps + 1, nq]``.
 
     ``policy(key, obs) -> actions``, or with a ``policy_carry`` (a recurrent state)
     ``policy(carry, key, obs) -> (carry, actions)``."""
@@ -67,7 +68,8 @@ def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_ca
     last = jax.tree_util.tree_map(lambda x: x[-1], reached)
     pos = jnp.concatenate([jax.vmap(env.positions)(states), env.positions(last)[None]])
     head = jnp.concatenate([jax.vmap(env.headings)(states), env.headings(last)[None]])
-    return jax.tree_util.tree_map(lambda x: x[0], states), pos, head, trace.reward[:, 0]
+    qpos = jnp.concatenate([states.qpos, last.qpos[None]])
+    return jax.tree_util.tree_map(lambda x: x[0], states), pos, head, trace.reward[:, 0], qpos
 
 
 class FormationEpisode(NamedTuple):
@@ -79,6 +81,7 @@ class FormationEpisode(NamedTuple):
     hfield: np.ndarray  # the episode's heightfield image
     goals: np.ndarray  # [n, 2]
     obstacles: np.ndarray  # [k, 2]
+    qpos: np.ndarray  # [steps + 1, nq] every MuJoCo joint position (for 3-D drawings)
 
     @property
     def steps(self) -> int:
@@ -89,10 +92,12 @@ def episode(env: FormationChange, env_params, policy, key, steps: int | None = N
     """``FormationEpisode`` of one episode of ``policy`` (see ``rollout``), ``env.max_steps`` long
     by default; the same ``key`` gives the same start (terrain, robots, goals) to any policy."""
     steps = int(steps or env.max_steps)
-    first, pos, head, reward = jax.jit(rollout, static_argnums=(0, 2, 4))(env, env_params, policy, key, steps, policy_carry)
+    first, pos, head, reward, qpos = jax.jit(rollout, static_argnums=(0, 2, 4))(
+        env, env_params, policy, key, steps, policy_carry)
     return FormationEpisode(
         np.asarray(pos), np.asarray(head), np.asarray(reward),
         np.asarray(env.hfield(first.terrain, first.obstacles)), np.asarray(first.goals), np.asarray(first.obstacles),
+        np.asarray(qpos),
     )
 
 

@@ -4,7 +4,9 @@ Rebuilds the run's learner from its saved ``config.yaml``, restores the latest g
 takes one seed's policy without exploration (``learner.greedy``: the most likely action, the
 Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by default, an MP4 with
 ``--out NAME.mp4`` (needs ffmpeg: on the path, or the ``video`` extra's ``imageio-ffmpeg``), or
-with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
+with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. A formation run
+also draws as ``--out NAME.html``: brax's interactive 3-D viewer of the episode on its terrain
+(``envs.formation_brax``). ``--compare RUN2``
 draws a second run's policy beside it on the same seeded episode (the same start; a run of the
 same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formation change by
 ``envs.formation_render`` (with the terrain).
@@ -91,8 +93,21 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
     if frames is not None and out.suffix.lower() not in STILL_SUFFIXES:
         raise UsageError(f"cannot write {out}: a strip of frames is one of {', '.join(STILL_SUFFIXES)}")
-    writer = movie_writer(out) if frames is None else None
-    if task == "formation":
+    page = out.suffix.lower() == ".html"
+    if page and (task != "formation" or compare is not None or frames is not None):
+        raise UsageError(f"cannot write {out}: an .html page (brax's 3-D viewer) draws one formation run, "
+                         "without --compare or --frames")
+    writer = movie_writer(out) if frames is None and not page else None
+    if page:
+        import importlib.util
+
+        if importlib.util.find_spec("brax") is None:
+            raise UsageError(f"cannot write {out}: the 3-D page needs brax (pip install -e \".[mjx]\")")
+        from envs.formation_brax import save_page
+
+        save_movie = lambda episodes, path: save_page(run.exp.env, episodes[0][1], path)  # noqa: E731
+        save_strip = None
+    elif task == "formation":
         from envs import formation_render as fr
 
         save_movie = functools.partial(fr.save_movie, run.exp.env, writer=writer)
@@ -117,7 +132,8 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train")
-    ap.add_argument("--out", type=Path, default=None, help="GIF, MP4 or (with --frames) PNG path (default: a GIF in the run folder)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run folder)")
     ap.add_argument("--compare", type=Path, default=None, help="a second run folder, drawn beside on the same episode")
     ap.add_argument("--frames", type=int, default=None, help="a strip of this many still frames (PNG) instead of a GIF")
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to draw")

@@ -203,6 +203,7 @@ def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys
     (["--out", "/nonexistent/x.gif"], "is not a folder"),
     (["--out", "episode.avi"], "a movie is .gif or .mp4"),
     (["--frames", "4", "--out", "strip.mp4"], "a strip of frames is one of .png"),
+    (["--out", "episode.html"], "an .html page (brax's 3-D viewer) draws one formation run"),
 ])
 def test_render_bad_input_is_one_line(run, args, message, capsys):
     from pse_jax.render import main as render

@@ -7,6 +7,7 @@ MJX compiles slowly on this CPU: every fast test reuses the module's jitted ``re
 (one compiled shape); only the slow tests compile more.
 """
 
+import importlib.util
 import math
 import subprocess
 import sys
@@ -416,6 +417,124 @@ def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
         assert rows.size[0] == row.size[0] and rows.size[1] == pytest.approx(2 * row.size[1], rel=0.1)
 
 
+def test_terrain_mesh_is_the_heightfield_with_upward_triangles(env):
+    """brax's viewer draws no heightfields: the page's mesh has a vertex per hfield sample, at the
+    sample's x (column) and y (row), and every triangle faces up (counter-clockwise seen from above)."""
+    from envs.formation_brax import terrain_mesh
+
+    n = env.grid
+    hfield = np.random.default_rng(0).uniform(0.0, 0.05, (n, n))
+    vert, face = terrain_mesh(env, hfield)
+    assert vert.shape == (n * n, 3) and face.shape == (2 * (n - 1) ** 2, 3)
+    c = env.vertex_coords()
+    row, col = 5, 9
+    np.testing.assert_allclose(vert[row * n + col], [c[col], c[row], hfield[row, col]])
+    a, b, d = (vert[face[:, k], :2] for k in range(3))
+    up = (b - a)[:, 0] * (d - a)[:, 1] - (b - a)[:, 1] * (d - a)[:, 0]
+    assert (up > 0).all()
+    assert np.unique(np.sort(face, axis=1), axis=0).shape[0] == face.shape[0]  # no triangle twice
+
+
+def _page_scene(text: str) -> dict:
+    """The system JSON that a brax viewer page embeds (base64 of zlib)."""
+    import base64
+    import json
+    import re
+    import zlib
+
+    blob = re.search(r'var system = "([A-Za-z0-9+/=]+)"', text).group(1)
+    return json.loads(zlib.decompress(base64.b64decode(blob)))
+
+
+@pytest.fixture(scope="module")
+def greedy_episode(env):
+    from envs import formation_render as fr
+
+    return fr.episode(env, make_params(2.0), fr.greedy_policy, jax.random.PRNGKey(0), steps=20)
+
+
+@pytest.mark.slow
+def test_brax_page_plays_the_episode_on_its_terrain(env, greedy_episode, tmp_path):
+    """``render --out x.html``'s page: one frame per step, each robot's body where the episode put
+    it, the heightfield as a mesh (walls and columns included), a goal sphere per robot."""
+    pytest.importorskip("brax")
+    from envs.formation_brax import save_page
+
+    ep = greedy_episode
+    save_page(env, ep, tmp_path / "episode.html")
+    scene = _page_scene((tmp_path / "episode.html").read_text())
+    frames = scene["states"]["x"]
+    assert len(frames) == ep.steps + 1
+    robot = [scene["link_names"].index(f"robot{i}") for i in range(env.n_agents)]
+    pos = np.array([f["pos"] for f in frames])[:, robot]  # [T, n, 3]
+    np.testing.assert_allclose(pos[..., :2], ep.pos, atol=1e-5)
+    world = scene["geoms"]["world"]
+    assert "HeightMap" not in [g["name"] for g in world]
+    mesh = next(g for g in world if g["name"] == "Mesh")
+    heights = np.array(mesh["vert"])[:, 2]
+    assert len(mesh["vert"]) == env.grid**2 and heights.max() == pytest.approx(env.wall_height)
+    np.testing.assert_allclose(heights, ep.hfield.ravel(), atol=1e-5)
+    goals = [g for g in world if g["name"] == "Sphere"]
+    np.testing.assert_allclose([g["pos"][:2] for g in goals], ep.goals, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_brax_page_draws_in_headless_chromium(env, greedy_episode, tmp_path):
+    """Open the page in headless Chromium, its scripts served from a local copy, and screenshot it:
+    the WebGL canvas shows the arena, not only the empty background. Needs Chromium
+    (``/usr/bin/chromium``) and npm (for three.js and the page's other scripts): skipped without."""
+    import functools
+    import http.server
+    import re
+    import shutil
+    import threading
+
+    pytest.importorskip("brax")
+    from PIL import Image
+
+    chromium, npm = shutil.which("chromium"), shutil.which("npm")
+    if not (chromium and npm):
+        pytest.skip("needs chromium and npm")
+    from envs.formation_brax import page
+
+    packages = {"three": "0.150.1", "lil-gui": "0.18.0", "pako": "2.1.0", "es-module-shims": "1.6.3"}
+    if subprocess.run([npm, "install", "--silent", "--prefix", str(tmp_path)]
+                      + [f"{k}@{v}" for k, v in packages.items()], capture_output=True, timeout=300).returncode:
+        pytest.skip("npm could not install three.js")
+    import brax
+
+    shutil.copytree(Path(brax.__file__).parent / "visualizer" / "js", tmp_path / "brax")
+    local = {"https://unpkg.com/es-module-shims@1.6.3/dist/": "/node_modules/es-module-shims/dist/",
+             "https://unpkg.com/three@0.150.1/": "/node_modules/three/",
+             "https://cdn.jsdelivr.net/npm/lil-gui@0.18.0/+esm": "/node_modules/lil-gui/dist/lil-gui.esm.js",
+             "https://unpkg.com/pako@2.1.0/": "/node_modules/pako/"}
+    text = page(env, greedy_episode)
+    for url, path in local.items():
+        assert url in text
+        text = text.replace(url, path)
+    text = re.sub(r"https://cdn\.jsdelivr\.net/gh/google/brax@[^\"]+/js/viewer\.js", "/brax/viewer.js", text)
+    assert "https://" not in text
+    (tmp_path / "episode.html").write_text(text)
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        shot = tmp_path / "shot.png"
+        subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                        f"--user-data-dir={tmp_path / 'profile'}", "--window-size=800,600",
+                        "--virtual-time-budget=8000", f"--screenshot={shot}",
+                        f"http://127.0.0.1:{server.server_address[1]}/episode.html"],
+                       capture_output=True, timeout=120, check=True)
+    finally:
+        server.shutdown()
+    with Image.open(shot) as im:
+        below_menu = np.asarray(im.convert("RGB")).astype(int)[40:]  # the viewer's menu bar is on top
+    background = np.median(below_menu.reshape(-1, 3), axis=0)
+    drawn = (np.abs(below_menu - background).max(axis=-1) > 10).mean()
+    assert drawn > 0.005, drawn  # the arena covers ~2 % of the default view; an empty scene 0
+
+
 # ----------------------------------------------------------------------------------------------
 # Slow: long random rollouts, the batched-Cholesky hang
 # ----------------------------------------------------------------------------------------------
@@ -494,6 +613,10 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     gif = tmp_path / "episode.gif"
     assert render([str(out), "--out", str(gif)]) == 0
     assert gif.stat().st_size > 0
+    if importlib.util.find_spec("brax") is not None:
+        page = tmp_path / "episode.html"
+        assert render([str(out), "--out", str(page)]) == 0
+        assert len(_page_scene(page.read_text())["states"]["x"]) == 51  # 50 steps and the start
     assert render([str(tmp_path)]) == 2  # not a run folder
     strip = tmp_path / "strip.png"
     assert render([str(out), "--compare", str(out), "--frames", "3", "--out", str(strip)]) == 0
