@@ -180,6 +180,10 @@ class FormationChange(Environment):
     timestep: float = 0.01
     solver_iterations: int = 4
     ls_iterations: int = 8
+    solver: str = "Newton"  # or "CG"
+    # MJX keeps at most this many contacts per friction dimension (the deepest), None: all of them
+    # (4 per wheel or caster on the heightfield, 1 per robot pair); see benchmarks/mjx_profile.py
+    max_contact_points: int | None = None
     candidates: int = 16
     # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped
     # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
@@ -206,6 +210,10 @@ class FormationChange(Environment):
             raise ConfigError("formation_radius must be smaller than spawn_half")
         if self.substeps < 1:
             raise ConfigError(f"substeps must be >= 1, got {self.substeps}")
+        if self.solver not in ("Newton", "CG"):
+            raise ConfigError(f"solver must be Newton or CG, got {self.solver!r}")
+        if self.max_contact_points is not None and self.max_contact_points < 1:
+            raise ConfigError(f"max_contact_points must be >= 1 (or null: all), got {self.max_contact_points}")
         planar_group(self.group_name)
         make_params(self.noise, self.terrain_seed)
         _import_mjx()  # a clear error now rather than at the first step
@@ -249,9 +257,12 @@ class FormationChange(Environment):
             for i in range(self.n_agents)
             for side in ("left", "right")
         )
+        custom = ("" if self.max_contact_points is None else
+                  f'<custom><numeric name="max_contact_points" data="{self.max_contact_points}"/></custom>')
         return f"""<mujoco model="formation">
-  <option timestep="{self.timestep}" integrator="implicitfast" solver="Newton"
+  <option timestep="{self.timestep}" integrator="implicitfast" solver="{self.solver}"
           iterations="{self.solver_iterations}" ls_iterations="{self.ls_iterations}"/>
+  {custom}
   <asset><hfield name="terrain" nrow="{self.grid}" ncol="{self.grid}"
                  size="{self.half_width} {self.half_width} {HFIELD_TOP} {HFIELD_BASE}"/></asset>
   <worldbody>

@@ -254,3 +254,21 @@ def test_formation_scripted_quick(tmp_path):
     assert flat["robots_closer_than_start"] == 1.0
     d0, d1 = np.asarray(flat["episodes"]["initial_distance"]), np.asarray(flat["episodes"]["final_distance"])
     assert d0.shape == (cfg["num_envs"], 4) and np.all(d1 < d0) and d1.mean() < 0.5 * d0.mean()
+
+
+@pytest.mark.slow  # eight MJX compiles of tiny batches
+def test_mjx_profile_quick(tmp_path):
+    pytest.importorskip("mujoco.mjx")
+    stdout, data = _run_quick(tmp_path, ["mjx_profile"])["mjx_profile"]
+    _check_machine(stdout, data)
+    assert data["benchmark"] == "mjx_profile" and "mjx.step cut short" in stdout
+    stages = data["stages"]
+    assert [s["stage"] for s in stages][-1] == "+ integration (step)"
+    assert all(s["ms_per_control_step_per_env"] > 0 for s in stages)
+    assert sum(s["part_ms"] for s in stages) == pytest.approx(stages[-1]["ms_per_control_step_per_env"])
+    cfg = data["config"]
+    assert [r["variant"] for r in data["results"]] == cfg["variants"]
+    for r in data["results"]:
+        assert r["steps_per_s"] > 0 and r["c_steps_per_s"] > 0 and len(r["call_s"]) == cfg["repeats"]
+        assert r["checks"]["finite"] and 0.5 < r["checks"]["flat_straight_fraction_of_ideal"] < 1.05
+    assert data["results"][0]["speedup_over_default"] == 1.0

@@ -346,6 +346,12 @@ def test_registry_kwargs_and_bad_input():
         core.make("formation", n_agents=0)
     with pytest.raises(GroupError, match="unknown group"):
         core.make("formation", group="c3")
+    with pytest.raises(ValueError, match="solver must be Newton or CG"):
+        FormationChange(solver="PGS")
+    with pytest.raises(ValueError, match="max_contact_points must be >= 1"):
+        FormationChange(max_contact_points=0)
+    limited = FormationChange(max_contact_points=16, solver="CG").mj_model  # MuJoCo reads both
+    assert list(limited.numeric_data) == [16] and limited.opt.solver == 1  # mjSOL_CG
     from pse_jax.experiment import compose
 
     conf = compose(["env=formation"])  # the env's options, and its own default budget
