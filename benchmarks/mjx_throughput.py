@@ -17,7 +17,11 @@ counted; each MJX call is run ``repeats`` times (median reported), interleaved w
 ``c_steps`` control steps before every MJX call, so both see the same machine load. The ratio is
 MJX control steps/s (all ``N`` copies together) over C control steps/s (one model).
 
-    python benchmarks/mjx_throughput.py [--quick] [--out PATH]
+    python benchmarks/mjx_throughput.py [--quick | --device] [--out PATH]
+
+``--device`` runs batches of up to 8192 envs on JAX's default device (a GPU where one is
+present) and writes ``benchmarks/results/mjx_throughput_device.json`` unless ``--out`` says
+otherwise; memory per env is XLA's buffer sizes of the compiled call (``memory_analysis``).
 """
 
 from __future__ import annotations
@@ -37,8 +41,12 @@ from _common import machine, print_machine, table  # benchmarks/ is on sys.path 
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "mjx_throughput.json"
+DEVICE_OUT = HERE / "results" / "mjx_throughput_device.json"
 
 FULL = dict(sizes=(1, 16, 64, 256), work=2048, min_t=8, max_t=200, repeats=3, c_steps=200, kinds=("mjx", "env"))
+# for an accelerator: thousands of envs per call (on this CPU a call at 8192 envs would take ~10 min)
+DEVICE = dict(sizes=(1, 256, 1024, 4096, 8192), work=65536, min_t=8, max_t=200, repeats=3, c_steps=200,
+              kinds=("mjx", "env"))
 QUICK = dict(sizes=(1, 16), work=64, min_t=4, max_t=16, repeats=2, c_steps=20, kinds=("mjx", "env"))
 
 
@@ -120,6 +128,15 @@ class MJXRunner:
         assert bool(jnp.isfinite(qpos).all())
         return self.times[-1]
 
+    def memory(self, num_envs: int) -> dict:
+        """XLA's buffer sizes of the compiled call (arguments, outputs, temporaries), and per env."""
+        stats = self.compiled.memory_analysis()
+        if stats is None:
+            return {}
+        total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+        return {"argument_bytes": stats.argument_size_in_bytes, "output_bytes": stats.output_size_in_bytes,
+                "temp_bytes": stats.temp_size_in_bytes, "bytes_per_env": total / num_envs}
+
     def result(self) -> dict:
         med = statistics.median(self.times)
         return {"steps_per_s": self.control_steps / med, "median_call_s": med, "compile_s": self.compile_s,
@@ -160,14 +177,19 @@ class CRunner:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="batch 1 and 16, few steps (about a minute)")
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
+    ap.add_argument("--device", action="store_true",
+                    help="batches up to 8192 envs, for an accelerator (jax's default device; C MuJoCo on its host)")
+    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, with --device {DEVICE_OUT})")
     args = ap.parse_args(argv)
-    cfg = QUICK if args.quick else FULL
+    if args.quick and args.device:
+        ap.error("--quick and --device exclude each other")
+    cfg = QUICK if args.quick else DEVICE if args.device else FULL
+    mode = "quick" if args.quick else "device" if args.device else "full"
     info = machine()
     print_machine(info)
     import mujoco
 
-    print(f"mode: {'quick' if args.quick else 'full'}; mujoco {mujoco.__version__}; batch sizes {list(cfg['sizes'])}; "
+    print(f"mode: {mode}; mujoco {mujoco.__version__}; batch sizes {list(cfg['sizes'])}; "
           f"median of {cfg['repeats']} calls; one control step = 5 physics steps of 4 robots", flush=True)
     env, params, state, mj_model, model = build()
     c = CRunner(mj_model, state.qpos, env.substeps)
@@ -184,7 +206,7 @@ def main(argv=None) -> int:
                 c.time_once(cfg["c_steps"])
                 c_rates.append(c.rates[-1])
                 runner.time_once()
-            r = {"impl": kind, "num_envs": n, "steps": steps, **runner.result(),
+            r = {"impl": kind, "num_envs": n, "steps": steps, **runner.result(), "memory": runner.memory(n),
                  "c_steps_per_s_interleaved": statistics.median(c_rates)}
             r["ratio_mjx_over_c"] = r["steps_per_s"] / r["c_steps_per_s_interleaved"]
             results.append(r)
@@ -192,14 +214,15 @@ def main(argv=None) -> int:
                   f" (ratio {r['ratio_mjx_over_c']:.2f}, compile {r['compile_s']:.1f}s)", flush=True)
 
     print("\nMJX vs C MuJoCo (control steps/s; MJX counts all N copies; C steps one model, interleaved)")
-    print(table(["impl", "N", "T", "MJX steps/s", "C steps/s", "MJX/C", "call s", "compile s"],
+    print(table(["impl", "N", "T", "MJX steps/s", "C steps/s", "MJX/C", "call s", "compile s", "KiB per env"],
                 [[r["impl"], r["num_envs"], r["steps"], rate(r["steps_per_s"]), rate(r["c_steps_per_s_interleaved"]),
-                  f"{r['ratio_mjx_over_c']:.2f}", f"{r['median_call_s']:.2f}", f"{r['compile_s']:.1f}"] for r in results]))
+                  f"{r['ratio_mjx_over_c']:.2f}", f"{r['median_call_s']:.2f}", f"{r['compile_s']:.1f}",
+                  f"{r['memory'].get('bytes_per_env', float('nan')) / 1024:.0f}"] for r in results]))
 
-    out = Path(args.out)
+    out = Path(args.out or (DEVICE_OUT if args.device else DEFAULT_OUT))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
-        "benchmark": "mjx_throughput", "quick": args.quick, "machine": info, "mujoco": mujoco.__version__,
+        "benchmark": "mjx_throughput", "quick": args.quick, "mode": mode, "machine": info, "mujoco": mujoco.__version__,
         "config": {**cfg, "sizes": list(cfg["sizes"]), "kinds": list(cfg["kinds"])},
         "results": results, "c_mujoco": c.result(),
     }, indent=2) + "\n")

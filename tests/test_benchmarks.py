@@ -132,7 +132,8 @@ def test_mjx_throughput_quick(tmp_path):
     for r in data["results"]:
         assert r["steps_per_s"] > 0 and r["c_steps_per_s_interleaved"] > 0 and r["ratio_mjx_over_c"] > 0
         assert len(r["call_s"]) == cfg["repeats"] and r["compile_s"] > 0
-    assert data["c_mujoco"]["steps_per_s"] > 0
+        assert r["memory"]["bytes_per_env"] > 0 and r["memory"]["argument_bytes"] > 0
+    assert data["c_mujoco"]["steps_per_s"] > 0 and data["mode"] == "quick"
 
 
 @pytest.mark.slow
