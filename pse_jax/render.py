@@ -4,12 +4,11 @@ Rebuilds the run's learner from its saved ``config.yaml``, restores the latest g
 takes one seed's policy without exploration (``learner.greedy``: the most likely action, the
 Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by default, an MP4 with
 ``--out NAME.mp4`` (needs ffmpeg: on the path, or the ``video`` extra's ``imageio-ffmpeg``), or
-with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. A formation run
-also draws as ``--out NAME.html``: brax's interactive 3-D viewer of the episode on its terrain
-(``envs.formation_brax``). ``--compare RUN2``
+with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
 draws a second run's policy beside it on the same seeded episode (the same start; a run of the
 same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formation change by
-``envs.formation_render`` (with the terrain).
+``envs.formation_render`` (with the terrain), and with ``--out NAME.html`` by
+``envs.formation_brax``: brax's interactive 3-D viewer of the episode on its terrain.
 """
 
 from __future__ import annotations
