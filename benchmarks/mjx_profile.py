@@ -53,7 +53,8 @@ VARIANTS = {
     "4 substeps of 12.5 ms": {"substeps": 4, "timestep": 0.0125},
     "2 substeps of 25 ms": {"substeps": 2, "timestep": 0.025},
 }
-FULL = dict(stage_envs=64, stage_steps=20, envs=64, steps=200, repeats=3, c_steps=200, variants=tuple(VARIANTS))
+FULL = dict(stage_envs=64, stage_steps=20, envs=64, steps=100, repeats=3, c_steps=200,
+            variants=("default", "max_contact_points=16", "solver_iterations=2", "CG solver", "2 substeps of 25 ms"))
 QUICK = dict(stage_envs=4, stage_steps=2, envs=8, steps=24, repeats=2, c_steps=20,
              variants=("default", "max_contact_points=16"))
 FLAT_STEPS = 20  # the flat envs drive straight for this many control steps
