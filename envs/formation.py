@@ -181,9 +181,10 @@ class FormationChange(Environment):
     solver_iterations: int = 4
     ls_iterations: int = 8
     solver: str = "Newton"  # or "CG"
-    # MJX keeps at most this many contacts per friction dimension (the deepest), None: all of them
-    # (4 per wheel or caster on the heightfield, 1 per robot pair); see benchmarks/mjx_profile.py
-    max_contact_points: int | None = None
+    # MJX keeps the deepest this-many contacts per friction dimension (None: all 38 with friction, 32
+    # without: 4 per wheel or caster on the heightfield, 1 per robot pair); 16 ran 1.2-1.3x faster
+    # with the same physics checks to 6 digits (benchmarks/mjx_profile.py, docs/design.md §11)
+    max_contact_points: int | None = 16
     candidates: int = 16
     # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped
     # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
