@@ -66,6 +66,17 @@ def gaussian(key, shape) -> jax.Array:
     return jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:size].reshape(shape)
 
 
+def grid_points(key, n: int) -> jax.Array:
+    """``[n, 2]`` points drawn uniformly from a grid of ``2^16`` levels per axis in ``(-1, 1)``, both
+    coordinates of a point from one 32-bit word: half the hashing of ``jax.random.uniform(key,
+    (n, 2))``, which dominates a reset on the CPU (docs/design.md §14). The levels
+    ``(k + 1/2) / 2^15 - 1`` are closed under negation and the two axes are alike, so a draw is
+    exactly as likely as its image under every element of D4."""
+    word = jax.random.bits(key, (n,), jnp.uint32)
+    levels = jnp.stack([word >> 16, word & 0xFFFF], axis=-1).astype(jnp.float32)
+    return (levels + 0.5) / 32768.0 - 1.0
+
+
 @dataclasses.dataclass(frozen=True)
 class ParticleWorld(Environment):
     """What both tasks share: moves, noise, walls, obstacles, layouts, group, state transforms."""
@@ -316,6 +327,7 @@ class PredatorPrey(ParticleWorld):
     prey_radius: float = 2.5
     prey_speed: float = 6.5
     touch_reward: float = 1.0
+    obstacle_candidates: int = 16  # draws per later obstacle (default arena: all 16 too close ~6e-8)
     vector_fields: tuple = ("agents", "prey", "prey_velocity", "obstacles")
 
     metric_names = ("touches",)
@@ -343,27 +355,35 @@ class PredatorPrey(ParticleWorld):
         """Obstacle centres stay this far inside: a particle pushed onto a rim stays in the arena."""
         return self.half_width - self.obstacle_radius - 2 * max(self.agent_radius, self.prey_radius)
 
-    def sample_obstacles(self, key, candidates: int = 16):
-        """Obstacle centres, each the first of ``candidates`` uniform draws far enough from the ones
-        before it (``2 * (obstacle_radius + largest particle radius)``), so that a push out of one
-        obstacle cannot land in another. The rule depends on distances only, so a transformed
-        layout is as likely as the original."""
-        lim = self.obstacle_limit
+    @property
+    def obstacle_draws(self) -> int:
+        """Candidate centres a reset draws: one for the first obstacle, ``obstacle_candidates`` for each later one."""
+        return 1 + (self.n_obstacles - 1) * self.obstacle_candidates if self.n_obstacles else 0
+
+    def place_obstacles(self, draws):
+        """Obstacle centres from ``draws`` (``[obstacle_draws, 2]`` points in the obstacle area): the
+        first draw, then for each later obstacle the first of its ``obstacle_candidates`` draws far
+        enough from the ones before it (``2 * (obstacle_radius + largest particle radius)``), so that
+        a push out of one obstacle cannot land in another. The rule depends on distances only, so a
+        transformed layout is as likely as the original."""
         sep = 2 * (self.obstacle_radius + max(self.agent_radius, self.prey_radius))
-        draws = jax.random.uniform(key, (self.n_obstacles, candidates, 2), minval=-lim, maxval=lim)
-        placed = jnp.zeros((self.n_obstacles, 2))
-        for j in range(self.n_obstacles):
-            d = jnp.linalg.norm(draws[j][:, None] - placed[None, :j], axis=-1)  # [C, j]
-            ok = (d >= sep).all(axis=1) if j else jnp.ones((candidates,), bool)
-            pick = jnp.where(ok.any(), jnp.argmax(ok), candidates - 1)
-            placed = placed.at[j].set(draws[j][pick])
+        placed = draws[:1]
+        for j in range(1, self.n_obstacles):
+            cand = draws[1 + (j - 1) * self.obstacle_candidates : 1 + j * self.obstacle_candidates]
+            ok = (jnp.linalg.norm(cand[:, None] - placed[None], axis=-1) >= sep).all(axis=1)
+            pick = jnp.where(ok.any(), jnp.argmax(ok), self.obstacle_candidates - 1)
+            placed = jnp.concatenate([placed, cand[pick][None]])
         return placed
 
     def reset(self, key, params):
-        k_o, k_a, k_p = jax.random.split(key, 3)
-        obstacles = self.sample_obstacles(k_o)
-        agents = self._keep_out(self.sample_positions(k_a, self.n_agents, self.agent_radius), obstacles, self.agent_radius)
-        prey = self._keep_out(self.sample_positions(k_p, 1, self.prey_radius), obstacles, self.prey_radius)[0]
+        """Obstacles, then predators and prey uniform in the arena and pushed out of the obstacles;
+        every position from one ``grid_points`` draw."""
+        n_o = self.obstacle_draws
+        points = grid_points(key, n_o + self.n_agents + 1)
+        obstacles = self.place_obstacles(points[:n_o] * self.obstacle_limit).reshape(self.n_obstacles, 2)
+        agents = points[n_o : n_o + self.n_agents] * (self.half_width - self.agent_radius)
+        agents = self._keep_out(agents, obstacles, self.agent_radius)
+        prey = self._keep_out(points[-1:] * (self.half_width - self.prey_radius), obstacles, self.prey_radius)[0]
         state = PreyState(agents=agents, prey=prey, prey_velocity=jnp.zeros(2), obstacles=obstacles, t=jnp.zeros((), jnp.int32))
         return self.observe(state), state
 

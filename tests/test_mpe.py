@@ -352,6 +352,25 @@ def test_box_muller_draws_are_standard_normal():
     assert gaussian(jax.random.PRNGKey(1), (3, 2)).shape == (3, 2)
 
 
+def test_grid_points_are_uniform_and_symmetric():
+    """Reset positions: both coordinates of a point from one word, uniform on 2^16 levels per axis
+    in (-1, 1) (Kolmogorov-Smirnov), coordinates uncorrelated, and the level set closed under
+    negation (so every D4 image of a draw is a draw of the same probability)."""
+    from scipy import stats
+
+    from envs.mpe import grid_points
+
+    p = np.asarray(jax.jit(lambda k: grid_points(k, 50_000))(jax.random.PRNGKey(0)))
+    assert p.shape == (50_000, 2) and p.dtype == np.float32
+    assert np.abs(p).max() < 1.0
+    for axis in range(2):
+        assert stats.kstest(p[:, axis], "uniform", args=(-1, 2)).pvalue > 1e-3
+    assert abs(np.corrcoef(p[:, 0], p[:, 1])[0, 1]) < 5 / np.sqrt(len(p))
+    levels = (p + 1.0) * 32768.0 - 0.5  # whole numbers 0 .. 65535
+    np.testing.assert_array_equal(levels, np.round(levels))
+    np.testing.assert_array_equal(-p, (65535 - levels + 0.5) / 32768.0 - 1.0)
+
+
 @pytest.mark.parametrize("m", [1.0, 2.0])
 def test_noise_intensity_sets_mean_and_variance(m):
     keys = jax.random.split(jax.random.PRNGKey(int(m)), N_KEYS)
