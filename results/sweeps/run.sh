@@ -17,8 +17,14 @@ declare -A SWEEP=(
   # (one algorithm per sweep, each short enough for one sitting: QMIX with PSE is the costliest)
   [offpolicy-wildlife-qmix]="env=wildlife alg=qmix env.noise=0,6 pse=none,da,pse"
   [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=none,da,pse"
-  [offpolicy-navigation-qmix]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none,da,pse"
-  [offpolicy-navigation-maddpg]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=none,da,pse"
+  # navigation: one sweep per mode, each short enough for one sitting (QMIX's pse group took ~2 h
+  # on wildlife); the three are combined into offpolicy-navigation-<alg>/ below
+  [offpolicy-navigation-qmix-none]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none"
+  [offpolicy-navigation-qmix-da]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=da"
+  [offpolicy-navigation-qmix-pse]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse"
+  [offpolicy-navigation-maddpg-none]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=none"
+  [offpolicy-navigation-maddpg-da]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=da"
+  [offpolicy-navigation-maddpg-pse]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=pse"
   # the diagnosis of wildlife-c4's loss at drift 6 and 9: no early full trust of broken elements
   [wildlife-c4-fade0]="env=wildlife env.group=c4 env.noise=6,9 pse=pse pse.fade=0"
   # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
@@ -34,7 +40,8 @@ declare -A SWEEP=(
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife-maddpg
-  offpolicy-navigation-maddpg offpolicy-wildlife-qmix offpolicy-navigation-qmix figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
+  offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse offpolicy-wildlife-qmix
+  offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6"}
 
 for name in $sweeps; do
@@ -66,3 +73,17 @@ if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
   $PY -m pse_jax.stats $(printf 'results/sweeps/%s ' $figure3) --out results/figure3 --baseline none-mpn \
     --metrics capture,episode_length
 fi
+
+# The off-policy navigation sweeps, each trained one mode at a time: one table against plain
+# training and one against naive augmentation, over the three kept sweeps' cells
+for alg in qmix maddpg; do
+  parts=$(printf "results/sweeps/offpolicy-navigation-$alg-%s " none da pse)
+  ready=1
+  for part in $parts; do [ -f "$part/table.md" ] || ready=0; done
+  if [ "$ready" = 1 ] && [ ! -f "results/sweeps/offpolicy-navigation-$alg/table.md" ]; then
+    # shellcheck disable=SC2086
+    $PY -m pse_jax.stats $parts --out "results/sweeps/offpolicy-navigation-$alg"
+    # shellcheck disable=SC2086
+    $PY -m pse_jax.stats $parts --out "results/sweeps/offpolicy-navigation-$alg/vs-da" --baseline da
+  fi
+done
