@@ -15,7 +15,10 @@ declare -A SWEEP=(
   [navigation]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
   [predator-prey]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
   # (one algorithm per sweep, each short enough for one sitting: QMIX with PSE is the costliest)
-  [offpolicy-wildlife-qmix]="env=wildlife alg=qmix env.noise=0,6 pse=none,da,pse"
+  # QMIX on wildlife: none and da in one sweep; pse (~5x their cost) one sweep per drift level
+  [offpolicy-wildlife-qmix-none-da]="env=wildlife alg=qmix env.noise=0,6 pse=none,da"
+  [offpolicy-wildlife-qmix-pse-0]="env=wildlife alg=qmix env.noise=0 pse=pse"
+  [offpolicy-wildlife-qmix-pse-6]="env=wildlife alg=qmix env.noise=6 pse=pse"
   [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=none,da,pse"
   # navigation: one sweep per mode, each short enough for one sitting (QMIX's pse group took ~2 h
   # on wildlife); the three are combined into offpolicy-navigation-<alg>/ below
@@ -40,7 +43,8 @@ declare -A SWEEP=(
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife-maddpg
-  offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse offpolicy-wildlife-qmix
+  offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
+  offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse-0 offpolicy-wildlife-qmix-pse-6
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6"}
 
@@ -74,16 +78,20 @@ if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
     --metrics capture,episode_length
 fi
 
-# The off-policy navigation sweeps, each trained one mode at a time: one table against plain
-# training and one against naive augmentation, over the three kept sweeps' cells
-for alg in qmix maddpg; do
-  parts=$(printf "results/sweeps/offpolicy-navigation-$alg-%s " none da pse)
-  ready=1
+# The off-policy sweeps trained in parts: one table against plain training and one against naive
+# augmentation (vs-da/), over the kept parts' cells
+combine() {  # combine NAME PART...
+  local name=$1; shift
+  local parts ready=1
+  parts=$(printf "results/sweeps/$name-%s " "$@")
   for part in $parts; do [ -f "$part/table.md" ] || ready=0; done
-  if [ "$ready" = 1 ] && [ ! -f "results/sweeps/offpolicy-navigation-$alg/table.md" ]; then
+  if [ "$ready" = 1 ] && [ ! -f "results/sweeps/$name/table.md" ]; then
     # shellcheck disable=SC2086
-    $PY -m pse_jax.stats $parts --out "results/sweeps/offpolicy-navigation-$alg"
+    $PY -m pse_jax.stats $parts --out "results/sweeps/$name"
     # shellcheck disable=SC2086
-    $PY -m pse_jax.stats $parts --out "results/sweeps/offpolicy-navigation-$alg/vs-da" --baseline da
+    $PY -m pse_jax.stats $parts --out "results/sweeps/$name/vs-da" --baseline da
   fi
-done
+}
+combine offpolicy-wildlife-qmix none-da pse-0 pse-6
+combine offpolicy-navigation-qmix none da pse
+combine offpolicy-navigation-maddpg none da pse
