@@ -186,6 +186,51 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
         np.testing.assert_allclose(np.asarray(q_next)[used], np.asarray(next_ref)[used], atol=1e-5)
 
 
+def test_qmix_consistency_copies_ride_in_the_online_pass():
+    """``pse=pse``: the transformed copies run in the online network's pass over the sample (one
+    scan of ``(1 + G - 1) B`` sequences). The loss and its gradients equal the TD loss without the
+    term (``pse=da``) plus the consistency of eq. 10 from a separate pass over the copies, and
+    the copies leave the bootstraps of the real sequences alone (5-step episodes: time limits
+    inside every 12-step window)."""
+    from train.qmix import QMIXModel, agent_q
+
+    env = core.make("wildlife", max_steps=5)
+    group, L, E = env.group(), 12, 4
+    tr = replay.transitions(_steps(env, 40, E, jax.random.PRNGKey(3)))
+    batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[14:14 + L], 0, 1), tr)  # [E, L, ...]
+    small = dict(SMALL_QMIX, seq_len=L, burn_in=2)
+    cfg, cfg_da = (QMIXConfig(total_steps=60, pse=PSEConfig(mode=m, weight=0.5), **small) for m in ("pse", "da"))
+    alg, alg_da = qmix_algorithm(cfg, env), qmix_algorithm(cfg_da, env)
+    params = alg.init_params(jax.random.PRNGKey(0))
+    target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
+    weight = jnp.array([0.0, 0.5, 0.25, 1.0])
+    share = jnp.ones(group.size) / group.size
+    model = QMIXModel(alg_da.loss.keywords["model"].qnet, MonotonicMixer(8), group, env.n_agents, env.action_space.n, 5)
+    take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
+
+    def reference(p):
+        td, _ = alg_da.loss(p, target, batch, None, weight, share)
+        b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)
+        q, _ = agent_q(model, p["agent"], b.obs, b.start)
+        q_tot = model.mixer.apply(p["mixer"], take(q, b.action), b.gstate)
+        gaps = []
+        for g in range(1, group.size):
+            q_g, _ = agent_q(model, p["agent"], P.augment_obs(group, b.obs)[g], b.start)
+            a_g, s_g = P.augment_discrete_actions(group, b.action)[g], P.augment_state(group, b.gstate)[g]
+            gap = jnp.square(model.mixer.apply(p["mixer"], take(q_g, a_g), s_g) - q_tot)[cfg.burn_in:]
+            gaps.append(weight[g] * gap.mean())
+        return td + sum(gaps) / group.size, td
+
+    fused = jax.jit(jax.value_and_grad(lambda p: alg.loss(p, target, batch, None, weight, share), has_aux=True))
+    (loss, stats), grads = fused(params)
+    (loss_ref, td_ref), grads_ref = jax.jit(jax.value_and_grad(reference, has_aux=True))(params)
+    assert float(stats["consistency"]) > 0
+    np.testing.assert_allclose(float(stats["td_loss"]), float(td_ref), rtol=1e-5)
+    np.testing.assert_allclose(float(loss), float(loss_ref), rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(grads_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
 def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
     group = wildlife.group()
     T, E = 10, 2

@@ -107,9 +107,10 @@ def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
 
     One pass over the sequence extended by ``next_obs[-1]`` gives ``q_next[t] = q[t + 1]`` wherever
     step ``t + 1`` continues step ``t``'s episode (replay sequences are consecutive steps).
-    ``fresh [L, B]`` marks the steps after which an episode ended and whose bootstrap is used (a
-    time limit, when it bootstraps): they are read from their own state in one more step, batched
-    over at most ``B ceil((L - 1) / max_steps)`` of them (time limits are ``max_steps`` apart).
+    ``fresh [L, B0]`` marks, in the first ``B0 <= B`` sequences, the steps after which an episode
+    ended and whose bootstrap is used (a time limit, when it bootstraps): they are read from their
+    own state in one more step, batched over at most ``B0 ceil((L - 1) / max_steps)`` of them (time
+    limits are ``max_steps`` apart). The other sequences' ``q_next`` holds no such reads.
     At the other ended steps ``q_next`` is the next episode's first Q, which a target multiplies
     by zero.
     """
@@ -125,8 +126,8 @@ def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
     if next_obs is None:
         return q, None
     q_next = jax.lax.stop_gradient(q[1:])
-    budget = B * -(-(L - 1) // model.max_steps)
-    if fresh is not None and budget > 0:
+    budget = 0 if fresh is None else fresh.shape[1] * -(-(L - 1) // model.max_steps)
+    if budget > 0:
         # (t, b) of the fresh steps before the last (the last one's next obs is in the extension)
         t, b = jnp.nonzero(fresh.at[-1].set(False), size=budget, fill_value=L)
         h_t = jax.lax.stop_gradient(hs.reshape(T, B, n, h))[t, b].reshape(1, budget * n, h)
@@ -146,7 +147,18 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
     end = episode_end(cfg, b)
     fresh = b.done & ~end  # ended here, and the target bootstraps from the final obs
-    q, q_next = agent_q(model, params["agent"], b.obs, b.start, b.next_obs, fresh)
+    consistent = cfg.pse.mode == "pse" and group.size > 1
+    B = b.obs.shape[1]
+    if consistent:  # the non-identity elements' copies ride in the online pass: one scan of (1 + G1) B sequences
+        obs_g = P.augment_obs(group, b.obs)[1:]  # [G-1, L, B, N, d]
+        G1 = obs_g.shape[0]
+        copies = jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * B) + obs_g.shape[3:])
+        obs_in, start_in = jnp.concatenate([b.obs, copies], axis=1), jnp.tile(b.start, (1, 1 + G1))
+        next_in = jnp.concatenate([b.next_obs, jnp.zeros_like(copies)], axis=1)  # copies read no bootstrap
+    else:
+        obs_in, start_in, next_in = b.obs, b.start, b.next_obs
+    q_in, q_next = agent_q(model, params["agent"], obs_in, start_in, next_in, fresh)
+    q, q_next = q_in[:, :B], q_next[:, :B]
     _, tq_next = agent_q(model, target["agent"], b.obs, b.start, b.next_obs, fresh)
     take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
     q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
@@ -155,16 +167,9 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     y = td_targets(b.reward.mean(-1), end, next_q_tot, cfg.gamma)
     mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
     td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
-    if cfg.pse.mode == "pse" and group.size > 1:
+    if consistent:
         rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
-        obs_g = rest(P.augment_obs(group, b.obs))  # [G-1, L, B, N, d]
-        G1 = obs_g.shape[0]
-        q_g, _ = agent_q(
-            model, params["agent"],
-            jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * obs_g.shape[2]) + obs_g.shape[3:]),
-            jnp.tile(b.start, (1, G1)),
-        )
-        q_g = jnp.moveaxis(q_g.reshape((cfg.seq_len, G1, -1) + q_g.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
+        q_g = jnp.moveaxis(q_in[:, B:].reshape((cfg.seq_len, G1, B) + q_in.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
         a_g = rest(P.augment_discrete_actions(group, b.action))
         q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
         # per element over the burn-in mask; the identity's term is zero (as in pse.element_mean)
