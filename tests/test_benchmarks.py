@@ -26,11 +26,17 @@ def _run_quick(tmp_path, names, extra=()):
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
         ))
     done = {}
-    for name, (out, proc) in procs.items():
-        stdout, stderr = proc.communicate(timeout=300)
-        assert proc.returncode == 0, f"{name} failed:\n{stderr[-4000:]}"
-        assert out.exists(), f"{name} wrote no JSON"
-        done[name] = (stdout, json.loads(out.read_text()))
+    try:
+        for name, (out, proc) in procs.items():
+            stdout, stderr = proc.communicate(timeout=300)
+            assert proc.returncode == 0, f"{name} failed:\n{stderr[-4000:]}"
+            assert out.exists(), f"{name} wrote no JSON"
+            done[name] = (stdout, json.loads(out.read_text()))
+    finally:  # none may outlive a failed or timed-out test
+        for _, proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
     return done
 
 

@@ -211,12 +211,17 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
     cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000000", f"out={out}", *TINY]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and not (out / "metrics.csv").exists():
-        time.sleep(0.5)
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and not (out / "metrics.csv").exists():
+            time.sleep(0.5)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:  # a run that outlived the test would train on (its budget is 1e8 steps)
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, err
     assert f"resume={out}" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
