@@ -18,25 +18,27 @@ from _common import benchmark_envs  # noqa: E402
 
 
 def _run_quick(tmp_path, names, extra=()):
+    # output goes to files, not pipes: a child that fills a pipe no one reads yet would block
     procs = {}
     for name in names:
-        out = tmp_path / f"{name}.json"
-        procs[name] = (out, subprocess.Popen(
-            [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out), *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        ))
+        out, log = tmp_path / f"{name}.json", tmp_path / f"{name}.log"
+        with open(log.with_suffix(".out"), "w") as stdout, open(log, "w") as stderr:
+            procs[name] = (out, log, subprocess.Popen(
+                [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out), *extra],
+                stdout=stdout, stderr=stderr, text=True, cwd=ROOT,
+            ))
     done = {}
     try:
-        for name, (out, proc) in procs.items():
-            stdout, stderr = proc.communicate(timeout=300)
-            assert proc.returncode == 0, f"{name} failed:\n{stderr[-4000:]}"
+        for name, (out, log, proc) in procs.items():
+            proc.wait(timeout=300)
+            assert proc.returncode == 0, f"{name} failed:\n{log.read_text()[-4000:]}"
             assert out.exists(), f"{name} wrote no JSON"
-            done[name] = (stdout, json.loads(out.read_text()))
+            done[name] = (log.with_suffix(".out").read_text(), json.loads(out.read_text()))
     finally:  # none may outlive a failed or timed-out test
-        for _, proc in procs.values():
+        for _, _, proc in procs.values():
             if proc.poll() is None:
                 proc.kill()
-                proc.communicate()
+                proc.wait()
     return done
 
 

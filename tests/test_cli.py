@@ -210,18 +210,28 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
     cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000000", f"out={out}", *TINY]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # PYTHONFAULTHANDLER: a run stuck before its first chunk prints every thread's stack on SIGABRT;
+    # stderr goes to a file, not a pipe: a child that fills a pipe no one reads yet would block
+    env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as stderr:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, text=True, env=env)
     try:
         deadline = time.time() + 300
-        while time.time() < deadline and not (out / "metrics.csv").exists():
+        while time.time() < deadline and not (out / "metrics.csv").exists() and proc.poll() is None:
             time.sleep(0.5)
+        if not (out / "metrics.csv").exists():
+            proc.send_signal(signal.SIGABRT)
+            proc.wait(timeout=60)
+            pytest.fail(f"no metrics.csv row in 300 s (exit {proc.returncode}); its stderr:\n{log.read_text()[-6000:]}")
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        proc.wait(timeout=120)
     finally:  # a run that outlived the test would train on (its budget is 1e8 steps)
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.wait()
+    err = log.read_text()
     assert proc.returncode == 130, err
     assert f"resume={out}" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
