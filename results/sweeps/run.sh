@@ -17,6 +17,8 @@ declare -A SWEEP=(
   # (one algorithm per sweep, each short enough for one sitting: QMIX with PSE is the costliest)
   # QMIX on wildlife: none and da in one sweep; pse (~5x their cost) one sweep per drift level
   [offpolicy-wildlife-qmix-none-da]="env=wildlife alg=qmix env.noise=0,6 pse=none,da"
+  # (both levels in one sweep, 16 runs: ~1.5 h on 2 cores, resumable; or one level per sweep)
+  [offpolicy-wildlife-qmix-pse]="env=wildlife alg=qmix env.noise=0,6 pse=pse"
   [offpolicy-wildlife-qmix-pse-0]="env=wildlife alg=qmix env.noise=0 pse=pse"
   [offpolicy-wildlife-qmix-pse-6]="env=wildlife alg=qmix env.noise=6 pse=pse"
   [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=none,da,pse"
@@ -44,7 +46,7 @@ declare -A SWEEP=(
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-d4 navigation predator-prey offpolicy-wildlife-maddpg
   offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
-  offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse-0 offpolicy-wildlife-qmix-pse-6
+  offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6"}
 
@@ -92,6 +94,7 @@ combine() {  # combine NAME PART...
     $PY -m pse_jax.stats $parts --out "results/sweeps/$name/vs-da" --baseline da
   fi
 }
+combine offpolicy-wildlife-qmix none-da pse
 combine offpolicy-wildlife-qmix none-da pse-0 pse-6
 combine offpolicy-navigation-qmix none da pse
 combine offpolicy-navigation-maddpg none da pse
