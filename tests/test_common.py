@@ -428,18 +428,18 @@ def test_critic_is_an_mlp_on_state_and_agent_id(hidden, feature_norm):
     onehot = jnp.broadcast_to(jnp.eye(n), state.shape[:-1] + (n, n))
     states = jnp.broadcast_to(state[..., None, :], state.shape[:-1] + (n, d_s))
     critic, ref = Critic(n_agents=n, hidden=hidden, feature_norm=feature_norm), _ConcatCritic(hidden, feature_norm)
-    params = critic.init(jax.random.PRNGKey(1), state)
-    chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(1), states, onehot))
+    # jitted: flax's eager init and apply dispatch op by op, which costs more than compiling them
+    params = jax.jit(critic.init)(jax.random.PRNGKey(1), state)
+    chex.assert_trees_all_equal(params, jax.jit(ref.init)(jax.random.PRNGKey(1), states, onehot))
     params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
-    reference = lambda p: ref.apply(p, states, onehot)  # noqa: E731
-    values = critic.apply(params, state)
+    ours = jax.jit(lambda p: critic.apply(p, state))
+    reference = jax.jit(lambda p: ref.apply(p, states, onehot))
+    values = ours(params)
     chex.assert_shape(values, (4, 5, n))
     chex.assert_trees_all_close(values, reference(params), atol=1e-4, rtol=1e-5)
     assert float(jnp.abs(values[..., 0] - values[..., 1]).max()) > 1e-3  # the id matters
-    loss = lambda f: lambda p: jnp.sum(jnp.sin(f(p)))  # noqa: E731
-    chex.assert_trees_all_close(
-        jax.grad(loss(lambda p: critic.apply(p, state)))(params), jax.grad(loss(reference))(params), atol=1e-4, rtol=1e-4
-    )
+    grad = lambda f: jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(f(p)))))  # noqa: E731
+    chex.assert_trees_all_close(grad(ours)(params), grad(reference)(params), atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("hidden,feature_norm", [((16, 8), True), ((), True), ((16,), False)])
@@ -448,9 +448,9 @@ def test_torso_is_flax_layer_norm_and_dense(hidden, feature_norm):
     ``nn.Dense`` layers: the same parameter tree and initial values, outputs and gradients."""
     x = jax.random.normal(jax.random.PRNGKey(0), (6, 4, 9)) * 2.0 + 1.0
     ours, ref = Torso(hidden, "relu", feature_norm), _ConcatTorso(hidden, feature_norm)
-    params = ours.init(jax.random.PRNGKey(1), x)
-    chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(1), x))
+    params = jax.jit(ours.init)(jax.random.PRNGKey(1), x)  # jitted: eager flax dispatches op by op
+    chex.assert_trees_all_equal(params, jax.jit(ref.init)(jax.random.PRNGKey(1), x))
     params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
-    chex.assert_trees_all_close(ours.apply(params, x), ref.apply(params, x), atol=1e-4, rtol=1e-5)
-    loss = lambda m: lambda p: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
-    chex.assert_trees_all_close(jax.grad(loss(ours))(params), jax.grad(loss(ref))(params), atol=1e-4, rtol=1e-4)
+    chex.assert_trees_all_close(jax.jit(ours.apply)(params, x), jax.jit(ref.apply)(params, x), atol=1e-4, rtol=1e-5)
+    grad = lambda m: jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, x)))))  # noqa: E731
+    chex.assert_trees_all_close(grad(ours)(params), grad(ref)(params), atol=1e-4, rtol=1e-4)
