@@ -113,6 +113,7 @@ def test_mappo_gaussian_update_runs(env, mode):
     assert (m["consistency"] > 0) == (mode == "pse")
 
 
+@pytest.mark.slow  # ~50 s; the default run's learning checks are PSE-MAPPO's and the off-policy ones
 def test_mappo_gaussian_learns_on_a_tiny_budget(env):
     cfg = MAPPOConfig(total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1))
     _, m = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(0))

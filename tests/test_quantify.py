@@ -256,6 +256,7 @@ def wildlife_d4_drift():
     return env.group().names, jax.device_get(b), jax.device_get(quantify.exact_elements(b))
 
 
+@pytest.mark.slow  # ~32 s; per-element trust under drift is in the default run's adaptive MAPPO test
 def test_per_element_drift_keeps_the_reflection_that_fixes_its_axis():
     """East drift commutes with ``y -> -y`` (element ``f``): that element stays exact at every
     level, while every quarter turn (and every other reflection) breaks."""
