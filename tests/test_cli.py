@@ -22,43 +22,46 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def test_cli_end_to_end(tmp_path):
-    out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "-m", "pse_jax.train", "env=wildlife", "total_steps=300", f"out={out}", *TINY],
-        capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "run folder" in proc.stdout and "summary.json" in proc.stdout
-    for name in ("config.yaml", "metrics.csv", "curves.png", "summary.json", "checkpoints"):
-        assert (out / name).exists(), name
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
-    for key in ("episode_return", "capture", "episode_length"):
-        assert len(summary["final"][key]["per_seed"]) == 2
-        assert key in summary["random_policy"]
-    assert summary["compile_time_s"] > 0 and summary["env_steps_per_s"] > 0
-    rows = _rows(out)
-    assert len(rows) == 2 * 3
-    assert {"seed", "update", "env_steps", "episode_return", "capture", "pg_loss", "value_loss",
-            "consistency", "consistency_weight"} <= set(rows[0])
-
-
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory):
-    """An uninterrupted run of 3 updates (a checkpoint after every update, the last two kept), and
-    a copy of it as a run stopped after update 2 (its last checkpoint and summary gone, the rows of
-    update 3 still in its CSV), then resumed to the same budget."""
+    """The README's command as a user runs it (a process of its own, default job on a tiny budget):
+    an uninterrupted run of 3 updates (a checkpoint after every update, the last two kept); and a
+    copy of it as a run stopped after update 2 (its last checkpoint and summary gone, the rows of
+    update 3 still in its CSV), then resumed to the same budget in this process."""
     import shutil
 
     root = tmp_path_factory.mktemp("runs")
     full, part = root / "full", root / "part"
-    assert main(["total_steps=300", "checkpoint_every=0", f"out={full}", *TINY]) == 0
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", "env=wildlife", "total_steps=300", "checkpoint_every=0",
+         f"out={full}", *TINY],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-6000:]
+    (root / "stdout.txt").write_text(proc.stdout)
     shutil.copytree(full, part)
     shutil.rmtree(part / "checkpoints" / "3")
     (part / "summary.json").unlink()
     assert main([f"resume={part}"]) == 0
     return full, part
+
+
+def test_cli_end_to_end(two_runs):
+    full, _ = two_runs
+    stdout = (full.parent / "stdout.txt").read_text()
+    assert "run folder" in stdout and "summary.json" in stdout
+    for name in ("config.yaml", "metrics.csv", "curves.png", "summary.json", "checkpoints"):
+        assert (full / name).exists(), name
+    summary = json.loads((full / "summary.json").read_text())
+    assert summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
+    for key in ("episode_return", "capture", "episode_length"):
+        assert len(summary["final"][key]["per_seed"]) == 2
+        assert key in summary["random_policy"]
+    assert summary["compile_time_s"] > 0 and summary["env_steps_per_s"] > 0
+    rows = _rows(full)
+    assert len(rows) == 2 * 3
+    assert {"seed", "update", "env_steps", "episode_return", "capture", "pg_loss", "value_loss",
+            "consistency", "consistency_weight"} <= set(rows[0])
 
 
 @pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
@@ -209,7 +212,8 @@ def test_default_job_learns(tmp_path):
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
-    cmd = [sys.executable, "-m", "pse_jax.train", "total_steps=100000000", f"out={out}", *TINY]
+    # (plain MAPPO: what is tested is the signal handling, and its program compiles in half the time)
+    cmd = [sys.executable, "-m", "pse_jax.train", "pse=none", "total_steps=100000000", f"out={out}", *TINY]
     # PYTHONFAULTHANDLER: a run stuck before its first chunk prints every thread's stack on SIGABRT;
     # stderr goes to a file, not a pipe: a child that fills a pipe no one reads yet would block
     env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
@@ -300,7 +304,7 @@ def test_a_diverging_run_stops_with_one_line_and_keeps_the_last_good_checkpoint(
     that chunk (exit 3, one line naming the update and the metric), writes no summary with a
     finite-looking return, keeps no checkpoint of the diverged state, and leaves the rows."""
     out = tmp_path / "run"
-    tiny = TINY if alg == "mappo" else [*_off_policy_tiny("qmix"), "log_every=5"]
+    tiny = [*TINY, "pse=none"] if alg == "mappo" else [*_off_policy_tiny("qmix"), "log_every=5"]
     argv = ["alg.lr=1e3", "total_steps=4000", f"out={out}", *tiny] + (["alg.num_envs=8"] if alg == "mappo" else [])
     assert main(argv) == 3
     err = capsys.readouterr().err.strip().splitlines()
@@ -416,16 +420,27 @@ def test_an_internal_error_keeps_its_traceback(monkeypatch, tmp_path):
         main(["env=wildlife", f"out={tmp_path / 'x'}"])
 
 
+@pytest.fixture(scope="module")
+def jaxmarl_imported():
+    """JaxMARL imported before capsys starts: its import (through jaxtyping) replaces sys.stderr,
+    which would take the error line out of the capsys capture of a test that imports it first."""
+    try:
+        import jaxmarl  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 @pytest.mark.parametrize("args, message", [
     (["levels=[0,12]"], "noise level must be in [0, 9], got 12.0"),
     (["levels=5"], "is not a ListConfig"),
     (["env=jaxmarl", "levels=[0]"], "env 'jaxmarl'"),
 ])
-def test_quantify_bad_levels_are_one_line(args, message, capsys, tmp_path):
+def test_quantify_bad_levels_are_one_line(args, message, jaxmarl_imported, capsys, tmp_path):
     from pse_jax import quantify
 
-    if "env=jaxmarl" in args:
-        pytest.importorskip("jaxmarl")
+    if "env=jaxmarl" in args and not jaxmarl_imported:
+        pytest.skip("jaxmarl is not installed")
     assert quantify.main(args + [f"out={tmp_path / 'q'}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err

@@ -22,12 +22,13 @@ def env():
 
 
 # pse augments and adds the consistency loss on top of what none and da do: the default suite
-# runs pse (feed-forward and GRU), -m slow the rest of the grid
+# runs pse with a GRU (the feed-forward pse update is checked by test_pse_mappo_learns_on_a_tiny_budget),
+# -m slow the rest of the grid
 _SLOW = pytest.mark.slow
 
 
 @pytest.mark.parametrize("mode, recurrent", [
-    pytest.param("none", False, marks=_SLOW), pytest.param("da", False, marks=_SLOW), ("pse", False),
+    pytest.param("none", False, marks=_SLOW), pytest.param("da", False, marks=_SLOW), pytest.param("pse", False, marks=_SLOW),
     pytest.param("none", True, marks=_SLOW), pytest.param("da", True, marks=_SLOW), ("pse", True),
 ])
 def test_update_runs_and_is_finite(env, mode, recurrent):
@@ -70,6 +71,10 @@ def test_pse_mappo_learns_on_a_tiny_budget(env):
     final_length = float(np.mean(metrics["episode_length"][-3:]))
     assert final_capture > float(rand["capture"]) + 0.2, (final_capture, rand["capture"])
     assert final_length < 0.6 * float(rand["episode_length"]), (final_length, rand["episode_length"])
+    for k in ("pg_loss", "value_loss", "entropy", "approx_kl", "grad_norm", "consistency"):
+        assert np.all(np.isfinite(metrics[k])), k
+    assert metrics["consistency"][0] > 0  # a random network is not equivariant
+    np.testing.assert_array_equal(metrics["env_steps"], np.arange(1, cfg.num_updates + 1) * cfg.steps_per_update)
 
 
 @pytest.mark.slow  # the CLI's resume tests (tests/test_cli.py) round-trip checkpoints in the default suite

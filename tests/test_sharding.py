@@ -1,4 +1,6 @@
-"""Seed sharding: 2 seeds of MAPPO on 2 (forced host) devices equal the unsharded run."""
+"""Seed sharding: 2 seeds of MAPPO on 2 (forced host) devices equal the unsharded run (plain MAPPO:
+the run axis is split the same way whatever the update computes; ``-m slow`` shards the default
+PSE job through the CLI and a sweep)."""
 
 import json
 import os
@@ -20,7 +22,7 @@ CHILD = textwrap.dedent(
     from train import make_train
     from train.mappo import MAPPOConfig
 
-    cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16), pse=PSEConfig(weight=0.1))
+    cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16), pse=PSEConfig(mode="none"))
     train = jax.jit(jax.vmap(make_train(cfg, core.make("wildlife"))))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     mesh = seed_mesh()
