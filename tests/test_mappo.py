@@ -12,6 +12,7 @@ from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder
 from train import make_train
 from train.mappo import MAPPOConfig, make_learner
+from xla_options import RUNTIME_HEAVY
 
 SMALL = dict(num_envs=4, rollout_len=20, update_epochs=2, num_minibatches=2, hidden=(32, 32))
 
@@ -65,7 +66,7 @@ def test_make_train_vmaps_over_seeds(env):
 def test_pse_mappo_learns_on_a_tiny_budget(env):
     """PSE-MAPPO beats the random policy's capture rate and time-to-capture within ~16k steps."""
     cfg = MAPPOConfig(total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1))
-    _, metrics = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
+    _, metrics = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(0))
     rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
     final_capture = float(np.mean(metrics["capture"][-3:]))
     final_length = float(np.mean(metrics["episode_length"][-3:]))

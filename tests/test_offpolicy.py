@@ -238,16 +238,21 @@ def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
     plain = replay.make_buffer(capacity=400, rows=E, batch_size=4, seq_len=4)
     aug = replay.make_buffer(capacity=400, rows=E * group.size, batch_size=4, seq_len=4)
     ex = replay.example(wildlife, discrete=True)
-    s_plain = replay.add_rollout(plain, plain.init(ex), tr, None)
-    s_aug = replay.add_rollout(aug, aug.init(ex), tr, group)
+
+    @jax.jit
+    def fill(tr):
+        s_plain = replay.add_rollout(plain, plain.init(ex), tr, None)
+        s_aug = replay.add_rollout(aug, aug.init(ex), tr, group)
+        moved = P.augment_obs(group, tr.obs), P.augment_discrete_actions(group, tr.action)  # [G, T, E, ...]
+        return s_plain, s_aug, moved
+
+    s_plain, s_aug, (obs_g, action_g) = fill(tr)
     assert abs(replay.buffer_bytes(s_aug) - replay.buffer_bytes(s_plain)) <= 0.01 * replay.buffer_bytes(s_plain)
-    rows = s_aug.experience  # [G*E, time, ...]: row g*E + e is env e moved by element g
+    rows = jax.device_get(s_aug.experience)  # [G*E, time, ...]: row g*E + e is env e moved by element g
     for g in range(group.size):
         for e in range(E):
-            np.testing.assert_allclose(rows.obs[g * E + e, :T], P.augment_obs(group, tr.obs[:, e])[g], atol=1e-6)
-            np.testing.assert_array_equal(
-                rows.action[g * E + e, :T], P.augment_discrete_actions(group, tr.action[:, e])[g]
-            )
+            np.testing.assert_allclose(rows.obs[g * E + e, :T], obs_g[g, :, e], atol=1e-6)
+            np.testing.assert_array_equal(rows.action[g * E + e, :T], action_g[g, :, e])
             np.testing.assert_array_equal(rows.reward[g * E + e, :T], tr.reward[:, e])
     with pytest.raises(ValueError, match="raise buffer_size"):
         replay.make_buffer(capacity=20, rows=E * group.size, batch_size=4, seq_len=4)
@@ -272,15 +277,21 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     make, small, cfg_cls = {
         "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)
     }[alg]
-    cfg = cfg_cls(total_steps=60, pse=PSEConfig(mode=mode, weight=0.1), **small)
+    # MADDPG's learning also waits for its buffer: 10 steps per stream per update, ready from the third
+    waits = alg == "maddpg"
+    small = dict(small, learning_starts=30) if waits else small
+    cfg = cfg_cls(total_steps=200 if waits else 60, pse=PSEConfig(mode=mode, weight=0.1), **small)
     learner = make(cfg, wildlife)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     G = wildlife.group().size if mode != "none" else 1
     chex.assert_shape(state.buffer.experience.obs, (2 * G, 400 // (2 * G), wildlife.n_agents, wildlife.obs_dim))
     update = jax.jit(learner.update)
-    state, m = update(state)
-    assert int(m["gradient_steps"]) == 1 and int(m["env_steps"]) == cfg.steps_per_update
-    state, m = update(state)
+    counts = []
+    for _ in range(4 if waits else 2):
+        state, m = update(state)
+        counts.append(int(m["gradient_steps"]))
+        assert int(m["env_steps"]) == len(counts) * cfg.steps_per_update
+    assert counts == ([0, 0, 1, 2] if waits else [1, 2])
     loss = "td_loss" if alg == "qmix" else "critic_loss"
     assert np.isfinite(m[loss]) and np.isfinite(m["grad_norm"])
     if mode == "pse":
@@ -290,18 +301,6 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     # the online network learned: it has left its target (hard copies come every 200 steps, and
     # Polyak averaging trails it)
     assert not np.allclose(jax.tree_util.tree_leaves(state.target_params)[0], jax.tree_util.tree_leaves(state.params)[0])
-
-
-def test_learning_waits_for_the_buffer(wildlife):
-    cfg = MADDPGConfig(total_steps=200, pse=PSEConfig(mode="none"), **dict(SMALL_MADDPG, learning_starts=30))
-    learner = maddpg_learner(cfg, wildlife)
-    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
-    update = jax.jit(learner.update)
-    counts = []
-    for _ in range(4):
-        state, m = update(state)
-        counts.append(int(m["gradient_steps"]))
-    assert counts == [0, 0, 1, 2]  # 10 steps per stream per update: ready from the third
 
 
 def test_bad_configs_are_refused(wildlife):
