@@ -105,10 +105,26 @@ def _not_facet(key: str) -> bool:
     return any(key.startswith(f) if f.endswith(".") else key == f for f in NOT_FACETS)
 
 
+def with_defaults(conf: dict, cache: dict) -> dict:
+    """``conf`` flattened, with the fields a newer version added (absent from an older run's
+    saved config) filled in at their defaults for its env, algorithm and PSE mode: an older run
+    is the default's run of that field, not a config of its own."""
+    from pse_jax.experiment import UsageError, compose
+
+    choice = (conf["env"]["name"], conf["alg"]["name"], conf.get("pse", {}).get("mode", "none"))
+    if choice not in cache:
+        try:
+            cache[choice] = flatten(compose([f"env={choice[0]}", f"alg={choice[1]}", f"pse={choice[2]}"]))
+        except UsageError:  # a name this version no longer knows: compare the saved fields only
+            cache[choice] = {}
+    return {**cache[choice], **flatten(conf)}
+
+
 def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
     """Per config, the fields besides level and variant in which it differs from the other
     configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"`` (``""`` when none)."""
-    flat = [flatten(c) for c in confs]
+    cache: dict = {}
+    flat = [with_defaults(c, cache) for c in confs]
     by_task = defaultdict(list)
     for i, f in enumerate(flat):
         by_task[(f["env.name"], f["alg.name"])].append(i)

@@ -17,6 +17,10 @@ from pathlib import Path
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "xla"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# no Python tracebacks in the lowered programs' locations: lowering is a part of every test's
+# cost, and the cache key does not depend on them
+os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "-1")
+os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
 
 
 def pytest_configure(config):

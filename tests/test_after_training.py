@@ -161,9 +161,16 @@ def test_render_draws_a_gif_of_the_whole_episode_and_a_strip(run, tmp_path, caps
     assert render([str(run), "--frames", "4", "--out", str(tmp_path / "strip.png")]) == 0
     with Image.open(tmp_path / "strip.png") as strip:
         assert strip.width > 3 * strip.height  # four frames in a row
+
+
+@pytest.mark.slow  # a third episode and its frames; the default run draws the GIF and the strip
+def test_render_writes_an_mp4_of_the_whole_episode(run, tmp_path, capsys):
     import imageio_ffmpeg  # the dev extra holds the video extra
 
+    from pse_jax.render import main as render
+
     assert render([str(run), "--out", str(tmp_path / "ep.mp4")]) == 0
+    steps = int(capsys.readouterr().out.split(" steps,")[0].rsplit(" ", 1)[-1])
     assert (tmp_path / "ep.mp4").read_bytes()[4:8] == b"ftyp"  # an MP4 container
     assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "ep.mp4"))[0] == steps + 1
 

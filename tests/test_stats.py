@@ -145,6 +145,21 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
     assert "none (c4-none)" in names and "adaptive (d4-pse)" in names
 
 
+def test_a_field_an_older_run_lacks_counts_at_its_default(tmp_path):
+    """A run saved before ``env.obs`` existed is compared with today's default (``obs=full``)
+    run, and kept apart from an ``obs=egocentric`` one."""
+    for name, mode, obs in (("old", "none", None), ("new", "pse", "full"), ("ego", "pse", "egocentric")):
+        fake_run(tmp_path / "runs" / name, mode, [1.0, 1.2])
+        conf_path = tmp_path / "runs" / name / "config.yaml"
+        conf = yaml.safe_load(conf_path.read_text())
+        conf["env"].pop("obs", None)
+        if obs is not None:
+            conf["env"]["obs"] = obs
+        conf_path.write_text(yaml.safe_dump(conf))
+    facet = {r["name"]: r["facet"] for r in stats.load_runs([tmp_path / "runs"])}
+    assert facet["old"] == facet["new"] == "obs=full" and facet["ego"] == "obs=egocentric"
+
+
 def test_a_noise_mean_axis_is_a_facet_not_the_level(tmp_path):
     """An MPE sweep over ``env.noise`` and ``env.noise_mean``: the mean is a facet (its name starts
     like the level's, which must not hide it), so each facet's ``none`` is its baseline."""
