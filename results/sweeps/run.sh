@@ -27,6 +27,9 @@ declare -A SWEEP=(
   [offpolicy-navigation-qmix-none]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none"
   [offpolicy-navigation-qmix-da]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=da"
   [offpolicy-navigation-qmix-pse]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse"
+  # the same pse group split by level (8 runs each, ~1-2 h each on 2 cores) for shorter sittings
+  [offpolicy-navigation-qmix-pse-0]="env=cooperative_navigation alg=qmix env.noise=0 pse=pse"
+  [offpolicy-navigation-qmix-pse-2]="env=cooperative_navigation alg=qmix env.noise=2 pse=pse"
   [offpolicy-navigation-maddpg-none]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=none"
   [offpolicy-navigation-maddpg-da]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=da"
   [offpolicy-navigation-maddpg-pse]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=pse"
@@ -100,4 +103,5 @@ combine() {  # combine NAME PART...
 combine offpolicy-wildlife-qmix none-da pse
 combine offpolicy-wildlife-qmix none-da pse-0 pse-6
 combine offpolicy-navigation-qmix none da pse
+combine offpolicy-navigation-qmix none da pse-0 pse-2
 combine offpolicy-navigation-maddpg none da pse
