@@ -1,9 +1,10 @@
 """Adaptive PSE inside the compiled update: measure each group element's symmetry breaking and
 turn it into that element's trust, for MAPPO, QMIX and MADDPG alike.
 
-The breaking is measured with ``pse_jax.quantify.measure`` (per element, no permutation test) at
-the start on random-policy states, then every ``pse.remeasure_every`` updates on the states and
-actions of the learner's own rollout. ``pse_jax.pse.adaptive_trust`` turns it into a trust in
+The breaking is measured with ``pse_jax.quantify.measure`` (per element, no permutation test)
+every ``pse.remeasure_every`` updates on the states and actions of the learner's own rollout,
+starting with the first update, before its loss: a learner starts from ``initial`` (nothing is
+measured at initialisation, since the first update's measurement would replace it unused). ``pse_jax.pse.adaptive_trust`` turns it into a trust in
 ``(0, 1]`` per element; the identity is trusted fully. ``PSEConfig.element_weights`` turns trust
 into the consistency weight and the augmented-sample share of every element.
 """
@@ -22,21 +23,14 @@ NEXT_STATES = 16  # next states per side of each measured (s, a, g)
 
 
 def initial(group: Group) -> tuple[jax.Array, jax.Array]:
-    """``(trust [G], breaking [G, 4])`` before any measurement: full trust, no breaking."""
+    """``(trust [G], breaking [G, 4])`` of a learner's initial state, before any measurement: full
+    trust, no breaking."""
     return jnp.ones((group.size,)), jnp.zeros((group.size, 4))
 
 
-def at_start(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params):
-    """``(trust [G], breaking [G, 4])`` of a learner's initial state: measured on random-policy
-    states for ``pse.weight=adaptive``, else ``initial``."""
-    if pcfg.adaptive:
-        return measure(env, group, pcfg, gamma, key, env_params)
-    return initial(group)
-
-
-def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params, states=None, actions=None):
-    """``(trust [G], breaking [G, 4])``, ``breaking`` holding ``(eps, delta, mmd2, mmd2_se)`` of each
-    element; random-policy states when ``states`` is ``None``."""
+def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params, states, actions):
+    """``(trust [G], breaking [G, 4])`` of the measured ``states`` and ``actions``, ``breaking``
+    holding ``(eps, delta, mmd2, mmd2_se)`` of each element."""
     b = quantify.measure(
         env, env_params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
         samples=NEXT_STATES, num_permutations=0, gamma=gamma,

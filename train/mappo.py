@@ -267,7 +267,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
 
     def init(key) -> LearnerState:
-        k_actor, k_critic, k_env, k_measure, key = jax.random.split(key, 5)
+        k_actor, k_critic, k_env, _, key = jax.random.split(key, 5)  # (5: every seed draws as before)
         h0 = actor.initial_hidden((1, E * n))
         actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
         critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)))
@@ -275,7 +275,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         if not dist.discrete:  # state-independent log-std of the Gaussian policy
             params["log_std"] = jnp.full((n_act,), cfg.init_log_std, jnp.float32)
         train = TrainState.create(apply_fn=None, params=params, tx=tx)
-        trust, breaking = adaptive.at_start(env, group, pcfg, cfg.gamma, k_measure, env_params)
+        trust, breaking = adaptive.initial(group)  # adaptive: measured in the first update
         return LearnerState(
             train=train,
             value_norm=ValueNorm.create(),

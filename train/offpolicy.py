@@ -139,9 +139,9 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     ready_at = max(cfg.learning_starts, alg.seq_len)
 
     def init(key) -> OffPolicyState:
-        k_params, k_env, k_measure, key = jax.random.split(key, 4)
+        k_params, k_env, _, key = jax.random.split(key, 4)  # (4: every seed draws as before)
         params = alg.init_params(k_params)
-        trust, breaking = adaptive.at_start(env, group, pcfg, cfg.gamma, k_measure, env_params)
+        trust, breaking = adaptive.initial(group)  # adaptive: measured in the first update
         return OffPolicyState(
             params=params,
             target_params=params,
