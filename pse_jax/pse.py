@@ -235,7 +235,7 @@ class PSEConfig:
     value_weight: float = 1.0
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
-    fade: float = 0.25  # adaptive: share of training over which early full trust fades to the measured one
+    fade: float = 0.0  # adaptive: share of training over which an early full trust fades to the measured one
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
     measure_samples: int = 32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
 
@@ -291,11 +291,13 @@ class PSEConfig:
 
 
 def element_trust(trust: jax.Array, progress, fade: float) -> jax.Array:
-    """Trust ``[G]`` at training ``progress``: full (1) at the start, moving linearly to the
-    measured ``trust`` by ``progress = fade``, the measured value after.
+    """Trust ``[G]`` at training ``progress``: the measured ``trust`` when ``fade`` is 0 (the
+    default); else full (1) at the start, moving linearly to the measured trust by
+    ``progress = fade``, the measured value after.
 
-    An element measured exact (trust 1) keeps full weight for the whole run; a broken one gives
-    its head start early (when any symmetry prior beats none) and fades as training goes on.
+    An element measured exact (trust 1) keeps full weight for the whole run either way. A fade
+    gives a broken element a head start (full trust early in training); on wildlife it bought
+    speed where the symmetry nearly holds and cost final return where it breaks (docs/design.md §5).
     """
     if fade <= 0:
         return trust

@@ -1,5 +1,7 @@
 """The JaxMARL adapter: shapes, auto-reset, and MAPPO training through it (skipped without jaxmarl)."""
 
+import importlib.util
+
 import chex
 import jax
 import numpy as np
@@ -7,12 +9,8 @@ import pytest
 
 from envs import core
 
-try:
-    import jaxmarl  # noqa: F401
-
-    HAVE_JAXMARL = True
-except ImportError:
-    HAVE_JAXMARL = False
+# found, not imported: collecting this file in every test worker should not cost jaxmarl's import
+HAVE_JAXMARL = importlib.util.find_spec("jaxmarl") is not None
 
 needs_jaxmarl = pytest.mark.skipif(not HAVE_JAXMARL, reason='jaxmarl not installed (pip install -e ".[bench]")')
 

@@ -55,7 +55,8 @@ def test_variant_names():
     assert stats.variant({**base, "pse": {"mode": "pse"}}) == "adaptive"  # the default
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "adaptive_scale": 1.0}}) == "adaptive-scale1"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive-fade0"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive"  # the default
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.25}}) == "adaptive-fade0.25"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
     assert stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}}) == "da-gru"
     assert stats.variant({"alg": {"network": "mlp"}, "pse": {"mode": "none"}}) == "none"
