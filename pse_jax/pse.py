@@ -277,8 +277,8 @@ class PSEConfig:
         for the measured per-element ``trust [G]`` (1 for the identity).
 
         Fixed weights: every element gets the scheduled weight, every augmented sample counts as
-        much as a real one. Adaptive: ``element_trust`` (full trust early, fading to the
-        measured trust), times ``adaptive_max`` for the consistency term.
+        much as a real one. Adaptive: ``element_trust`` (the measured trust; with ``fade`` > 0
+        full trust early, fading to it), times ``adaptive_max`` for the consistency term.
         """
         trust = jnp.asarray(trust, jnp.float32)
         if self.mode != "pse":  # no consistency term; every augmented sample counts fully
