@@ -3,11 +3,12 @@ seed: 0
 total_steps: 200000
 log_every: 5
 checkpoint_every: 60.0
-out: /tmp/u/dj_new3
+out: /tmp/dj_main
 resume: null
 progress: false
 compile_cache: false
 vmap_runs: null
+logger: csv
 env:
   name: wildlife
   size: 7
@@ -16,6 +17,7 @@ env:
   noise: 0.0
   slip: drift
   group: c4
+  obs: full
 alg:
   name: mappo
   num_envs: 16
@@ -42,6 +44,8 @@ alg:
   gru_features: 64
   chunk_len: 10
   init_log_std: -0.5
+  network: mlp
+  mpn_rounds: 2
 pse:
   mode: pse
   group: null
@@ -52,6 +56,6 @@ pse:
   value_weight: 1.0
   adaptive_max: 0.1
   adaptive_scale: 0.1
-  fade: 0.25
+  fade: 0.0
   remeasure_every: 10
   measure_samples: 32
