@@ -38,6 +38,9 @@ declare -A SWEEP=(
   # whether pse.fade=0 should be the default: the levels the diagnosis left out, and D4
   [wildlife-c4-fade0-low]="env=wildlife env.group=c4 env.noise=0,3 pse=pse pse.fade=0"
   [wildlife-d4-fade0]="env=wildlife env.group=d4 env.noise=0,3,6,9 pse=pse pse.fade=0"
+  # the default since then (pse.fade=0) on the MPE tasks, whose pse groups ran with fade 0.25
+  [navigation-fade0]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=pse pse.fade=0"
+  [predator-prey-fade0]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=pse pse.fade=0"
   # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
   # (MPN-PSE costs ~4x the MPN, ~35 min per level on 2 cores: one sweep per level)
   [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none"
@@ -50,7 +53,8 @@ declare -A SWEEP=(
   [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
 )
-sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey offpolicy-wildlife-maddpg
+sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
+  navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
   offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
