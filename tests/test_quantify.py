@@ -562,6 +562,7 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
     # noise 0: every element trusted; drift 8: the quarter turns distrusted, the reflection f kept
     assert np.all(ls.trust[0] > 0.8), ls.trust[0]
     for g in ("r90", "r180", "r270", "r90f", "r180f", "r270f"):
+        assert m[f"trust_{g}"][1, 0] < 0.3, (g, m[f"trust_{g}"][1])  # measured in the first update
         assert m[f"trust_{g}"][1, -1] < 0.3, (g, m[f"trust_{g}"][1])
         assert m[f"delta_{g}"][1, -1] > m[f"delta_{g}"][0, -1] + 0.2
     assert m["trust_f"][1, -1] > 0.8, m["trust_f"][1]

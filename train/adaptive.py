@@ -4,9 +4,10 @@ turn it into that element's trust, for MAPPO, QMIX and MADDPG alike.
 The breaking is measured with ``pse_jax.quantify.measure`` (per element, no permutation test)
 every ``pse.remeasure_every`` updates on the states and actions of the learner's own rollout,
 starting with the first update, before its loss: a learner starts from ``initial`` (nothing is
-measured at initialisation, since the first update's measurement would replace it unused). ``pse_jax.pse.adaptive_trust`` turns it into a trust in
-``(0, 1]`` per element; the identity is trusted fully. ``PSEConfig.element_weights`` turns trust
-into the consistency weight and the augmented-sample share of every element.
+measured at initialisation, since the first update's measurement would replace it unused).
+``pse_jax.pse.adaptive_trust`` turns it into a trust in ``(0, 1]`` per element; the identity is
+trusted fully. ``PSEConfig.element_weights`` turns trust into the consistency weight and the
+augmented-sample share of every element.
 """
 
 from __future__ import annotations
