@@ -157,8 +157,8 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             breaking=breaking,
         )
 
-    def gradient_step(carry, key, weight, share):
-        params, target, opt_state, steps, buffer_state = carry
+    def gradient_step(carry, key, buffer_state, weight, share):
+        params, target, opt_state, steps = carry
         k_sample, k_loss = jax.random.split(key)
         with jax.named_scope("sample"):
             batch = buffer.sample(buffer_state, k_sample).experience
@@ -170,7 +170,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             params = optax.apply_updates(params, updates)
             steps = steps + 1
             target = target_update(cfg, params, target, steps)
-        return (params, target, opt_state, steps, buffer_state), stats
+        return (params, target, opt_state, steps), stats
 
     def update(ls: OffPolicyState, step=None):
         """One update; ``step`` (optional) is ``ls.update`` known outside a vmap over seeds, so
@@ -202,12 +202,12 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         grad_keys = jax.random.split(k_grad, cfg.grad_steps)
         learn = (done + 1) * T >= ready_at
 
-        def learn_all(c):
-            return jax.lax.scan(lambda c, k: gradient_step(c, k, weight, share), c, grad_keys)
+        def learn_all(c):  # the buffer is read, not carried: a carried buffer is copied every update
+            return jax.lax.scan(lambda c, k: gradient_step(c, k, buffer_state, weight, share), c, grad_keys)
 
-        c0 = (ls.params, ls.target_params, ls.opt_state, ls.grad_steps, buffer_state)
+        c0 = (ls.params, ls.target_params, ls.opt_state, ls.grad_steps)
         stats_shape = jax.eval_shape(learn_all, c0)[1]
-        (params, target, opt_state, n_grad, _), stats = jax.lax.cond(
+        (params, target, opt_state, n_grad), stats = jax.lax.cond(
             learn,
             learn_all,
             lambda c: (c, jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), stats_shape)),
