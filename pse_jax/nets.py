@@ -183,6 +183,7 @@ def _gru_scan_fwd(h0, x_r, x_z, x_n, resets, w_h, b_h):
 def _gru_scan_bwd(residuals, cotangents):
     (h_read, r, z, n, hn), resets, w_h = residuals
     d_last, d_hs = cotangents
+    w_h_t = w_h.T  # once: written in the loop, XLA copies the transpose out at every step
 
     def step(g, inp):
         d_h, h_read, r, z, n, hn, reset = inp
@@ -190,7 +191,7 @@ def _gru_scan_bwd(residuals, cotangents):
         dn = g * (1.0 - z) * (1.0 - n * n)
         dz = g * (h_read - n) * z * (1.0 - z)
         dr = dn * hn * r * (1.0 - r)
-        d_read = g * z + jnp.concatenate([dr, dz, dn * r], axis=-1) @ w_h.T
+        d_read = g * z + jnp.concatenate([dr, dz, dn * r], axis=-1) @ w_h_t
         return jnp.where(reset[..., None], jnp.zeros_like(d_read), d_read), (dr, dz, dn)
 
     d_h0, (dr, dz, dn) = jax.lax.scan(step, d_last, (d_hs, h_read, r, z, n, hn, resets), reverse=True)

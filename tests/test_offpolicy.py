@@ -1,6 +1,7 @@
 """QMIX and MADDPG: mixer monotonicity, target updates, TD targets, Gumbel straight-through,
 replay with vmapped seeds and PSE copies, the Q consistency term, and learning on tiny budgets."""
 
+import functools
 import chex
 import jax
 import jax.numpy as jnp
@@ -40,15 +41,21 @@ def navigation():
 # ----------------------------------------------------------------------------------------------
 
 
-@settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 5))
-def test_mixer_is_monotonic_in_every_agent_q(seed, n):
-    k_init, k_q, k_s = jax.random.split(jax.random.PRNGKey(seed), 3)
+@functools.partial(jax.jit, static_argnums=1)  # one program per agent count, not one per eager op
+def _mixer_grads(key, n):
+    """``dQ_tot / dq [32, n]`` of a random mixer at 32 random ``(q, s)``."""
+    k_init, k_q, k_s = jax.random.split(key, 3)
     mixer = MonotonicMixer(embed=8, hyper_hidden=16)
     q = 3.0 * jax.random.normal(k_q, (32, n))
     s = 3.0 * jax.random.normal(k_s, (32, 7))
     params = mixer.init(k_init, q[0], s[0])
-    grads = jax.vmap(jax.grad(lambda q, s: mixer.apply(params, q, s)))(q, s)
+    return jax.vmap(jax.grad(lambda q, s: mixer.apply(params, q, s)))(q, s)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 5))
+def test_mixer_is_monotonic_in_every_agent_q(seed, n):
+    grads = _mixer_grads(jax.random.PRNGKey(seed), n)
     chex.assert_shape(grads, (32, n))
     assert np.all(np.asarray(grads) >= 0.0)
     assert np.any(np.asarray(grads) > 0.0)
