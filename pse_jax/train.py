@@ -226,7 +226,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
     placement = dict(in_shardings=seed_sharding(), out_shardings=seed_sharding()) if shard else {}
     block = vmap_block(exp.run.vmap_runs, learner, runs, shard)
-    step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), **placement)
+    # the state is donated: a chunk updates it in place (the replay buffers would be copied otherwise)
+    step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), donate_argnums=0, **placement)
     if resuming and not (store.path / "checkpoints").is_dir() and any(f.read_metrics() for f in folders):
         raise UsageError(f"cannot resume {store.path}: its metrics.csv has rows but its checkpoints/ folder is "
                          "missing: start a new run with another out=")
@@ -301,6 +302,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
                 raise KeyboardInterrupt
             t = time.time()
             new_state, metrics = compiled(state)
+            state = None  # donated to the chunk: only its output is valid
             metrics = jax.device_get(metrics)
             jax.block_until_ready(new_state)
             elapsed = time.time() - t
@@ -312,11 +314,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
                     events[c].write(rows)
                 latest += rows[-seeds:]
             fault = first_fault(metrics, env.metric_names)
-            if fault is not None:  # keep the state before this chunk, the last one known good
-                good = int(np.asarray(state.update)[0])
-                if good != saved:
-                    store.save_checkpoint(manager, good, state, checkpoint_json())
-                raise TrainingFault(_fault_message(fault, good, cells, seeds, metrics, store.path))
+            if fault is not None:  # the diverged state is not saved: the last checkpoint is the last good one
+                raise TrainingFault(_fault_message(fault, saved, cells, seeds, metrics, store.path))
             state = new_state
             train_time += elapsed
             steps_done += steps_per_chunk
@@ -330,9 +329,10 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
             bar.update(steps_per_chunk)
     except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
-        done = int(np.asarray(state.update)[0])
-        if done != saved:
-            store.save_checkpoint(manager, done, state, checkpoint_json())
+        if state is not None:  # None: a second Ctrl-C during a chunk, the last checkpoint stays
+            done = int(np.asarray(state.update)[0])
+            if done != saved:
+                store.save_checkpoint(manager, done, state, checkpoint_json())
         raise
     finally:
         stop.restore()
@@ -384,7 +384,7 @@ def _fault_message(fault, good: int, cells: list[Cell], seeds: int, metrics: dic
     where = f"seed {r % seeds}" + (f" of cell {cells[r // seeds].folder.name}" if len(cells) > 1 else "")
     what = "became NaN or inf" if name == "a parameter" else f"is {value}"
     kept = f"the last good checkpoint is update {good} in {store / 'checkpoints'}" if good else \
-        "no checkpoint kept (it diverged in its first chunk)"
+        "no checkpoint kept (it diverged before the first one)"
     return (f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds the chunk "
             "that diverged (lower alg.lr, check alg.gamma)")
 
