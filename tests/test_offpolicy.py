@@ -2,6 +2,7 @@
 replay with vmapped seeds and PSE copies, the Q consistency term, and learning on tiny budgets."""
 
 import functools
+
 import chex
 import jax
 import jax.numpy as jnp
