@@ -27,7 +27,7 @@ declare -A SWEEP=(
   [offpolicy-navigation-qmix-none]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none"
   [offpolicy-navigation-qmix-da]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=da"
   [offpolicy-navigation-qmix-pse]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse"
-  # the same pse group split by level (8 runs each, ~1.5 h each alone on 2 cores) for shorter sittings
+  # the same pse group split by level (8 runs each: 52 min alone on 2 cores on 2026-12-22, up to ~1.5 h on slow days) for shorter sittings
   [offpolicy-navigation-qmix-pse-0]="env=cooperative_navigation alg=qmix env.noise=0 pse=pse"
   [offpolicy-navigation-qmix-pse-2]="env=cooperative_navigation alg=qmix env.noise=2 pse=pse"
   [offpolicy-navigation-maddpg-none]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=none"
