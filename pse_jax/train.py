@@ -220,7 +220,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed)
     abstract = jax.eval_shape(init, keys, params)
     buffer_bytes = replay_memory(abstract, runs, out)
-    check_memory("the learner states (a chunk's input and output)", 2 * tree_bytes(abstract), runs)
+    check_memory("the learner states", tree_bytes(abstract), runs)  # once: a chunk updates them in place
 
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
@@ -501,11 +501,12 @@ def check_memory(what: str, total: int, runs: int) -> None:
 
 
 def _planned_bytes(compiled) -> int:
-    """XLA's memory plan of a compiled call: its arguments, outputs and temporaries (0 if unknown)."""
+    """XLA's memory plan of a compiled call: its arguments, outputs and temporaries, less the
+    outputs written into donated arguments' buffers (0 if unknown)."""
     use = compiled.memory_analysis()
     if use is None:
         return 0
-    return use.argument_size_in_bytes + use.output_size_in_bytes + use.temp_size_in_bytes
+    return use.argument_size_in_bytes + use.output_size_in_bytes + use.temp_size_in_bytes - use.alias_size_in_bytes
 
 
 def replay_memory(abstract_state, seeds: int, out) -> int | None:

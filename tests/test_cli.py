@@ -277,7 +277,7 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["alg.network=mpn"], "alg.network=mpn needs the agent graph"),
         (["resume=/definitely/not/here"], "cannot resume"),
         (["total_steps=inf"], "total_steps must be a positive whole number"),
-        (["seeds=100000", "total_steps=2000"], "the learner states (a chunk's input and output) would take about"),
+        (["seeds=100000", "total_steps=2000"], "the learner states would take about"),
         (["env.group=trivial"], "pse=pse needs a group with more than one element"),
         (["pse=da", "pse.group=trivial"], "pse=da needs a group with more than one element"),
         (["alg.lr=-1"], "lr must be a finite number > 0"),
