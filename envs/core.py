@@ -338,7 +338,9 @@ def register(name: str, factory: str | Callable[..., Environment], requires: str
 
 def run_defaults(**defaults):
     """Decorator for an env factory whose env wants other run defaults (``total_steps``,
-    ``seeds``) than ``pse_jax.experiment.RunConfig``'s; the command line still overrides them."""
+    ``seeds``) than ``pse_jax.experiment.RunConfig``'s, other options of every algorithm
+    (``alg={"feature_norm": False}``) or of one (``mappo={"update_epochs": 10}``); the command
+    line still overrides them."""
 
     def deco(factory):
         factory.run_defaults = dict(defaults)

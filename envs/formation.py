@@ -612,7 +612,9 @@ _F = FormationChange  # its field defaults are the options' defaults
 
 # MJX steps a few hundred control steps per second on a laptop CPU: a smaller default budget than
 # the kinematic tasks' (the command line still wins)
-@run_defaults(total_steps=48_000, seeds=2)
+# (metre-scale inputs: a layer norm of them hid how close a goal is; MJX steps cost far more than
+# gradient steps: MAPPO takes 40 per update; docs/design.md §11)
+@run_defaults(total_steps=48_000, seeds=2, alg={"feature_norm": False}, mappo={"update_epochs": 10, "num_minibatches": 4})
 def make_formation(
     n_agents: int = _F.n_agents, n_obstacles: int = _F.n_obstacles, max_steps: int = _F.max_steps,
     noise: float = _F.noise, terrain_seed: int | None = _F.terrain_seed, group: str = _F.group_name,

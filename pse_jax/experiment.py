@@ -7,7 +7,7 @@ budget, logging, checkpoints), each algorithm's ``*Config`` (named in ``train.AL
 ``env`` (one node per registered env), ``alg`` (one per algorithm) and ``pse`` (``none``, ``da``,
 ``pse``) under the primary ``train`` and ``quantify`` configs — so every field can be overridden and OmegaConf checks
 its type; an env may also move the run's defaults (``envs.core.run_defaults``: formation's smaller
-budget). ``build`` runs once per command and returns an ``Experiment``; ``resume_config``
+budget, its inputs without a layer norm, MAPPO's 40 gradient steps per update there). ``build`` runs once per command and returns an ``Experiment``; ``resume_config``
 composes a run folder's saved config with new overrides. Bad input is a ``UsageError``: one line
 on stderr, exit status 2.
 """
@@ -167,7 +167,12 @@ def register_configs() -> None:
         except ImportError:  # an env whose module cannot be imported here is not offered
             continue
         cs.store(group="env", name=env_name, node=factory_schema(env_name, build))
-        cs.store(group="run_defaults", name=env_name, package="_global_", node=dict(getattr(build, "run_defaults", {})))
+        moved = dict(getattr(build, "run_defaults", {}))
+        for alg_name in ALGORITHMS:  # one algorithm's options on this env
+            if alg_name in moved:
+                cs.store(group="alg_defaults", name=f"{env_name}-{alg_name}", package="_global_",
+                         node={"alg": moved.pop(alg_name)})
+        cs.store(group="run_defaults", name=env_name, package="_global_", node=moved)
     for alg_name in ALGORITHMS:
         config_cls, _ = algorithm(alg_name)
         cs.store(group="alg", name=alg_name, node=dataclass_schema(config_cls, ("total_steps", "pse"), alg_name))
@@ -182,6 +187,7 @@ def register_configs() -> None:
         # `_self_` first: an env's run_defaults (and the command line) override RunConfig's
         defaults: List[Any] = field(default_factory=lambda: [
             "_self_", {"env": "wildlife"}, {"alg": "mappo"}, {"pse": "pse"}, {"optional run_defaults": "${env}"},
+            {"optional alg_defaults": "${env}-${alg}"},
         ])
         env: Any = MISSING
         alg: Any = MISSING

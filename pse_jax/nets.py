@@ -350,15 +350,18 @@ class MonotonicMixer(nn.Module):
 
 
 class ActionCritic(nn.Module):
-    """MADDPG's ``Q(s, a_1..a_N, i)``: the global state is layer-normalised on its own before the
-    joint action and the agent's one-hot id join it (normalising them together would let tens-of-
-    units positions drown the 0/1 action features, leaving Q nearly blind to actions)."""
+    """MADDPG's ``Q(s, a_1..a_N, i)``: with ``feature_norm`` the global state is layer-normalised on
+    its own before the joint action and the agent's one-hot id join it (normalising them together
+    would let tens-of-units positions drown the 0/1 action features, leaving Q nearly blind to
+    actions)."""
 
     hidden: Sequence[int] = (64, 64)
     activation: str = "relu"
+    feature_norm: bool = True
 
     @nn.compact
     def __call__(self, global_state, joint_action, agent_onehot):
-        x = jnp.concatenate([LayerNorm()(global_state), joint_action, agent_onehot], axis=-1)
+        state = LayerNorm()(global_state) if self.feature_norm else global_state
+        x = jnp.concatenate([state, joint_action, agent_onehot], axis=-1)
         x = Torso(self.hidden, self.activation, feature_norm=False)(x)
         return orthogonal_dense(1, 1.0)(x)[..., 0]

@@ -44,6 +44,13 @@ def test_an_env_moves_the_run_defaults_and_the_command_line_wins():
     formation = compose(["env=formation"])
     assert formation["total_steps"] < RunConfig.total_steps
     assert compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000
+    for alg in ("mappo", "qmix", "maddpg"):  # formation's inputs are metres: no layer norm by default
+        assert compose(["env=formation", f"alg={alg}"])["alg"]["feature_norm"] is False
+        assert compose(["env=formation", f"alg={alg}", "alg.feature_norm=true"])["alg"]["feature_norm"] is True
+        assert compose(["env=wildlife", f"alg={alg}"])["alg"]["feature_norm"] is True
+    mappo = compose(["env=formation", "alg.update_epochs=3"])["alg"]  # one algorithm's options
+    assert (mappo["update_epochs"], mappo["num_minibatches"]) == (3, 4)
+    assert compose(["env=wildlife"])["alg"]["update_epochs"] == 4
 
 
 def test_cfg_prints_the_composed_config(capsys):

@@ -439,3 +439,19 @@ def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
         assert float(m[f"trust_{g}"]) < 0.3, (g, m[f"trust_{g}"])
     for k in ("consistency", "consistency_weight", "symmetry_trust"):
         assert np.isfinite(m[k]), k
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_feature_norm_off_drops_every_input_layer_norm(wildlife, alg):
+    """``alg.feature_norm=false`` (formation's default): no layer norm of an observation or a
+    global state is left in any network (agent Q and mixer, actor and critic); on, they are there."""
+    make, config = (qmix_algorithm, QMIXConfig) if alg == "qmix" else (maddpg_algorithm, MADDPGConfig)
+
+    def norms(feature_norm):
+        algo = make(config(hidden=(16,), feature_norm=feature_norm), wildlife)
+        shapes = jax.eval_shape(algo.init_params, jax.random.PRNGKey(0))
+        paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(shapes)]
+        return [p for p in paths if "LayerNorm" in p]
+
+    assert norms(False) == []
+    assert len(norms(True)) >= 4  # scale and bias of both networks' input norms

@@ -144,7 +144,8 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
     discrete = isinstance(env.action_space, Discrete)
     n, E = env.n_agents, cfg.num_envs
     A = env.action_space.n if discrete else env.action_space.shape[-1]
-    model = MADDPGModel(Actor(A, cfg.hidden), ActionCritic(cfg.hidden), group, n, A, discrete)
+    actor = Actor(A, cfg.hidden, feature_norm=cfg.feature_norm)
+    model = MADDPGModel(actor, ActionCritic(cfg.hidden, feature_norm=cfg.feature_norm), group, n, A, discrete)
 
     def init_params(key):
         k_a, k_c = jax.random.split(key)

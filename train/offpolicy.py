@@ -44,6 +44,7 @@ class OffPolicyConfig(RolloutBudget):
     tau: float = 0.005  # Polyak step of the target networks (used when target_period is 0)
     target_period: int = 0  # > 0: hard target copy every this many gradient steps instead
     hidden: tuple = (64, 64)
+    feature_norm: bool = True  # layer norm of the networks' inputs (observations, global states)
     bootstrap_truncated: bool = True  # bootstrap at the time limit (see ``episode_end``)
     pse: P.PSEConfig = P.PSEConfig()
 

@@ -188,8 +188,8 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     n, n_act, E = env.n_agents, env.action_space.n, cfg.num_envs
-    qnet = RecurrentQ(n_act, cfg.hidden, cfg.gru_features)
-    mixer = MonotonicMixer(cfg.mixer_embed)
+    qnet = RecurrentQ(n_act, cfg.hidden, cfg.gru_features, feature_norm=cfg.feature_norm)
+    mixer = MonotonicMixer(cfg.mixer_embed, feature_norm=cfg.feature_norm)
     h0 = lambda batch: jnp.zeros((batch, cfg.gru_features), jnp.float32)  # noqa: E731
 
     def init_params(key):

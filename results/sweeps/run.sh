@@ -52,13 +52,17 @@ declare -A SWEEP=(
   [figure3-eqmpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=eqmpn pse=none"
   [figure3-5x5-mpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=mpn pse=none,pse"
   [figure3-5x5-eqmpn]="env=wildlife env.size=5 env.obs=egocentric env.noise=0 alg.network=eqmpn pse=none"
+  # formation change (MJX), twice the default budget, where the curves flatten (docs/design.md §11):
+  # flat ground, then one fixed 2 cm map (the symmetry broken), one sweep each (~40 min on 2 cores)
+  [formation-flat]="env=formation env.noise=0 pse=none,pse total_steps=96000"
+  [formation-rough]="env=formation env.noise=2 env.terrain_seed=0 pse=none,pse total_steps=96000"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
   navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
   offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
-  figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6"}
+  figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
