@@ -21,8 +21,8 @@ alg:
   name: mappo
   num_envs: 16
   rollout_len: 100
-  update_epochs: 4
-  num_minibatches: 2
+  update_epochs: 10
+  num_minibatches: 4
   lr: 0.0007
   anneal_lr: false
   gamma: 0.99
@@ -37,7 +37,7 @@ alg:
   - 64
   - 64
   activation: relu
-  feature_norm: true
+  feature_norm: false
   value_norm: true
   recurrent: false
   gru_features: 64
@@ -55,6 +55,6 @@ pse:
   value_weight: 1.0
   adaptive_max: 0.1
   adaptive_scale: 0.1
-  fade: 0.25
+  fade: 0.0
   remeasure_every: 10
   measure_samples: 32
