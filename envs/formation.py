@@ -611,10 +611,11 @@ _F = FormationChange  # its field defaults are the options' defaults
 
 
 # MJX steps a few hundred control steps per second on a laptop CPU: a smaller default budget than
-# the kinematic tasks' (the command line still wins)
-# (metre-scale inputs: a layer norm of them hid how close a goal is; MJX steps cost far more than
-# gradient steps: MAPPO takes 40 per update; docs/design.md §11)
-@run_defaults(total_steps=48_000, seeds=2, alg={"feature_norm": False}, mappo={"update_epochs": 10, "num_minibatches": 4})
+# the kinematic tasks', and 40 gradient steps per MAPPO update (cheap next to the env steps); no
+# layer norm of the metre-scale inputs, which hid how near a goal is (docs/design.md §11). The
+# command line still wins.
+@run_defaults(total_steps=48_000, seeds=2, alg={"feature_norm": False},
+              mappo={"update_epochs": 10, "num_minibatches": 4})
 def make_formation(
     n_agents: int = _F.n_agents, n_obstacles: int = _F.n_obstacles, max_steps: int = _F.max_steps,
     noise: float = _F.noise, terrain_seed: int | None = _F.terrain_seed, group: str = _F.group_name,

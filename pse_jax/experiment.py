@@ -7,8 +7,9 @@ budget, logging, checkpoints), each algorithm's ``*Config`` (named in ``train.AL
 ``env`` (one node per registered env), ``alg`` (one per algorithm) and ``pse`` (``none``, ``da``,
 ``pse``) under the primary ``train`` and ``quantify`` configs — so every field can be overridden and OmegaConf checks
 its type; an env may also move the run's defaults (``envs.core.run_defaults``: formation's smaller
-budget, its inputs without a layer norm, MAPPO's 40 gradient steps per update there). ``build`` runs once per command and returns an ``Experiment``; ``resume_config``
-composes a run folder's saved config with new overrides. Bad input is a ``UsageError``: one line
+budget, its inputs without a layer norm, MAPPO's 40 gradient steps per update there). ``build``
+runs once per command and returns an ``Experiment``; ``resume_config`` composes a run folder's
+saved config with new overrides. Bad input is a ``UsageError``: one line
 on stderr, exit status 2.
 """
 
@@ -285,9 +286,18 @@ def saved_overrides(saved: dict, leave_out=()) -> list[str]:
     return choices + values
 
 
+# options added after runs were saved, and the value a run saved before had (QMIX and MADDPG
+# normalised their inputs before ``alg.feature_norm`` existed for them)
+NEWER_OPTIONS = {("alg", "feature_norm"): True}
+
+
 def resume_config(saved: dict, overrides: list[str]) -> dict:
     """A run folder's saved config under new ``overrides``: composed like a new run from the saved
-    choices and values, then only ``RESUMABLE`` fields may differ from what was saved."""
+    choices and values (an option the run predates takes its ``NEWER_OPTIONS`` value), then only
+    ``RESUMABLE`` fields may differ from what was saved."""
+    saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
+    for (section, key), value in NEWER_OPTIONS.items():
+        saved.setdefault(section, {}).setdefault(key, value)
     conf = compose(saved_overrides(saved) + [o for o in overrides if not o.startswith("resume=")])
     before, after = flatten(saved), flatten(conf)
     for key in sorted(set(before) | set(after)):

@@ -72,6 +72,11 @@ def test_resume_keeps_the_saved_config_and_lets_only_the_budget_grow():
         resume_config(saved, ["alg.lr=0.1"])
     with pytest.raises(UsageError, match="env.noise cannot change on resume"):
         resume_config(saved, ["env.noise=5"])
+    # a QMIX run saved before alg.feature_norm existed for it normalised its inputs, on any env
+    for env in ("wildlife", "formation"):
+        old = compose([f"env={env}", "alg=qmix", "out=runs/x"])
+        del old["alg"]["feature_norm"]
+        assert resume_config(old, [])["alg"]["feature_norm"] is True
 
 
 def test_wildlife_observation_is_an_env_option():
