@@ -43,7 +43,9 @@ from pse_jax.runs import RunFolder, final_stats, per_seed
 
 THRESHOLD_SHARE = 0.9  # of the way from the random policy to the best variant's final return
 SMOOTH_UPDATES = 5  # trailing mean over updates before the threshold is looked for
-TASK_METRIC = {"wildlife": "capture", "cooperative_navigation": "landmarks_covered", "predator_prey": "touches"}
+# each env's ``task_metric``, named here so that kept sweeps are read without importing the envs (MJX)
+TASK_METRIC = {"wildlife": "capture", "cooperative_navigation": "landmarks_covered", "predator_prey": "touches",
+               "formation": "final_distance"}
 
 
 def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPDATES):
