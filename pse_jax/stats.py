@@ -43,27 +43,39 @@ from pse_jax.runs import RunFolder, final_stats, per_seed
 
 THRESHOLD_SHARE = 0.9  # of the way from the random policy to the best variant's final return
 SMOOTH_UPDATES = 5  # trailing mean over updates before the threshold is looked for
-# each env's ``task_metric``, named here so that kept sweeps are read without importing the envs (MJX)
-TASK_METRIC = {"wildlife": "capture", "cooperative_navigation": "landmarks_covered", "predator_prey": "touches",
-               "formation": "final_distance"}
+
+
+def task_metric(summary: dict) -> str | None:
+    """The env's task metric a run logged, from its summary (which names it; an older summary
+    lists it in ``"final"`` between the return and the episode length), so that kept sweeps are
+    read without importing the envs (MJX)."""
+    if "task_metric" in summary:
+        return summary["task_metric"]
+    extra = [k for k in summary.get("final", {}) if k not in ("episode_return", "episode_length")]
+    return extra[0] if extra else None
 
 
 def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPDATES):
-    """Per seed, the first env step at which the trailing mean of ``smooth`` updates of
-    ``values [seeds, updates]`` reaches ``threshold``; ``nan`` where it never does. Updates with no
-    finished episode (nan) count as not reaching it."""
+    """Per seed, the first env step at which the mean of the last ``smooth`` updates that
+    finished an episode (fewer at the start) of ``values [seeds, updates]`` reaches ``threshold``;
+    ``nan`` where it never does. Updates with no finished episode (``nan``) are skipped: on a task
+    whose episodes outlast an update (formation change: one in four updates ends episodes) a
+    window of consecutive updates would always hold one."""
     values = np.asarray(values, np.float64)
-    windows = np.lib.stride_tricks.sliding_window_view(
-        np.pad(values, ((0, 0), (smooth - 1, 0)), constant_values=np.nan), smooth, axis=1
-    )  # [seeds, updates, smooth]; the first updates' windows are padded with nan
-    counts = np.arange(values.shape[1]) + 1
-    full = np.minimum(counts, smooth)
-    with np.errstate(invalid="ignore"):
-        trailing = np.nansum(windows, axis=-1) / full
-    gaps = np.isnan(windows).sum(-1) > (smooth - full)  # a real update without an episode
-    hit = (trailing >= threshold) & ~gaps
-    first = np.argmax(hit, axis=1)
-    return np.where(hit.any(axis=1), np.asarray(steps, np.float64)[first], np.nan)
+    steps = np.asarray(steps, np.float64)
+    reach = np.full(values.shape[0], np.nan)
+    for seed, row in enumerate(values):
+        finished = ~np.isnan(row)
+        done = row[finished]
+        if done.size == 0:
+            continue
+        sums = np.cumsum(done)
+        sums[smooth:] -= sums[:-smooth]
+        trailing = sums / np.minimum(np.arange(done.size) + 1, smooth)
+        hit = np.flatnonzero(trailing >= threshold)
+        if hit.size:
+            reach[seed] = steps[finished][hit[0]]
+    return reach
 
 
 # ----------------------------------------------------------------------------------------------
@@ -211,7 +223,7 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
         groups[(r["env"], r["alg"], r.get("facet", ""), r["level"])].append(r)
     seed_rows, cells = [], []
     for (env, alg, facet, level), members in sorted(groups.items()):
-        metric = TASK_METRIC.get(env)
+        metric = task_metric(members[0]["summary"])
         finals = {r["variant"]: np.asarray(final_stats(r["rows"], "episode_return")["per_seed"]) for r in members}
         rand = members[0]["summary"]["random_policy"]["episode_return"]
         with warnings.catch_warnings():  # a variant none of whose seeds finished an episode: nan

@@ -355,6 +355,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             "seeds": seeds,
             "updates": total_updates,
             "env_steps_per_seed": total_updates * steps_per_update,
+            "task_metric": env.task_metric or None,
             "final": {k: final_stats(rows, k) for k in metric_names},
             "final_is": "mean over the last 10% of updates per seed, then mean, std and 95% t-interval over seeds",
             "random_policy": {k: rand[k] for k in metric_names},

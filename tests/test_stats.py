@@ -40,11 +40,14 @@ def test_steps_to_threshold():
     values = np.array([
         [0.0, 1.0, 1.0, 1.0, 1.0],  # trailing means of 2: 0, .5, 1, 1, 1 -> reaches 0.9 at 300
         [0.0, 0.0, 0.0, 0.0, 0.5],  # never
-        [np.nan, 2.0, 2.0, 2.0, 2.0],  # nan counts as not reached: trailing -inf, then 2 at 300
+        [np.nan, 2.0, 2.0, 2.0, 2.0],  # an update without an episode is skipped: 2 at 200
+        [np.nan, 0.0, np.nan, 2.0, np.nan],  # episodes end every other update: means 0, 1 -> 400
+        [0.0, np.nan, 1.0, np.nan, 1.0],  # 0, .5 (over 0 and 1, the nan between skipped), 1 -> 500
+        [np.nan] * 5,  # no episode ever ended
     ])
     got = stats.steps_to_threshold(steps, values, 0.9, smooth=2)
-    np.testing.assert_array_equal(got[[0, 2]], [300, 300])
-    assert np.isnan(got[1])
+    np.testing.assert_array_equal(got[[0, 2, 3, 4]], [300, 200, 400, 500])
+    assert np.isnan(got[1]) and np.isnan(got[5])
     np.testing.assert_array_equal(stats.steps_to_threshold(steps, values[:1], 0.9, smooth=1), [200])
 
 
@@ -182,3 +185,11 @@ def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
     (tmp_path / "runs" / "a" / "metrics.csv").unlink()  # and not a cell of a kept sweep either
     assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
     assert "no metrics.csv rows, and is not a cell of a kept sweep" in capsys.readouterr().err
+
+
+def test_task_metric_read_from_the_summary():
+    assert stats.task_metric({"task_metric": "final_distance", "final": {}}) == "final_distance"
+    assert stats.task_metric({"task_metric": None, "final": {"episode_return": {}}}) is None
+    older = {"final": {"episode_return": {}, "capture": {}, "episode_length": {}}}  # before it was named
+    assert stats.task_metric(older) == "capture"
+    assert stats.task_metric({"final": {"episode_return": {}}}) is None
