@@ -1,5 +1,6 @@
 """``python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true] [env.noise=5 ...]``: a trained
-policy on fresh episodes.
+policy on fresh episodes. ``RUN`` is a ``train`` run folder or a sweep's cell folder
+(``<sweep>/cells/<name>``, whose policy lives in its compiled group's checkpoint).
 
 Restores every seed's policy from the run's latest good checkpoint and runs ``episodes``
 episodes per seed, all seeds and episodes in one jitted, vmapped call: ``episodes`` envs per

@@ -32,10 +32,36 @@ class TrainedRun:
         return jax.tree_util.tree_map(lambda x: x[index], self.states)
 
 
+def checkpoint_source(run_dir: Path) -> tuple[Path, int, int]:
+    """``(folder holding checkpoints/, this run's position, runs' count)`` for a run folder: a
+    ``train`` run keeps its own checkpoints (position 0 of 1); a sweep cell
+    (``<sweep>/cells/<name>/``) is one of the cells of a compiled group whose state
+    ``<sweep>/groups/g<k>/`` checkpoints, cell ``i``'s seeds at ``i * seeds ...`` of the run axis,
+    in the group's order in ``sweep.yaml``. ``UsageError`` when neither holds."""
+    import yaml
+
+    from pse_jax.sweep import SWEEP_FILE
+
+    if (run_dir / "checkpoints").is_dir():
+        return run_dir, 0, 1
+    sweep = run_dir.parent.parent / SWEEP_FILE
+    if run_dir.parent.name == "cells" and sweep.exists():
+        cells = yaml.safe_load(sweep.read_text())["cells"]
+        mine = [c for c in cells if c["name"] == run_dir.name]
+        if mine:
+            group = [c["name"] for c in cells if c["group"] == mine[0]["group"]]
+            store = sweep.parent / "groups" / f"g{mine[0]['group']}"
+            if (store / "checkpoints").is_dir():
+                return store, group.index(run_dir.name), len(group)
+            raise UsageError(f"{run_dir}'s group {store} has no checkpoint yet (no checkpoints/ folder)")
+    raise UsageError(f"{run_dir} has no checkpoint yet (no checkpoints/ folder)")
+
+
 def load_trained(run_dir: Path) -> TrainedRun:
-    """The run in ``run_dir`` at its latest good checkpoint; ``UsageError`` when it is not a run
-    folder or has no checkpoint yet."""
+    """The run in ``run_dir`` (a ``train`` run folder or a sweep's cell folder) at its latest good
+    checkpoint; ``UsageError`` when it is not a run folder or has no checkpoint yet."""
     import jax
+    import jax.numpy as jnp
 
     from pse_jax.experiment import build, resume_config
     from pse_jax.runs import CONFIG_FILE, RunFolder
@@ -46,10 +72,10 @@ def load_trained(run_dir: Path) -> TrainedRun:
         raise UsageError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
     exp = build(resume_config(read_saved_config(run_dir / CONFIG_FILE), []))
     learner = exp.learner()
-    folder = RunFolder(run_dir)
-    keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), exp.run.seeds)
-    if not (run_dir / "checkpoints").is_dir():
-        raise UsageError(f"{run_dir} has no checkpoint yet (no checkpoints/ folder)")
+    store, position, count = checkpoint_source(run_dir)
+    folder = RunFolder(store)
+    seeds = exp.run.seeds
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds), (count, 1))
     abstract = jax.eval_shape(jax.vmap(learner.init), keys)
     manager = folder.checkpoint_manager()
     try:
@@ -58,6 +84,7 @@ def load_trained(run_dir: Path) -> TrainedRun:
         manager.close()
     if states is None:
         raise UsageError(f"{run_dir} has no checkpoint yet")
+    states = jax.tree_util.tree_map(lambda x: x[position * seeds:(position + 1) * seeds], states)
     return TrainedRun(path=run_dir, exp=exp, learner=learner, states=states, update=int(update))
 
 

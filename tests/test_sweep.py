@@ -87,6 +87,8 @@ def test_sweep_folder(small_sweep):
 
 
 def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
+    import jax
+
     from pse_jax.runs import RunFolder
     from pse_jax.train import main as train
 
@@ -98,6 +100,31 @@ def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
         assert x["seed"] == y["seed"] and x["update"] == y["update"]
         for k in x:  # a wider vmap may vectorise a reduction differently: float32 rounding only
             np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
+    from pse_jax.trained import load_trained  # and the cell's trained policy loads back as the run's
+
+    for x, y in zip(*(jax.tree_util.tree_leaves(load_trained(p).states.train.params)
+                      for p in (tmp_path / "run", small_sweep / "cells" / "env.noise=9+pse=da"))):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
+
+
+def test_a_cell_loads_back_as_its_own_seeds_of_the_group_checkpoint(small_sweep):
+    import jax
+
+    from pse_jax.trained import checkpoint_source, load_trained
+
+    cell = small_sweep / "cells" / "env.noise=9+pse=da"
+    store, position, count = checkpoint_source(cell)
+    assert store == small_sweep / "groups" / "g1" and (position, count) == (1, 2)  # after noise=0 in the da group
+    run = load_trained(cell)
+    assert run.update == 2 and run.seeds == 2
+    noise = np.asarray(run.states.env_params.noise)  # each run's env params travel in its state
+    np.testing.assert_array_equal(noise, [9.0, 9.0])
+    other = load_trained(small_sweep / "cells" / "env.noise=0+pse=da")
+    np.testing.assert_array_equal(np.asarray(other.states.env_params.noise), [0.0, 0.0])
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(run.states.train.params),
+                                                        jax.tree_util.tree_leaves(other.states.train.params)))
+    with pytest.raises(UsageError, match="no checkpoint"):
+        checkpoint_source(small_sweep / "cells")
 
 
 def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep, tmp_path):
