@@ -32,7 +32,7 @@ USAGE = "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|fals
 
 def parse(argv: list[str]) -> tuple[Path, dict, list[str]]:
     """``(run folder, options, env overrides)`` from the command line; ``UsageError`` for bad input."""
-    if not argv or argv[0].startswith("-") or "=" in argv[0]:
+    if not argv or argv[0].startswith("-") or ("=" in argv[0] and not Path(argv[0]).is_dir()):  # a cell: pse=pse
         raise UsageError(f"the first argument is the run folder ({USAGE})")
     options, env = dict(OPTIONS), []
     for arg in argv[1:]:

@@ -125,6 +125,11 @@ def test_a_cell_loads_back_as_its_own_seeds_of_the_group_checkpoint(small_sweep)
                                                         jax.tree_util.tree_leaves(other.states.train.params)))
     with pytest.raises(UsageError, match="no checkpoint"):
         checkpoint_source(small_sweep / "cells")
+    from pse_jax.evaluate import main as evaluate  # a cell's name holds "=": still the run folder
+
+    assert evaluate([str(cell), "episodes=2"]) == 0
+    record = json.loads((cell / "eval" / "greedy-episodes2-seed0.json").read_text())
+    assert record["update"] == 2 and len(record["per_seed"]["episode_return"]) == 2
 
 
 def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep, tmp_path):
