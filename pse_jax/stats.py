@@ -15,6 +15,9 @@ config, and the rows of its tidy ``metrics.csv.gz``), groups them by env, noise 
 * ``curves.png``: learning curves, one panel per level, 95 % bands;
 * with ``--metrics capture,episode_length``: ``levels_<key>.png`` and ``curves_<key>.png`` of
   those logged keys as well.
+* with ``--eval greedy-episodes32-seed0``: ``eval.md``, the runs' evaluations of that name
+  (``python -m pse_jax.evaluate`` writes ``<run>/eval/<name>.json``), each metric with its 95 %
+  interval and its difference to the baseline.
 
 Runs of one env and algorithm whose configs differ in more than the noise level and the PSE
 variant (``env.group``, ``env.noise_mean``, a network size) are told apart by a *facet* naming
@@ -199,6 +202,7 @@ def run_record(path: Path, conf: dict, level_key: str = "env.noise") -> dict:
         "name": folder.path.name, "env": conf["env"]["name"], "level": float(level if level is not None else math.nan),
         "variant": variant(conf), "rows": folder.read_metrics() or kept_rows(folder.path), "summary": folder.read_summary(),
         "alg": conf["alg"]["name"], "total_steps": int(conf["total_steps"]), "conf": conf, "facet": "",
+        "path": folder.path,
     }
 
 
@@ -406,6 +410,49 @@ def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name
     return table
 
 
+def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | None:
+    """Markdown of the evaluations ``eval/<name>.json`` that ``python -m pse_jax.evaluate`` wrote
+    in the runs' folders (``name`` as ``greedy-episodes32-seed0``): per env, algorithm and facet,
+    for each level and metric, every variant's mean over seeds with its 95 % interval and its
+    difference to ``baseline`` at the same level (Welch's interval), marked when the interval
+    includes zero. Runs without that file are left out; ``None`` when none has it."""
+    import json
+
+    found = [(r, json.loads((Path(r["path"]) / "eval" / f"{name}.json").read_text()))
+             for r in runs if (Path(r["path"]) / "eval" / f"{name}.json").exists()]
+    if not found:
+        return None
+    fmt = lambda t: f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"  # noqa: E731
+    out = []
+    by_task = defaultdict(list)
+    for r, record in found:
+        by_task[(r["env"], r["alg"], r.get("facet", ""))].append((r, record))
+    for (env, alg, facet), members in by_task.items():
+        first = members[0][1]
+        out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + f": `{name}`\n")
+        out.append(f"{first['policy']} policy, {first['episodes_per_seed']} episodes per seed, mean over a seed's "
+                   "episodes, then over seeds\n")
+        out.append(f"| level | metric | variant | n | mean [95 % CI] | difference to `{baseline}` [95 % CI] |")
+        out.append("|---|---|---|---|---|---|")
+        levels = sorted({r["level"] for r, _ in members})
+        metrics = [k for k in first["per_seed"] if k != "episode_length"]
+        for level in levels:
+            at = sorted(((r["variant"], rec["per_seed"]) for r, rec in members if r["level"] == level),
+                        key=lambda v: _order(v[0]))
+            base = dict(at).get(baseline)
+            for metric in metrics:
+                for v, per in at:
+                    if metric not in per:
+                        continue
+                    diff = "—"
+                    if base is not None and v != baseline and metric in base:
+                        d = difference_interval(per[metric], base[metric])
+                        diff = f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (" (includes 0)" if d[1] <= 0.0 <= d[2] else "")
+                    out.append(f"| {level:g} | {metric} | `{v}` | {len(per[metric])} | {fmt(mean_interval(per[metric]))} | {diff} |")
+        out.append("")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pse_jax.stats", description=__doc__.splitlines()[0])
     parser.add_argument("roots", nargs="+", help="folders holding finished run folders (searched recursively)")
@@ -413,6 +460,8 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", default="none", help="variant the differences are taken to (default: none)")
     parser.add_argument("--metrics", default="", help="logged keys, comma-separated, that also get a levels_<key>.png "
                                                       "and a curves_<key>.png (e.g. capture,episode_length)")
+    parser.add_argument("--eval", default="", help="also eval.md: the evaluations eval/<NAME>.json of "
+                                                   "python -m pse_jax.evaluate in the run folders (e.g. greedy-episodes32-seed0)")
     args = parser.parse_args(argv)
     metrics = tuple(k for k in args.metrics.split(",") if k)
     runs = load_runs(args.roots)
@@ -431,7 +480,16 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(table)
-    print(f"{len(runs)} runs | {out / 'cells.csv'} | {out / 'table.md'} | {out / 'levels.png'} | {out / 'curves.png'}")
+    written = [out / "cells.csv", out / "table.md", out / "levels.png", out / "curves.png"]
+    if args.eval:
+        evaluated = eval_table(runs, args.eval, args.baseline)
+        if evaluated is None:
+            print(f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate writes it)", file=sys.stderr)
+            return 2
+        (out / "eval.md").write_text(evaluated)
+        print(evaluated)
+        written.append(out / "eval.md")
+    print(f"{len(runs)} runs | " + " | ".join(map(str, written)))
     return 0
 
 

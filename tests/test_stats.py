@@ -193,3 +193,24 @@ def test_task_metric_read_from_the_summary():
     older = {"final": {"episode_return": {}, "capture": {}, "episode_length": {}}}  # before it was named
     assert stats.task_metric(older) == "capture"
     assert stats.task_metric({"final": {"episode_return": {}}}) is None
+
+
+def test_eval_table_intervals_and_differences(tmp_path):
+    import json
+
+    runs = []
+    for variant_name, returns in (("adaptive", [4.0, 5.0, 6.0]), ("none", [1.0, 2.0, 3.0])):
+        path = tmp_path / variant_name
+        (path / "eval").mkdir(parents=True)
+        record = {"policy": "greedy", "episodes_per_seed": 4,
+                  "per_seed": {"episode_return": returns, "episode_length": [10.0] * 3}}
+        (path / "eval" / "greedy-episodes4-seed0.json").write_text(json.dumps(record))
+        runs.append({"env": "wildlife", "alg": "mappo", "facet": "", "level": 0.0, "variant": variant_name, "path": path})
+    runs.append({**runs[0], "level": 3.0, "path": tmp_path / "not-evaluated"})  # no file: left out
+    table = stats.eval_table(runs, "greedy-episodes4-seed0")
+    rows = [ln for ln in table.splitlines() if ln.startswith("| 0 ")]
+    # none first; mean 2 with t(2) = 4.303 * 1/sqrt(3); difference +3, Welch df 4: 2.776 * sqrt(2/3)
+    assert rows[0] == "| 0 | episode_return | `none` | 3 | 2.000 [-0.484, 4.484] | — |"
+    assert rows[1] == "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
+    assert len(rows) == 2 and "\n| 3 |" not in table  # episode_length is not a row; level 3 has no file
+    assert stats.eval_table(runs, "greedy-episodes9-seed0") is None
