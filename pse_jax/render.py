@@ -130,7 +130,7 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train")
+    ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train, or a sweep cell folder (<sweep>/cells/<name>)")
     ap.add_argument("--out", type=Path, default=None,
                     help="GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run folder)")
     ap.add_argument("--compare", type=Path, default=None, help="a second run folder, drawn beside on the same episode")
