@@ -61,3 +61,12 @@ def band(values, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray
         half = stats.t.ppf(0.5 + confidence / 2, np.maximum(n - 1, 1)) * sd / np.sqrt(n)
     half = np.where(n >= 2, half, np.nan)
     return mean, mean - half, mean + half
+
+
+def curve(steps, values, confidence: float = CONFIDENCE):
+    """``(steps, mean, low, high)`` of a learning curve ``values [seeds, points]`` at the points
+    where some seed has a value: an update in which no episode ended (most formation updates) has
+    none, and leaving it out joins the line across it instead of breaking it."""
+    mean, low, high = band(values, confidence)
+    has = ~np.isnan(mean)
+    return np.asarray(steps)[has], mean[has], low[has], high[has]

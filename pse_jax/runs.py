@@ -203,7 +203,7 @@ def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str |
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pse_jax.intervals import band
+    from pse_jax.intervals import curve
 
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys):
@@ -211,7 +211,7 @@ def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str |
             if not rows or key not in rows[0]:
                 continue
             steps, values = per_seed(rows, key)
-            mean, low, high = band(values)
+            steps, mean, low, high = curve(steps, values)
             (line,) = ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
         if baselines and key in baselines:

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from pse_jax.experiment import flatten
-from pse_jax.intervals import CONFIDENCE, band, difference_interval, mean_interval  # noqa: F401 (re-exported)
+from pse_jax.intervals import CONFIDENCE, band, curve, difference_interval, mean_interval  # noqa: F401 (re-exported)
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
 
@@ -364,7 +364,7 @@ def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level
                 if not r["rows"] or key not in r["rows"][0]:
                     continue
                 steps, values = per_seed(r["rows"], key)
-                mean, low, high = band(values)
+                steps, mean, low, high = curve(steps, values)
                 (line,) = ax.plot(steps, mean, label=r["variant"], lw=1.2)
                 ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
             ax.set_title(f"{_title(panel).splitlines()[0]}, {level_name} {level:g}" +

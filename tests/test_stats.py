@@ -35,6 +35,18 @@ def test_difference_interval_hand_case():
     assert lo < 0 < hi  # these two samples do not differ significantly
 
 
+def test_a_curve_skips_updates_where_no_seed_finished_an_episode():
+    # formation: most updates end no episode; a nan column must not break the plotted line
+    nan = math.nan
+    values = np.array([[1.0, nan, 3.0, nan], [3.0, nan, nan, nan]])
+    steps, mean, low, high = stats.curve([10, 20, 30, 40], values)
+    np.testing.assert_array_equal(steps, [10, 30])
+    np.testing.assert_allclose(mean, [2.0, 3.0])
+    half = 12.706205 * math.sqrt(2.0) / math.sqrt(2.0)  # t(0.975, 1) * sd / sqrt(n), sd = sqrt(2)
+    np.testing.assert_allclose([low[0], high[0]], [2.0 - half, 2.0 + half], rtol=1e-6)
+    assert math.isnan(low[1]) and math.isnan(high[1])  # one seed: a point without a band
+
+
 def test_steps_to_threshold():
     steps = np.array([100, 200, 300, 400, 500])
     values = np.array([
