@@ -56,13 +56,20 @@ declare -A SWEEP=(
   # flat ground, then one fixed 2 cm map (the symmetry broken), one sweep each (~40 min on 2 cores)
   [formation-flat]="env=formation env.noise=0 pse=none,pse total_steps=96000"
   [formation-rough]="env=formation env.noise=2 env.terrain_seed=0 pse=none,pse total_steps=96000"
+  # QMIX (0.2 action grid) and MADDPG on flat ground at half MAPPO's budget, one sweep per mode
+  # (~30 min each without PSE on 2 cores; the pse groups cost ~5x and are run in later sittings)
+  [formation-qmix-none]="env=formation env.noise=0 alg=qmix pse=none total_steps=48000"
+  [formation-qmix-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=48000"
+  [formation-maddpg-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=48000"
+  [formation-maddpg-pse]="env=formation env.noise=0 alg=maddpg pse=pse total_steps=48000"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
   navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
   offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
-  figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough"}
+  figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
+  formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -113,3 +120,5 @@ combine offpolicy-wildlife-qmix none-da pse-0 pse-6
 combine offpolicy-navigation-qmix none da pse
 combine offpolicy-navigation-qmix none da pse-0 pse-2
 combine offpolicy-navigation-maddpg none da pse
+combine formation-qmix none pse
+combine formation-maddpg none pse
