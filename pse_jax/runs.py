@@ -168,6 +168,27 @@ def per_seed(rows: Iterable[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     return steps, values
 
 
+SOFTWARE = ("pse_jax", "jax", "jaxlib", "flax", "optax", "chex", "flashbax", "numpy", "mujoco", "mujoco-mjx")
+
+
+def software_versions() -> dict:
+    """The installed versions of the packages a run's numbers rest on (those missing are left
+    out), Python's and JAX's backend. Two runs in one install are bit-identical; in another
+    install the last digits may differ, and contact physics (formation) lets them grow."""
+    import platform
+    from importlib import metadata
+
+    import jax
+
+    found = {"python": platform.python_version(), "backend": jax.default_backend()}
+    for name in SOFTWARE:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return found
+
+
 def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
     """Mean over the last ``tail`` share of updates (at least one) per seed, then mean, std and
     the 95 % t-interval (``ci95``) over seeds."""

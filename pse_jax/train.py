@@ -184,7 +184,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
 
     from envs.core import stack_params
     from envs.rollout import random_policy_metrics
-    from pse_jax.runs import CONFIG_FILE, CURVES_FILE, SUMMARY_FILE, RunFolder, final_stats, plot_curves
+    from pse_jax.runs import (CONFIG_FILE, CURVES_FILE, SUMMARY_FILE, RunFolder, final_stats, plot_curves,
+                              software_versions)
     from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
     from pse_jax.tensorboard import EventLog
 
@@ -369,6 +370,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             "run_dir": str(folder.path),
             "checkpoint": str(store.path / "checkpoints"),
             "curves": str(folder.path / CURVES_FILE),
+            "software": software_versions(),
         }
         if runs > seeds:
             summary["compiled_with"] = f"{num_cells} cells x {seeds} seeds in one compiled call; timings are the group's"

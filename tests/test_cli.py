@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -55,6 +56,7 @@ def test_cli_end_to_end(two_runs):
     summary = json.loads((full / "summary.json").read_text())
     assert summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
     assert summary["task_metric"] == "capture"
+    assert summary["software"]["jax"] == jax.__version__ and summary["software"]["backend"] == "cpu"
     for key in ("episode_return", "capture", "episode_length"):
         assert len(summary["final"][key]["per_seed"]) == 2
         assert key in summary["random_policy"]
