@@ -265,6 +265,13 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
 ORDER = ("none", "da", "fixed", "transformed", "adaptive")
 
 
+def default_baseline(variants) -> str:
+    """The variant differences are taken to: plain training (``none``), or where every run has
+    another network, the plain run of it (``none-mpn``)."""
+    variants = set(variants)
+    return "none" if "none" in variants else next((v for v in sorted(variants) if v.startswith("none-")), "none")
+
+
 def _order(v: str) -> tuple:
     head = v.split("-")[0]
     return (ORDER.index(head) if head in ORDER else len(ORDER), v)
@@ -457,7 +464,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pse_jax.stats", description=__doc__.splitlines()[0])
     parser.add_argument("roots", nargs="+", help="folders holding finished run folders (searched recursively)")
     parser.add_argument("--out", required=True, help="folder for cells.csv, table.md, levels.png and curves.png")
-    parser.add_argument("--baseline", default="none", help="variant the differences are taken to (default: none)")
+    parser.add_argument("--baseline", default=None, help="variant the differences are taken to (default: none, "
+                                                         "or the plain run of the runs' network, e.g. none-mpn)")
     parser.add_argument("--metrics", default="", help="logged keys, comma-separated, that also get a levels_<key>.png "
                                                       "and a curves_<key>.png (e.g. capture,episode_length)")
     parser.add_argument("--eval", default="", help="also eval.md: the evaluations eval/<NAME>.json of "
@@ -472,6 +480,13 @@ def main(argv=None) -> int:
     if empty:
         print(f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a kept sweep "
               f"(cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)", file=sys.stderr)
+        return 2
+    variants = sorted({r["variant"] for r in runs}, key=_order)
+    if args.baseline is None:  # runs without plain training (a pse-only sweep) get no differences
+        args.baseline = default_baseline(variants)
+    elif args.baseline not in variants:
+        print(f"error: --baseline {args.baseline} is not a variant of these runs ({', '.join(variants)}): "
+              f"every difference would be empty", file=sys.stderr)
         return 2
     out = Path(args.out)
     try:

@@ -242,7 +242,7 @@ def report(root: Path) -> str:
     import yaml
 
     from pse_jax.runs import RunFolder
-    from pse_jax.stats import disambiguate, facets, run_record, write_report
+    from pse_jax.stats import default_baseline, disambiguate, facets, run_record, write_report
 
     record = yaml.safe_load((root / SWEEP_FILE).read_text())
     level = record["level_key"]
@@ -264,9 +264,7 @@ def report(root: Path) -> str:
                     writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
                     writer.writeheader()
                 writer.writerow(row)
-    variants = sorted({r["variant"] for r in runs})  # pse=none of the sweep's network: none, none-mpn, ...
-    baseline = "none" if "none" in variants else next((v for v in variants if v.startswith("none-")), "none")
-    return write_report(runs, root, baseline, level_name=level, extra_fields=extra, levels_file="sweep.png")
+    return write_report(runs, root, default_baseline(r["variant"] for r in runs), level_name=level, extra_fields=extra, levels_file="sweep.png")
 
 
 # ----------------------------------------------------------------------------------------------

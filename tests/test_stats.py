@@ -199,6 +199,14 @@ def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
     assert "no metrics.csv rows, and is not a cell of a kept sweep" in capsys.readouterr().err
 
 
+def test_a_baseline_no_run_has_is_one_line(tmp_path, capsys):
+    fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1])
+    fake_run(tmp_path / "runs" / "b", "pse", [1.2, 1.3])
+    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--baseline", "da"]) == 2
+    assert "--baseline da is not a variant of these runs (none, adaptive)" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_task_metric_read_from_the_summary():
     assert stats.task_metric({"task_metric": "final_distance", "final": {}}) == "final_distance"
     assert stats.task_metric({"task_metric": None, "final": {"episode_return": {}}}) is None
