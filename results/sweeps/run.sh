@@ -101,8 +101,8 @@ if [ "$ready" = 1 ] && [ ! -f results/figure3/table.md ]; then
     --metrics capture,episode_length
 fi
 
-# The off-policy sweeps trained in parts: one table against plain training and one against naive
-# augmentation (vs-da/), over the kept parts' cells
+# The sweeps trained in parts: one table against plain training and, where a part holds naive
+# augmentation, one against it (vs-da/), over the kept parts' cells
 combine() {  # combine NAME PART...
   local name=$1; shift
   local parts ready=1
@@ -111,8 +111,11 @@ combine() {  # combine NAME PART...
   if [ "$ready" = 1 ] && [ ! -f "results/sweeps/$name/table.md" ]; then
     # shellcheck disable=SC2086
     $PY -m pse_jax.stats $parts --out "results/sweeps/$name"
-    # shellcheck disable=SC2086
-    $PY -m pse_jax.stats $parts --out "results/sweeps/$name/vs-da" --baseline da
+    case " $* " in  # a table against naive augmentation where a part holds it (formation has none)
+      *da*)
+        # shellcheck disable=SC2086
+        $PY -m pse_jax.stats $parts --out "results/sweeps/$name/vs-da" --baseline da ;;
+    esac
   fi
 }
 combine offpolicy-wildlife-qmix none-da pse
