@@ -57,7 +57,7 @@ declare -A SWEEP=(
   [formation-flat]="env=formation env.noise=0 pse=none,pse total_steps=96000"
   [formation-rough]="env=formation env.noise=2 env.terrain_seed=0 pse=none,pse total_steps=96000"
   # QMIX (0.2 action grid) and MADDPG on flat ground at half MAPPO's budget, one sweep per mode
-  # (~30 min each without PSE on 2 cores; the pse groups cost ~5x and are run in later sittings)
+  # (alone on 2 cores on 2026-12-22: QMIX 10 min without PSE, 35 min with it; MADDPG ~12 and ~26 min, shared)
   [formation-qmix-none]="env=formation env.noise=0 alg=qmix pse=none total_steps=48000"
   [formation-qmix-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=48000"
   [formation-maddpg-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=48000"
