@@ -173,8 +173,8 @@ SOFTWARE = ("pse_jax", "jax", "jaxlib", "flax", "optax", "chex", "flashbax", "nu
 
 def software_versions() -> dict:
     """The installed versions of the packages a run's numbers rest on (those missing are left
-    out), Python's and JAX's backend. Two runs in one install are bit-identical; in another
-    install the last digits may differ, and contact physics (formation) lets them grow."""
+    out), Python's and JAX's backend: in another install a run's last digits may differ, and
+    contact physics (formation) lets them grow (docs/design.md §15)."""
     import platform
     from importlib import metadata
 

@@ -264,7 +264,8 @@ def report(root: Path) -> str:
                     writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
                     writer.writeheader()
                 writer.writerow(row)
-    return write_report(runs, root, default_baseline(r["variant"] for r in runs), level_name=level, extra_fields=extra, levels_file="sweep.png")
+    baseline = default_baseline(r["variant"] for r in runs)  # pse=none of the sweep's network: none, none-mpn, ...
+    return write_report(runs, root, baseline, level_name=level, extra_fields=extra, levels_file="sweep.png")
 
 
 # ----------------------------------------------------------------------------------------------
