@@ -277,9 +277,18 @@ def _order(v: str) -> tuple:
     return (ORDER.index(head) if head in ORDER else len(ORDER), v)
 
 
+def _interval(t) -> str:
+    """``mean [low, high]`` to 3 decimals."""
+    return f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"
+
+
+def _difference(d) -> str:
+    """A signed difference with its interval, marked when the interval includes zero."""
+    return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (" (includes 0)" if d[1] <= 0.0 <= d[2] else "")
+
+
 def format_table(cells: list[dict], baseline: str = "none") -> str:
     """Markdown: one table per env and algorithm."""
-    fmt = lambda t, d=3: f"{t[0]:.{d}f} [{t[1]:.{d}f}, {t[2]:.{d}f}]"  # noqa: E731
     out = []
     by_env = defaultdict(list)
     for c in cells:
@@ -293,17 +302,12 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         )
         out.append("|---|---|---|---|---|---|---|---|")
         for c in sorted(cs, key=lambda c: (c["level"], _order(c["variant"]))):
-            if "diff" in c:
-                d = c["diff"]
-                zero = d[1] <= 0.0 <= d[2]
-                diff = f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (" (includes 0)" if zero else "")
-            else:
-                diff = "—"
+            diff = _difference(c["diff"]) if "diff" in c else "—"
             steps = f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, {c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
-            task = fmt(c["task"]) if c["task"] else "—"
+            task = _interval(c["task"]) if c["task"] else "—"
             rate = f"{c['steps_per_s']:,.0f}" if c["steps_per_s"] else "—"
             out.append(
-                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {fmt(c['return'])} | {task} | {steps} | {diff} | {rate} |"
+                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['return'])} | {task} | {steps} | {diff} | {rate} |"
             )
         thresholds = sorted({c["level"]: round(c["threshold"], 3) for c in cs}.items())
         out.append(
@@ -429,7 +433,6 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
              for r in runs if (Path(r["path"]) / "eval" / f"{name}.json").exists()]
     if not found:
         return None
-    fmt = lambda t: f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"  # noqa: E731
     out = []
     by_task = defaultdict(list)
     for r, record in found:
@@ -453,9 +456,9 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
                         continue
                     diff = "—"
                     if base is not None and v != baseline and metric in base:
-                        d = difference_interval(per[metric], base[metric])
-                        diff = f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (" (includes 0)" if d[1] <= 0.0 <= d[2] else "")
-                    out.append(f"| {level:g} | {metric} | `{v}` | {len(per[metric])} | {fmt(mean_interval(per[metric]))} | {diff} |")
+                        diff = _difference(difference_interval(per[metric], base[metric]))
+                    out.append(f"| {level:g} | {metric} | `{v}` | {len(per[metric])} | "
+                               f"{_interval(mean_interval(per[metric]))} | {diff} |")
         out.append("")
     return "\n".join(out)
 

@@ -45,6 +45,12 @@ NOT_SWEPT = ("out", "resume", "progress", "checkpoint_every", "compile_cache")  
 RESUMABLE = ("progress", "checkpoint_every")  # what may change when a sweep is resumed
 
 
+def group_folder(root: Path, group: int) -> Path:
+    """Where compiled group ``group`` (its index in ``sweep.yaml``) of the sweep in ``root`` keeps
+    its checkpoints."""
+    return root / "groups" / f"g{group}"
+
+
 @dataclass(frozen=True)
 class Plan:
     """A sweep expanded: its cells in order, what each sets, and the compiled groups."""
@@ -228,7 +234,7 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
                 file=out, flush=True,
             )
             bar.set_description(f"group {g + 1}/{len(plan.groups)}")
-            fit(cells, root / "groups" / f"g{g}", resuming, out, bar)
+            fit(cells, group_folder(root, g), resuming, out, bar)
     finally:
         bar.close()
     table = report(root)

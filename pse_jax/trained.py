@@ -40,7 +40,7 @@ def checkpoint_source(run_dir: Path) -> tuple[Path, int, int]:
     in the group's order in ``sweep.yaml``. ``UsageError`` when neither holds."""
     import yaml
 
-    from pse_jax.sweep import SWEEP_FILE
+    from pse_jax.sweep import SWEEP_FILE, group_folder
 
     if (run_dir / "checkpoints").is_dir():
         return run_dir, 0, 1
@@ -50,7 +50,7 @@ def checkpoint_source(run_dir: Path) -> tuple[Path, int, int]:
         mine = [c for c in cells if c["name"] == run_dir.name]
         if mine:
             group = [c["name"] for c in cells if c["group"] == mine[0]["group"]]
-            store = sweep.parent / "groups" / f"g{mine[0]['group']}"
+            store = group_folder(sweep.parent, mine[0]["group"])
             if (store / "checkpoints").is_dir():
                 return store, group.index(run_dir.name), len(group)
             raise UsageError(f"{run_dir}'s group {store} has no checkpoint yet (no checkpoints/ folder)")
