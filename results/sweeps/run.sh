@@ -62,6 +62,11 @@ declare -A SWEEP=(
   [formation-qmix-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=48000"
   [formation-maddpg-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=48000"
   [formation-maddpg-pse]="env=formation env.noise=0 alg=maddpg pse=pse total_steps=48000"
+  # the same at MAPPO's budget (96k), where the 48k curves were still rising; combined below
+  [formation-qmix-96k-none]="env=formation env.noise=0 alg=qmix pse=none total_steps=96000"
+  [formation-qmix-96k-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=96000"
+  [formation-maddpg-96k-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=96000"
+  [formation-maddpg-96k-pse]="env=formation env.noise=0 alg=maddpg pse=pse total_steps=96000"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
   navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
@@ -69,7 +74,8 @@ sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
-  formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse"}
+  formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse
+  formation-maddpg-96k-none formation-maddpg-96k-pse formation-qmix-96k-none formation-qmix-96k-pse"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -125,3 +131,5 @@ combine offpolicy-navigation-qmix none da pse-0 pse-2
 combine offpolicy-navigation-maddpg none da pse
 combine formation-qmix none pse
 combine formation-maddpg none pse
+combine formation-qmix-96k none pse
+combine formation-maddpg-96k none pse
