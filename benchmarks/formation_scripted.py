@@ -37,7 +37,7 @@ Also per terrain: the straight-line lower bound, initial distance / top speed
 (``MAX_WHEEL_SPEED * WHEEL_RADIUS`` = 0.129 m/s, 6.4 mm per 0.05 s step), in steps, for the mean
 robot and for the farthest robot of an episode (a formation cannot form sooner); the share of
 robots closer to their goal at ``H_max`` than at reset; tipping (a robot whose up-axis z falls below
-0.9 at any step; each one is listed with its step and the nearest obstacle and robot); and where the
+``TIPPED_UP_Z`` = 0.9 at any step, ``env.upright``; each one is listed with its step and the nearest obstacle and robot); and where the
 robots outside the env's tolerance at ``H_max`` are: against an obstacle column, against another
 robot or elsewhere, and how many of them are stalled (< 1 cm gained in the last 40 steps).
 
@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.formation import (AXLE_HALF, BODY_RADIUS, MAX_WHEEL_SPEED, OBS_GOAL, OBS_HEADING, OBS_OBSTACLE, OBS_ROBOT,
-                            WHEEL_RADIUS, make_params)
+                            TIPPED_UP_Z, WHEEL_RADIUS, make_params)
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
@@ -86,10 +86,6 @@ def episode_fn(env, num_envs: int, steps: int, stop_radius: float):
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     policy = jax.vmap(lambda o: go_to_goal(o, stop_radius, CONTROLLER["turn_gain"], CONTROLLER["slow_radius"]))
 
-    def up_z(state):
-        q = state.qpos.reshape(num_envs, env.n_agents, -1)
-        return 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)  # z component of the body's up axis
-
     def run(key, params):
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), params)
@@ -101,7 +97,7 @@ def episode_fn(env, num_envs: int, steps: int, stop_radius: float):
             obs2, state2, _, _, last, info = step(jax.random.split(k, num_envs), state, actions, params)
             m = info["metrics"]
             out = dict(distance=jax.vmap(env.goal_distance)(state2), heading=obs[..., :2], obs_next=obs2,
-                       action=actions, risky=m["risky_states"], keepout=m["obstacle_violations"], up=up_z(state2),
+                       action=actions, risky=m["risky_states"], keepout=m["obstacle_violations"], up=jax.vmap(env.upright)(state2),
                        last=last, formation_reached=m["formation_reached"], final_distance=m["final_distance"])
             return (obs2, state2), out
 
@@ -184,9 +180,9 @@ def summarise(env, d0, tr, horizons, tolerances, v_step: float) -> dict:
                 straight_bound_farthest_within_h=float((far <= hz).mean()),
             ))
     up = np.asarray(tr["up"])
-    tips = []  # every robot that tipped (up-axis z < 0.9): when, and how close the nearest obstacle and robot were
-    for e, i in np.argwhere(up.min(axis=0) < 0.9):
-        t = int(np.argmax(up[:, e, i] < 0.9))
+    tips = []  # every robot that tipped (up-axis z < TIPPED_UP_Z, 0.9): when, and how close the nearest obstacle and robot were
+    for e, i in np.argwhere(up.min(axis=0) < TIPPED_UP_Z):
+        t = int(np.argmax(up[:, e, i] < TIPPED_UP_Z))
         o = obs_next[t, e, i] if t == 0 else obs_next[t - 1, e, i]
         tips.append(dict(episode=int(e), robot=int(i), step=t + 1, final_up_z=round(float(up[-1, e, i]), 3),
                          obstacle_centre_m=round(float(np.linalg.norm(o[OBS_OBSTACLE])), 3),
@@ -199,7 +195,7 @@ def summarise(env, d0, tr, horizons, tolerances, v_step: float) -> dict:
                                   farthest_robot_p90=float(np.quantile(far, 0.9))),
         robots_closer_than_start=float((dist[-1] < d0).mean()),
         robots_closer_or_within=float(((dist[-1] < d0) | (dist[-1] < env.goal_tolerance)).mean()),
-        min_up_z=float(up.min()), robots_tipped=float((up.min(axis=0) < 0.9).mean()), tipped=tips,
+        min_up_z=float(up.min()), robots_tipped=float((up.min(axis=0) < TIPPED_UP_Z).mean()), tipped=tips,
         stopped_at_end=float((np.abs(a[-1]).max(axis=-1) == 0).mean()),
         results=rows,
         episodes=dict(initial_distance=d0.round(4).tolist(), final_distance=dist[-1].round(4).tolist(),
@@ -270,7 +266,7 @@ def main(argv=None) -> int:
     print(table(["terrain", "H", "tol", "formed", "robots in", "final d", "initial d", "ever formed",
                  "t_form med", "t_form p90", "risky", "keep-out"], rows))
     print(f"\nStraight-line lower bound, initial distance / top speed, in steps; robots at step {h_max}: closer to "
-          f"their goal than at reset, tipped (up-axis z < 0.9 at any step), outside {env.goal_tolerance:g} m and "
+          f"their goal than at reset, tipped (up-axis z < {TIPPED_UP_Z} at any step), outside {env.goal_tolerance:g} m and "
           "against an obstacle column / another robot / elsewhere, of those stalled (< 1 cm gained in 40 steps)")
     bound_rows = []
     for n, s in out_terrains.items():

@@ -15,7 +15,7 @@ one setting changed at a time, at the same simulated time per control step (0.05
 compiled ``scan`` of random wheel speeds over ``N`` envs: three in four on 4 cm random terrain,
 one in four on flat ground driving straight ahead for its first 20 steps. Each variant is timed
 ``repeats`` times, the variants interleaved so that all of them see the same machine load; the
-same call checks the physics the env's tests check: no NaN, no robot tipped more than 25 degrees,
+same call checks the physics the env's tests check: no NaN, no robot tipped (``env.upright`` below ``TIPPED_UP_Z``),
 every axle within 1 cm of a wheel radius above the ground, and the flat envs' robots covering at
 least 80 % of the ideal 20-step straight-line distance (median). C MuJoCo steps the same variant
 model one env at a time (``mj_step`` in a Python loop) between the timed MJX calls.
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -146,7 +145,7 @@ class VariantRunner:
     """One variant's compiled rollout (timed) and its physics checks."""
 
     def __init__(self, name: str, overrides: dict, cfg: dict):
-        from envs.formation import MAX_WHEEL_SPEED, QPOS_PER_ROBOT, WHEEL_RADIUS, FormationChange, FormationParams
+        from envs.formation import MAX_WHEEL_SPEED, QPOS_PER_ROBOT, TIPPED_UP_Z, WHEEL_RADIUS, FormationChange, FormationParams
 
         self.name, self.overrides = name, overrides
         env = self.env = FormationChange(**overrides)
@@ -169,7 +168,7 @@ class VariantRunner:
                 actions = jnp.where(straight, 1.0, actions)
                 obs, s, reward, *_ = jax.vmap(env.step)(jax.random.split(k_s, n), s, actions, params)
                 q = s.qpos.reshape(n, env.n_agents, QPOS_PER_ROBOT)
-                up = 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)
+                up = jax.vmap(env.upright)(s)
                 gap = q[..., 2] - jax.vmap(env.ground_height)(s.terrain, q[..., :2]) - WHEEL_RADIUS
                 ok = jnp.isfinite(obs).all() & jnp.isfinite(reward).all()
                 along = jnp.sum((jax.vmap(env.positions)(s) - start) * heading, axis=-1)  # [n, agents]
@@ -190,7 +189,7 @@ class VariantRunner:
             "finite": bool(ok), "min_up_z": float(up), "max_axle_gap_error_m": float(gap),
             "flat_straight_fraction_of_ideal": float(np.median(np.asarray(along)) / ideal),
         }
-        self.checks["pass"] = bool(ok) and float(up) > math.cos(math.radians(25)) and float(gap) < MAX_GAP_ERROR \
+        self.checks["pass"] = bool(ok) and float(up) > TIPPED_UP_Z and float(gap) < MAX_GAP_ERROR \
             and self.checks["flat_straight_fraction_of_ideal"] > 0.8
         self.control_steps = n * steps
         self.times: list[float] = []

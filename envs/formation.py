@@ -57,6 +57,7 @@ WHEEL_DAMPING = 1e-5  # N m s/rad, the hinge's own friction
 CASTER_RADIUS, CASTER_MASS = 0.004, 0.001
 CASTER_X, CASTER_Z = 0.025, -0.0165  # offset from the axle centre (their bottoms touch the ground)
 CHASSIS_Z = 0.005  # chassis sphere centre above the axle
+TIPPED_UP_Z = 0.9  # a robot whose up axis' z falls below this (leaning > 26 degrees) has tipped over
 # Friction (sliding, torsional, rolling): grippy wheels; a near-frictionless ground for the casters
 WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
 HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
@@ -190,7 +191,7 @@ class FormationChange(Environment):
     # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
     start_clearance: float = 0.0005
 
-    metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations")
+    metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations", "tipped_robots")
     task_metric = "final_distance"
     rate_metrics = ("risky_states",)  # the supplement's risky-state rate: share of steps with two robots < 5 cm apart
     noise_levels = (0.0, 0.5, 1.0, 2.0, 4.0)
@@ -448,6 +449,7 @@ class FormationChange(Environment):
             "formation_reached": jnp.where(last, (d_now < self.goal_tolerance).all(), False).astype(jnp.float32),
             "risky_states": self.risky(moved).astype(jnp.float32),
             "obstacle_violations": inside.sum().astype(jnp.float32),
+            "tipped_robots": jnp.where(last, (self.upright(moved) < TIPPED_UP_Z).sum(), 0).astype(jnp.float32),
         }
         terminated = jnp.zeros((), bool)
         return self.observe(moved), moved, reward.astype(jnp.float32), terminated, last, {"metrics": metrics}
@@ -458,6 +460,11 @@ class FormationChange(Environment):
 
     def heights(self, state) -> jax.Array:
         return state.qpos.reshape(self.n_agents, QPOS_PER_ROBOT)[:, 2]
+
+    def upright(self, state) -> jax.Array:
+        """``(n_agents,)``: the z component of each chassis' up axis (1 level, 0 on its side)."""
+        q = state.qpos.reshape(self.n_agents, QPOS_PER_ROBOT)
+        return 1 - 2 * (q[:, 4] ** 2 + q[:, 5] ** 2)
 
     def headings(self, state) -> jax.Array:
         """``(cos, sin)`` of each robot's forward (body x) axis projected on the ground."""

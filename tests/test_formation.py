@@ -23,9 +23,9 @@ pytest.importorskip("mujoco.mjx")
 
 from envs import core  # noqa: E402
 from envs.formation import (  # noqa: E402
-    BODY_RADIUS,
     MAX_WHEEL_SPEED,
     MJX_EXTRA_HINT,
+    TIPPED_UP_Z,
     WHEEL_RADIUS,
     FormationChange,
     FormationState,
@@ -321,6 +321,16 @@ def test_keepout_penalty_and_metrics(env, jstep):
     _, _, _, term, trunc, info = jstep(jax.random.PRNGKey(0), last, zero, P_FLAT)
     assert bool(trunc) and not bool(term)
     assert float(info["metrics"]["formation_reached"]) == 1 and float(info["metrics"]["final_distance"]) < 0.005
+    assert float(info["metrics"]["tipped_robots"]) == 0
+    # robot 3 lying on its side (a quarter turn about its axle's normal, lifted clear of the ground):
+    # tipped at the episode's end, and only counted there
+    q = last.qpos.reshape(4, -1).at[3, 2].add(0.03).at[3, 3:7].set([math.cos(math.pi / 4), math.sin(math.pi / 4), 0, 0])
+    fallen = last.replace(qpos=q.reshape(-1))
+    np.testing.assert_allclose(np.asarray(env.upright(fallen)), [1, 1, 1, 0], atol=1e-6)
+    _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), fallen, zero, P_FLAT)
+    assert float(info["metrics"]["tipped_robots"]) == 1
+    _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), fallen.replace(t=jnp.asarray(0, jnp.int32)), zero, P_FLAT)
+    assert float(info["metrics"]["tipped_robots"]) == 0
     # the same robots moved 0.2 m off their goals: not reached, final distance 0.2
     off = hand_state(env, np.asarray(xy) + [0.0, 0.2], [0.0] * 4, goals, obstacles, t=env.max_steps - 1)
     _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), off, zero, P_FLAT)
@@ -559,7 +569,7 @@ def test_long_random_rollouts_on_the_roughest_terrain_have_no_nan():
             a = jax.random.uniform(k, (batch, env.n_agents, 2), minval=-1, maxval=1)
             obs, s, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k, batch), s, a, params)
             q = s.qpos.reshape(batch, env.n_agents, 9)
-            up = 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)  # z component of the body's up axis
+            up = jax.vmap(env.upright)(s)
             gap = q[..., 2] - jax.vmap(env.ground_height)(s.terrain, q[..., :2]) - WHEEL_RADIUS
             bad = ~jnp.isfinite(obs).all() | ~jnp.isfinite(r).all()
             return s, (bad, up.min(), jnp.abs(q[..., :2]).max(), jnp.abs(gap).max())
@@ -568,7 +578,7 @@ def test_long_random_rollouts_on_the_roughest_terrain_have_no_nan():
 
     s, (bad, up, reach, gap) = jax.jit(roll)(s, jax.random.PRNGKey(1))
     assert not bool(bad.any()) and np.isfinite(np.asarray(s.qpos)).all()
-    assert float(up.min()) > 0.9  # nobody tipped over (less than 25 degrees from upright)
+    assert float(up.min()) > TIPPED_UP_Z  # nobody tipped over
     assert float(gap.max()) < 0.005  # every axle rides a wheel radius above the terrain
     assert float(reach.max()) < env.half_width - env.cell  # the walls hold
 
