@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 from pse_jax.experiment import UsageError
+from pse_jax.trained import run_command
 
 OPTIONS = {"episodes": 1000, "greedy": True, "seed": 0}  # the defaults; env.<field>= overrides besides
 USAGE = "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] [env.<field>=<value> ...]"
@@ -150,13 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in ("-h", "--help"):
         print(__doc__.strip())
         return 0
-    try:
+    def action():
         run_dir, options, env = parse(argv)
         evaluate(run_dir, options["episodes"], options["greedy"], options["seed"], env)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+
+    return run_command(action)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from pse_jax.experiment import UsageError
+from pse_jax.trained import run_command
 
 ARTIFACT, SIGNATURE, WEIGHTS, FORWARD = "policy.jax", "policy.json", "weights.npz", "forward.py"
 ACTING_NETWORK = {"mappo": "actor", "qmix": "agent", "maddpg": "actor"}  # in Learner.params(state)
@@ -142,12 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="a new (or empty) folder for policy.jax and policy.json")
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to export")
     args = ap.parse_args(argv)
-    try:
-        export_run(args.run, args.out, args.seed_index)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(lambda: export_run(args.run, args.out, args.seed_index))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from pse_jax.experiment import UsageError
+from pse_jax.trained import run_command
 
 
 def _policy_episode(run, seed_index: int, episode_seed: int):
@@ -138,12 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to draw")
     ap.add_argument("--episode-seed", type=int, default=0, help="PRNG seed of the drawn episode's start")
     args = ap.parse_args(argv)
-    try:
-        render_run(args.run, args.out, args.seed_index, args.episode_seed, args.compare, args.frames)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(lambda: render_run(args.run, args.out, args.seed_index, args.episode_seed, args.compare,
+                                          args.frames))
 
 
 if __name__ == "__main__":

@@ -84,28 +84,43 @@ class RunFolder:
         )
         manager.wait_until_finished()
 
-    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None, warn=warnings.warn):
+    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None, warn=warnings.warn,
+                           optional: tuple[str, ...] = ()):
         """``(step, state, saved json)`` of the latest (or given) checkpoint, ``(None, None, None)``
         when there is none. A latest checkpoint that cannot be read (a truncated data file, a
         broken manifest) is skipped for the one before it, said through ``warn(message)``;
-        ``CheckpointError`` when none can be read."""
+        ``CheckpointError`` when none can be read.
+
+        ``optional``: top-level fields of the state that may differ from the checkpoint's (leaves
+        it lacks start as zeros, leaves it has beyond them are dropped, said through ``warn``), for
+        a reader that never uses them: after training, the rollout's env state and episode
+        statistics, which change whenever an env gains a metric. Any other difference is an
+        error that names the first differing field."""
         import orbax.checkpoint as ocp
 
         steps = sorted(manager.all_steps(), reverse=True) if step is None else [step]
         if not steps:
             return None, None, None
-        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore())
+        # with optional fields the checkpoint is read as saved and matched here, leaf by leaf
+        target = ocp.args.StandardRestore() if optional else ocp.args.StandardRestore(abstract_state)
+        args = ocp.args.Composite(state=target, config=ocp.args.JsonRestore())
         failures = []
         for s in steps:
             try:
                 restored = manager.restore(s, args=args)
+                state, refilled = restored["state"], ""
+                if optional:
+                    state, refilled = _match_structure(state, abstract_state, optional)
             except Exception as e:  # noqa: BLE001  tensorstore/orbax raise many kinds on a damaged step
-                failures.append(f"update {s} ({type(e).__name__})")
+                failures.append(f"update {s} ({type(e).__name__}: {_first_line(e)})")
                 continue
+            if refilled:
+                warn(f"checkpoint {s} in {self.path / 'checkpoints'} was written by an earlier version of the "
+                     f"training state: {refilled}")
             if failures:
                 warn(f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be read: "
                      f"resuming from update {s} instead")
-            return s, restored["state"], restored["config"]
+            return s, state, restored["config"]
         manager.close()
         raise CheckpointError(f"no checkpoint in {self.path / 'checkpoints'} can be read: {', '.join(failures)}")
 
@@ -130,6 +145,60 @@ class RunFolder:
         handle.write(str(os.getpid()))
         handle.flush()
         return handle  # the lock lasts as long as the handle stays open
+
+
+def _first_line(e: BaseException, limit: int = 160) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _path_names(keypath) -> tuple[str, ...]:
+    """A leaf's path as the field names and indices Orbax stores it under."""
+    import jax
+
+    names = []
+    for k in keypath:
+        if isinstance(k, jax.tree_util.GetAttrKey):
+            names.append(k.name)
+        elif isinstance(k, jax.tree_util.SequenceKey):
+            names.append(str(k.idx))
+        elif isinstance(k, jax.tree_util.DictKey):
+            names.append(str(k.key))
+        else:
+            names.append(str(getattr(k, "key", k)))
+    return tuple(names)
+
+
+def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tuple[Any, str]:
+    """``(state shaped as abstract, what was refilled)`` from a checkpoint restored as saved (nested
+    dicts): its leaves where the paths and shapes agree, zeros for leaves under ``optional`` that it
+    lacks; ``ValueError`` naming the first other difference."""
+    import jax
+    import jax.numpy as jnp
+
+    have = {_path_names(p): v for p, v in jax.tree_util.tree_flatten_with_path(saved)[0]}
+    wanted, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    leaves, zeros = [], []
+    for keypath, leaf in wanted:
+        name = _path_names(keypath)
+        if name in have:
+            if tuple(have[name].shape) != tuple(leaf.shape):
+                raise ValueError(f"{'/'.join(name)} has shape {tuple(have[name].shape)} in the checkpoint, "
+                                 f"{tuple(leaf.shape)} here")
+            leaves.append(jnp.asarray(have[name], leaf.dtype))
+        elif name[0] in optional:
+            leaves.append(jnp.zeros(leaf.shape, leaf.dtype))
+            zeros.append("/".join(name))
+        else:
+            raise ValueError(f"the checkpoint has no {'/'.join(name)}")
+    known = {_path_names(p) for p, _ in wanted}
+    extra = ["/".join(n) for n in have if n not in known]
+    outside = [n for n in extra if n.split("/")[0] not in optional]
+    if outside:
+        raise ValueError(f"the checkpoint has {outside[0]}, which this code's state does not")
+    said = [f"{', '.join(zeros)} not in it (zeros here)"] if zeros else []
+    said += [f"{', '.join(extra)} dropped"] if extra else []
+    return jax.tree_util.tree_unflatten(treedef, leaves), "; ".join(said)
 
 
 class CheckpointError(RuntimeError):

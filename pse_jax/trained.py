@@ -5,8 +5,9 @@ trained policy is run in, the run's own or the same env under other env paramete
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pse_jax.experiment import Experiment, UsageError
 
@@ -79,13 +80,32 @@ def load_trained(run_dir: Path) -> TrainedRun:
     abstract = jax.eval_shape(jax.vmap(learner.init), keys)
     manager = folder.checkpoint_manager()
     try:
-        update, states, _ = folder.restore_checkpoint(manager, abstract)
+        # what comes after training runs fresh episodes: the rollout's env state is never read
+        update, states, _ = folder.restore_checkpoint(
+            manager, abstract, optional=("envs",), warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
     finally:
         manager.close()
     if states is None:
         raise UsageError(f"{run_dir} has no checkpoint yet")
     states = jax.tree_util.tree_map(lambda x: x[position * seeds:(position + 1) * seeds], states)
     return TrainedRun(path=run_dir, exp=exp, learner=learner, states=states, update=int(update))
+
+
+def run_command(action: Callable[[], Any]) -> int:
+    """The exit status of an after-training command (``evaluate``, ``render``, ``export``) doing
+    ``action()``: 0; 2 with one line for bad input; 3 with one line for a run whose checkpoints
+    cannot be read."""
+    from pse_jax.runs import CheckpointError
+
+    try:
+        action()
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    return 0
 
 
 def env_under(run: TrainedRun, overrides: list[str]):

@@ -1,0 +1,91 @@
+"""Reading a checkpoint written by an earlier version of the training state: after training,
+the rollout's env state may differ (an env gained a metric); nothing else may."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from pse_jax.runs import CheckpointError, RunFolder
+
+
+@struct.dataclass
+class State:
+    params: dict
+    envs: dict
+
+
+OLD = State(params={"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)},
+            envs={"stats": {"risky_states": jnp.full((4,), 2.0)}, "t": jnp.arange(4)})
+
+
+def abstract(state):
+    return jax.eval_shape(lambda: state)
+
+
+@pytest.fixture
+def saved(tmp_path):
+    folder = RunFolder(tmp_path)
+    folder.save_checkpoint(folder.checkpoint_manager(), 7, OLD, {"note": "old"})
+    return folder
+
+
+def restore(folder, state, **kw):
+    said = []
+    out = folder.restore_checkpoint(folder.checkpoint_manager(), abstract(state), warn=said.append, **kw)
+    return out, said
+
+
+def test_a_metric_added_to_the_env_stats_starts_at_zero(saved):
+    new = OLD.replace(envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}})
+    (step, state, config), said = restore(saved, new, optional=("envs",))
+    assert step == 7 and config == {"note": "old"}
+    np.testing.assert_array_equal(state.params["w"], OLD.params["w"])
+    np.testing.assert_array_equal(state.envs["stats"]["risky_states"], [2, 2, 2, 2])
+    np.testing.assert_array_equal(state.envs["stats"]["tipped_robots"], [0, 0, 0, 0])
+    assert state.envs["t"].dtype == OLD.envs["t"].dtype
+    assert len(said) == 1 and "envs/stats/tipped_robots not in it" in said[0], said
+
+
+def test_a_field_dropped_from_the_env_state_is_dropped(saved):
+    new = OLD.replace(envs={"stats": OLD.envs["stats"]})
+    (_, state, _), said = restore(saved, new, optional=("envs",))
+    assert set(state.envs) == {"stats"} and "envs/t dropped" in said[0], said
+
+
+def test_a_changed_policy_is_an_error_naming_the_field(saved):
+    wider = OLD.replace(params={**OLD.params, "b": jnp.ones(5)})
+    with pytest.raises(CheckpointError, match="params/b has shape"):
+        restore(saved, wider, optional=("envs",))
+    more = OLD.replace(params={**OLD.params, "g": jnp.ones(3)})
+    with pytest.raises(CheckpointError, match="the checkpoint has no params/g"):
+        restore(saved, more, optional=("envs",))
+
+
+def test_resuming_accepts_no_difference(saved):
+    new = OLD.replace(envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(CheckpointError, match="update 7"):
+            restore(saved, new)  # no optional fields: training state and checkpoint must agree exactly
+    (step, state, _), said = restore(saved, OLD)
+    assert step == 7 and not said
+
+
+def test_after_training_commands_say_an_unreadable_checkpoint_in_one_line(capsys):
+    from pse_jax.experiment import UsageError
+    from pse_jax.trained import run_command
+
+    def unreadable():
+        raise CheckpointError("no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)")
+
+    def bad_input():
+        raise UsageError("episodes must be >= 1, got 0")
+
+    assert run_command(unreadable) == 3
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "error: no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)"]
+    assert run_command(bad_input) == 2 and run_command(lambda: None) == 0
