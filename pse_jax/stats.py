@@ -18,6 +18,9 @@ config, and the rows of its tidy ``metrics.csv.gz``), groups them by env, noise 
 * with ``--eval greedy-episodes32-seed0``: ``eval.md``, the runs' evaluations of that name
   (``python -m pse_jax.evaluate`` writes ``<run>/eval/<name>.json``), each metric with its 95 %
   interval and its difference to the baseline.
+* with ``--vary alg.explore_std``: that field's value is part of the variant
+  (``none-explore_std0.3``), so that settings are compared (``--baseline none-explore_std0.1``)
+  instead of being told apart as facets.
 
 Runs of one env and algorithm whose configs differ in more than the noise level and the PSE
 variant (``env.group``, ``env.noise_mean``, a network size) are told apart by a *facet* naming
@@ -137,9 +140,9 @@ def with_defaults(conf: dict, cache: dict) -> dict:
     return {**cache[choice], **flatten(conf)}
 
 
-def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
-    """Per config, the fields besides level and variant in which it differs from the other
-    configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"`` (``""`` when none)."""
+def facets(confs: list[dict], level_key: str = "env.noise", vary: str | None = None) -> list[str]:
+    """Per config, the fields besides level and variant (and ``vary``) in which it differs from
+    the other configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"`` (``""`` when none)."""
     cache: dict = {}
     flat = [with_defaults(c, cache) for c in confs]
     by_task = defaultdict(list)
@@ -150,16 +153,18 @@ def facets(confs: list[dict], level_key: str = "env.noise") -> list[str]:
         keys = sorted({k for i in members for k in flat[i]})
         varying = [
             k for k in keys
-            if k != level_key and not _not_facet(k) and len({repr(flat[i].get(k)) for i in members}) > 1
+            if k not in (level_key, vary) and not _not_facet(k) and len({repr(flat[i].get(k)) for i in members}) > 1
         ]
         for i in members:
             out[i] = ", ".join(f"{k.split('.')[-1]}={flat[i].get(k)}" for k in varying)
     return out
 
 
-def load_runs(roots, level_key: str = "env.noise") -> list[dict]:
+def load_runs(roots, level_key: str = "env.noise", vary: str | None = None) -> list[dict]:
     """Every finished run folder (with ``summary.json``) under ``roots`` (a path to one run
-    folder is fine too)."""
+    folder is fine too). ``vary``: a config field (``alg.explore_std``) whose value becomes part
+    of the variant (``none-explore_std0.3``), so that runs differing in it are compared with each
+    other rather than kept apart as facets."""
     import yaml
 
     runs = []
@@ -167,7 +172,15 @@ def load_runs(roots, level_key: str = "env.noise") -> list[dict]:
         found = [Path(root) / "summary.json"] if (Path(root) / "summary.json").exists() else []
         for summary in found or sorted(Path(root).glob("**/summary.json")):
             runs.append(run_record(summary.parent, yaml.safe_load((summary.parent / "config.yaml").read_text()), level_key))
-    for r, facet in zip(runs, facets([r["conf"] for r in runs], level_key)):
+    if vary:
+        cache: dict = {}
+        for r in runs:
+            value = with_defaults(r["conf"], cache).get(vary)
+            if value is None:
+                raise ValueError(f"--vary {vary}: {r['path']} has no such config field")
+            shown = f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+            r["variant"] += f"-{vary.split('.')[-1]}{shown}"
+    for r, facet in zip(runs, facets([r["conf"] for r in runs], level_key, vary)):
         r["facet"] = facet
     return disambiguate(runs)
 
@@ -473,9 +486,15 @@ def main(argv=None) -> int:
                                                       "and a curves_<key>.png (e.g. capture,episode_length)")
     parser.add_argument("--eval", default="", help="also eval.md: the evaluations eval/<NAME>.json of "
                                                    "python -m pse_jax.evaluate in the run folders (e.g. greedy-episodes32-seed0)")
+    parser.add_argument("--vary", default=None, help="a config field whose values are compared as variants "
+                                                    "(e.g. alg.explore_std: none-explore_std0.3 against none-explore_std0.1)")
     args = parser.parse_args(argv)
     metrics = tuple(k for k in args.metrics.split(",") if k)
-    runs = load_runs(args.roots)
+    try:
+        runs = load_runs(args.roots, vary=args.vary)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if not runs:
         print(f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}", file=sys.stderr)
         return 2

@@ -234,3 +234,24 @@ def test_eval_table_intervals_and_differences(tmp_path):
     assert rows[1] == "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
     assert len(rows) == 2 and "\n| 3 |" not in table  # episode_length is not a row; level 3 has no file
     assert stats.eval_table(runs, "greedy-episodes9-seed0") is None
+
+
+def test_vary_compares_the_values_of_one_field(tmp_path, capsys):
+    """``--vary alg.explore_std``: two settings of one field are variants of one table, with the
+    difference to ``--baseline``; without it they are facets, never compared."""
+    for name, std, finals in [("narrow", 0.1, [1.0, 1.1, 0.9]), ("wide", 0.3, [2.0, 2.1, 1.9])]:
+        fake_run(tmp_path / "runs" / name, "none", finals)
+        conf_path = tmp_path / "runs" / name / "config.yaml"
+        conf = yaml.safe_load(conf_path.read_text())
+        conf["alg"]["explore_std"] = std
+        conf_path.write_text(yaml.safe_dump(conf))
+    assert sorted(r["facet"] for r in stats.load_runs([tmp_path / "runs"])) == ["explore_std=0.1", "explore_std=0.3"]
+    out = tmp_path / "out"
+    argv = [str(tmp_path / "runs"), "--out", str(out), "--vary", "alg.explore_std", "--baseline", "none-explore_std0.1"]
+    assert stats.main(argv) == 0
+    table = (out / "table.md").read_text()
+    lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
+    assert set(lines) == {"`none-explore_std0.1`", "`none-explore_std0.3`"} and table.count("### ") == 1
+    assert "+1.000" in lines["`none-explore_std0.3`"] and "includes 0" not in lines["`none-explore_std0.3`"]
+    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--vary", "alg.nope"]) == 2
+    assert "--vary alg.nope" in capsys.readouterr().err
