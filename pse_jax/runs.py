@@ -153,20 +153,8 @@ def _first_line(e: BaseException, limit: int = 160) -> str:
 
 
 def _path_names(keypath) -> tuple[str, ...]:
-    """A leaf's path as the field names and indices Orbax stores it under."""
-    import jax
-
-    names = []
-    for k in keypath:
-        if isinstance(k, jax.tree_util.GetAttrKey):
-            names.append(k.name)
-        elif isinstance(k, jax.tree_util.SequenceKey):
-            names.append(str(k.idx))
-        elif isinstance(k, jax.tree_util.DictKey):
-            names.append(str(k.key))
-        else:
-            names.append(str(getattr(k, "key", k)))
-    return tuple(names)
+    """A leaf's path as the field names, keys and indices Orbax stores it under."""
+    return tuple(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in keypath)
 
 
 def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tuple[Any, str]:
@@ -192,12 +180,12 @@ def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tu
         else:
             raise ValueError(f"the checkpoint has no {'/'.join(name)}")
     known = {_path_names(p) for p, _ in wanted}
-    extra = ["/".join(n) for n in have if n not in known]
-    outside = [n for n in extra if n.split("/")[0] not in optional]
+    extra = [n for n in have if n not in known]
+    outside = [n for n in extra if n[0] not in optional]
     if outside:
-        raise ValueError(f"the checkpoint has {outside[0]}, which this code's state does not")
+        raise ValueError(f"the checkpoint has {'/'.join(outside[0])}, which this code's state does not")
     said = [f"{', '.join(zeros)} not in it (zeros here)"] if zeros else []
-    said += [f"{', '.join(extra)} dropped"] if extra else []
+    said += [f"{', '.join('/'.join(n) for n in extra)} dropped"] if extra else []
     return jax.tree_util.tree_unflatten(treedef, leaves), "; ".join(said)
 
 

@@ -63,6 +63,9 @@ def test_a_changed_policy_is_an_error_naming_the_field(saved):
     more = OLD.replace(params={**OLD.params, "g": jnp.ones(3)})
     with pytest.raises(CheckpointError, match="the checkpoint has no params/g"):
         restore(saved, more, optional=("envs",))
+    fewer = OLD.replace(params={"w": OLD.params["w"]})
+    with pytest.raises(CheckpointError, match="the checkpoint has params/b, which this code's state does not"):
+        restore(saved, fewer, optional=("envs",))
 
 
 def test_resuming_accepts_no_difference(saved):
