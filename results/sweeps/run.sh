@@ -57,7 +57,8 @@ declare -A SWEEP=(
   [formation-flat]="env=formation env.noise=0 pse=none,pse total_steps=96000"
   [formation-rough]="env=formation env.noise=2 env.terrain_seed=0 pse=none,pse total_steps=96000"
   # QMIX (0.2 action grid) and MADDPG on flat ground at half MAPPO's budget, one sweep per mode
-  # (alone on 2 cores on 2026-12-22: QMIX 10 min without PSE, 35 min with it; MADDPG ~12 and ~26 min, shared)
+  # (alone on 2 cores on 2026-12-22: QMIX 10 min without PSE, 35 min with it; MADDPG ~12 and ~26 min, shared;
+  # at 96k on 2026-12-23: MADDPG 15 min alone, 52 min with PSE beside two other jobs; QMIX 25 min alone)
   [formation-qmix-none]="env=formation env.noise=0 alg=qmix pse=none total_steps=48000"
   [formation-qmix-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=48000"
   [formation-maddpg-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=48000"
@@ -67,6 +68,8 @@ declare -A SWEEP=(
   [formation-qmix-96k-pse]="env=formation env.noise=0 alg=qmix pse=pse total_steps=96000"
   [formation-maddpg-96k-none]="env=formation env.noise=0 alg=maddpg pse=none total_steps=96000"
   [formation-maddpg-96k-pse]="env=formation env.noise=0 alg=maddpg pse=pse total_steps=96000"
+  # MADDPG's exploration noise at 3x its default, which a 2-seed pilot favoured (results/formation_pilot/)
+  [formation-maddpg-96k-explore03]="env=formation env.noise=0 alg=maddpg pse=none alg.explore_std=0.3 total_steps=96000"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
   navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
@@ -75,7 +78,7 @@ sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
   formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse
-  formation-maddpg-96k-none formation-maddpg-96k-pse formation-qmix-96k-none formation-qmix-96k-pse"}
+  formation-maddpg-96k-none formation-maddpg-96k-pse formation-maddpg-96k-explore03 formation-qmix-96k-none formation-qmix-96k-pse"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
