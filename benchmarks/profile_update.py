@@ -37,14 +37,6 @@ from pse_jax.experiment import build, compose
 from pse_jax.train import chunk_program, vmap_block
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
-# The parts are read from the named scopes in each HLO instruction's op_name, which JAX writes
-# only with tracebacks in the lowered locations (its defaults; the test suite turns them off to
-# lower faster, and without them only the outermost scopes survive). A persistent compilation
-# cache would hand back a program compiled without them: its key does not depend on locations.
-jax.config.update("jax_traceback_in_locations_limit", 10)
-jax.config.update("jax_include_full_tracebacks_in_locations", True)
-jax.config.update("jax_enable_compilation_cache", False)
-
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "profile_update.json"
 CHUNK = 2
@@ -164,6 +156,13 @@ def main(argv=None) -> int:
                     help='train overrides to profile instead of the stored set, e.g. "env=wildlife pse=none"')
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
+    # The parts are read from the named scopes in each HLO instruction's op_name, which JAX writes
+    # only with tracebacks in the lowered locations (its defaults; the test suite turns them off
+    # to lower faster, and without them only the outermost scopes survive). A persistent
+    # compilation cache would hand back a program compiled without them: its key ignores locations.
+    jax.config.update("jax_traceback_in_locations_limit", 10)
+    jax.config.update("jax_include_full_tracebacks_in_locations", True)
+    jax.config.update("jax_enable_compilation_cache", False)
     info = machine()
     print_machine(info)
     configs = {c: c for c in args.config} if args.config else QUICK if args.quick else dict(CONFIGS)
