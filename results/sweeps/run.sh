@@ -70,6 +70,10 @@ declare -A SWEEP=(
   [formation-maddpg-96k-pse]="env=formation env.noise=0 alg=maddpg pse=pse total_steps=96000"
   # MADDPG's exploration noise at 3x its default, which a 2-seed pilot favoured (results/formation_pilot/)
   [formation-maddpg-96k-explore03]="env=formation env.noise=0 alg=maddpg pse=none alg.explore_std=0.3 total_steps=96000"
+  # the rough map at twice formation-rough's budget, where PSE's formation rate was still rising at 96k
+  # (one sweep per mode: ~25 and ~45 min alone on 2 cores, from formation-rough's rates)
+  [formation-rough-192k-none]="env=formation env.noise=2 env.terrain_seed=0 pse=none total_steps=192000"
+  [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
 )
 sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
   navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
@@ -78,7 +82,8 @@ sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d
   offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
   formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse
-  formation-maddpg-96k-none formation-maddpg-96k-pse formation-maddpg-96k-explore03 formation-qmix-96k-none formation-qmix-96k-pse"}
+  formation-maddpg-96k-none formation-maddpg-96k-pse formation-maddpg-96k-explore03 formation-qmix-96k-none formation-qmix-96k-pse
+  formation-rough-192k-none formation-rough-192k-pse"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
@@ -136,3 +141,4 @@ combine formation-qmix none pse
 combine formation-maddpg none pse
 combine formation-qmix-96k none pse
 combine formation-maddpg-96k none pse
+combine formation-rough-192k none pse
