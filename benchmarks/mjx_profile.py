@@ -108,7 +108,7 @@ def profile_stages(cfg) -> list[dict]:
     env = FormationChange()
     _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), make_params(2.0, terrain_seed=0))
     mj_model = env.mj_model
-    mj_model.hfield_data[:] = np.asarray(env.hfield(state.terrain, state.obstacles), np.float32).reshape(-1)
+    env.load_episode(mj_model, state.terrain, state.obstacles)
     model = mjx.put_model(mj_model)
     n, steps = cfg["stage_envs"], cfg["stage_steps"]
     d0 = mjx.make_data(model).replace(qpos=state.qpos)
@@ -194,7 +194,7 @@ class VariantRunner:
         self.control_steps = n * steps
         self.times: list[float] = []
         mj = env.mj_model
-        mj.hfield_data[:] = np.asarray(env.hfield(states.terrain[-1], states.obstacles[-1]), np.float32).reshape(-1)
+        env.load_episode(mj, states.terrain[-1], states.obstacles[-1])
         self.c = CRunner(mj, np.asarray(states.qpos[-1]), env.substeps)
         self.c.time_once(cfg["c_steps"])  # warm-up
         self.c.rates.clear()

@@ -69,9 +69,8 @@ def build():
     env = make("formation")
     params = make_params(2.0, terrain_seed=0)
     _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
-    hfield = np.asarray(env.hfield(state.terrain, state.obstacles), np.float32).reshape(-1)
     mj_model = env.mj_model
-    mj_model.hfield_data[:] = hfield
+    env.load_episode(mj_model, state.terrain, state.obstacles)
     model = mjx.put_model(mj_model)
     return env, params, state, mj_model, model
 

@@ -3,7 +3,8 @@ on a Perlin-noise heightfield, simulated with MuJoCo MJX.
 
 Each robot is a free chassis with two wheel spheres on hinge joints driven by velocity
 actuators, and two small frictionless caster spheres in front of and behind the axle; wheels and
-casters touch the heightfield. Units are metres and seconds; a control step is 0.05 s.
+casters touch the heightfield (terrain and walls). The obstacles are vertical cylinders that the
+chassis and the wheels bump into. Units are metres and seconds; a control step is 0.05 s.
 
 Observation of robot i, in the arena frame, 8 numbers: ``(cos, sin)`` of its heading, the offset
 to the nearest obstacle centre, the offset to its own goal, the offset to the nearest other robot
@@ -14,8 +15,8 @@ toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an ob
 
 The env state keeps ``qpos``, ``qvel`` and the solver warm start (not the whole ``mjx.Data``);
 ``transform_state`` moves positions, orientations, velocities, goals and obstacles, and swaps the
-wheels under reflections (a mirrored left wheel is the right one). The heightfield is not moved:
-it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
+wheels under reflections (a mirrored left wheel is the right one); each step places the
+obstacle cylinders at ``state.obstacles``. The heightfield is not moved: it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
 terrain, physics settings, risky states) are in ``docs/design.md`` §11.
 
 Requires the ``mjx`` extra (``pip install -e ".[mjx]"``); mujoco is imported when the env is made.
@@ -61,6 +62,9 @@ TIPPED_UP_Z = 0.9  # a robot whose up axis' z falls below this (leaning > 26 deg
 # Friction (sliding, torsional, rolling): grippy wheels; a near-frictionless ground for the casters
 WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
 HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
+# Collision bits (MuJoCo: two geoms touch when contype of one & conaffinity of the other != 0): the
+# heightfield touches wheels and casters, an obstacle column wheels and chassis, chassis each other
+GROUND_BIT, CHASSIS_BIT, COLUMN_BIT = 1, 2, 4
 
 # where the parts of a robot's observation sit (``obs_layout``)
 OBS_HEADING, OBS_OBSTACLE, OBS_GOAL, OBS_ROBOT = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
@@ -253,6 +257,12 @@ class FormationChange(Environment):
     def mjcf(self) -> str:
         """The MJCF of the arena: one heightfield and ``n_agents`` wheeled robots."""
         robots = "".join(self._robot_xml(i) for i in range(self.n_agents))
+        # placeholder positions, set per episode from ``state.obstacles``; from 0.1 m below the flat
+        # ground to ``wall_height`` above it, so no terrain hides a column's foot
+        columns = "".join(
+            f'<geom name="column{j}" type="cylinder" size="{self.obstacle_radius} {self.wall_height}" '
+            f'pos="{-0.5 + 0.25 * j} 0.5 0" contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
+            for j in range(self.n_obstacles))
         motors = "".join(
             f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
             f'forcerange="{-MOTOR_TORQUE} {MOTOR_TORQUE}"/>'
@@ -268,8 +278,9 @@ class FormationChange(Environment):
   <asset><hfield name="terrain" nrow="{self.grid}" ncol="{self.grid}"
                  size="{self.half_width} {self.half_width} {HFIELD_TOP} {HFIELD_BASE}"/></asset>
   <worldbody>
-    <geom name="ground" type="hfield" hfield="terrain" contype="1" conaffinity="0" condim="1"
+    <geom name="ground" type="hfield" hfield="terrain" contype="{GROUND_BIT}" conaffinity="0" condim="1"
           friction="{GROUND_FRICTION}"/>
+    {columns}
     {robots}
   </worldbody>
   <actuator>{motors}</actuator>
@@ -277,13 +288,14 @@ class FormationChange(Environment):
 
     def _robot_xml(self, i: int) -> str:
         x = -0.5 + 1.0 * i / max(self.n_agents, 1)  # placeholder pose; reset overwrites qpos
-        wheel = f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" conaffinity="1" condim="3" friction="{WHEEL_FRICTION}"'
-        caster = f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" conaffinity="1" condim="1"'
+        wheel = (f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" '
+                 f'conaffinity="{GROUND_BIT | COLUMN_BIT}" condim="3" friction="{WHEEL_FRICTION}"')
+        caster = f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" conaffinity="{GROUND_BIT}" condim="1"'
         return f"""
     <body name="robot{i}" pos="{x} 0 {WHEEL_RADIUS}">
       <freejoint name="root{i}"/>
       <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 {CHASSIS_Z}" mass="{CHASSIS_MASS}"
-            contype="2" conaffinity="2"/>
+            contype="{CHASSIS_BIT}" conaffinity="{CHASSIS_BIT}"/>
       <geom name="caster_front{i}" pos="{CASTER_X} 0 {CASTER_Z}" {caster}/>
       <geom name="caster_back{i}" pos="{-CASTER_X} 0 {CASTER_Z}" {caster}/>
       <body name="left_wheel{i}" pos="0 {AXLE_HALF} 0">
@@ -314,18 +326,27 @@ class FormationChange(Environment):
         n = self.grid
         return self.half_width * (2 * np.arange(n) - (n - 1)) / (n - 1)
 
-    def hfield(self, terrain, obstacles) -> jax.Array:
-        """Heights ``[grid, grid]`` (metres): terrain, a 2-vertex wall ring, obstacle columns."""
+    def hfield(self, terrain) -> jax.Array:
+        """Heights ``[grid, grid]`` (metres): the terrain inside a 2-vertex wall ring."""
         n = self.grid
-        c = jnp.asarray(self.vertex_coords(), jnp.float32)
         idx = np.arange(n)
         ring = (np.minimum(idx, n - 1 - idx) < 2)
-        wall = jnp.asarray(ring[:, None] | ring[None, :])
-        raised = wall
-        if self.n_obstacles:
-            d2 = (c[None, :, None] - obstacles[:, 0][None, None]) ** 2 + (c[:, None, None] - obstacles[:, 1][None, None]) ** 2
-            raised = raised | (d2 < self.obstacle_radius**2).any(axis=-1)
-        return jnp.where(raised, self.wall_height, terrain)
+        return jnp.where(jnp.asarray(ring[:, None] | ring[None, :]), self.wall_height, terrain)
+
+    @functools.cached_property
+    def column_geoms(self) -> np.ndarray:
+        """The obstacle cylinders' geom ids in ``mj_model``."""
+        return np.asarray([self.mj_model.geom(f"column{j}").id for j in range(self.n_obstacles)], np.int32)
+
+    def episode_model(self, model, terrain, obstacles):
+        """``model`` (an ``mjx.Model``) with this episode's heightfield and obstacle positions."""
+        pos = model.geom_pos.at[self.column_geoms, :2].set(obstacles)
+        return model.replace(hfield_data=self.hfield(terrain).reshape(-1), geom_pos=pos)
+
+    def load_episode(self, mj_model, terrain, obstacles) -> None:
+        """Write this episode's heightfield and obstacle positions into a C ``mujoco.MjModel``."""
+        mj_model.hfield_data[:] = np.asarray(self.hfield(terrain), np.float32).reshape(-1)
+        mj_model.geom_pos[self.column_geoms, :2] = np.asarray(obstacles)
 
     def ground_height(self, terrain, xy) -> jax.Array:
         """Bilinear terrain height (metres) under points ``xy [k, 2]``."""
@@ -425,7 +446,7 @@ class FormationChange(Environment):
         """``substeps`` MJX steps with wheel speeds ``actions * MAX_WHEEL_SPEED``."""
         _, mjx = _import_mjx()
         model, data0 = self._mjx
-        model = model.replace(hfield_data=self.hfield(state.terrain, state.obstacles).reshape(-1))
+        model = self.episode_model(model, state.terrain, state.obstacles)
         ctrl = jnp.clip(actions, -1.0, 1.0).reshape(-1) * MAX_WHEEL_SPEED
         data = data0.replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart, ctrl=ctrl)
 

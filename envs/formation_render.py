@@ -3,7 +3,7 @@
 ``episode`` rolls one episode on the device (``lax.scan`` over ``env.step``, one compile); the
 host then draws it with matplotlib (``save_movie``, ``save_strip``, one panel or row per episode, so
 two policies can be drawn side by side on the same seeded start): the terrain as a grey-scale image (the
-walls and obstacle columns of the heightfield included), the obstacles' keep-out circles, each
+walls of the heightfield included), the obstacle columns (black discs) in their keep-out circles, each
 robot's goal (a cross in its colour), the robot (a disc of its body radius with a heading tick)
 and its trail. ``greedy_policy`` steers every robot straight at its goal from its observation;
 it is a baseline to look at and a policy for tests.
@@ -96,7 +96,7 @@ def episode(env: FormationChange, env_params, policy, key, steps: int | None = N
         env, env_params, policy, key, steps, policy_carry)
     return FormationEpisode(
         np.asarray(pos), np.asarray(head), np.asarray(reward),
-        np.asarray(env.hfield(first.terrain, first.obstacles)), np.asarray(first.goals), np.asarray(first.obstacles),
+        np.asarray(env.hfield(first.terrain)), np.asarray(first.goals), np.asarray(first.obstacles),
         np.asarray(qpos),
     )
 
@@ -110,6 +110,7 @@ def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     w = env.half_width
     ax.imshow(ep.hfield, origin="lower", extent=(-w, w, -w, w), cmap="Greys", vmin=0.0, vmax=env.wall_height)
     for o in ep.obstacles:
+        ax.add_patch(Circle(o, env.obstacle_radius, color="black"))
         ax.add_patch(Circle(o, env.avoid_radius, fill=False, ls="--", color="tab:red"))
     colours = plt.cm.tab10(np.arange(env.n_agents) % 10)
     ax.scatter(ep.goals[:, 0], ep.goals[:, 1], marker="x", s=80, c=colours)

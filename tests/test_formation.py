@@ -179,13 +179,33 @@ def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
     assert not np.allclose(a, b)
     fa, fb = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1))
     np.testing.assert_array_equal(fa, fb)
-    # the heightfield adds a raised 2-vertex wall ring and obstacle columns
-    hf = np.asarray(env.hfield(jnp.asarray(a), jnp.asarray(FAR_OBSTACLES, jnp.float32)))
+    # the heightfield adds a raised 2-vertex wall ring and nothing else (obstacles are cylinders)
+    hf = np.asarray(env.hfield(jnp.asarray(a)))
     assert np.all(hf[:2] == env.wall_height) and np.all(hf[:, -2:] == env.wall_height)
-    col = np.argmin(np.abs(env.vertex_coords() - 0.6))
-    row = np.argmin(np.abs(env.vertex_coords() + 0.6))
-    assert hf[row, col] == env.wall_height  # obstacle (0.6, -0.6): [row = y, col = x]
-    assert hf[env.grid // 2, env.grid // 2] == a[env.grid // 2, env.grid // 2]
+    np.testing.assert_array_equal(hf[2:-2, 2:-2], a[2:-2, 2:-2])
+
+
+def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
+    """The obstacles are cylinders placed from ``state.obstacles`` each step, and robots driving
+    at full speed into one with one wheel's width overlapping it slide past on their wheels. As
+    raised heightfield vertices, whose sides sloped over one 3 cm cell, the same start flipped
+    robot 3 over (its up axis' z fell to -0.94) and lifted it 1 cm onto the column's side."""
+    obstacles = [[0.0, 0.4], [0.0, -0.4]]
+    xy = [[-0.3, 0.46], [0.3, 0.34], [0.3, -0.46], [-0.3, -0.34]]  # centres 6 cm beside a column's
+    heading = [-0.15, math.pi - 0.15, math.pi + 0.15, 0.15]
+    s = hand_state(env, xy, heading, xy, obstacles)
+    model = env.episode_model(env.mjx_model, s.terrain, s.obstacles)
+    np.testing.assert_allclose(np.asarray(model.geom_pos[env.column_geoms, :2]), obstacles)
+    nearest, lowest_up, highest = np.inf, 1.0, 0.0
+    for k in range(140):  # at the columns after ~45 steps
+        _, s, *_ = jstep(jax.random.PRNGKey(k), s, jnp.ones((4, 2)), P_FLAT)
+        pos = np.asarray(env.positions(s))
+        nearest = min(nearest, np.linalg.norm(pos[:, None] - np.asarray(obstacles)[None], axis=-1).min())
+        lowest_up = min(lowest_up, np.asarray(env.upright(s)).min())
+        highest = max(highest, np.asarray(env.heights(s)).max())
+    assert nearest > env.obstacle_radius + 0.025, nearest  # no robot drove into a column
+    assert lowest_up > 0.98, lowest_up
+    assert highest < WHEEL_RADIUS + 0.003, highest  # nobody climbed
 
 
 @pytest.mark.slow
