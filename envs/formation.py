@@ -3,8 +3,8 @@ on a Perlin-noise heightfield, simulated with MuJoCo MJX.
 
 Each robot is a free chassis with two wheel spheres on hinge joints driven by velocity
 actuators, and two small frictionless caster spheres in front of and behind the axle; wheels and
-casters touch the heightfield (terrain and walls). The obstacles are vertical cylinders that the
-chassis and the wheels bump into. Units are metres and seconds; a control step is 0.05 s.
+casters touch the heightfield (terrain and walls). The obstacles are vertical columns (capsules
+whose straight side spans the robots' height) that the chassis and the wheels bump into. Units are metres and seconds; a control step is 0.05 s.
 
 Observation of robot i, in the arena frame, 8 numbers: ``(cos, sin)`` of its heading, the offset
 to the nearest obstacle centre, the offset to its own goal, the offset to the nearest other robot
@@ -16,7 +16,7 @@ toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an ob
 The env state keeps ``qpos``, ``qvel`` and the solver warm start (not the whole ``mjx.Data``);
 ``transform_state`` moves positions, orientations, velocities, goals and obstacles, and swaps the
 wheels under reflections (a mirrored left wheel is the right one); each step places the
-obstacle cylinders at ``state.obstacles``. The heightfield is not moved: it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
+obstacle columns at ``state.obstacles``. The heightfield is not moved: it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
 terrain, physics settings, risky states) are in ``docs/design.md`` §11.
 
 Requires the ``mjx`` extra (``pip install -e ".[mjx]"``); mujoco is imported when the env is made.
@@ -257,10 +257,12 @@ class FormationChange(Environment):
     def mjcf(self) -> str:
         """The MJCF of the arena: one heightfield and ``n_agents`` wheeled robots."""
         robots = "".join(self._robot_xml(i) for i in range(self.n_agents))
-        # placeholder positions, set per episode from ``state.obstacles``; from 0.1 m below the flat
-        # ground to ``wall_height`` above it, so no terrain hides a column's foot
+        # vertical capsules (MJX's sphere-capsule contact is closed-form, its sphere-cylinder one an
+        # iterative SDF search) whose straight side spans +-wall_height about the flat ground, so
+        # no terrain hides a column's foot and no robot reaches its cap; placeholder positions,
+        # set per episode from ``state.obstacles``
         columns = "".join(
-            f'<geom name="column{j}" type="cylinder" size="{self.obstacle_radius} {self.wall_height}" '
+            f'<geom name="column{j}" type="capsule" size="{self.obstacle_radius} {self.wall_height}" '
             f'pos="{-0.5 + 0.25 * j} 0.5 0" contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
             for j in range(self.n_obstacles))
         motors = "".join(
@@ -335,7 +337,7 @@ class FormationChange(Environment):
 
     @functools.cached_property
     def column_geoms(self) -> np.ndarray:
-        """The obstacle cylinders' geom ids in ``mj_model``."""
+        """The obstacle columns' geom ids in ``mj_model``."""
         return np.asarray([self.mj_model.geom(f"column{j}").id for j in range(self.n_obstacles)], np.int32)
 
     def episode_model(self, model, terrain, obstacles):

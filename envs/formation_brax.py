@@ -6,8 +6,9 @@ scrub through in time. Two things are filled in here. The robots' body poses per
 MuJoCo's forward kinematics on the episode's ``qpos`` (the MJX rollout keeps joint positions, not
 body frames). brax's viewer draws no heightfields, so the episode's heightfield (terrain and
 walls) goes into the page as a triangle mesh of its vertex grid, the obstacle columns as
-cylinders at the episode's positions, and each robot's goal as a small sphere in its colour. The page loads three.js and brax's viewer script from
-public CDNs when it is opened (it needs a browser with network access).
+capsules at the episode's positions, and each robot's goal as a small sphere in its colour. The
+page loads three.js and brax's viewer script from public CDNs when it is opened (it needs a
+browser with network access).
 """
 
 from __future__ import annotations
@@ -77,12 +78,12 @@ def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
     scene = json.loads(brax_json.dumps(system, states))
     vert, face = terrain_mesh(env, ep.hfield)
     # the model's heightfield and its columns at their placeholder positions make way for the episode's
-    world = [g for g in scene["geoms"].get("world", []) if g["name"] not in ("HeightMap", "Cylinder")]
+    world = [g for g in scene["geoms"].get("world", []) if g["name"] not in ("HeightMap", "Capsule")]
     world.append({"name": "Mesh", "link_idx": -1, "pos": [0.0, 0.0, 0.0], "rot": [1.0, 0.0, 0.0, 0.0],
                   "rgba": [0.45, 0.43, 0.4, 1.0], "size": [1.0, 1.0, 1.0],
                   "vert": vert.round(5).tolist(), "face": face.tolist()})
     for o in np.asarray(ep.obstacles):
-        world.append({"name": "Cylinder", "link_idx": -1, "pos": [float(o[0]), float(o[1]), 0.0],
+        world.append({"name": "Capsule", "link_idx": -1, "pos": [float(o[0]), float(o[1]), 0.0],
                       "rot": [1.0, 0.0, 0.0, 0.0], "rgba": [0.15, 0.15, 0.15, 1.0],
                       "size": [env.obstacle_radius, env.wall_height, 0.0]})
     for i, goal in enumerate(np.asarray(ep.goals)):

@@ -179,14 +179,14 @@ def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
     assert not np.allclose(a, b)
     fa, fb = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1))
     np.testing.assert_array_equal(fa, fb)
-    # the heightfield adds a raised 2-vertex wall ring and nothing else (obstacles are cylinders)
+    # the heightfield adds a raised 2-vertex wall ring and nothing else (obstacles are capsule geoms)
     hf = np.asarray(env.hfield(jnp.asarray(a)))
     assert np.all(hf[:2] == env.wall_height) and np.all(hf[:, -2:] == env.wall_height)
     np.testing.assert_array_equal(hf[2:-2, 2:-2], a[2:-2, 2:-2])
 
 
 def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
-    """The obstacles are cylinders placed from ``state.obstacles`` each step, and robots driving
+    """The obstacles are columns (capsule geoms) placed from ``state.obstacles`` each step, and robots driving
     at full speed into one with one wheel's width overlapping it slide past on their wheels. As
     raised heightfield vertices, whose sides sloped over one 3 cm cell, the same start flipped
     robot 3 over (its up axis' z fell to -0.94) and lifted it 1 cm onto the column's side."""
