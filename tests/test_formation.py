@@ -492,7 +492,8 @@ def greedy_episode(env):
 @pytest.mark.slow
 def test_brax_page_plays_the_episode_on_its_terrain(env, greedy_episode, tmp_path):
     """``render --out x.html``'s page: one frame per step, each robot's body where the episode put
-    it, the heightfield as a mesh (walls and columns included), a goal sphere per robot."""
+    it, the heightfield as a mesh (walls included), the columns at the episode's obstacles, a goal
+    sphere per robot."""
     pytest.importorskip("brax")
     from envs.formation_brax import save_page
 
@@ -512,6 +513,9 @@ def test_brax_page_plays_the_episode_on_its_terrain(env, greedy_episode, tmp_pat
     np.testing.assert_allclose(heights, ep.hfield.ravel(), atol=1e-5)
     goals = [g for g in world if g["name"] == "Sphere"]
     np.testing.assert_allclose([g["pos"][:2] for g in goals], ep.goals, atol=1e-6)
+    columns = [g for g in world if g["name"] == "Capsule"]
+    np.testing.assert_allclose([g["pos"][:2] for g in columns], ep.obstacles, atol=1e-6)
+    assert all(g["size"][:2] == [env.obstacle_radius, env.wall_height] for g in columns)
 
 
 @pytest.mark.slow
