@@ -71,7 +71,7 @@ declare -A SWEEP=(
   # MADDPG's exploration noise at 3x its default, which a 2-seed pilot favoured (results/formation_pilot/)
   [formation-maddpg-96k-explore03]="env=formation env.noise=0 alg=maddpg pse=none alg.explore_std=0.3 total_steps=96000"
   # the rough map at twice formation-rough's budget, where PSE's formation rate was still rising at 96k
-  # (one sweep per mode: ~25 and ~45 min alone on 2 cores, from formation-rough's rates)
+  # (one sweep per mode: ~30 and ~55 min alone on 2 cores, from the capsule columns' rates)
   [formation-rough-192k-none]="env=formation env.noise=2 env.terrain_seed=0 pse=none total_steps=192000"
   [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
 )
