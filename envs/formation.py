@@ -4,7 +4,8 @@ on a Perlin-noise heightfield, simulated with MuJoCo MJX.
 Each robot is a free chassis with two wheel spheres on hinge joints driven by velocity
 actuators, and two small frictionless caster spheres in front of and behind the axle; wheels and
 casters touch the heightfield (terrain and walls). The obstacles are vertical columns (capsules
-whose straight side spans the robots' height) that the chassis and the wheels bump into. Units are metres and seconds; a control step is 0.05 s.
+whose straight side spans the robots' height) that the chassis and the wheels bump into. Units
+are metres and seconds; a control step is 0.05 s.
 
 Observation of robot i, in the arena frame, 8 numbers: ``(cos, sin)`` of its heading, the offset
 to the nearest obstacle centre, the offset to its own goal, the offset to the nearest other robot
@@ -16,8 +17,9 @@ toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an ob
 The env state keeps ``qpos``, ``qvel`` and the solver warm start (not the whole ``mjx.Data``);
 ``transform_state`` moves positions, orientations, velocities, goals and obstacles, and swaps the
 wheels under reflections (a mirrored left wheel is the right one); each step places the
-obstacle columns at ``state.obstacles``. The heightfield is not moved: it is what breaks the symmetry. The decisions the paper leaves open (arena, obstacles, goals,
-terrain, physics settings, risky states) are in ``docs/design.md`` §11.
+obstacle columns at ``state.obstacles``. The heightfield is not moved: it is what breaks the
+symmetry. The decisions the paper leaves open (arena, obstacles, goals, terrain, physics
+settings, risky states) are in ``docs/design.md`` §11.
 
 Requires the ``mjx`` extra (``pip install -e ".[mjx]"``); mujoco is imported when the env is made.
 """
