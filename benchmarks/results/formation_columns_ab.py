@@ -17,8 +17,9 @@ for r in range(3):
     t0 = time.perf_counter(); s = jax.block_until_ready(f(s, jax.random.PRNGKey(2 + r))); ts.append(time.perf_counter() - t0)
 m = env.mj_model
 s0 = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), s)
-env.load_episode(m, s0.terrain, s0.obstacles) if hasattr(env, "load_episode") else None
-if not hasattr(env, "load_episode"):
+if hasattr(env, "load_episode"):  # capsule columns (6236c04 on)
+    env.load_episode(m, s0.terrain, s0.obstacles)
+else:  # heightfield columns (29c7c85)
     m.hfield_data[:] = np.asarray(env.hfield(s0.terrain, s0.obstacles)).reshape(-1)
 d = mujoco.MjData(m); d.qpos[:] = s0.qpos; rng = np.random.default_rng(0)
 t0 = time.perf_counter()
