@@ -3,8 +3,10 @@ on a Perlin-noise heightfield, simulated with MuJoCo MJX.
 
 Each robot is a free chassis with two wheel spheres on hinge joints driven by velocity
 actuators, and two small frictionless caster spheres in front of and behind the axle; wheels and
-casters touch the heightfield (terrain and walls). The obstacles are vertical columns (capsules
-whose straight side spans the robots' height) that the chassis and the wheels bump into. Units
+casters touch the heightfield (the terrain). The obstacles are vertical columns (capsules whose
+straight side spans the robots' height) that the chassis and the wheels bump into; the arena's
+walls are four vertical planes that stop the chassis before a wheel reaches the wall ring drawn
+in the heightfield. Units
 are metres and seconds; a control step is 0.05 s.
 
 Observation of robot i, in the arena frame, 8 numbers: ``(cos, sin)`` of its heading, the offset
@@ -66,7 +68,11 @@ WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
 HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
 # Collision bits (MuJoCo: two geoms touch when contype of one & conaffinity of the other != 0): the
 # heightfield touches wheels and casters, an obstacle column wheels and chassis, chassis each other
+# and the wall planes
 GROUND_BIT, CHASSIS_BIT, COLUMN_BIT = 1, 2, 4
+# how far a wheel's outer side reaches past the chassis sphere: the wall planes stand this much (and
+# 5 mm of contact softness) inside the foot of the heightfield's wall ring
+WHEEL_OVERHANG = AXLE_HALF + WHEEL_RADIUS - BODY_RADIUS
 
 # where the parts of a robot's observation sit (``obs_layout``)
 OBS_HEADING, OBS_OBSTACLE, OBS_GOAL, OBS_ROBOT = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
@@ -188,10 +194,10 @@ class FormationChange(Environment):
     solver_iterations: int = 4
     ls_iterations: int = 8
     solver: str = "Newton"  # or "CG"
-    # MJX keeps the deepest this-many contacts per friction dimension (None: all 38 with friction, 32
-    # without: 4 per wheel or caster on the heightfield, 1 per robot pair); 16 ran 1.2-1.3x faster
-    # with the same physics checks to 6 digits (benchmarks/mjx_profile.py, docs/design.md §11)
-    max_contact_points: int | None = 16
+    # MJX keeps the deepest this-many contacts per friction dimension over the whole scene (None: all);
+    # a cap is one budget shared by all robots: at 16, a robot pressed against a wall took a spinning
+    # robot's wheel contacts 0.9 m away and flipped it (docs/design.md §11), so none is the default
+    max_contact_points: int | None = None
     candidates: int = 16
     # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped
     # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
@@ -212,7 +218,7 @@ class FormationChange(Environment):
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.grid < 8:
             raise ConfigError(f"grid must be >= 8 vertices per side, got {self.grid}")
-        if self.spawn_half + BODY_RADIUS >= self.half_width - 2 * self.cell:
+        if self.spawn_half + BODY_RADIUS >= self.wall:
             raise ConfigError("spawn_half leaves no room between the spawn square and the wall")
         if self.formation_radius >= self.spawn_half:
             raise ConfigError("formation_radius must be smaller than spawn_half")
@@ -243,6 +249,12 @@ class FormationChange(Environment):
     def cell(self) -> float:
         return 2 * self.half_width / (self.grid - 1)
 
+    @property
+    def wall(self) -> float:
+        """Distance from the centre to each wall plane (metres): a wheel's outer side stays clear of
+        the wall ring's slope, which starts two heightfield cells in from the edge."""
+        return self.half_width - 2 * self.cell - WHEEL_OVERHANG - 0.005
+
     def default_params(self) -> FormationParams:
         return make_params(self.noise, self.terrain_seed)
 
@@ -267,6 +279,13 @@ class FormationChange(Environment):
             f'<geom name="column{j}" type="capsule" size="{self.obstacle_radius} {self.wall_height}" '
             f'pos="{-0.5 + 0.25 * j} 0.5 0" contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
             for j in range(self.n_obstacles))
+        # the walls: planes facing the centre that only the chassis meets (the chassis reaches a
+        # plane first on every heading; frictionless, so robots slide along them), condim 1 by
+        # priority over the chassis' 3: one constraint row per contact
+        walls = "".join(
+            f'<geom name="wall{k}" type="plane" size="0 0 1" pos="{self.wall * x} {self.wall * y} 0" '
+            f'zaxis="{-x} {-y} 0" contype="{CHASSIS_BIT}" conaffinity="0" condim="1" priority="1"/>'
+            for k, (x, y) in enumerate(((1, 0), (0, 1), (-1, 0), (0, -1))))
         motors = "".join(
             f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
             f'forcerange="{-MOTOR_TORQUE} {MOTOR_TORQUE}"/>'
@@ -285,6 +304,7 @@ class FormationChange(Environment):
     <geom name="ground" type="hfield" hfield="terrain" contype="{GROUND_BIT}" conaffinity="0" condim="1"
           friction="{GROUND_FRICTION}"/>
     {columns}
+    {walls}
     {robots}
   </worldbody>
   <actuator>{motors}</actuator>

@@ -77,8 +77,9 @@ def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
     states = [types.SimpleNamespace(x=base.Transform(pos=p, rot=q)) for p, q in zip(pos, quat)]
     scene = json.loads(brax_json.dumps(system, states))
     vert, face = terrain_mesh(env, ep.hfield)
-    # the model's heightfield and its columns at their placeholder positions make way for the episode's
-    world = [g for g in scene["geoms"].get("world", []) if g["name"] not in ("HeightMap", "Capsule")]
+    # the model's heightfield and its columns at their placeholder positions make way for the episode's;
+    # the wall planes are infinite, and the mesh's wall ring draws the walls
+    world = [g for g in scene["geoms"].get("world", []) if g["name"] not in ("HeightMap", "Capsule", "Plane")]
     world.append({"name": "Mesh", "link_idx": -1, "pos": [0.0, 0.0, 0.0], "rot": [1.0, 0.0, 0.0, 0.0],
                   "rgba": [0.45, 0.43, 0.4, 1.0], "size": [1.0, 1.0, 1.0],
                   "vert": vert.round(5).tolist(), "face": face.tolist()})

@@ -23,6 +23,7 @@ pytest.importorskip("mujoco.mjx")
 
 from envs import core  # noqa: E402
 from envs.formation import (  # noqa: E402
+    BODY_RADIUS,
     MAX_WHEEL_SPEED,
     MJX_EXTRA_HINT,
     TIPPED_UP_Z,
@@ -206,6 +207,25 @@ def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
     assert nearest > env.obstacle_radius + 0.025, nearest  # no robot drove into a column
     assert lowest_up > 0.98, lowest_up
     assert highest < WHEEL_RADIUS + 0.003, highest  # nobody climbed
+
+
+def test_walls_stop_robots_without_tipping_them(env, jstep):
+    """Robots driving at full speed into the walls, head on and at a slant, stop at the wall planes
+    and stay level on their wheels. With the walls only a raised ring in the heightfield (its
+    slope over one 3 cm cell), each of these starts flipped at least one robot over."""
+    xy = [[0.8, 0.0], [0.0, 0.8], [-0.8, 0.0], [0.0, -0.8]]
+    for slant in (0.0, math.radians(45), math.radians(70)):
+        heading = [slant, math.pi / 2 + slant, math.pi + slant, -math.pi / 2 + slant]
+        s = hand_state(env, xy, heading, xy)
+        lowest_up, highest, reach = 1.0, 0.0, 0.0
+        for k in range(100):  # at the walls after ~15 steps, then pressing on them
+            _, s, *_ = jstep(jax.random.PRNGKey(k), s, jnp.ones((4, 2)), P_FLAT)
+            lowest_up = min(lowest_up, np.asarray(env.upright(s)).min())
+            highest = max(highest, np.asarray(env.heights(s)).max())
+            reach = max(reach, np.abs(np.asarray(env.positions(s))).max())
+        assert lowest_up > 0.99, (slant, lowest_up)
+        assert highest < WHEEL_RADIUS + 0.002, (slant, highest)  # nobody climbed the wall ring
+        assert env.wall - BODY_RADIUS - 0.005 < reach < env.wall - BODY_RADIUS + 0.003, (slant, reach)
 
 
 @pytest.mark.slow
@@ -506,7 +526,7 @@ def test_brax_page_plays_the_episode_on_its_terrain(env, greedy_episode, tmp_pat
     pos = np.array([f["pos"] for f in frames])[:, robot]  # [T, n, 3]
     np.testing.assert_allclose(pos[..., :2], ep.pos, atol=1e-5)
     world = scene["geoms"]["world"]
-    assert "HeightMap" not in [g["name"] for g in world]
+    assert not {"HeightMap", "Plane"} & {g["name"] for g in world}
     mesh = next(g for g in world if g["name"] == "Mesh")
     heights = np.array(mesh["vert"])[:, 2]
     assert len(mesh["vert"]) == env.grid**2 and heights.max() == pytest.approx(env.wall_height)
@@ -609,7 +629,7 @@ def test_long_random_rollouts_on_the_roughest_terrain_have_no_nan():
     settle = 5
     assert float(up[settle:].min()) > TIPPED_UP_Z and float(up.min()) > 0.7
     assert float(gap[settle:].max()) < 0.005
-    assert float(reach.max()) < env.half_width - env.cell  # the walls hold
+    assert float(reach.max()) < env.wall - BODY_RADIUS + 0.003  # the walls hold
 
 
 @pytest.mark.slow
