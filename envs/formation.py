@@ -196,7 +196,7 @@ class FormationChange(Environment):
     solver: str = "Newton"  # or "CG"
     # MJX keeps the deepest this-many contacts per friction dimension over the whole scene (None: all);
     # a cap is one budget shared by all robots: at 16, a robot pressed against a wall took a spinning
-    # robot's wheel contacts 0.9 m away and flipped it (docs/design.md §11), so none is the default
+    # robot's wheel contacts 0.74 m away and flipped it (docs/design.md §11), so none is the default
     max_contact_points: int | None = None
     candidates: int = 16
     # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped

@@ -212,7 +212,8 @@ def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
 def test_walls_stop_robots_without_tipping_them(env, jstep):
     """Robots driving at full speed into the walls, head on and at a slant, stop at the wall planes
     and stay level on their wheels. With the walls only a raised ring in the heightfield (its
-    slope over one 3 cm cell), each of these starts flipped at least one robot over."""
+    slope over one 3 cm cell), the head-on start tilted a robot 24 degrees within these 100 steps,
+    and over 240 steps each start flipped robots over (results/formation_tipping/)."""
     xy = [[0.8, 0.0], [0.0, 0.8], [-0.8, 0.0], [0.0, -0.8]]
     for slant in (0.0, math.radians(45), math.radians(70)):
         heading = [slant, math.pi / 2 + slant, math.pi + slant, -math.pi / 2 + slant]
