@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import benchmark_envs  # noqa: E402
 
 
-def _run_quick(tmp_path, names, extra=()):
+def _run_quick(tmp_path, names, extra=(), timeout=300):
     # output goes to files, not pipes: a child that fills a pipe no one reads yet would block
     procs = {}
     for name in names:
@@ -30,7 +30,7 @@ def _run_quick(tmp_path, names, extra=()):
     done = {}
     try:
         for name, (out, log, proc) in procs.items():
-            proc.wait(timeout=300)
+            proc.wait(timeout=timeout)
             assert proc.returncode == 0, f"{name} failed:\n{log.read_text()[-4000:]}"
             assert out.exists(), f"{name} wrote no JSON"
             done[name] = (log.with_suffix(".out").read_text(), json.loads(out.read_text()))
@@ -268,7 +268,8 @@ def test_formation_scripted_quick(tmp_path):
 @pytest.mark.slow  # eight MJX compiles of tiny batches
 def test_mjx_profile_quick(tmp_path):
     pytest.importorskip("mujoco.mjx")
-    stdout, data = _run_quick(tmp_path, ["mjx_profile"])["mjx_profile"]
+    # eight MJX programs to compile, slower still beside another slow test on two cores
+    stdout, data = _run_quick(tmp_path, ["mjx_profile"], timeout=900)["mjx_profile"]
     _check_machine(stdout, data)
     assert data["benchmark"] == "mjx_profile" and "mjx.step cut short" in stdout
     stages = data["stages"]
