@@ -286,9 +286,12 @@ def saved_overrides(saved: dict, leave_out=()) -> list[str]:
     return choices + values
 
 
-# options added after runs were saved, and the value a run saved before had (QMIX and MADDPG
-# normalised their inputs before ``alg.feature_norm`` existed for them)
-NEWER_OPTIONS = {("alg", "feature_norm"): True}
+# options added after runs were saved, and the value a run saved before had: QMIX and MADDPG
+# normalised their inputs before ``alg.feature_norm`` existed for them; PSE read every element's
+# image of every sample, left no element out and stored every image in the replay buffer before
+# ``pse.images``, ``pse.floor`` and ``pse.replay``
+NEWER_OPTIONS = {("alg", "feature_norm"): True, ("pse", "images"): "all", ("pse", "floor"): 0.0,
+                 ("pse", "replay"): "images"}
 
 
 def resume_config(saved: dict, overrides: list[str]) -> dict:
@@ -367,6 +370,8 @@ def build(conf: dict) -> Experiment:
         if alg.pse.mode != "none" and group.size == 1:
             raise ConfigError(f"pse={alg.pse.mode} needs a group with more than one element, and this one is the "
                              "identity alone (nothing to augment with): use pse=none, or another env.group / pse.group")
+        if alg.pse.augments:
+            alg.pse.num_images(group.size)  # pse.images within the group's non-identity elements
         if hasattr(module, "check_env"):  # what the algorithm's learner would refuse for this env
             module.check_env(alg, env)
     except ConfigError as e:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +85,42 @@ def augment_actions(group: Group, actions: jax.Array) -> jax.Array:
     return transform(group.action, actions)
 
 
+SMALL_DIM = 8  # transform_each: vectors this short are moved by a matrix product
+
+
+def transform_each(mats: jax.Array, element: jax.Array, x: jax.Array) -> jax.Array:
+    """``[I, *b, *m, d]``: ``mats[element[i, *b]] @ x[*b, *m, :]``, one element per image and
+    sample. ``element [I, *b]`` names an element for each of ``I`` images of every sample of the
+    batch ``*b`` (the leading axes of ``x [*b, *m, d]``); axes ``*m`` (agents) share it.
+
+    Signed permutations: every element's image by ``transform`` (one gather with a fixed index),
+    then each sample's image picked whole (a gather of ``[*m, d]`` slices): on the CPU this is
+    about half the time of gathering every entry by its own index. Other matrices, and vectors
+    of at most ``SMALL_DIM`` entries (logits, actions: their gradient is then a product, not a
+    scatter): one matrix-vector product per sample."""
+    nb = element.ndim - 1  # batch axes
+    if x.shape[-1] <= SMALL_DIM or signed_permutation(mats) is None:
+        m = jnp.asarray(mats)[element]  # [I, *b, d, d]
+        m = m.reshape(m.shape[:-2] + (1,) * (x.ndim - element.ndim) + m.shape[-2:])
+        return jnp.einsum("...ij,...j->...i", m, x[None])
+    b = x.shape[:nb]
+    size = math.prod(b)
+    every = transform(mats, x).reshape((mats.shape[0], size) + x.shape[nb:])  # [G, prod(b), *m, d]
+    picked = every[element.reshape(element.shape[0], size), jnp.arange(size)[None]]
+    return picked.reshape(element.shape + x.shape[nb:])
+
+
+def actions_each(group: Group, element: jax.Array, actions: jax.Array) -> jax.Array:
+    """``[I, *b, ...]`` images of actions, one element per image and sample (``transform_each``):
+    integer actions ``[*b, N]`` by the permutations ``K_g``, vectors ``[*b, N, d]`` by the matrices."""
+    if not jnp.issubdtype(actions.dtype, jnp.integer):
+        return transform_each(group.action, element, actions)
+    perm = group.action_perm[element]  # [I, *b, A]
+    perm = perm.reshape(perm.shape[:-1] + (1,) * (actions.ndim - element.ndim + 1) + perm.shape[-1:])
+    shape = element.shape + actions.shape[element.ndim - 1 :]
+    return jnp.take_along_axis(jnp.broadcast_to(perm, shape + perm.shape[-1:]), actions[None, ..., None], axis=-1)[..., 0]
+
+
 def broadcast_group(group_size: int, x: jax.Array) -> jax.Array:
     """Repeat an invariant quantity (advantages, returns, masks) along a leading group axis."""
     return jnp.broadcast_to(x, (group_size,) + x.shape)
@@ -120,6 +157,120 @@ def augment(group: Group | None, batch, roles: dict):
         return broadcast_group(G, x)
 
     return type(batch)(**{name: move(name, x) for name, x in batch._asdict().items()})
+
+
+def augment_each(group: Group, batch, roles: dict, element: jax.Array):
+    """``augment`` with one element per image and sample: ``element [I, *b]`` (``*b`` the leading
+    batch axes every moved field shares) gives each field a leading image axis ``[I, *b, ...]``,
+    image ``i`` of sample ``b`` moved by ``element[i, b]`` (``transform_each``)."""
+    images = element.shape[0]
+
+    def move(name, x):
+        role = roles.get(name)
+        if role == KEEP:
+            return x
+        if role == OBS:
+            return transform_each(group.obs, element, x)
+        if role == STATE:
+            return transform_each(group.state, element, x)
+        if role == ACTION:
+            return actions_each(group, element, x)
+        if role == ELEMENT:  # the element that made the image: g applied to a row made by h is g h
+            g = element.reshape(element.shape + (1,) * (x.ndim - element.ndim + 1))
+            return group.table[g, x[None]].astype(x.dtype)
+        return broadcast_group(images, x)
+
+    return type(batch)(**{name: move(name, x) for name, x in batch._asdict().items()})
+
+
+# ----------------------------------------------------------------------------------------------
+# Which images a loss sees, and how much each counts (docs/design.md, "Sampled images")
+# ----------------------------------------------------------------------------------------------
+
+
+class ElementWeights(NamedTuple):
+    """Per-element coefficients ``[G]`` of the all-element loss of one real sample (element 0
+    the identity): ``data`` of each element's image in the surrogate and the value loss (the
+    shares, normalised to sum 1), ``entropy`` in the entropy bonus (uniform over the elements
+    that are used), ``consistency`` in the consistency terms (the element's consistency weight
+    over ``G``, as ``element_mean``)."""
+
+    data: jax.Array
+    entropy: jax.Array
+    consistency: jax.Array
+
+
+class Images(NamedTuple):
+    """The images of a batch that a loss reads: ``element [I, *b]`` (image 0 the real sample,
+    element 0) and, per image and sample, the weight of its term in each part of the loss
+    (``ElementWeights``'s fields, ``[I, *b]``). Summed over images, each weight is an unbiased
+    estimate of the all-element coefficient sum; with every element once, it is that sum."""
+
+    element: jax.Array
+    data: jax.Array
+    entropy: jax.Array
+    consistency: jax.Array
+
+
+def element_coefficients(share: jax.Array, weight: jax.Array) -> ElementWeights:
+    """``ElementWeights`` from the shares ``[G]`` (identity 1; 0 for an element left out) and
+    the consistency weights ``[G]`` of ``PSEConfig.element_weights``."""
+    share = jnp.asarray(share, jnp.float32)
+    used = (share > 0).astype(jnp.float32).at[0].set(1.0)
+    return ElementWeights(
+        data=share / share.sum(),
+        entropy=used / used.sum(),
+        consistency=jnp.asarray(weight, jnp.float32) * used / share.shape[0],
+    )
+
+
+def all_images(coef: ElementWeights, batch_shape: tuple) -> Images:
+    """Every element once per sample (``pse.images=all``): ``[G, *batch_shape]``."""
+    G = coef.data.shape[0]
+    spread = lambda c: jnp.broadcast_to(c.reshape((G,) + (1,) * len(batch_shape)), (G,) + tuple(batch_shape))  # noqa: E731
+    return Images(jnp.broadcast_to(jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * len(batch_shape)),
+                                   (G,) + tuple(batch_shape)), *(spread(c) for c in coef))
+
+
+def draw_probabilities(share: jax.Array) -> jax.Array:
+    """``q [G]``: the probability of drawing each non-identity element (``q[0] = 0``), in
+    proportion to its share; uniform when every share is 0 (then every image weighs 0)."""
+    rest = jnp.asarray(share, jnp.float32).at[0].set(0.0)
+    total = rest.sum()
+    uniform = jnp.ones_like(rest).at[0].set(0.0) / jnp.maximum(rest.shape[0] - 1, 1)
+    return jnp.where(total > 0, rest / jnp.maximum(total, 1e-30), uniform)
+
+
+def drawn_images(coef: ElementWeights, element: jax.Array, q: jax.Array) -> Images:
+    """The real sample plus ``K`` drawn images: ``element [K, *b]`` drawn with probabilities
+    ``q [K, *b]`` (each the probability its element had when it was drawn). An image of element
+    ``g`` weighs ``c_g / (K q)`` in each part of the loss, the importance weight that makes
+    ``sum_images`` an unbiased estimate of the all-element loss (``c_0`` for the real sample)."""
+    K = element.shape[0]
+    b = element.shape[1:]
+    real = jnp.zeros((1,) + b, jnp.int32)
+    scale = 1.0 / (K * jnp.maximum(q, 1e-30))
+
+    def weights(c):
+        return jnp.concatenate([jnp.broadcast_to(c[0], (1,) + b), c[element] * scale])
+
+    return Images(jnp.concatenate([real, element.astype(jnp.int32)]), *(weights(c) for c in coef))
+
+
+def sample_images(key: jax.Array, coef: ElementWeights, share: jax.Array, k: int, batch_shape: tuple) -> Images:
+    """``pse.images=k``: the real sample and ``k`` non-identity elements per sample, drawn with
+    replacement in proportion to ``share`` (``draw_probabilities``), ``[1 + k, *batch_shape]``."""
+    q = draw_probabilities(share)
+    logits = jnp.where(q > 0, jnp.log(jnp.maximum(q, 1e-30)), -jnp.inf)
+    element = jax.random.categorical(key, logits, shape=(k,) + tuple(batch_shape)).astype(jnp.int32)
+    return drawn_images(coef, element, q[element])
+
+
+def image_sum(weights: jax.Array, x: jax.Array) -> jax.Array:
+    """``mean_b sum_i weights[i, b] x[i, b, ...]`` for ``weights [I, *b]`` and ``x [I, *b, ...]``
+    (trailing axes of ``x``, such as agents, are averaged with the batch)."""
+    w = weights.reshape(weights.shape + (1,) * (x.ndim - weights.ndim))
+    return jnp.sum(w * x, axis=0).mean()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -204,6 +355,7 @@ def consistency_weight(schedule: str, start: float, end: float, progress: jax.Ar
 
 MODES = ("none", "da", "pse")
 RATIOS = ("behaviour", "transformed")
+REPLAYS = ("real", "images")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,6 +376,15 @@ class PSEConfig:
     consistency weight (0.1 there), annealed to ``weight_end`` by ``schedule``. The default was
     chosen by measurement (docs/design.md §5). ``none`` and ``da`` have no consistency term and
     ignore ``weight``. ``value_weight``: relative weight of the value-invariance term.
+
+    ``images``: how many images of each real sample the loss reads (``da`` and ``pse``): ``K``
+    elements drawn per sample in proportion to their share, importance-weighted so that the
+    loss is an unbiased estimate of the all-element one (``sample_images``; docs/design.md,
+    "Sampled images"), at the cost of ``K`` extra network passes whatever ``|G|``; ``all``
+    every element once, the supplement's way. ``floor``: under the adaptive weight an element
+    whose trust is below it gets share and weight 0, so it is never drawn and costs nothing.
+    ``replay`` (QMIX, MADDPG): ``real`` keeps only real transitions in the buffer and makes
+    images when a batch is drawn; ``images`` stores every element's copy (supplement §6).
     """
 
     mode: str = "pse"
@@ -235,6 +396,9 @@ class PSEConfig:
     value_weight: float = 1.0
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
+    images: int | str = 1  # da|pse: images per real sample, drawn by share ("all": every element once)
+    floor: float = 0.05  # adaptive: an element trusted below this is left out (never drawn, weight 0)
+    replay: str = "real"  # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
     fade: float = 0.0  # adaptive: share of training over which an early full trust fades to the measured one
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
     measure_samples: int = 32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
@@ -255,6 +419,16 @@ class PSEConfig:
             raise ConfigError("consistency weights must be >= 0")
         if self.adaptive_scale <= 0 or self.remeasure_every < 1 or self.measure_samples < 2:
             raise ConfigError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
+        if isinstance(self.images, bool) or not (self.images == "all" or (isinstance(self.images, int) and self.images >= 1)):
+            raise ConfigError(f"pse.images must be 'all' or a whole number >= 1 (images drawn per real sample), "
+                              f"got {self.images!r}")
+        if not 0 <= self.floor < 1:
+            raise ConfigError(f"pse.floor must be in [0, 1) (a trust below which an element is left out), got {self.floor}")
+        if self.replay not in REPLAYS:
+            raise ConfigError(f"unknown pse.replay {self.replay!r}: choose one of {', '.join(REPLAYS)}")
+        if self.sampled and self.ratio == "transformed":
+            raise ConfigError("pse.ratio=transformed needs pse.images=all (its denominator is the behaviour policy on "
+                              "every element's stream)")
         if not 0 <= self.fade <= 1:
             raise ConfigError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
 
@@ -265,6 +439,21 @@ class PSEConfig:
     @property
     def adaptive(self) -> bool:
         return self.mode == "pse" and self.weight == "adaptive"
+
+    @property
+    def sampled(self) -> bool:
+        """Each real sample is augmented by ``images`` drawn elements, not by every element."""
+        return self.augments and self.images != "all"
+
+    def num_images(self, group_size: int) -> int:
+        """Images per real sample besides the real one: ``images``, or ``G - 1`` for ``all``;
+        a ``ConfigError`` when the group has fewer non-identity elements than asked for."""
+        if self.images == "all":
+            return group_size - 1
+        if self.images > group_size - 1:
+            raise ConfigError(f"pse.images={self.images} exceeds the group's {group_size - 1} non-identity elements "
+                              f"(|G| = {group_size}): use at most {group_size - 1}, or pse.images=all")
+        return self.images
 
     @property
     def transformed_ratio(self) -> bool:
@@ -287,6 +476,7 @@ class PSEConfig:
             w = consistency_weight(self.schedule, self.weight, self.weight_end, progress)
             return jnp.full(trust.shape, w, jnp.float32), jnp.ones_like(trust)
         t = element_trust(trust, progress, self.fade)
+        t = jnp.where(t >= self.floor, t, 0.0).at[0].set(1.0)
         return self.adaptive_max * t, t
 
 

@@ -18,9 +18,11 @@ from pse_jax.train import main
 TINY = ["alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=2", "seeds=2", "progress=false", "log_every=1"]
 
 
-def _rows(path):
+def _rows(path, timing=False):
+    """metrics.csv's rows; without ``wall_time_s`` (the clock, which no rerun repeats) unless ``timing``."""
     with open(path / "metrics.csv") as f:
-        return list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))
+    return rows if timing else [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +63,14 @@ def test_cli_end_to_end(two_runs):
         assert len(summary["final"][key]["per_seed"]) == 2
         assert key in summary["random_policy"]
     assert summary["compile_time_s"] > 0 and summary["env_steps_per_s"] > 0
-    rows = _rows(full)
+    rows = _rows(full, timing=True)
     assert len(rows) == 2 * 3
-    assert {"seed", "update", "env_steps", "episode_return", "capture", "pg_loss", "value_loss",
+    assert {"seed", "update", "env_steps", "wall_time_s", "episode_return", "capture", "pg_loss", "value_loss",
             "consistency", "consistency_weight"} <= set(rows[0])
+    # the group's training clock: shared by the seeds of an update, growing with the updates
+    clock = {int(r["update"]): float(r["wall_time_s"]) for r in rows}
+    assert all(float(r["wall_time_s"]) == clock[int(r["update"])] for r in rows)
+    assert 0 < clock[1] < clock[2] < clock[3] <= summary["train_time_s"] + 1e-3
 
 
 @pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
@@ -274,6 +280,12 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["pse.schedule=zigzag"], "unknown consistency schedule"),
         (["pse.ratio=both"], "unknown pse.ratio 'both'"),
         (["pse.weight=adaptive", "pse.fade=2"], "pse.fade must be in [0, 1]"),
+        (["pse.images=0"], "pse.images must be 'all' or a whole number >= 1"),
+        (["pse.images=two"], "pse.images must be 'all' or a whole number >= 1"),
+        (["pse.images=4"], "pse.images=4 exceeds the group's 3 non-identity elements (|G| = 4)"),
+        (["pse.images=1", "pse.ratio=transformed"], "pse.ratio=transformed needs pse.images=all"),
+        (["pse.floor=1"], "pse.floor must be in [0, 1)"),
+        (["alg=qmix", "pse.replay=disk"], "unknown pse.replay 'disk'"),
         (["pse=da", "pse.weight=adaptive"], "pse.weight=adaptive needs pse=pse"),
         (["alg.num_envs=2", "alg.rollout_len=10"], "measures on pse.measure_samples=32 steps"),
         (["env.obs=pixels"], "unknown wildlife observation 'pixels'"),

@@ -36,9 +36,9 @@ def test_update_runs_and_is_finite(env, mode, recurrent):
     cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode, weight=0.1), **SMALL)
     learner = make_learner(cfg, env)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
-    G = env.group().size
-    # eq. 5 needs no transformed behaviour streams, except for a GRU's transformed histories
-    streams = G if mode != "none" and recurrent else 1
+    # eq. 5 needs no transformed behaviour streams, except for a GRU's transformed histories: the
+    # real one and one drawn image's (pse.images=1)
+    streams = 2 if mode != "none" and recurrent else 1
     chex.assert_shape(state.hidden, (streams, 4, env.n_agents, 64 if recurrent else 1))
     state, metrics = jax.jit(learner.update)(state)
     assert int(state.update) == 1

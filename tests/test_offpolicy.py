@@ -195,8 +195,8 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
 
 
 def test_qmix_consistency_copies_ride_in_the_online_pass():
-    """``pse=pse``: the transformed copies run in the online network's pass over the sample (one
-    scan of ``(1 + G - 1) B`` sequences). The loss and its gradients equal the TD loss without the
+    """``pse=pse`` (every image, stored in the buffer as the supplement does): the transformed
+    copies run in the online network's pass over the sample (one scan of ``(1 + G - 1) B`` sequences). The loss and its gradients equal the TD loss without the
     term (``pse=da``) plus the consistency of eq. 10 from a separate pass over the copies, and
     the copies leave the bootstraps of the real sequences alone (5-step episodes: time limits
     inside every 12-step window)."""
@@ -207,7 +207,8 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
     tr = replay.transitions(_steps(env, 40, E, jax.random.PRNGKey(3)))
     batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[14:14 + L], 0, 1), tr)  # [E, L, ...]
     small = dict(SMALL_QMIX, seq_len=L, burn_in=2)
-    cfg, cfg_da = (QMIXConfig(total_steps=60, pse=PSEConfig(mode=m, weight=0.5), **small) for m in ("pse", "da"))
+    cfg, cfg_da = (QMIXConfig(total_steps=60, pse=PSEConfig(mode=m, weight=0.5, images="all", replay="images"), **small)
+                   for m in ("pse", "da"))
     alg, alg_da = qmix_algorithm(cfg, env), qmix_algorithm(cfg_da, env)
     params = alg.init_params(jax.random.PRNGKey(0))
     target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
@@ -237,6 +238,69 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
     np.testing.assert_allclose(float(loss), float(loss_ref), rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(grads_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def _replay_window(env, L, E=4, start=14):
+    """A sample of ``E`` real sequences of ``L`` steps from a random rollout, ``[E, L, ...]``."""
+    tr = replay.transitions(_steps(env, 40, E, jax.random.PRNGKey(3)))
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[start:start + L], 0, 1), tr)
+
+
+@pytest.mark.parametrize("mode", ["da", "pse"])
+def test_qmix_real_replay_makes_the_images_a_stored_buffer_would_hold(mode):
+    """``pse.replay=real`` with every image: the TD loss of real sequences equals the
+    ``pse.replay=images`` TD loss of a sample holding every element's stored copy of them — the
+    two replays differ in what the buffer keeps, not in what a sample's TD loss is. (The
+    consistency terms differ: a stored copy is compared with its own images, every pair of
+    elements of the orbit, where a real sequence is compared with each of its images.)"""
+    env = core.make("wildlife", max_steps=5)
+    group, L = env.group(), 12
+    batch = _replay_window(env, L)
+    small = dict(SMALL_QMIX, seq_len=L, burn_in=2)
+    real, stored = (qmix_algorithm(QMIXConfig(total_steps=60, pse=PSEConfig(mode=mode, weight=0.5, images="all",
+                                                                                replay=r), **small), env)
+                    for r in ("real", "images"))
+    params = real.init_params(jax.random.PRNGKey(0))
+    target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
+    share, weight = jnp.ones(group.size), jnp.full(group.size, 0.5 if mode == "pse" else 0.0)
+    _, got = jax.jit(real.loss)(params, target, batch, jax.random.PRNGKey(1), weight, share)
+    copies = replay.augment(group, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch))  # [G, L, E, ...]
+    rows = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), copies)
+    _, want = jax.jit(stored.loss)(params, target, rows, jax.random.PRNGKey(1), weight, share)
+    np.testing.assert_allclose(float(got["td_loss"]), float(want["td_loss"]), rtol=1e-5)
+    assert (float(got["consistency"]) > 0) == (mode == "pse")
+
+
+@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+def test_real_replay_with_one_drawn_image_averages_to_every_image(alg):
+    """``pse.replay=real``, ``pse.images=1``: the loss of a fixed replay sample, averaged over the
+    draws, is its all-image loss within Monte Carlo error (TD, actor and consistency terms)."""
+    env = core.make("cooperative_navigation", actions="continuous") if alg == "maddpg" else core.make("wildlife", max_steps=5)
+    group = env.group()
+    if alg == "qmix":
+        batch, small, make = _replay_window(env, 12), dict(SMALL_QMIX, seq_len=12, burn_in=2), qmix_algorithm
+        cls = QMIXConfig
+    else:
+        from envs.core import AutoReset
+        from envs.rollout import reset_envs, rollout
+
+        wrapped, p = AutoReset(env), env.default_params()
+        policy = lambda c, k, obs, starts: (c, jax.random.uniform(k, obs.shape[:2] + (2,), minval=-1, maxval=1), {})  # noqa: E731
+        steps = rollout(wrapped, p, policy, reset_envs(wrapped, jax.random.PRNGKey(3), p, 16), jnp.zeros(()),
+                        jax.random.PRNGKey(4), 3)[3]
+        batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1)[:, :1], replay.transitions(steps))  # [16, 1, ...]
+        small, make, cls = SMALL_MADDPG, maddpg_algorithm, MADDPGConfig
+    algs = {k: make(cls(total_steps=60, pse=PSEConfig(mode="pse", weight=0.5, images=k), **small), env) for k in (1, "all")}
+    params = algs[1].init_params(jax.random.PRNGKey(0))
+    target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
+    share = jnp.linspace(1.0, 0.2, group.size)
+    weight = 0.1 * share
+    loss = lambda a, key: a.loss(params, target, batch, key, weight, share)[0]  # noqa: E731
+    exact = float(jax.jit(functools.partial(loss, algs["all"]))(jax.random.PRNGKey(5)))
+    draws = np.asarray(jax.jit(jax.vmap(functools.partial(loss, algs[1])))(
+        jax.random.split(jax.random.PRNGKey(6), 2000)), np.float64)
+    se = draws.std(ddof=1) / np.sqrt(draws.size)
+    assert se > 0 and abs(draws.mean() - exact) < 4.5 * se, (draws.mean(), exact, se)
 
 
 def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
@@ -291,8 +355,8 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     cfg = cfg_cls(total_steps=200 if waits else 60, pse=PSEConfig(mode=mode, weight=0.1), **small)
     learner = make(cfg, wildlife)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
-    G = wildlife.group().size if mode != "none" else 1
-    chex.assert_shape(state.buffer.experience.obs, (2 * G, 400 // (2 * G), wildlife.n_agents, wildlife.obs_dim))
+    # pse.replay=real: real transitions only, the whole capacity for them
+    chex.assert_shape(state.buffer.experience.obs, (2, 400 // 2, wildlife.n_agents, wildlife.obs_dim))
     update = jax.jit(learner.update)
     counts = []
     for _ in range(4 if waits else 2):
@@ -379,8 +443,9 @@ def test_replay_copies_carry_their_element(wildlife):
 
 @pytest.mark.parametrize("alg", ["qmix", "maddpg"])
 def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
-    """share = (1, 0, ...): a batch of a real row and a copy's row gives the real row's TD loss."""
-    pcfg = PSEConfig(mode="da")
+    """share = (1, 0, ...): a batch of a real row and a stored copy's row (``pse.replay=images``)
+    gives the real row's TD loss."""
+    pcfg = PSEConfig(mode="da", replay="images", images="all")
     if alg == "qmix":
         cfg = QMIXConfig(seq_len=12, burn_in=2, hidden=(16,), gru_features=16, pse=pcfg)
         algo = qmix_algorithm(cfg, wildlife)

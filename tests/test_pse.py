@@ -312,6 +312,7 @@ def test_the_default_pse_is_the_measured_adaptive_rule_and_da_ignores_the_weight
         weight, share = cfg.element_weights(0.5, trust)
         np.testing.assert_array_equal(weight, 0.0)
         np.testing.assert_array_equal(share, 1.0)
-    weight, share = default.element_weights(1.0, trust)  # after the fade: the measured trust
-    np.testing.assert_allclose(share, trust)
-    np.testing.assert_allclose(weight, default.adaptive_max * trust)
+    weight, share = default.element_weights(1.0, trust)  # the measured trust, 0 below the floor
+    assert default.floor == 0.05 and default.images == 1 and default.replay == "real"
+    np.testing.assert_allclose(share, [1.0, 0.5, 0.0])
+    np.testing.assert_allclose(weight, default.adaptive_max * np.array([1.0, 0.5, 0.0]))

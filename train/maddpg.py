@@ -10,12 +10,13 @@ following the online ones by Polyak averaging (``tau``). Agent ``i``'s actor los
 ``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents' actions from the buffer, plus a
 small penalty on the actor's raw outputs (``actor_reg``, as in the original code).
 
-PSE (``pse=pse``): each rollout's transformed copies go into the buffer, and the consistency
-terms are added with the scheduled weight: supplement eq. 10 on the critic,
+PSE (``pse=pse``): the critic and the actor train on images of the replayed transitions too (made
+when a batch is drawn, ``pse.replay=real``; or stored in the buffer, ``pse.replay=images``), and
+the consistency terms are added over the drawn images (``pse.images``): supplement eq. 10 on the critic,
 ``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, the actor term of docs/design.md §2
 — the KL between ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for discrete actions,
-``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both are averaged over the group and flow into
-both sides. ``pse=da``: the copies only. The actor term is off by default: the actor's gradient
+``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both flow into both sides. ``pse=da``: the
+images only. The actor term is off by default: the actor's gradient
 through a straight-through sample of the critic is weak, so under Adam's normalised steps even a
 small consistency gradient dominates it and the actor stops learning (docs/design.md §12).
 """
@@ -36,7 +37,8 @@ from pse_jax.errors import ConfigError
 from pse_jax.nets import ActionCritic, Actor
 from pse_jax.symmetry import Group
 from train.common import gumbel_softmax
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, loss_images, make_offpolicy_learner, td_weights
+from train.replay import TRANSITION_ROLES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,15 +100,24 @@ def q_values(model: MADDPGModel, params, gstate, joint):
 
 def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, cfg: MADDPGConfig):
     """Critic TD loss plus actor loss on a replay sample ``batch`` (``Transition`` s ``[B, 1,
-    ...]``), each sample weighted by its element's ``share [G]``; for ``pse=pse`` the critic's
-    ``Q`` consistency and (``actor_consistency``) the actor's, weighted by ``weight [G]``.
-    Returns ``(loss, stats)``."""
-    group, n, A, discrete = model.group, model.n_agents, model.n_actions, model.discrete
+    ...]``) and, for ``pse=pse``, the critic's ``Q`` consistency and (``actor_consistency``) the
+    actor's, weighted by ``weight [G]``. The images (``offpolicy.loss_images``) are TD and actor
+    rows too with ``pse.replay=real`` (each by its data weight); with ``pse.replay=images`` the
+    sampled rows are, each weighted by its element's ``share [G]``. Returns ``(loss, stats)``."""
+    group, n, A, discrete, pcfg = model.group, model.n_agents, model.n_actions, model.discrete, cfg.pse
     pi = functools.partial(actor_out, model)
     q_of = functools.partial(q_values, model)
-    b = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
-    w = sample_weights(share, b.element)[:, None]  # [B, 1]
-    a = jax.nn.one_hot(b.action, A) if discrete else b.action  # [B, N, A]
+    b0 = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
+    B = b0.obs.shape[0]
+    images = loss_images(pcfg, group, weight, share, key, B)
+    I = 1 if images is None else images.element.shape[0]
+    R = I if images is not None and pcfg.replay == "real" else 1  # image slots with TD and actor terms
+    moved = jax.tree_util.tree_map(lambda x: x[None], b0) if images is None else \
+        P.augment_each(group, b0, TRANSITION_ROLES, images.element)  # [I, B, ...]
+    b = jax.tree_util.tree_map(lambda x: x[:R].reshape((R * B,) + x.shape[2:]), moved)  # the TD rows
+    w = td_weights(pcfg, images, share, b0.element)[:, None]  # [R B, 1]
+    one_hot = lambda x: jax.nn.one_hot(x, A) if discrete else x  # noqa: E731
+    a = one_hot(b.action)  # [R B, N, A]
     k_next, k_pi = jax.random.split(key)
     next_a = act_vector(model, cfg, k_next, pi(target["actor"], b.next_obs))
     end = episode_end(cfg, b).astype(jnp.float32)[:, None]
@@ -116,19 +127,24 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
     # actor: agent i's action from the current policy, the others' from the buffer
     out = pi(params["actor"], b.obs)
     own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
-    joint = jnp.where(own, act_vector(model, cfg, k_pi, out)[:, None], a[:, None])  # [B, i, N, A]
+    joint = jnp.where(own, act_vector(model, cfg, k_pi, out)[:, None], a[:, None])  # [R B, i, N, A]
     q_pi = jax.vmap(lambda j: q_of(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
-    q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [B, N]
+    q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [R B, N]
     actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
-    if cfg.pse.mode == "pse":
-        q_g = q_of(params["critic"], P.augment_state(group, b.gstate), P.transform(group.action, a))
-        out_g = pi(params["actor"], P.augment_obs(group, b.obs))
-        if discrete:
-            pi_gap = lambda wt: P.policy_consistency(group, out, out_g, wt)  # noqa: E731
+    if pcfg.mode == "pse" and images is not None:
+        if R == I:  # every image is a TD row already
+            q_all, out_all = q.reshape((I, B) + q.shape[1:]), out.reshape((I, B) + out.shape[1:])
         else:
-            pi_gap = lambda wt: P.action_consistency(group, jnp.tanh(out), jnp.tanh(out_g), wt)  # noqa: E731
-        cons_q, cons_pi = P.q_consistency(q, q_g), pi_gap(None)
-        weighted = P.q_consistency(q, q_g, weight) + cfg.actor_consistency * pi_gap(weight)
+            q_all = q_of(params["critic"], moved.gstate, one_hot(moved.action))  # [I, B, N]
+            out_all = pi(params["actor"], moved.obs)  # [I, B, N, A]
+        gap_q = jnp.square(q_all - q_all[:1])
+        move = lambda x: P.transform_each(group.action, images.element, x)  # noqa: E731  K_g per image
+        if discrete:
+            gap_pi = P.categorical_kl(move(out_all[0]), out_all)
+        else:
+            gap_pi = jnp.square(jnp.tanh(out_all) - move(jnp.tanh(out_all[0]))).sum(-1)
+        cons_q, cons_pi = P.image_sum(images.entropy, gap_q), P.image_sum(images.entropy, gap_pi)
+        weighted = P.image_sum(images.consistency, gap_q + cfg.actor_consistency * gap_pi)
     else:
         cons_q = cons_pi = weighted = jnp.zeros(())
     consistency = cons_q + cfg.actor_consistency * cons_pi

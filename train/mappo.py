@@ -83,14 +83,19 @@ class PPOBatch(NamedTuple):
     ret: jax.Array  # [L, B, N] value targets (not normalised)
     start: jax.Array  # [L, B] an episode starts at this step
     hidden: jax.Array  # [S, B, N, h] recurrent state at each sequence start
+    # a GRU under ``pse.images=K``: the element of each tracked image stream at each step and the
+    # probability it was drawn with ([K, L, B]; K = 0 otherwise, see ``make_learner``)
+    element: jax.Array
+    element_q: jax.Array
 
     # the axis of the B sequences in each field (minibatches are drawn along it)
-    SEQ_AXIS = {"logp": 2, "hidden": 1}
+    SEQ_AXIS = {"logp": 2, "hidden": 1, "element": 2, "element_q": 2}
 
 
-# how PSE moves a minibatch (``pse.augment``): the behaviour log-probs and recurrent states keep
-# their own stream axis; advantages, targets and starts are invariant
-PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP}
+# how PSE moves a minibatch (``pse.augment``): the behaviour log-probs, recurrent states and the
+# streams' elements keep their own stream axis; advantages, targets and starts are invariant
+PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP,
+             "element": P.KEEP, "element_q": P.KEEP}
 
 
 NETWORKS = ("mlp", "mpn", "eqmpn")
@@ -150,7 +155,8 @@ class MAPPOConfig(RolloutBudget):
 
 class PPOModel(NamedTuple):
     """The static parts ``ppo_loss`` applies: the networks, the action distribution, the env's
-    group and whether it augments each minibatch (``pse=da|pse`` with more than one element)."""
+    group, whether it augments each minibatch (``pse=da|pse`` with more than one element) and
+    whether the images are drawn per sample (``pse.images=K``) rather than every element's."""
 
     actor: Actor
     critic: Critic
@@ -158,46 +164,50 @@ class PPOModel(NamedTuple):
     group: Group
     augments: bool
     n_agents: int
+    sampled: bool = False
 
 
-def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, weight, share, model: PPOModel, cfg: MAPPOConfig):
-    """The MAPPO loss of one minibatch of real samples, augmented here to ``[G, L, B, ...]``
-    (``pse.augment``): the clipped surrogate with eq. 5's ratio (``ppo_ratio``), the entropy
-    bonus, the Huber value loss on normalised targets and, for ``pse=pse``, the policy and value
-    consistency terms. ``weight [G]``: each element's consistency weight; ``share [G]``: the
-    weight of each element's images in the surrogate and value loss (the real samples' is
-    ``share[0]``). Returns ``(loss, stats)``."""
+def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PPOModel, cfg: MAPPOConfig):
+    """The MAPPO loss of one minibatch of real samples, augmented here to ``[I, L, B, ...]``:
+    the clipped surrogate with eq. 5's ratio (``ppo_ratio``), the entropy bonus, the Huber value
+    loss on normalised targets and, for ``pse=pse``, the policy and value consistency terms.
+
+    ``images`` (``pse.Images``, ``[I, L, B]``) says which element makes each image of each sample
+    and how much each image weighs in each term: every element once (``pse.all_images``, then
+    the images are one stacked ``pse.augment``) or the real sample and ``K`` drawn ones
+    (``pse.sample_images``, moved per sample by ``pse.augment_each``), whose weighted sum is an
+    unbiased estimate of the all-element loss. Returns ``(loss, stats)``."""
     pcfg, group, dist, n = cfg.pse, model.group, model.dist, model.n_agents
-    G = group.size if model.augments else 1
-    aug = P.augment(group if model.augments else None, mb, PPO_ROLES)
+    if model.sampled:
+        aug = P.augment_each(group, mb, PPO_ROLES, images.element)
+    else:
+        aug = P.augment(group if model.augments else None, mb, PPO_ROLES)
     obs, gstate, action, adv = aug.obs, aug.gstate, aug.action, aug.adv
     target = vnorm.normalize(aug.ret)
-    L, B = obs.shape[1], obs.shape[2]
-    rows = G * B * n  # the actor's batch: every element's copy of every agent of every sequence
+    I, L, B = obs.shape[0], obs.shape[1], obs.shape[2]
+    rows = I * B * n  # the actor's batch: every image of every agent of every sequence
     _, logits = model.actor.apply(
         params["actor"],
-        mb.hidden.reshape(rows, -1) if mb.hidden.shape[0] == G else jnp.tile(mb.hidden[0].reshape(B * n, -1), (G, 1)),
+        mb.hidden.reshape(rows, -1) if mb.hidden.shape[0] == I else jnp.tile(mb.hidden[0].reshape(B * n, -1), (I, 1)),
         jnp.moveaxis(obs, 0, 1).reshape(L, rows, -1),
-        jnp.broadcast_to(mb.start[:, None, :, None], (L, G, B, n)).reshape(L, rows),
+        jnp.broadcast_to(mb.start[:, None, :, None], (L, I, B, n)).reshape(L, rows),
     )
-    logits = jnp.moveaxis(logits.reshape(L, G, B, n, dist.size), 1, 0)  # [G, L, B, N, A]
+    logits = jnp.moveaxis(logits.reshape(L, I, B, n, dist.size), 1, 0)  # [I, L, B, N, A]
     log_std = params.get("log_std")
     logp = dist.log_prob(logits, log_std, action)
     ratio = ppo_ratio(logp, mb.logp, pcfg.transformed_ratio)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    # weight of each element's samples: the real ones 1, element g's images share[g]
-    w_g = share[:G] / share[:G].sum()
-    per_g = lambda x: jnp.sum(w_g * x.reshape(G, -1).mean(axis=1))  # noqa: E731
-    pg = -per_g(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
-    entropy = dist.entropy(logits, log_std).mean()
-    v = model.critic.apply(params["critic"], gstate)  # [G, L, B, N]
-    v_loss = per_g(optax.huber_loss(v, target, delta=cfg.huber_delta))
+    pg = -P.image_sum(images.data, jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    entropy = P.image_sum(images.entropy, dist.entropy(logits, log_std))
+    v = model.critic.apply(params["critic"], gstate)  # [I, L, B, N]
+    v_loss = P.image_sum(images.data, optax.huber_loss(v, target, delta=cfg.huber_delta))
     if pcfg.mode == "pse":
-        cons_pi = dist.consistency(group, logits[0], logits, log_std)
-        cons_v = P.value_consistency(v[0], v)
-        cons_loss = dist.consistency(group, logits[0], logits, log_std, weight) + pcfg.value_weight * (
-            P.value_consistency(v[0], v, weight)
-        )
+        element = images.element if model.sampled else None
+        gap_pi = dist.consistency_gap(group, element, logits, log_std)  # [I, L, B, N]
+        gap_v = jnp.square(v - v[None, 0])
+        # unweighted (the mean over the elements used), for the logs
+        cons_pi, cons_v = P.image_sum(images.entropy, gap_pi), P.image_sum(images.entropy, gap_v)
+        cons_loss = P.image_sum(images.consistency, gap_pi + pcfg.value_weight * gap_v)
     else:
         cons_pi = cons_v = cons_loss = jnp.zeros(())
     consistency = cons_pi + pcfg.value_weight * cons_v
@@ -222,6 +232,28 @@ class LearnerState:
     env_params: Any
     trust: jax.Array  # [G] adaptive PSE: measured trust per group element in [0, 1] (1 otherwise)
     breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
+    # a GRU under pse.images=K: each env's K image streams, their elements and the probability each
+    # was drawn with (``StreamPlan``); None otherwise (so older checkpoints keep their layout)
+    plan: Any = None
+
+
+@struct.dataclass
+class StreamPlan:
+    """The elements of a GRU's tracked image streams under ``pse.images=K``: one per stream and env,
+    drawn in proportion to the shares when the env's episode starts (``draw_streams``) and kept
+    for the episode, so each stream's recurrent state is that of one transformed history."""
+
+    element: jax.Array  # [K, E] int32
+    q: jax.Array  # [K, E] the probability the element had when it was drawn
+
+
+def draw_streams(key, plan: StreamPlan, share, starts) -> StreamPlan:
+    """Redraw the elements of the envs whose episode starts (``starts [E]``) from the current
+    ``share [G]`` (``pse.draw_probabilities``); the other envs keep theirs."""
+    q = P.draw_probabilities(share)
+    logits = jnp.where(q > 0, jnp.log(jnp.maximum(q, 1e-30)), -jnp.inf)
+    new = jax.random.categorical(key, logits, shape=plan.element.shape).astype(jnp.int32)
+    return StreamPlan(element=jnp.where(starts[None], new, plan.element), q=jnp.where(starts[None], q[new], plan.q))
 
 
 def check_env(cfg: MAPPOConfig, env: Environment) -> None:
@@ -238,9 +270,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     G = group.size if pcfg.augments else 1
+    sampled = pcfg.sampled and G > 1
+    K = pcfg.num_images(group.size) if G > 1 else 0  # images per real sample besides it
     # behaviour streams tracked in the rollout: for the transformed ratio's denominator, or the
-    # recurrent states of the transformed histories
-    streams = group.size if pcfg.augments and (pcfg.transformed_ratio or cfg.recurrent) else 1
+    # recurrent states of the transformed histories (every element's, or the K drawn ones')
+    tracked = pcfg.augments and (pcfg.transformed_ratio or cfg.recurrent) and G > 1
+    planned = tracked and sampled  # a GRU under pse.images=K: K streams of drawn elements
+    streams = (1 + K if planned else group.size) if tracked else 1
     n = env.n_agents
     dist = distribution(env.action_space)
     n_act = dist.size
@@ -256,7 +292,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
         critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
     E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
-    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n)
+    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n, sampled=sampled)
 
     def lr_schedule(count):
         if not cfg.anneal_lr:
@@ -286,14 +322,22 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             env_params=env_params,
             trust=trust,
             breaking=breaking,
+            plan=StreamPlan(element=jnp.ones((K, E), jnp.int32), q=jnp.ones((K, E))) if planned else None,
         )
 
     # ------------------------------------------------------------------ rollout
-    def behaviour(params):
-        """The rollout policy; with ``pse`` it also runs on every transformed observation stream."""
+    def behaviour(params, share):
+        """The rollout policy; with ``pse`` it also runs on every transformed observation stream
+        (a GRU under ``pse.images=K``: on its K drawn streams, ``StreamPlan``)."""
 
-        def policy(hidden_in, key, obs, starts):
-            obs_streams = P.augment_obs(group, obs) if streams > 1 else obs[None]  # [S, E, N, d]
+        def policy(carry, key, obs, starts):
+            if planned:
+                (hidden_in, plan), (key, k_draw) = carry, jax.random.split(key)
+                plan = draw_streams(k_draw, plan, share, starts)
+                obs_streams = jnp.concatenate([obs[None], P.transform_each(group.obs, plan.element, obs)])
+            else:
+                hidden_in = carry
+                obs_streams = P.augment_obs(group, obs) if streams > 1 else obs[None]  # [S, E, N, d]
             resets = jnp.broadcast_to(starts[None, :, None], (streams, E, n))
             hidden, logits = actor.apply(
                 params["actor"],
@@ -304,6 +348,10 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             logits = logits.reshape(streams, E, n, n_act)
             log_std = params.get("log_std")
             action = dist.sample(key, logits[0], log_std)  # stream 0 is the identity element
+            if planned:  # eq. 5's ratio only needs the real stream's log-prob
+                logp = dist.log_prob(logits[:1], log_std, action[None])
+                extra = {"logp": logp, "hidden": hidden_in, "action": action, "element": plan.element, "q": plan.q}
+                return (hidden.reshape(streams, E, n, -1), plan), dist.env_action(action), extra
             stream_actions = P.augment_actions(group, action)[:streams] if streams > 1 else action[None]
             logp = dist.log_prob(logits, log_std, stream_actions)
             extra = {"logp": logp, "hidden": hidden_in, "action": action}
@@ -313,6 +361,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     # ------------------------------------------------------------------ loss
     # ------------------------------------------------------------------ update
+    no_plan = jnp.zeros((0, L, T // L * E), jnp.int32)  # PPOBatch.element when no streams are planned
+
     def to_sequences(x, lead=0):
         """``[..., T, E, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E, ...]``."""
         shape = x.shape
@@ -321,17 +371,33 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         x = jnp.moveaxis(x, lead + 1, lead)  # [..., L, T/L, E, ...]
         return x.reshape(pre + (L, T // L * E) + rest)
 
+    def images_of(coef: P.ElementWeights, share, weight, mb: PPOBatch, key) -> P.Images:
+        """The images ``ppo_loss`` reads for minibatch ``mb`` (``pse.Images``)."""
+        shape = mb.start.shape  # [L, B]
+        if G == 1:  # no augmentation: the real samples alone
+            return P.all_images(P.element_coefficients(share[:1], weight[:1]), shape)
+        if planned:  # the GRU's tracked streams: their elements, weighted by how they were drawn
+            return P.drawn_images(coef, mb.element, mb.element_q)
+        if sampled:  # feed-forward: K elements drawn afresh per sample in every minibatch
+            return P.sample_images(key, coef, share, K, shape)
+        return P.all_images(coef, shape)
+
     def update(ls: LearnerState, step=None):
         """One update; ``step`` (optional) is ``ls.update`` known outside a vmap over seeds, so
         that the ``lax.cond`` of the adaptive remeasurement stays a branch instead of a select."""
         done = ls.update if step is None else step
         params = ls.train.params
+        progress = ls.update.astype(jnp.float32) / cfg.num_updates
         # the named scopes label the compiled program's parts in a profile (benchmarks/profile_update.py)
         with jax.named_scope("rollout"):
-            envs, hidden, key, traj = rollout(
-                wrapped, ls.env_params, behaviour(params), ls.envs, ls.hidden, ls.key, T, keep_states=pcfg.adaptive
+            carry = (ls.hidden, ls.plan) if planned else ls.hidden
+            behaviour_share = pcfg.element_weights(progress, ls.trust)[1]  # the trust of the last measurement
+            envs, carry, key, traj = rollout(
+                wrapped, ls.env_params, behaviour(params, behaviour_share), ls.envs, carry, ls.key, T,
+                keep_states=pcfg.adaptive,
             )
-        ls = ls.replace(envs=envs, hidden=hidden, key=key)
+        hidden, plan = carry if planned else (carry, ls.plan)
+        ls = ls.replace(envs=envs, hidden=hidden, key=key, plan=plan)
         with jax.named_scope("gae"):
             value = ls.value_norm.denormalize(critic.apply(params["critic"], traj.gstate))
             boot = ls.value_norm.denormalize(critic.apply(params["critic"], traj.next_gstate))
@@ -348,10 +414,11 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             ret=to_sequences(ret),
             start=to_sequences(traj.start),
             hidden=to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
+            element=to_sequences(jnp.moveaxis(traj.extra["element"], 1, 0), lead=1) if planned else no_plan,
+            element_q=to_sequences(jnp.moveaxis(traj.extra["q"], 1, 0), lead=1) if planned else no_plan.astype(jnp.float32),
         )
         num_seqs = T // L * E
         mb_size = num_seqs // cfg.num_minibatches
-        progress = ls.update.astype(jnp.float32) / cfg.num_updates
         trust, breaking = ls.trust, ls.breaking
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(ls.key)
@@ -362,10 +429,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
+        coef = P.element_coefficients(share, weight)
 
         def epoch(carry, _):
             train, key = carry
             key, k_perm = jax.random.split(key)
+            k_images = None
+            if sampled and not planned:  # (split only here: the other modes draw as before)
+                k_perm, k_images = jax.random.split(k_perm)
             def split(x, ax, perm):
                 x = x if perm is None else jnp.take(x, perm, axis=ax)
                 x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
@@ -378,14 +449,18 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                     perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
                 mbs = PPOBatch(**{k: split(v, PPOBatch.SEQ_AXIS.get(k, 1), perm) for k, v in data._asdict().items()})
 
-            def minibatch(train, mb):
+            def minibatch(train, xs):
+                mb, k = xs
                 with jax.named_scope("loss"):
-                    grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, weight, share, model, cfg)
+                    images = images_of(coef, share, weight, mb, k)
+                    grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, images, model, cfg)
                 with jax.named_scope("optimizer"):
                     stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                     return train.apply_gradients(grads=grads), stats
 
-            train, stats = jax.lax.scan(minibatch, train, mbs)
+            mb_keys = jnp.zeros((cfg.num_minibatches, 2), jnp.uint32) if k_images is None else \
+                jax.random.split(k_images, cfg.num_minibatches)
+            train, stats = jax.lax.scan(minibatch, train, (mbs, mb_keys))
             return (train, key), stats
 
         key, k_epochs = jax.random.split(ls.key)
@@ -419,6 +494,6 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
         return actor.initial_hidden((n,)), act
 
-    rows = G * n * L * (T // L * E // cfg.num_minibatches)
+    rows = (1 + K if sampled else G) * n * L * (T // L * E // cfg.num_minibatches)
     return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy, batch_rows=rows,
                    params=lambda ls: ls.train.params, explore=explore)

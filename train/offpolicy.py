@@ -23,6 +23,7 @@ from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
 from pse_jax.errors import ConfigError
+from pse_jax.symmetry import Group
 from train import adaptive, replay
 from train.common import RolloutBudget
 from train.learner import Learner
@@ -117,6 +118,35 @@ def sample_weights(share: jax.Array, element: jax.Array) -> jax.Array:
     return w / jnp.maximum(w.mean(), 1e-8)
 
 
+def loss_images(pcfg: P.PSEConfig, group: Group, weight, share, key, batch_size: int) -> P.Images | None:
+    """The images of a replay sample's ``batch_size`` rows that a loss reads (``pse.Images``,
+    ``[I, B]``, image 0 the rows themselves), or ``None`` when it reads none.
+
+    ``pse.replay=real``: the buffer holds real transitions only, so under ``da`` and ``pse``
+    every image the TD and actor terms see is made here, drawn per row in proportion to the
+    shares (``pse.images=K``) or every element's (``all``), each weighted as in MAPPO
+    (``pse.sample_images``). ``pse.replay=images``: the rows may be stored images already and
+    the TD terms read them as they are; only ``pse``'s consistency term reads images made here.
+    """
+    needs = pcfg.augments and group.size > 1 and (pcfg.replay == "real" or pcfg.mode == "pse")
+    if not needs:
+        return None
+    coef = P.element_coefficients(share, weight)
+    if pcfg.sampled:
+        return P.sample_images(jax.random.fold_in(key, 1), coef, share, pcfg.num_images(group.size), (batch_size,))
+    return P.all_images(coef, (batch_size,))
+
+
+def td_weights(pcfg: P.PSEConfig, images: P.Images | None, share, element) -> jax.Array:
+    """Per-row weights ``[R]`` of the TD (and actor) terms, mean 1 over a uniform sample: with
+    ``pse.replay=real`` and images, the ``I B`` rows of the real samples and their images
+    (image-major), each by its data weight; else the sampled rows, each by its element's share
+    (``sample_weights``)."""
+    if images is not None and pcfg.replay == "real":
+        return (images.data * images.data.shape[0]).reshape(-1)
+    return sample_weights(share, element)
+
+
 def target_update(cfg: OffPolicyConfig, params, target, step):
     """Polyak averaging (``tau``), or a hard copy every ``target_period`` gradient steps."""
     if cfg.target_period > 0:
@@ -130,7 +160,8 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     E, T = cfg.num_envs, cfg.rollout_len
-    rows = E * group.size if pcfg.augments else E
+    stored = pcfg.augments and pcfg.replay == "images" and group.size > 1  # every image in the buffer (supplement §6)
+    rows = E * group.size if stored else E
     buffer = replay.make_buffer(cfg.buffer_size, rows, cfg.batch_size, alg.seq_len)
     if cfg.learning_starts * rows > cfg.buffer_size:
         raise ConfigError(f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer")
@@ -186,7 +217,7 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             )
         with jax.named_scope("replay"):
             buffer_state = replay.add_rollout(
-                buffer, ls.buffer, replay.transitions(steps), group if pcfg.augments else None
+                buffer, ls.buffer, replay.transitions(steps), group if stored else None
             )
         trust, breaking = ls.trust, ls.breaking
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout

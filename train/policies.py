@@ -60,6 +60,24 @@ class Distribution(NamedTuple):
         log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(-1)
         return P.action_consistency(group, out, out_transformed, weights) + P.element_mean(log_std_gap, weights)
 
+    def consistency_gap(self, group: Group, element, out, log_std):
+        """Per-sample policy consistency ``[I, ...]`` of each image, ``out [I, ...]`` the
+        network's output on every image with image 0 the real sample: the KL of ``K_g pi(.|o)``
+        from ``pi(.|L_g o)``, or the Gaussian's gap of means plus that of log-stds.
+        ``element [I, *b]`` names each image's element; ``None``: image ``g`` is element ``g``
+        of the whole group. (A categorical's log-probs are moved, not its logits: log-softmax
+        commutes with a permutation, and the log-probs of every image are what the surrogate
+        and the entropy compute already.)"""
+        move = (lambda m, x: P.transform(m, x)) if element is None else (lambda m, x: P.transform_each(m, element, x))
+        if self.discrete:
+            logp = jax.nn.log_softmax(out)
+            moved = move(group.action, logp[0])
+            return jnp.sum(move(group.action, jnp.exp(logp[0])) * (moved - logp), axis=-1)
+        gap = jnp.square(out - move(group.action, out[0])).sum(-1)
+        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(-1)  # [G]
+        per = log_std_gap if element is None else log_std_gap[element]
+        return gap + per.reshape(per.shape + (1,) * (gap.ndim - per.ndim))
+
 
 def distribution(space) -> Distribution:
     if isinstance(space, Discrete):

@@ -16,10 +16,11 @@ end early (a wildlife capture) and keeps every step usable. The sequences must b
 acts on 100-step histories, and one trained only on states a few steps from zero does not
 generalise to them (docs/design.md §12).
 
-PSE: ``pse=da`` adds each rollout's transformed copies to the buffer (same capacity);
-``pse=pse`` adds as well the consistency term of supplement eq. 10 on ``Q_tot``,
-``(Q_tot(s, a) - Q_tot(L_g s, K_g a))^2``, averaged over the group (computed on the non-identity
-elements only; the identity's term is zero), with gradients through both sides.
+PSE: ``pse=da`` trains on images of the replayed sequences as well (made when a batch is drawn,
+``pse.replay=real``; or stored beside the real ones at the same capacity, ``pse.replay=images``,
+supplement §6); ``pse=pse`` adds the consistency term of supplement eq. 10 on ``Q_tot``,
+``(Q_tot(s, a) - Q_tot(L_g s, K_g a))^2``, over the drawn images (``pse.images``), with gradients
+through both sides.
 
 Continuous-action tasks run through ``envs.discretised.Discretised`` (each action dimension of [-1, 1]
 at 0.2 steps, supplement §6).
@@ -41,7 +42,8 @@ from pse_jax import pse as P
 from pse_jax.errors import ConfigError
 from pse_jax.nets import MonotonicMixer, RecurrentQ
 from pse_jax.symmetry import Group
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, make_offpolicy_learner, sample_weights
+from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, loss_images, make_offpolicy_learner, td_weights
+from train.replay import TRANSITION_ROLES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,43 +141,44 @@ def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
 
 def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: QMIXConfig):
     """TD loss of a replay sample ``batch`` (``Transition`` s ``[B, seq_len, ...]``) after the
-    burn-in, each sequence weighted by its element's ``share [G]``, plus for ``pse=pse`` the
-    ``Q_tot`` consistency of every non-identity element weighted by ``weight [G]``.
-    Returns ``(loss, stats)``."""
-    group, mixer = model.group, model.mixer
-    b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)  # [L, B, ...]
-    w = sample_weights(share, b.element[0])  # [B]: a sequence stays in one element's row
+    burn-in plus, for ``pse=pse``, the ``Q_tot`` consistency of supplement eq. 10,
+    ``(Q_tot(s, a) - Q_tot(L_g s, K_g a))^2``. ``weight [G]``: each element's consistency weight;
+    ``share [G]``: the weight of each element's images (``PSEConfig.element_weights``).
+
+    The images (``offpolicy.loss_images``) ride in the online network's pass over the sample:
+    one scan of ``I B`` sequences. With ``pse.replay=real`` (the default) they are TD rows as
+    well, each weighted by its data weight, and the target network reads them too; with
+    ``pse.replay=images`` the sampled rows (real or stored images) are the TD rows, each weighted
+    by its element's share, and the images here serve the consistency term only (they read no
+    bootstrap). Returns ``(loss, stats)``."""
+    pcfg, group, mixer = cfg.pse, model.group, model.mixer
+    B = batch.obs.shape[0]
+    images = loss_images(pcfg, group, weight, share, key, B)
+    I = 1 if images is None else images.element.shape[0]
+    td_rows = I * B if images is not None and pcfg.replay == "real" else B  # the first td_rows rows have a TD term
+    moved = jax.tree_util.tree_map(lambda x: x[None], batch) if images is None else \
+        P.augment_each(group, batch, TRANSITION_ROLES, images.element)  # [I, B, L, ...]
+    b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x.reshape((I * B,) + x.shape[2:]), 0, 1), moved)  # [L, I B, ...]
+    w = td_weights(pcfg, images, share, batch.element[:, 0])  # [td_rows]: a sequence stays in one element's row
     end = episode_end(cfg, b)
-    fresh = b.done & ~end  # ended here, and the target bootstraps from the final obs
-    consistent = cfg.pse.mode == "pse" and group.size > 1
-    B = b.obs.shape[1]
-    if consistent:  # the non-identity elements' copies ride in the online pass: one scan of (1 + G1) B sequences
-        obs_g = P.augment_obs(group, b.obs)[1:]  # [G-1, L, B, N, d]
-        G1 = obs_g.shape[0]
-        copies = jnp.moveaxis(obs_g, 0, 1).reshape((cfg.seq_len, G1 * B) + obs_g.shape[3:])
-        obs_in, start_in = jnp.concatenate([b.obs, copies], axis=1), jnp.tile(b.start, (1, 1 + G1))
-        next_in = jnp.concatenate([b.next_obs, jnp.zeros_like(copies)], axis=1)  # copies read no bootstrap
-    else:
-        obs_in, start_in, next_in = b.obs, b.start, b.next_obs
-    q_in, q_next = agent_q(model, params["agent"], obs_in, start_in, next_in, fresh)
-    q, q_next = q_in[:, :B], q_next[:, :B]
-    _, tq_next = agent_q(model, target["agent"], b.obs, b.start, b.next_obs, fresh)
+    fresh = (b.done & ~end)[:, :td_rows]  # ended here, and the target bootstraps from the final obs
+    next_in = b.next_obs.at[:, td_rows:].set(0.0)  # the consistency's images read no bootstrap
+    q_in, q_next = agent_q(model, params["agent"], b.obs, b.start, next_in, fresh)
+    t = jax.tree_util.tree_map(lambda x: x[:, :td_rows], b)
+    _, tq_next = agent_q(model, target["agent"], t.obs, t.start, t.next_obs, fresh)
     take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
-    q_tot = mixer.apply(params["mixer"], take(q, b.action), b.gstate)  # [L, B]
-    a_star = jnp.argmax(q_next if cfg.double_q else tq_next, axis=-1)
-    next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), b.next_gstate)
-    y = td_targets(b.reward.mean(-1), end, next_q_tot, cfg.gamma)
+    q_tot_all = mixer.apply(params["mixer"], take(q_in, b.action), b.gstate)  # [L, I B]
+    q_tot = q_tot_all[:, :td_rows]
+    a_star = jnp.argmax(q_next[:, :td_rows] if cfg.double_q else tq_next, axis=-1)
+    next_q_tot = mixer.apply(target["mixer"], take(tq_next, a_star), t.next_gstate)
+    y = td_targets(t.reward.mean(-1), end[:, :td_rows], next_q_tot, cfg.gamma)
     mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
-    td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * q_tot.shape[1])
-    if consistent:
-        rest = lambda x: x[1:]  # noqa: E731  the non-identity elements
-        q_g = jnp.moveaxis(q_in[:, B:].reshape((cfg.seq_len, G1, B) + q_in.shape[2:]), 1, 0)  # [G-1, L, B, N, A]
-        a_g = rest(P.augment_discrete_actions(group, b.action))
-        q_tot_g = mixer.apply(params["mixer"], take(q_g, a_g), rest(P.augment_state(group, b.gstate)))
-        # per element over the burn-in mask; the identity's term is zero (as in pse.element_mean)
-        gap = mask * jnp.square(q_tot_g - q_tot[None]) / mask.mean()  # [G-1, L, B]
-        gap = jnp.concatenate([jnp.zeros_like(gap[:1]), gap])
-        consistency, weighted = P.element_mean(gap), P.element_mean(gap, weight)
+    td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * td_rows)
+    if pcfg.mode == "pse" and images is not None:
+        per = q_tot_all.reshape(cfg.seq_len, I, B)
+        # per image and sequence over the burn-in mask; the real rows' own term is zero
+        gap = jnp.moveaxis(mask[:, :, None] * jnp.square(per - per[:, :1]) / mask.mean(), 0, -1)  # [I, B, L]
+        consistency, weighted = P.image_sum(images.entropy, gap), P.image_sum(images.consistency, gap)
     else:
         consistency = weighted = jnp.zeros(())
     stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}

@@ -1,10 +1,13 @@
 """Replay for the off-policy learners: flashbax trajectory buffers of ``Transition`` records.
 
-Each env (and, with PSE, each transformed copy of an env's stream) is one row of the buffer's
-time axis, so consecutive steps stay consecutive: QMIX samples sequences of ``seq_len`` steps for
-its recurrent network, MADDPG single steps (``seq_len=1``). With PSE every rollout is added
-together with its ``|G| - 1`` transformed copies (supplement §6) while the capacity in transitions
-stays the same, so the buffer holds ``|G|`` times fewer distinct real steps — the paper's setting.
+Each env (and, with ``pse.replay=images``, each transformed copy of an env's stream) is one row
+of the buffer's time axis, so consecutive steps stay consecutive: QMIX samples sequences of
+``seq_len`` steps for its recurrent network, MADDPG single steps (``seq_len=1``). By default
+(``pse.replay=real``) the buffer holds real transitions only and the learners make images when
+a batch is drawn (``train.offpolicy.loss_images``), so at equal capacity it keeps the whole real
+history. ``pse.replay=images`` adds every rollout together with its ``|G| - 1`` transformed
+copies (supplement §6) at the same capacity, so the buffer holds ``|G|`` times fewer distinct
+real steps — the paper's setting.
 
 Memory: a buffer is allocated whole at ``init``; ``buffer_bytes`` is its size (per seed; with
 seeds as a vmap axis the total is that times the number of seeds).
