@@ -5,6 +5,13 @@ Curves are the mean over seeds with a 95 % t band; the table shows each run's fi
 (mean over seeds [95 % t-interval], ``pse_jax.intervals``) and its speed. Runs of different envs
 may be mixed: each metric panel and column holds the runs that log it, and the random-policy
 line is drawn only when every run shares one env.
+
+A second table compares the return curves with ``--baseline`` (default: the first run) among the
+runs of its env: the mean return over training (the area under the curve), the env steps to the
+threshold (the random policy's return plus 90 % of the way to the best run's final return), the
+return at equal wall-clock training time (the shortest training of those runs, per run: a
+compiled group's clock over its runs) and the final return, each with its 95 % interval and its
+difference to the baseline (Welch), marked when the interval includes 0 (``pse_jax.stats``).
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pse_jax.compare", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run folders (python -m pse_jax.train) or sweep folders (python -m pse_jax.sweep)")
     parser.add_argument("--out", default="comparison.png", help="figure path (default: comparison.png)")
+    parser.add_argument("--baseline", default=None, help="the run the differences are taken to (a label as printed; "
+                        "default: the first run)")
     args = parser.parse_args(argv)
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():
@@ -72,8 +81,72 @@ def main(argv=None) -> int:
     else:
         print(f"(runs of {len(envs)} envs: {', '.join(sorted(envs))}; random policies in each run's summary.json)")
     print("final: mean over the last 10 % of updates per seed; [95 % t-interval over seeds]")
+    labels = [name for name, _, _ in loaded]
+    baseline = args.baseline or labels[0]
+    if baseline not in labels:
+        print(f"error: --baseline {baseline!r} is none of the runs: {', '.join(labels)}", file=sys.stderr)
+        return 2
+    print()
+    print(curve_table(loaded, baseline))
     print(f"figure: {Path(args.out)}")
     return 0
+
+
+def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> str:
+    """The return curves of the runs of the baseline's env against the baseline's, as text."""
+    import math
+
+    import numpy as np
+
+    from pse_jax.intervals import difference_interval
+    from pse_jax.runs import final_stats, per_seed
+    from pse_jax.stats import (THRESHOLD_SHARE, area_under_curve, run_clock, shared_machine, steps_to_threshold,
+                               value_at_time)
+
+    env = next(summary["env"] for name, summary, _ in loaded if name == baseline)
+    same = [(name, summary, rows) for name, summary, rows in loaded if summary["env"] == env and rows]
+    finals = {name: np.asarray(final_stats(rows, "episode_return")["per_seed"]) for name, _, rows in same}
+    rand = same[0][1]["random_policy"]["episode_return"]
+    threshold = rand + THRESHOLD_SHARE * (max(float(np.nanmean(f)) for f in finals.values()) - rand)
+    clocks = {name: run_clock(rows, summary) for name, summary, rows in same}
+    budget = min(c[-1] for c in clocks.values()) if all(c is not None for c in clocks.values()) else math.nan
+    measures = {}
+    for name, summary, rows in same:
+        steps, values = per_seed(rows, "episode_return")
+        reach = steps_to_threshold(steps, values, threshold)
+        measures[name] = {
+            "area": area_under_curve(values),
+            "steps": np.where(np.isnan(reach), float(steps[-1]), reach),
+            "at_time": value_at_time(values, clocks[name], budget) if not math.isnan(budget) else None,
+            "final": finals[name],
+        }
+    width = max(12, max(len(name) for name, _, _ in same) + 2)
+    heads = [("area", "mean return over training"), ("steps", "env steps to threshold"),
+             ("at_time", "return at equal time"), ("final", "final return")]
+    lines = [f"{env}: differences to {baseline} [95 % Welch interval]",
+             f"{'run':<{width}}" + "".join(f"{h:>46}" for _, h in heads)]
+    for name, summary, _ in same:
+        cells = ""
+        for key, _ in heads:
+            x, base = measures[name][key], measures[baseline][key]
+            if x is None:
+                cells += f"{'—':>46}"
+                continue
+            m, lo, hi = mean_interval(x)
+            text = f"{m:.3f} [{lo:.3f}, {hi:.3f}]" if key != "steps" else f"{m / 1e3:.1f}k [{lo / 1e3:.1f}k, {hi / 1e3:.1f}k]"
+            if name != baseline:
+                d, dlo, dhi = difference_interval(x, base)
+                scale, unit = (1e3, "k") if key == "steps" else (1.0, "")
+                text += f" {d / scale:+.3g}{unit} [{dlo / scale:+.3g}{unit}, {dhi / scale:+.3g}{unit}]" + ("*" if dlo <= 0 <= dhi else "")
+            cells += f"{text:>46}"
+        lines.append(f"{name:<{width}}{cells}" + ("  (machine shared)" if shared_machine(summary) else ""))
+    lines.append(f"threshold {threshold:.3f}; * the difference's interval includes 0; "
+                 + (f"equal time {budget:.1f} s of training per run" if not math.isnan(budget)
+                    else "equal time: not every run logged its clock (wall_time_s)"))
+    other = sorted({summary["env"] for _, summary, _ in loaded} - {env})
+    if other:
+        lines.append(f"(runs of {', '.join(other)} are not compared with {baseline}, a run of {env})")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

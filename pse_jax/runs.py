@@ -41,8 +41,12 @@ class RunFolder:
         if not rows:
             return
         new = not self.metrics_path.exists()
+        fields = list(rows[0])
+        if not new:  # a run resumed from an older version keeps its header; newer columns are left out
+            with open(self.metrics_path, newline="") as f:
+                fields = next(csv.reader(f), fields)
         with open(self.metrics_path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerows(rows)

@@ -84,6 +84,53 @@ def steps_to_threshold(steps, values, threshold: float, smooth: int = SMOOTH_UPD
     return reach
 
 
+def area_under_curve(values) -> np.ndarray:
+    """Per seed, the mean of ``values [seeds, updates]`` over training (the area under the
+    learning curve over the budget), skipping updates that finished no episode (``nan``)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.asarray(values, np.float64), axis=1)
+
+
+CLOCK = "wall_time_s"  # metrics.csv: the compiled group's training seconds by the end of each update
+
+
+def run_clock(rows: list[dict], summary: dict) -> np.ndarray | None:
+    """Training seconds per run by the end of each update, ``[updates]``: the group's clock
+    (``wall_time_s``, shared by the group's runs) over the runs it trained together
+    (``compiled_runs``), so that variants trained in groups of different sizes compare fairly;
+    ``None`` for a run logged before the clock was."""
+    if not rows or CLOCK not in rows[0] or rows[0][CLOCK] in ("", None):
+        return None
+    _, clock = per_seed(rows, CLOCK)
+    return np.asarray(clock[0], np.float64) / max(1, int(summary.get("compiled_runs", 1)))
+
+
+def value_at_time(values, clock, budget: float, tail: float = 0.1) -> np.ndarray:
+    """Per seed, the value reached with ``budget`` training seconds: the mean of ``values [seeds,
+    updates]`` over the updates whose ``clock [updates]`` falls in ``((1 - tail) budget, budget]``
+    (the final return's last 10 %, on the clock), or at the last update by ``budget`` when none
+    does; ``nan`` when the run's first update took longer than ``budget``."""
+    values, clock = np.asarray(values, np.float64), np.asarray(clock, np.float64)
+    inside = (clock > (1 - tail) * budget) & (clock <= budget * (1 + 1e-9))
+    if not inside.any():
+        before = np.flatnonzero(clock <= budget * (1 + 1e-9))
+        if before.size == 0:
+            return np.full(values.shape[0], np.nan)
+        inside = np.zeros_like(inside)
+        inside[before[-1]] = True
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(values[:, inside], axis=1)
+
+
+def shared_machine(summary: dict) -> bool:
+    """The run's training shared the machine: its mean 1-minute load average, sampled after
+    every chunk, exceeded the cores by a quarter (a run alone keeps about every core busy)."""
+    load = summary.get("load_average_1m") or {}
+    return bool(load) and load["mean"] > 1.25 * max(1, load.get("cores") or 1)
+
+
 # ----------------------------------------------------------------------------------------------
 # Run folders
 # ----------------------------------------------------------------------------------------------
@@ -94,7 +141,10 @@ def variant(conf: dict) -> str:
     weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
     when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE),
     with ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` for a message-passing network
-    (``none-eqmpn`` is EQ-MPN alone). Fields a config leaves out take ``PSEConfig``'s defaults."""
+    (``none-eqmpn`` is EQ-MPN alone), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not
+    the default and ``-floor<x>`` when an adaptive run's ``pse.floor`` is not. Fields a config
+    leaves out take ``PSEConfig``'s defaults, except that a run saved before ``pse.images`` and
+    ``pse.floor`` existed (it read every element's image) keeps the label it had."""
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse":
@@ -105,6 +155,10 @@ def variant(conf: dict) -> str:
             name += f"-fade{fade:g}"
         if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
             name += f"-scale{pse['adaptive_scale']:g}"
+    if name != "none" and "images" in pse and pse["images"] != PSEConfig.images:  # (older runs: every image)
+        name += f"-images{pse['images']}"
+    if name.startswith("adaptive") and pse.get("floor", PSEConfig.floor) not in (PSEConfig.floor, None) and "floor" in pse:
+        name += f"-floor{pse['floor']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":
         name = "transformed" if name == "fixed" else f"{name}-transformed"
     if conf["alg"].get("recurrent"):
@@ -249,17 +303,28 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
         best = max((m for m in means if not math.isnan(m)), default=math.nan)
         threshold = rand + THRESHOLD_SHARE * (best - rand)
         base = finals.get(baseline)
+        curves = {r["variant"]: per_seed(r["rows"], "episode_return") for r in members}
+        clocks = {r["variant"]: run_clock(r["rows"], r["summary"]) for r in members}
+        timed = [c[-1] for c in clocks.values() if c is not None]
+        time_budget = min(timed) if len(timed) == len(clocks) else math.nan  # every variant's clock, or none
+        areas = {v: area_under_curve(vals) for v, (_, vals) in curves.items()}
+        reaches = {}
+        for v, (steps, vals) in curves.items():
+            reach = steps_to_threshold(steps, vals, threshold)
+            reaches[v] = (reach, np.where(np.isnan(reach), float(steps[-1]), reach))
+        at_time = {v: (value_at_time(curves[v][1], clocks[v], time_budget) if not math.isnan(time_budget)
+                       else np.full(len(finals[v]), np.nan)) for v in curves}
         for r in members:
-            steps, values = per_seed(r["rows"], "episode_return")
-            reach = steps_to_threshold(steps, values, threshold)
+            steps, values = curves[r["variant"]]
+            reach, reach_filled = reaches[r["variant"]]
             budget = float(steps[-1])
-            reach_filled = np.where(np.isnan(reach), budget, reach)
             task = final_stats(r["rows"], metric)["per_seed"] if metric and metric in r["rows"][0] else [math.nan] * len(reach)
             final = finals[r["variant"]]
             for s in range(len(final)):
                 seed_rows.append({
                     "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "seed": s,
                     "final_return": final[s], f"final_{metric or 'metric'}": task[s], "steps_to_threshold": reach[s],
+                    "mean_return": areas[r["variant"]][s], "return_at_equal_time": at_time[r["variant"]][s],
                 })
             cell = {
                 "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "n": len(final),
@@ -268,9 +333,16 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
                 "task_metric": metric, "task": mean_interval(task) if metric else None,
                 "steps_per_s": r["summary"].get("env_steps_per_s"), "name": r["name"],
                 "metrics": {k: mean_interval(final_stats(r["rows"], k)["per_seed"]) for k in metrics},
+                "area": mean_interval(areas[r["variant"]]), "time_budget": time_budget,
+                "at_time": mean_interval(at_time[r["variant"]]) if not math.isnan(time_budget) else None,
+                "shared_machine": shared_machine(r["summary"]),
             }
             if base is not None and r["variant"] != baseline:
                 cell["diff"] = difference_interval(final, base)
+                cell["area_diff"] = difference_interval(areas[r["variant"]], areas[baseline])
+                cell["steps_diff"] = difference_interval(reach_filled, reaches[baseline][1])
+                if cell["at_time"] is not None:
+                    cell["at_time_diff"] = difference_interval(at_time[r["variant"]], at_time[baseline])
             cells.append(cell)
     return seed_rows, cells
 
@@ -301,7 +373,10 @@ def _difference(d) -> str:
 
 
 def format_table(cells: list[dict], baseline: str = "none") -> str:
-    """Markdown: one table per env and algorithm."""
+    """Markdown: one table per env and algorithm. Each of the four measures of a learning curve
+    comes with its difference to ``baseline`` (Welch's 95 % interval, marked when it includes 0):
+    the mean return over training (the area under the curve), the env steps to the threshold,
+    the return reached at equal wall-clock training time, and the final return."""
     out = []
     by_env = defaultdict(list)
     for c in cells:
@@ -310,24 +385,42 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         metric = cs[0]["task_metric"]
         out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + "\n")
         out.append(
-            f"| level | variant | n | final return [95 % CI] | {metric or 'task metric'} [95 % CI] | "
-            f"env steps to threshold [95 % CI] (reached) | difference to `{baseline}` [95 % CI] | env steps/s |"
+            f"| level | variant | n | mean return over training [95 % CI] | difference to `{baseline}` | "
+            f"env steps to threshold [95 % CI] (reached) | difference | return at equal time [95 % CI] | difference | "
+            f"final return [95 % CI] | difference | final {metric or 'task metric'} [95 % CI] | env steps/s |"
         )
-        out.append("|---|---|---|---|---|---|---|---|")
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for c in sorted(cs, key=lambda c: (c["level"], _order(c["variant"]))):
-            diff = _difference(c["diff"]) if "diff" in c else "—"
+            diff = lambda k: _difference(c[k]) if k in c else "—"  # noqa: E731
             steps = f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, {c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
+            steps_diff = (f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, {c['steps_diff'][2] / 1e3:+.1f}k]"
+                          + (" (includes 0)" if c["steps_diff"][1] <= 0.0 <= c["steps_diff"][2] else "")) if "steps_diff" in c else "—"
+            at_time = _interval(c["at_time"]) if c.get("at_time") is not None else "—"
             task = _interval(c["task"]) if c["task"] else "—"
-            rate = f"{c['steps_per_s']:,.0f}" if c["steps_per_s"] else "—"
+            rate = (f"{c['steps_per_s']:,.0f}" + (" †" if c.get("shared_machine") else "")) if c["steps_per_s"] else "—"
             out.append(
-                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['return'])} | {task} | {steps} | {diff} | {rate} |"
+                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['area'])} | {diff('area_diff')} | {steps} | "
+                f"{steps_diff} | {at_time} | {diff('at_time_diff')} | {_interval(c['return'])} | {diff('diff')} | {task} | {rate} |"
             )
         thresholds = sorted({c["level"]: round(c["threshold"], 3) for c in cs}.items())
+        budgets = sorted({c["level"]: c.get("time_budget", math.nan) for c in cs}.items())
         out.append(
             "\nThreshold per level (random policy + 90 % of the way to the best variant's final return): "
             + ", ".join(f"{lv:g}: {t}" for lv, t in thresholds)
-            + ". Seeds that never reach it count as the full budget.\n"
+            + ". Seeds that never reach it count as the full budget."
         )
+        if any(not math.isnan(t) for _, t in budgets):
+            out.append(
+                "Equal time per level (the shortest training among the variants, in seconds per run: a compiled "
+                "group's clock over the runs it trains together): " + ", ".join(f"{lv:g}: {t:.1f}" for lv, t in budgets)
+                + "; the return there is the mean over the updates in its last 10 %."
+            )
+        else:
+            out.append("Return at equal time: not every variant logged its clock (`wall_time_s`, runs made before it existed).")
+        if any(c.get("shared_machine") for c in cs):
+            out.append("† trained while the machine was shared (mean load above 1.25 x the cores): its times, and "
+                       "the comparison at equal time, are of a busier machine.")
+        out.append("")
     return "\n".join(out)
 
 

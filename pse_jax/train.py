@@ -295,6 +295,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
                                                         "env_steps": steps_done, "segments": segments}}
 
     saved, last_save = start_update, time.time()
+    loads = []  # the 1-minute load average after each chunk: was the machine otherwise idle?
     stop = _GracefulStop()
     events = [EventLog(f.path) for f in folders] if exp.run.logger == "tensorboard" else None
     try:
@@ -308,8 +309,10 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             jax.block_until_ready(new_state)
             elapsed = time.time() - t
             latest = []
+            loads.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
             for c, folder in enumerate(folders):
-                rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk)
+                rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk,
+                             train_time, elapsed)
                 folder.append_metrics(rows)
                 if events is not None:
                     events[c].write(rows)
@@ -366,6 +369,8 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             "train_time_s": train_time,
             "segments": segments,  # processes that trained it (a resumed run: more than 1); times are their sums
             "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
+            "load_average_1m": {"mean": float(np.mean(loads)), "max": float(np.max(loads)), "cores": os.cpu_count(),
+                                "of": "this segment's chunks"} if loads else None,
             "replay_buffer_bytes_per_seed": buffer_bytes,
             "run_dir": str(folder.path),
             "checkpoint": str(store.path / "checkpoints"),
@@ -530,15 +535,20 @@ def replay_memory(abstract_state, seeds: int, out) -> int | None:
     return per_seed
 
 
-def _rows(metrics: dict, seeds: int, chunk: int) -> list[dict]:
-    """CSV rows ``(seed, update, ...)`` from chunk metrics ``{name: [seeds, chunk]}``."""
+def _rows(metrics: dict, seeds: int, chunk: int, trained_s: float = 0.0, chunk_s: float = 0.0) -> list[dict]:
+    """CSV rows ``(seed, update, env_steps, wall_time_s, ...)`` from chunk metrics ``{name: [seeds,
+    chunk]}``. ``wall_time_s``: training seconds (no compile) of the whole compiled group by the
+    end of the update, ``trained_s`` before the chunk plus an equal part of its ``chunk_s`` per
+    update; every run of the group shares it."""
     import numpy as np
 
     names = sorted(k for k in metrics if k not in ("env_steps", "update", PARAMS_FINITE))
     rows = []
     for u in range(chunk):
+        wall = round(trained_s + chunk_s * (u + 1) / chunk, 4)
         for s in range(seeds):
-            row = {"seed": s, "update": int(metrics["update"][s, u]), "env_steps": int(metrics["env_steps"][s, u])}
+            row = {"seed": s, "update": int(metrics["update"][s, u]), "env_steps": int(metrics["env_steps"][s, u]),
+                   "wall_time_s": wall}
             row.update({k: float(np.asarray(metrics[k])[s, u]) for k in names})
             rows.append(row)
     return rows

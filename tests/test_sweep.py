@@ -98,7 +98,7 @@ def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
     assert len(a) == len(b)
     for x, y in zip(a, b):
         assert x["seed"] == y["seed"] and x["update"] == y["update"]
-        for k in x:  # a wider vmap may vectorise a reduction differently: float32 rounding only
+        for k in set(x) - {"wall_time_s"}:  # a wider vmap may vectorise a reduction differently: float32 rounding only
             np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
     from pse_jax.trained import load_trained  # and the cell's trained policy loads back as the run's
 
@@ -138,7 +138,9 @@ def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep,
     record = yaml.safe_load((out / "sweep.yaml").read_text())
     lost = [c["name"] for c in record["cells"] if c["group"] == 1]
     kept = [c["name"] for c in record["cells"] if c["group"] == 0]
-    before = {n: (out / "cells" / n / "metrics.csv").read_text() for n in lost + kept}
+    untimed = lambda n: [{k: v for k, v in r.items() if k != "wall_time_s"}  # noqa: E731  (the clock differs)
+                         for r in csv.DictReader(open(out / "cells" / n / "metrics.csv"))]
+    before = {n: untimed(n) for n in lost + kept}
     # as if killed during group 1's last chunk: its summaries and last checkpoint never written
     for n in lost:
         (out / "cells" / n / "summary.json").unlink()
@@ -149,7 +151,7 @@ def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep,
     assert sweep.main([f"resume={out}"]) == 0
     assert {n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept} == stamp  # not retrained
     for n in lost + kept:
-        assert (out / "cells" / n / "metrics.csv").read_text() == before[n], n
+        assert untimed(n) == before[n], n
     assert sweep.main([f"resume={tmp_path}"]) == 2  # not a sweep folder
 
 
@@ -179,7 +181,13 @@ def test_compare_takes_sweep_folders(small_sweep, tmp_path, capsys):
 
     assert compare([str(small_sweep), "--out", str(tmp_path / "c.png")]) == 0
     out = capsys.readouterr().out
-    assert out.count("sw/env.noise=") == 4 and "random policy" in out
+    finals, curves = out.split("differences to ")
+    assert finals.count("sw/env.noise=") == 4 and "random policy" in finals
+    # the return curves against the first cell: area, steps to threshold, equal time and final, each with its difference
+    assert curves.count("sw/env.noise=") == 1 + 4 and "equal time" in curves and "mean return over training" in curves
+    lines = [ln for ln in curves.splitlines()[1:] if ln.startswith("sw/env.noise=")]
+    assert all(ln.count("[") == (4 if i == 0 else 8) for i, ln in enumerate(lines)), lines
+    assert compare([str(small_sweep), "--out", str(tmp_path / "c.png"), "--baseline", "nope"]) == 2
 
 
 @pytest.mark.slow
@@ -205,7 +213,7 @@ def test_sweep_shards_runs_over_devices(tmp_path):
         b = RunFolder(tmp_path / "one" / "cells" / cell).read_metrics()
         assert len(a) == len(b) == 4
         for x, y in zip(a, b):
-            for k in x:
+            for k in set(x) - {"wall_time_s"}:  # (the clock differs)
                 np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
 
 
