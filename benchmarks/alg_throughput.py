@@ -1,9 +1,16 @@
 """Training throughput of every algorithm: MAPPO (feed-forward and GRU), QMIX and MADDPG with ``pse=none`` and ``pse=pse``.
 
+``pse`` is the default PSE (``pse=pse``: adaptive weights, ``pse.images=1``, one drawn image per
+real sample); ``pse-all`` the same with ``pse.images=all`` (every element's image, the
+supplement's way). The wildlife and navigation rows run under the group each env is built with
+(``wildlife-d4``: ``env.group=d4``; wildlife's default is C4, navigation's D4), so that the
+sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
+
 What is timed: compiled ``learner.update`` s of each algorithm's *default* config (the one
 ``python -m pse_jax.train alg=<alg>`` runs; ``mappo-gru`` is MAPPO with ``alg.recurrent=true``),
 as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over one seed, per call
-(``pse_jax/train.py``). For MAPPO an update is a rollout of 16 x 100 env steps and
+(``pse_jax/train.py``). ``CHUNK`` is ``pse.remeasure_every``, so every timed call holds one of the
+adaptive PSE's measurements, as training does on average. For MAPPO an update is a rollout of 16 x 100 env steps and
 4 x 2 minibatch steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and
 ``grad_steps`` gradient steps on replay samples (with a full-enough buffer: the state timed has
 been trained past ``learning_starts``). Env steps/s = ``steps_per_update`` / median time per
@@ -44,13 +51,15 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "alg_throughput.json"
 NETWORKS_OUT = HERE / "results" / "network_throughput.json"
 
-CHUNK = 5  # updates per compiled call
+CHUNK = 10  # updates per compiled call: one adaptive measurement each (pse.remeasure_every)
+MODES = {"none": dict(mode="none", weight=0.0, value_weight=0.0), "pse": {}, "pse-all": dict(images="all")}
 VARIANTS = {"mappo": ("mappo", {}), "mappo-gru": ("mappo", {"recurrent": True}), "qmix": ("qmix", {}),
             "maddpg": ("maddpg", {}), "mappo-mpn": ("mappo", {"network": "mpn"}),
             "mappo-eqmpn": ("mappo", {"network": "eqmpn"})}
-ENVS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"})}  # a name: (registered env, its options)
-FULL = dict(envs=("wildlife", "cooperative_navigation"), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none", "pse"),
-            repeats=7, overrides={})
+ENVS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"}), "wildlife-d4": ("wildlife", {"group": "d4"}),
+        "cooperative_navigation-c4": ("cooperative_navigation", {"group": "c4"})}  # a name: (registered env, its options)
+FULL = dict(envs=("wildlife", "wildlife-d4", "cooperative_navigation-c4", "cooperative_navigation"),
+            algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none", "pse", "pse-all"), repeats=7, overrides={})
 QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none",), repeats=2,
              overrides={"mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
                         "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
@@ -67,7 +76,7 @@ class Bench:
         env = make(registered, **options)
         name, variant = VARIANTS[alg]
         config_cls, module = algorithm(name)
-        self.cfg = config_cls(pse=PSEConfig(mode=mode, weight=0.1), **variant, **overrides)  # fixed-weight PSE
+        self.cfg = config_cls(pse=PSEConfig(**MODES[mode]), **variant, **overrides)
         self.env, self.alg, self.mode = env_name, alg, mode
         learner = module.make_learner(self.cfg, env)
         state = jax.jit(jax.vmap(learner.init))(jax.random.PRNGKey(0)[None])
@@ -109,9 +118,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)")
     ap.add_argument("--networks", action="store_true", help="MAPPO's MLP, MPN and EQ-MPN on wildlife's egocentric input")
+    ap.add_argument("--algs", default=None, help="comma-separated subset of the algorithms (default: all of the grid's)")
     ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, {NETWORKS_OUT} with --networks)")
     args = ap.parse_args(argv)
     cfg = (NETWORK_QUICK if args.quick else NETWORK_GRID) if args.networks else (QUICK if args.quick else FULL)
+    if args.algs:
+        cfg = {**cfg, "algs": tuple(a for a in cfg["algs"] if a in args.algs.split(","))}
     name = "network_throughput" if args.networks else "alg_throughput"
     args.out = args.out or str(NETWORKS_OUT if args.networks else DEFAULT_OUT)
     info = machine()
