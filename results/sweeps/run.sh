@@ -10,10 +10,22 @@ cd "$(dirname "$0")/../.."
 PY=${PY:-python}
 
 declare -A SWEEP=(
-  [wildlife-c4]="env=wildlife env.group=c4 env.noise=0,3,6,9 pse=none,da,pse"
-  [wildlife-d4]="env=wildlife env.group=d4 env.noise=0,3,6,9 pse=none,da,pse"
-  [navigation]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
-  [predator-prey]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=none,da,pse"
+  # the re-measure at the defaults of results/README.md (pse.images=1, pse.floor=0.05, pse.replay=real)
+  [wildlife-c4]="env=wildlife env.group=c4 env.noise=0,3,6,9 pse=pse,none,da"
+  [wildlife-d4]="env=wildlife env.group=d4 env.noise=0,3,6,9 pse=pse,none,da"
+  [navigation]="env=cooperative_navigation env.noise=0,1,2,4 pse=pse,none,da"
+  [navigation-rough]="env=cooperative_navigation env.noise=2 env.noise_mean=0 pse=pse,none,da"
+  [predator-prey]="env=predator_prey env.noise=0,2,4 pse=pse,none,da"
+  [offpolicy-navigation-maddpg]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=pse,none,da"
+  [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=pse,none,da"
+  [offpolicy-navigation-qmix]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse,none,da"
+  [offpolicy-wildlife-qmix]="env=wildlife alg=qmix env.noise=0,6 pse=pse,none,da"
+  # how many images per sample (pse.images): the measurement behind the default K=1 (docs/design.md §2)
+  [navigation-images]="env=cooperative_navigation env.noise=0,2 pse=pse pse.images=2,4,all"
+  [wildlife-d4-images]="env=wildlife env.group=d4 env.noise=0,6 pse=pse pse.images=2,4,all"
+  # ---- the sweeps below ran under the rules of their time (every image, pse.images=all; the
+  # off-policy ones with every image stored, pse.replay=images): their folders are kept as they
+  # were made; rerunning them today would train under the current defaults
   # (one algorithm per sweep, each short enough for one sitting: QMIX with PSE is the costliest)
   # QMIX on wildlife: none and da in one sweep; pse (~5x their cost) one sweep per drift level
   [offpolicy-wildlife-qmix-none-da]="env=wildlife alg=qmix env.noise=0,6 pse=none,da"
@@ -21,7 +33,6 @@ declare -A SWEEP=(
   [offpolicy-wildlife-qmix-pse]="env=wildlife alg=qmix env.noise=0,6 pse=pse"
   [offpolicy-wildlife-qmix-pse-0]="env=wildlife alg=qmix env.noise=0 pse=pse"
   [offpolicy-wildlife-qmix-pse-6]="env=wildlife alg=qmix env.noise=6 pse=pse"
-  [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=none,da,pse"
   # navigation: one sweep per mode, each short enough for one sitting (QMIX's pse group took ~2 h
   # on wildlife); the three are combined into offpolicy-navigation-<alg>/ below
   [offpolicy-navigation-qmix-none]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=none"
@@ -75,11 +86,11 @@ declare -A SWEEP=(
   [formation-rough-192k-none]="env=formation env.noise=2 env.terrain_seed=0 pse=none total_steps=192000"
   [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
 )
-sweeps=${SWEEPS:-"wildlife-c4 wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4 wildlife-d4-fade0 navigation predator-prey
-  navigation-fade0 predator-prey-fade0 offpolicy-wildlife-maddpg
-  offpolicy-navigation-maddpg-none offpolicy-navigation-maddpg-da offpolicy-navigation-maddpg-pse
-  offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse
-  offpolicy-navigation-qmix-none offpolicy-navigation-qmix-da offpolicy-navigation-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
+sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-prey navigation-images wildlife-d4-images offpolicy-navigation-maddpg
+  offpolicy-wildlife-maddpg offpolicy-navigation-qmix offpolicy-wildlife-qmix
+  wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4-fade0
+  navigation-fade0 predator-prey-fade0
+  offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
   formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse
   formation-maddpg-96k-none formation-maddpg-96k-pse formation-maddpg-96k-explore03 formation-qmix-96k-none formation-qmix-96k-pse
@@ -132,11 +143,6 @@ combine() {  # combine NAME PART...
     esac
   fi
 }
-combine offpolicy-wildlife-qmix none-da pse
-combine offpolicy-wildlife-qmix none-da pse-0 pse-6
-combine offpolicy-navigation-qmix none da pse
-combine offpolicy-navigation-qmix none da pse-0 pse-2
-combine offpolicy-navigation-maddpg none da pse
 combine formation-qmix none pse
 combine formation-maddpg none pse
 combine formation-qmix-96k none pse

@@ -7,6 +7,8 @@ out: null
 resume: null
 progress: false
 compile_cache: false
+vmap_runs: null
+logger: csv
 env:
   name: wildlife
   size: 7
@@ -15,6 +17,7 @@ env:
   noise: 9.0
   slip: drift
   group: c4
+  obs: full
 alg:
   name: mappo
   num_envs: 16
@@ -41,6 +44,8 @@ alg:
   gru_features: 64
   chunk_len: 10
   init_log_std: -0.5
+  network: mlp
+  mpn_rounds: 2
 pse:
   mode: pse
   group: null
@@ -51,6 +56,9 @@ pse:
   value_weight: 1.0
   adaptive_max: 0.1
   adaptive_scale: 0.1
-  fade: 0.25
+  images: 1
+  floor: 0.05
+  replay: real
+  fade: 0.0
   remeasure_every: 10
   measure_samples: 32
