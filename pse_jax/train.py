@@ -220,7 +220,7 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     placed = dict(out_shardings=seed_sharding()) if shard else {}  # every state leaf split over devices
     init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed)
     abstract = jax.eval_shape(init, keys, params)
-    buffer_bytes = replay_memory(abstract, runs, out)
+    buffer_bytes = replay_memory(abstract, runs, out, replay_history(alg_cfg, env))
     check_memory("the learner states", tree_bytes(abstract), runs)  # once: a chunk updates them in place
 
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
@@ -517,8 +517,26 @@ def _planned_bytes(compiled) -> int:
     return use.argument_size_in_bytes + use.output_size_in_bytes + use.temp_size_in_bytes - use.alias_size_in_bytes
 
 
-def replay_memory(abstract_state, seeds: int, out) -> int | None:
-    """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in memory."""
+def replay_history(alg_cfg, env) -> str:
+    """What an off-policy learner's buffer keeps of the real history under ``pse.replay``, and
+    what the other option would keep at the same ``alg.buffer_size`` (the same memory)."""
+    pcfg = getattr(alg_cfg, "pse", None)
+    if not hasattr(alg_cfg, "buffer_size") or pcfg is None or not pcfg.augments:
+        return ""
+    size = env.group(pcfg.group).size
+    if size < 2:
+        return ""
+    real = alg_cfg.buffer_size // alg_cfg.num_envs
+    if pcfg.replay == "images":
+        return (f": every image stored (pse.replay=images), the last {real // size} env steps per env; "
+                f"pse.replay=real would keep {real} in the same memory")
+    return (f": real transitions (pse.replay=real), the last {real} env steps per env; "
+            f"pse.replay=images would keep {real // size} in the same memory, or need {size}x it for as many")
+
+
+def replay_memory(abstract_state, seeds: int, out, history: str = "") -> int | None:
+    """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in memory.
+    ``history``: what the buffer keeps, appended to the line it prints (``replay_history``)."""
     if not hasattr(abstract_state, "buffer"):
         return None
     from train.replay import buffer_bytes
@@ -531,7 +549,8 @@ def replay_memory(abstract_state, seeds: int, out) -> int | None:
             f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed x {seeds} seeds), "
             f"more than this machine's {physical / 2**30:.0f} GiB allows: lower alg.buffer_size or seeds"
         )
-    print(f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds)", file=out, flush=True)
+    print(f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds){history}",
+          file=out, flush=True)
     return per_seed
 
 

@@ -396,6 +396,23 @@ def test_replay_that_cannot_fit_is_refused(capsys, tmp_path):
     assert "lower alg.buffer_size or seeds" in capsys.readouterr().err
 
 
+def test_the_memory_check_says_how_much_real_history_each_replay_option_keeps():
+    from types import SimpleNamespace
+
+    from envs import core
+    from pse_jax.pse import PSEConfig
+    from pse_jax.train import replay_history
+
+    env = core.make("wildlife", group="d4")  # |G| = 8
+    cfg = lambda **pse: SimpleNamespace(buffer_size=80_000, num_envs=16, pse=PSEConfig(**pse))  # noqa: E731
+    real = replay_history(cfg(mode="pse"), env)
+    assert "pse.replay=real" in real and "the last 5000 env steps per env" in real and "keep 625" in real
+    images = replay_history(cfg(mode="pse", replay="images"), env)
+    assert "the last 625 env steps per env" in images and "pse.replay=real would keep 5000" in images
+    assert replay_history(cfg(mode="none"), env) == ""
+    assert replay_history(SimpleNamespace(pse=PSEConfig(mode="pse")), env) == ""  # MAPPO: no buffer
+
+
 def test_a_config_error_found_while_building_the_learner_is_one_line_and_leaves_nothing(capsys, tmp_path):
     out = tmp_path / "q"
     argv = ["env=cooperative_navigation", "env.actions=continuous", "alg=qmix", "alg.action_step=0.3", f"out={out}"]
