@@ -16,10 +16,15 @@ declare -A SWEEP=(
   [navigation]="env=cooperative_navigation env.noise=0,1,2,4 pse=pse,none,da"
   [navigation-rough]="env=cooperative_navigation env.noise=2 env.noise_mean=0 pse=pse,none,da"
   [predator-prey]="env=predator_prey env.noise=0,2,4 pse=pse,none,da"
-  [offpolicy-navigation-maddpg]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=pse,none,da"
-  [offpolicy-wildlife-maddpg]="env=wildlife alg=maddpg env.noise=0,6 pse=pse,none,da"
-  [offpolicy-navigation-qmix]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse,none,da"
-  [offpolicy-wildlife-qmix]="env=wildlife alg=qmix env.noise=0,6 pse=pse,none,da"
+  # QMIX and MADDPG at the current defaults (images drawn when a batch is drawn; the offpolicy-*
+  # folders below hold the same grids under the old rule, every image stored)
+  [maddpg-navigation]="env=cooperative_navigation alg=maddpg env.noise=0,2 pse=pse,none,da"
+  [maddpg-wildlife]="env=wildlife alg=maddpg env.noise=0,6 pse=pse,none,da"
+  [qmix-navigation]="env=cooperative_navigation alg=qmix env.noise=0,2 pse=pse,none,da"
+  [qmix-wildlife]="env=wildlife alg=qmix env.noise=0,6 pse=pse,none,da"
+  # GRU policies: the rollout tracks 1 + K behaviour streams (pse.images=1) or all |G| (pse.images=all)
+  [wildlife-d4-gru]="env=wildlife env.group=d4 env.noise=0,6 alg.recurrent=true pse=pse,none,da"
+  [wildlife-d4-gru-images-all]="env=wildlife env.group=d4 env.noise=0,6 alg.recurrent=true pse=pse pse.images=all"
   # how many images per sample (pse.images): the measurement behind the default K=1 (docs/design.md §2)
   [navigation-images]="env=cooperative_navigation env.noise=0,2 pse=pse pse.images=2,4,all"
   [wildlife-d4-images]="env=wildlife env.group=d4 env.noise=0,6 pse=pse pse.images=2,4,all"
@@ -86,8 +91,8 @@ declare -A SWEEP=(
   [formation-rough-192k-none]="env=formation env.noise=2 env.terrain_seed=0 pse=none total_steps=192000"
   [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
 )
-sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-prey navigation-images wildlife-d4-images offpolicy-navigation-maddpg
-  offpolicy-wildlife-maddpg offpolicy-navigation-qmix offpolicy-wildlife-qmix
+sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-prey navigation-images wildlife-d4-images
+  wildlife-d4-gru wildlife-d4-gru-images-all maddpg-navigation maddpg-wildlife qmix-navigation qmix-wildlife
   wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4-fade0
   navigation-fade0 predator-prey-fade0
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
