@@ -11,7 +11,7 @@ Consistency losses (``docs/design.md``, "The symmetry-consistency loss"):
     policy of the original observation against the policy of the transformed observation. It is
     zero exactly when the policy is equivariant. Gradients flow through both terms, so the
     penalty pulls the two towards each other (the paper's main text, which would say which side
-    is held fixed, is not available; this is our choice, see the README);
+    is held fixed, is not available; this is our choice, docs/design.md §2);
   * value: ``(V(s) - V(L_g s))^2`` (a value is invariant);
   * Q (supplement eq. 10): ``(Q(s, a) - Q(L_g s, K_g a))^2``.
 Each is averaged over the batch and over the group elements given.
