@@ -8,8 +8,8 @@ sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
 
 What is timed: compiled ``learner.update`` s of each algorithm's *default* config (the one
 ``python -m pse_jax.train alg=<alg>`` runs; ``mappo-gru`` is MAPPO with ``alg.recurrent=true``),
-as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over one seed, per call
-(``pse_jax/train.py``). ``CHUNK`` is ``pse.remeasure_every``, so every timed call holds one of the
+as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over ``--seeds`` seeds
+(default 1; the default job trains 4), per call (``pse_jax/train.py``). ``CHUNK`` is ``pse.remeasure_every``, so every timed call holds one of the
 adaptive PSE's measurements, as training does on average. For MAPPO an update is a rollout of 16 x 100 env steps and
 4 x 2 minibatch steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and
 ``grad_steps`` gradient steps on replay samples (with a full-enough buffer: the state timed has
@@ -28,7 +28,7 @@ machine load; the median is reported.
 (``alg.network=mlp|mpn|eqmpn``), each with ``pse=none`` and ``pse=pse``; it writes
 ``results/network_throughput.json``.
 
-    python benchmarks/alg_throughput.py [--quick] [--networks] [--out PATH]
+    python benchmarks/alg_throughput.py [--quick] [--networks] [--algs mappo,qmix] [--seeds 4] [--out PATH]
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ NETWORK_QUICK = dict(envs=("wildlife-egocentric",), algs=("mappo-mpn", "mappo-eq
 
 
 class Bench:
-    def __init__(self, env_name: str, alg: str, mode: str, overrides: dict):
+    def __init__(self, env_name: str, alg: str, mode: str, overrides: dict, seeds: int = 1):
         registered, options = ENVS.get(env_name, (env_name, {}))
         env = make(registered, **options)
         name, variant = VARIANTS[alg]
@@ -79,7 +79,8 @@ class Bench:
         self.cfg = config_cls(pse=PSEConfig(**MODES[mode]), **variant, **overrides)
         self.env, self.alg, self.mode = env_name, alg, mode
         learner = module.make_learner(self.cfg, env)
-        state = jax.jit(jax.vmap(learner.init))(jax.random.PRNGKey(0)[None])
+        self.seeds = seeds
+        state = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), seeds))
 
         def chunk(state, start):  # the update count unbatched, as in pse_jax/train.py
             def body(carry, _):
@@ -108,9 +109,10 @@ class Bench:
 
     def result(self) -> dict:
         s = statistics.median(self.times) / CHUNK
-        return {"env": self.env, "alg": self.alg, "mode": self.mode, "steps_per_update": self.cfg.steps_per_update,
+        steps = self.cfg.steps_per_update * self.seeds  # every seed's env steps of one update
+        return {"env": self.env, "alg": self.alg, "mode": self.mode, "seeds": self.seeds, "steps_per_update": steps,
                 "grad_steps_per_update": self.grad_steps, "update_s": s,
-                "steps_per_s": self.cfg.steps_per_update / s, "grad_steps_per_s": self.grad_steps / s,
+                "steps_per_s": steps / s, "grad_steps_per_s": self.grad_steps * self.seeds / s,
                 "compile_s": self.compile_s, "update_call_s": self.times}
 
 
@@ -119,9 +121,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)")
     ap.add_argument("--networks", action="store_true", help="MAPPO's MLP, MPN and EQ-MPN on wildlife's egocentric input")
     ap.add_argument("--algs", default=None, help="comma-separated subset of the algorithms (default: all of the grid's)")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="seeds vmapped in each call (the default job trains 4; 1 times one learner alone)")
     ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, {NETWORKS_OUT} with --networks)")
     args = ap.parse_args(argv)
     cfg = (NETWORK_QUICK if args.quick else NETWORK_GRID) if args.networks else (QUICK if args.quick else FULL)
+    if args.seeds < 1:
+        ap.error(f"--seeds must be a positive integer, got {args.seeds}")
     if args.algs:
         cfg = {**cfg, "algs": tuple(a for a in cfg["algs"] if a in args.algs.split(","))}
     name = "network_throughput" if args.networks else "alg_throughput"
@@ -132,7 +138,7 @@ def main(argv=None) -> int:
     for e in cfg["envs"]:
         for a in cfg["algs"]:
             for m in cfg["modes"]:
-                b = Bench(e, a, m, cfg["overrides"].get(VARIANTS[a][0], {}))
+                b = Bench(e, a, m, cfg["overrides"].get(VARIANTS[a][0], {}), args.seeds)
                 print(f"  compiled {e} {a} pse={m}: {b.compile_s:.1f}s", flush=True)
                 benches.append(b)
     for _ in range(cfg["repeats"]):
@@ -143,7 +149,7 @@ def main(argv=None) -> int:
     for r in rows:
         base = none.get((r["env"], r["alg"]))
         r["pse_over_none_time"] = r["update_s"] / base["update_s"] if base else None
-    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, median of {cfg['repeats']} interleaved calls of {CHUNK} updates")
+    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, {args.seeds} seed(s) per call, median of {cfg['repeats']} interleaved calls of {CHUNK} updates")
     print(table(["env", "alg", "pse", "env steps/update", "update ms", "env steps/s", "grad steps/s", "time vs none"],
                 [[r["env"], r["alg"], r["mode"], r["steps_per_update"], f"{r['update_s'] * 1e3:.1f}",
                   f"{r['steps_per_s']:,.0f}", f"{r['grad_steps_per_s']:,.1f}",
@@ -151,7 +157,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": name, "quick": args.quick, "machine": info,
-                               "config": {k: v for k, v in cfg.items()}, "results": rows}, indent=2) + "\n")
+                               "config": {**cfg, "seeds": args.seeds}, "results": rows}, indent=2) + "\n")
     print(f"\nwrote {out}")
     return 0
 
