@@ -125,3 +125,17 @@ def random_policy_metrics(env, env_params, key, num_envs: int | None = None, num
     policy = random_policy(env.action_space, num_envs, env.n_agents)
     *_, steps = rollout(wrapped, env_params, policy, envs, None, key, num_steps or 4 * env.max_steps)
     return episode_metrics(steps.info, env.metric_names)
+
+
+def sample_states(env, params, key, num: int, horizon: int | None = None):
+    """``num`` env states visited by the uniformly random policy (a random time of each rollout)."""
+    wrapped = AutoReset(env)
+    horizon = horizon or env.max_steps
+    k_reset, k_roll, k_pick = jax.random.split(key, 3)
+    envs = reset_envs(wrapped, k_reset, params, num)
+    policy = random_policy(env.action_space, num, env.n_agents)
+    # the states after steps 1..horizon (after any reset): drop the first state acted in
+    *_, steps = rollout(wrapped, params, policy, envs, None, k_roll, horizon + 1, keep_states=True)
+    states = jax.tree_util.tree_map(lambda x: x[1:], steps.env_state)  # [T, num, ...]
+    pick = jax.random.randint(k_pick, (num,), 0, horizon)
+    return jax.tree_util.tree_map(lambda x: x[pick, jnp.arange(num)], states)

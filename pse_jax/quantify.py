@@ -1,260 +1,32 @@
-"""How broken is the symmetry? ``eps_hat``, ``delta_hat`` (MMD) and the Proposition-1 bound.
+"""``python -m pse_jax.quantify``: how broken is each task's symmetry, per group element, at every
+noise level (eps, delta and the Proposition-1 bound: ``pse_jax.breaking``).
 
-For sampled pairs ``(s, a)`` — states from rollouts (not only resets) and actions — and **every**
-group element ``g`` (a triple ``(s, a, g)``), the simulator is asked directly, through
-``transform_state``. Elements do not break alike, so every number below is per element:
-
-* ``eps``: the reward gap ``|R(s, a) - R(gs, ga)|``, each side the mean team reward of ``K`` steps.
-  With noisy rewards the gap of two estimates is positive even when ``R`` is invariant, so the
-  same gap between two independent estimates of ``R(s, a)`` (the noise floor) is subtracted from
-  the mean; an exactly invariant deterministic reward gives zero up to float32 rounding;
-* ``delta``: the MMD between ``K`` next global states of ``(s, a)`` and ``K`` next global states of
-  ``(gs, ga)`` mapped back by ``g^-1`` (independent keys), RBF kernel with a median-heuristic
-  bandwidth. The unbiased MMD^2 estimate of each triple is averaged over triples (``mmd2``, with
-  its standard error: centred on zero when the symmetry holds in distribution); ``delta`` is the
-  root of that mean, floored at zero, and ``delta_se`` the one-sigma half-width on the same root
-  scale (``sqrt(mmd2 + se) - delta``). Averaging the roots instead would be biased upwards by the
-  estimator's noise. A permutation test of "the mean MMD^2 is zero" gives a p-value;
-* the Proposition-1 bound ``(eps + gamma * delta) / (1 - gamma)``.
-
-Caveat on the bound: Proposition 1 takes the MMD over a class of functions that contains
-``max_a' Q(., a')``; the RBF-kernel MMD is over the unit ball of the kernel's RKHS, so the value
-here is a *measure* of breaking on a comparable scale, not a certified bound. The exact check on a
-tabular instance is in ``pse_jax.tabular``.
-
-Everything is jitted and vmapped over triples and elements; ``sweep`` vmaps over a stack of env
-params (noise levels) in one call.
+``measure`` and ``sweep`` measure random-policy states (``envs.rollout.sample_states``) when no
+states are given; ``run_sweeps`` measures every noise sweep an env declares in one compiled call
+each, and ``main`` prints and stores the tables and a figure.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from envs.core import AutoReset, Environment
-from envs.rollout import random_policy, reset_envs, rollout
+from envs.core import Environment
+from envs.rollout import sample_states
+from pse_jax import breaking
+from pse_jax.breaking import FIELDS, Breaking, exact_elements, median_bandwidth, pooled
 from pse_jax.symmetry import Group
 
-
-class Breaking(NamedTuple):
-    eps_mean: jax.Array  # mean reward gap less its sampling-noise floor, floored at 0
-    eps_max: jax.Array  # largest raw gap of one triple (noise included)
-    eps_floor: jax.Array  # mean gap between two independent estimates of the same R(s, a)
-    eps_se: jax.Array  # standard error of the mean of (gap - floor) over triples: eps_mean's noise
-    delta: jax.Array
-    delta_se: jax.Array
-    mmd2: jax.Array  # mean unbiased MMD^2 over triples (the permutation test's statistic)
-    mmd2_se: jax.Array
-    p_value: jax.Array
-    bound: jax.Array
-    bandwidth: jax.Array
-    reward_std: jax.Array  # spread of per-step team rewards of both sides of the triples: the reward scale
+__all__ = ["Breaking", "exact_elements", "measure", "pooled", "run_sweeps", "sweep"]
 
 
-# ----------------------------------------------------------------------------------------------
-# MMD
-# ----------------------------------------------------------------------------------------------
-
-
-def sq_dists(x, y):
-    return jnp.sum(jnp.square(x[:, None, :] - y[None, :, :]), axis=-1)
-
-
-def median_bandwidth(z):
-    """Median pairwise distance of the rows of ``z`` (the median heuristic), floored at 1e-3."""
-    n = z.shape[0]
-    i, j = jnp.triu_indices(n, k=1)
-    d = jnp.sqrt(sq_dists(z, z))[i, j]
-    return jnp.maximum(jnp.median(d), 1e-3)
-
-
-def mmd2_unbiased(x, y, bandwidth):
-    """Unbiased MMD^2 of samples ``x [m, d]`` and ``y [n, d]`` with an RBF kernel."""
-    gamma = 1.0 / (2.0 * bandwidth**2)
-    kxx = jnp.exp(-gamma * sq_dists(x, x))
-    kyy = jnp.exp(-gamma * sq_dists(y, y))
-    kxy = jnp.exp(-gamma * sq_dists(x, y))
-    m, n = x.shape[0], y.shape[0]
-    sxx = (kxx.sum() - jnp.trace(kxx)) / (m * (m - 1))
-    syy = (kyy.sum() - jnp.trace(kyy)) / (n * (n - 1))
-    return sxx + syy - 2.0 * kxy.mean()
-
-
-# ----------------------------------------------------------------------------------------------
-# Sampling
-# ----------------------------------------------------------------------------------------------
-
-
-def sample_states(env: Environment, params, key, num: int, horizon: int | None = None):
-    """``num`` env states visited by the uniformly random policy (a random time of each rollout)."""
-    wrapped = AutoReset(env)
-    horizon = horizon or env.max_steps
-    k_reset, k_roll, k_pick = jax.random.split(key, 3)
-    envs = reset_envs(wrapped, k_reset, params, num)
-    policy = random_policy(env.action_space, num, env.n_agents)
-    # the states after steps 1..horizon (after any reset): drop the first state acted in
-    *_, steps = rollout(wrapped, params, policy, envs, None, k_roll, horizon + 1, keep_states=True)
-    states = jax.tree_util.tree_map(lambda x: x[1:], steps.env_state)  # [T, num, ...]
-    pick = jax.random.randint(k_pick, (num,), 0, horizon)
-    return jax.tree_util.tree_map(lambda x: x[pick, jnp.arange(num)], states)
-
-
-def _next(env, params, state, actions, keys):
-    """Team rewards ``[K]`` and next global states ``[K, d]`` (before any reset) of one ``(s, a)``."""
-
-    def one(k):
-        _, nxt, reward, *_ = env.step(k, state, actions, params)
-        return reward.mean(), env.global_state(nxt)
-
-    return jax.vmap(one)(keys)
-
-
-def measure_triples(env: Environment, params, group: Group, states, actions, elements, key, samples: int):
-    """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]``, rewards ``[n, 2K]`` of both
-    sides (their spread is the reward scale) and next states ``x, y [n, K, d]``.
-
-    Three independent sets of ``K`` keys: ``(s, a)`` with the first (rewards and next states
-    ``x``), ``(gs, ga)`` with the second (rewards and next states, mapped back by ``g^-1``: ``y``),
-    and ``(s, a)`` again with the third, whose reward gap to the first is the sampling noise floor.
-    """
-
-    def one(state, act, g, k):
-        keys = jax.random.split(k, 3 * samples).reshape(3, samples, -1)
-        gs = env.transform_state(state, group, g)
-        ga = group.action_perm[g][act] if group.discrete else act @ group.action[g].T
-        # one traced step for the three sides: (s, a), (gs, ga), (s, a) again
-        triple = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a]), state, gs)
-        rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(triple, jnp.stack([act, ga, act]), keys)
-        r_x, r_y, r_x2 = rewards
-        x, y = nxt[0], nxt[1] @ group.state[group.inverse[g]].T  # map (gs, ga)'s next states back by g^-1
-        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), jnp.concatenate([r_x, r_y]), x, y
-
-    keys = jax.random.split(key, actions.shape[0])
-    return jax.vmap(one)(states, actions, elements, keys)
-
-
-def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
-    """Unbiased MMD^2 of the first ``m`` rows against the rest, from their pooled kernel matrix
-    ``k [m + n, m + n]`` (a permutation test then permutes indices instead of recomputing kernels)."""
-    n = k.shape[0] - m
-    kxx, kyy, kxy = k[:m, :m], k[m:, m:], k[:m, m:]
-    sxx = (kxx.sum() - jnp.trace(kxx)) / (m * (m - 1))
-    syy = (kyy.sum() - jnp.trace(kyy)) / (n * (n - 1))
-    return sxx + syy - 2.0 * kxy.mean()
-
-
-def _element_breaking(eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float) -> Breaking:
-    """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see ``measure_triples``)."""
-    n, samples = x.shape[0], x.shape[1]
-    pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
-    kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(pooled)  # [n, 2K, 2K]
-    mmd2 = jax.vmap(mmd2_from_kernel, in_axes=(0, None))(kernels, samples)
-    stat = mmd2.mean()
-    stat_se = mmd2.std() / jnp.sqrt(n)
-
-    def permuted(k):
-        perms = jax.vmap(lambda kk: jax.random.permutation(kk, 2 * samples))(jax.random.split(k, n))
-        shuffled = jax.vmap(lambda km, p: km[p][:, p])(kernels, perms)
-        return jax.vmap(mmd2_from_kernel, in_axes=(0, None))(shuffled, samples).mean()
-
-    if num_permutations > 0:
-        null = jax.lax.map(permuted, jax.random.split(key, num_permutations))
-        p_value = (1.0 + jnp.sum(null >= stat)) / (num_permutations + 1.0)
-    else:
-        p_value = jnp.asarray(jnp.nan, jnp.float32)
-    eps_mean = jnp.maximum(eps.mean() - floor.mean(), 0.0)
-    delta = jnp.sqrt(jnp.maximum(stat, 0.0))
-    return Breaking(
-        eps_mean=eps_mean,
-        eps_max=eps.max(),
-        eps_floor=floor.mean(),
-        eps_se=(eps - floor).std() / jnp.sqrt(n),
-        delta=delta,
-        delta_se=jnp.sqrt(jnp.maximum(stat + stat_se, 0.0)) - delta,
-        mmd2=stat,
-        mmd2_se=stat_se,
-        p_value=p_value,
-        bound=(eps_mean + gamma * delta) / (1.0 - gamma),
-        bandwidth=jnp.asarray(bandwidth, jnp.float32),
-        reward_std=rewards.std(),
-    )
-
-
-def measure(
-    env: Environment,
-    params,
-    key,
-    group: Group | None = None,
-    states=None,
-    actions=None,
-    num_samples: int = 128,
-    samples: int = 32,
-    num_permutations: int = 200,
-    gamma: float = 0.99,
-    bandwidth=None,
-) -> Breaking:
-    """Measure the symmetry breaking of ``env`` under ``params``, **per group element** (jittable).
-
-    Every field of the result has a leading element axis ``[|G|]``: element ``g``'s numbers come
-    from the same ``num_samples`` states and actions moved by ``g`` (vmapped over elements, with
-    common random numbers, so elements are compared on the same triples). Element 0, the
-    identity, is a null control: its delta is centred on zero by construction. Group elements do
-    not break alike (a drift along x commutes with the reflection ``y -> -y``), which is why
-    nothing is pooled here; ``pooled`` averages the non-identity elements when one number is
-    wanted.
-
-    ``states``/``actions``: the states and actions measured (e.g. an agent's own rollout);
-    sampled from random-policy rollouts and uniform actions when not given.
-    ``num_permutations=0`` skips the permutation test (``p_value`` is nan). ``bandwidth``: the RBF
-    bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass
-    one value to compare several noise levels on one scale).
-    """
-    group = env.group() if group is None else group
-    k_s, k_a, k_m, k_p = jax.random.split(key, 4)
+def measure(env: Environment, params, key, group: Group | None = None, states=None, num_samples: int = 128,
+            **kwargs) -> Breaking:
+    """``pse_jax.breaking.measure``, on ``num_samples`` random-policy states when ``states`` is not
+    given (a state at a random time of each rollout, ``envs.rollout.sample_states``)."""
     if states is None:
-        states = sample_states(env, params, k_s, num_samples)
-    n = jax.tree_util.tree_leaves(states)[0].shape[0]
-    if actions is None:
-        actions = env.action_space.sample(k_a, (n, env.n_agents))
-    if bandwidth is None:
-        bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
-
-    def element(g, k_perm):
-        eps, floor, rewards, x, y = measure_triples(
-            env, params, group, states, actions, jnp.full((n,), g, jnp.int32), k_m, samples
-        )
-        return _element_breaking(eps, floor, rewards, x, y, bandwidth, k_perm, num_permutations, gamma)
-
-    return jax.vmap(element)(jnp.arange(group.size), jax.random.split(k_p, group.size))
-
-
-def pooled(b: Breaking) -> Breaking:
-    """One number per field from a per-element ``Breaking [..., G]``: the mean over the non-identity
-    elements (the smallest p-value for ``p_value``, the largest gap for ``eps_max``; ``delta`` the
-    root of the mean MMD^2)."""
-    rest = jax.tree_util.tree_map(lambda x: x[..., 1:] if x.shape[-1] > 1 else x, b)
-    out = jax.tree_util.tree_map(lambda x: x.mean(-1), rest)
-    # the elements share their (s, a) side's samples, so their estimates are correlated: the mean
-    # of their standard errors bounds the standard error of their mean from above
-    mmd2_se, eps_se = rest.mmd2_se.mean(-1), rest.eps_se.mean(-1)
-    delta = jnp.sqrt(jnp.maximum(out.mmd2, 0.0))
-    return out._replace(
-        eps_max=rest.eps_max.max(-1), p_value=rest.p_value.min(-1), delta=delta, mmd2_se=mmd2_se, eps_se=eps_se,
-        delta_se=jnp.sqrt(jnp.maximum(out.mmd2 + mmd2_se, 0.0)) - delta,
-    )
-
-
-def exact_elements(b: Breaking, z: float = 3.0) -> jax.Array:
-    """``[..., G]`` bool: the elements whose breaking is within the noise — no significant MMD^2
-    (its ``z``-standard-error lower bound is at most zero: the rule ``pse.adaptive_trust`` uses,
-    so these are the elements adaptive PSE trusts fully) and a reward gap within its noise floor
-    (``eps_mean``, already floor-corrected, below 10 % of the per-step reward spread). The
-    permutation p-value is reported beside it; with the elements sharing their ``(s, a)`` side's
-    samples, their p-values move together, so one unlucky draw would flag several elements."""
-    return (b.mmd2 - z * b.mmd2_se <= 0.0) & (b.eps_mean <= 0.1 * jnp.maximum(b.reward_std, 1e-6))
+        states = sample_states(env, params, jax.random.split(key, 4)[0], num_samples)
+    return breaking.measure(env, params, key, group, states=states, **kwargs)
 
 
 def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
@@ -274,7 +46,6 @@ def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
 # Command line
 # ----------------------------------------------------------------------------------------------
 
-FIELDS = ("eps_mean", "eps_floor", "eps_se", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
 
 
 def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99, group=None):

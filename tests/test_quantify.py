@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 
 from envs import core, mpe, wildlife
 from envs.core import stack_params
+from envs.rollout import sample_states
 from pse_jax import quantify, tabular
 from pse_jax.pse import PSEConfig, adaptive_trust
-from pse_jax.quantify import median_bandwidth, mmd2_unbiased
+from pse_jax.breaking import median_bandwidth, mmd2_unbiased
 
 NUM_SAMPLES, SAMPLES, PERMS = 48, 24, 100
 KEY = jax.random.PRNGKey(0)
@@ -186,7 +187,7 @@ def test_measure_invariant_reward_gives_zero_eps(make_env, params):
 
 def test_sample_states_come_from_rollouts():
     env = wild()
-    states = jax.device_get(jax.jit(lambda k: quantify.sample_states(env, env.default_params(), k, 32))(KEY))
+    states = jax.device_get(jax.jit(lambda k: sample_states(env, env.default_params(), k, 32))(KEY))
     assert states.agents.shape == (32, env.n_agents, 2) and states.t.shape == (32,)
     assert (states.t > 0).any() and (states.t <= env.max_steps).all()
     assert (states.agents >= 0).all() and (states.agents < env.size).all()
@@ -198,7 +199,7 @@ def test_measure_with_given_states_and_no_permutations():
     n = NUM_SAMPLES
     # measure samples its states with the first of five subkeys: pass those very states in
     k_s, k_a = jax.random.split(KEY, 5)[:2]
-    states = jax.jit(lambda p, k: quantify.sample_states(env, p, k, n))(params, k_s)
+    states = jax.jit(lambda p, k: sample_states(env, p, k, n))(params, k_s)
     actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
     fn = jax.jit(
         lambda p, k, s, a: quantify.measure(env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0)
@@ -566,10 +567,14 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
         assert m[f"trust_{g}"][1, -1] < 0.3, (g, m[f"trust_{g}"][1])
         assert m[f"delta_{g}"][1, -1] > m[f"delta_{g}"][0, -1] + 0.2
     assert m["trust_f"][1, -1] > 0.8, m["trust_f"][1]
-    # weights: adaptive_max x (trust + (1 - trust) x (1 - progress / fade)); progress 0 then 1/2
+    # weights: adaptive_max x (trust + (1 - trust) x (1 - progress / fade)); progress 0 then 1/2,
+    # and 0 for an element below the floor (pse.floor)
     for g in names[1:]:
         np.testing.assert_allclose(m[f"weight_{g}"][:, 0], 0.1, rtol=1e-5)  # full trust at the start
-        np.testing.assert_allclose(m[f"weight_{g}"][:, 1], 0.1 * m[f"trust_{g}"][:, 1], rtol=1e-4, atol=1e-8)
+        t = m[f"trust_{g}"][:, 1]
+        expected = np.where(t >= cfg.pse.floor, 0.1 * t, 0.0)
+        np.testing.assert_allclose(m[f"weight_{g}"][:, 1], expected, rtol=1e-4, atol=1e-8)
+    assert any(m[f"weight_{g}"][1, 1] == 0.0 for g in names[1:])  # drift 8 breaks some element below the floor
     np.testing.assert_allclose(ls.breaking[:, 1:, 1], np.stack([m[f"delta_{g}"][:, -1] for g in names[1:]], 1))
     for k in ("pg_loss", "value_loss", "consistency", "symmetry_trust"):
         assert np.all(np.isfinite(m[k])), k

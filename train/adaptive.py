@@ -1,7 +1,7 @@
 """Adaptive PSE inside the compiled update: measure each group element's symmetry breaking and
 turn it into that element's trust, for MAPPO, QMIX and MADDPG alike.
 
-The breaking is measured with ``pse_jax.quantify.measure`` (per element, no permutation test)
+The breaking is measured with ``pse_jax.breaking.measure`` (per element, no permutation test)
 every ``pse.remeasure_every`` updates on the states and actions of the learner's own rollout,
 starting with the first update, before its loss: a learner starts from ``initial`` (nothing is
 measured at initialisation, since the first update's measurement would replace it unused).
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from envs.core import Environment
 from pse_jax import pse as P
-from pse_jax import quantify
+from pse_jax import breaking
 from pse_jax.symmetry import Group
 
 NEXT_STATES = 16  # next states per side of each measured (s, a, g)
@@ -32,9 +32,8 @@ def initial(group: Group) -> tuple[jax.Array, jax.Array]:
 def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params, states, actions):
     """``(trust [G], breaking [G, 4])`` of the measured ``states`` and ``actions``, ``breaking``
     holding ``(eps, delta, mmd2, mmd2_se)`` of each element."""
-    b = quantify.measure(
-        env, env_params, key, group, states=states, actions=actions, num_samples=pcfg.measure_samples,
-        samples=NEXT_STATES, num_permutations=0, gamma=gamma,
+    b = breaking.measure(
+        env, env_params, key, group, states=states, actions=actions, samples=NEXT_STATES, num_permutations=0, gamma=gamma,
     )
     trust = P.adaptive_trust(b.eps_mean, b.eps_se, b.mmd2, b.mmd2_se, b.reward_std, gamma, pcfg.adaptive_scale)
     return trust.at[0].set(1.0), jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se], axis=-1)
