@@ -31,12 +31,19 @@ def machine() -> dict:
 
 
 def print_machine(m: dict) -> None:
-    print(f"machine: jax {m['jax']} on {m['backend']}, devices={m['devices']}, cpu_count={m['cpu_count']}, "
-          f"loadavg={m['loadavg_1_5_15']}", flush=True)
+    print(
+        f"machine: jax {m['jax']} on {m['backend']}, devices={m['devices']}, cpu_count={m['cpu_count']}, "
+        f"loadavg={m['loadavg_1_5_15']}",
+        flush=True,
+    )
 
 
 def table(header, rows) -> str:
     cells = [[str(h) for h in header]] + [[str(c) for c in r] for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    line = lambda r: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
-    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+    line = lambda r: "  ".join(
+        c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))
+    )  # noqa: E731
+    return "\n".join(
+        [line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]]
+    )

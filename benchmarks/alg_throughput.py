@@ -52,22 +52,56 @@ DEFAULT_OUT = HERE / "results" / "alg_throughput.json"
 NETWORKS_OUT = HERE / "results" / "network_throughput.json"
 
 CHUNK = 10  # updates per compiled call: one adaptive measurement each (pse.remeasure_every)
-MODES = {"none": dict(mode="none", weight=0.0, value_weight=0.0), "pse": {}, "pse-all": dict(images="all")}
-VARIANTS = {"mappo": ("mappo", {}), "mappo-gru": ("mappo", {"recurrent": True}), "qmix": ("qmix", {}),
-            "maddpg": ("maddpg", {}), "mappo-mpn": ("mappo", {"network": "mpn"}),
-            "mappo-eqmpn": ("mappo", {"network": "eqmpn"})}
-ENVS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"}), "wildlife-d4": ("wildlife", {"group": "d4"}),
-        "cooperative_navigation-c4": ("cooperative_navigation", {"group": "c4"})}  # a name: (registered env, its options)
-FULL = dict(envs=("wildlife", "wildlife-d4", "cooperative_navigation-c4", "cooperative_navigation"),
-            algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none", "pse", "pse-all"), repeats=7, overrides={})
-QUICK = dict(envs=("cooperative_navigation",), algs=("mappo", "mappo-gru", "qmix", "maddpg"), modes=("none",), repeats=2,
-             overrides={"mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
-                        "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
-                        "maddpg": dict(num_envs=2, batch_size=32, grad_steps=1)})
-NETWORK_GRID = dict(envs=("wildlife-egocentric",), algs=("mappo", "mappo-mpn", "mappo-eqmpn"), modes=("none", "pse"),
-                    repeats=7, overrides={})
-NETWORK_QUICK = dict(envs=("wildlife-egocentric",), algs=("mappo-mpn", "mappo-eqmpn"), modes=("none",), repeats=2,
-                     overrides={"mappo": dict(num_envs=2, rollout_len=20, update_epochs=1)})
+MODES = {
+    "none": dict(mode="none", weight=0.0, value_weight=0.0),
+    "pse": {},
+    "pse-all": dict(images="all"),
+}
+VARIANTS = {
+    "mappo": ("mappo", {}),
+    "mappo-gru": ("mappo", {"recurrent": True}),
+    "qmix": ("qmix", {}),
+    "maddpg": ("maddpg", {}),
+    "mappo-mpn": ("mappo", {"network": "mpn"}),
+    "mappo-eqmpn": ("mappo", {"network": "eqmpn"}),
+}
+ENVS = {
+    "wildlife-egocentric": ("wildlife", {"obs": "egocentric"}),
+    "wildlife-d4": ("wildlife", {"group": "d4"}),
+    "cooperative_navigation-c4": ("cooperative_navigation", {"group": "c4"}),
+}  # a name: (registered env, its options)
+FULL = dict(
+    envs=("wildlife", "wildlife-d4", "cooperative_navigation-c4", "cooperative_navigation"),
+    algs=("mappo", "mappo-gru", "qmix", "maddpg"),
+    modes=("none", "pse", "pse-all"),
+    repeats=7,
+    overrides={},
+)
+QUICK = dict(
+    envs=("cooperative_navigation",),
+    algs=("mappo", "mappo-gru", "qmix", "maddpg"),
+    modes=("none",),
+    repeats=2,
+    overrides={
+        "mappo": dict(num_envs=4, rollout_len=20, update_epochs=1),
+        "qmix": dict(num_envs=2, seq_len=10, burn_in=2, batch_size=4, grad_steps=1),
+        "maddpg": dict(num_envs=2, batch_size=32, grad_steps=1),
+    },
+)
+NETWORK_GRID = dict(
+    envs=("wildlife-egocentric",),
+    algs=("mappo", "mappo-mpn", "mappo-eqmpn"),
+    modes=("none", "pse"),
+    repeats=7,
+    overrides={},
+)
+NETWORK_QUICK = dict(
+    envs=("wildlife-egocentric",),
+    algs=("mappo-mpn", "mappo-eqmpn"),
+    modes=("none",),
+    repeats=2,
+    overrides={"mappo": dict(num_envs=2, rollout_len=20, update_epochs=1)},
+)
 
 
 class Bench:
@@ -95,10 +129,14 @@ class Bench:
         self.compiled = run.lower(state).compile()
         self.compile_s = time.perf_counter() - t
         warm = -(-getattr(self.cfg, "learning_starts", 0) // (self.cfg.rollout_len * CHUNK)) + 1
-        for _ in range(warm):  # past learning_starts: the off-policy updates do their gradient steps
+        for _ in range(
+            warm
+        ):  # past learning_starts: the off-policy updates do their gradient steps
             state = self.compiled(state)
         c = self.cfg
-        self.grad_steps = c.grad_steps if hasattr(c, "grad_steps") else c.update_epochs * c.num_minibatches
+        self.grad_steps = (
+            c.grad_steps if hasattr(c, "grad_steps") else c.update_epochs * c.num_minibatches
+        )
         self.state = jax.block_until_ready(state)
         self.times: list[float] = []
 
@@ -110,22 +148,53 @@ class Bench:
     def result(self) -> dict:
         s = statistics.median(self.times) / CHUNK
         steps = self.cfg.steps_per_update * self.seeds  # every seed's env steps of one update
-        return {"env": self.env, "alg": self.alg, "mode": self.mode, "seeds": self.seeds, "steps_per_update": steps,
-                "grad_steps_per_update": self.grad_steps, "update_s": s,
-                "steps_per_s": steps / s, "grad_steps_per_s": self.grad_steps * self.seeds / s,
-                "compile_s": self.compile_s, "update_call_s": self.times}
+        return {
+            "env": self.env,
+            "alg": self.alg,
+            "mode": self.mode,
+            "seeds": self.seeds,
+            "steps_per_update": steps,
+            "grad_steps_per_update": self.grad_steps,
+            "update_s": s,
+            "steps_per_s": steps / s,
+            "grad_steps_per_s": self.grad_steps * self.seeds / s,
+            "compile_s": self.compile_s,
+            "update_call_s": self.times,
+        }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)")
-    ap.add_argument("--networks", action="store_true", help="MAPPO's MLP, MPN and EQ-MPN on wildlife's egocentric input")
-    ap.add_argument("--algs", default=None, help="comma-separated subset of the algorithms (default: all of the grid's)")
-    ap.add_argument("--seeds", type=int, default=1,
-                    help="seeds vmapped in each call (the default job trains 4; 1 times one learner alone)")
-    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, {NETWORKS_OUT} with --networks)")
+    ap.add_argument(
+        "--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)"
+    )
+    ap.add_argument(
+        "--networks",
+        action="store_true",
+        help="MAPPO's MLP, MPN and EQ-MPN on wildlife's egocentric input",
+    )
+    ap.add_argument(
+        "--algs",
+        default=None,
+        help="comma-separated subset of the algorithms (default: all of the grid's)",
+    )
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="seeds vmapped in each call (the default job trains 4; 1 times one learner alone)",
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help=f"JSON output (default {DEFAULT_OUT}, {NETWORKS_OUT} with --networks)",
+    )
     args = ap.parse_args(argv)
-    cfg = (NETWORK_QUICK if args.quick else NETWORK_GRID) if args.networks else (QUICK if args.quick else FULL)
+    cfg = (
+        (NETWORK_QUICK if args.quick else NETWORK_GRID)
+        if args.networks
+        else (QUICK if args.quick else FULL)
+    )
     if args.seeds < 1:
         ap.error(f"--seeds must be a positive integer, got {args.seeds}")
     if args.algs:
@@ -149,15 +218,51 @@ def main(argv=None) -> int:
     for r in rows:
         base = none.get((r["env"], r["alg"]))
         r["pse_over_none_time"] = r["update_s"] / base["update_s"] if base else None
-    print(f"\n{'tiny (--quick)' if args.quick else 'default'} configs, {args.seeds} seed(s) per call, median of {cfg['repeats']} interleaved calls of {CHUNK} updates")
-    print(table(["env", "alg", "pse", "env steps/update", "update ms", "env steps/s", "grad steps/s", "time vs none"],
-                [[r["env"], r["alg"], r["mode"], r["steps_per_update"], f"{r['update_s'] * 1e3:.1f}",
-                  f"{r['steps_per_s']:,.0f}", f"{r['grad_steps_per_s']:,.1f}",
-                  "-" if r["mode"] == "none" else f"{r['pse_over_none_time']:.2f}x"] for r in rows]))
+    print(
+        f"\n{'tiny (--quick)' if args.quick else 'default'} configs, {args.seeds} seed(s) per call, median of {cfg['repeats']} interleaved calls of {CHUNK} updates"
+    )
+    print(
+        table(
+            [
+                "env",
+                "alg",
+                "pse",
+                "env steps/update",
+                "update ms",
+                "env steps/s",
+                "grad steps/s",
+                "time vs none",
+            ],
+            [
+                [
+                    r["env"],
+                    r["alg"],
+                    r["mode"],
+                    r["steps_per_update"],
+                    f"{r['update_s'] * 1e3:.1f}",
+                    f"{r['steps_per_s']:,.0f}",
+                    f"{r['grad_steps_per_s']:,.1f}",
+                    "-" if r["mode"] == "none" else f"{r['pse_over_none_time']:.2f}x",
+                ]
+                for r in rows
+            ],
+        )
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": name, "quick": args.quick, "machine": info,
-                               "config": {**cfg, "seeds": args.seeds}, "results": rows}, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": name,
+                "quick": args.quick,
+                "machine": info,
+                "config": {**cfg, "seeds": args.seeds},
+                "results": rows,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

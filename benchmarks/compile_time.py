@@ -39,9 +39,21 @@ STEPS = 16_000
 
 def run(overrides: str, rolled: bool, folder: Path) -> dict:
     # a fresh compilation cache per run, so that every run compiles
-    env = dict(os.environ, PSE_JAX_ROLLED_THREEFRY="1" if rolled else "0", PSE_JAX_CACHE=str(folder / "xla-cache"))
-    cmd = [sys.executable, "-m", "pse_jax.train", *overrides.split(), f"total_steps={STEPS}", "seeds=2",
-           "progress=false", f"out={folder}"]
+    env = dict(
+        os.environ,
+        PSE_JAX_ROLLED_THREEFRY="1" if rolled else "0",
+        PSE_JAX_CACHE=str(folder / "xla-cache"),
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "pse_jax.train",
+        *overrides.split(),
+        f"total_steps={STEPS}",
+        "seeds=2",
+        "progress=false",
+        f"out={folder}",
+    ]
     subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=HERE.parent)
     s = json.loads((folder / "summary.json").read_text())
     return {"compile_time_s": s["compile_time_s"], "env_steps_per_s": s["env_steps_per_s"]}
@@ -60,24 +72,68 @@ def main(argv=None) -> int:
             runs = {"rolled": [], "unrolled": []}
             for r in range(args.repeats):
                 for kind in ("rolled", "unrolled"):
-                    runs[kind].append(run(overrides, kind == "rolled", Path(tmp) / f"r{i}-{kind}-{r}"))
-            med = {k: {m: statistics.median(x[m] for x in v) for m in ("compile_time_s", "env_steps_per_s")}
-                   for k, v in runs.items()}
-            row = {"name": name, "command": f"python -m pse_jax.train {overrides} total_steps={STEPS} seeds=2",
-                   "runs": runs, "median": med,
-                   "compile_ratio": med["unrolled"]["compile_time_s"] / med["rolled"]["compile_time_s"],
-                   "speed_ratio": med["unrolled"]["env_steps_per_s"] / med["rolled"]["env_steps_per_s"]}
+                    runs[kind].append(
+                        run(overrides, kind == "rolled", Path(tmp) / f"r{i}-{kind}-{r}")
+                    )
+            med = {
+                k: {
+                    m: statistics.median(x[m] for x in v)
+                    for m in ("compile_time_s", "env_steps_per_s")
+                }
+                for k, v in runs.items()
+            }
+            row = {
+                "name": name,
+                "command": f"python -m pse_jax.train {overrides} total_steps={STEPS} seeds=2",
+                "runs": runs,
+                "median": med,
+                "compile_ratio": med["unrolled"]["compile_time_s"]
+                / med["rolled"]["compile_time_s"],
+                "speed_ratio": med["unrolled"]["env_steps_per_s"]
+                / med["rolled"]["env_steps_per_s"],
+            }
             results.append(row)
-            print(f"  {name}: compile {med['rolled']['compile_time_s']:.1f} -> {med['unrolled']['compile_time_s']:.1f} s, "
-                  f"speed x{row['speed_ratio']:.2f}", flush=True)
-    print(table(["run", "compile rolled s", "compile unrolled s", "unrolled/rolled compile", "unrolled/rolled steps/s"],
-                [[r["name"], f"{r['median']['rolled']['compile_time_s']:.1f}",
-                  f"{r['median']['unrolled']['compile_time_s']:.1f}", f"{r['compile_ratio']:.2f}",
-                  f"{r['speed_ratio']:.2f}"] for r in results]))
+            print(
+                f"  {name}: compile {med['rolled']['compile_time_s']:.1f} -> {med['unrolled']['compile_time_s']:.1f} s, "
+                f"speed x{row['speed_ratio']:.2f}",
+                flush=True,
+            )
+    print(
+        table(
+            [
+                "run",
+                "compile rolled s",
+                "compile unrolled s",
+                "unrolled/rolled compile",
+                "unrolled/rolled steps/s",
+            ],
+            [
+                [
+                    r["name"],
+                    f"{r['median']['rolled']['compile_time_s']:.1f}",
+                    f"{r['median']['unrolled']['compile_time_s']:.1f}",
+                    f"{r['compile_ratio']:.2f}",
+                    f"{r['speed_ratio']:.2f}",
+                ]
+                for r in results
+            ],
+        )
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "compile_time", "machine": info, "steps": STEPS,
-                               "repeats": args.repeats, "results": results}, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "compile_time",
+                "machine": info,
+                "steps": STEPS,
+                "repeats": args.repeats,
+                "results": results,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

@@ -39,7 +39,12 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import AutoReset, Box, Discrete, make
-from _common import benchmark_envs, machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+from _common import (
+    benchmark_envs,
+    machine,
+    print_machine,
+    table,
+)  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "env_throughput.json"
@@ -71,11 +76,15 @@ class Runner:
                 total = total + sum(jnp.sum(r) for r in jax.tree_util.tree_leaves(reward))
                 return (key, state, obs, total), None
 
-            (key, state, obs, total), _ = jax.lax.scan(body, (key, state, obs, jnp.zeros(())), None, steps)
+            (key, state, obs, total), _ = jax.lax.scan(
+                body, (key, state, obs, jnp.zeros(())), None, steps
+            )
             return state, obs, total
 
         key_reset, self.key = jax.random.split(jax.random.PRNGKey(seed))
-        self.obs, self.state = jax.block_until_ready(jax.jit(reset)(jax.random.split(key_reset, num_envs)))
+        self.obs, self.state = jax.block_until_ready(
+            jax.jit(reset)(jax.random.split(key_reset, num_envs))
+        )
         t = time.perf_counter()
         self.compiled = jax.jit(rollout).lower(self.key, self.state, self.obs).compile()
         self.compile_s = time.perf_counter() - t
@@ -91,8 +100,13 @@ class Runner:
 
     def result(self) -> dict:
         med = statistics.median(self.times)
-        return {"steps_per_s": self.env_steps / med, "median_call_s": med, "compile_s": self.compile_s,
-                "env_steps_per_call": self.env_steps, "call_s": self.times}
+        return {
+            "steps_per_s": self.env_steps / med,
+            "median_call_s": med,
+            "compile_s": self.compile_s,
+            "env_steps_per_call": self.env_steps,
+            "call_s": self.times,
+        }
 
 
 def ours(name: str, auto_reset: bool = True, **options):
@@ -113,14 +127,18 @@ def ours(name: str, auto_reset: bool = True, **options):
             )
         else:
             keys = jax.random.split(key, len(actions))
-            obs, state, reward, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, state, actions, params)
+            obs, state, reward, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                keys, state, actions, params
+            )
         return obs, state, reward
 
     def sample_actions(key, n):
         if isinstance(space, Discrete):
             return jax.random.randint(key, (n, env.n_agents), 0, space.n)
         assert isinstance(space, Box)
-        return jax.random.uniform(key, (n, env.n_agents) + tuple(space.shape), minval=space.low, maxval=space.high)
+        return jax.random.uniform(
+            key, (n, env.n_agents) + tuple(space.shape), minval=space.low, maxval=space.high
+        )
 
     return reset, step, sample_actions, env.n_agents
 
@@ -161,22 +179,36 @@ def bench(name: str, num_envs: int, cfg: dict) -> dict:
         auto.time_once()
         raw.time_once()
     a, r = auto.result(), raw.result()
-    return {"env": name, "num_envs": num_envs, "steps": steps, "n_agents": n_agents, **a, "raw_step": r,
-            "auto_reset_cost": r["steps_per_s"] / a["steps_per_s"] - 1.0}
+    return {
+        "env": name,
+        "num_envs": num_envs,
+        "steps": steps,
+        "n_agents": n_agents,
+        **a,
+        "raw_step": r,
+        "auto_reset_cost": r["steps_per_s"] / a["steps_per_s"] - 1.0,
+    }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer steps (< 1 min)")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
-    ap.add_argument("--no-jaxmarl", action="store_true", help="leave out env=jaxmarl and the JaxMARL comparison "
-                                                              "even when jaxmarl is installed (its envs take minutes to compile)")
+    ap.add_argument(
+        "--no-jaxmarl",
+        action="store_true",
+        help="leave out env=jaxmarl and the JaxMARL comparison "
+        "even when jaxmarl is installed (its envs take minutes to compile)",
+    )
     args = ap.parse_args(argv)
     cfg = QUICK if args.quick else FULL
     info = machine()
     print_machine(info)
-    print(f"mode: {'quick' if args.quick else 'full'}; sizes {list(cfg['sizes'])}; median of {cfg['repeats']} calls; "
-          f"one env step = every agent of one env acting once", flush=True)
+    print(
+        f"mode: {'quick' if args.quick else 'full'}; sizes {list(cfg['sizes'])}; median of {cfg['repeats']} calls; "
+        f"one env step = every agent of one env acting once",
+        flush=True,
+    )
 
     envs = tuple(n for n in benchmark_envs() if not (args.no_jaxmarl and n == "jaxmarl"))
     results = []
@@ -184,28 +216,64 @@ def main(argv=None) -> int:
         for n in cfg["sizes"]:
             results.append(bench(name, n, cfg))
             r = results[-1]
-            print(f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s, raw step {rate(r['raw_step']['steps_per_s'])} "
-                  f"(compile {r['compile_s']:.2f}s)", flush=True)
-    rows = [[r["env"], r["num_envs"], r["steps"], rate(r["steps_per_s"]), rate(r["steps_per_s"] * r["n_agents"]),
-             rate(r["raw_step"]["steps_per_s"]), f"{100 * r['auto_reset_cost']:+.0f} %",
-             f"{r['median_call_s'] * 1e3:.1f}", f"{r['compile_s']:.2f}"] for r in results]
-    print("\nenv throughput with auto-reset (env steps/s; agent steps/s = env steps/s x agents), and the raw "
-          "step without it")
-    print(table(["env", "N envs", "T", "env steps/s", "agent steps/s", "raw step/s", "reset cost", "call ms",
-                 "compile s"], rows))
+            print(
+                f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s, raw step {rate(r['raw_step']['steps_per_s'])} "
+                f"(compile {r['compile_s']:.2f}s)",
+                flush=True,
+            )
+    rows = [
+        [
+            r["env"],
+            r["num_envs"],
+            r["steps"],
+            rate(r["steps_per_s"]),
+            rate(r["steps_per_s"] * r["n_agents"]),
+            rate(r["raw_step"]["steps_per_s"]),
+            f"{100 * r['auto_reset_cost']:+.0f} %",
+            f"{r['median_call_s'] * 1e3:.1f}",
+            f"{r['compile_s']:.2f}",
+        ]
+        for r in results
+    ]
+    print(
+        "\nenv throughput with auto-reset (env steps/s; agent steps/s = env steps/s x agents), and the raw "
+        "step without it"
+    )
+    print(
+        table(
+            [
+                "env",
+                "N envs",
+                "T",
+                "env steps/s",
+                "agent steps/s",
+                "raw step/s",
+                "reset cost",
+                "call ms",
+                "compile s",
+            ],
+            rows,
+        )
+    )
 
     comparison = {"available": False}
     try:
         import jaxmarl  # noqa: F401
     except ImportError:
-        print('\njaxmarl is not installed (pip install -e ".[bench]"): skipping the JaxMARL comparison')
+        print(
+            '\njaxmarl is not installed (pip install -e ".[bench]"): skipping the JaxMARL comparison'
+        )
         comparison["reason"] = "jaxmarl not installed"
     else:
         if args.no_jaxmarl:
             print("\nJaxMARL comparison skipped (--no-jaxmarl)")
             comparison["reason"] = "skipped (--no-jaxmarl)"
     if comparison.get("reason") is None:
-        comparison = {"available": True, "version": getattr(jaxmarl, "__version__", "unknown"), "pairs": []}
+        comparison = {
+            "available": True,
+            "version": getattr(jaxmarl, "__version__", "unknown"),
+            "pairs": [],
+        }
         for ours_name, their_name in THEIRS.items():
             for n in cfg["sizes"]:
                 steps = steps_for(n, cfg)
@@ -217,27 +285,67 @@ def main(argv=None) -> int:
                     a1.time_once()
                     b.time_once()
                 ra, ra1, rb = a.result(), a1.result(), b.result()
-                comparison["pairs"].append({"ours": ours_name, "theirs": their_name, "num_envs": n, "steps": steps,
-                                            "ours_result": ra, "ours_noise1_result": ra1, "theirs_result": rb,
-                                            "ratio_ours_over_theirs": ra["steps_per_s"] / rb["steps_per_s"],
-                                            "ratio_ours_noise1_over_theirs": ra1["steps_per_s"] / rb["steps_per_s"]})
-        print("\nours vs JaxMARL (interleaved). The dynamics differ: JaxMARL follows PettingZoo's continuous "
-              "physics;\nours are discrete moves (scripted prey), so this compares implementations, not equal work.")
-        print(table(
-            ["ours", "theirs", "N envs", "ours steps/s", "ours noise 1", "theirs steps/s", "ours/theirs",
-             "noise 1/theirs"],
-            [[p["ours"], p["theirs"], p["num_envs"], rate(p["ours_result"]["steps_per_s"]),
-              rate(p["ours_noise1_result"]["steps_per_s"]), rate(p["theirs_result"]["steps_per_s"]),
-              f"{p['ratio_ours_over_theirs']:.2f}", f"{p['ratio_ours_noise1_over_theirs']:.2f}"]
-             for p in comparison["pairs"]],
-        ))
+                comparison["pairs"].append(
+                    {
+                        "ours": ours_name,
+                        "theirs": their_name,
+                        "num_envs": n,
+                        "steps": steps,
+                        "ours_result": ra,
+                        "ours_noise1_result": ra1,
+                        "theirs_result": rb,
+                        "ratio_ours_over_theirs": ra["steps_per_s"] / rb["steps_per_s"],
+                        "ratio_ours_noise1_over_theirs": ra1["steps_per_s"] / rb["steps_per_s"],
+                    }
+                )
+        print(
+            "\nours vs JaxMARL (interleaved). The dynamics differ: JaxMARL follows PettingZoo's continuous "
+            "physics;\nours are discrete moves (scripted prey), so this compares implementations, not equal work."
+        )
+        print(
+            table(
+                [
+                    "ours",
+                    "theirs",
+                    "N envs",
+                    "ours steps/s",
+                    "ours noise 1",
+                    "theirs steps/s",
+                    "ours/theirs",
+                    "noise 1/theirs",
+                ],
+                [
+                    [
+                        p["ours"],
+                        p["theirs"],
+                        p["num_envs"],
+                        rate(p["ours_result"]["steps_per_s"]),
+                        rate(p["ours_noise1_result"]["steps_per_s"]),
+                        rate(p["theirs_result"]["steps_per_s"]),
+                        f"{p['ratio_ours_over_theirs']:.2f}",
+                        f"{p['ratio_ours_noise1_over_theirs']:.2f}",
+                    ]
+                    for p in comparison["pairs"]
+                ],
+            )
+        )
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
-        "benchmark": "env_throughput", "quick": args.quick, "machine": info, "config": {**cfg, "sizes": list(cfg["sizes"]), "envs": list(envs)},
-        "results": results, "jaxmarl": comparison,
-    }, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "env_throughput",
+                "quick": args.quick,
+                "machine": info,
+                "config": {**cfg, "sizes": list(cfg["sizes"]), "envs": list(envs)},
+                "results": results,
+                "jaxmarl": comparison,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

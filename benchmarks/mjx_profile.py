@@ -53,11 +53,31 @@ VARIANTS = {
     "4 substeps of 12.5 ms": {"substeps": 4, "timestep": 0.0125},
     "2 substeps of 25 ms": {"substeps": 2, "timestep": 0.025},
 }
-FULL = dict(stage_envs=64, stage_steps=20, envs=64, steps=100, repeats=3, c_steps=200,
-            variants=("default", "max_contact_points=16", "max_contact_points=12", "solver_iterations=2", "CG solver",
-                      "2 substeps of 25 ms"))
-QUICK = dict(stage_envs=4, stage_steps=2, envs=8, steps=24, repeats=2, c_steps=20,
-             variants=("default", "max_contact_points=16"))
+FULL = dict(
+    stage_envs=64,
+    stage_steps=20,
+    envs=64,
+    steps=100,
+    repeats=3,
+    c_steps=200,
+    variants=(
+        "default",
+        "max_contact_points=16",
+        "max_contact_points=12",
+        "solver_iterations=2",
+        "CG solver",
+        "2 substeps of 25 ms",
+    ),
+)
+QUICK = dict(
+    stage_envs=4,
+    stage_steps=2,
+    envs=8,
+    steps=24,
+    repeats=2,
+    c_steps=20,
+    variants=("default", "max_contact_points=16"),
+)
 FLAT_STEPS = 20  # the flat envs drive straight for this many control steps
 # axle height above the bilinear terrain minus a wheel radius: MJX's contact surface is the heightfield's
 # triangles, a few mm off the bilinear one on 4 cm terrain; sinking or riding up is centimetres
@@ -116,6 +136,7 @@ def profile_stages(cfg) -> list[dict]:
     data = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), d0)
     rows = []
     for name, fn in _stage_fns().items():
+
         def run(m, d, fn=fn):
             def body(d, i):
                 d = d.replace(qpos=d.qpos + 1e-7 * i.astype(d.qpos.dtype))  # not loop-invariant
@@ -123,7 +144,11 @@ def profile_stages(cfg) -> list[dict]:
 
             d, _ = jax.lax.scan(body, d, jnp.arange(steps * env.substeps))
             # every float the stage wrote is an output, so XLA keeps all of the stage's work
-            return sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(d) if jnp.issubdtype(x.dtype, jnp.floating))
+            return sum(
+                jnp.sum(x)
+                for x in jax.tree_util.tree_leaves(d)
+                if jnp.issubdtype(x.dtype, jnp.floating)
+            )
 
         t = time.perf_counter()
         compiled = jax.jit(run).lower(model, data).compile()
@@ -135,8 +160,14 @@ def profile_stages(cfg) -> list[dict]:
             jax.block_until_ready(compiled(model, data))
             times.append(time.perf_counter() - t)
         per_step_ms = 1e3 * statistics.median(times) / (n * steps)
-        rows.append({"stage": name, "ms_per_control_step_per_env": per_step_ms, "call_s": times,
-                     "compile_s": compile_s})
+        rows.append(
+            {
+                "stage": name,
+                "ms_per_control_step_per_env": per_step_ms,
+                "call_s": times,
+                "compile_s": compile_s,
+            }
+        )
         print(f"  {name}: {per_step_ms:.3f} ms per env and control step", flush=True)
     return rows
 
@@ -145,14 +176,23 @@ class VariantRunner:
     """One variant's compiled rollout (timed) and its physics checks."""
 
     def __init__(self, name: str, overrides: dict, cfg: dict):
-        from envs.formation import MAX_WHEEL_SPEED, QPOS_PER_ROBOT, TIPPED_UP_Z, WHEEL_RADIUS, FormationChange, FormationParams
+        from envs.formation import (
+            MAX_WHEEL_SPEED,
+            QPOS_PER_ROBOT,
+            TIPPED_UP_Z,
+            WHEEL_RADIUS,
+            FormationChange,
+            FormationParams,
+        )
 
         self.name, self.overrides = name, overrides
         env = self.env = FormationChange(**overrides)
         n, steps = cfg["envs"], cfg["steps"]
         n_flat = max(1, n // 4)
         flat = jnp.arange(n) < n_flat
-        params = FormationParams(noise=jnp.where(flat, 0.0, ROUGH_CM), terrain_seed=jnp.full((n,), -1, jnp.int32))
+        params = FormationParams(
+            noise=jnp.where(flat, 0.0, ROUGH_CM), terrain_seed=jnp.full((n,), -1, jnp.int32)
+        )
         _, states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n), params)
 
         def rollout(key, states):
@@ -166,12 +206,16 @@ class VariantRunner:
                 actions = jax.random.uniform(k_a, (n, env.n_agents, 2), minval=-1.0, maxval=1.0)
                 straight = flat[:, None, None] & (t < FLAT_STEPS)
                 actions = jnp.where(straight, 1.0, actions)
-                obs, s, reward, *_ = jax.vmap(env.step)(jax.random.split(k_s, n), s, actions, params)
+                obs, s, reward, *_ = jax.vmap(env.step)(
+                    jax.random.split(k_s, n), s, actions, params
+                )
                 q = s.qpos.reshape(n, env.n_agents, QPOS_PER_ROBOT)
                 up = jax.vmap(env.upright)(s)
                 gap = q[..., 2] - jax.vmap(env.ground_height)(s.terrain, q[..., :2]) - WHEEL_RADIUS
                 ok = jnp.isfinite(obs).all() & jnp.isfinite(reward).all()
-                along = jnp.sum((jax.vmap(env.positions)(s) - start) * heading, axis=-1)  # [n, agents]
+                along = jnp.sum(
+                    (jax.vmap(env.positions)(s) - start) * heading, axis=-1
+                )  # [n, agents]
                 return s, (ok, up.min(), jnp.abs(gap).max(), along[:n_flat])
 
             keys = jax.random.split(key, steps)
@@ -186,11 +230,17 @@ class VariantRunner:
         _, ok, up, gap, along = out
         ideal = min(FLAT_STEPS, steps) * 0.05 * MAX_WHEEL_SPEED * WHEEL_RADIUS  # 0.129 m/s for 1 s
         self.checks = {
-            "finite": bool(ok), "min_up_z": float(up), "max_axle_gap_error_m": float(gap),
+            "finite": bool(ok),
+            "min_up_z": float(up),
+            "max_axle_gap_error_m": float(gap),
             "flat_straight_fraction_of_ideal": float(np.median(np.asarray(along)) / ideal),
         }
-        self.checks["pass"] = bool(ok) and float(up) > TIPPED_UP_Z and float(gap) < MAX_GAP_ERROR \
+        self.checks["pass"] = (
+            bool(ok)
+            and float(up) > TIPPED_UP_Z
+            and float(gap) < MAX_GAP_ERROR
             and self.checks["flat_straight_fraction_of_ideal"] > 0.8
+        )
         self.control_steps = n * steps
         self.times: list[float] = []
         mj = env.mj_model
@@ -208,18 +258,33 @@ class VariantRunner:
     def result(self) -> dict:
         med = statistics.median(self.times)
         c = statistics.median(self.c.rates)
-        return {"variant": self.name, "overrides": self.overrides, "steps_per_s": self.control_steps / med,
-                "c_steps_per_s": c, "ratio_mjx_over_c": self.control_steps / med / c, "call_s": self.times,
-                "c_rates": self.c.rates, "compile_s": self.compile_s, "checks": self.checks}
+        return {
+            "variant": self.name,
+            "overrides": self.overrides,
+            "steps_per_s": self.control_steps / med,
+            "c_steps_per_s": c,
+            "ratio_mjx_over_c": self.control_steps / med / c,
+            "call_s": self.times,
+            "c_rates": self.c.rates,
+            "compile_s": self.compile_s,
+            "checks": self.checks,
+        }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="tiny batches and two variants (a smoke run)")
+    ap.add_argument(
+        "--quick", action="store_true", help="tiny batches and two variants (a smoke run)"
+    )
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     ap.add_argument("--skip-stages", action="store_true", help="time the variants only")
-    ap.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=None,
-                    help="these variants only (the first is the baseline of the speed-ups)")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        choices=tuple(VARIANTS),
+        default=None,
+        help="these variants only (the first is the baseline of the speed-ups)",
+    )
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
     if args.variants:
@@ -228,16 +293,24 @@ def main(argv=None) -> int:
     print_machine(info)
     import mujoco
 
-    print(f"mode: {'quick' if args.quick else 'full'}; mujoco {mujoco.__version__}; {cfg}", flush=True)
+    print(
+        f"mode: {'quick' if args.quick else 'full'}; mujoco {mujoco.__version__}; {cfg}", flush=True
+    )
     stages = []
     if not args.skip_stages:
-        print(f"stages of mjx.step, {cfg['stage_envs']} envs x {cfg['stage_steps']} control steps:", flush=True)
+        print(
+            f"stages of mjx.step, {cfg['stage_envs']} envs x {cfg['stage_steps']} control steps:",
+            flush=True,
+        )
         stages = profile_stages(cfg)
     print(f"variants, {cfg['envs']} envs x {cfg['steps']} control steps (compiling):", flush=True)
     runners = []
     for name in cfg["variants"]:
         runners.append(VariantRunner(name, VARIANTS[name], cfg))
-        print(f"  {name}: compiled in {runners[-1].compile_s:.0f} s, checks {runners[-1].checks}", flush=True)
+        print(
+            f"  {name}: compiled in {runners[-1].compile_s:.0f} s, checks {runners[-1].checks}",
+            flush=True,
+        )
     for _ in range(cfg["repeats"]):  # interleaved, so every variant sees the same load
         for r in runners:
             r.time_once(cfg["c_steps"])
@@ -254,19 +327,61 @@ def main(argv=None) -> int:
             part = s["ms_per_control_step_per_env"] - prev
             prev = s["ms_per_control_step_per_env"]
             s["part_ms"], s["part_share"] = part, part / total
-            rows.append([s["stage"], f"{s['ms_per_control_step_per_env']:.3f}", f"{part:.3f}", f"{part / total:.0%}"])
-        print("\nmjx.step cut short (ms per env and control step, cumulative; the part each stage adds)")
+            rows.append(
+                [
+                    s["stage"],
+                    f"{s['ms_per_control_step_per_env']:.3f}",
+                    f"{part:.3f}",
+                    f"{part / total:.0%}",
+                ]
+            )
+        print(
+            "\nmjx.step cut short (ms per env and control step, cumulative; the part each stage adds)"
+        )
         print(table(["stage", "cumulative ms", "part ms", "share"], rows))
     print("\nvariants (control steps/s, all envs together; C MuJoCo: one env of the same model)")
-    print(table(["variant", "MJX steps/s", "x default", "C steps/s", "MJX/C", "physics checks", "compile s"],
-                [[r["variant"], rate(r["steps_per_s"]), f"{r['speedup_over_default']:.2f}", rate(r["c_steps_per_s"]),
-                  f"{r['ratio_mjx_over_c']:.2f}", "pass" if r["checks"]["pass"] else "FAIL",
-                  f"{r['compile_s']:.0f}"] for r in results]))
+    print(
+        table(
+            [
+                "variant",
+                "MJX steps/s",
+                "x default",
+                "C steps/s",
+                "MJX/C",
+                "physics checks",
+                "compile s",
+            ],
+            [
+                [
+                    r["variant"],
+                    rate(r["steps_per_s"]),
+                    f"{r['speedup_over_default']:.2f}",
+                    rate(r["c_steps_per_s"]),
+                    f"{r['ratio_mjx_over_c']:.2f}",
+                    "pass" if r["checks"]["pass"] else "FAIL",
+                    f"{r['compile_s']:.0f}",
+                ]
+                for r in results
+            ],
+        )
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "mjx_profile", "quick": args.quick, "machine": info,
-                               "mujoco": mujoco.__version__, "config": {**cfg, "variants": list(cfg["variants"])},
-                               "stages": stages, "results": results}, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "mjx_profile",
+                "quick": args.quick,
+                "machine": info,
+                "mujoco": mujoco.__version__,
+                "config": {**cfg, "variants": list(cfg["variants"])},
+                "stages": stages,
+                "results": results,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

@@ -43,10 +43,25 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "mjx_throughput.json"
 DEVICE_OUT = HERE / "results" / "mjx_throughput_device.json"
 
-FULL = dict(sizes=(1, 16, 64, 256), work=2048, min_t=8, max_t=200, repeats=3, c_steps=200, kinds=("mjx", "env"))
+FULL = dict(
+    sizes=(1, 16, 64, 256),
+    work=2048,
+    min_t=8,
+    max_t=200,
+    repeats=3,
+    c_steps=200,
+    kinds=("mjx", "env"),
+)
 # for an accelerator: thousands of envs per call (on this CPU a call at 8192 envs would take ~10 min)
-DEVICE = dict(sizes=(1, 256, 1024, 4096, 8192), work=65536, min_t=8, max_t=200, repeats=3, c_steps=200,
-              kinds=("mjx", "env"))
+DEVICE = dict(
+    sizes=(1, 256, 1024, 4096, 8192),
+    work=65536,
+    min_t=8,
+    max_t=200,
+    repeats=3,
+    c_steps=200,
+    kinds=("mjx", "env"),
+)
 QUICK = dict(sizes=(1, 16), work=64, min_t=4, max_t=16, repeats=2, c_steps=20, kinds=("mjx", "env"))
 
 
@@ -87,7 +102,10 @@ class MJXRunner:
         if kind == "mjx":
             data = mjx.make_data(model).replace(qpos=state.qpos)
             # the model is an argument of the compiled call (not a constant folded into it)
-            carry0 = (model, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), data))
+            carry0 = (
+                model,
+                jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), data),
+            )
 
             def control(m, d, ctrl):
                 d = d.replace(ctrl=ctrl)
@@ -96,15 +114,21 @@ class MJXRunner:
 
             def one_step(carry, key):
                 ctrl = jax.random.uniform(key, (num_envs, nu), minval=-1.0, maxval=1.0) * 6.28
-                return (carry[0], jax.vmap(control, in_axes=(None, 0, 0))(carry[0], carry[1], ctrl)), jnp.zeros(())
+                return (
+                    carry[0],
+                    jax.vmap(control, in_axes=(None, 0, 0))(carry[0], carry[1], ctrl),
+                ), jnp.zeros(())
         else:
             carry0 = states
 
             def one_step(carry, key):
                 k_a, k_s = jax.random.split(key)
-                actions = jax.random.uniform(k_a, (num_envs, env.n_agents, 2), minval=-1.0, maxval=1.0)
+                actions = jax.random.uniform(
+                    k_a, (num_envs, env.n_agents, 2), minval=-1.0, maxval=1.0
+                )
                 _, carry, reward, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                    jax.random.split(k_s, num_envs), carry, actions, params)
+                    jax.random.split(k_s, num_envs), carry, actions, params
+                )
                 return carry, reward.sum()
 
         def rollout(key, carry):
@@ -133,13 +157,22 @@ class MJXRunner:
         if stats is None:
             return {}
         total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
-        return {"argument_bytes": stats.argument_size_in_bytes, "output_bytes": stats.output_size_in_bytes,
-                "temp_bytes": stats.temp_size_in_bytes, "bytes_per_env": total / num_envs}
+        return {
+            "argument_bytes": stats.argument_size_in_bytes,
+            "output_bytes": stats.output_size_in_bytes,
+            "temp_bytes": stats.temp_size_in_bytes,
+            "bytes_per_env": total / num_envs,
+        }
 
     def result(self) -> dict:
         med = statistics.median(self.times)
-        return {"steps_per_s": self.control_steps / med, "median_call_s": med, "compile_s": self.compile_s,
-                "control_steps_per_call": self.control_steps, "call_s": self.times}
+        return {
+            "steps_per_s": self.control_steps / med,
+            "median_call_s": med,
+            "compile_s": self.compile_s,
+            "control_steps_per_call": self.control_steps,
+            "call_s": self.times,
+        }
 
 
 class CRunner:
@@ -175,10 +208,19 @@ class CRunner:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="batch 1 and 16, few steps (about a minute)")
-    ap.add_argument("--device", action="store_true",
-                    help="batches up to 8192 envs, for an accelerator (jax's default device; C MuJoCo on its host)")
-    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}, with --device {DEVICE_OUT})")
+    ap.add_argument(
+        "--quick", action="store_true", help="batch 1 and 16, few steps (about a minute)"
+    )
+    ap.add_argument(
+        "--device",
+        action="store_true",
+        help="batches up to 8192 envs, for an accelerator (jax's default device; C MuJoCo on its host)",
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help=f"JSON output (default {DEFAULT_OUT}, with --device {DEVICE_OUT})",
+    )
     args = ap.parse_args(argv)
     if args.quick and args.device:
         ap.error("--quick and --device exclude each other")
@@ -188,8 +230,11 @@ def main(argv=None) -> int:
     print_machine(info)
     import mujoco
 
-    print(f"mode: {mode}; mujoco {mujoco.__version__}; batch sizes {list(cfg['sizes'])}; "
-          f"median of {cfg['repeats']} calls; one control step = 5 physics steps of 4 robots", flush=True)
+    print(
+        f"mode: {mode}; mujoco {mujoco.__version__}; batch sizes {list(cfg['sizes'])}; "
+        f"median of {cfg['repeats']} calls; one control step = 5 physics steps of 4 robots",
+        flush=True,
+    )
     env, params, state, mj_model, model = build()
     c = CRunner(mj_model, state.qpos, env.substeps)
     c.time_once(cfg["c_steps"])  # warm-up
@@ -205,26 +250,73 @@ def main(argv=None) -> int:
                 c.time_once(cfg["c_steps"])
                 c_rates.append(c.rates[-1])
                 runner.time_once()
-            r = {"impl": kind, "num_envs": n, "steps": steps, **runner.result(), "memory": runner.memory(n),
-                 "c_steps_per_s_interleaved": statistics.median(c_rates)}
+            r = {
+                "impl": kind,
+                "num_envs": n,
+                "steps": steps,
+                **runner.result(),
+                "memory": runner.memory(n),
+                "c_steps_per_s_interleaved": statistics.median(c_rates),
+            }
             r["ratio_mjx_over_c"] = r["steps_per_s"] / r["c_steps_per_s_interleaved"]
             results.append(r)
-            print(f"  {kind} N={n}: {rate(r['steps_per_s'])} control steps/s, C {rate(r['c_steps_per_s_interleaved'])}"
-                  f" (ratio {r['ratio_mjx_over_c']:.2f}, compile {r['compile_s']:.1f}s)", flush=True)
+            print(
+                f"  {kind} N={n}: {rate(r['steps_per_s'])} control steps/s, C {rate(r['c_steps_per_s_interleaved'])}"
+                f" (ratio {r['ratio_mjx_over_c']:.2f}, compile {r['compile_s']:.1f}s)",
+                flush=True,
+            )
 
-    print("\nMJX vs C MuJoCo (control steps/s; MJX counts all N copies; C steps one model, interleaved)")
-    print(table(["impl", "N", "T", "MJX steps/s", "C steps/s", "MJX/C", "call s", "compile s", "KiB per env"],
-                [[r["impl"], r["num_envs"], r["steps"], rate(r["steps_per_s"]), rate(r["c_steps_per_s_interleaved"]),
-                  f"{r['ratio_mjx_over_c']:.2f}", f"{r['median_call_s']:.2f}", f"{r['compile_s']:.1f}",
-                  f"{r['memory'].get('bytes_per_env', float('nan')) / 1024:.0f}"] for r in results]))
+    print(
+        "\nMJX vs C MuJoCo (control steps/s; MJX counts all N copies; C steps one model, interleaved)"
+    )
+    print(
+        table(
+            [
+                "impl",
+                "N",
+                "T",
+                "MJX steps/s",
+                "C steps/s",
+                "MJX/C",
+                "call s",
+                "compile s",
+                "KiB per env",
+            ],
+            [
+                [
+                    r["impl"],
+                    r["num_envs"],
+                    r["steps"],
+                    rate(r["steps_per_s"]),
+                    rate(r["c_steps_per_s_interleaved"]),
+                    f"{r['ratio_mjx_over_c']:.2f}",
+                    f"{r['median_call_s']:.2f}",
+                    f"{r['compile_s']:.1f}",
+                    f"{r['memory'].get('bytes_per_env', float('nan')) / 1024:.0f}",
+                ]
+                for r in results
+            ],
+        )
+    )
 
     out = Path(args.out or (DEVICE_OUT if args.device else DEFAULT_OUT))
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
-        "benchmark": "mjx_throughput", "quick": args.quick, "mode": mode, "machine": info, "mujoco": mujoco.__version__,
-        "config": {**cfg, "sizes": list(cfg["sizes"]), "kinds": list(cfg["kinds"])},
-        "results": results, "c_mujoco": c.result(),
-    }, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "mjx_throughput",
+                "quick": args.quick,
+                "mode": mode,
+                "machine": info,
+                "mujoco": mujoco.__version__,
+                "config": {**cfg, "sizes": list(cfg["sizes"]), "kinds": list(cfg["kinds"])},
+                "results": results,
+                "c_mujoco": c.result(),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

@@ -41,19 +41,36 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "profile_update.json"
 CHUNK = 2
 
-JAXMARL_GRU = ("env=jaxmarl pse=none seeds=1 alg.num_envs=16 alg.rollout_len=128 alg.num_minibatches=4 alg.lr=2e-3 "
-               "alg.anneal_lr=true alg.recurrent=true alg.gru_features=128 alg.chunk_len=128 alg.hidden=[128] "
-               "alg.activation=tanh alg.max_grad_norm=0.5 alg.vf_coef=0.5")
+JAXMARL_GRU = (
+    "env=jaxmarl pse=none seeds=1 alg.num_envs=16 alg.rollout_len=128 alg.num_minibatches=4 alg.lr=2e-3 "
+    "alg.anneal_lr=true alg.recurrent=true alg.gru_features=128 alg.chunk_len=128 alg.hidden=[128] "
+    "alg.activation=tanh alg.max_grad_norm=0.5 alg.vf_coef=0.5"
+)
 CONFIGS = {
     "default job (env=wildlife, pse=pse, 4 seeds)": "env=wildlife",
     "env=wildlife pse=none (4 seeds)": "env=wildlife pse=none",
     "MAPPO-GRU at JaxMARL's settings (1 seed)": JAXMARL_GRU,
 }
-QUICK = {"env=wildlife pse=none alg.num_envs=4 (1 seed)": "env=wildlife pse=none seeds=1 alg.num_envs=4 alg.rollout_len=20"}
+QUICK = {
+    "env=wildlife pse=none alg.num_envs=4 (1 seed)": "env=wildlife pse=none seeds=1 alg.num_envs=4 alg.rollout_len=20"
+}
 
-SCOPES = ("rollout", "gae", "adaptive", "shuffle", "replay", "sample", "optimizer")  # MAPPO's; the off-policy update's
-NETWORKS = {"Actor": "actor", "Critic": "critic", "RecurrentQ": "agent Q", "MonotonicMixer": "mixer",
-            "ActionCritic": "Q critic"}  # the loss's flax modules, by the names their scopes carry
+SCOPES = (
+    "rollout",
+    "gae",
+    "adaptive",
+    "shuffle",
+    "replay",
+    "sample",
+    "optimizer",
+)  # MAPPO's; the off-policy update's
+NETWORKS = {
+    "Actor": "actor",
+    "Critic": "critic",
+    "RecurrentQ": "agent Q",
+    "MonotonicMixer": "mixer",
+    "ActionCritic": "Q critic",
+}  # the loss's flax modules, by the names their scopes carry
 
 
 def part(op_name: str) -> str:
@@ -63,7 +80,10 @@ def part(op_name: str) -> str:
         if any(s == scope or s.endswith(f"({scope})") for s in scopes):
             return scope
     if any(s == "loss" or s.endswith("(loss)") for s in scopes):
-        net = next((v for k, v in NETWORKS.items() if re.search(rf"\b{k}\b", op_name)), "augment, ratio, consistency")
+        net = next(
+            (v for k, v in NETWORKS.items() if re.search(rf"\b{k}\b", op_name)),
+            "augment, ratio, consistency",
+        )
         return f"loss: {net} {'backward' if 'transpose(' in op_name else 'forward'}"
     return "other (loop control, metrics, carry copies)"
 
@@ -123,14 +143,18 @@ def profile(overrides: str) -> dict:
             t = time.perf_counter()
             jax.block_until_ready(compiled(state))
             wall = time.perf_counter() - t
-        data = jax.profiler.ProfileData.from_file(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)[0])
+        data = jax.profiler.ProfileData.from_file(
+            glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)[0]
+        )
     busy, ops = collections.Counter(), collections.Counter()
     for plane in data.planes:
         for line in plane.lines:
             if "Eigen" not in line.name:  # XLA's CPU worker threads
                 continue
             for event in line.events:
-                if event.name.startswith(("ThunkExecutor", "while", "conditional", "cond.", "call", "end: ")):
+                if event.name.startswith(
+                    ("ThunkExecutor", "while", "conditional", "cond.", "call", "end: ")
+                ):
                     continue  # containers (their bodies are counted) and the ends of asynchronous ones
                 op_name = scopes.get(event.name, "")
                 busy[part(op_name)] += event.duration_ns
@@ -145,15 +169,22 @@ def profile(overrides: str) -> dict:
         "wall_ms_per_update": wall * 1e3 / CHUNK,
         "busy_ms_per_update": per_update(total),
         "parts": {k: {"busy_ms": per_update(v), "share": v / total} for k, v in busy.most_common()},
-        "top_ops": [{"op": k[0], "op_name": k[1], "busy_ms": per_update(v)} for k, v in ops.most_common(15)],
+        "top_ops": [
+            {"op": k[0], "op_name": k[1], "busy_ms": per_update(v)} for k, v in ops.most_common(15)
+        ],
     }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one small config (< 1 min)")
-    ap.add_argument("--config", action="append", default=[], metavar="OVERRIDES",
-                    help='train overrides to profile instead of the stored set, e.g. "env=wildlife pse=none"')
+    ap.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="OVERRIDES",
+        help='train overrides to profile instead of the stored set, e.g. "env=wildlife pse=none"',
+    )
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     # The parts are read from the named scopes in each HLO instruction's op_name, which JAX writes
@@ -173,14 +204,34 @@ def main(argv=None) -> int:
     results = {}
     for label, overrides in configs.items():
         r = results[label] = profile(overrides)
-        print(f"\n{label}: {r['wall_ms_per_update']:.1f} ms per update (wall), {r['busy_ms_per_update']:.1f} ms busy "
-              f"over XLA's threads", flush=True)
-        print(table(["part", "busy ms / update", "share"],
-                    [[k, f"{v['busy_ms']:.1f}", f"{100 * v['share']:.0f} %"] for k, v in r["parts"].items()]))
+        print(
+            f"\n{label}: {r['wall_ms_per_update']:.1f} ms per update (wall), {r['busy_ms_per_update']:.1f} ms busy "
+            f"over XLA's threads",
+            flush=True,
+        )
+        print(
+            table(
+                ["part", "busy ms / update", "share"],
+                [
+                    [k, f"{v['busy_ms']:.1f}", f"{100 * v['share']:.0f} %"]
+                    for k, v in r["parts"].items()
+                ],
+            )
+        )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "profile_update", "quick": args.quick, "machine": info, "chunk": CHUNK,
-                               "results": results}, indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "profile_update",
+                "quick": args.quick,
+                "machine": info,
+                "chunk": CHUNK,
+                "results": results,
+            },
+            indent=1,
+        )
+    )
     print(f"\nwrote {out}")
     return 0
 

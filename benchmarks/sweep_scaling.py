@@ -63,7 +63,9 @@ CLI = dict(levels=(0, 3, 6, 9), seeds=8, total_steps=16_000)
 CLI_QUICK = dict(levels=(0, 9), seeds=2, total_steps=3_200)
 
 SMALL = dict(num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16))
-FULL = dict(seeds=(1, 4, 16, 64), noise_points=(2, 10), total_steps=2000, repeats=3, verify_concrete=True)
+FULL = dict(
+    seeds=(1, 4, 16, 64), noise_points=(2, 10), total_steps=2000, repeats=3, verify_concrete=True
+)
 QUICK = dict(seeds=(4,), noise_points=(2,), total_steps=200, repeats=3, verify_concrete=False)
 TOL = dict(rtol=1e-4, atol=1e-5)
 
@@ -91,8 +93,10 @@ def max_diff(a, b) -> float:
 
 
 def close(a, b) -> bool:
-    return all(np.allclose(np.asarray(x), np.asarray(y), equal_nan=True, **TOL)
-               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    return all(
+        np.allclose(np.asarray(x), np.asarray(y), equal_nan=True, **TOL)
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+    )
 
 
 def row_of(tree, i):
@@ -124,9 +128,17 @@ def compare(label, n, batched, single_args, repeats):
         vm_t.append(timed(lambda: vmapped(*args)))
         seq_t.append(sum(timed(lambda a=a: single(*a)) for a in per_item_args))
     vm, seq = statistics.median(vm_t), statistics.median(seq_t)
-    return {"axis": label, "n": n, "vmap_s": vm, "sequential_s": seq, "vmap_per_item_s": vm / n,
-            "sequential_per_item_s": seq / n, "speedup_sequential_over_vmap": seq / vm,
-            "vmap_rounds_s": vm_t, "sequential_rounds_s": seq_t}
+    return {
+        "axis": label,
+        "n": n,
+        "vmap_s": vm,
+        "sequential_s": seq,
+        "vmap_per_item_s": vm / n,
+        "sequential_per_item_s": seq / n,
+        "speedup_sequential_over_vmap": seq / vm,
+        "vmap_rounds_s": vm_t,
+        "sequential_rounds_s": seq_t,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -160,14 +172,22 @@ def cli_part(part: str, opt: dict) -> dict:
             runs = 0
             for level in opt["levels"]:
                 for seed in range(opt["seeds"]):
-                    plan = make_plan(base + [f"env.noise={level}", "seeds=1", f"seed={seed}"]).at(root / f"{level}-{seed}")
+                    plan = make_plan(base + [f"env.noise={level}", "seeds=1", f"seed={seed}"]).at(
+                        root / f"{level}-{seed}"
+                    )
                     (summary,) = fit(plan.cells, root / f"{level}-{seed}", False, sink)
                     compile_s += summary["compile_time_s"]
                     train_s += summary["train_time_s"]
                     runs += 1
         wall = time.perf_counter() - t
-    return {"part": part, "runs": runs, "wall_s": wall, "compile_s": compile_s, "train_s": train_s,
-            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "part": part,
+        "runs": runs,
+        "wall_s": wall,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def cli_main(args) -> int:
@@ -176,42 +196,73 @@ def cli_main(args) -> int:
     opt = CLI_QUICK if args.quick else CLI
     info = machine()
     print_machine(info)
-    print(f"sweep CLI path: wildlife MAPPO pse=none, levels {opt['levels']} x {opt['seeds']} seeds, "
-          f"{opt['total_steps']} env steps per run; each side in a fresh subprocess", flush=True)
+    print(
+        f"sweep CLI path: wildlife MAPPO pse=none, levels {opt['levels']} x {opt['seeds']} seeds, "
+        f"{opt['total_steps']} env steps per run; each side in a fresh subprocess",
+        flush=True,
+    )
     parts = {}
     for part in ("group", "sequential"):
         proc = subprocess.run(
             [sys.executable, __file__, "--cli-part", part] + (["--quick"] if args.quick else []),
-            capture_output=True, text=True, check=False,
+            capture_output=True,
+            text=True,
+            check=False,
         )
         if proc.returncode != 0:
             print(proc.stderr, file=sys.stderr)
             return 1
         parts[part] = json.loads(proc.stdout.strip().splitlines()[-1])
         p = parts[part]
-        print(f"  {part}: {p['runs']} runs, wall {p['wall_s']:.1f}s (compile {p['compile_s']:.1f}s, "
-              f"train {p['train_s']:.1f}s), peak RSS {p['peak_rss_mib']:.0f} MiB", flush=True)
+        print(
+            f"  {part}: {p['runs']} runs, wall {p['wall_s']:.1f}s (compile {p['compile_s']:.1f}s, "
+            f"train {p['train_s']:.1f}s), peak RSS {p['peak_rss_mib']:.0f} MiB",
+            flush=True,
+        )
     g, s = parts["group"], parts["sequential"]
-    ratios = {"wall_sequential_over_group": s["wall_s"] / g["wall_s"],
-              "train_sequential_over_group": s["train_s"] / g["train_s"],
-              "peak_rss_group_over_sequential": g["peak_rss_mib"] / s["peak_rss_mib"]}
+    ratios = {
+        "wall_sequential_over_group": s["wall_s"] / g["wall_s"],
+        "train_sequential_over_group": s["train_s"] / g["train_s"],
+        "peak_rss_group_over_sequential": g["peak_rss_mib"] / s["peak_rss_mib"],
+    }
     print("ratios: " + ", ".join(f"{k}={v:.2f}" for k, v in ratios.items()))
     out_path = Path(args.out or DEFAULT_CLI_OUT)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps({
-        "benchmark": "sweep_cli", "quick": args.quick, "machine": info,
-        "config": {"env": "wildlife", "alg": "mappo", "pse": "none", **opt}, "parts": parts, "ratios": ratios,
-    }, indent=2, default=list) + "\n")
+    out_path.write_text(
+        json.dumps(
+            {
+                "benchmark": "sweep_cli",
+                "quick": args.quick,
+                "machine": info,
+                "config": {"env": "wildlife", "alg": "mappo", "pse": "none", **opt},
+                "parts": parts,
+                "ratios": ratios,
+            },
+            indent=2,
+            default=list,
+        )
+        + "\n"
+    )
     print(f"wrote {out_path}")
     return 0
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="4 seeds, noise 0 and 9, a tiny budget (< 1 min)")
-    ap.add_argument("--out", default=None, help=f"JSON output (default {DEFAULT_OUT}; with --cli {DEFAULT_CLI_OUT})")
-    ap.add_argument("--mode", default="none", choices=("none", "da", "pse"), help="PSE mode (default none)")
-    ap.add_argument("--cli", action="store_true", help="time the sweep command's own path (see the docstring)")
+    ap.add_argument(
+        "--quick", action="store_true", help="4 seeds, noise 0 and 9, a tiny budget (< 1 min)"
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help=f"JSON output (default {DEFAULT_OUT}; with --cli {DEFAULT_CLI_OUT})",
+    )
+    ap.add_argument(
+        "--mode", default="none", choices=("none", "da", "pse"), help="PSE mode (default none)"
+    )
+    ap.add_argument(
+        "--cli", action="store_true", help="time the sweep command's own path (see the docstring)"
+    )
     ap.add_argument("--cli-part", choices=("group", "sequential"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.cli_part:
@@ -224,10 +275,15 @@ def main(argv=None) -> int:
     print_machine(info)
 
     env = core.make("wildlife")
-    cfg = MAPPOConfig(total_steps=opt["total_steps"], pse=PSEConfig(mode=args.mode, weight=0.1), **SMALL)
-    print(f"mode: {'quick' if args.quick else 'full'}; wildlife, MAPPO pse={args.mode}, {cfg.num_updates} updates x "
-          f"{cfg.steps_per_update} env steps per run; median of {opt['repeats']} interleaved rounds; "
-          f"compile not counted", flush=True)
+    cfg = MAPPOConfig(
+        total_steps=opt["total_steps"], pse=PSEConfig(mode=args.mode, weight=0.1), **SMALL
+    )
+    print(
+        f"mode: {'quick' if args.quick else 'full'}; wildlife, MAPPO pse={args.mode}, {cfg.num_updates} updates x "
+        f"{cfg.steps_per_update} env steps per run; median of {opt['repeats']} interleaved rounds; "
+        f"compile not counted",
+        flush=True,
+    )
 
     def train_p(key, env_params):
         return make_train(cfg, env, env_params)(key)
@@ -244,14 +300,18 @@ def main(argv=None) -> int:
         keys = jax.random.split(key0, n)
         vk = place(keys, n)
         vmapped, compile_s[f"vmap_seeds_{n}"] = compile_timed(jax.vmap(train), vk)
-        r = compare("seeds", n, (vmapped, (vk,)), (single, [(k, default) for k in keys]), opt["repeats"])
+        r = compare(
+            "seeds", n, (vmapped, (vk,)), (single, [(k, default) for k in keys]), opt["repeats"]
+        )
         out_v, out_s = outcome(vmapped(vk)), outcome(single(keys[n - 1], default))
         r["last_seed_max_abs_diff"] = max_diff(row_of(out_v, n - 1), out_s)
         r["last_seed_agrees"] = close(row_of(out_v, n - 1), out_s)
         r["compile_s"] = compile_s[f"vmap_seeds_{n}"]
         results.append(r)
         seed_out = out_v
-        print(f"  seeds={n}: vmap {r['vmap_s']:.3f}s, sequential {r['sequential_s']:.3f}s", flush=True)
+        print(
+            f"  seeds={n}: vmap {r['vmap_s']:.3f}s, sequential {r['sequential_s']:.3f}s", flush=True
+        )
 
     # ---------------------------------------------------------------- noise levels
     # the noise sweep uses the first key of the last seed sweep, so its level-0 run can be checked
@@ -264,8 +324,13 @@ def main(argv=None) -> int:
         keys = jnp.broadcast_to(sweep_key, (n,) + sweep_key.shape)
         vk, vp = place(keys, n), place(stacked, n)
         vmapped, compile_s[f"vmap_noise_{n}"] = compile_timed(jax.vmap(train_p), vk, vp)
-        r = compare("noise", n, (vmapped, (vk, vp)), (single, [(sweep_key, make_params(lv)) for lv in levels]),
-                    opt["repeats"])
+        r = compare(
+            "noise",
+            n,
+            (vmapped, (vk, vp)),
+            (single, [(sweep_key, make_params(lv)) for lv in levels]),
+            opt["repeats"],
+        )
         r["levels"] = levels
         r["compile_s"] = compile_s[f"vmap_noise_{n}"]
         out = outcome(vmapped(vk, vp))
@@ -273,37 +338,91 @@ def main(argv=None) -> int:
         # noise 0 through traced, vmapped params == seed 0 through make_train's concrete params
         checks[f"noise{n}_level0_equals_concrete_seed_run"] = close(first, row_of(seed_out, 0))
         checks[f"noise{n}_level0_max_abs_diff"] = max_diff(first, row_of(seed_out, 0))
-        checks[f"noise{n}_level0_vs_level9_params_max_abs_diff"] = max_diff(first["params"], last["params"])
+        checks[f"noise{n}_level0_vs_level9_params_max_abs_diff"] = max_diff(
+            first["params"], last["params"]
+        )
         checks[f"noise{n}_level0_differs_from_level9"] = not close(first, last)
         results.append(r)
-        print(f"  noise levels={levels}: vmap {r['vmap_s']:.3f}s, sequential {r['sequential_s']:.3f}s", flush=True)
+        print(
+            f"  noise levels={levels}: vmap {r['vmap_s']:.3f}s, sequential {r['sequential_s']:.3f}s",
+            flush=True,
+        )
     if opt["verify_concrete"]:
         env9 = core.make("wildlife", noise=9)
         concrete9 = outcome(jax.jit(make_train(cfg, env9))(sweep_key))
         checks["level9_equals_concrete_noise9_make_train"] = close(last, concrete9)
         checks["level9_concrete_max_abs_diff"] = max_diff(last, concrete9)
 
-    rows = [[r["axis"], r["n"], f"{r['vmap_s']:.3f}", f"{r['sequential_s']:.3f}", f"{r['vmap_per_item_s'] * 1e3:.1f}",
-             f"{r['sequential_per_item_s'] * 1e3:.1f}", f"{r['speedup_sequential_over_vmap']:.2f}x",
-             f"{r['compile_s']:.1f}"] for r in results]
-    print(f"\nsweep scaling (compile of the single-run function: {compile_s['single']:.1f}s, not counted)")
-    print(table(["axis", "n", "vmap s", "sequential s", "vmap ms/run", "seq ms/run", "seq/vmap", "vmap compile s"],
-                rows))
-    print("checks: " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in checks.items()))
+    rows = [
+        [
+            r["axis"],
+            r["n"],
+            f"{r['vmap_s']:.3f}",
+            f"{r['sequential_s']:.3f}",
+            f"{r['vmap_per_item_s'] * 1e3:.1f}",
+            f"{r['sequential_per_item_s'] * 1e3:.1f}",
+            f"{r['speedup_sequential_over_vmap']:.2f}x",
+            f"{r['compile_s']:.1f}",
+        ]
+        for r in results
+    ]
+    print(
+        f"\nsweep scaling (compile of the single-run function: {compile_s['single']:.1f}s, not counted)"
+    )
+    print(
+        table(
+            [
+                "axis",
+                "n",
+                "vmap s",
+                "sequential s",
+                "vmap ms/run",
+                "seq ms/run",
+                "seq/vmap",
+                "vmap compile s",
+            ],
+            rows,
+        )
+    )
+    print(
+        "checks: "
+        + ", ".join(
+            f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in checks.items()
+        )
+    )
 
     out_path = Path(args.out or DEFAULT_OUT)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps({
-        "benchmark": "sweep_scaling", "quick": args.quick, "machine": info,
-        "config": {"env": "wildlife", "pse_mode": args.mode, "num_updates": cfg.num_updates,
-                   "steps_per_update": cfg.steps_per_update, **{k: v for k, v in opt.items()}, **SMALL},
-        "results": results, "compile_s": compile_s, "checks": checks,
-    }, indent=2, default=list) + "\n")
+    out_path.write_text(
+        json.dumps(
+            {
+                "benchmark": "sweep_scaling",
+                "quick": args.quick,
+                "machine": info,
+                "config": {
+                    "env": "wildlife",
+                    "pse_mode": args.mode,
+                    "num_updates": cfg.num_updates,
+                    "steps_per_update": cfg.steps_per_update,
+                    **{k: v for k, v in opt.items()},
+                    **SMALL,
+                },
+                "results": results,
+                "compile_s": compile_s,
+                "checks": checks,
+            },
+            indent=2,
+            default=list,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out_path}")
     ok = all(v for k, v in checks.items() if k.endswith("differs_from_level9"))
     if not ok:
-        print("error: the noise sweep did not change the result: swept params do not reach the dynamics",
-              file=sys.stderr)
+        print(
+            "error: the noise sweep did not change the result: swept params do not reach the dynamics",
+            file=sys.stderr,
+        )
     return 0 if ok else 1
 
 

@@ -48,16 +48,41 @@ import jax.numpy as jnp
 from envs.core import make
 from pse_jax.pse import PSEConfig
 from train.mappo import MAPPOConfig, make_learner
-from _common import benchmark_envs, machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
+from _common import (
+    benchmark_envs,
+    machine,
+    print_machine,
+    table,
+)  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "train_throughput.json"
 SCALING_ENV = "cooperative_navigation"
 
-FULL = dict(envs=None, modes=("none", "da", "pse", "pse-transformed"), group=None, groups=("trivial", "c2", "c4", "d4"),
-            num_envs=16, rollout_len=50, update_epochs=2, num_minibatches=2, repeats=5, matmul_n=1024)
-QUICK = dict(envs=(SCALING_ENV,), modes=("none", "pse", "pse-transformed"), group="c4", groups=("trivial", "c4"),
-             num_envs=4, rollout_len=10, update_epochs=1, num_minibatches=2, repeats=5, matmul_n=512)
+FULL = dict(
+    envs=None,
+    modes=("none", "da", "pse", "pse-transformed"),
+    group=None,
+    groups=("trivial", "c2", "c4", "d4"),
+    num_envs=16,
+    rollout_len=50,
+    update_epochs=2,
+    num_minibatches=2,
+    repeats=5,
+    matmul_n=1024,
+)
+QUICK = dict(
+    envs=(SCALING_ENV,),
+    modes=("none", "pse", "pse-transformed"),
+    group="c4",
+    groups=("trivial", "c4"),
+    num_envs=4,
+    rollout_len=10,
+    update_epochs=1,
+    num_minibatches=2,
+    repeats=5,
+    matmul_n=512,
+)
 
 
 def pse_config(mode: str, group) -> PSEConfig:
@@ -83,15 +108,22 @@ def flops_of(cost) -> float:
 class Bench:
     """One MAPPO config: its compiled update and input state, ready to time."""
 
-    def __init__(self, env_name: str, mode: str, group: str | None, num_envs: int, cfg: dict, seed: int = 0):
+    def __init__(
+        self, env_name: str, mode: str, group: str | None, num_envs: int, cfg: dict, seed: int = 0
+    ):
         env = make(env_name)
         group = (group or env.group_name) if mode != "none" else None
         self.env, self.mode, self.group, self.num_envs = env_name, mode, group, num_envs
         self.group_size = env.group(group).size if group else 1
 
         def mappo(num_minibatches):
-            return MAPPOConfig(num_envs=num_envs, rollout_len=cfg["rollout_len"], update_epochs=cfg["update_epochs"],
-                               num_minibatches=num_minibatches, pse=pse_config(mode, group))
+            return MAPPOConfig(
+                num_envs=num_envs,
+                rollout_len=cfg["rollout_len"],
+                update_epochs=cfg["update_epochs"],
+                num_minibatches=num_minibatches,
+                pse=pse_config(mode, group),
+            )
 
         self.mcfg = mappo(cfg["num_minibatches"])
         learner = make_learner(self.mcfg, env)
@@ -103,7 +135,9 @@ class Bench:
         # loop correction from the lowered (uncompiled, cheap) modules with m and 2m minibatches
         m = cfg["num_minibatches"]
         c1 = flops_of(jax.jit(learner.update).lower(self.state).cost_analysis())
-        c2 = flops_of(jax.jit(make_learner(mappo(2 * m), env).update).lower(self.state).cost_analysis())
+        c2 = flops_of(
+            jax.jit(make_learner(mappo(2 * m), env).update).lower(self.state).cost_analysis()
+        )
         grad_pass = 2 * m * (c1 - c2)
         rest = c1 - grad_pass / m
         self.flops_est = cfg["rollout_len"] * rest + cfg["update_epochs"] * grad_pass
@@ -121,12 +155,21 @@ class Bench:
         return statistics.median(self.times)
 
     def result(self) -> dict:
-        return {"env": self.env, "mode": self.mode, "group": self.group, "group_size": self.group_size,
-                "num_envs": self.num_envs, "steps_per_update": self.mcfg.steps_per_update,
-                "update_s": self.update_s, "steps_per_s": self.mcfg.steps_per_update / self.update_s,
-                "s_per_env_step": self.update_s / self.mcfg.steps_per_update, "compile_s": self.compile_s,
-                "flops_cost_analysis": self.flops_raw, "flops_loop_corrected": self.flops_est,
-                "update_call_s": self.times}
+        return {
+            "env": self.env,
+            "mode": self.mode,
+            "group": self.group,
+            "group_size": self.group_size,
+            "num_envs": self.num_envs,
+            "steps_per_update": self.mcfg.steps_per_update,
+            "update_s": self.update_s,
+            "steps_per_s": self.mcfg.steps_per_update / self.update_s,
+            "s_per_env_step": self.update_s / self.mcfg.steps_per_update,
+            "compile_s": self.compile_s,
+            "flops_cost_analysis": self.flops_raw,
+            "flops_loop_corrected": self.flops_est,
+            "update_call_s": self.times,
+        }
 
 
 def matmul_flops_per_s(n: int, repeats: int) -> dict:
@@ -145,28 +188,43 @@ def matmul_flops_per_s(n: int, repeats: int) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="one env, no da, two groups, a tiny config (< 1 min)")
+    ap.add_argument(
+        "--quick", action="store_true", help="one env, no da, two groups, a tiny config (< 1 min)"
+    )
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON output (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
     cfg["envs"] = tuple(cfg["envs"] or benchmark_envs())
     info = machine()
     print_machine(info)
-    print(f"mode: {'quick' if args.quick else 'full'}; MAPPO num_envs={cfg['num_envs']} rollout_len={cfg['rollout_len']} "
-          f"update_epochs={cfg['update_epochs']} num_minibatches={cfg['num_minibatches']}; "
-          f"median of {cfg['repeats']} interleaved updates", flush=True)
+    print(
+        f"mode: {'quick' if args.quick else 'full'}; MAPPO num_envs={cfg['num_envs']} rollout_len={cfg['rollout_len']} "
+        f"update_epochs={cfg['update_epochs']} num_minibatches={cfg['num_minibatches']}; "
+        f"median of {cfg['repeats']} interleaved updates",
+        flush=True,
+    )
 
     benches: dict[tuple, Bench] = {}
 
     def bench(env_name, mode, group, num_envs):
-        key = (env_name, mode, (group or make(env_name).group_name) if mode != "none" else None, num_envs)
+        key = (
+            env_name,
+            mode,
+            (group or make(env_name).group_name) if mode != "none" else None,
+            num_envs,
+        )
         if key not in benches:
             benches[key] = b = Bench(env_name, mode, group, num_envs, cfg)
-            print(f"  compiled {env_name} pse={mode} group={b.group} N={num_envs}: {b.compile_s:.2f}s", flush=True)
+            print(
+                f"  compiled {env_name} pse={mode} group={b.group} N={num_envs}: {b.compile_s:.2f}s",
+                flush=True,
+            )
         return benches[key]
 
     t0 = time.perf_counter()
-    training = [[bench(e, m, cfg["group"], cfg["num_envs"]) for m in cfg["modes"]] for e in cfg["envs"]]
+    training = [
+        [bench(e, m, cfg["group"], cfg["num_envs"]) for m in cfg["modes"]] for e in cfg["envs"]
+    ]
     scaling = []
     for g in cfg["groups"]:
         p = bench(SCALING_ENV, "pse", g, cfg["num_envs"])
@@ -185,56 +243,158 @@ def main(argv=None) -> int:
     for row in training:
         base = row[0] if row[0].mode == "none" else None
         for b in row:
-            train_rows.append({**{k: v for k, v in b.result().items() if k != "update_call_s"},
-                               "ratio_to_none": base.update_s / b.update_s if base else None})
-    print("\n1. training throughput (env steps/s of one MAPPO update; ratio = steps/s over pse=none's)")
-    print(table(["env", "pse", "group", "env steps/s", "update ms", "ratio to none", "compile s"],
-                [[r["env"], r["mode"], r["group"] or "-", rate(r["steps_per_s"]), f"{r['update_s'] * 1e3:.1f}",
-                  "-" if r["ratio_to_none"] is None else f"{r['ratio_to_none']:.2f}", f"{r['compile_s']:.2f}"]
-                 for r in train_rows]))
+            train_rows.append(
+                {
+                    **{k: v for k, v in b.result().items() if k != "update_call_s"},
+                    "ratio_to_none": base.update_s / b.update_s if base else None,
+                }
+            )
+    print(
+        "\n1. training throughput (env steps/s of one MAPPO update; ratio = steps/s over pse=none's)"
+    )
+    print(
+        table(
+            ["env", "pse", "group", "env steps/s", "update ms", "ratio to none", "compile s"],
+            [
+                [
+                    r["env"],
+                    r["mode"],
+                    r["group"] or "-",
+                    rate(r["steps_per_s"]),
+                    f"{r['update_s'] * 1e3:.1f}",
+                    "-" if r["ratio_to_none"] is None else f"{r['ratio_to_none']:.2f}",
+                    f"{r['compile_s']:.2f}",
+                ]
+                for r in train_rows
+            ],
+        )
+    )
 
     scale_rows = []
     for p, n in scaling:
-        scale_rows.append({"group": p.group, "group_size": p.group_size, "pse_num_envs": p.num_envs,
-                           "none_num_envs": n.num_envs, "pse_update_s": p.update_s, "none_update_s": n.update_s,
-                           "ratio_pse_over_none": p.update_s / n.update_s,
-                           "pse_s_per_env_step": p.update_s / p.mcfg.steps_per_update,
-                           "none_s_per_env_step": n.update_s / n.mcfg.steps_per_update,
-                           "pse_compile_s": p.compile_s, "none_compile_s": n.compile_s})
-    print(f"\n2. PSE cost vs group size on {SCALING_ENV}: pse=pse at N={cfg['num_envs']} next to pse=none at N x |G| "
-          "(same gradient-step data);\n   us/env step = training time per env step (time per update / steps per update)")
-    print(table(["group", "|G|", "pse update ms", "none N", "none update ms", "pse/none", "pse us/env step",
-                 "none us/env step"],
-                [[r["group"], r["group_size"], f"{r['pse_update_s'] * 1e3:.1f}", r["none_num_envs"],
-                  f"{r['none_update_s'] * 1e3:.1f}", f"{r['ratio_pse_over_none']:.2f}",
-                  f"{r['pse_s_per_env_step'] * 1e6:.1f}", f"{r['none_s_per_env_step'] * 1e6:.1f}"]
-                 for r in scale_rows]))
+        scale_rows.append(
+            {
+                "group": p.group,
+                "group_size": p.group_size,
+                "pse_num_envs": p.num_envs,
+                "none_num_envs": n.num_envs,
+                "pse_update_s": p.update_s,
+                "none_update_s": n.update_s,
+                "ratio_pse_over_none": p.update_s / n.update_s,
+                "pse_s_per_env_step": p.update_s / p.mcfg.steps_per_update,
+                "none_s_per_env_step": n.update_s / n.mcfg.steps_per_update,
+                "pse_compile_s": p.compile_s,
+                "none_compile_s": n.compile_s,
+            }
+        )
+    print(
+        f"\n2. PSE cost vs group size on {SCALING_ENV}: pse=pse at N={cfg['num_envs']} next to pse=none at N x |G| "
+        "(same gradient-step data);\n   us/env step = training time per env step (time per update / steps per update)"
+    )
+    print(
+        table(
+            [
+                "group",
+                "|G|",
+                "pse update ms",
+                "none N",
+                "none update ms",
+                "pse/none",
+                "pse us/env step",
+                "none us/env step",
+            ],
+            [
+                [
+                    r["group"],
+                    r["group_size"],
+                    f"{r['pse_update_s'] * 1e3:.1f}",
+                    r["none_num_envs"],
+                    f"{r['none_update_s'] * 1e3:.1f}",
+                    f"{r['ratio_pse_over_none']:.2f}",
+                    f"{r['pse_s_per_env_step'] * 1e6:.1f}",
+                    f"{r['none_s_per_env_step'] * 1e6:.1f}",
+                ]
+                for r in scale_rows
+            ],
+        )
+    )
 
     peak = mm["flops_per_s"]
-    flop_rows = [{"env": b.env, "mode": b.mode, "group": b.group, "num_envs": b.num_envs,
-                  "flops_cost_analysis": b.flops_raw, "flops_loop_corrected": b.flops_est, "update_s": b.update_s,
-                  "flops_per_s": b.flops_raw / b.update_s, "flops_per_s_corrected": b.flops_est / b.update_s,
-                  "fraction_of_matmul": b.flops_raw / b.update_s / peak,
-                  "fraction_of_matmul_corrected": b.flops_est / b.update_s / peak} for b in benches.values()]
-    print(f"\n3. achieved FLOP/s of one update vs float32 matmul ({mm['n']}x{mm['n']} jnp.dot: "
-          f"{peak / 1e9:.1f} GFLOP/s)\n   XLA cost_analysis counts loop bodies once; 'corrected' scales them "
-          "by their trip counts (estimate, see docstring)")
-    print(table(["env", "pse", "group", "N", "MFLOP/update", "GFLOP/s", "of matmul", "corr. MFLOP", "corr. GFLOP/s",
-                 "corr. of matmul"],
-                [[r["env"], r["mode"], r["group"] or "-", r["num_envs"], f"{r['flops_cost_analysis'] / 1e6:.1f}",
-                  f"{r['flops_per_s'] / 1e9:.2f}", f"{r['fraction_of_matmul']:.1%}",
-                  f"{r['flops_loop_corrected'] / 1e6:.1f}", f"{r['flops_per_s_corrected'] / 1e9:.2f}",
-                  f"{r['fraction_of_matmul_corrected']:.1%}"] for r in flop_rows]))
+    flop_rows = [
+        {
+            "env": b.env,
+            "mode": b.mode,
+            "group": b.group,
+            "num_envs": b.num_envs,
+            "flops_cost_analysis": b.flops_raw,
+            "flops_loop_corrected": b.flops_est,
+            "update_s": b.update_s,
+            "flops_per_s": b.flops_raw / b.update_s,
+            "flops_per_s_corrected": b.flops_est / b.update_s,
+            "fraction_of_matmul": b.flops_raw / b.update_s / peak,
+            "fraction_of_matmul_corrected": b.flops_est / b.update_s / peak,
+        }
+        for b in benches.values()
+    ]
+    print(
+        f"\n3. achieved FLOP/s of one update vs float32 matmul ({mm['n']}x{mm['n']} jnp.dot: "
+        f"{peak / 1e9:.1f} GFLOP/s)\n   XLA cost_analysis counts loop bodies once; 'corrected' scales them "
+        "by their trip counts (estimate, see docstring)"
+    )
+    print(
+        table(
+            [
+                "env",
+                "pse",
+                "group",
+                "N",
+                "MFLOP/update",
+                "GFLOP/s",
+                "of matmul",
+                "corr. MFLOP",
+                "corr. GFLOP/s",
+                "corr. of matmul",
+            ],
+            [
+                [
+                    r["env"],
+                    r["mode"],
+                    r["group"] or "-",
+                    r["num_envs"],
+                    f"{r['flops_cost_analysis'] / 1e6:.1f}",
+                    f"{r['flops_per_s'] / 1e9:.2f}",
+                    f"{r['fraction_of_matmul']:.1%}",
+                    f"{r['flops_loop_corrected'] / 1e6:.1f}",
+                    f"{r['flops_per_s_corrected'] / 1e9:.2f}",
+                    f"{r['fraction_of_matmul_corrected']:.1%}",
+                ]
+                for r in flop_rows
+            ],
+        )
+    )
     print(f"\ncompile {compile_total:.1f}s for {len(benches)} configs; timing {time_total:.1f}s")
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
-        "benchmark": "train_throughput", "quick": args.quick, "machine": info,
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()},
-        "results": [b.result() for b in benches.values()], "training": train_rows, "group_scaling": scale_rows,
-        "flops": flop_rows, "matmul": mm, "compile_total_s": compile_total, "timing_total_s": time_total,
-    }, indent=2) + "\n")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "train_throughput",
+                "quick": args.quick,
+                "machine": info,
+                "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()},
+                "results": [b.result() for b in benches.values()],
+                "training": train_rows,
+                "group_scaling": scale_rows,
+                "flops": flop_rows,
+                "matmul": mm,
+                "compile_total_s": compile_total,
+                "timing_total_s": time_total,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {out}")
     return 0
 

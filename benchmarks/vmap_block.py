@@ -31,14 +31,22 @@ DEFAULT_OUT = HERE / "results" / "vmap_block.json"
 CHUNK = 5
 
 PAPER = "alg.num_envs=8 alg.rollout_len=25 alg.update_epochs=10 alg.num_minibatches=1"
-FULL = dict(repeats=6, configs={
-    "default job (env=wildlife, pse=pse)": "env=wildlife seeds=4",
-    "env=wildlife pse=da": "env=wildlife pse=da seeds=4",
-    "env=wildlife pse=none": "env=wildlife pse=none seeds=4",
-    "navigation pse=pse": "env=cooperative_navigation seeds=4",
-    "navigation pse=none, the paper's batch (8 seeds)": f"env=cooperative_navigation pse=none seeds=8 {PAPER}",
-})
-QUICK = dict(repeats=2, configs={"wildlife pse=none, small": "env=wildlife pse=none seeds=2 alg.num_envs=4 alg.rollout_len=20"})
+FULL = dict(
+    repeats=6,
+    configs={
+        "default job (env=wildlife, pse=pse)": "env=wildlife seeds=4",
+        "env=wildlife pse=da": "env=wildlife pse=da seeds=4",
+        "env=wildlife pse=none": "env=wildlife pse=none seeds=4",
+        "navigation pse=pse": "env=cooperative_navigation seeds=4",
+        "navigation pse=none, the paper's batch (8 seeds)": f"env=cooperative_navigation pse=none seeds=8 {PAPER}",
+    },
+)
+QUICK = dict(
+    repeats=2,
+    configs={
+        "wildlife pse=none, small": "env=wildlife pse=none seeds=2 alg.num_envs=4 alg.rollout_len=20"
+    },
+)
 
 
 def bench(overrides: str, repeats: int) -> dict:
@@ -50,7 +58,12 @@ def bench(overrides: str, repeats: int) -> dict:
         t = time.perf_counter()
         compiled = jax.jit(chunk_program(learner, CHUNK, runs, block)).lower(state).compile()
         compile_s = time.perf_counter() - t
-        calls[block] = [compiled, jax.block_until_ready(compiled(state)[0]), [], compile_s]  # warm-up
+        calls[block] = [
+            compiled,
+            jax.block_until_ready(compiled(state)[0]),
+            [],
+            compile_s,
+        ]  # warm-up
     for _ in range(repeats):
         for block, entry in calls.items():
             t = time.perf_counter()
@@ -58,11 +71,15 @@ def bench(overrides: str, repeats: int) -> dict:
             entry[2].append((time.perf_counter() - t) / CHUNK)
     per_update = {b: statistics.median(c[2]) for b, c in calls.items()}
     return {
-        "overrides": overrides, "runs": runs, "rows": learner.batch_rows,
-        "vmapped_ms_per_update": per_update[runs] * 1e3, "one_at_a_time_ms_per_update": per_update[1] * 1e3,
+        "overrides": overrides,
+        "runs": runs,
+        "rows": learner.batch_rows,
+        "vmapped_ms_per_update": per_update[runs] * 1e3,
+        "one_at_a_time_ms_per_update": per_update[1] * 1e3,
         "speedup_one_at_a_time": per_update[runs] / per_update[1],
         "default_block": vmap_block(None, learner, runs, False),
-        "update_s": {str(b): c[2] for b, c in calls.items()}, "compile_s": {str(b): c[3] for b, c in calls.items()},
+        "update_s": {str(b): c[2] for b, c in calls.items()},
+        "compile_s": {str(b): c[3] for b, c in calls.items()},
     }
 
 
@@ -78,19 +95,48 @@ def main(argv=None) -> int:
     for label, overrides in cfg["configs"].items():
         results.append({"label": label, **bench(overrides, cfg["repeats"])})
         r = results[-1]
-        print(f"  {label}: vmapped {r['vmapped_ms_per_update']:.1f} ms, one at a time "
-              f"{r['one_at_a_time_ms_per_update']:.1f} ms per update", flush=True)
-    print(f"\nruns vmapped together against one run at a time (median of {cfg['repeats']} alternating calls of "
-          f"{CHUNK} updates); the trainer runs one at a time on the CPU when rows >= {SEQUENTIAL_ROWS}")
-    print(table(["config", "runs", "rows", "vmapped ms/update", "one at a time", "speed-up", "default"],
-                [[r["label"], r["runs"], r["rows"], f"{r['vmapped_ms_per_update']:.1f}",
-                  f"{r['one_at_a_time_ms_per_update']:.1f}", f"{r['speedup_one_at_a_time']:.2f}x",
-                  "one at a time" if r["default_block"] == 1 else "vmapped"] for r in results]))
+        print(
+            f"  {label}: vmapped {r['vmapped_ms_per_update']:.1f} ms, one at a time "
+            f"{r['one_at_a_time_ms_per_update']:.1f} ms per update",
+            flush=True,
+        )
+    print(
+        f"\nruns vmapped together against one run at a time (median of {cfg['repeats']} alternating calls of "
+        f"{CHUNK} updates); the trainer runs one at a time on the CPU when rows >= {SEQUENTIAL_ROWS}"
+    )
+    print(
+        table(
+            ["config", "runs", "rows", "vmapped ms/update", "one at a time", "speed-up", "default"],
+            [
+                [
+                    r["label"],
+                    r["runs"],
+                    r["rows"],
+                    f"{r['vmapped_ms_per_update']:.1f}",
+                    f"{r['one_at_a_time_ms_per_update']:.1f}",
+                    f"{r['speedup_one_at_a_time']:.2f}x",
+                    "one at a time" if r["default_block"] == 1 else "vmapped",
+                ]
+                for r in results
+            ],
+        )
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "vmap_block", "quick": args.quick, "machine": info, "chunk": CHUNK,
-                               "sequential_rows": SEQUENTIAL_ROWS, "repeats": cfg["repeats"], "results": results},
-                              indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "vmap_block",
+                "quick": args.quick,
+                "machine": info,
+                "chunk": CHUNK,
+                "sequential_rows": SEQUENTIAL_ROWS,
+                "repeats": cfg["repeats"],
+                "results": results,
+            },
+            indent=1,
+        )
+    )
     print(f"\nwrote {out}")
     return 0
 

@@ -47,7 +47,9 @@ class Box:
 
     def sample(self, key, shape) -> jax.Array:
         """Uniformly random actions ``[*shape, *self.shape]``."""
-        return jax.random.uniform(key, tuple(shape) + tuple(self.shape), minval=self.low, maxval=self.high)
+        return jax.random.uniform(
+            key, tuple(shape) + tuple(self.shape), minval=self.low, maxval=self.high
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,12 +248,31 @@ class AutoReset:
         stats = self._stats(state.stats, reward, info)
         reset_obs, reset_state = self.env.reset(key_reset, params)
         new_obs = jnp.where(done, reset_obs, obs)
-        new_env_state = jax.tree_util.tree_map(lambda r, s: jnp.where(done, r, s), reset_state, env_state)
-        new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
+        new_env_state = jax.tree_util.tree_map(
+            lambda r, s: jnp.where(done, r, s), reset_state, env_state
+        )
+        new_stats = jax.tree_util.tree_map(
+            lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats
+        )
         out_info = self._info(obs, env_state, done, stats)
-        return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
+        return (
+            new_obs,
+            AutoResetState(new_env_state, new_stats),
+            reward,
+            terminated,
+            truncated,
+            out_info,
+        )
 
-    def step_envs(self, keys, state: AutoResetState, actions, params, reset_key, reset_chunk: int | None = None):
+    def step_envs(
+        self,
+        keys,
+        state: AutoResetState,
+        actions,
+        params,
+        reset_key,
+        reset_chunk: int | None = None,
+    ):
         """A batch of envs: env ``i`` steps with ``keys[i]`` and, where its episode ended, is reset
         with ``fold_in(reset_key, i)``; the results are ``vmap(step)``'s with those keys. Resets are
         computed only where an episode ended (docs/design.md §14): when every env is done, all at
@@ -261,9 +282,9 @@ class AutoReset:
         num_envs = keys.shape[0]
         small = reset_chunk or -(-num_envs // 256)
         big = 16 * small
-        obs, env_state, reward, terminated, truncated, info = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
-            keys, state.env_state, actions, params
-        )
+        obs, env_state, reward, terminated, truncated, info = jax.vmap(
+            self.env.step, in_axes=(0, 0, 0, None)
+        )(keys, state.env_state, actions, params)
         done = jnp.logical_or(terminated, truncated)
         stats = self._stats(state.stats, reward, info)
         n_done = done.sum()
@@ -285,23 +306,42 @@ class AutoReset:
                 def reset_next(carry):
                     start, new_obs, new_state = carry
                     idx = jax.lax.dynamic_slice_in_dim(order, start, size)
-                    r_obs, r_state = reset(reset_keys(reset_key, jnp.minimum(idx, num_envs - 1)), params)
+                    r_obs, r_state = reset(
+                        reset_keys(reset_key, jnp.minimum(idx, num_envs - 1)), params
+                    )
                     put = lambda x, r: x.at[idx].set(r, mode="drop")  # noqa: E731
-                    return start + size, put(new_obs, r_obs), jax.tree_util.tree_map(put, new_state, r_state)
+                    return (
+                        start + size,
+                        put(new_obs, r_obs),
+                        jax.tree_util.tree_map(put, new_state, r_state),
+                    )
 
                 return reset_next
 
             carry = (jnp.zeros((), jnp.int32), new_obs, new_state)
             carry = jax.lax.while_loop(lambda c: c[0] + big <= n_done, reset_chunk_of(big), carry)
-            _, new_obs, new_state = jax.lax.while_loop(lambda c: c[0] < n_done, reset_chunk_of(small), carry)
+            _, new_obs, new_state = jax.lax.while_loop(
+                lambda c: c[0] < n_done, reset_chunk_of(small), carry
+            )
             return False, new_obs, new_state
 
         carry = jax.lax.while_loop(lambda c: c[0], reset_all, (n_done == num_envs, obs, env_state))
-        carry = jax.lax.while_loop(lambda c: c[0], reset_some, ((n_done > 0) & (n_done < num_envs), *carry[1:]))
+        carry = jax.lax.while_loop(
+            lambda c: c[0], reset_some, ((n_done > 0) & (n_done < num_envs), *carry[1:])
+        )
         _, new_obs, new_env_state = carry
-        new_stats = jax.tree_util.tree_map(lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats)
+        new_stats = jax.tree_util.tree_map(
+            lambda z, s: jnp.where(done, z, s), self._zero_stats(), stats
+        )
         out_info = self._info(obs, env_state, done, stats)
-        return new_obs, AutoResetState(new_env_state, new_stats), reward, terminated, truncated, out_info
+        return (
+            new_obs,
+            AutoResetState(new_env_state, new_stats),
+            reward,
+            terminated,
+            truncated,
+            out_info,
+        )
 
     def global_state(self, state: AutoResetState):
         return self.env.global_state(state.env_state)
@@ -327,7 +367,9 @@ _REGISTRY: Dict[str, Tuple[str | Callable[..., Environment], str | None]] = {
 }
 
 
-def register(name: str, factory: str | Callable[..., Environment], requires: str | None = None) -> None:
+def register(
+    name: str, factory: str | Callable[..., Environment], requires: str | None = None
+) -> None:
     """Add an env: ``factory`` is a callable or a ``"module:function"`` path (imported when the
     env is first made); ``requires`` names an optional package it needs (``available`` lists the
     env only when that is installed)."""
@@ -357,7 +399,11 @@ def available() -> Tuple[str, ...]:
     """Registered envs whose optional packages are installed (what benchmarks loop over)."""
     import importlib.util
 
-    return tuple(n for n, (_, req) in sorted(_REGISTRY.items()) if req is None or importlib.util.find_spec(req) is not None)
+    return tuple(
+        n
+        for n, (_, req) in sorted(_REGISTRY.items())
+        if req is None or importlib.util.find_spec(req) is not None
+    )
 
 
 def factory(name: str) -> Callable[..., Environment]:
@@ -365,7 +411,9 @@ def factory(name: str) -> Callable[..., Environment]:
     import importlib
 
     if name not in _REGISTRY:
-        raise ConfigError(f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}")
+        raise ConfigError(
+            f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}"
+        )
     target = _REGISTRY[name][0]
     if isinstance(target, str):
         module, _, attr = target.partition(":")
@@ -379,5 +427,7 @@ def make(name: str, **kwargs) -> Environment:
     accepted = inspect.signature(build).parameters
     unknown = sorted(set(kwargs) - set(accepted))
     if unknown:
-        raise ConfigError(f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}")
+        raise ConfigError(
+            f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}"
+        )
     return build(**kwargs)

@@ -27,7 +27,9 @@ def action_grid(space: Box, step: float) -> np.ndarray:
     count = int(round((space.high - space.low) / step)) + 1
     values = np.linspace(space.low, space.high, count)
     if not np.allclose(np.diff(values), step):
-        raise ConfigError(f"action_step {step} does not divide the action range [{space.low}, {space.high}] evenly")
+        raise ConfigError(
+            f"action_step {step} does not divide the action range [{space.low}, {space.high}] evenly"
+        )
     dims = int(np.prod(space.shape))
     return np.array(list(itertools.product(values, repeat=dims)), np.float32)
 
@@ -54,7 +56,9 @@ class Discretised(Wrapper):
 
     def __post_init__(self):
         if not isinstance(self.env.action_space, Box):
-            raise ConfigError(f"Discretised needs a continuous (Box) action space, got {self.env.action_space}")
+            raise ConfigError(
+                f"Discretised needs a continuous (Box) action space, got {self.env.action_space}"
+            )
         if self.action_step <= 0:
             raise ConfigError(f"action_step must be > 0, got {self.action_step}")
 

@@ -62,7 +62,9 @@ WHEEL_DAMPING = 1e-5  # N m s/rad, the hinge's own friction
 CASTER_RADIUS, CASTER_MASS = 0.004, 0.001
 CASTER_X, CASTER_Z = 0.025, -0.0165  # offset from the axle centre (their bottoms touch the ground)
 CHASSIS_Z = 0.005  # chassis sphere centre above the axle
-TIPPED_UP_Z = 0.9  # a robot whose up axis' z falls below this (leaning > 26 degrees) has tipped over
+TIPPED_UP_Z = (
+    0.9  # a robot whose up axis' z falls below this (leaning > 26 degrees) has tipped over
+)
 # Friction (sliding, torsional, rolling): grippy wheels; a near-frictionless ground for the casters
 WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
 HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
@@ -108,7 +110,9 @@ def make_params(noise: float = 0.0, terrain_seed: int | None = None) -> Formatio
     if noise < 0:
         raise ConfigError(f"formation noise (terrain height, cm) must be >= 0, got {noise}")
     seed = -1 if terrain_seed is None else int(terrain_seed)
-    return FormationParams(noise=jnp.asarray(noise, jnp.float32), terrain_seed=jnp.asarray(seed, jnp.int32))
+    return FormationParams(
+        noise=jnp.asarray(noise, jnp.float32), terrain_seed=jnp.asarray(seed, jnp.int32)
+    )
 
 
 @struct.dataclass
@@ -203,9 +207,17 @@ class FormationChange(Environment):
     # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
     start_clearance: float = 0.0005
 
-    metric_names = ("final_distance", "formation_reached", "risky_states", "obstacle_violations", "tipped_robots")
+    metric_names = (
+        "final_distance",
+        "formation_reached",
+        "risky_states",
+        "obstacle_violations",
+        "tipped_robots",
+    )
     task_metric = "final_distance"
-    rate_metrics = ("risky_states",)  # the supplement's risky-state rate: share of steps with two robots < 5 cm apart
+    rate_metrics = (
+        "risky_states",
+    )  # the supplement's risky-state rate: share of steps with two robots < 5 cm apart
     noise_levels = (0.0, 0.5, 1.0, 2.0, 4.0)
     param_fields = ("noise", "terrain_seed")
 
@@ -227,7 +239,9 @@ class FormationChange(Environment):
         if self.solver not in ("Newton", "CG"):
             raise ConfigError(f"solver must be Newton or CG, got {self.solver!r}")
         if self.max_contact_points is not None and self.max_contact_points < 1:
-            raise ConfigError(f"max_contact_points must be >= 1 (or null: all), got {self.max_contact_points}")
+            raise ConfigError(
+                f"max_contact_points must be >= 1 (or null: all), got {self.max_contact_points}"
+            )
         planar_group(self.group_name)
         make_params(self.noise, self.terrain_seed)
         _import_mjx()  # a clear error now rather than at the first step
@@ -262,9 +276,16 @@ class FormationChange(Environment):
         for m in levels:
             make_params(m)
         return [
-            ("fixed terrain (seed 0), peak height m cm", self, stack_params([make_params(m, 0) for m in levels])),
-            ("terrain redrawn each episode (symmetric in distribution)", self,
-             stack_params([make_params(m, None) for m in levels])),
+            (
+                "fixed terrain (seed 0), peak height m cm",
+                self,
+                stack_params([make_params(m, 0) for m in levels]),
+            ),
+            (
+                "terrain redrawn each episode (symmetric in distribution)",
+                self,
+                stack_params([make_params(m, None) for m in levels]),
+            ),
         ]
 
     # ------------------------------------------------------------------ MuJoCo model
@@ -278,22 +299,27 @@ class FormationChange(Environment):
         columns = "".join(
             f'<geom name="column{j}" type="capsule" size="{self.obstacle_radius} {self.wall_height}" '
             f'pos="{-0.5 + 0.25 * j} 0.5 0" contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
-            for j in range(self.n_obstacles))
+            for j in range(self.n_obstacles)
+        )
         # the walls: planes facing the centre that only the chassis meets (the chassis reaches a
         # plane first on every heading; frictionless, so robots slide along them), condim 1 by
         # priority over the chassis' 3: one constraint row per contact
         walls = "".join(
             f'<geom name="wall{k}" type="plane" size="0 0 1" pos="{self.wall * x} {self.wall * y} 0" '
             f'zaxis="{-x} {-y} 0" contype="{CHASSIS_BIT}" conaffinity="0" condim="1" priority="1"/>'
-            for k, (x, y) in enumerate(((1, 0), (0, 1), (-1, 0), (0, -1))))
+            for k, (x, y) in enumerate(((1, 0), (0, 1), (-1, 0), (0, -1)))
+        )
         motors = "".join(
             f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
             f'forcerange="{-MOTOR_TORQUE} {MOTOR_TORQUE}"/>'
             for i in range(self.n_agents)
             for side in ("left", "right")
         )
-        custom = ("" if self.max_contact_points is None else
-                  f'<custom><numeric name="max_contact_points" data="{self.max_contact_points}"/></custom>')
+        custom = (
+            ""
+            if self.max_contact_points is None
+            else f'<custom><numeric name="max_contact_points" data="{self.max_contact_points}"/></custom>'
+        )
         return f"""<mujoco model="formation">
   <option timestep="{self.timestep}" integrator="implicitfast" solver="{self.solver}"
           iterations="{self.solver_iterations}" ls_iterations="{self.ls_iterations}"/>
@@ -312,8 +338,10 @@ class FormationChange(Environment):
 
     def _robot_xml(self, i: int) -> str:
         x = -0.5 + 1.0 * i / max(self.n_agents, 1)  # placeholder pose; reset overwrites qpos
-        wheel = (f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" '
-                 f'conaffinity="{GROUND_BIT | COLUMN_BIT}" condim="3" friction="{WHEEL_FRICTION}"')
+        wheel = (
+            f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" '
+            f'conaffinity="{GROUND_BIT | COLUMN_BIT}" condim="3" friction="{WHEEL_FRICTION}"'
+        )
         caster = f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" conaffinity="{GROUND_BIT}" condim="1"'
         return f"""
     <body name="robot{i}" pos="{x} 0 {WHEEL_RADIUS}">
@@ -354,13 +382,15 @@ class FormationChange(Environment):
         """Heights ``[grid, grid]`` (metres): the terrain inside a 2-vertex wall ring."""
         n = self.grid
         idx = np.arange(n)
-        ring = (np.minimum(idx, n - 1 - idx) < 2)
+        ring = np.minimum(idx, n - 1 - idx) < 2
         return jnp.where(jnp.asarray(ring[:, None] | ring[None, :]), self.wall_height, terrain)
 
     @functools.cached_property
     def column_geoms(self) -> np.ndarray:
         """The obstacle columns' geom ids in ``mj_model``."""
-        return np.asarray([self.mj_model.geom(f"column{j}").id for j in range(self.n_obstacles)], np.int32)
+        return np.asarray(
+            [self.mj_model.geom(f"column{j}").id for j in range(self.n_obstacles)], np.int32
+        )
 
     def episode_model(self, model, terrain, obstacles):
         """``model`` (an ``mjx.Model``) with this episode's heightfield and obstacle positions."""
@@ -386,7 +416,9 @@ class FormationChange(Environment):
 
     def draw_terrain(self, key, params: FormationParams):
         fixed = jax.random.PRNGKey(jnp.maximum(params.terrain_seed, 0))
-        k = jax.tree_util.tree_map(lambda a, b: jnp.where(params.terrain_seed >= 0, a, b), fixed, key)
+        k = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(params.terrain_seed >= 0, a, b), fixed, key
+        )
         return terrain_heights(k, self.grid, params.noise)
 
     # ------------------------------------------------------------------ layouts
@@ -397,7 +429,9 @@ class FormationChange(Environment):
 
     def sample_obstacles(self, key):
         lim = self.spawn_half - self.obstacle_radius
-        draws = jax.random.uniform(key, (self.n_obstacles, self.candidates, 2), minval=-lim, maxval=lim)
+        draws = jax.random.uniform(
+            key, (self.n_obstacles, self.candidates, 2), minval=-lim, maxval=lim
+        )
         placed = jnp.zeros((self.n_obstacles, 2))
         for j in range(self.n_obstacles):
             d = jnp.linalg.norm(draws[j][:, None] - placed[None, :j], axis=-1)
@@ -418,8 +452,12 @@ class FormationChange(Environment):
         centre = jax.random.uniform(k_c, (self.candidates, 2), minval=-lim, maxval=lim)
         angle = jax.random.uniform(k_a, (self.candidates,), maxval=2 * math.pi)
         wind = jnp.where(jax.random.bernoulli(k_s, 0.5, (self.candidates,)), 1.0, -1.0)
-        phase = angle[:, None] + wind[:, None] * (2 * math.pi * jnp.arange(self.n_agents) / self.n_agents)
-        corners = centre[:, None] + self.formation_radius * jnp.stack([jnp.cos(phase), jnp.sin(phase)], -1)
+        phase = angle[:, None] + wind[:, None] * (
+            2 * math.pi * jnp.arange(self.n_agents) / self.n_agents
+        )
+        corners = centre[:, None] + self.formation_radius * jnp.stack(
+            [jnp.cos(phase), jnp.sin(phase)], -1
+        )
         if self.n_agents == 1:
             corners = centre[:, None]
         ok = self._clear_of(corners, obstacles, self.avoid_radius).all(axis=1)
@@ -427,22 +465,37 @@ class FormationChange(Environment):
 
     def sample_starts(self, key, obstacles):
         lim = self.spawn_half
-        draws = jax.random.uniform(key, (self.n_agents, self.candidates, 2), minval=-lim, maxval=lim)
+        draws = jax.random.uniform(
+            key, (self.n_agents, self.candidates, 2), minval=-lim, maxval=lim
+        )
         placed = jnp.zeros((self.n_agents, 2))
         reach = self.obstacle_radius + BODY_RADIUS + 2 * self.cell
         for i in range(self.n_agents):
             d = jnp.linalg.norm(draws[i][:, None] - placed[None, :i], axis=-1)
-            ok = (d >= 2 * BODY_RADIUS + self.risky_gap).all(axis=1) & self._clear_of(draws[i], obstacles, reach)
+            ok = (d >= 2 * BODY_RADIUS + self.risky_gap).all(axis=1) & self._clear_of(
+                draws[i], obstacles, reach
+            )
             placed = placed.at[i].set(self._first_fit(draws[i], ok))
         return placed
 
     def initial_qpos(self, xy, heading, terrain):
         """Robots standing on the terrain (wheel bottoms just above it), wheels at angle 0."""
         # the highest vertex under the robot's footprint, so no wheel starts inside the ground
-        offsets = jnp.asarray([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], jnp.float32) * BODY_RADIUS
+        offsets = (
+            jnp.asarray([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], jnp.float32)
+            * BODY_RADIUS
+        )
         ground = jax.vmap(lambda o: self.ground_height(terrain, xy + o))(offsets).max(axis=0)
         z = ground + WHEEL_RADIUS + self.start_clearance
-        quat = jnp.stack([jnp.cos(heading / 2), jnp.zeros_like(heading), jnp.zeros_like(heading), jnp.sin(heading / 2)], -1)
+        quat = jnp.stack(
+            [
+                jnp.cos(heading / 2),
+                jnp.zeros_like(heading),
+                jnp.zeros_like(heading),
+                jnp.sin(heading / 2),
+            ],
+            -1,
+        )
         per = jnp.concatenate([xy, z[:, None], quat, jnp.zeros((self.n_agents, 2))], axis=1)
         return per.reshape(-1)
 
@@ -472,7 +525,9 @@ class FormationChange(Environment):
         model, data0 = self._mjx
         model = self.episode_model(model, state.terrain, state.obstacles)
         ctrl = jnp.clip(actions, -1.0, 1.0).reshape(-1) * MAX_WHEEL_SPEED
-        data = data0.replace(qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart, ctrl=ctrl)
+        data = data0.replace(
+            qpos=state.qpos, qvel=state.qvel, qacc_warmstart=state.qacc_warmstart, ctrl=ctrl
+        )
 
         def sub(d, _):
             return mjx.step(model, d), None
@@ -491,13 +546,24 @@ class FormationChange(Environment):
         last = t >= self.max_steps
         metrics = {
             "final_distance": jnp.where(last, d_now.mean(), 0.0),
-            "formation_reached": jnp.where(last, (d_now < self.goal_tolerance).all(), False).astype(jnp.float32),
+            "formation_reached": jnp.where(last, (d_now < self.goal_tolerance).all(), False).astype(
+                jnp.float32
+            ),
             "risky_states": self.risky(moved).astype(jnp.float32),
             "obstacle_violations": inside.sum().astype(jnp.float32),
-            "tipped_robots": jnp.where(last, (self.upright(moved) < TIPPED_UP_Z).sum(), 0).astype(jnp.float32),
+            "tipped_robots": jnp.where(last, (self.upright(moved) < TIPPED_UP_Z).sum(), 0).astype(
+                jnp.float32
+            ),
         }
         terminated = jnp.zeros((), bool)
-        return self.observe(moved), moved, reward.astype(jnp.float32), terminated, last, {"metrics": metrics}
+        return (
+            self.observe(moved),
+            moved,
+            reward.astype(jnp.float32),
+            terminated,
+            last,
+            {"metrics": metrics},
+        )
 
     # ------------------------------------------------------------------ features
     def positions(self, state) -> jax.Array:
@@ -547,20 +613,24 @@ class FormationChange(Environment):
 
         def one(i):
             me = pos[i]
-            obstacle = self._nearest_offset(me, state.obstacles) if self.n_obstacles else jnp.zeros(2)
+            obstacle = (
+                self._nearest_offset(me, state.obstacles) if self.n_obstacles else jnp.zeros(2)
+            )
             other = self._nearest_offset(me, pos, eye[i]) if self.n_agents > 1 else jnp.zeros(2)
             return jnp.concatenate([heading[i], obstacle, state.goals[i] - me, other])
 
         return jax.vmap(one)(jnp.arange(self.n_agents))
 
     def global_state(self, state: FormationState) -> jax.Array:
-        return jnp.concatenate([
-            self.positions(state).reshape(-1),
-            self.headings(state).reshape(-1),
-            state.goals.reshape(-1),
-            state.obstacles.reshape(-1),
-            (state.t / self.max_steps).astype(jnp.float32)[None],
-        ])
+        return jnp.concatenate(
+            [
+                self.positions(state).reshape(-1),
+                self.headings(state).reshape(-1),
+                state.goals.reshape(-1),
+                state.obstacles.reshape(-1),
+                (state.t / self.max_steps).astype(jnp.float32)[None],
+            ]
+        )
 
     # ------------------------------------------------------------------ layouts and group
     def obs_layout(self):
@@ -580,8 +650,13 @@ class FormationChange(Environment):
     def group(self, name: str | None = None) -> Group:
         """Rotations and reflections of the plane; wheel speeds swap under reflections."""
         return build_group(
-            name or self.group_name, self.obs_layout(), self.state_layout(), wheel_action_matrix,
-            self.obs_dim, self.state_dim, discrete=False,
+            name or self.group_name,
+            self.obs_layout(),
+            self.state_layout(),
+            wheel_action_matrix,
+            self.obs_dim,
+            self.state_dim,
+            discrete=False,
         )
 
     def transform_state(self, state: FormationState, group: Group, g):
@@ -611,12 +686,14 @@ def wheel_action_matrix(rot: np.ndarray) -> np.ndarray:
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return jnp.stack([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def _split_rotation(rot):
@@ -666,16 +743,28 @@ _F = FormationChange  # its field defaults are the options' defaults
 # the kinematic tasks', and 40 gradient steps per MAPPO update (cheap next to the env steps); no
 # layer norm of the metre-scale inputs, which hid how near a goal is (docs/design.md §11). The
 # command line still wins.
-@run_defaults(total_steps=48_000, seeds=2, alg={"feature_norm": False},
-              mappo={"update_epochs": 10, "num_minibatches": 4})
+@run_defaults(
+    total_steps=48_000,
+    seeds=2,
+    alg={"feature_norm": False},
+    mappo={"update_epochs": 10, "num_minibatches": 4},
+)
 def make_formation(
-    n_agents: int = _F.n_agents, n_obstacles: int = _F.n_obstacles, max_steps: int = _F.max_steps,
-    noise: float = _F.noise, terrain_seed: int | None = _F.terrain_seed, group: str = _F.group_name,
+    n_agents: int = _F.n_agents,
+    n_obstacles: int = _F.n_obstacles,
+    max_steps: int = _F.max_steps,
+    noise: float = _F.noise,
+    terrain_seed: int | None = _F.terrain_seed,
+    group: str = _F.group_name,
 ) -> FormationChange:
     """``env=formation`` (needs the mjx extra): ``noise`` is the peak terrain height in
     centimetres (0 = flat); ``terrain_seed`` null draws a new terrain every episode (symmetric in
     distribution), an int fixes one map; ``group`` d4 | c4 | c2 | trivial. A control step is 0.05 s."""
     return FormationChange(
-        n_agents=int(n_agents), n_obstacles=int(n_obstacles), max_steps=int(max_steps), noise=float(noise),
-        terrain_seed=None if terrain_seed is None else int(terrain_seed), group_name=group,
+        n_agents=int(n_agents),
+        n_obstacles=int(n_obstacles),
+        max_steps=int(max_steps),
+        noise=float(noise),
+        terrain_seed=None if terrain_seed is None else int(terrain_seed),
+        group_name=group,
     )

@@ -23,8 +23,16 @@ import numpy as np
 
 from envs.formation import BODY_RADIUS, FormationChange
 
-GOAL_RGBA = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
-             (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
+GOAL_RGBA = [
+    (0.12, 0.47, 0.71),
+    (1.0, 0.5, 0.05),
+    (0.17, 0.63, 0.17),
+    (0.84, 0.15, 0.16),
+    (0.58, 0.4, 0.74),
+    (0.55, 0.34, 0.29),
+    (0.89, 0.47, 0.76),
+    (0.5, 0.5, 0.5),
+]
 
 
 def _import_brax():
@@ -79,18 +87,45 @@ def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
     vert, face = terrain_mesh(env, ep.hfield)
     # the model's heightfield and its columns at their placeholder positions make way for the episode's;
     # the wall planes are infinite, and the mesh's wall ring draws the walls
-    world = [g for g in scene["geoms"].get("world", []) if g["name"] not in ("HeightMap", "Capsule", "Plane")]
-    world.append({"name": "Mesh", "link_idx": -1, "pos": [0.0, 0.0, 0.0], "rot": [1.0, 0.0, 0.0, 0.0],
-                  "rgba": [0.45, 0.43, 0.4, 1.0], "size": [1.0, 1.0, 1.0],
-                  "vert": vert.round(5).tolist(), "face": face.tolist()})
+    world = [
+        g
+        for g in scene["geoms"].get("world", [])
+        if g["name"] not in ("HeightMap", "Capsule", "Plane")
+    ]
+    world.append(
+        {
+            "name": "Mesh",
+            "link_idx": -1,
+            "pos": [0.0, 0.0, 0.0],
+            "rot": [1.0, 0.0, 0.0, 0.0],
+            "rgba": [0.45, 0.43, 0.4, 1.0],
+            "size": [1.0, 1.0, 1.0],
+            "vert": vert.round(5).tolist(),
+            "face": face.tolist(),
+        }
+    )
     for o in np.asarray(ep.obstacles):
-        world.append({"name": "Capsule", "link_idx": -1, "pos": [float(o[0]), float(o[1]), 0.0],
-                      "rot": [1.0, 0.0, 0.0, 0.0], "rgba": [0.15, 0.15, 0.15, 1.0],
-                      "size": [env.obstacle_radius, env.wall_height, 0.0]})
+        world.append(
+            {
+                "name": "Capsule",
+                "link_idx": -1,
+                "pos": [float(o[0]), float(o[1]), 0.0],
+                "rot": [1.0, 0.0, 0.0, 0.0],
+                "rgba": [0.15, 0.15, 0.15, 1.0],
+                "size": [env.obstacle_radius, env.wall_height, 0.0],
+            }
+        )
     for i, goal in enumerate(np.asarray(ep.goals)):
-        world.append({"name": "Sphere", "link_idx": -1, "pos": [float(goal[0]), float(goal[1]), 0.0],
-                      "rot": [1.0, 0.0, 0.0, 0.0], "rgba": [*GOAL_RGBA[i % len(GOAL_RGBA)], 0.6],
-                      "size": [0.5 * BODY_RADIUS, 0.0, 0.0]})
+        world.append(
+            {
+                "name": "Sphere",
+                "link_idx": -1,
+                "pos": [float(goal[0]), float(goal[1]), 0.0],
+                "rot": [1.0, 0.0, 0.0, 0.0],
+                "rgba": [*GOAL_RGBA[i % len(GOAL_RGBA)], 0.6],
+                "size": [0.5 * BODY_RADIUS, 0.0, 0.0],
+            }
+        )
     scene["geoms"]["world"] = world
     for i in range(env.n_agents):  # each robot's chassis and casters in its goal's colour
         for g in scene["geoms"].get(f"robot{i}", []):

@@ -31,7 +31,9 @@ def greedy_policy(key, obs):
     cross = heading[:, 0] * goal[:, 1] - heading[:, 1] * goal[:, 0]
     dot = jnp.sum(heading * goal, axis=-1)
     err = jnp.arctan2(cross, dot)  # > 0: the goal is to the left
-    forward = jnp.clip(jnp.cos(err), 0.0, 1.0) * jnp.clip(jnp.linalg.norm(goal, axis=-1) / 0.05, 0.0, 1.0)
+    forward = jnp.clip(jnp.cos(err), 0.0, 1.0) * jnp.clip(
+        jnp.linalg.norm(goal, axis=-1) / 0.05, 0.0, 1.0
+    )
     turn = jnp.clip(2.0 * err / math.pi, -1.0, 1.0)
     return jnp.clip(jnp.stack([forward - turn, forward + turn], axis=-1), -1.0, 1.0)
 
@@ -62,7 +64,9 @@ def rollout(env: FormationChange, env_params, policy, key, steps: int, policy_ca
     wrapped = AutoReset(env)
     k_reset, k_roll = jax.random.split(key)
     envs = reset_envs(wrapped, k_reset, env_params, 1)
-    *_, trace = rollout_envs(wrapped, env_params, one_env, envs, policy_carry, k_roll, steps, keep_states=True)
+    *_, trace = rollout_envs(
+        wrapped, env_params, one_env, envs, policy_carry, k_roll, steps, keep_states=True
+    )
     one = lambda tree: jax.tree_util.tree_map(lambda x: x[:, 0], tree)  # noqa: E731  [T, 1, ...] -> [T, ...]
     states, reached = one(trace.env_state), one(trace.next_env_state)
     last = jax.tree_util.tree_map(lambda x: x[-1], reached)
@@ -88,15 +92,22 @@ class FormationEpisode(NamedTuple):
         return self.reward.shape[0]
 
 
-def episode(env: FormationChange, env_params, policy, key, steps: int | None = None, policy_carry=None):
+def episode(
+    env: FormationChange, env_params, policy, key, steps: int | None = None, policy_carry=None
+):
     """``FormationEpisode`` of one episode of ``policy`` (see ``rollout``), ``env.max_steps`` long
     by default; the same ``key`` gives the same start (terrain, robots, goals) to any policy."""
     steps = int(steps or env.max_steps)
     first, pos, head, reward, qpos = jax.jit(rollout, static_argnums=(0, 2, 4))(
-        env, env_params, policy, key, steps, policy_carry)
+        env, env_params, policy, key, steps, policy_carry
+    )
     return FormationEpisode(
-        np.asarray(pos), np.asarray(head), np.asarray(reward),
-        np.asarray(env.hfield(first.terrain)), np.asarray(first.goals), np.asarray(first.obstacles),
+        np.asarray(pos),
+        np.asarray(head),
+        np.asarray(reward),
+        np.asarray(env.hfield(first.terrain)),
+        np.asarray(first.goals),
+        np.asarray(first.obstacles),
         np.asarray(qpos),
     )
 
@@ -108,7 +119,14 @@ def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     from matplotlib.patches import Circle
 
     w = env.half_width
-    ax.imshow(ep.hfield, origin="lower", extent=(-w, w, -w, w), cmap="Greys", vmin=0.0, vmax=env.wall_height)
+    ax.imshow(
+        ep.hfield,
+        origin="lower",
+        extent=(-w, w, -w, w),
+        cmap="Greys",
+        vmin=0.0,
+        vmax=env.wall_height,
+    )
     for o in ep.obstacles:
         ax.add_patch(Circle(o, env.obstacle_radius, color="black"))
         ax.add_patch(Circle(o, env.avoid_radius, fill=False, ls="--", color="tab:red"))
@@ -133,8 +151,14 @@ def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     return draw
 
 
-def save_movie(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path,
-               max_frames: int = 60, fps: int = 10, writer=None) -> None:
+def save_movie(
+    env: FormationChange,
+    episodes: list[tuple[str, FormationEpisode]],
+    path,
+    max_frames: int = 60,
+    fps: int = 10,
+    writer=None,
+) -> None:
     """Every episode in its own panel, side by side, at most ``max_frames`` frames, as a movie
     written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
     import matplotlib
@@ -152,7 +176,9 @@ def save_movie(env: FormationChange, episodes: list[tuple[str, FormationEpisode]
     plt.close(fig)
 
 
-def save_strip(env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path, frames: int) -> None:
+def save_strip(
+    env: FormationChange, episodes: list[tuple[str, FormationEpisode]], path, frames: int
+) -> None:
     """``frames`` still frames of each episode, evenly spaced from its start to its end, one row per
     episode, as one image at ``path``."""
     import matplotlib
@@ -160,7 +186,9 @@ def save_strip(env: FormationChange, episodes: list[tuple[str, FormationEpisode]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(episodes), frames, figsize=(2.4 * frames, 2.6 * len(episodes)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(episodes), frames, figsize=(2.4 * frames, 2.6 * len(episodes)), squeeze=False
+    )
     for row, (label, ep) in zip(axes, episodes):
         for ax, t in zip(row, np.linspace(0, ep.steps, frames).round().astype(int)):
             _panel(ax, env, ep)(int(t))
@@ -172,8 +200,17 @@ def save_strip(env: FormationChange, episodes: list[tuple[str, FormationEpisode]
     plt.close(fig)
 
 
-def render_episode(env: FormationChange, env_params, policy, key, path, steps: int | None = None,
-                   max_frames: int = 60, fps: int = 10, policy_carry=None):
+def render_episode(
+    env: FormationChange,
+    env_params,
+    policy,
+    key,
+    path,
+    steps: int | None = None,
+    max_frames: int = 60,
+    fps: int = 10,
+    policy_carry=None,
+):
     """Roll one episode with ``policy(key, obs[n, 8]) -> actions[n, 2]`` (or a recurrent policy
     with its ``policy_carry``, see ``rollout``) and save it as a GIF at ``path``; returns the
     episode's rewards ``[steps, n]`` (numpy)."""

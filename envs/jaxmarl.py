@@ -50,7 +50,9 @@ def _load(scenario: str, kwargs: dict):
     try:
         import jaxmarl
     except ImportError:
-        raise ConfigError('env=jaxmarl needs the jaxmarl package: pip install -e ".[bench]"') from None
+        raise ConfigError(
+            'env=jaxmarl needs the jaxmarl package: pip install -e ".[bench]"'
+        ) from None
     return jaxmarl.make(scenario, **kwargs)
 
 
@@ -69,12 +71,18 @@ class JaxMARLAdapter(Environment):
         agents = list(inner.agents)
         spaces = [inner.action_space(a) for a in agents]
         if not all(hasattr(s, "n") for s in spaces) or len({s.n for s in spaces}) != 1:
-            raise ConfigError(f"{self.scenario}: the adapter needs the same discrete action space for every agent")
+            raise ConfigError(
+                f"{self.scenario}: the adapter needs the same discrete action space for every agent"
+            )
         dims = {int(np.prod(inner.observation_space(a).shape)) for a in agents}
         if len(dims) != 1:
-            raise ConfigError(f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter needs homogeneous agents")
+            raise ConfigError(
+                f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter needs homogeneous agents"
+            )
         if self.group_name != "trivial" and (self.obs_layout_blocks is None or self.moves is None):
-            raise ConfigError("a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks and moves")
+            raise ConfigError(
+                "a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks and moves"
+            )
         object.__setattr__(self, "_inner", inner)
         object.__setattr__(self, "_agents", agents)
         object.__setattr__(self, "_n_actions", spaces[0].n)
@@ -113,7 +121,9 @@ class JaxMARLAdapter(Environment):
             actions = lambda rot: move_action_matrix(self.moves, rot)  # noqa: E731
         else:
             actions = lambda rot: np.eye(self._n_actions)  # noqa: E731  (only valid for the trivial group)
-        return build_group(name, self.obs_layout(), self.state_layout(), actions, self.obs_dim, self.state_dim)
+        return build_group(
+            name, self.obs_layout(), self.state_layout(), actions, self.obs_dim, self.state_dim
+        )
 
     def transform_state(self, state, group: Group, g):
         if group.size == 1:
@@ -138,7 +148,14 @@ class JaxMARLAdapter(Environment):
         terminated = jnp.logical_and(dones["__all__"], not self.done_is_truncation)
         truncated = jnp.logical_and(t >= self.max_steps, jnp.logical_not(terminated))
         reward = jnp.stack([rewards[a] for a in self._agents]).astype(jnp.float32)
-        return self._stack(obs), JaxMARLState(inner=inner, t=t), reward, terminated, truncated, {"metrics": {}}
+        return (
+            self._stack(obs),
+            JaxMARLState(inner=inner, t=t),
+            reward,
+            terminated,
+            truncated,
+            {"metrics": {}},
+        )
 
     def observe(self, state):
         return self._stack(self._inner.get_obs(state.inner))
@@ -148,7 +165,8 @@ class JaxMARLAdapter(Environment):
 
 
 def make_jaxmarl(
-    scenario: str = JaxMARLAdapter.scenario, done_is_truncation: bool = JaxMARLAdapter.done_is_truncation
+    scenario: str = JaxMARLAdapter.scenario,
+    done_is_truncation: bool = JaxMARLAdapter.done_is_truncation,
 ) -> JaxMARLAdapter:
     """``env=jaxmarl`` (needs the bench extra): any JaxMARL MultiAgentEnv with homogeneous agents
     and discrete actions; ``done_is_truncation``: JaxMARL's MPE episodes end only at the time

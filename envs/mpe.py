@@ -44,7 +44,9 @@ class MPEParams:
     noise_var: jax.Array  # variance of the same noise
 
 
-def make_params(noise: float = 0.0, noise_mean: float | None = None, noise_var: float | None = None) -> MPEParams:
+def make_params(
+    noise: float = 0.0, noise_mean: float | None = None, noise_var: float | None = None
+) -> MPEParams:
     """``noise`` is the supplement's intensity ``m`` (mean = variance = m); either part may be set apart."""
     mean = noise if noise_mean is None else noise_mean
     var = noise if noise_var is None else noise_var
@@ -52,7 +54,9 @@ def make_params(noise: float = 0.0, noise_mean: float | None = None, noise_var: 
         raise ConfigError(f"MPE noise intensity must be >= 0, got {noise}")
     if var < 0:
         raise ConfigError(f"MPE noise variance must be >= 0, got {var}")
-    return MPEParams(noise_mean=jnp.asarray(mean, jnp.float32), noise_var=jnp.asarray(var, jnp.float32))
+    return MPEParams(
+        noise_mean=jnp.asarray(mean, jnp.float32), noise_var=jnp.asarray(var, jnp.float32)
+    )
 
 
 def gaussian(key, shape) -> jax.Array:
@@ -98,7 +102,9 @@ class ParticleWorld(Environment):
 
     def __post_init__(self):
         if getattr(self, "obstacle_limit", 1.0) <= 0:
-            raise ConfigError("obstacles do not fit: half_width must exceed obstacle_radius + 2 * particle radius")
+            raise ConfigError(
+                "obstacles do not fit: half_width must exceed obstacle_radius + 2 * particle radius"
+            )
         if self.n_agents < 1:
             raise ConfigError(f"n_agents must be >= 1, got {self.n_agents}")
         if self.max_steps < 1:
@@ -118,8 +124,13 @@ class ParticleWorld(Environment):
         if not self.continuous:
             return super().group(name)
         return build_group(
-            name or self.group_name, self.obs_layout(), self.state_layout(), lambda rot: rot,
-            self.obs_dim, self.state_dim, discrete=False,
+            name or self.group_name,
+            self.obs_layout(),
+            self.state_layout(),
+            lambda rot: rot,
+            self.obs_dim,
+            self.state_dim,
+            discrete=False,
         )
 
     def default_params(self) -> MPEParams:
@@ -131,7 +142,11 @@ class ParticleWorld(Environment):
     def noise_sweeps(self, levels):
         return [
             ("mean = variance = m (a slope)", self, stack_params([make_params(m) for m in levels])),
-            ("zero mean, variance = m (rough, flat)", self, stack_params([make_params(0.0, 0.0, m) for m in levels])),
+            (
+                "zero mean, variance = m (rough, flat)",
+                self,
+                stack_params([make_params(0.0, 0.0, m) for m in levels]),
+            ),
         ]
 
     # ------------------------------------------------------------------ layouts and group
@@ -156,7 +171,6 @@ class ParticleWorld(Environment):
     def state_layout(self):
         return [Vec2(n) for n in self.state_vectors()] + [Invariant("time", 1)]
 
-
     def transform_state(self, state, group: Group, g):
         rot = group.vec[g]
         return state.replace(**{f: getattr(state, f) @ rot.T for f in self.vector_fields})
@@ -170,7 +184,9 @@ class ParticleWorld(Environment):
         """A displacement plus the Gaussian ground noise on each coordinate. Without variance the
         draw is skipped (it would be multiplied by zero); when the params are shared by a batch of
         envs this ``cond`` stays a branch (under a vmap over params it is a select of both)."""
-        eps = jax.lax.cond(params.noise_var > 0, lambda: gaussian(key, delta.shape), lambda: jnp.zeros(delta.shape))
+        eps = jax.lax.cond(
+            params.noise_var > 0, lambda: gaussian(key, delta.shape), lambda: jnp.zeros(delta.shape)
+        )
         return delta + params.noise_mean + jnp.sqrt(params.noise_var) * eps
 
     def clip_to_walls(self, pos, radius: float):
@@ -250,10 +266,14 @@ class CooperativeNavigation(ParticleWorld):
     task_metric = "landmarks_covered"
 
     def entity_names(self):
-        return [f"landmark{j}" for j in range(self.n_landmarks)] + [f"other{j}" for j in range(self.n_agents - 1)]
+        return [f"landmark{j}" for j in range(self.n_landmarks)] + [
+            f"other{j}" for j in range(self.n_agents - 1)
+        ]
 
     def state_vectors(self):
-        return [f"agent{j}" for j in range(self.n_agents)] + [f"landmark{j}" for j in range(self.n_landmarks)]
+        return [f"agent{j}" for j in range(self.n_agents)] + [
+            f"landmark{j}" for j in range(self.n_landmarks)
+        ]
 
     def reset(self, key, params):
         k_a, k_l = jax.random.split(key)
@@ -265,7 +285,9 @@ class CooperativeNavigation(ParticleWorld):
         return self.observe(state), state
 
     def step(self, key, state: NavState, actions, params: MPEParams):
-        agents = self.clip_to_walls(state.agents + self.noisy(key, self.agent_moves(actions), params), self.agent_radius)
+        agents = self.clip_to_walls(
+            state.agents + self.noisy(key, self.agent_moves(actions), params), self.agent_radius
+        )
         dist = jnp.linalg.norm(state.landmarks[:, None] - agents[None], axis=-1)  # [L, N]
         nearest = dist.min(axis=1)
         collisions = self.pairwise_collisions(agents)
@@ -274,23 +296,34 @@ class CooperativeNavigation(ParticleWorld):
         new = NavState(agents=agents, landmarks=state.landmarks, t=t)
         last = t >= self.max_steps
         metrics = {
-            "landmarks_covered": jnp.where(last, (nearest < self.cover_radius).sum(), 0).astype(jnp.float32),
+            "landmarks_covered": jnp.where(last, (nearest < self.cover_radius).sum(), 0).astype(
+                jnp.float32
+            ),
             "collisions": collisions.astype(jnp.float32),
         }
         return self.finish(new, t, reward, jnp.zeros((), bool), metrics)
 
     def observe(self, state: NavState):
-        others_idx = np.array([[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)], dtype=np.int32)
+        others_idx = np.array(
+            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
+            dtype=np.int32,
+        )
 
         def one(me, oth):
             return jnp.concatenate(
-                [me, self.offsets(me, state.landmarks).reshape(-1), self.offsets(me, state.agents[oth]).reshape(-1)]
+                [
+                    me,
+                    self.offsets(me, state.landmarks).reshape(-1),
+                    self.offsets(me, state.agents[oth]).reshape(-1),
+                ]
             )
 
         return jax.vmap(one)(state.agents, jnp.asarray(others_idx).reshape(self.n_agents, -1))
 
     def global_state(self, state: NavState):
-        return jnp.concatenate([state.agents.reshape(-1), state.landmarks.reshape(-1), self.time_feature(state.t)])
+        return jnp.concatenate(
+            [state.agents.reshape(-1), state.landmarks.reshape(-1), self.time_feature(state.t)]
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -327,7 +360,9 @@ class PredatorPrey(ParticleWorld):
     prey_radius: float = 2.5
     prey_speed: float = 6.5
     touch_reward: float = 1.0
-    obstacle_candidates: int = 16  # draws per later obstacle (default arena: all 16 too close ~6e-8)
+    obstacle_candidates: int = (
+        16  # draws per later obstacle (default arena: all 16 too close ~6e-8)
+    )
     vector_fields: tuple = ("agents", "prey", "prey_velocity", "obstacles")
 
     metric_names = ("touches",)
@@ -380,11 +415,21 @@ class PredatorPrey(ParticleWorld):
         every position from one ``grid_points`` draw."""
         n_o = self.obstacle_draws
         points = grid_points(key, n_o + self.n_agents + 1)
-        obstacles = self.place_obstacles(points[:n_o] * self.obstacle_limit).reshape(self.n_obstacles, 2)
+        obstacles = self.place_obstacles(points[:n_o] * self.obstacle_limit).reshape(
+            self.n_obstacles, 2
+        )
         agents = points[n_o : n_o + self.n_agents] * (self.half_width - self.agent_radius)
         agents = self._keep_out(agents, obstacles, self.agent_radius)
-        prey = self._keep_out(points[-1:] * (self.half_width - self.prey_radius), obstacles, self.prey_radius)[0]
-        state = PreyState(agents=agents, prey=prey, prey_velocity=jnp.zeros(2), obstacles=obstacles, t=jnp.zeros((), jnp.int32))
+        prey = self._keep_out(
+            points[-1:] * (self.half_width - self.prey_radius), obstacles, self.prey_radius
+        )[0]
+        state = PreyState(
+            agents=agents,
+            prey=prey,
+            prey_velocity=jnp.zeros(2),
+            obstacles=obstacles,
+            t=jnp.zeros((), jnp.int32),
+        )
         return self.observe(state), state
 
     def escape_direction(self, prey, predators):
@@ -396,7 +441,9 @@ class PredatorPrey(ParticleWorld):
 
     def step(self, key, state: PreyState, actions, params: MPEParams):
         escape = self.prey_speed * self.escape_direction(state.prey, state.agents)
-        moves = self.noisy(key, jnp.concatenate([self.agent_moves(actions), escape[None]]), params)  # one draw
+        moves = self.noisy(
+            key, jnp.concatenate([self.agent_moves(actions), escape[None]]), params
+        )  # one draw
         agents = self.clip_to_walls(state.agents + moves[:-1], self.agent_radius)
         agents = self._keep_out(agents, state.obstacles, self.agent_radius)
         prey = self.clip_to_walls(state.prey + moves[-1], self.prey_radius)
@@ -405,11 +452,22 @@ class PredatorPrey(ParticleWorld):
         touches = touching.sum()
         reward = self.touch_reward * touches
         t = state.t + 1
-        new = PreyState(agents=agents, prey=prey, prey_velocity=prey - state.prey, obstacles=state.obstacles, t=t)
-        return self.finish(new, t, reward, jnp.zeros((), bool), {"touches": touches.astype(jnp.float32)})
+        new = PreyState(
+            agents=agents,
+            prey=prey,
+            prey_velocity=prey - state.prey,
+            obstacles=state.obstacles,
+            t=t,
+        )
+        return self.finish(
+            new, t, reward, jnp.zeros((), bool), {"touches": touches.astype(jnp.float32)}
+        )
 
     def observe(self, state: PreyState):
-        others_idx = np.array([[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)], dtype=np.int32)
+        others_idx = np.array(
+            [[j for j in range(self.n_agents) if j != i] for i in range(self.n_agents)],
+            dtype=np.int32,
+        )
 
         def one(me, oth):
             return jnp.concatenate(
@@ -441,9 +499,12 @@ def _mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, action
         raise ConfigError(f"actions must be discrete or continuous, got {actions!r}")
     return dict(
         continuous=actions == "continuous",
-        n_agents=int(n_agents), max_steps=int(max_steps), noise=float(noise),
+        n_agents=int(n_agents),
+        max_steps=int(max_steps),
+        noise=float(noise),
         noise_mean=None if noise_mean is None else float(noise_mean),
-        noise_var=None if noise_var is None else float(noise_var), group_name=group,
+        noise_var=None if noise_var is None else float(noise_var),
+        group_name=group,
     )
 
 
@@ -451,26 +512,38 @@ _N, _P = CooperativeNavigation, PredatorPrey  # their field defaults are the opt
 
 
 def make_cooperative_navigation(
-    n_agents: int = _N.n_agents, n_landmarks: int = _N.n_landmarks, max_steps: int = _N.max_steps,
-    noise: float = _N.noise, noise_mean: float | None = _N.noise_mean, noise_var: float | None = _N.noise_var,
-    group: str = _N.group_name, actions: str = "discrete",
+    n_agents: int = _N.n_agents,
+    n_landmarks: int = _N.n_landmarks,
+    max_steps: int = _N.max_steps,
+    noise: float = _N.noise,
+    noise_mean: float | None = _N.noise_mean,
+    noise_var: float | None = _N.noise_var,
+    group: str = _N.group_name,
+    actions: str = "discrete",
 ) -> CooperativeNavigation:
     """``env=cooperative_navigation``: ``noise`` is the intensity m, Gaussian noise of mean m and
     variance m on each coordinate (``noise_mean`` / ``noise_var`` set one apart: a slope or only
     roughness); ``group`` d4 | c4 | c2 | trivial; ``actions`` discrete (5 moves) or continuous (a
     velocity in [-1, 1]^2)."""
     return CooperativeNavigation(
-        n_landmarks=int(n_landmarks), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
+        n_landmarks=int(n_landmarks),
+        **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions),
     )
 
 
 def make_predator_prey(
-    n_agents: int = _P.n_agents, n_obstacles: int = _P.n_obstacles, max_steps: int = _P.max_steps,
-    noise: float = _P.noise, noise_mean: float | None = _P.noise_mean, noise_var: float | None = _P.noise_var,
-    group: str = _P.group_name, actions: str = "discrete",
+    n_agents: int = _P.n_agents,
+    n_obstacles: int = _P.n_obstacles,
+    max_steps: int = _P.max_steps,
+    noise: float = _P.noise,
+    noise_mean: float | None = _P.noise_mean,
+    noise_var: float | None = _P.noise_var,
+    group: str = _P.group_name,
+    actions: str = "discrete",
 ) -> PredatorPrey:
     """``env=predator_prey``: learning predators chase a faster heuristic prey; the options are
     cooperative navigation's."""
     return PredatorPrey(
-        n_obstacles=int(n_obstacles), **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions)
+        n_obstacles=int(n_obstacles),
+        **_mpe_kwargs(n_agents, max_steps, noise, noise_mean, noise_var, group, actions),
     )

@@ -45,7 +45,9 @@ class Step(NamedTuple):
 
 
 def reset_envs(wrapped: AutoReset, key: jax.Array, env_params, num_envs: int) -> EnvCarry:
-    obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
+    obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(
+        jax.random.split(key, num_envs), env_params
+    )
     return EnvCarry(state=state, obs=obs, starts=jax.numpy.ones((num_envs,), bool))
 
 
@@ -71,9 +73,16 @@ def rollout(
             jax.random.split(k_step, num_envs), envs.state, action, env_params, k_reset
         )
         step = Step(
-            obs=envs.obs, gstate=gstate, action=action, reward=reward, terminated=terminated,
-            done=info["done"], start=envs.starts, next_obs=info["final_obs"],
-            next_gstate=jax.vmap(wrapped.env.global_state)(info["final_state"]), extra=extra,
+            obs=envs.obs,
+            gstate=gstate,
+            action=action,
+            reward=reward,
+            terminated=terminated,
+            done=info["done"],
+            start=envs.starts,
+            next_obs=info["final_obs"],
+            next_gstate=jax.vmap(wrapped.env.global_state)(info["final_state"]),
+            extra=extra,
             info={"done": info["done"], "episode": info["episode"]},
             env_state=envs.state.env_state if keep_states else None,
             next_env_state=info["final_state"] if keep_states else None,
@@ -115,7 +124,9 @@ def episode_metrics(info, metric_names) -> dict:
     return out
 
 
-def random_policy_metrics(env, env_params, key, num_envs: int | None = None, num_steps: int | None = None):
+def random_policy_metrics(
+    env, env_params, key, num_envs: int | None = None, num_steps: int | None = None
+):
     """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
     every summary reports; by default ``env.random_baseline_envs`` envs for ``4 * max_steps`` steps."""
     wrapped = AutoReset(env)
@@ -123,7 +134,9 @@ def random_policy_metrics(env, env_params, key, num_envs: int | None = None, num
     k_reset, key = jax.random.split(key)
     envs = reset_envs(wrapped, k_reset, env_params, num_envs)
     policy = random_policy(env.action_space, num_envs, env.n_agents)
-    *_, steps = rollout(wrapped, env_params, policy, envs, None, key, num_steps or 4 * env.max_steps)
+    *_, steps = rollout(
+        wrapped, env_params, policy, envs, None, key, num_steps or 4 * env.max_steps
+    )
     return episode_metrics(steps.info, env.metric_names)
 
 

@@ -86,7 +86,7 @@ def distinct_cells(key, num_cells: int, k: int) -> jax.Array:
     picks = []
     for j in range(k):
         cell = ranks[j]
-        for taken in (jnp.sort(jnp.stack(picks)) if picks else ()):
+        for taken in jnp.sort(jnp.stack(picks)) if picks else ():
             cell = cell + (cell >= taken)
         picks.append(cell)
     return jnp.stack(picks)
@@ -122,15 +122,21 @@ class WildlifeMonitoring(Environment):
 
     def __post_init__(self):
         if self.size < 3 or self.size % 2 == 0:
-            raise ConfigError(f"wildlife grid size must be odd and >= 3 (C4 acts on its cells), got {self.size}")
+            raise ConfigError(
+                f"wildlife grid size must be odd and >= 3 (C4 acts on its cells), got {self.size}"
+            )
         if not 2 <= self.n_agents < self.size * self.size:
             raise ConfigError(f"wildlife needs 2 <= n_agents < size^2, got {self.n_agents}")
         if self.max_steps < 1:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.slip not in SLIP_MODES:
-            raise ConfigError(f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}")
+            raise ConfigError(
+                f"unknown slip mode {self.slip!r}: choose one of {', '.join(SLIP_MODES)}"
+            )
         if self.obs not in OBS_MODES:
-            raise ConfigError(f"unknown wildlife observation {self.obs!r}: choose one of {', '.join(OBS_MODES)}")
+            raise ConfigError(
+                f"unknown wildlife observation {self.obs!r}: choose one of {', '.join(OBS_MODES)}"
+            )
         make_params(self.noise)  # validates the level
         planar_group(self.group_name)  # validates the name
 
@@ -156,14 +162,17 @@ class WildlifeMonitoring(Environment):
     def state_layout(self):
         if self.obs == "egocentric":  # every agent's observation, then the time
             view = self.obs_layout()
-            views = [dataclasses.replace(b, name=f"agent{i}.{b.name}") for i in range(self.n_agents) for b in view]
+            views = [
+                dataclasses.replace(b, name=f"agent{i}.{b.name}")
+                for i in range(self.n_agents)
+                for b in view
+            ]
             return views + [Invariant("time", 1)]
         return (
             [Vec2(f"agent{j}") for j in range(self.n_agents)]
             + [Vec2("poacher")]
             + [Grid("occupancy", self.size, channels=2), Invariant("time", 1)]
         )
-
 
     def default_params(self) -> WildlifeParams:
         return make_params(self.noise)
@@ -172,7 +181,11 @@ class WildlifeMonitoring(Environment):
         stacked = stack_params([make_params(level) for level in levels])
         return [
             ("drift slip (breaks C4)", dataclasses.replace(self, slip="drift"), stacked),
-            ("uniform slip (symmetric in distribution)", dataclasses.replace(self, slip="uniform"), stacked),
+            (
+                "uniform slip (symmetric in distribution)",
+                dataclasses.replace(self, slip="uniform"),
+                stacked,
+            ),
         ]
 
     # ------------------------------------------------------------------ dynamics
@@ -226,16 +239,24 @@ class WildlifeMonitoring(Environment):
                 push.append([c[1] for c in combo])
                 pmove.append(moves_)
                 pdir.append(d)
-                p_agents = jnp.prod(jnp.asarray([p_slip / len(dirs) if c[0] else 1.0 - p_slip for c in combo]))
-                p_poacher = params.poacher_move_prob / 4.0 if moves_ else 1.0 - params.poacher_move_prob
+                p_agents = jnp.prod(
+                    jnp.asarray([p_slip / len(dirs) if c[0] else 1.0 - p_slip for c in combo])
+                )
+                p_poacher = (
+                    params.poacher_move_prob / 4.0 if moves_ else 1.0 - params.poacher_move_prob
+                )
                 probs.append(p_agents * p_poacher)
         noise = WildlifeNoise(
-            slips=jnp.asarray(slips), push_dirs=jnp.asarray(push, jnp.int32),
-            poacher_moves=jnp.asarray(pmove), poacher_dir=jnp.asarray(pdir, jnp.int32),
+            slips=jnp.asarray(slips),
+            push_dirs=jnp.asarray(push, jnp.int32),
+            poacher_moves=jnp.asarray(pmove),
+            poacher_dir=jnp.asarray(pdir, jnp.int32),
         )
         return noise, jnp.stack(probs)
 
-    def transition(self, state: WildlifeState, actions, noise: WildlifeNoise, params: WildlifeParams):
+    def transition(
+        self, state: WildlifeState, actions, noise: WildlifeNoise, params: WildlifeParams
+    ):
         """The step as a deterministic function of the noise: ``(state, reward, term, trunc, info)``."""
         n = self.size
         moves = jnp.asarray(MOVES_5, jnp.int32)
@@ -281,7 +302,9 @@ class WildlifeMonitoring(Environment):
     def observe(self, state: WildlifeState):
         n, c = self.size, self.size // 2
         idx = jnp.arange(self.n_agents)
-        others_idx = jnp.stack([jnp.concatenate([idx[:i], idx[i + 1 :]]) for i in range(self.n_agents)])
+        others_idx = jnp.stack(
+            [jnp.concatenate([idx[:i], idx[i + 1 :]]) for i in range(self.n_agents)]
+        )
 
         def one(i, oth):
             me = state.agents[i]
@@ -320,14 +343,24 @@ _W = WildlifeMonitoring  # its field defaults are the options' defaults
 
 
 def make_wildlife(
-    size: int = _W.size, n_agents: int = _W.n_agents, max_steps: int = _W.max_steps, noise: float = _W.noise,
-    slip: str = _W.slip, group: str = _W.group_name, obs: str = _W.obs,
+    size: int = _W.size,
+    n_agents: int = _W.n_agents,
+    max_steps: int = _W.max_steps,
+    noise: float = _W.noise,
+    slip: str = _W.slip,
+    group: str = _W.group_name,
+    obs: str = _W.obs,
 ) -> WildlifeMonitoring:
     """``env=wildlife``: ``noise`` is the slip level 0..9 (each move slips with probability
     noise/10); ``slip`` drift (a fixed direction: breaks the symmetry) or uniform (symmetric in
     distribution); ``group`` trivial | c2 | c4 | d4; ``obs`` full | egocentric (the poacher's
     image and the offsets to the other agents only, for message passing)."""
     return WildlifeMonitoring(
-        size=int(size), n_agents=int(n_agents), max_steps=int(max_steps), slip=slip, noise=float(noise),
-        group_name=group, obs=obs,
+        size=int(size),
+        n_agents=int(n_agents),
+        max_steps=int(max_steps),
+        slip=slip,
+        noise=float(noise),
+        group_name=group,
+        obs=obs,
     )

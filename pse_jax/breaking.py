@@ -50,7 +50,9 @@ class Breaking(NamedTuple):
     p_value: jax.Array
     bound: jax.Array
     bandwidth: jax.Array
-    reward_std: jax.Array  # spread of per-step team rewards of both sides of the triples: the reward scale
+    reward_std: (
+        jax.Array
+    )  # spread of per-step team rewards of both sides of the triples: the reward scale
 
 
 # ----------------------------------------------------------------------------------------------
@@ -107,10 +109,21 @@ def measure_triples(env, params, group: Group, states, actions, elements, key, s
         ga = group.action_perm[g][act] if group.discrete else act @ group.action[g].T
         # one traced step for the three sides: (s, a), (gs, ga), (s, a) again
         triple = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a]), state, gs)
-        rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(triple, jnp.stack([act, ga, act]), keys)
+        rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(
+            triple, jnp.stack([act, ga, act]), keys
+        )
         r_x, r_y, r_x2 = rewards
-        x, y = nxt[0], nxt[1] @ group.state[group.inverse[g]].T  # map (gs, ga)'s next states back by g^-1
-        return jnp.abs(r_x.mean() - r_y.mean()), jnp.abs(r_x.mean() - r_x2.mean()), jnp.concatenate([r_x, r_y]), x, y
+        x, y = (
+            nxt[0],
+            nxt[1] @ group.state[group.inverse[g]].T,
+        )  # map (gs, ga)'s next states back by g^-1
+        return (
+            jnp.abs(r_x.mean() - r_y.mean()),
+            jnp.abs(r_x.mean() - r_x2.mean()),
+            jnp.concatenate([r_x, r_y]),
+            x,
+            y,
+        )
 
     keys = jax.random.split(key, actions.shape[0])
     return jax.vmap(one)(states, actions, elements, keys)
@@ -126,11 +139,15 @@ def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
     return sxx + syy - 2.0 * kxy.mean()
 
 
-def _element_breaking(eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float) -> Breaking:
+def _element_breaking(
+    eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float
+) -> Breaking:
     """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see ``measure_triples``)."""
     n, samples = x.shape[0], x.shape[1]
     pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
-    kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(pooled)  # [n, 2K, 2K]
+    kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(
+        pooled
+    )  # [n, 2K, 2K]
     mmd2 = jax.vmap(mmd2_from_kernel, in_axes=(0, None))(kernels, samples)
     stat = mmd2.mean()
     stat_se = mmd2.std() / jnp.sqrt(n)
@@ -205,7 +222,9 @@ def measure(
         eps, floor, rewards, x, y = measure_triples(
             env, params, group, states, actions, jnp.full((n,), g, jnp.int32), k_m, samples
         )
-        return _element_breaking(eps, floor, rewards, x, y, bandwidth, k_perm, num_permutations, gamma)
+        return _element_breaking(
+            eps, floor, rewards, x, y, bandwidth, k_perm, num_permutations, gamma
+        )
 
     return jax.vmap(element)(jnp.arange(group.size), jax.random.split(k_p, group.size))
 
@@ -221,7 +240,11 @@ def pooled(b: Breaking) -> Breaking:
     mmd2_se, eps_se = rest.mmd2_se.mean(-1), rest.eps_se.mean(-1)
     delta = jnp.sqrt(jnp.maximum(out.mmd2, 0.0))
     return out._replace(
-        eps_max=rest.eps_max.max(-1), p_value=rest.p_value.min(-1), delta=delta, mmd2_se=mmd2_se, eps_se=eps_se,
+        eps_max=rest.eps_max.max(-1),
+        p_value=rest.p_value.min(-1),
+        delta=delta,
+        mmd2_se=mmd2_se,
+        eps_se=eps_se,
         delta_se=jnp.sqrt(jnp.maximum(out.mmd2 + mmd2_se, 0.0)) - delta,
     )
 
@@ -236,4 +259,15 @@ def exact_elements(b: Breaking, z: float = 3.0) -> jax.Array:
     return (b.mmd2 - z * b.mmd2_se <= 0.0) & (b.eps_mean <= 0.1 * jnp.maximum(b.reward_std, 1e-6))
 
 
-FIELDS = ("eps_mean", "eps_floor", "eps_se", "eps_max", "delta", "delta_se", "mmd2", "mmd2_se", "p_value", "bound")
+FIELDS = (
+    "eps_mean",
+    "eps_floor",
+    "eps_se",
+    "eps_max",
+    "delta",
+    "delta_se",
+    "mmd2",
+    "mmd2_se",
+    "p_value",
+    "bound",
+)

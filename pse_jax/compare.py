@@ -37,11 +37,22 @@ def run_folders(path: Path) -> list[tuple[str, Path]]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pse_jax.compare", description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", help="run folders (python -m pse_jax.train) or sweep folders (python -m pse_jax.sweep)")
-    parser.add_argument("--out", default="comparison.png", help="figure path (default: comparison.png)")
-    parser.add_argument("--baseline", default=None, help="the run the differences are taken to (a label as printed; "
-                        "default: the first run)")
+    parser = argparse.ArgumentParser(
+        prog="python -m pse_jax.compare", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "runs",
+        nargs="+",
+        help="run folders (python -m pse_jax.train) or sweep folders (python -m pse_jax.sweep)",
+    )
+    parser.add_argument(
+        "--out", default="comparison.png", help="figure path (default: comparison.png)"
+    )
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        help="the run the differences are taken to (a label as printed; default: the first run)",
+    )
     args = parser.parse_args(argv)
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():
@@ -53,7 +64,10 @@ def main(argv=None) -> int:
         for label, path in run_folders(Path(arg)):
             folder = RunFolder(path)
             if not (folder.path / "summary.json").exists():
-                print(f"error: {path} has no summary.json (not a finished run or sweep folder)", file=sys.stderr)
+                print(
+                    f"error: {path} has no summary.json (not a finished run or sweep folder)",
+                    file=sys.stderr,
+                )
                 return 2
             loaded.append((label, folder.read_summary(), folder.read_metrics()))
 
@@ -77,14 +91,22 @@ def main(argv=None) -> int:
         rate = summary.get("env_steps_per_s") or float("nan")
         print(f"{name:<{width}}{cells}{summary['seeds']:>4}{rate:>14,.0f}")
     if baselines:
-        print(f"{'random policy':<{width}}" + "".join(f"{baselines[k]:>30.3f}" if k in baselines else f"{'—':>30}" for k in keys))
+        print(
+            f"{'random policy':<{width}}"
+            + "".join(f"{baselines[k]:>30.3f}" if k in baselines else f"{'—':>30}" for k in keys)
+        )
     else:
-        print(f"(runs of {len(envs)} envs: {', '.join(sorted(envs))}; random policies in each run's summary.json)")
+        print(
+            f"(runs of {len(envs)} envs: {', '.join(sorted(envs))}; random policies in each run's summary.json)"
+        )
     print("final: mean over the last 10 % of updates per seed; [95 % t-interval over seeds]")
     labels = [name for name, _, _ in loaded]
     baseline = args.baseline or labels[0]
     if baseline not in labels:
-        print(f"error: --baseline {baseline!r} is none of the runs: {', '.join(labels)}", file=sys.stderr)
+        print(
+            f"error: --baseline {baseline!r} is none of the runs: {', '.join(labels)}",
+            file=sys.stderr,
+        )
         return 2
     print()
     print(curve_table(loaded, baseline))
@@ -100,16 +122,30 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
 
     from pse_jax.intervals import difference_interval
     from pse_jax.runs import final_stats, per_seed
-    from pse_jax.stats import (THRESHOLD_SHARE, area_under_curve, run_clock, shared_machine, steps_to_threshold,
-                               value_at_time)
+    from pse_jax.stats import (
+        THRESHOLD_SHARE,
+        area_under_curve,
+        run_clock,
+        shared_machine,
+        steps_to_threshold,
+        value_at_time,
+    )
 
     env = next(summary["env"] for name, summary, _ in loaded if name == baseline)
-    same = [(name, summary, rows) for name, summary, rows in loaded if summary["env"] == env and rows]
-    finals = {name: np.asarray(final_stats(rows, "episode_return")["per_seed"]) for name, _, rows in same}
+    same = [
+        (name, summary, rows) for name, summary, rows in loaded if summary["env"] == env and rows
+    ]
+    finals = {
+        name: np.asarray(final_stats(rows, "episode_return")["per_seed"]) for name, _, rows in same
+    }
     rand = same[0][1]["random_policy"]["episode_return"]
     threshold = rand + THRESHOLD_SHARE * (max(float(np.nanmean(f)) for f in finals.values()) - rand)
     clocks = {name: run_clock(rows, summary) for name, summary, rows in same}
-    budget = min(c[-1] for c in clocks.values()) if all(c is not None for c in clocks.values()) else math.nan
+    budget = (
+        min(c[-1] for c in clocks.values())
+        if all(c is not None for c in clocks.values())
+        else math.nan
+    )
     measures = {}
     for name, summary, rows in same:
         steps, values = per_seed(rows, "episode_return")
@@ -117,14 +153,22 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
         measures[name] = {
             "area": area_under_curve(values),
             "steps": np.where(np.isnan(reach), float(steps[-1]), reach),
-            "at_time": value_at_time(values, clocks[name], budget) if not math.isnan(budget) else None,
+            "at_time": value_at_time(values, clocks[name], budget)
+            if not math.isnan(budget)
+            else None,
             "final": finals[name],
         }
     width = max(12, max(len(name) for name, _, _ in same) + 2)
-    heads = [("area", "mean return over training"), ("steps", "env steps to threshold"),
-             ("at_time", "return at equal time"), ("final", "final return")]
-    lines = [f"{env}: differences to {baseline} [95 % Welch interval]",
-             f"{'run':<{width}}" + "".join(f"{h:>46}" for _, h in heads)]
+    heads = [
+        ("area", "mean return over training"),
+        ("steps", "env steps to threshold"),
+        ("at_time", "return at equal time"),
+        ("final", "final return"),
+    ]
+    lines = [
+        f"{env}: differences to {baseline} [95 % Welch interval]",
+        f"{'run':<{width}}" + "".join(f"{h:>46}" for _, h in heads),
+    ]
     for name, summary, _ in same:
         cells = ""
         for key, _ in heads:
@@ -133,19 +177,35 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
                 cells += f"{'—':>46}"
                 continue
             m, lo, hi = mean_interval(x)
-            text = f"{m:.3f} [{lo:.3f}, {hi:.3f}]" if key != "steps" else f"{m / 1e3:.1f}k [{lo / 1e3:.1f}k, {hi / 1e3:.1f}k]"
+            text = (
+                f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
+                if key != "steps"
+                else f"{m / 1e3:.1f}k [{lo / 1e3:.1f}k, {hi / 1e3:.1f}k]"
+            )
             if name != baseline:
                 d, dlo, dhi = difference_interval(x, base)
                 scale, unit = (1e3, "k") if key == "steps" else (1.0, "")
-                text += f" {d / scale:+.3g}{unit} [{dlo / scale:+.3g}{unit}, {dhi / scale:+.3g}{unit}]" + ("*" if dlo <= 0 <= dhi else "")
+                text += (
+                    f" {d / scale:+.3g}{unit} [{dlo / scale:+.3g}{unit}, {dhi / scale:+.3g}{unit}]"
+                    + ("*" if dlo <= 0 <= dhi else "")
+                )
             cells += f"{text:>46}"
-        lines.append(f"{name:<{width}}{cells}" + ("  (machine shared)" if shared_machine(summary) else ""))
-    lines.append(f"threshold {threshold:.3f}; * the difference's interval includes 0; "
-                 + (f"equal time {budget:.1f} s of training per run" if not math.isnan(budget)
-                    else "equal time: not every run logged its clock (wall_time_s)"))
+        lines.append(
+            f"{name:<{width}}{cells}" + ("  (machine shared)" if shared_machine(summary) else "")
+        )
+    lines.append(
+        f"threshold {threshold:.3f}; * the difference's interval includes 0; "
+        + (
+            f"equal time {budget:.1f} s of training per run"
+            if not math.isnan(budget)
+            else "equal time: not every run logged its clock (wall_time_s)"
+        )
+    )
     other = sorted({summary["env"] for _, summary, _ in loaded} - {env})
     if other:
-        lines.append(f"(runs of {', '.join(other)} are not compared with {baseline}, a run of {env})")
+        lines.append(
+            f"(runs of {', '.join(other)} are not compared with {baseline}, a run of {env})"
+        )
     return "\n".join(lines)
 
 

@@ -41,13 +41,22 @@ def episode(env, env_params, act: Callable, carry, key) -> Episode:
 
         k_reset, k_run = jax.random.split(key)
         envs = reset_envs(wrapped, k_reset, env_params, 1)
-        *_, steps = rollout(wrapped, env_params, policy, envs, carry, k_run, env.max_steps, keep_states=True)
+        *_, steps = rollout(
+            wrapped, env_params, policy, envs, carry, k_run, env.max_steps, keep_states=True
+        )
         one = lambda tree: jax.tree_util.tree_map(lambda x: x[:, 0], tree)  # noqa: E731
-        return one(steps.env_state), one(steps.next_env_state), steps.reward[:, 0].mean(-1), steps.done[:, 0]
+        return (
+            one(steps.env_state),
+            one(steps.next_env_state),
+            steps.reward[:, 0].mean(-1),
+            steps.done[:, 0],
+        )
 
     acted, reached, reward, done = jax.tree_util.tree_map(np.asarray, run(carry, key))
     length = int(np.argmax(done)) + 1 if done.any() else len(done)
-    states = jax.tree_util.tree_map(lambda a, r: np.concatenate([a[:length], r[length - 1:length]]), acted, reached)
+    states = jax.tree_util.tree_map(
+        lambda a, r: np.concatenate([a[:length], r[length - 1 : length]]), acted, reached
+    )
     return Episode(states=states, rewards=reward[:length], length=length)
 
 
@@ -65,7 +74,9 @@ def draw_state(ax, task: str, env, state) -> None:
         n = env.size
         for k in range(n + 1):
             ax.axhline(k - 0.5, color="0.85", lw=0.8), ax.axvline(k - 0.5, color="0.85", lw=0.8)
-        ax.plot(*state.poacher[::-1], marker="*", ms=16, color="tab:red", mec="k", zorder=6)  # above the drones
+        ax.plot(
+            *state.poacher[::-1], marker="*", ms=16, color="tab:red", mec="k", zorder=6
+        )  # above the drones
         for i, (r, c) in enumerate(np.asarray(state.agents)):
             ax.add_patch(Circle((c, r), 0.35, color=colours[i], zorder=4))
             ax.text(c, r, str(i), ha="center", va="center", color="white", fontsize=8, zorder=5)
@@ -79,7 +90,15 @@ def draw_state(ax, task: str, env, state) -> None:
         else:
             for o in np.asarray(state.obstacles):
                 ax.add_patch(Circle(o, env.obstacle_radius, color="0.6"))
-            ax.add_patch(Circle(np.asarray(state.prey), env.prey_radius, fc=(0.84, 0.15, 0.16, 0.55), ec="k", zorder=6))
+            ax.add_patch(
+                Circle(
+                    np.asarray(state.prey),
+                    env.prey_radius,
+                    fc=(0.84, 0.15, 0.16, 0.55),
+                    ec="k",
+                    zorder=6,
+                )
+            )
         for i, p in enumerate(np.asarray(state.agents)):
             ax.add_patch(Circle(p, env.agent_radius, color=colours[i], zorder=4))
             ax.text(*p, str(i), ha="center", va="center", color="white", fontsize=7, zorder=5)
@@ -91,7 +110,9 @@ def _title(label: str, ep: Episode, t: int) -> str:
     return f"{label}step {min(t, ep.length)}/{ep.length}  return {ep.rewards[:t].sum():.2f}"
 
 
-def save_movie(task: str, env, episodes: list[tuple[str, Episode]], path, fps: int = 4, writer=None) -> None:
+def save_movie(
+    task: str, env, episodes: list[tuple[str, Episode]], path, fps: int = 4, writer=None
+) -> None:
     """Every episode in its own panel, frame ``t`` of each side by side, as a movie at ``path``
     written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
     import matplotlib
@@ -110,7 +131,9 @@ def save_movie(task: str, env, episodes: list[tuple[str, Episode]], path, fps: i
             ax.set_title(_title(label, ep, t), fontsize=9)
         return []
 
-    FuncAnimation(fig, draw, frames=frames).save(str(path), writer=(writer or PillowWriter)(fps=fps))
+    FuncAnimation(fig, draw, frames=frames).save(
+        str(path), writer=(writer or PillowWriter)(fps=fps)
+    )
     plt.close(fig)
 
 
@@ -122,7 +145,9 @@ def save_strip(task: str, env, episodes: list[tuple[str, Episode]], path, frames
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(episodes), frames, figsize=(1.9 * frames, 2.1 * len(episodes)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(episodes), frames, figsize=(1.9 * frames, 2.1 * len(episodes)), squeeze=False
+    )
     for row, (label, ep) in zip(axes, episodes):
         for ax, t in zip(row, np.linspace(0, ep.length, frames).round().astype(int)):
             draw_state(ax, task, env, state_at(ep, t))
@@ -135,6 +160,7 @@ def save_strip(task: str, env, episodes: list[tuple[str, Episode]], path, frames
 
 def first_frame_equal(a: Episode, b: Episode) -> bool:
     """Whether two episodes start from the same state (the same seeded reset)."""
-    return all(np.array_equal(x[0], y[0]) for x, y in zip(jax.tree_util.tree_leaves(a.states),
-                                                         jax.tree_util.tree_leaves(b.states)))
-
+    return all(
+        np.array_equal(x[0], y[0])
+        for x, y in zip(jax.tree_util.tree_leaves(a.states), jax.tree_util.tree_leaves(b.states))
+    )

@@ -57,10 +57,14 @@ def rep(name: str, mats) -> Rep:
     """A ``Rep`` of matrices (checked: square, orthogonal, the identity first)."""
     mats = np.asarray(mats, np.float64)
     if mats.ndim != 3 or mats.shape[1] != mats.shape[2]:
-        raise ValueError(f"representation {name!r}: need (G, d, d) matrices, got shape {mats.shape}")
+        raise ValueError(
+            f"representation {name!r}: need (G, d, d) matrices, got shape {mats.shape}"
+        )
     eye = np.eye(mats.shape[-1])
     if not np.allclose(mats[0], eye) or not np.allclose(np.einsum("gij,gkj->gik", mats, mats), eye):
-        raise ValueError(f"representation {name!r}: the matrices must be orthogonal, the identity first")
+        raise ValueError(
+            f"representation {name!r}: the matrices must be orthogonal, the identity first"
+        )
     return Rep(name, mats)
 
 
@@ -85,8 +89,10 @@ def equivariant_basis(out: Rep, inp: Rep) -> np.ndarray:
     """``(r, d_out, d_in)``: an orthonormal basis (in the Frobenius inner product) of the ``W``
     with ``out(g) W = W inp(g)`` for every element, ``r`` possibly 0."""
     if out.size != inp.size:
-        raise ValueError(f"representations of different groups: {out.name} has {out.size} elements, "
-                         f"{inp.name} {inp.size}")
+        raise ValueError(
+            f"representations of different groups: {out.name} has {out.size} elements, "
+            f"{inp.name} {inp.size}"
+        )
     a, b = out.dim, inp.dim
     # row-major vec(A W B) = kron(A, B^T) vec(W); averaged over g (and so over g^-1) with A = out^T, B = inp
     projector = np.einsum("gij,gkl->ikjl", out.mats, inp.mats).reshape(a * b, a * b) / out.size
@@ -113,11 +119,16 @@ class EquivariantDense(nn.Module):
                 basis = equivariant_basis(ro, ri)
                 if len(basis):
                     std = self.gain * math.sqrt(ro.dim * ri.dim / (len(basis) * fan_in))
-                    coefficients[f"w{o}_{i}"] = self.param(f"w{o}_{i}", nn.initializers.normal(std),
-                                                           (mo, mi, len(basis)), jnp.float32)
+                    coefficients[f"w{o}_{i}"] = self.param(
+                        f"w{o}_{i}", nn.initializers.normal(std), (mo, mi, len(basis)), jnp.float32
+                    )
             if len(equivariant_basis(ro, trivial(ro.size))):
-                bias_coefficients[f"b{o}"] = self.param(f"b{o}", nn.initializers.zeros,
-                                                        (mo, len(equivariant_basis(ro, trivial(ro.size)))), jnp.float32)
+                bias_coefficients[f"b{o}"] = self.param(
+                    f"b{o}",
+                    nn.initializers.zeros,
+                    (mo, len(equivariant_basis(ro, trivial(ro.size)))),
+                    jnp.float32,
+                )
         self.coefficients, self.bias_coefficients = coefficients, bias_coefficients
 
     def weights(self) -> tuple[jax.Array, jax.Array]:
@@ -129,13 +140,20 @@ class EquivariantDense(nn.Module):
                 if f"w{o}_{i}" not in self.coefficients:
                     cols.append(jnp.zeros((mo * ro.dim, mi * ri.dim), jnp.float32))
                     continue
-                block = jnp.einsum("oik,kab->oaib", self.coefficients[f"w{o}_{i}"],
-                                   jnp.asarray(equivariant_basis(ro, ri), jnp.float32))
+                block = jnp.einsum(
+                    "oik,kab->oaib",
+                    self.coefficients[f"w{o}_{i}"],
+                    jnp.asarray(equivariant_basis(ro, ri), jnp.float32),
+                )
                 cols.append(block.reshape(mo * ro.dim, mi * ri.dim))
             rows.append(jnp.concatenate(cols, axis=1))
             if f"b{o}" in self.bias_coefficients:
                 invariant = equivariant_basis(ro, trivial(ro.size))[..., 0]  # (r, d)
-                biases.append((self.bias_coefficients[f"b{o}"] @ jnp.asarray(invariant, jnp.float32)).reshape(-1))
+                biases.append(
+                    (self.bias_coefficients[f"b{o}"] @ jnp.asarray(invariant, jnp.float32)).reshape(
+                        -1
+                    )
+                )
             else:
                 biases.append(jnp.zeros((mo * ro.dim,), jnp.float32))
         return jnp.concatenate(rows, axis=0).T, jnp.concatenate(biases)
@@ -143,7 +161,9 @@ class EquivariantDense(nn.Module):
     def __call__(self, x):
         fan_in = sum(m * r.dim for r, m in self.in_fields)
         if x.shape[-1] != fan_in:
-            raise ValueError(f"EquivariantDense: input has {x.shape[-1]} features, its fields {fan_in}")
+            raise ValueError(
+                f"EquivariantDense: input has {x.shape[-1]} features, its fields {fan_in}"
+            )
         kernel, bias = self.weights()
         return x @ kernel + bias
 

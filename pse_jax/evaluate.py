@@ -27,13 +27,19 @@ from pathlib import Path
 from pse_jax.experiment import UsageError
 from pse_jax.trained import run_command
 
-OPTIONS = {"episodes": 1000, "greedy": True, "seed": 0}  # the defaults; env.<field>= overrides besides
+OPTIONS = {
+    "episodes": 1000,
+    "greedy": True,
+    "seed": 0,
+}  # the defaults; env.<field>= overrides besides
 USAGE = "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] [env.<field>=<value> ...]"
 
 
 def parse(argv: list[str]) -> tuple[Path, dict, list[str]]:
     """``(run folder, options, env overrides)`` from the command line; ``UsageError`` for bad input."""
-    if not argv or argv[0].startswith("-") or ("=" in argv[0] and not Path(argv[0]).is_dir()):  # a cell: pse=pse
+    if (
+        not argv or argv[0].startswith("-") or ("=" in argv[0] and not Path(argv[0]).is_dir())
+    ):  # a cell: pse=pse
         raise UsageError(f"the first argument is the run folder ({USAGE})")
     options, env = dict(OPTIONS), []
     for arg in argv[1:]:
@@ -54,7 +60,9 @@ def parse(argv: list[str]) -> tuple[Path, dict, list[str]]:
             if key == "episodes" and options[key] < 1:
                 raise UsageError(f"episodes must be >= 1, got {options[key]}")
         else:
-            raise UsageError(f"unknown option {key!r}: choose from {', '.join(OPTIONS)} or env.<field> ({USAGE})")
+            raise UsageError(
+                f"unknown option {key!r}: choose from {', '.join(OPTIONS)} or env.<field> ({USAGE})"
+            )
     return Path(argv[0]), options, env
 
 
@@ -89,7 +97,10 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
         first = jnp.argmax(done, axis=0)  # each env's first episode end
         at = lambda x: jnp.take_along_axis(x, first[None], axis=0)[0]  # noqa: E731
         ep = steps.info["episode"]
-        out = {"episode_return": at(ep.episode_return), "episode_length": at(ep.episode_length).astype(jnp.float32)}
+        out = {
+            "episode_return": at(ep.episode_return),
+            "episode_length": at(ep.episode_length).astype(jnp.float32),
+        }
         out.update({k: at(v) for k, v in ep.metrics.items()})
         out.update({f"{k}_rate": out[k] / out["episode_length"] for k in env.rate_metrics})
         out["finished"] = done.any(axis=0)
@@ -98,8 +109,14 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
     return run
 
 
-def evaluate(run_dir: Path, episodes: int = 1000, greedy: bool = True, seed: int = 0,
-             env_overrides: list[str] = (), out=None) -> dict:
+def evaluate(
+    run_dir: Path,
+    episodes: int = 1000,
+    greedy: bool = True,
+    seed: int = 0,
+    env_overrides: list[str] = (),
+    out=None,
+) -> dict:
     """Evaluate every seed of the run in ``run_dir`` (module docstring); returns what it writes."""
     out = out or sys.stdout
     import jax
@@ -110,13 +127,19 @@ def evaluate(run_dir: Path, episodes: int = 1000, greedy: bool = True, seed: int
 
     run = load_trained(run_dir)
     if not greedy and run.learner.explore is None:
-        raise UsageError(f"greedy=false: the {run.exp.conf['alg']['name']} learner has no exploring policy to sample")
+        raise UsageError(
+            f"greedy=false: the {run.exp.conf['alg']['name']} learner has no exploring policy to sample"
+        )
     env, env_params, applied = env_under(run, list(env_overrides))
     program = jax.jit(jax.vmap(episode_program(run.learner, env, env_params, episodes, greedy)))
     keys = jax.random.split(jax.random.PRNGKey(seed), run.seeds)
-    print(f"pse_jax evaluate: {run_dir} at update {run.update}, {run.seeds} seeds x {episodes} episodes, "
-          f"{'greedy' if greedy else 'exploring'} policy" + (f", {' '.join(applied)}" if applied else ""),
-          file=out, flush=True)
+    print(
+        f"pse_jax evaluate: {run_dir} at update {run.update}, {run.seeds} seeds x {episodes} episodes, "
+        f"{'greedy' if greedy else 'exploring'} policy"
+        + (f", {' '.join(applied)}" if applied else ""),
+        file=out,
+        flush=True,
+    )
     per_episode = jax.tree_util.tree_map(np.asarray, program(run.states, keys))
     if not per_episode.pop("finished").all():
         raise RuntimeError("an evaluation env did not finish its episode within the time limit")
@@ -125,12 +148,20 @@ def evaluate(run_dir: Path, episodes: int = 1000, greedy: bool = True, seed: int
     for k, v in per_seed.items():
         mean, low, high = mean_interval(v)
         over[k] = {"mean": mean, "ci95": [low, high]}
-    name = "-".join(["greedy" if greedy else "explore", *applied, f"episodes{episodes}", f"seed{seed}"])
+    name = "-".join(
+        ["greedy" if greedy else "explore", *applied, f"episodes{episodes}", f"seed{seed}"]
+    )
     record = {
-        "run": str(run_dir), "update": run.update, "seeds": run.seeds, "episodes_per_seed": episodes,
-        "policy": "greedy" if greedy else "explore", "env_overrides": applied, "seed": seed,
+        "run": str(run_dir),
+        "update": run.update,
+        "seeds": run.seeds,
+        "episodes_per_seed": episodes,
+        "policy": "greedy" if greedy else "explore",
+        "env_overrides": applied,
+        "seed": seed,
         "per_seed": {k: v.tolist() for k, v in per_seed.items()},
-        "over_seeds": over, "interval": "95 % Student-t interval of the mean over seeds",
+        "over_seeds": over,
+        "interval": "95 % Student-t interval of the mean over seeds",
     }
     path = Path(run_dir) / "eval" / f"{name}.json"
     path.parent.mkdir(exist_ok=True)
@@ -140,8 +171,11 @@ def evaluate(run_dir: Path, episodes: int = 1000, greedy: bool = True, seed: int
     width = max(len(k) for k in over)
     for k, v in over.items():
         lo, hi = v["ci95"]
-        print(f"  {k:<{width}}  {v['mean']:9.3f}  [{lo:.3f}, {hi:.3f}]   per seed: "
-              + " ".join(f"{x:.3f}" for x in per_seed[k]), file=out)
+        print(
+            f"  {k:<{width}}  {v['mean']:9.3f}  [{lo:.3f}, {hi:.3f}]   per seed: "
+            + " ".join(f"{x:.3f}" for x in per_seed[k]),
+            file=out,
+        )
     print(f"-> {path}", file=out, flush=True)
     return record
 
@@ -151,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in ("-h", "--help"):
         print(__doc__.strip())
         return 0
+
     def action():
         run_dir, options, env = parse(argv)
         evaluate(run_dir, options["episodes"], options["greedy"], options["seed"], env)

@@ -32,7 +32,12 @@ PSE_MODES = {  # the pse group: what each mode sets on top of PSEConfig's defaul
     "da": {"mode": "da", "weight": 0.0, "value_weight": 0.0},
     "pse": {"mode": "pse"},
 }
-RESUMABLE = ("total_steps", "progress", "checkpoint_every", "logger")  # what may change when a run is resumed
+RESUMABLE = (
+    "total_steps",
+    "progress",
+    "checkpoint_every",
+    "logger",
+)  # what may change when a run is resumed
 
 
 class UsageError(Exception):
@@ -45,28 +50,40 @@ class RunConfig:
 
     seeds: int = 4  # trained together in one compiled call (see vmap_runs)
     seed: int = 0  # base seed; seed i uses PRNGKey(seed) split into `seeds` keys
-    total_steps: Union[int, float] = 200_000  # env steps per seed (rounded up to whole chunks of log_every updates)
+    total_steps: Union[int, float] = (
+        200_000  # env steps per seed (rounded up to whole chunks of log_every updates)
+    )
     log_every: int = 5  # updates per compiled chunk: one progress bar / CSV tick each
     checkpoint_every: float = 60.0  # seconds between checkpoints (also at the end and on Ctrl-C)
     out: Optional[str] = None  # run folder; default runs/<env>-<alg>-<pse>-<date>-<time>
-    resume: Optional[str] = None  # a run folder to continue (its saved config is used; total_steps may grow)
+    resume: Optional[str] = (
+        None  # a run folder to continue (its saved config is used; total_steps may grow)
+    )
     progress: bool = True  # show a progress bar
     compile_cache: bool = False  # persistent XLA cache in ~/.cache/pse_jax (faster second start)
-    vmap_runs: Optional[int] = None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
+    vmap_runs: Optional[int] = (
+        None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
+    )
     logger: str = "csv"  # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/ (pse_jax.tensorboard)
 
     def __post_init__(self):
         t = self.total_steps
         if not math.isfinite(t) or t <= 0 or float(t) != int(t):
-            raise ConfigError(f"total_steps must be a positive whole number of env steps, got {t!r}")
+            raise ConfigError(
+                f"total_steps must be a positive whole number of env steps, got {t!r}"
+            )
         if self.seeds < 1:
             raise ConfigError(f"seeds must be a positive integer, got {self.seeds!r}")
         if self.log_every < 1:
             raise ConfigError(f"log_every must be a positive integer, got {self.log_every!r}")
         if self.vmap_runs is not None and self.vmap_runs < 1:
-            raise ConfigError(f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}")
+            raise ConfigError(
+                f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}"
+            )
         if self.checkpoint_every < 0:
-            raise ConfigError(f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}")
+            raise ConfigError(
+                f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}"
+            )
         from pse_jax.tensorboard import LOGGERS, check_available
 
         if self.logger not in LOGGERS:
@@ -171,25 +188,42 @@ def register_configs() -> None:
         moved = dict(getattr(build, "run_defaults", {}))
         for alg_name in ALGORITHMS:  # one algorithm's options on this env
             if alg_name in moved:
-                cs.store(group="alg_defaults", name=f"{env_name}-{alg_name}", package="_global_",
-                         node={"alg": moved.pop(alg_name)})
+                cs.store(
+                    group="alg_defaults",
+                    name=f"{env_name}-{alg_name}",
+                    package="_global_",
+                    node={"alg": moved.pop(alg_name)},
+                )
         cs.store(group="run_defaults", name=env_name, package="_global_", node=moved)
     for alg_name in ALGORITHMS:
         config_cls, _ = algorithm(alg_name)
-        cs.store(group="alg", name=alg_name, node=dataclass_schema(config_cls, ("total_steps", "pse"), alg_name))
+        cs.store(
+            group="alg",
+            name=alg_name,
+            node=dataclass_schema(config_cls, ("total_steps", "pse"), alg_name),
+        )
     for mode, values in PSE_MODES.items():
         cs.store(group="pse", name=mode, node=dataclass_schema(PSEConfig, overrides=values))
 
-    run_fields = [(f.name, typing.get_type_hints(RunConfig)[f.name], f.default) for f in dataclasses.fields(RunConfig)]
+    run_fields = [
+        (f.name, typing.get_type_hints(RunConfig)[f.name], f.default)
+        for f in dataclasses.fields(RunConfig)
+    ]
     run_node = _schema("RunNode", run_fields)
 
     @dataclasses.dataclass
     class TrainNode(run_node):
         # `_self_` first: an env's run_defaults (and the command line) override RunConfig's
-        defaults: List[Any] = field(default_factory=lambda: [
-            "_self_", {"env": "wildlife"}, {"alg": "mappo"}, {"pse": "pse"}, {"optional run_defaults": "${env}"},
-            {"optional alg_defaults": "${env}-${alg}"},
-        ])
+        defaults: List[Any] = field(
+            default_factory=lambda: [
+                "_self_",
+                {"env": "wildlife"},
+                {"alg": "mappo"},
+                {"pse": "pse"},
+                {"optional run_defaults": "${env}"},
+                {"optional alg_defaults": "${env}-${alg}"},
+            ]
+        )
         env: Any = MISSING
         alg: Any = MISSING
         pse: Any = MISSING
@@ -203,12 +237,16 @@ def register_configs() -> None:
         defaults: List[Any] = field(default_factory=lambda: [{"env": "wildlife"}, "_self_"])
         env: Any = MISSING
         levels: Optional[List[float]] = None  # noise levels to sweep; null: the env's own list
-        num_samples: int = 64  # (s, a) pairs per level and element; states from random-policy rollouts
+        num_samples: int = (
+            64  # (s, a) pairs per level and element; states from random-policy rollouts
+        )
         samples: int = 32  # next-state samples per side of each triple (K)
         permutations: int = 200  # permutation-test resamples
         gamma: float = 0.99  # discount in the Proposition-1 bound
         seed: int = 0
-        out: Optional[str] = None  # folder for table.json and breaking.png; default quantify/<env>-<date>-<time>
+        out: Optional[str] = (
+            None  # folder for table.json and breaking.png; default quantify/<env>-<date>-<time>
+        )
 
     cs.store(name="quantify", node=QuantifyNode)
 
@@ -259,7 +297,9 @@ def _unknown_key(overrides: list[str], config_name: str) -> str | None:
             continue
         section, _, leaf = key.rpartition(".")
         names = sorted(k.rpartition(".")[2] for k in base if k.rpartition(".")[0] == section)
-        near = [f"{section}.{n}" if section else n for n in difflib.get_close_matches(leaf, names, n=2)]
+        near = [
+            f"{section}.{n}" if section else n for n in difflib.get_close_matches(leaf, names, n=2)
+        ]
         hint = f"did you mean {' or '.join(near)}? " if near else ""
         where = f"the {section} options" if section else "the top-level options"
         return f"unknown option {key}: {hint}({where}: {', '.join(names)})"
@@ -280,9 +320,16 @@ def _one_line(e: Exception) -> str:
 def saved_overrides(saved: dict, leave_out=()) -> list[str]:
     """The overrides that compose a run folder's saved config again: its group choices, then
     every saved value but those of the keys in ``leave_out``."""
-    choices = [f"env={saved['env']['name']}", f"alg={saved['alg']['name']}", f"pse={saved['pse']['mode']}"]
-    values = [f"{k}={_override_value(v)}" for k, v in flatten(saved).items()
-              if k.split(".")[-1] != "name" and k not in ("pse.mode", "resume") and k not in leave_out]
+    choices = [
+        f"env={saved['env']['name']}",
+        f"alg={saved['alg']['name']}",
+        f"pse={saved['pse']['mode']}",
+    ]
+    values = [
+        f"{k}={_override_value(v)}"
+        for k, v in flatten(saved).items()
+        if k.split(".")[-1] != "name" and k not in ("pse.mode", "resume") and k not in leave_out
+    ]
     return choices + values
 
 
@@ -290,8 +337,12 @@ def saved_overrides(saved: dict, leave_out=()) -> list[str]:
 # normalised their inputs before ``alg.feature_norm`` existed for them; PSE read every element's
 # image of every sample, left no element out and stored every image in the replay buffer before
 # ``pse.images``, ``pse.floor`` and ``pse.replay``
-NEWER_OPTIONS = {("alg", "feature_norm"): True, ("pse", "images"): "all", ("pse", "floor"): 0.0,
-                 ("pse", "replay"): "images"}
+NEWER_OPTIONS = {
+    ("alg", "feature_norm"): True,
+    ("pse", "images"): "all",
+    ("pse", "floor"): 0.0,
+    ("pse", "replay"): "images",
+}
 
 
 def resume_config(saved: dict, overrides: list[str]) -> dict:
@@ -363,13 +414,17 @@ def build(conf: dict) -> Experiment:
         alg_kw = dict(conf["alg"])
         config_cls, module = algorithm(alg_kw.pop("name"))
         if conf["pse"]["mode"] != "pse" and conf["pse"]["weight"] == "adaptive":
-            raise ConfigError(f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}")
+            raise ConfigError(
+                f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}"
+            )
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
         group = env.group(alg.pse.group)  # builds and validates the group against the env's layout
         if alg.pse.mode != "none" and group.size == 1:
-            raise ConfigError(f"pse={alg.pse.mode} needs a group with more than one element, and this one is the "
-                             "identity alone (nothing to augment with): use pse=none, or another env.group / pse.group")
+            raise ConfigError(
+                f"pse={alg.pse.mode} needs a group with more than one element, and this one is the "
+                "identity alone (nothing to augment with): use pse=none, or another env.group / pse.group"
+            )
         if alg.pse.augments:
             alg.pse.num_images(group.size)  # pse.images within the group's non-identity elements
         if hasattr(module, "check_env"):  # what the algorithm's learner would refuse for this env

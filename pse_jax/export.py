@@ -68,20 +68,32 @@ def numpy_spec(run, state):
     conf, env = run.exp.conf, run.exp.env
     alg = conf["alg"]["name"]
     if conf["alg"].get("network", "mlp") not in (None, "mlp"):
-        return None, f"alg.network={conf['alg']['network']} has no numpy forward pass (use policy.jax)"
+        return (
+            None,
+            f"alg.network={conf['alg']['network']} has no numpy forward pass (use policy.jax)",
+        )
     params = run.learner.params(state)[ACTING_NETWORK[alg]]["params"]
     weights = {"/".join(k): np.asarray(v) for k, v in flatten_dict(params).items()}
-    spec = {"activation": conf["alg"].get("activation", "relu"), "n_agents": env.n_agents, "obs_dim": env.obs_dim}
+    spec = {
+        "activation": conf["alg"].get("activation", "relu"),
+        "n_agents": env.n_agents,
+        "obs_dim": env.obs_dim,
+    }
     if isinstance(env.action_space, Discrete):
         spec["output"] = "argmax"
     elif alg == "qmix":
         from envs.discretised import Discretised
 
-        spec["output"], spec["action_grid"] = "grid", np.asarray(Discretised(env, run.exp.alg.action_step).grid).tolist()
+        spec["output"], spec["action_grid"] = (
+            "grid",
+            np.asarray(Discretised(env, run.exp.alg.action_step).grid).tolist(),
+        )
     elif alg == "maddpg":
         spec["output"] = "tanh"
     else:
-        spec.update(output="clip", low=float(env.action_space.low), high=float(env.action_space.high))
+        spec.update(
+            output="clip", low=float(env.action_space.low), high=float(env.action_space.high)
+        )
     return weights, spec
 
 
@@ -109,17 +121,26 @@ def write_export(run, seed_index: int, out: Path) -> Path:
     exported, carry0 = exported_policy(run.learner, run.exp.env, state)
     leaves = jax.tree_util.tree_leaves(carry0)
     if len(leaves) != 1:
-        raise UsageError(f"the {run.exp.conf['alg']['name']} policy's recurrent state is not one array: "
-                         "it cannot be exported with this signature")
+        raise UsageError(
+            f"the {run.exp.conf['alg']['name']} policy's recurrent state is not one array: "
+            "it cannot be exported with this signature"
+        )
     carry, blob = np.asarray(leaves[0]), exported.serialize()
     weights, spec = numpy_spec(run, state)
     env, action = run.exp.env, exported.out_avals[1]
     signature = {
-        "run": str(run.path), "update": run.update, "seed_index": seed_index,
-        "env": run.exp.conf["env"], "alg": run.exp.conf["alg"]["name"], "pse": run.exp.conf["pse"]["mode"],
+        "run": str(run.path),
+        "update": run.update,
+        "seed_index": seed_index,
+        "env": run.exp.conf["env"],
+        "alg": run.exp.conf["alg"]["name"],
+        "pse": run.exp.conf["pse"]["mode"],
         "obs": {"shape": ["B", env.n_agents, env.obs_dim], "dtype": "float32"},
         "carry": {"shape": ["B", *carry.shape], "dtype": str(carry.dtype)},
-        "actions": {"shape": ["B", *[int(d) for d in action.shape[1:]]], "dtype": str(action.dtype)},
+        "actions": {
+            "shape": ["B", *[int(d) for d in action.shape[1:]]],
+            "dtype": str(action.dtype),
+        },
         "platforms": list(exported.platforms),
         "use": USE,
         "numpy": None if weights is None else {**spec, "carry_shape": list(carry.shape)},
@@ -131,16 +152,27 @@ def write_export(run, seed_index: int, out: Path) -> Path:
         np.savez(out / WEIGHTS, **weights)
         shutil.copy(inspect.getsourcefile(numpy_policy), out / FORWARD)
     (out / SIGNATURE).write_text(json.dumps(signature, indent=1))
-    extra = f", {out / WEIGHTS}, {out / FORWARD}" if weights is not None else f" (no numpy version: {spec})"
-    print(f"seed {seed_index} of {run.path} at update {run.update} -> {out / ARTIFACT} ({len(blob):,} bytes), "
-          f"{out / SIGNATURE}{extra}")
+    extra = (
+        f", {out / WEIGHTS}, {out / FORWARD}"
+        if weights is not None
+        else f" (no numpy version: {spec})"
+    )
+    print(
+        f"seed {seed_index} of {run.path} at update {run.update} -> {out / ARTIFACT} ({len(blob):,} bytes), "
+        f"{out / SIGNATURE}{extra}"
+    )
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train")
-    ap.add_argument("--out", type=Path, required=True, help="a new (or empty) folder for policy.jax and policy.json")
+    ap.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="a new (or empty) folder for policy.jax and policy.json",
+    )
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to export")
     args = ap.parse_args(argv)
     return run_command(lambda: export_run(args.run, args.out, args.seed_index))

@@ -36,7 +36,9 @@ from pse_jax.symmetry import Group, Invariant, Vec2
 
 def others(n_agents: int) -> np.ndarray:
     """``[N, N - 1]``: the other agents of each agent, in index order (its offsets' order)."""
-    return np.array([[j for j in range(n_agents) if j != i] for i in range(n_agents)], dtype=np.int32)
+    return np.array(
+        [[j for j in range(n_agents) if j != i] for i in range(n_agents)], dtype=np.int32
+    )
 
 
 def split_graph(obs: jax.Array, n_agents: int) -> tuple[jax.Array, jax.Array]:
@@ -48,10 +50,20 @@ def split_graph(obs: jax.Array, n_agents: int) -> tuple[jax.Array, jax.Array]:
 def graph_error(env) -> str | None:
     """Why ``env``'s observation and global state are not an agent graph (``None`` if they are)."""
     n, obs = env.n_agents, env.obs_layout()
-    if len(obs) < n or not all(isinstance(b, Vec2) for b in obs[: n - 1]) or isinstance(obs[n - 1], Vec2):
-        return f"its observation does not start with exactly {n - 1} offsets, one to each other agent"
+    if (
+        len(obs) < n
+        or not all(isinstance(b, Vec2) for b in obs[: n - 1])
+        or isinstance(obs[n - 1], Vec2)
+    ):
+        return (
+            f"its observation does not start with exactly {n - 1} offsets, one to each other agent"
+        )
     state, views = env.state_layout(), n * len(obs)
-    if len(state) != views + 1 or not isinstance(state[-1], Invariant) or env.state_dim != n * env.obs_dim + 1:
+    if (
+        len(state) != views + 1
+        or not isinstance(state[-1], Invariant)
+        or env.state_dim != n * env.obs_dim + 1
+    ):
         return "its global state is not every agent's observation followed by the time"
     return None
 
@@ -65,8 +77,10 @@ def message_sum(first, second, h, edges, act):
     (N - 1) c``)."""
     (w_in, b_in), (w_out, b_out) = first, second
     width, n = h.shape[-1], h.shape[-2]
-    receiver, sender = h @ w_in[:width], h @ w_in[width:2 * width]
-    m = act(receiver[..., :, None, :] + sender[..., others(n), :] + edges @ w_in[2 * width:] + b_in)
+    receiver, sender = h @ w_in[:width], h @ w_in[width : 2 * width]
+    m = act(
+        receiver[..., :, None, :] + sender[..., others(n), :] + edges @ w_in[2 * width :] + b_in
+    )
     return m.sum(axis=-2) @ w_out + (n - 1) * b_out
 
 
@@ -88,11 +102,18 @@ class MPN(nn.Module):
     @nn.compact
     def __call__(self, obs):
         act, gain = ACTIVATIONS[self.activation], math.sqrt(2.0)
-        width, names = self.hidden[-1], (f"Dense_{i}" for i in range(len(self.hidden) + 4 * self.rounds + 1))
+        width, names = (
+            self.hidden[-1],
+            (f"Dense_{i}" for i in range(len(self.hidden) + 4 * self.rounds + 1)),
+        )
 
         def dense(features, g=gain):
-            return nn.Dense(features, kernel_init=nn.initializers.orthogonal(g), bias_init=nn.initializers.zeros,
-                            name=next(names))
+            return nn.Dense(
+                features,
+                kernel_init=nn.initializers.orthogonal(g),
+                bias_init=nn.initializers.zeros,
+                name=next(names),
+            )
 
         edges, h = split_graph(obs, self.n_agents)
         if self.feature_norm:
@@ -102,7 +123,9 @@ class MPN(nn.Module):
         for _ in range(self.rounds):
             orth = nn.initializers.orthogonal(gain)
             first = DenseParams(width, True, orth, name=next(names))(2 * width + edges.shape[-1])
-            m = message_sum(first, DenseParams(width, True, orth, name=next(names))(width), h, edges, act)
+            m = message_sum(
+                first, DenseParams(width, True, orth, name=next(names))(width), h, edges, act
+            )
             h = h + dense(width)(act(dense(width)(jnp.concatenate([h, m], axis=-1))))
         return dense(self.out, self.head_gain)(act(h))
 
@@ -128,8 +151,12 @@ def graph_reps(group: Group, n_agents: int, output: str) -> GraphReps:
     view = rep("view", obs[:, k:, k:])
     node = (view,) if output == "policy" else (view, trivial(group.size))
     out = rep("action", np.asarray(group.action)) if output == "policy" else trivial(group.size)
-    return GraphReps(node=node, edge=rep("offset", np.asarray(group.vec)), hidden=regular(np.asarray(group.table)),
-                     out=out)
+    return GraphReps(
+        node=node,
+        edge=rep("offset", np.asarray(group.vec)),
+        hidden=regular(np.asarray(group.table)),
+        out=out,
+    )
 
 
 def equivariant_error(group: Group, hidden: Sequence[int]) -> str | None:
@@ -170,9 +197,13 @@ class EQMPN(nn.Module):
             h = act(EquivariantDense(((reg, features // reg.dim),), fields, gain)(h))
             fields = ((reg, features // reg.dim),)
         for _ in range(self.rounds):
-            first = EquivariantDense(fields, fields + fields + ((self.reps.edge, 1),), gain).weights()
+            first = EquivariantDense(
+                fields, fields + fields + ((self.reps.edge, 1),), gain
+            ).weights()
             m = message_sum(first, EquivariantDense(fields, fields, gain).weights(), h, edges, act)
-            u = act(EquivariantDense(fields, fields + fields, gain)(jnp.concatenate([h, m], axis=-1)))
+            u = act(
+                EquivariantDense(fields, fields + fields, gain)(jnp.concatenate([h, m], axis=-1))
+            )
             h = h + EquivariantDense(fields, fields, gain)(u)
         return EquivariantDense(((self.reps.out, 1),), fields, self.head_gain)(act(h))
 
@@ -197,9 +228,23 @@ class MPNActor(nn.Module):
         L, R, d = obs.shape
         graphs = obs.reshape(L, R // self.n_agents, self.n_agents, d)
         if self.reps is None:
-            net = MPN(self.n_agents, self.n_actions, self.hidden, self.rounds, self.activation, self.feature_norm)
+            net = MPN(
+                self.n_agents,
+                self.n_actions,
+                self.hidden,
+                self.rounds,
+                self.activation,
+                self.feature_norm,
+            )
         else:
-            net = EQMPN(self.n_agents, self.reps, self.hidden, self.rounds, self.activation, self.feature_norm)
+            net = EQMPN(
+                self.n_agents,
+                self.reps,
+                self.hidden,
+                self.rounds,
+                self.activation,
+                self.feature_norm,
+            )
         logits = net(graphs)
         return hidden, logits.reshape(L, R, self.n_actions)
 
@@ -223,10 +268,28 @@ class MPNCritic(nn.Module):
     def __call__(self, global_state):
         views, time = global_state[..., :-1], global_state[..., -1:]
         graphs = views.reshape(views.shape[:-1] + (self.n_agents, -1))
-        graphs = jnp.concatenate([graphs, jnp.broadcast_to(time[..., None, :], graphs.shape[:-1] + (1,))], axis=-1)
+        graphs = jnp.concatenate(
+            [graphs, jnp.broadcast_to(time[..., None, :], graphs.shape[:-1] + (1,))], axis=-1
+        )
         if self.reps is None:
-            net = MPN(self.n_agents, 1, self.hidden, self.rounds, self.activation, self.feature_norm, head_gain=1.0)
+            net = MPN(
+                self.n_agents,
+                1,
+                self.hidden,
+                self.rounds,
+                self.activation,
+                self.feature_norm,
+                head_gain=1.0,
+            )
         else:
-            net = EQMPN(self.n_agents, self.reps, self.hidden, self.rounds, self.activation, self.feature_norm, 1.0)
+            net = EQMPN(
+                self.n_agents,
+                self.reps,
+                self.hidden,
+                self.rounds,
+                self.activation,
+                self.feature_norm,
+                1.0,
+            )
         values = net(graphs)
         return values[..., 0]

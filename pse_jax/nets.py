@@ -25,7 +25,9 @@ ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh}
 
 def orthogonal_dense(features: int, gain: float) -> nn.Dense:
     """A dense layer with orthogonal weights of ``gain`` and zero biases (MAPPO's initialisation)."""
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
+    return nn.Dense(
+        features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros
+    )
 
 
 LN_EPSILON = 1e-6  # nn.LayerNorm's
@@ -91,7 +93,11 @@ class Torso(nn.Module):
         if norm is not None and not layers:
             return standardize(x)[0] * norm[0] + norm[1]
         for j, (kernel, bias) in enumerate(layers):
-            x = act(norm_affine(x, norm, kernel, bias) if j == 0 and norm is not None else x @ kernel + bias)
+            x = act(
+                norm_affine(x, norm, kernel, bias)
+                if j == 0 and norm is not None
+                else x @ kernel + bias
+            )
         return x
 
 
@@ -102,7 +108,9 @@ def _torso_params(hidden: Sequence[int], feature_norm: bool, features: int):
     norm = _NormParams(name="LayerNorm_0")(features) if feature_norm else None
     widths = (features,) + tuple(hidden)
     gain = nn.initializers.orthogonal(np.sqrt(2))
-    return norm, [DenseParams(h, True, gain, name=f"Dense_{j}")(widths[j]) for j, h in enumerate(hidden)]
+    return norm, [
+        DenseParams(h, True, gain, name=f"Dense_{j}")(widths[j]) for j, h in enumerate(hidden)
+    ]
 
 
 class DenseParams(nn.Module):
@@ -116,7 +124,11 @@ class DenseParams(nn.Module):
     @nn.compact
     def __call__(self, in_features: int):
         kernel = self.param("kernel", self.kernel_init, (in_features, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32) if self.use_bias else None
+        bias = (
+            self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+            if self.use_bias
+            else None
+        )
         return kernel, bias
 
 
@@ -194,7 +206,9 @@ def _gru_scan_bwd(residuals, cotangents):
         d_read = g * z + jnp.concatenate([dr, dz, dn * r], axis=-1) @ w_h_t
         return jnp.where(reset[..., None], jnp.zeros_like(d_read), d_read), (dr, dz, dn)
 
-    d_h0, (dr, dz, dn) = jax.lax.scan(step, d_last, (d_hs, h_read, r, z, n, hn, resets), reverse=True)
+    d_h0, (dr, dz, dn) = jax.lax.scan(
+        step, d_last, (d_hs, h_read, r, z, n, hn, resets), reverse=True
+    )
     f = h_read.shape[-1]
     d_hp = jnp.concatenate([dr, dz, dn * r], axis=-1).reshape(-1, 3 * f)
     return d_h0, dr, dz, dn, None, h_read.reshape(-1, f).T @ d_hp, d_hp.sum(axis=0)
@@ -219,7 +233,9 @@ class ResetGRU(nn.Module):
         w_i, b_i, w_h, b_h = _GRUWeights(self.features, name="GRUCell_0")(x.shape[-1])
         x_proj = x @ w_i + b_i
         f = self.features
-        return gru_scan(carry, x_proj[..., :f], x_proj[..., f : 2 * f], x_proj[..., 2 * f :], reset, w_h, b_h)
+        return gru_scan(
+            carry, x_proj[..., :f], x_proj[..., f : 2 * f], x_proj[..., 2 * f :], reset, w_h, b_h
+        )
 
 
 class Actor(nn.Module):
@@ -259,7 +275,11 @@ def agent_first_layer(state, n_agents: int, kernel, bias, norm=None) -> jax.Arra
         return (state @ k_s + bias)[..., None, :] + k_e
     scale, shift = norm
     s_hat, (mean, inv_std) = standardize(state, extra=n_agents)
-    base = s_hat @ (scale[:d_s, None] * k_s) + (shift @ kernel + bias) - (inv_std * mean) * (scale[d_s:] @ k_e)
+    base = (
+        s_hat @ (scale[:d_s, None] * k_s)
+        + (shift @ kernel + bias)
+        - (inv_std * mean) * (scale[d_s:] @ k_e)
+    )
     return base[..., None, :] + inv_std[..., None] * (scale[d_s:, None] * k_e)
 
 
@@ -292,9 +312,13 @@ class Critic(nn.Module):
     @nn.compact
     def __call__(self, global_state):
         n = self.n_agents
-        norm, layers = _CriticTorso(self.hidden, self.feature_norm, name="Torso_0")(global_state.shape[-1] + n)
+        norm, layers = _CriticTorso(self.hidden, self.feature_norm, name="Torso_0")(
+            global_state.shape[-1] + n
+        )
         width = self.hidden[-1] if self.hidden else global_state.shape[-1] + n
-        affines = layers + [DenseParams(1, True, nn.initializers.orthogonal(1.0), name="Dense_0")(width)]
+        affines = layers + [
+            DenseParams(1, True, nn.initializers.orthogonal(1.0), name="Dense_0")(width)
+        ]
         x = agent_first_layer(global_state, n, *affines[0], norm)
         for kernel, bias in affines[1:]:
             x = ACTIVATIONS[self.activation](x) @ kernel + bias
@@ -316,7 +340,9 @@ class RecurrentQ(nn.Module):
 
     @nn.compact
     def __call__(self, hidden, obs, resets):
-        _, hs = ResetGRU(self.gru_features)(hidden, (Torso(self.hidden, self.activation, self.feature_norm)(obs), resets))
+        _, hs = ResetGRU(self.gru_features)(
+            hidden, (Torso(self.hidden, self.activation, self.feature_norm)(obs), resets)
+        )
         return hs, orthogonal_dense(self.n_actions, 1.0)(hs)
 
 
@@ -337,8 +363,15 @@ class MonotonicMixer(nn.Module):
         n = q.shape[-1]
         if self.feature_norm:  # global states hold raw positions (tens of units in the MPE arena)
             state = LayerNorm()(state)
+
         def hyper(out, gain=1.0):
-            return nn.Sequential([orthogonal_dense(self.hyper_hidden, np.sqrt(2)), nn.relu, orthogonal_dense(out, gain)])
+            return nn.Sequential(
+                [
+                    orthogonal_dense(self.hyper_hidden, np.sqrt(2)),
+                    nn.relu,
+                    orthogonal_dense(out, gain),
+                ]
+            )
 
         w1 = jnp.abs(hyper(n * self.embed)(state)).reshape(state.shape[:-1] + (n, self.embed))
         b1 = orthogonal_dense(self.embed, 1.0)(state)

@@ -33,8 +33,10 @@ class Policy:
         with np.load(folder / "weights.npz") as w:
             self.w = {k: w[k].astype(np.float32) for k in w.files}
         self.act = ACTIVATIONS[self.spec["activation"]]
-        self.layers = sorted({k.split("/")[1] for k in self.w if k.startswith("Torso_0/Dense_")},
-                             key=lambda name: int(name.split("_")[1]))
+        self.layers = sorted(
+            {k.split("/")[1] for k in self.w if k.startswith("Torso_0/Dense_")},
+            key=lambda name: int(name.split("_")[1]),
+        )
         self.gru = "ResetGRU_0/GRUCell_0/hr/kernel" in self.w
 
     def initial_carry(self, batch):
@@ -45,7 +47,9 @@ class Policy:
         if "Torso_0/LayerNorm_0/scale" in w:
             mean = x.mean(-1, keepdims=True)
             var = np.maximum(0.0, (x * x).mean(-1, keepdims=True) - mean * mean)
-            x = (x - mean) / np.sqrt(var + 1e-6) * w["Torso_0/LayerNorm_0/scale"] + w["Torso_0/LayerNorm_0/bias"]
+            x = (x - mean) / np.sqrt(var + 1e-6) * w["Torso_0/LayerNorm_0/scale"] + w[
+                "Torso_0/LayerNorm_0/bias"
+            ]
         for name in self.layers:
             x = self.act(x @ w[f"Torso_0/{name}/kernel"] + w[f"Torso_0/{name}/bias"])
         if self.gru:
@@ -69,5 +73,7 @@ class Policy:
 if __name__ == "__main__":
     policy = Policy(Path(__file__).parent)
     spec = policy.spec
-    _, actions = policy(policy.initial_carry(2), np.zeros((2, spec["n_agents"], spec["obs_dim"]), np.float32))
+    _, actions = policy(
+        policy.initial_carry(2), np.zeros((2, spec["n_agents"], spec["obs_dim"]), np.float32)
+    )
     print("ok: actions", actions.shape)

@@ -56,7 +56,9 @@ def transform(mats: jax.Array, x: jax.Array) -> jax.Array:
     if perm is None:
         return jnp.einsum("gij,...j->g...i", mats, x)
     source, sign = perm
-    moved = jnp.take(x, source.reshape(-1), axis=-1).reshape(x.shape[:-1] + source.shape)  # [..., G, d]
+    moved = jnp.take(x, source.reshape(-1), axis=-1).reshape(
+        x.shape[:-1] + source.shape
+    )  # [..., G, d]
     return jnp.moveaxis(moved * sign.astype(x.dtype), -2, 0)
 
 
@@ -116,9 +118,13 @@ def actions_each(group: Group, element: jax.Array, actions: jax.Array) -> jax.Ar
     if not jnp.issubdtype(actions.dtype, jnp.integer):
         return transform_each(group.action, element, actions)
     perm = group.action_perm[element]  # [I, *b, A]
-    perm = perm.reshape(perm.shape[:-1] + (1,) * (actions.ndim - element.ndim + 1) + perm.shape[-1:])
+    perm = perm.reshape(
+        perm.shape[:-1] + (1,) * (actions.ndim - element.ndim + 1) + perm.shape[-1:]
+    )
     shape = element.shape + actions.shape[element.ndim - 1 :]
-    return jnp.take_along_axis(jnp.broadcast_to(perm, shape + perm.shape[-1:]), actions[None, ..., None], axis=-1)[..., 0]
+    return jnp.take_along_axis(
+        jnp.broadcast_to(perm, shape + perm.shape[-1:]), actions[None, ..., None], axis=-1
+    )[..., 0]
 
 
 def broadcast_group(group_size: int, x: jax.Array) -> jax.Array:
@@ -153,7 +159,9 @@ def augment(group: Group | None, batch, roles: dict):
         if role == ACTION:
             return augment_actions(group, x)
         if role == ELEMENT:
-            return jnp.broadcast_to(jnp.arange(G, dtype=x.dtype).reshape((G,) + (1,) * x.ndim), (G,) + x.shape)
+            return jnp.broadcast_to(
+                jnp.arange(G, dtype=x.dtype).reshape((G,) + (1,) * x.ndim), (G,) + x.shape
+            )
         return broadcast_group(G, x)
 
     return type(batch)(**{name: move(name, x) for name, x in batch._asdict().items()})
@@ -227,9 +235,16 @@ def element_coefficients(share: jax.Array, weight: jax.Array) -> ElementWeights:
 def all_images(coef: ElementWeights, batch_shape: tuple) -> Images:
     """Every element once per sample (``pse.images=all``): ``[G, *batch_shape]``."""
     G = coef.data.shape[0]
-    spread = lambda c: jnp.broadcast_to(c.reshape((G,) + (1,) * len(batch_shape)), (G,) + tuple(batch_shape))  # noqa: E731
-    return Images(jnp.broadcast_to(jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * len(batch_shape)),
-                                   (G,) + tuple(batch_shape)), *(spread(c) for c in coef))
+    spread = lambda c: jnp.broadcast_to(
+        c.reshape((G,) + (1,) * len(batch_shape)), (G,) + tuple(batch_shape)
+    )  # noqa: E731
+    return Images(
+        jnp.broadcast_to(
+            jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * len(batch_shape)),
+            (G,) + tuple(batch_shape),
+        ),
+        *(spread(c) for c in coef),
+    )
 
 
 def draw_probabilities(share: jax.Array) -> jax.Array:
@@ -257,7 +272,9 @@ def drawn_images(coef: ElementWeights, element: jax.Array, q: jax.Array) -> Imag
     return Images(jnp.concatenate([real, element.astype(jnp.int32)]), *(weights(c) for c in coef))
 
 
-def sample_images(key: jax.Array, coef: ElementWeights, share: jax.Array, k: int, batch_shape: tuple) -> Images:
+def sample_images(
+    key: jax.Array, coef: ElementWeights, share: jax.Array, k: int, batch_shape: tuple
+) -> Images:
     """``pse.images=k``: the real sample and ``k`` non-identity elements per sample, drawn with
     replacement in proportion to ``share`` (``draw_probabilities``), ``[1 + k, *batch_shape]``."""
     q = draw_probabilities(share)
@@ -299,7 +316,9 @@ def element_mean(x: jax.Array, weights: jax.Array | None = None) -> jax.Array:
     return jnp.sum(weights * per) / x.shape[0]
 
 
-def policy_consistency(group: Group, logits: jax.Array, logits_transformed: jax.Array, weights=None) -> jax.Array:
+def policy_consistency(
+    group: Group, logits: jax.Array, logits_transformed: jax.Array, weights=None
+) -> jax.Array:
     """Mean ``KL(K_g pi(.|s) || pi(.|L_g s))``.
 
     ``logits [..., n_act]`` on the original observations, ``logits_transformed [G, ..., n_act]`` on
@@ -318,7 +337,9 @@ def q_consistency(q: jax.Array, q_transformed: jax.Array, weights=None) -> jax.A
     return element_mean(jnp.square(q_transformed - q[None]), weights)
 
 
-def action_consistency(group: Group, actions: jax.Array, actions_transformed: jax.Array, weights=None) -> jax.Array:
+def action_consistency(
+    group: Group, actions: jax.Array, actions_transformed: jax.Array, weights=None
+) -> jax.Array:
     """Deterministic or mean continuous actions: mean ``|K_g mu(s) - mu(L_g s)|^2``.
 
     ``actions [..., d_act]`` on the original observations, ``actions_transformed [G, ..., d_act]``.
@@ -346,7 +367,9 @@ def consistency_weight(schedule: str, start: float, end: float, progress: jax.Ar
         return start + (end - start) * progress
     if schedule == "cosine":
         return end + 0.5 * (start - end) * (1.0 + jnp.cos(math.pi * progress))
-    raise ConfigError(f"unknown consistency schedule {schedule!r}: choose one of {', '.join(SCHEDULES)}")
+    raise ConfigError(
+        f"unknown consistency schedule {schedule!r}: choose one of {', '.join(SCHEDULES)}"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -396,39 +419,67 @@ class PSEConfig:
     value_weight: float = 1.0
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
-    images: int | str = 1  # da|pse: images per real sample, drawn by share ("all": every element once)
-    floor: float = 0.05  # adaptive: an element trusted below this is left out (never drawn, weight 0)
-    replay: str = "real"  # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
-    fade: float = 0.0  # adaptive: share of training over which an early full trust fades to the measured one
+    images: int | str = (
+        1  # da|pse: images per real sample, drawn by share ("all": every element once)
+    )
+    floor: float = (
+        0.05  # adaptive: an element trusted below this is left out (never drawn, weight 0)
+    )
+    replay: str = (
+        "real"  # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
+    )
+    fade: float = (
+        0.0  # adaptive: share of training over which an early full trust fades to the measured one
+    )
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
-    measure_samples: int = 32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
+    measure_samples: int = (
+        32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
+    )
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ConfigError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
         if self.ratio not in RATIOS:
-            raise ConfigError(f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}")
+            raise ConfigError(
+                f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}"
+            )
         if self.schedule not in SCHEDULES:
-            raise ConfigError(f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}")
+            raise ConfigError(
+                f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}"
+            )
         if isinstance(self.weight, str):
             if self.weight != "adaptive":
-                raise ConfigError(f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}")
+                raise ConfigError(
+                    f"pse.weight must be a number >= 0 or 'adaptive', got {self.weight!r}"
+                )
         elif self.weight < 0:
             raise ConfigError("consistency weights must be >= 0")
         if self.weight_end < 0 or self.value_weight < 0 or self.adaptive_max < 0:
             raise ConfigError("consistency weights must be >= 0")
         if self.adaptive_scale <= 0 or self.remeasure_every < 1 or self.measure_samples < 2:
-            raise ConfigError("adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2")
-        if isinstance(self.images, bool) or not (self.images == "all" or (isinstance(self.images, int) and self.images >= 1)):
-            raise ConfigError(f"pse.images must be 'all' or a whole number >= 1 (images drawn per real sample), "
-                              f"got {self.images!r}")
+            raise ConfigError(
+                "adaptive_scale must be > 0, remeasure_every >= 1, measure_samples >= 2"
+            )
+        if isinstance(self.images, bool) or not (
+            self.images == "all" or (isinstance(self.images, int) and self.images >= 1)
+        ):
+            raise ConfigError(
+                f"pse.images must be 'all' or a whole number >= 1 (images drawn per real sample), "
+                f"got {self.images!r}"
+            )
         if not 0 <= self.floor < 1:
-            raise ConfigError(f"pse.floor must be in [0, 1) (a trust below which an element is left out), got {self.floor}")
+            raise ConfigError(
+                f"pse.floor must be in [0, 1) (a trust below which an element is left out), got {self.floor}"
+            )
         if self.replay not in REPLAYS:
-            raise ConfigError(f"unknown pse.replay {self.replay!r}: choose one of {', '.join(REPLAYS)}")
+            raise ConfigError(
+                f"unknown pse.replay {self.replay!r}: choose one of {', '.join(REPLAYS)}"
+            )
         if self.sampled and self.ratio == "transformed":
-            raise ConfigError("pse.ratio=transformed needs pse.images=all (its denominator is the behaviour policy on "
-                              "every element's stream)")
+            raise ConfigError(
+                "pse.ratio=transformed needs pse.images=all (its denominator is the behaviour policy on "
+                "every element's stream)"
+            )
         if not 0 <= self.fade <= 1:
             raise ConfigError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
 
@@ -451,8 +502,10 @@ class PSEConfig:
         if self.images == "all":
             return group_size - 1
         if self.images > group_size - 1:
-            raise ConfigError(f"pse.images={self.images} exceeds the group's {group_size - 1} non-identity elements "
-                              f"(|G| = {group_size}): use at most {group_size - 1}, or pse.images=all")
+            raise ConfigError(
+                f"pse.images={self.images} exceeds the group's {group_size - 1} non-identity elements "
+                f"(|G| = {group_size}): use at most {group_size - 1}, or pse.images=all"
+            )
         return self.images
 
     @property
@@ -514,4 +567,3 @@ def adaptive_trust(eps, eps_se, mmd2, mmd2_se, reward_scale, gamma: float, scale
     eps_eff = jnp.maximum(eps - 3.0 * eps_se, 0.0)
     rho = eps_eff / jnp.maximum(reward_scale, 1e-6) + gamma * delta_eff / (1.0 - gamma)
     return 1.0 / (1.0 + rho / scale)
-

@@ -20,8 +20,15 @@ from pse_jax.symmetry import Group
 __all__ = ["Breaking", "exact_elements", "measure", "pooled", "run_sweeps", "sweep"]
 
 
-def measure(env: Environment, params, key, group: Group | None = None, states=None, num_samples: int = 128,
-            **kwargs) -> Breaking:
+def measure(
+    env: Environment,
+    params,
+    key,
+    group: Group | None = None,
+    states=None,
+    num_samples: int = 128,
+    **kwargs,
+) -> Breaking:
     """``pse_jax.breaking.measure``, on ``num_samples`` random-policy states when ``states`` is not
     given (a state at a random time of each rollout, ``envs.rollout.sample_states``)."""
     if states is None:
@@ -47,8 +54,16 @@ def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
 # ----------------------------------------------------------------------------------------------
 
 
-
-def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permutations=200, gamma=0.99, group=None):
+def run_sweeps(
+    env: Environment,
+    levels,
+    key,
+    num_samples=64,
+    samples=32,
+    permutations=200,
+    gamma=0.99,
+    group=None,
+):
     """``[(label, {field: [level][element]}, {field: [level]})]`` for each of the env's noise
     sweeps, one compiled call each: per-element tables and their pooled (non-identity mean) rows."""
     out = []
@@ -56,7 +71,13 @@ def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permut
         g = sweep_env.group(group)
         fn = jax.jit(
             lambda p, k, e=sweep_env, g=g: sweep(
-                e, p, k, group=g, num_samples=num_samples, samples=samples, num_permutations=permutations,
+                e,
+                p,
+                k,
+                group=g,
+                num_samples=num_samples,
+                samples=samples,
+                num_permutations=permutations,
                 gamma=gamma,
             )
         )
@@ -65,7 +86,9 @@ def run_sweeps(env: Environment, levels, key, num_samples=64, samples=32, permut
         result, summary = jax.device_get((result, pooled(result)))
         per_element = {f: getattr(result, f).tolist() for f in FIELDS}
         per_element["exact"] = exact.tolist()
-        out.append((label, per_element, {f: [float(x) for x in getattr(summary, f)] for f in FIELDS}))
+        out.append(
+            (label, per_element, {f: [float(x) for x in getattr(summary, f)] for f in FIELDS})
+        )
     return out
 
 
@@ -88,16 +111,22 @@ def format_elements(label: str, levels, names, table: dict) -> str:
     """Per element: delta (p-value) at every level, ``*`` where the element is exact within the
     noise (``exact_elements``), and which elements are exact at every level."""
     width = 15
-    lines = [f"{label}: per element, delta (p); * exact within the noise (MMD² < 3 s.e., eps within its floor)"]
+    lines = [
+        f"{label}: per element, delta (p); * exact within the noise (MMD² < 3 s.e., eps within its floor)"
+    ]
     lines.append(f"  {'level':>6} " + " ".join(f"{n:>{width}}" for n in names))
     for i, level in enumerate(levels):
         cells = []
         for j in range(len(names)):
             mark = "*" if table["exact"][i][j] else " "
-            cells.append(f"{table['delta'][i][j]:.4f} ({table['p_value'][i][j]:.3f}){mark}".rjust(width))
+            cells.append(
+                f"{table['delta'][i][j]:.4f} ({table['p_value'][i][j]:.3f}){mark}".rjust(width)
+            )
         lines.append(f"  {level:>6g} " + " ".join(cells))
     always = [n for j, n in enumerate(names) if j > 0 and all(row[j] for row in table["exact"])]
-    broken = [n for j, n in enumerate(names) if j > 0 and not any(row[j] for row in table["exact"][1:])]
+    broken = [
+        n for j, n in enumerate(names) if j > 0 and not any(row[j] for row in table["exact"][1:])
+    ]
     lines.append(f"  exact at every level: {', '.join(always) or 'none but the identity'}")
     if len(levels) > 1:
         lines.append(f"  broken at every level above the first: {', '.join(broken) or 'none'}")
@@ -113,7 +142,9 @@ def plot(results, levels, path, names=None) -> None:
 
     fig, (ax_d, ax_b, ax_e) = plt.subplots(1, 3, figsize=(13, 3.4))
     for label, _, table in results:
-        ax_d.errorbar(levels, table["delta"], yerr=table["delta_se"], marker="o", capsize=3, label=label)
+        ax_d.errorbar(
+            levels, table["delta"], yerr=table["delta_se"], marker="o", capsize=3, label=label
+        )
         ax_b.plot(levels, table["bound"], marker="o", label=label)
     label0, elements, _ = results[0]
     delta = np.asarray(elements["delta"])  # [level, element]
@@ -150,7 +181,9 @@ def main(argv=None) -> int:
         env, _ = make_env(conf["env"])
         levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)
         if not levels:
-            raise UsageError(f"env {conf['env']['name']!r} declares no noise levels: pass levels=[...]")
+            raise UsageError(
+                f"env {conf['env']['name']!r} declares no noise levels: pass levels=[...]"
+            )
         for k in ("num_samples", "samples", "permutations"):
             if not isinstance(conf[k], int) or conf[k] < 2:
                 raise UsageError(f"{k} must be an integer >= 2, got {conf[k]!r}")
@@ -161,14 +194,20 @@ def main(argv=None) -> int:
         except ConfigError as e:
             raise UsageError(str(e)) from None
         except NotImplementedError:
-            raise UsageError(f"env {conf['env']['name']!r} declares no noise model to sweep: quantify needs "
-                             "env=wildlife, cooperative_navigation, predator_prey or formation") from None
+            raise UsageError(
+                f"env {conf['env']['name']!r} declares no noise model to sweep: quantify needs "
+                "env=wildlife, cooperative_navigation, predator_prey or formation"
+            ) from None
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = Path(conf["out"]) if conf.get("out") else Path("quantify") / f"{conf['env']['name']}-{stamp}"
+    out = (
+        Path(conf["out"])
+        if conf.get("out")
+        else Path("quantify") / f"{conf['env']['name']}-{stamp}"
+    )
     out.mkdir(parents=True, exist_ok=True)
     group = env.group()
     print(
@@ -179,17 +218,28 @@ def main(argv=None) -> int:
     )
     t0 = time.time()
     results = run_sweeps(
-        env, levels, jax.random.PRNGKey(conf["seed"]), conf["num_samples"], conf["samples"], conf["permutations"],
+        env,
+        levels,
+        jax.random.PRNGKey(conf["seed"]),
+        conf["num_samples"],
+        conf["samples"],
+        conf["permutations"],
         conf["gamma"],
     )
     for label, elements, table in results:
         print(format_table(label, levels, table))
         print(format_elements(label, levels, group.names, elements))
-    print("eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, median "
-          "bandwidth of the first level); p: permutation test of MMD² = 0; bound: (eps + γ delta)/(1 − γ)")
+    print(
+        "eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, median "
+        "bandwidth of the first level); p: permutation test of MMD² = 0; bound: (eps + γ delta)/(1 − γ)"
+    )
     sweeps = {label: {"pooled": t, "elements": e} for label, e, t in results}
     with open(out / "table.json", "w") as f:
-        json.dump({"config": conf, "levels": levels, "elements": list(group.names), "sweeps": sweeps}, f, indent=2)
+        json.dump(
+            {"config": conf, "levels": levels, "elements": list(group.names), "sweeps": sweeps},
+            f,
+            indent=2,
+        )
     plot(results, levels, out / "breaking.png", list(group.names))
     print(f"{time.time() - t0:.0f}s | table {out / 'table.json'} | plot {out / 'breaking.png'}")
     return 0

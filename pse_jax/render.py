@@ -31,7 +31,9 @@ def _policy_episode(run, seed_index: int, episode_seed: int):
     if run.exp.conf["env"]["name"] == "formation":
         from envs.formation_render import episode
 
-        ep = episode(run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs), key, policy_carry=carry)
+        ep = episode(
+            run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs), key, policy_carry=carry
+        )
         return ep, f"episode return {ep.reward.mean(axis=1).sum():.2f}"
     from pse_jax.drawing import episode
 
@@ -52,15 +54,19 @@ def movie_writer(path: Path):
     if suffix == ".gif":
         return animation.PillowWriter
     if suffix != ".mp4":
-        raise UsageError(f"cannot write {path}: a movie is .gif or .mp4 (--frames writes a still strip, .png)")
+        raise UsageError(
+            f"cannot write {path}: a movie is .gif or .mp4 (--frames writes a still strip, .png)"
+        )
     if not animation.writers.is_available("ffmpeg"):
         try:
             import imageio_ffmpeg
 
             matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
         except (ImportError, RuntimeError):
-            raise UsageError(f"cannot write {path}: an MP4 needs ffmpeg (install it, or pip install -e \".[video]\"); "
-                             "a .gif needs nothing") from None
+            raise UsageError(
+                f'cannot write {path}: an MP4 needs ffmpeg (install it, or pip install -e ".[video]"); '
+                "a .gif needs nothing"
+            ) from None
     return animation.FFMpegWriter
 
 
@@ -70,8 +76,14 @@ def _label(run) -> str:
     return f"{conf['alg']['name']}{'' if network in (None, 'mlp') else '-' + network} pse={conf['pse']['mode']}: "
 
 
-def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, episode_seed: int = 0,
-               compare: Path | None = None, frames: int | None = None) -> Path:
+def render_run(
+    run_dir: Path,
+    out: Path | None = None,
+    seed_index: int = 0,
+    episode_seed: int = 0,
+    compare: Path | None = None,
+    frames: int | None = None,
+) -> Path:
     from pse_jax.drawing import DRAWN
     from pse_jax.trained import load_trained
 
@@ -80,29 +92,44 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
     run = load_trained(run_dir)
     task = run.exp.conf["env"]["name"]
     if task not in DRAWN + ("formation",):
-        raise UsageError(f"{task} runs have no drawing (drawn: {', '.join(DRAWN + ('formation',))})")
+        raise UsageError(
+            f"{task} runs have no drawing (drawn: {', '.join(DRAWN + ('formation',))})"
+        )
     runs = [run]
     if compare is not None:
         other = load_trained(compare)
         if other.exp.conf["env"] != run.exp.conf["env"]:
-            raise UsageError(f"--compare needs a run of the same env config: {compare} differs from {run_dir} in env")
+            raise UsageError(
+                f"--compare needs a run of the same env config: {compare} differs from {run_dir} in env"
+            )
         runs.append(other)
     kind = "strip.png" if frames is not None else "episode.gif"
-    out = Path(out) if out is not None else run_dir / f"{kind.split('.')[0]}-update{run.update}-seed{seed_index}.{kind.split('.')[1]}"
+    out = (
+        Path(out)
+        if out is not None
+        else run_dir
+        / f"{kind.split('.')[0]}-update{run.update}-seed{seed_index}.{kind.split('.')[1]}"
+    )
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: {out.parent} is not a folder")
     if frames is not None and out.suffix.lower() not in STILL_SUFFIXES:
-        raise UsageError(f"cannot write {out}: a strip of frames is one of {', '.join(STILL_SUFFIXES)}")
+        raise UsageError(
+            f"cannot write {out}: a strip of frames is one of {', '.join(STILL_SUFFIXES)}"
+        )
     page = out.suffix.lower() == ".html"
     if page and (task != "formation" or compare is not None or frames is not None):
-        raise UsageError(f"cannot write {out}: an .html page (brax's 3-D viewer) draws one formation run, "
-                         "without --compare or --frames")
+        raise UsageError(
+            f"cannot write {out}: an .html page (brax's 3-D viewer) draws one formation run, "
+            "without --compare or --frames"
+        )
     writer = movie_writer(out) if frames is None and not page else None
     if page:
         import importlib.util
 
         if importlib.util.find_spec("brax") is None:
-            raise UsageError(f"cannot write {out}: the 3-D page needs brax (pip install -e \".[mjx]\")")
+            raise UsageError(
+                f'cannot write {out}: the 3-D page needs brax (pip install -e ".[mjx]")'
+            )
         from envs.formation_brax import save_page
 
         save_movie = lambda episodes, path: save_page(run.exp.env, episodes[0][1], path)  # noqa: E731
@@ -131,16 +158,39 @@ def render_run(run_dir: Path, out: Path | None = None, seed_index: int = 0, epis
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train, or a sweep cell folder (<sweep>/cells/<name>)")
-    ap.add_argument("--out", type=Path, default=None,
-                    help="GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run folder)")
-    ap.add_argument("--compare", type=Path, default=None, help="a second run folder, drawn beside on the same episode")
-    ap.add_argument("--frames", type=int, default=None, help="a strip of this many still frames (PNG) instead of a GIF")
+    ap.add_argument(
+        "run",
+        type=Path,
+        help="a run folder of python -m pse_jax.train, or a sweep cell folder (<sweep>/cells/<name>)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run folder)",
+    )
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        default=None,
+        help="a second run folder, drawn beside on the same episode",
+    )
+    ap.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="a strip of this many still frames (PNG) instead of a GIF",
+    )
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to draw")
-    ap.add_argument("--episode-seed", type=int, default=0, help="PRNG seed of the drawn episode's start")
+    ap.add_argument(
+        "--episode-seed", type=int, default=0, help="PRNG seed of the drawn episode's start"
+    )
     args = ap.parse_args(argv)
-    return run_command(lambda: render_run(args.run, args.out, args.seed_index, args.episode_seed, args.compare,
-                                          args.frames))
+    return run_command(
+        lambda: render_run(
+            args.run, args.out, args.seed_index, args.episode_seed, args.compare, args.frames
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -42,7 +42,9 @@ class RunFolder:
             return
         new = not self.metrics_path.exists()
         fields = list(rows[0])
-        if not new:  # a run resumed from an older version keeps its header; newer columns are left out
+        if (
+            not new
+        ):  # a run resumed from an older version keeps its header; newer columns are left out
             with open(self.metrics_path, newline="") as f:
                 fields = next(csv.reader(f), fields)
         with open(self.metrics_path, "a", newline="") as f:
@@ -77,19 +79,30 @@ class RunFolder:
     def checkpoint_manager(self):
         import orbax.checkpoint as ocp
 
-        options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True, enable_async_checkpointing=False)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=2, create=True, enable_async_checkpointing=False
+        )
         return ocp.CheckpointManager((self.path / "checkpoints").absolute(), options=options)
 
     def save_checkpoint(self, manager, step: int, state: Any, config: dict) -> None:
         import orbax.checkpoint as ocp
 
         manager.save(
-            step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config))
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)
+            ),
         )
         manager.wait_until_finished()
 
-    def restore_checkpoint(self, manager, abstract_state: Any, step: int | None = None, warn=warnings.warn,
-                           optional: tuple[str, ...] = ()):
+    def restore_checkpoint(
+        self,
+        manager,
+        abstract_state: Any,
+        step: int | None = None,
+        warn=warnings.warn,
+        optional: tuple[str, ...] = (),
+    ):
         """``(step, state, saved json)`` of the latest (or given) checkpoint, ``(None, None, None)``
         when there is none. A latest checkpoint that cannot be read (a truncated data file, a
         broken manifest) is skipped for the one before it, said through ``warn(message)``;
@@ -106,7 +119,9 @@ class RunFolder:
         if not steps:
             return None, None, None
         # with optional fields the checkpoint is read as saved and matched here, leaf by leaf
-        target = ocp.args.StandardRestore() if optional else ocp.args.StandardRestore(abstract_state)
+        target = (
+            ocp.args.StandardRestore() if optional else ocp.args.StandardRestore(abstract_state)
+        )
         args = ocp.args.Composite(state=target, config=ocp.args.JsonRestore())
         failures = []
         for s in steps:
@@ -119,14 +134,20 @@ class RunFolder:
                 failures.append(f"update {s} ({type(e).__name__}: {_first_line(e)})")
                 continue
             if refilled:
-                warn(f"checkpoint {s} in {self.path / 'checkpoints'} was written by an earlier version of the "
-                     f"training state: {refilled}")
+                warn(
+                    f"checkpoint {s} in {self.path / 'checkpoints'} was written by an earlier version of the "
+                    f"training state: {refilled}"
+                )
             if failures:
-                warn(f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be read: "
-                     f"resuming from update {s} instead")
+                warn(
+                    f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be read: "
+                    f"resuming from update {s} instead"
+                )
             return s, state, restored["config"]
         manager.close()
-        raise CheckpointError(f"no checkpoint in {self.path / 'checkpoints'} can be read: {', '.join(failures)}")
+        raise CheckpointError(
+            f"no checkpoint in {self.path / 'checkpoints'} can be read: {', '.join(failures)}"
+        )
 
     # ------------------------------------------------------------------ lock
     def lock(self):
@@ -142,8 +163,10 @@ class RunFolder:
             handle.seek(0)
             pid = handle.read().strip() or "?"
             handle.close()
-            raise RunFolderBusy(f"{self.path} is being trained by another process (pid {pid}): wait for it or "
-                                "stop it before resuming") from None
+            raise RunFolderBusy(
+                f"{self.path} is being trained by another process (pid {pid}): wait for it or "
+                "stop it before resuming"
+            ) from None
         handle.seek(0)
         handle.truncate()
         handle.write(str(os.getpid()))
@@ -175,8 +198,10 @@ def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tu
         name = _path_names(keypath)
         if name in have:
             if tuple(have[name].shape) != tuple(leaf.shape):
-                raise ValueError(f"{'/'.join(name)} has shape {tuple(have[name].shape)} in the checkpoint, "
-                                 f"{tuple(leaf.shape)} here")
+                raise ValueError(
+                    f"{'/'.join(name)} has shape {tuple(have[name].shape)} in the checkpoint, "
+                    f"{tuple(leaf.shape)} here"
+                )
             leaves.append(jnp.asarray(have[name], leaf.dtype))
         elif name[0] in optional:
             leaves.append(jnp.zeros(leaf.shape, leaf.dtype))
@@ -187,7 +212,9 @@ def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tu
     extra = [n for n in have if n not in known]
     outside = [n for n in extra if n[0] not in optional]
     if outside:
-        raise ValueError(f"the checkpoint has {'/'.join(outside[0])}, which this code's state does not")
+        raise ValueError(
+            f"the checkpoint has {'/'.join(outside[0])}, which this code's state does not"
+        )
     said = [f"{', '.join(zeros)} not in it (zeros here)"] if zeros else []
     said += [f"{', '.join('/'.join(n) for n in extra)} dropped"] if extra else []
     return jax.tree_util.tree_unflatten(treedef, leaves), "; ".join(said)
@@ -229,7 +256,18 @@ def per_seed(rows: Iterable[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
     return steps, values
 
 
-SOFTWARE = ("pse_jax", "jax", "jaxlib", "flax", "optax", "chex", "flashbax", "numpy", "mujoco", "mujoco-mjx")
+SOFTWARE = (
+    "pse_jax",
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "chex",
+    "flashbax",
+    "numpy",
+    "mujoco",
+    "mujoco-mjx",
+)
 
 
 def software_versions() -> dict:
@@ -274,7 +312,9 @@ def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def plot_curves(runs: list[tuple[str, list[dict]]], keys: list[str], path: str | os.PathLike, baselines=None):
+def plot_curves(
+    runs: list[tuple[str, list[dict]]], keys: list[str], path: str | os.PathLike, baselines=None
+):
     """One panel per metric: mean over seeds with its 95 % t band, one line per run; a run
     without a metric is left out of that panel.
 

@@ -92,7 +92,9 @@ def area_under_curve(values) -> np.ndarray:
         return np.nanmean(np.asarray(values, np.float64), axis=1)
 
 
-CLOCK = "wall_time_s"  # metrics.csv: the compiled group's training seconds by the end of each update
+CLOCK = (
+    "wall_time_s"  # metrics.csv: the compiled group's training seconds by the end of each update
+)
 
 
 def run_clock(rows: list[dict], summary: dict) -> np.ndarray | None:
@@ -155,9 +157,15 @@ def variant(conf: dict) -> str:
             name += f"-fade{fade:g}"
         if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
             name += f"-scale{pse['adaptive_scale']:g}"
-    if name != "none" and "images" in pse and pse["images"] != PSEConfig.images:  # (older runs: every image)
+    if (
+        name != "none" and "images" in pse and pse["images"] != PSEConfig.images
+    ):  # (older runs: every image)
         name += f"-images{pse['images']}"
-    if name.startswith("adaptive") and pse.get("floor", PSEConfig.floor) not in (PSEConfig.floor, None) and "floor" in pse:
+    if (
+        name.startswith("adaptive")
+        and pse.get("floor", PSEConfig.floor) not in (PSEConfig.floor, None)
+        and "floor" in pse
+    ):
         name += f"-floor{pse['floor']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":
         name = "transformed" if name == "fixed" else f"{name}-transformed"
@@ -171,8 +179,19 @@ def variant(conf: dict) -> str:
 # Config fields that never make a facet: the variant (pse.*, alg.recurrent, alg.network), the level, and
 # options that do not change what is trained. A name ending in "." covers a section; any other
 # is one field (``env.noise`` is the level, ``env.noise_mean`` may be a facet).
-NOT_FACETS = ("pse.", "alg.recurrent", "alg.network", "env.noise", "out", "resume", "progress", "compile_cache", "checkpoint_every",
-              "vmap_runs", "logger")
+NOT_FACETS = (
+    "pse.",
+    "alg.recurrent",
+    "alg.network",
+    "env.noise",
+    "out",
+    "resume",
+    "progress",
+    "compile_cache",
+    "checkpoint_every",
+    "vmap_runs",
+    "logger",
+)
 
 
 def _not_facet(key: str) -> bool:
@@ -188,7 +207,9 @@ def with_defaults(conf: dict, cache: dict) -> dict:
     choice = (conf["env"]["name"], conf["alg"]["name"], conf.get("pse", {}).get("mode", "none"))
     if choice not in cache:
         try:
-            cache[choice] = flatten(compose([f"env={choice[0]}", f"alg={choice[1]}", f"pse={choice[2]}"]))
+            cache[choice] = flatten(
+                compose([f"env={choice[0]}", f"alg={choice[1]}", f"pse={choice[2]}"])
+            )
         except UsageError:  # a name this version no longer knows: compare the saved fields only
             cache[choice] = {}
     return {**cache[choice], **flatten(conf)}
@@ -206,8 +227,11 @@ def facets(confs: list[dict], level_key: str = "env.noise", vary: str | None = N
     for members in by_task.values():
         keys = sorted({k for i in members for k in flat[i]})
         varying = [
-            k for k in keys
-            if k not in (level_key, vary) and not _not_facet(k) and len({repr(flat[i].get(k)) for i in members}) > 1
+            k
+            for k in keys
+            if k not in (level_key, vary)
+            and not _not_facet(k)
+            and len({repr(flat[i].get(k)) for i in members}) > 1
         ]
         for i in members:
             out[i] = ", ".join(f"{k.split('.')[-1]}={flat[i].get(k)}" for k in varying)
@@ -225,14 +249,24 @@ def load_runs(roots, level_key: str = "env.noise", vary: str | None = None) -> l
     for root in roots:
         found = [Path(root) / "summary.json"] if (Path(root) / "summary.json").exists() else []
         for summary in found or sorted(Path(root).glob("**/summary.json")):
-            runs.append(run_record(summary.parent, yaml.safe_load((summary.parent / "config.yaml").read_text()), level_key))
+            runs.append(
+                run_record(
+                    summary.parent,
+                    yaml.safe_load((summary.parent / "config.yaml").read_text()),
+                    level_key,
+                )
+            )
     if vary:
         cache: dict = {}
         for r in runs:
             value = with_defaults(r["conf"], cache).get(vary)
             if value is None:
                 raise ValueError(f"--vary {vary}: {r['path']} has no such config field")
-            shown = f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+            shown = (
+                f"{value:g}"
+                if isinstance(value, (int, float)) and not isinstance(value, bool)
+                else value
+            )
             r["variant"] += f"-{vary.split('.')[-1]}{shown}"
     for r, facet in zip(runs, facets([r["conf"] for r in runs], level_key, vary)):
         r["facet"] = facet
@@ -256,8 +290,11 @@ def kept_rows(cell: Path) -> list[dict]:
         return []
     drop = {"cell", *yaml.safe_load(record.read_text()).get("swept", [])}
     with gzip.open(tidy, "rt", newline="") as f:
-        return [{k: _number(v) for k, v in row.items() if k not in drop}
-                for row in csv.DictReader(f) if row["cell"] == cell.name]
+        return [
+            {k: _number(v) for k, v in row.items() if k not in drop}
+            for row in csv.DictReader(f)
+            if row["cell"] == cell.name
+        ]
 
 
 def run_record(path: Path, conf: dict, level_key: str = "env.noise") -> dict:
@@ -266,9 +303,16 @@ def run_record(path: Path, conf: dict, level_key: str = "env.noise") -> dict:
     folder = RunFolder(path)
     level = flatten(conf).get(level_key, 0)
     return {
-        "name": folder.path.name, "env": conf["env"]["name"], "level": float(level if level is not None else math.nan),
-        "variant": variant(conf), "rows": folder.read_metrics() or kept_rows(folder.path), "summary": folder.read_summary(),
-        "alg": conf["alg"]["name"], "total_steps": int(conf["total_steps"]), "conf": conf, "facet": "",
+        "name": folder.path.name,
+        "env": conf["env"]["name"],
+        "level": float(level if level is not None else math.nan),
+        "variant": variant(conf),
+        "rows": folder.read_metrics() or kept_rows(folder.path),
+        "summary": folder.read_summary(),
+        "alg": conf["alg"]["name"],
+        "total_steps": int(conf["total_steps"]),
+        "conf": conf,
+        "facet": "",
         "path": folder.path,
     }
 
@@ -295,7 +339,10 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
     seed_rows, cells = [], []
     for (env, alg, facet, level), members in sorted(groups.items()):
         metric = task_metric(members[0]["summary"])
-        finals = {r["variant"]: np.asarray(final_stats(r["rows"], "episode_return")["per_seed"]) for r in members}
+        finals = {
+            r["variant"]: np.asarray(final_stats(r["rows"], "episode_return")["per_seed"])
+            for r in members
+        }
         rand = members[0]["summary"]["random_policy"]["episode_return"]
         with warnings.catch_warnings():  # a variant none of whose seeds finished an episode: nan
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -306,35 +353,72 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
         curves = {r["variant"]: per_seed(r["rows"], "episode_return") for r in members}
         clocks = {r["variant"]: run_clock(r["rows"], r["summary"]) for r in members}
         timed = [c[-1] for c in clocks.values() if c is not None]
-        time_budget = min(timed) if len(timed) == len(clocks) else math.nan  # every variant's clock, or none
+        time_budget = (
+            min(timed) if len(timed) == len(clocks) else math.nan
+        )  # every variant's clock, or none
         areas = {v: area_under_curve(vals) for v, (_, vals) in curves.items()}
         reaches = {}
         for v, (steps, vals) in curves.items():
             reach = steps_to_threshold(steps, vals, threshold)
             reaches[v] = (reach, np.where(np.isnan(reach), float(steps[-1]), reach))
-        at_time = {v: (value_at_time(curves[v][1], clocks[v], time_budget) if not math.isnan(time_budget)
-                       else np.full(len(finals[v]), np.nan)) for v in curves}
+        at_time = {
+            v: (
+                value_at_time(curves[v][1], clocks[v], time_budget)
+                if not math.isnan(time_budget)
+                else np.full(len(finals[v]), np.nan)
+            )
+            for v in curves
+        }
         for r in members:
             steps, values = curves[r["variant"]]
             reach, reach_filled = reaches[r["variant"]]
             budget = float(steps[-1])
-            task = final_stats(r["rows"], metric)["per_seed"] if metric and metric in r["rows"][0] else [math.nan] * len(reach)
+            task = (
+                final_stats(r["rows"], metric)["per_seed"]
+                if metric and metric in r["rows"][0]
+                else [math.nan] * len(reach)
+            )
             final = finals[r["variant"]]
             for s in range(len(final)):
-                seed_rows.append({
-                    "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "seed": s,
-                    "final_return": final[s], f"final_{metric or 'metric'}": task[s], "steps_to_threshold": reach[s],
-                    "mean_return": areas[r["variant"]][s], "return_at_equal_time": at_time[r["variant"]][s],
-                })
+                seed_rows.append(
+                    {
+                        "env": env,
+                        "alg": alg,
+                        "facet": facet,
+                        "level": level,
+                        "variant": r["variant"],
+                        "seed": s,
+                        "final_return": final[s],
+                        f"final_{metric or 'metric'}": task[s],
+                        "steps_to_threshold": reach[s],
+                        "mean_return": areas[r["variant"]][s],
+                        "return_at_equal_time": at_time[r["variant"]][s],
+                    }
+                )
             cell = {
-                "env": env, "alg": alg, "facet": facet, "level": level, "variant": r["variant"], "n": len(final),
-                "return": mean_interval(final), "threshold": threshold, "steps": mean_interval(reach_filled),
-                "reached": int(np.sum(~np.isnan(reach))), "budget": budget,
-                "task_metric": metric, "task": mean_interval(task) if metric else None,
-                "steps_per_s": r["summary"].get("env_steps_per_s"), "name": r["name"],
-                "metrics": {k: mean_interval(final_stats(r["rows"], k)["per_seed"]) for k in metrics},
-                "area": mean_interval(areas[r["variant"]]), "time_budget": time_budget,
-                "at_time": mean_interval(at_time[r["variant"]]) if not math.isnan(time_budget) else None,
+                "env": env,
+                "alg": alg,
+                "facet": facet,
+                "level": level,
+                "variant": r["variant"],
+                "n": len(final),
+                "return": mean_interval(final),
+                "threshold": threshold,
+                "steps": mean_interval(reach_filled),
+                "reached": int(np.sum(~np.isnan(reach))),
+                "budget": budget,
+                "task_metric": metric,
+                "task": mean_interval(task) if metric else None,
+                "steps_per_s": r["summary"].get("env_steps_per_s"),
+                "name": r["name"],
+                "metrics": {
+                    k: mean_interval(final_stats(r["rows"], k)["per_seed"]) for k in metrics
+                },
+                "area": mean_interval(areas[r["variant"]]),
+                "time_budget": time_budget,
+                "at_time": mean_interval(at_time[r["variant"]])
+                if not math.isnan(time_budget)
+                else None,
                 "shared_machine": shared_machine(r["summary"]),
             }
             if base is not None and r["variant"] != baseline:
@@ -342,7 +426,9 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
                 cell["area_diff"] = difference_interval(areas[r["variant"]], areas[baseline])
                 cell["steps_diff"] = difference_interval(reach_filled, reaches[baseline][1])
                 if cell["at_time"] is not None:
-                    cell["at_time_diff"] = difference_interval(at_time[r["variant"]], at_time[baseline])
+                    cell["at_time_diff"] = difference_interval(
+                        at_time[r["variant"]], at_time[baseline]
+                    )
             cells.append(cell)
     return seed_rows, cells
 
@@ -354,7 +440,11 @@ def default_baseline(variants) -> str:
     """The variant differences are taken to: plain training (``none``), or where every run has
     another network, the plain run of it (``none-mpn``)."""
     variants = set(variants)
-    return "none" if "none" in variants else next((v for v in sorted(variants) if v.startswith("none-")), "none")
+    return (
+        "none"
+        if "none" in variants
+        else next((v for v in sorted(variants) if v.startswith("none-")), "none")
+    )
 
 
 def _order(v: str) -> tuple:
@@ -369,7 +459,9 @@ def _interval(t) -> str:
 
 def _difference(d) -> str:
     """A signed difference with its interval, marked when the interval includes zero."""
-    return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (" (includes 0)" if d[1] <= 0.0 <= d[2] else "")
+    return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (
+        " (includes 0)" if d[1] <= 0.0 <= d[2] else ""
+    )
 
 
 def format_table(cells: list[dict], baseline: str = "none") -> str:
@@ -393,11 +485,21 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         for c in sorted(cs, key=lambda c: (c["level"], _order(c["variant"]))):
             diff = lambda k: _difference(c[k]) if k in c else "—"  # noqa: E731
             steps = f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, {c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
-            steps_diff = (f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, {c['steps_diff'][2] / 1e3:+.1f}k]"
-                          + (" (includes 0)" if c["steps_diff"][1] <= 0.0 <= c["steps_diff"][2] else "")) if "steps_diff" in c else "—"
+            steps_diff = (
+                (
+                    f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, {c['steps_diff'][2] / 1e3:+.1f}k]"
+                    + (" (includes 0)" if c["steps_diff"][1] <= 0.0 <= c["steps_diff"][2] else "")
+                )
+                if "steps_diff" in c
+                else "—"
+            )
             at_time = _interval(c["at_time"]) if c.get("at_time") is not None else "—"
             task = _interval(c["task"]) if c["task"] else "—"
-            rate = (f"{c['steps_per_s']:,.0f}" + (" †" if c.get("shared_machine") else "")) if c["steps_per_s"] else "—"
+            rate = (
+                (f"{c['steps_per_s']:,.0f}" + (" †" if c.get("shared_machine") else ""))
+                if c["steps_per_s"]
+                else "—"
+            )
             out.append(
                 f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['area'])} | {diff('area_diff')} | {steps} | "
                 f"{steps_diff} | {at_time} | {diff('at_time_diff')} | {_interval(c['return'])} | {diff('diff')} | {task} | {rate} |"
@@ -412,14 +514,19 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         if any(not math.isnan(t) for _, t in budgets):
             out.append(
                 "Equal time per level (the shortest training among the variants, in seconds per run: a compiled "
-                "group's clock over the runs it trains together): " + ", ".join(f"{lv:g}: {t:.1f}" for lv, t in budgets)
+                "group's clock over the runs it trains together): "
+                + ", ".join(f"{lv:g}: {t:.1f}" for lv, t in budgets)
                 + "; the return there is the mean over the updates in its last 10 %."
             )
         else:
-            out.append("Return at equal time: not every variant logged its clock (`wall_time_s`, runs made before it existed).")
+            out.append(
+                "Return at equal time: not every variant logged its clock (`wall_time_s`, runs made before it existed)."
+            )
         if any(c.get("shared_machine") for c in cs):
-            out.append("† trained while the machine was shared (mean load above 1.25 x the cores): its times, and "
-                       "the comparison at equal time, are of a busier machine.")
+            out.append(
+                "† trained while the machine was shared (mean load above 1.25 x the cores): its times, and "
+                "the comparison at equal time, are of a busier machine."
+            )
         out.append("")
     return "\n".join(out)
 
@@ -433,7 +540,9 @@ def _title(panel: tuple) -> str:
     return f"{env} ({alg})" + (f"\n{facet}" if facet else "")
 
 
-def plot_levels(cells: list[dict], path, level_name: str = "noise level", key: str | None = None) -> None:
+def plot_levels(
+    cells: list[dict], path, level_name: str = "noise level", key: str | None = None
+) -> None:
     """Final return (or the final value of ``key``, one of ``analyse``'s ``metrics``) against the
     level, one line per variant with its 95 % band, one panel per env, algorithm and facet."""
     import matplotlib
@@ -446,7 +555,11 @@ def plot_levels(cells: list[dict], path, level_name: str = "noise level", key: s
     for ax, panel in zip(axes[0], panels):
         cs = [c for c in cells if (c["env"], c["alg"], c.get("facet", "")) == panel]
         for v in sorted({c["variant"] for c in cs}, key=_order):
-            pts = sorted((c["level"], c["metrics"][key] if key else c["return"]) for c in cs if c["variant"] == v)
+            pts = sorted(
+                (c["level"], c["metrics"][key] if key else c["return"])
+                for c in cs
+                if c["variant"] == v
+            )
             lv = [p[0] for p in pts]
             m, lo, hi = (np.array([p[1][i] for p in pts]) for i in range(3))
             (line,) = ax.plot(lv, m, marker="o", label=v)
@@ -461,7 +574,9 @@ def plot_levels(cells: list[dict], path, level_name: str = "noise level", key: s
     plt.close(fig)
 
 
-def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level_name: str = "noise") -> None:
+def plot_level_curves(
+    runs: list[dict], path, key: str = "episode_return", level_name: str = "noise"
+) -> None:
     """Learning curves: one row per env, algorithm and facet, one panel per level, one line per
     variant (mean over seeds with its 95 % band)."""
     import matplotlib
@@ -471,12 +586,21 @@ def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level
 
     panels = _panels(runs)
     levels = sorted({r["level"] for r in runs})
-    fig, axes = plt.subplots(len(panels), len(levels), figsize=(3.6 * len(levels), 3.0 * len(panels)),
-                             squeeze=False, sharey="row")
+    fig, axes = plt.subplots(
+        len(panels),
+        len(levels),
+        figsize=(3.6 * len(levels), 3.0 * len(panels)),
+        squeeze=False,
+        sharey="row",
+    )
     for i, panel in enumerate(panels):
         for j, level in enumerate(levels):
             ax = axes[i][j]
-            members = [r for r in runs if (r["env"], r["alg"], r.get("facet", "")) == panel and r["level"] == level]
+            members = [
+                r
+                for r in runs
+                if (r["env"], r["alg"], r.get("facet", "")) == panel and r["level"] == level
+            ]
             for r in sorted(members, key=lambda r: _order(r["variant"])):
                 if not r["rows"] or key not in r["rows"][0]:
                     continue
@@ -484,8 +608,11 @@ def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level
                 steps, mean, low, high = curve(steps, values)
                 (line,) = ax.plot(steps, mean, label=r["variant"], lw=1.2)
                 ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
-            ax.set_title(f"{_title(panel).splitlines()[0]}, {level_name} {level:g}" +
-                         (f"\n{panel[2]}" if panel[2] else ""), fontsize=9)
+            ax.set_title(
+                f"{_title(panel).splitlines()[0]}, {level_name} {level:g}"
+                + (f"\n{panel[2]}" if panel[2] else ""),
+                fontsize=9,
+            )
             ax.set_xlabel("env steps per seed")
             ax.grid(alpha=0.3)
             if j == 0:
@@ -496,8 +623,15 @@ def plot_level_curves(runs: list[dict], path, key: str = "episode_return", level
     plt.close(fig)
 
 
-def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name: str = "noise level",
-                 extra_fields: dict | None = None, levels_file: str = "levels.png", metrics=()) -> str:
+def write_report(
+    runs: list[dict],
+    out: Path,
+    baseline: str = "none",
+    level_name: str = "noise level",
+    extra_fields: dict | None = None,
+    levels_file: str = "levels.png",
+    metrics=(),
+) -> str:
     """``cells.csv``, ``table.md``, ``levels_file`` and ``curves.png`` of ``runs`` in ``out``, and
     ``levels_<key>.png`` and ``curves_<key>.png`` for each logged key in ``metrics``;
     ``extra_fields``: per run name, columns added to its ``cells.csv`` rows (a sweep's swept
@@ -507,9 +641,16 @@ def write_report(runs: list[dict], out: Path, baseline: str = "none", level_name
         raise ValueError(f"metric {missing[0]!r} is not in every run's metrics.csv")
     seed_rows, cells = analyse(runs, baseline, metrics)
     if extra_fields:
-        names = {(r["env"], r["alg"], r.get("facet", ""), r["level"], r["variant"]): r["name"] for r in runs}
+        names = {
+            (r["env"], r["alg"], r.get("facet", ""), r["level"], r["variant"]): r["name"]
+            for r in runs
+        }
         for row in seed_rows:
-            row.update(extra_fields.get(names[(row["env"], row["alg"], row["facet"], row["level"], row["variant"])], {}))
+            row.update(
+                extra_fields.get(
+                    names[(row["env"], row["alg"], row["facet"], row["level"], row["variant"])], {}
+                )
+            )
     out.mkdir(parents=True, exist_ok=True)
     lead = ["env", "alg", "facet", "level", "variant", "seed"]
     fields = lead + sorted({k for r in seed_rows for k in r} - set(lead))
@@ -535,8 +676,11 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
     includes zero. Runs without that file are left out; ``None`` when none has it."""
     import json
 
-    found = [(r, json.loads((Path(r["path"]) / "eval" / f"{name}.json").read_text()))
-             for r in runs if (Path(r["path"]) / "eval" / f"{name}.json").exists()]
+    found = [
+        (r, json.loads((Path(r["path"]) / "eval" / f"{name}.json").read_text()))
+        for r in runs
+        if (Path(r["path"]) / "eval" / f"{name}.json").exists()
+    ]
     if not found:
         return None
     out = []
@@ -546,15 +690,21 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
     for (env, alg, facet), members in by_task.items():
         first = members[0][1]
         out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + f": `{name}`\n")
-        out.append(f"{first['policy']} policy, {first['episodes_per_seed']} episodes per seed, mean over a seed's "
-                   "episodes, then over seeds\n")
-        out.append(f"| level | metric | variant | n | mean [95 % CI] | difference to `{baseline}` [95 % CI] |")
+        out.append(
+            f"{first['policy']} policy, {first['episodes_per_seed']} episodes per seed, mean over a seed's "
+            "episodes, then over seeds\n"
+        )
+        out.append(
+            f"| level | metric | variant | n | mean [95 % CI] | difference to `{baseline}` [95 % CI] |"
+        )
         out.append("|---|---|---|---|---|---|")
         levels = sorted({r["level"] for r, _ in members})
         metrics = [k for k in first["per_seed"] if k != "episode_length"]
         for level in levels:
-            at = sorted(((r["variant"], rec["per_seed"]) for r, rec in members if r["level"] == level),
-                        key=lambda v: _order(v[0]))
+            at = sorted(
+                ((r["variant"], rec["per_seed"]) for r, rec in members if r["level"] == level),
+                key=lambda v: _order(v[0]),
+            )
             base = dict(at).get(baseline)
             for metric in metrics:
                 for v, per in at:
@@ -563,24 +713,48 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
                     diff = "—"
                     if base is not None and v != baseline and metric in base:
                         diff = _difference(difference_interval(per[metric], base[metric]))
-                    out.append(f"| {level:g} | {metric} | `{v}` | {len(per[metric])} | "
-                               f"{_interval(mean_interval(per[metric]))} | {diff} |")
+                    out.append(
+                        f"| {level:g} | {metric} | `{v}` | {len(per[metric])} | "
+                        f"{_interval(mean_interval(per[metric]))} | {diff} |"
+                    )
         out.append("")
     return "\n".join(out)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pse_jax.stats", description=__doc__.splitlines()[0])
-    parser.add_argument("roots", nargs="+", help="folders holding finished run folders (searched recursively)")
-    parser.add_argument("--out", required=True, help="folder for cells.csv, table.md, levels.png and curves.png")
-    parser.add_argument("--baseline", default=None, help="variant the differences are taken to (default: none, "
-                                                         "or the plain run of the runs' network, e.g. none-mpn)")
-    parser.add_argument("--metrics", default="", help="logged keys, comma-separated, that also get a levels_<key>.png "
-                                                      "and a curves_<key>.png (e.g. capture,episode_length)")
-    parser.add_argument("--eval", default="", help="also eval.md: the evaluations eval/<NAME>.json of "
-                                                   "python -m pse_jax.evaluate in the run folders (e.g. greedy-episodes32-seed0)")
-    parser.add_argument("--vary", default=None, help="a config field whose values are compared as variants "
-                                                    "(e.g. alg.explore_std: none-explore_std0.3 against none-explore_std0.1)")
+    parser = argparse.ArgumentParser(
+        prog="python -m pse_jax.stats", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "roots", nargs="+", help="folders holding finished run folders (searched recursively)"
+    )
+    parser.add_argument(
+        "--out", required=True, help="folder for cells.csv, table.md, levels.png and curves.png"
+    )
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        help="variant the differences are taken to (default: none, "
+        "or the plain run of the runs' network, e.g. none-mpn)",
+    )
+    parser.add_argument(
+        "--metrics",
+        default="",
+        help="logged keys, comma-separated, that also get a levels_<key>.png "
+        "and a curves_<key>.png (e.g. capture,episode_length)",
+    )
+    parser.add_argument(
+        "--eval",
+        default="",
+        help="also eval.md: the evaluations eval/<NAME>.json of "
+        "python -m pse_jax.evaluate in the run folders (e.g. greedy-episodes32-seed0)",
+    )
+    parser.add_argument(
+        "--vary",
+        default=None,
+        help="a config field whose values are compared as variants "
+        "(e.g. alg.explore_std: none-explore_std0.3 against none-explore_std0.1)",
+    )
     args = parser.parse_args(argv)
     metrics = tuple(k for k in args.metrics.split(",") if k)
     try:
@@ -589,19 +763,28 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not runs:
-        print(f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}", file=sys.stderr)
+        print(
+            f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}",
+            file=sys.stderr,
+        )
         return 2
     empty = [r["name"] for r in runs if not r["rows"]]
     if empty:
-        print(f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a kept sweep "
-              f"(cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)", file=sys.stderr)
+        print(
+            f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a kept sweep "
+            f"(cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)",
+            file=sys.stderr,
+        )
         return 2
     variants = sorted({r["variant"] for r in runs}, key=_order)
     if args.baseline is None:  # runs without plain training (a pse-only sweep) get no differences
         args.baseline = default_baseline(variants)
     elif args.baseline not in variants:
-        print(f"error: --baseline {args.baseline} is not a variant of these runs ({', '.join(variants)}): "
-              f"every difference would be empty", file=sys.stderr)
+        print(
+            f"error: --baseline {args.baseline} is not a variant of these runs ({', '.join(variants)}): "
+            f"every difference would be empty",
+            file=sys.stderr,
+        )
         return 2
     out = Path(args.out)
     try:
@@ -614,7 +797,10 @@ def main(argv=None) -> int:
     if args.eval:
         evaluated = eval_table(runs, args.eval, args.baseline)
         if evaluated is None:
-            print(f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate writes it)", file=sys.stderr)
+            print(
+                f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate writes it)",
+                file=sys.stderr,
+            )
             return 2
         (out / "eval.md").write_text(evaluated)
         print(evaluated)

@@ -41,7 +41,13 @@ from pse_jax.runs import CheckpointError, RunFolderBusy
 from pse_jax.train import Cell, TrainingFault, check_new_folder, fit, group_steps, group_updates
 
 SWEEP_FILE = "sweep.yaml"
-NOT_SWEPT = ("out", "resume", "progress", "checkpoint_every", "compile_cache")  # options of the sweep itself
+NOT_SWEPT = (
+    "out",
+    "resume",
+    "progress",
+    "checkpoint_every",
+    "compile_cache",
+)  # options of the sweep itself
 RESUMABLE = ("progress", "checkpoint_every")  # what may change when a sweep is resumed
 
 
@@ -85,7 +91,9 @@ def parse(argv: list[str]) -> tuple[list[str], dict[str, list[str]]]:
             fixed.append(arg)
             continue
         if key in NOT_SWEPT:
-            raise UsageError(f"{key} is an option of the sweep itself and cannot take several values")
+            raise UsageError(
+                f"{key} is an option of the sweep itself and cannot take several values"
+            )
         if key in swept:
             raise UsageError(f"{key} is swept twice")
         values = list(o.sweep_string_iterator())
@@ -134,24 +142,40 @@ def make_plan(argv: list[str]) -> Plan:
     groups = list(by_key.values())
     for members in groups:  # the env must really be the same program: only its params differ
         first = cells[members[0]].exp
-        shape = jax.tree_util.tree_structure(first.env_params), [x.shape for x in jax.tree_util.tree_leaves(first.env_params)]
+        shape = (
+            jax.tree_util.tree_structure(first.env_params),
+            [x.shape for x in jax.tree_util.tree_leaves(first.env_params)],
+        )
         for i in members[1:]:
             exp = cells[i].exp
-            same_params = {f: first.conf["env"][f] for f in exp.env.param_fields if f in first.conf["env"]}
+            same_params = {
+                f: first.conf["env"][f] for f in exp.env.param_fields if f in first.conf["env"]
+            }
             env_as_first, _ = make_env({**exp.conf["env"], **same_params})
-            other = jax.tree_util.tree_structure(exp.env_params), [x.shape for x in jax.tree_util.tree_leaves(exp.env_params)]
+            other = (
+                jax.tree_util.tree_structure(exp.env_params),
+                [x.shape for x in jax.tree_util.tree_leaves(exp.env_params)],
+            )
             if env_as_first != first.env or other != shape:
                 raise UsageError(
                     f"cells {names[members[0]]} and {names[i]} differ in more than env params "
                     f"({', '.join(exp.env.param_fields)}): a bug in env {exp.conf['env']['name']}'s param_fields"
                 )
-    return Plan(argv=list(argv), swept=swept, names=names, values=values, cells=cells, groups=groups,
-                level_key=level_key(swept, values, cells))
+    return Plan(
+        argv=list(argv),
+        swept=swept,
+        names=names,
+        values=values,
+        cells=cells,
+        groups=groups,
+        level_key=level_key(swept, values, cells),
+    )
 
 
 def level_key(swept: dict, values: list[dict], cells: list[Cell]) -> str:
     """The x axis of ``sweep.png``: the first swept env param with numeric values, else the first
     swept numeric field, else ``env.noise``."""
+
     def numeric(k):
         return all(isinstance(v[k], (int, float)) and not isinstance(v[k], bool) for v in values)
 
@@ -171,8 +195,10 @@ def default_sweep_dir(plan: Plan) -> Path:
 def describe(plan: Plan) -> str:
     seeds = plan.cells[0].exp.run.seeds
     grid = " x ".join(f"{k} {','.join(v)}" for k, v in plan.swept.items()) or "one config"
-    return (f"{len(plan.cells)} cells ({grid}) x {seeds} seeds in {len(plan.groups)} compiled "
-            f"group{'s' if len(plan.groups) > 1 else ''}")
+    return (
+        f"{len(plan.cells)} cells ({grid}) x {seeds} seeds in {len(plan.groups)} compiled "
+        f"group{'s' if len(plan.groups) > 1 else ''}"
+    )
 
 
 def group_label(plan: Plan, members: list[int]) -> str:
@@ -208,21 +234,37 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
         "level_key": plan.level_key,
         "cells": [
             {"name": n, "group": g, "values": plan.values[i]}
-            for g, members in enumerate(plan.groups) for i in members for n in [plan.names[i]]
+            for g, members in enumerate(plan.groups)
+            for i in members
+            for n in [plan.names[i]]
         ],
     }
     (root / SWEEP_FILE).write_text(yaml.safe_dump(record, sort_keys=False))
     print(f"pse_jax sweep: {describe(plan)} | sweep folder {root}", file=out, flush=True)
-    done = [all((plan.cells[i].folder / "summary.json").exists() for i in members) for members in plan.groups]
+    done = [
+        all((plan.cells[i].folder / "summary.json").exists() for i in members)
+        for members in plan.groups
+    ]
     total = sum(group_steps([plan.cells[i] for i in members]) for members in plan.groups)
     initial = sum(group_steps([plan.cells[i] for i in m]) for m, d in zip(plan.groups, done) if d)
     progress = plan.cells[0].exp.run.progress
-    bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, disable=not progress,
-               file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(
+        total=total,
+        initial=initial,
+        unit="step",
+        unit_scale=True,
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
     try:
         for g, members in enumerate(plan.groups):
             if done[g]:
-                print(f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): done", file=out, flush=True)
+                print(
+                    f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): done",
+                    file=out,
+                    flush=True,
+                )
                 continue
             cells = [plan.cells[i] for i in members]
             exp = cells[0].exp
@@ -231,7 +273,8 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
                 f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): {len(cells)} cells x "
                 f"{exp.run.seeds} seeds = {len(cells) * exp.run.seeds} runs in one compiled call, {updates} updates x "
                 f"{exp.alg.steps_per_update} env steps per run",
-                file=out, flush=True,
+                file=out,
+                flush=True,
             )
             bar.set_description(f"group {g + 1}/{len(plan.groups)}")
             fit(cells, group_folder(root, g), resuming, out, bar)
@@ -239,7 +282,11 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
         bar.close()
     table = report(root)
     print("\n" + table, file=out)
-    print(f"sweep folder {root}: table.md, sweep.png, curves.png, metrics.csv, cells.csv", file=out, flush=True)
+    print(
+        f"sweep folder {root}: table.md, sweep.png, curves.png, metrics.csv, cells.csv",
+        file=out,
+        flush=True,
+    )
 
 
 def report(root: Path) -> str:
@@ -267,11 +314,17 @@ def report(root: Path) -> str:
             for row in RunFolder(root / "cells" / cell["name"]).read_metrics():
                 row = {"cell": cell["name"], **{k: cell["values"][k] for k in swept}, **row}
                 if writer is None:
-                    writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
+                    writer = csv.DictWriter(
+                        f, fieldnames=list(row), extrasaction="ignore", restval=""
+                    )
                     writer.writeheader()
                 writer.writerow(row)
-    baseline = default_baseline(r["variant"] for r in runs)  # pse=none of the sweep's network: none, none-mpn, ...
-    return write_report(runs, root, baseline, level_name=level, extra_fields=extra, levels_file="sweep.png")
+    baseline = default_baseline(
+        r["variant"] for r in runs
+    )  # pse=none of the sweep's network: none, none-mpn, ...
+    return write_report(
+        runs, root, baseline, level_name=level, extra_fields=extra, levels_file="sweep.png"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -292,11 +345,15 @@ def main(argv: list[str] | None = None) -> int:
 
             root = Path(resume)
             if not (root / SWEEP_FILE).exists():
-                raise UsageError(f"cannot resume {root}: no {SWEEP_FILE} there (is it a sweep folder?)")
+                raise UsageError(
+                    f"cannot resume {root}: no {SWEEP_FILE} there (is it a sweep folder?)"
+                )
             changes = [a for a in argv if not a.startswith("resume=")]
             wrong = [a for a in changes if a.partition("=")[0] not in RESUMABLE]
             if wrong:
-                raise UsageError(f"{wrong[0].partition('=')[0]} cannot change on resume (only {', '.join(RESUMABLE)} may)")
+                raise UsageError(
+                    f"{wrong[0].partition('=')[0]} cannot change on resume (only {', '.join(RESUMABLE)} may)"
+                )
             saved = yaml.safe_load((root / SWEEP_FILE).read_text())["argv"]
             changed = {a.partition("=")[0] for a in changes}
             plan = make_plan([a for a in saved if a.partition("=")[0] not in changed] + changes)

@@ -238,7 +238,9 @@ def build_group(
     obs = np.stack([layout_matrix(obs_layout, r) for r in rots])
     state = np.stack([layout_matrix(state_layout, r) for r in rots])
     action = np.stack([np.asarray(action_matrices(r), dtype=np.float64) for r in rots])
-    table, inverse = validate_group(rots, {"observation": obs, "global state": state, "action": action})
+    table, inverse = validate_group(
+        rots, {"observation": obs, "global state": state, "action": action}
+    )
     with jax.ensure_compile_time_eval():  # concrete arrays even when first built inside a trace
         return _make_group(rots, obs, state, action, inverse, table, names, discrete)
 
@@ -277,12 +279,16 @@ def validate_group(generators: np.ndarray, reps: dict[str, np.ndarray], atol: fl
             if len(hits) != 1:
                 raise GroupError(f"not closed: element {i} times element {j} is not in the group")
             table[i, j] = hits[0]
-    inverse = np.array([int(np.nonzero(table[i] == 0)[0][0]) if (table[i] == 0).any() else -1 for i in range(g)])
+    inverse = np.array(
+        [int(np.nonzero(table[i] == 0)[0][0]) if (table[i] == 0).any() else -1 for i in range(g)]
+    )
     if (inverse < 0).any():
         raise GroupError("some element has no inverse in the group")
     for what, mats in reps.items():
         if mats.shape[0] != g:
-            raise GroupError(f"{what} representation has {mats.shape[0]} matrices, the group has {g}")
+            raise GroupError(
+                f"{what} representation has {mats.shape[0]} matrices, the group has {g}"
+            )
         d = mats.shape[-1]
         if not np.allclose(mats[0], np.eye(d), atol=atol):
             raise GroupError(f"{what} matrix of the identity element is not the identity")
@@ -295,5 +301,7 @@ def validate_group(generators: np.ndarray, reps: dict[str, np.ndarray], atol: fl
                         f"{what} representation breaks closure: M[{i}] @ M[{j}] != M[{table[i, j]}]"
                     )
             if not np.allclose(mats[i] @ mats[inverse[i]], np.eye(d), atol=atol):
-                raise GroupError(f"{what} matrix of element {i} times its inverse is not the identity")
+                raise GroupError(
+                    f"{what} matrix of element {i} times its inverse is not the identity"
+                )
     return table, inverse

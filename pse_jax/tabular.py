@@ -45,7 +45,9 @@ def enumerate_states(env: WildlifeMonitoring) -> WildlifeState:
     digits = np.stack([(idx // cells ** (k - 1 - j)) % cells for j in range(k)], axis=1)  # [S, k]
     xy = np.stack([digits // env.size, digits % env.size], axis=-1).astype(np.int32)
     return WildlifeState(
-        agents=jnp.asarray(xy[:, :-1]), poacher=jnp.asarray(xy[:, -1]), t=jnp.zeros((len(idx),), jnp.int32)
+        agents=jnp.asarray(xy[:, :-1]),
+        poacher=jnp.asarray(xy[:, -1]),
+        t=jnp.zeros((len(idx),), jnp.int32),
     )
 
 
@@ -60,7 +62,9 @@ def state_index(env: WildlifeMonitoring, state: WildlifeState) -> jax.Array:
 def joint_actions(env: WildlifeMonitoring) -> jax.Array:
     n_act = env.action_space.n
     idx = np.arange(n_act**env.n_agents)
-    return jnp.asarray(np.stack([(idx // n_act ** (env.n_agents - 1 - j)) % n_act for j in range(env.n_agents)], 1))
+    return jnp.asarray(
+        np.stack([(idx // n_act ** (env.n_agents - 1 - j)) % n_act for j in range(env.n_agents)], 1)
+    )
 
 
 def transition_table(env: WildlifeMonitoring, params, states, actions, chunk: int = 512):
@@ -87,8 +91,14 @@ def transition_table(env: WildlifeMonitoring, params, states, actions, chunk: in
 
 
 def check_proposition1(
-    size: int = 5, n_agents: int = 2, noise: float = 3.0, slip: str = "drift", gamma: float = 0.9,
-    group: str = "c4", tol: float = 1e-7, max_iterations: int = 2000,
+    size: int = 5,
+    n_agents: int = 2,
+    noise: float = 3.0,
+    slip: str = "drift",
+    gamma: float = 0.9,
+    group: str = "c4",
+    tol: float = 1e-7,
+    max_iterations: int = 2000,
 ) -> TabularCheck:
     params = make_params(noise)  # validates the level
     gap, eps, delta, iterations = jax.device_get(
@@ -96,13 +106,19 @@ def check_proposition1(
     )
     bound = (float(eps) + gamma * float(delta)) / (1.0 - gamma)
     return TabularCheck(
-        gap=float(gap), eps=float(eps), delta=float(delta), bound=bound,
-        tightness=float(gap) / bound if bound > 0 else float("nan"), iterations=int(iterations),
+        gap=float(gap),
+        eps=float(eps),
+        delta=float(delta),
+        bound=bound,
+        tightness=float(gap) / bound if bound > 0 else float("nan"),
+        iterations=int(iterations),
     )
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_check(size: int, n_agents: int, slip: str, group: str, gamma: float, tol: float, max_iterations: int):
+def _compiled_check(
+    size: int, n_agents: int, slip: str, group: str, gamma: float, tol: float, max_iterations: int
+):
     """``params -> (gap, eps, delta, iterations)`` jitted once per instance: the noise level is an
     argument, so every level of a check shares one compile."""
     env = WildlifeMonitoring(size=size, n_agents=n_agents, slip=slip, group_name=group)
@@ -110,10 +126,12 @@ def _compiled_check(size: int, n_agents: int, slip: str, group: str, gamma: floa
     states = enumerate_states(env)
     actions = joint_actions(env)
     # index maps of every group element on states and joint actions (constants of the instance)
-    perm_states = jnp.stack([state_index(env, env.transform_state(states, G, g)) for g in range(G.size)])
-    perm_actions = jnp.stack([
-        state_index_actions(G.action_perm[g][actions], env.action_space.n) for g in range(G.size)
-    ])
+    perm_states = jnp.stack(
+        [state_index(env, env.transform_state(states, G, g)) for g in range(G.size)]
+    )
+    perm_actions = jnp.stack(
+        [state_index_actions(G.action_perm[g][actions], env.action_space.n) for g in range(G.size)]
+    )
     inverse = np.asarray(G.inverse)
 
     @jax.jit
@@ -131,7 +149,9 @@ def _compiled_check(size: int, n_agents: int, slip: str, group: str, gamma: floa
         def cond(carry):
             return jnp.logical_and(carry[1] > tol, carry[2] < max_iterations)
 
-        q, _, iterations = jax.lax.while_loop(cond, body, (jnp.zeros_like(R), jnp.asarray(jnp.inf, R.dtype), 0))
+        q, _, iterations = jax.lax.while_loop(
+            cond, body, (jnp.zeros_like(R), jnp.asarray(jnp.inf, R.dtype), 0)
+        )
         v = q.max(axis=1)
         expected_next = jnp.einsum("sao,sao->sa", cont, v[nxt])  # E (1 - term) V*(s')
         gap = eps = delta = jnp.zeros(())

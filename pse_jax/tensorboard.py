@@ -22,7 +22,9 @@ def check_available() -> None:
     try:
         import tensorboardX  # noqa: F401
     except ImportError as err:
-        raise MissingExtra('logger=tensorboard needs tensorboardX: pip install -e ".[tensorboard]"') from err
+        raise MissingExtra(
+            'logger=tensorboard needs tensorboardX: pip install -e ".[tensorboard]"'
+        ) from err
 
 
 class EventLog:
@@ -39,7 +41,9 @@ class EventLog:
             if seed not in self.writers:
                 self.writers[seed] = SummaryWriter(str(self.root / f"seed{seed}"))
             for name, value in row.items():
-                if name not in SKIP and math.isfinite(value):  # nan: no episode ended in that update
+                if name not in SKIP and math.isfinite(
+                    value
+                ):  # nan: no episode ended in that update
                     self.writers[seed].add_scalar(name, value, int(row["env_steps"]))
         for w in self.writers.values():
             w.flush()

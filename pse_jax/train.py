@@ -21,11 +21,16 @@ from pse_jax.experiment import Experiment, UsageError, build, compose, resume_co
 from pse_jax.errors import ConfigError
 from pse_jax.runs import CheckpointError, RunFolderBusy
 
-RANDOM_BASELINE_SEED = 12345  # the random-policy yardstick in every summary: one fixed draw for all runs
+RANDOM_BASELINE_SEED = (
+    12345  # the random-policy yardstick in every summary: one fixed draw for all runs
+)
+
 
 def default_run_dir(conf: dict) -> Path:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{conf['env']['name']}-{conf['alg']['name']}-{conf['pse']['mode']}-{stamp}"
+    return (
+        Path("runs") / f"{conf['env']['name']}-{conf['alg']['name']}-{conf['pse']['mode']}-{stamp}"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -94,13 +99,21 @@ def chunk_program(learner, chunk: int, runs: int, block: int):
         start = states.update[0]
         if block >= runs:
             return jax.vmap(chunk_fn, in_axes=(0, None))(states, start)
-        return jax.lax.map(lambda s: chunk_fn(s, start), states, batch_size=None if block == 1 else block)
+        return jax.lax.map(
+            lambda s: chunk_fn(s, start), states, batch_size=None if block == 1 else block
+        )
 
     return all_runs
 
 
-PARAMS_FINITE = "params_finite"  # a chunk's per-update flag (not logged): every trained parameter is finite
-EPISODE_KEYS = ("episode_return", "episode_length", "episodes")  # nan in an update where no episode ended
+PARAMS_FINITE = (
+    "params_finite"  # a chunk's per-update flag (not logged): every trained parameter is finite
+)
+EPISODE_KEYS = (
+    "episode_return",
+    "episode_length",
+    "episodes",
+)  # nan in an update where no episode ended
 
 
 def all_finite(tree):
@@ -108,7 +121,11 @@ def all_finite(tree):
     import jax
     import jax.numpy as jnp
 
-    leaves = [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    leaves = [
+        jnp.isfinite(x).all()
+        for x in jax.tree_util.tree_leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
@@ -127,13 +144,25 @@ def first_fault(metrics: dict, unchecked=()) -> tuple[int, int, str, float] | No
 
     skip = set(EPISODE_KEYS) | set(unchecked) | {"update", "env_steps"}
     runs, chunk = np.asarray(metrics["update"]).shape
-    learned = np.asarray(metrics["gradient_steps"]) > 0 if "gradient_steps" in metrics else np.ones((runs, chunk), bool)
+    learned = (
+        np.asarray(metrics["gradient_steps"]) > 0
+        if "gradient_steps" in metrics
+        else np.ones((runs, chunk), bool)
+    )
     names = [k for k in metrics if k not in skip]
-    bad = np.stack([~np.asarray(metrics[k], bool) if k == PARAMS_FINITE
-                    else learned & ~np.isfinite(np.asarray(metrics[k], np.float64)) for k in names])  # [K, runs, chunk]
+    bad = np.stack(
+        [
+            ~np.asarray(metrics[k], bool)
+            if k == PARAMS_FINITE
+            else learned & ~np.isfinite(np.asarray(metrics[k], np.float64))
+            for k in names
+        ]
+    )  # [K, runs, chunk]
     if not bad.any():
         return None
-    k, r, u = min(zip(*np.nonzero(bad)), key=lambda i: (i[2], i[1], i[0]))  # update order, then run, then metric
+    k, r, u = min(
+        zip(*np.nonzero(bad)), key=lambda i: (i[2], i[1], i[0])
+    )  # update order, then run, then metric
     if names[k] == PARAMS_FINITE:
         return int(u), int(r), "a parameter", float("nan")
     return int(u), int(r), names[k], float(np.asarray(metrics[names[k]])[r, u])
@@ -150,7 +179,9 @@ def group_steps(cells: list[Cell]) -> int:
     return len(cells) * exp.run.seeds * group_updates(exp) * exp.alg.steps_per_update
 
 
-def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None) -> list[dict]:
+def fit(
+    cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None
+) -> list[dict]:
     """``_fit`` holding the lock of every folder it writes (``RunFolder.lock``): a second process
     on the same run folder is refused (``RunFolderBusy``) before anything is written."""
     from pse_jax.runs import RunFolder
@@ -166,7 +197,9 @@ def fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout,
             handle.close()
 
 
-def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None) -> list[dict]:
+def _fit(
+    cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None
+) -> list[dict]:
     """Train every cell of a group for every seed in one compiled call per chunk; ``-> summaries``.
 
     The cells share all static config (algorithm, network, group, budget, seeds) and differ only
@@ -184,8 +217,15 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
 
     from envs.core import stack_params
     from envs.rollout import random_policy_metrics
-    from pse_jax.runs import (CONFIG_FILE, CURVES_FILE, SUMMARY_FILE, RunFolder, final_stats, plot_curves,
-                              software_versions)
+    from pse_jax.runs import (
+        CONFIG_FILE,
+        CURVES_FILE,
+        SUMMARY_FILE,
+        RunFolder,
+        final_stats,
+        plot_curves,
+        software_versions,
+    )
     from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
     from pse_jax.tensorboard import EventLog
 
@@ -204,10 +244,14 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     learner = exp.learner()  # its update steps the envs with the params kept in the state
     seed_keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
     keys = jnp.tile(seed_keys, (num_cells, 1))
-    per_cell = stack_params([c.exp.env_params for c in cells])  # run i: cell i // seeds, seed i % seeds
+    per_cell = stack_params(
+        [c.exp.env_params for c in cells]
+    )  # run i: cell i // seeds, seed i % seeds
     params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), per_cell)
     shard = jax.device_count() > 1 and can_shard(runs)
-    what = f"{seeds} seeds" if num_cells == 1 else f"{runs} runs ({num_cells} cells x {seeds} seeds)"
+    what = (
+        f"{seeds} seeds" if num_cells == 1 else f"{runs} runs ({num_cells} cells x {seeds} seeds)"
+    )
     if shard:  # JAX's SPMD over the run axis: the same jitted program, partitioned by its inputs
         keys, params = shard_seeds(keys), shard_seeds(params)
         print(f"{what} sharded over {jax.device_count()} devices", file=out, flush=True)
@@ -215,13 +259,20 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
         print(
             f"{what} do not split over {jax.device_count()} devices: running on one "
             f"(use a multiple of {jax.device_count()} to shard)",
-            file=out, flush=True,
+            file=out,
+            flush=True,
         )
-    placed = dict(out_shardings=seed_sharding()) if shard else {}  # every state leaf split over devices
-    init = jax.jit(jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed)
+    placed = (
+        dict(out_shardings=seed_sharding()) if shard else {}
+    )  # every state leaf split over devices
+    init = jax.jit(
+        jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed
+    )
     abstract = jax.eval_shape(init, keys, params)
     buffer_bytes = replay_memory(abstract, runs, out, replay_history(alg_cfg, env))
-    check_memory("the learner states", tree_bytes(abstract), runs)  # once: a chunk updates them in place
+    check_memory(
+        "the learner states", tree_bytes(abstract), runs
+    )  # once: a chunk updates them in place
 
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
@@ -229,19 +280,36 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     block = vmap_block(exp.run.vmap_runs, learner, runs, shard)
     # the state is donated: a chunk updates it in place (the replay buffers would be copied otherwise)
     step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), donate_argnums=0, **placement)
-    if resuming and not (store.path / "checkpoints").is_dir() and any(f.read_metrics() for f in folders):
-        raise UsageError(f"cannot resume {store.path}: its metrics.csv has rows but its checkpoints/ folder is "
-                         "missing: start a new run with another out=")
+    if (
+        resuming
+        and not (store.path / "checkpoints").is_dir()
+        and any(f.read_metrics() for f in folders)
+    ):
+        raise UsageError(
+            f"cannot resume {store.path}: its metrics.csv has rows but its checkpoints/ folder is "
+            "missing: start a new run with another out="
+        )
     manager = store.checkpoint_manager()  # creates checkpoints/ (empty until the first save)
     state, timing = None, {}
     if resuming:
         done_step, state, saved = store.restore_checkpoint(
-            manager, abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
+            manager, abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)
+        )
         if state is not None and done_step > total_updates:
-            raise UsageError(f"cannot resume {store.path} with total_steps={exp.run.total_steps}: it has done "
-                             f"{done_step} updates ({done_step * steps_per_update:,} env steps per seed) already")
-        if state is not None and done_step == total_updates and all((f.path / SUMMARY_FILE).exists() for f in folders):
-            print(f"{store.path} is finished (update {done_step}): nothing left to train", file=out, flush=True)
+            raise UsageError(
+                f"cannot resume {store.path} with total_steps={exp.run.total_steps}: it has done "
+                f"{done_step} updates ({done_step * steps_per_update:,} env steps per seed) already"
+            )
+        if (
+            state is not None
+            and done_step == total_updates
+            and all((f.path / SUMMARY_FILE).exists() for f in folders)
+        ):
+            print(
+                f"{store.path} is finished (update {done_step}): nothing left to train",
+                file=out,
+                flush=True,
+            )
             return [f.read_summary() for f in folders]
         timing = (saved or {}).get("timing", {})
         if state is not None and shard:
@@ -250,7 +318,9 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             for folder in folders:
                 folder.truncate_metrics(done_step)
             print(f"resuming from update {done_step}", file=out, flush=True)
-    for cell, folder in zip(cells, folders):  # the config trained from here on (total_steps may have grown)
+    for cell, folder in zip(
+        cells, folders
+    ):  # the config trained from here on (total_steps may have grown)
         OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
     if state is None:  # initialised below, while the chunk compiles
         for folder in folders:
@@ -272,18 +342,30 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             compiling()  # an XLA compile must not be running when the interpreter exits
             raise
         state = init_compiled(keys, params)
-    random_fn = jax.jit(lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED)))
+    random_fn = jax.jit(
+        lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED))
+    )
     random_metrics = [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in cells]
     compiled, compile_time = compiling()
     check_memory("a compiled chunk's buffers", _planned_bytes(compiled), runs)
 
     start_update = int(np.asarray(state.update)[0])
-    metric_names = ["episode_return", env.task_metric, "episode_length"] if env.task_metric else ["episode_return"]
+    metric_names = (
+        ["episode_return", env.task_metric, "episode_length"]
+        if env.task_metric
+        else ["episode_return"]
+    )
     steps_per_chunk = runs * chunk * steps_per_update
     own_bar = bar is None
     if own_bar:
-        bar = tqdm(total=group_steps(cells), unit="step", unit_scale=True, disable=not exp.run.progress,
-                   file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(
+            total=group_steps(cells),
+            unit="step",
+            unit_scale=True,
+            disable=not exp.run.progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
     bar.update(start_update * runs * steps_per_update)  # what a resumed run has done already
     # totals over every segment of a resumed run (kept in each checkpoint)
     train_time, steps_done = timing.get("train_time_s", 0.0), timing.get("env_steps", 0)
@@ -291,8 +373,15 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     segments = timing.get("segments", 0) + 1
 
     def checkpoint_json():
-        return {**_checkpoint_config(cells), "timing": {"train_time_s": train_time, "compile_time_s": compile_time,
-                                                        "env_steps": steps_done, "segments": segments}}
+        return {
+            **_checkpoint_config(cells),
+            "timing": {
+                "train_time_s": train_time,
+                "compile_time_s": compile_time,
+                "env_steps": steps_done,
+                "segments": segments,
+            },
+        }
 
     saved, last_save = start_update, time.time()
     loads = []  # the 1-minute load average after each chunk: was the machine otherwise idle?
@@ -311,14 +400,21 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             latest = []
             loads.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
             for c, folder in enumerate(folders):
-                rows = _rows(jax.tree_util.tree_map(lambda x: x[c * seeds:(c + 1) * seeds], metrics), seeds, chunk,
-                             train_time, elapsed)
+                rows = _rows(
+                    jax.tree_util.tree_map(lambda x: x[c * seeds : (c + 1) * seeds], metrics),
+                    seeds,
+                    chunk,
+                    train_time,
+                    elapsed,
+                )
                 folder.append_metrics(rows)
                 if events is not None:
                     events[c].write(rows)
                 latest += rows[-seeds:]
             fault = first_fault(metrics, env.metric_names)
-            if fault is not None:  # the diverged state is not saved: the last checkpoint is the last good one
+            if (
+                fault is not None
+            ):  # the diverged state is not saved: the last checkpoint is the last good one
                 raise TrainingFault(_fault_message(fault, saved, cells, seeds, metrics, store.path))
             state = new_state
             train_time += elapsed
@@ -349,8 +445,12 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
     for cell, folder, rand in zip(cells, folders, random_metrics):
         conf = cell.exp.conf
         rows = folder.read_metrics()
-        plot_curves([(f"{conf['alg']['name']} pse={conf['pse']['mode']}", rows)], metric_names,
-                    folder.path / CURVES_FILE, rand)
+        plot_curves(
+            [(f"{conf['alg']['name']} pse={conf['pse']['mode']}", rows)],
+            metric_names,
+            folder.path / CURVES_FILE,
+            rand,
+        )
         summary = {
             "env": conf["env"]["name"],
             "alg": conf["alg"]["name"],
@@ -369,8 +469,14 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             "train_time_s": train_time,
             "segments": segments,  # processes that trained it (a resumed run: more than 1); times are their sums
             "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
-            "load_average_1m": {"mean": float(np.mean(loads)), "max": float(np.max(loads)), "cores": os.cpu_count(),
-                                "of": "this segment's chunks"} if loads else None,
+            "load_average_1m": {
+                "mean": float(np.mean(loads)),
+                "max": float(np.max(loads)),
+                "cores": os.cpu_count(),
+                "of": "this segment's chunks",
+            }
+            if loads
+            else None,
             "replay_buffer_bytes_per_seed": buffer_bytes,
             "run_dir": str(folder.path),
             "checkpoint": str(store.path / "checkpoints"),
@@ -378,23 +484,34 @@ def _fit(cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout
             "software": software_versions(),
         }
         if runs > seeds:
-            summary["compiled_with"] = f"{num_cells} cells x {seeds} seeds in one compiled call; timings are the group's"
+            summary["compiled_with"] = (
+                f"{num_cells} cells x {seeds} seeds in one compiled call; timings are the group's"
+            )
         folder.write_summary(summary)
         summaries.append(summary)
     return summaries
 
 
-def _fault_message(fault, good: int, cells: list[Cell], seeds: int, metrics: dict, store: Path) -> str:
+def _fault_message(
+    fault, good: int, cells: list[Cell], seeds: int, metrics: dict, store: Path
+) -> str:
     import numpy as np
 
     u, r, name, value = fault
     update = int(np.asarray(metrics["update"])[r, u])
-    where = f"seed {r % seeds}" + (f" of cell {cells[r // seeds].folder.name}" if len(cells) > 1 else "")
+    where = f"seed {r % seeds}" + (
+        f" of cell {cells[r // seeds].folder.name}" if len(cells) > 1 else ""
+    )
     what = "became NaN or inf" if name == "a parameter" else f"is {value}"
-    kept = f"the last good checkpoint is update {good} in {store / 'checkpoints'}" if good else \
-        "no checkpoint kept (it diverged before the first one)"
-    return (f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds the chunk "
-            "that diverged (lower alg.lr, check alg.gamma)")
+    kept = (
+        f"the last good checkpoint is update {good} in {store / 'checkpoints'}"
+        if good
+        else "no checkpoint kept (it diverged before the first one)"
+    )
+    return (
+        f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds the chunk "
+        "that diverged (lower alg.lr, check alg.gamma)"
+    )
 
 
 def _in_background(fn):
@@ -514,7 +631,12 @@ def _planned_bytes(compiled) -> int:
     use = compiled.memory_analysis()
     if use is None:
         return 0
-    return use.argument_size_in_bytes + use.output_size_in_bytes + use.temp_size_in_bytes - use.alias_size_in_bytes
+    return (
+        use.argument_size_in_bytes
+        + use.output_size_in_bytes
+        + use.temp_size_in_bytes
+        - use.alias_size_in_bytes
+    )
 
 
 def replay_history(alg_cfg, env) -> str:
@@ -528,10 +650,14 @@ def replay_history(alg_cfg, env) -> str:
         return ""
     real = alg_cfg.buffer_size // alg_cfg.num_envs
     if pcfg.replay == "images":
-        return (f": every image stored (pse.replay=images), the last {real // size} env steps per env; "
-                f"pse.replay=real would keep {real} in the same memory")
-    return (f": real transitions (pse.replay=real), the last {real} env steps per env; "
-            f"pse.replay=images would keep {real // size} in the same memory, or need {size}x it for as many")
+        return (
+            f": every image stored (pse.replay=images), the last {real // size} env steps per env; "
+            f"pse.replay=real would keep {real} in the same memory"
+        )
+    return (
+        f": real transitions (pse.replay=real), the last {real} env steps per env; "
+        f"pse.replay=images would keep {real // size} in the same memory, or need {size}x it for as many"
+    )
 
 
 def replay_memory(abstract_state, seeds: int, out, history: str = "") -> int | None:
@@ -549,12 +675,17 @@ def replay_memory(abstract_state, seeds: int, out, history: str = "") -> int | N
             f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed x {seeds} seeds), "
             f"more than this machine's {physical / 2**30:.0f} GiB allows: lower alg.buffer_size or seeds"
         )
-    print(f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds){history}",
-          file=out, flush=True)
+    print(
+        f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds){history}",
+        file=out,
+        flush=True,
+    )
     return per_seed
 
 
-def _rows(metrics: dict, seeds: int, chunk: int, trained_s: float = 0.0, chunk_s: float = 0.0) -> list[dict]:
+def _rows(
+    metrics: dict, seeds: int, chunk: int, trained_s: float = 0.0, chunk_s: float = 0.0
+) -> list[dict]:
     """CSV rows ``(seed, update, env_steps, wall_time_s, ...)`` from chunk metrics ``{name: [seeds,
     chunk]}``. ``wall_time_s``: training seconds (no compile) of the whole compiled group by the
     end of the update, ``trained_s`` before the chunk plus an equal part of its ``chunk_s`` per
@@ -566,8 +697,12 @@ def _rows(metrics: dict, seeds: int, chunk: int, trained_s: float = 0.0, chunk_s
     for u in range(chunk):
         wall = round(trained_s + chunk_s * (u + 1) / chunk, 4)
         for s in range(seeds):
-            row = {"seed": s, "update": int(metrics["update"][s, u]), "env_steps": int(metrics["env_steps"][s, u]),
-                   "wall_time_s": wall}
+            row = {
+                "seed": s,
+                "update": int(metrics["update"][s, u]),
+                "env_steps": int(metrics["env_steps"][s, u]),
+                "wall_time_s": wall,
+            }
             row.update({k: float(np.asarray(metrics[k])[s, u]) for k in names})
             rows.append(row)
     return rows
@@ -575,11 +710,17 @@ def _rows(metrics: dict, seeds: int, chunk: int, trained_s: float = 0.0, chunk_s
 
 def _print_summary(summary: dict, names: list[str], out) -> None:
     seeds = summary["seeds"]
-    print(f"\nresult (mean over {seeds} seeds [95 % interval]; random policy for comparison)", file=out)
+    print(
+        f"\nresult (mean over {seeds} seeds [95 % interval]; random policy for comparison)",
+        file=out,
+    )
     for k in names:
         f = summary["final"][k]
         low, high = f.get("ci95", (float("nan"), float("nan")))
-        print(f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random {summary['random_policy'][k]:9.3f}", file=out)
+        print(
+            f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random {summary['random_policy'][k]:9.3f}",
+            file=out,
+        )
     rate = summary["env_steps_per_s"]
     print(
         f"  {summary['env_steps_per_seed']:,} env steps per seed x {summary['seeds']} seeds in "
@@ -605,12 +746,23 @@ def read_saved_config(path: Path) -> dict:
         saved = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         why = type(e).__name__
-        raise UsageError(f"cannot read {path.parent}: its config.yaml is not valid YAML ({why})") from None
-    needed = {"env": "name", "alg": "name", "pse": "mode"}  # what resume_config chooses the groups by
-    missing = [f"{k}.{v}" for k, v in needed.items()
-               if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]]
+        raise UsageError(
+            f"cannot read {path.parent}: its config.yaml is not valid YAML ({why})"
+        ) from None
+    needed = {
+        "env": "name",
+        "alg": "name",
+        "pse": "mode",
+    }  # what resume_config chooses the groups by
+    missing = [
+        f"{k}.{v}"
+        for k, v in needed.items()
+        if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]
+    ]
     if missing:
-        raise UsageError(f"cannot read {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)")
+        raise UsageError(
+            f"cannot read {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)"
+        )
     return saved
 
 
@@ -641,7 +793,12 @@ def main(argv: list[str] | None = None) -> int:
         if "--cfg" in argv:  # print the composed config (every option and its default) and stop
             import yaml
 
-            print(yaml.safe_dump(compose([a for a in argv if a not in ("--cfg", "job")]), sort_keys=False), end="")
+            print(
+                yaml.safe_dump(
+                    compose([a for a in argv if a not in ("--cfg", "job")]), sort_keys=False
+                ),
+                end="",
+            )
             return 0
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
@@ -650,7 +807,9 @@ def main(argv: list[str] | None = None) -> int:
             run_dir = Path(resume)
             saved = run_dir / "config.yaml"
             if not saved.exists():
-                raise UsageError(f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)")
+                raise UsageError(
+                    f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)"
+                )
             exp = build(resume_config(read_saved_config(saved), argv))
             run(exp, run_dir, resuming=True)
         else:
@@ -659,9 +818,18 @@ def main(argv: list[str] | None = None) -> int:
             check_new_folder(run_dir, "run")
             new_folder = run_dir
             run(exp, run_dir, resuming=False)
-    except (UsageError, ConfigError) as e:  # a new run refused before training leaves no folder behind
-        if new_folder is not None and new_folder.is_dir() and not (new_folder / "metrics.csv").exists():
-            shutil.rmtree(new_folder)  # it was empty or absent (check_new_folder): all in it is ours
+    except (
+        UsageError,
+        ConfigError,
+    ) as e:  # a new run refused before training leaves no folder behind
+        if (
+            new_folder is not None
+            and new_folder.is_dir()
+            and not (new_folder / "metrics.csv").exists()
+        ):
+            shutil.rmtree(
+                new_folder
+            )  # it was empty or absent (check_new_folder): all in it is ours
         print(f"error: {e}", file=sys.stderr)
         return 2
     except RunFolderBusy as e:

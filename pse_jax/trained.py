@@ -29,7 +29,9 @@ class TrainedRun:
         import jax
 
         if not (isinstance(index, int) and 0 <= index < self.seeds):
-            raise UsageError(f"seed index must be in [0, {self.seeds}) for {self.path}, got {index}")
+            raise UsageError(
+                f"seed index must be in [0, {self.seeds}) for {self.path}, got {index}"
+            )
         return jax.tree_util.tree_map(lambda x: x[index], self.states)
 
 
@@ -54,7 +56,9 @@ def checkpoint_source(run_dir: Path) -> tuple[Path, int, int]:
             store = group_folder(sweep.parent, mine[0]["group"])
             if (store / "checkpoints").is_dir():
                 return store, group.index(run_dir.name), len(group)
-            raise UsageError(f"{run_dir}'s group {store} has no checkpoint yet (no checkpoints/ folder)")
+            raise UsageError(
+                f"{run_dir}'s group {store} has no checkpoint yet (no checkpoints/ folder)"
+            )
     raise UsageError(f"{run_dir} has no checkpoint yet (no checkpoints/ folder)")
 
 
@@ -82,12 +86,16 @@ def load_trained(run_dir: Path) -> TrainedRun:
     try:
         # what comes after training runs fresh episodes: the rollout's env state is never read
         update, states, _ = folder.restore_checkpoint(
-            manager, abstract, optional=("envs",), warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
+            manager,
+            abstract,
+            optional=("envs",),
+            warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True),
+        )
     finally:
         manager.close()
     if states is None:
         raise UsageError(f"{run_dir} has no checkpoint yet")
-    states = jax.tree_util.tree_map(lambda x: x[position * seeds:(position + 1) * seeds], states)
+    states = jax.tree_util.tree_map(lambda x: x[position * seeds : (position + 1) * seeds], states)
     return TrainedRun(path=run_dir, exp=exp, learner=learner, states=states, update=int(update))
 
 
@@ -114,9 +122,15 @@ def env_under(run: TrainedRun, overrides: list[str]):
     that changes what the trained networks read or write (observation, state, agents, actions)."""
     from pse_jax.experiment import build, compose, saved_overrides
 
-    bad = [o for o in overrides if not o.startswith("env.") or "=" not in o or o.startswith("env.name=")]
+    bad = [
+        o
+        for o in overrides
+        if not o.startswith("env.") or "=" not in o or o.startswith("env.name=")
+    ]
     if bad:
-        raise UsageError(f"only env parameters can be changed for a trained policy (env.<field>=<value>), got {bad[0]!r}")
+        raise UsageError(
+            f"only env parameters can be changed for a trained policy (env.<field>=<value>), got {bad[0]!r}"
+        )
     if not overrides:
         return run.exp.env, run.exp.env_params, []
     changed = {o.partition("=")[0] for o in overrides}
@@ -124,8 +138,12 @@ def env_under(run: TrainedRun, overrides: list[str]):
     env, trained = exp.env, run.exp.env
     for what in ("n_agents", "obs_dim", "state_dim"):
         if getattr(env, what) != getattr(trained, what):
-            raise UsageError(f"{' '.join(overrides)} changes the env's {what} ({getattr(trained, what)} -> "
-                             f"{getattr(env, what)}): the trained networks cannot read it")
+            raise UsageError(
+                f"{' '.join(overrides)} changes the env's {what} ({getattr(trained, what)} -> "
+                f"{getattr(env, what)}): the trained networks cannot read it"
+            )
     if env.action_space != trained.action_space:
-        raise UsageError(f"{' '.join(overrides)} changes the env's actions: the trained networks cannot act in it")
+        raise UsageError(
+            f"{' '.join(overrides)} changes the env's actions: the trained networks cannot act in it"
+        )
     return env, exp.env_params, list(overrides)

@@ -27,16 +27,27 @@ def rows(sweep: Path, pse: str = "adaptive") -> list[str]:
     _, vs_da = analyse(runs, "da")
     out = []
     for c in sorted((c for c in cells if c["variant"] == pse), key=lambda c: c["level"]):
-        d = next((x for x in vs_da if x["variant"] == pse and x["level"] == c["level"] and x["facet"] == c["facet"]), {})
+        d = next(
+            (
+                x
+                for x in vs_da
+                if x["variant"] == pse and x["level"] == c["level"] and x["facet"] == c["facet"]
+            ),
+            {},
+        )
         label = sweep.name + (f" ({c['facet']})" if c["facet"] else "")
-        out.append(f"| {label} | {c['level']:g} | {_diff(c.get('area_diff'))} | {_diff(d.get('area_diff'))} | "
-                   f"{_diff(c.get('at_time_diff'))} | {_diff(c.get('diff'))} |")
+        out.append(
+            f"| {label} | {c['level']:g} | {_diff(c.get('area_diff'))} | {_diff(d.get('area_diff'))} | "
+            f"{_diff(c.get('at_time_diff'))} | {_diff(c.get('diff'))} |"
+        )
     return out
 
 
 def main(argv: list[str]) -> int:
-    print("| sweep | level | mean return over training: PSE − `none` | PSE − `da` | at equal time: PSE − `none` "
-          "| final return: PSE − `none` |")
+    print(
+        "| sweep | level | mean return over training: PSE − `none` | PSE − `da` | at equal time: PSE − `none` "
+        "| final return: PSE − `none` |"
+    )
     print("|---|---|---|---|---|---|")
     for arg in argv:
         for line in rows(Path(arg)):

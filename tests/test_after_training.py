@@ -16,7 +16,14 @@ from envs.mpe import make_cooperative_navigation, make_params
 from pse_jax.evaluate import episode_program, main as evaluate
 from pse_jax.train import main as train
 
-TINY = ["seeds=2", "total_steps=200", "alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=1", "progress=false"]
+TINY = [
+    "seeds=2",
+    "total_steps=200",
+    "alg.num_envs=4",
+    "alg.rollout_len=25",
+    "alg.update_epochs=1",
+    "progress=false",
+]
 
 
 @pytest.fixture(scope="module")
@@ -32,17 +39,25 @@ def test_each_env_counts_its_first_episode_with_the_env_own_return():
     summed from the env's own reset, replayed here step by step."""
     env, params, E = make_cooperative_navigation(), make_params(0.0), 5
     action = jnp.full((env.n_agents,), 2, jnp.int32)
-    learner = types.SimpleNamespace(greedy=lambda state: (jnp.zeros(()), lambda c, obs: (c, action)))
+    learner = types.SimpleNamespace(
+        greedy=lambda state: (jnp.zeros(()), lambda c, obs: (c, action))
+    )
     key = jax.random.PRNGKey(4)
     out = jax.jit(episode_program(learner, env, params, E, greedy=True))(None, key)
     assert bool(out["finished"].all())
     np.testing.assert_array_equal(out["episode_length"], np.full(E, env.max_steps))
     wrapped = AutoReset(env)
-    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(jax.random.split(key)[0], E), params)
+    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(
+        jax.random.split(jax.random.split(key)[0], E), params
+    )
     state, total = state.env_state, np.zeros(E)
     for t in range(env.max_steps):
         _, state, reward, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(jax.random.PRNGKey(t), E), state, jnp.broadcast_to(action, (E, env.n_agents)), params)
+            jax.random.split(jax.random.PRNGKey(t), E),
+            state,
+            jnp.broadcast_to(action, (E, env.n_agents)),
+            params,
+        )
         total += np.asarray(reward).mean(axis=1)
     np.testing.assert_allclose(out["episode_return"], total, rtol=1e-5, atol=1e-4)
 
@@ -54,7 +69,9 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
     monkeypatch.setattr(WildlifeMonitoring, "rate_metrics", ("capture",))
     assert evaluate([str(run), "episodes=16"]) == 0
     record = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
-    assert record["seeds"] == 2 and record["episodes_per_seed"] == 16 and record["policy"] == "greedy"
+    assert (
+        record["seeds"] == 2 and record["episodes_per_seed"] == 16 and record["policy"] == "greedy"
+    )
     for key in ("episode_return", "episode_length", "capture"):
         per_seed, over = record["per_seed"][key], record["over_seeds"][key]
         assert len(per_seed) == 2
@@ -64,10 +81,15 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
     assert all(0 <= c <= 1 for c in record["per_seed"]["capture"])
     assert all(1 <= n <= 100 for n in record["per_seed"]["episode_length"])
     for rate, capture in zip(record["per_seed"]["capture_rate"], record["per_seed"]["capture"]):
-        assert 0 <= rate <= capture and (rate > 0) == (capture > 0)  # one capture step per episode of >= 1 steps
+        assert 0 <= rate <= capture and (rate > 0) == (
+            capture > 0
+        )  # one capture step per episode of >= 1 steps
     assert "greedy-episodes16-seed0.json" in capsys.readouterr().out
     assert evaluate([str(run), "episodes=16"]) == 0  # the same call, the same numbers
-    assert json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"] == record["per_seed"]
+    assert (
+        json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"]
+        == record["per_seed"]
+    )
 
 
 @pytest.mark.slow  # another compile of the evaluation; the default run checks the greedy one
@@ -81,14 +103,17 @@ def test_evaluate_under_other_env_params_and_exploring(run):
     assert record["per_seed"]["episode_return"] != greedy["per_seed"]["episode_return"]
 
 
-@pytest.mark.parametrize("args, message", [
-    (["episodes=0"], "episodes must be >= 1"),
-    (["greedy=maybe"], "greedy must be true or false"),
-    (["alg.lr=1"], "unknown option 'alg.lr'"),
-    (["episodes"], "is not key=value"),
-    (["env.size=5"], "changes the env's obs_dim"),
-    (["env.noise=99"], "noise"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["episodes=0"], "episodes must be >= 1"),
+        (["greedy=maybe"], "greedy must be true or false"),
+        (["alg.lr=1"], "unknown option 'alg.lr'"),
+        (["episodes"], "is not key=value"),
+        (["env.size=5"], "changes the env's obs_dim"),
+        (["env.noise=99"], "noise"),
+    ],
+)
 def test_bad_input_is_one_line(run, args, message, capsys):
     assert evaluate([str(run), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -100,16 +125,21 @@ def test_a_folder_without_a_checkpoint_is_one_line(run, tmp_path, capsys):
     assert evaluate([str(tmp_path)]) == 2
     assert evaluate([str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "has no checkpoint yet" in err[0] and "is not a run folder" in err[1], err
+    assert (
+        len(err) == 2 and "has no checkpoint yet" in err[0] and "is not a run folder" in err[1]
+    ), err
     assert not (tmp_path / "eval").exists()
 
 
 @pytest.mark.slow  # three more learners to compile; MAPPO's discrete policy is evaluated above
-@pytest.mark.parametrize("overrides", [
-    ["env=wildlife", "alg=qmix"],
-    ["env=cooperative_navigation", "env.actions=continuous", "alg=maddpg"],
-    ["env=cooperative_navigation", "env.actions=continuous"],
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["env=wildlife", "alg=qmix"],
+        ["env=cooperative_navigation", "env.actions=continuous", "alg=maddpg"],
+        ["env=cooperative_navigation", "env.actions=continuous"],
+    ],
+)
 def test_every_learner_has_a_greedy_and_an_exploring_policy(overrides):
     """QMIX (epsilon), MADDPG's Gaussian exploration and MAPPO's Gaussian policy: both policies
     finish every episode, and exploring differs from greedy."""
@@ -118,8 +148,12 @@ def test_every_learner_has_a_greedy_and_an_exploring_policy(overrides):
     exp = build(compose(overrides))
     learner = exp.learner()
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
-    out = {g: jax.jit(episode_program(learner, exp.env, exp.env_params, 8, g))(state, jax.random.PRNGKey(1))
-           for g in (True, False)}
+    out = {
+        g: jax.jit(episode_program(learner, exp.env, exp.env_params, 8, g))(
+            state, jax.random.PRNGKey(1)
+        )
+        for g in (True, False)
+    }
     for g in out.values():
         assert bool(g["finished"].all()) and np.isfinite(np.asarray(g["episode_return"])).all()
     assert not np.allclose(out[True]["episode_return"], out[False]["episode_return"])
@@ -187,7 +221,12 @@ def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys
     from pse_jax.render import main as render
     from pse_jax.trained import load_trained
 
-    assert render([str(run), "--compare", str(run), "--seed-index", "1", "--out", str(tmp_path / "c.gif")]) == 0
+    assert (
+        render(
+            [str(run), "--compare", str(run), "--seed-index", "1", "--out", str(tmp_path / "c.gif")]
+        )
+        == 0
+    )
     left, right = [ln for ln in capsys.readouterr().out.splitlines() if "update " in ln]
     assert left == right
     trained = load_trained(run)
@@ -204,14 +243,17 @@ def test_compare_draws_two_runs_on_the_same_seeded_episode(run, tmp_path, capsys
     assert "needs a run of the same env config" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--frames", "0"], "--frames must be >= 1"),
-    (["--seed-index", "5"], "seed index must be in [0, 2)"),
-    (["--out", "/nonexistent/x.gif"], "is not a folder"),
-    (["--out", "episode.avi"], "a movie is .gif or .mp4"),
-    (["--frames", "4", "--out", "strip.mp4"], "a strip of frames is one of .png"),
-    (["--out", "episode.html"], "an .html page (brax's 3-D viewer) draws one formation run"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--frames", "0"], "--frames must be >= 1"),
+        (["--seed-index", "5"], "seed index must be in [0, 2)"),
+        (["--out", "/nonexistent/x.gif"], "is not a folder"),
+        (["--out", "episode.avi"], "a movie is .gif or .mp4"),
+        (["--frames", "4", "--out", "strip.mp4"], "a strip of frames is one of .png"),
+        (["--out", "episode.html"], "an .html page (brax's 3-D viewer) draws one formation run"),
+    ],
+)
 def test_render_bad_input_is_one_line(run, args, message, capsys):
     from pse_jax.render import main as render
 
@@ -262,21 +304,37 @@ def test_export_of_a_run_acts_as_its_greedy_policy(run, tmp_path, capsys):
 
     out = tmp_path / "policy"
     assert export_main([str(run), "--out", str(out), "--seed-index", "1"]) == 0
-    assert {p.name for p in out.iterdir()} == {"policy.jax", "policy.json", "weights.npz", "forward.py"}
+    assert {p.name for p in out.iterdir()} == {
+        "policy.jax",
+        "policy.json",
+        "weights.npz",
+        "forward.py",
+    }
     trained = load_trained(run)
     _check_exported_equals_greedy(trained, trained.seed_state(1), out)
     assert export_main([str(run), "--out", str(out)]) == 2  # not an empty folder
     assert export_main([str(run), "--out", str(tmp_path / "p2"), "--seed-index", "7"]) == 2
     assert not (tmp_path / "p2").exists()
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "is not an empty folder" in err[0] and "seed index must be in [0, 2)" in err[1], err
+    assert (
+        len(err) == 2
+        and "is not an empty folder" in err[0]
+        and "seed index must be in [0, 2)" in err[1]
+    ), err
 
 
 @pytest.mark.slow  # two more learners to compile; the MLP's export is checked in the default run
-@pytest.mark.parametrize("overrides", [
-    ["env=wildlife", "pse=none", "alg.recurrent=true", "alg.gru_features=16"],  # the GRU
-    ["env=cooperative_navigation", "pse=none", "env.actions=continuous"],  # the Gaussian policy's mean
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["env=wildlife", "pse=none", "alg.recurrent=true", "alg.gru_features=16"],  # the GRU
+        [
+            "env=cooperative_navigation",
+            "pse=none",
+            "env.actions=continuous",
+        ],  # the Gaussian policy's mean
+    ],
+)
 def test_exported_gru_and_gaussian_policies_act_as_greedy(overrides, tmp_path):
     from pse_jax.experiment import build, compose
     from pse_jax.export import write_export
@@ -306,8 +364,8 @@ def _scalars(event_dir):
     for path in sorted(event_dir.iterdir()):
         data, i = path.read_bytes(), 0
         while i < len(data):
-            (n,) = struct.unpack("<Q", data[i:i + 8])
-            event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            (n,) = struct.unpack("<Q", data[i : i + 8])
+            event = event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
             i += 12 + n + 4
             for v in event.summary.value:
                 out.setdefault(v.tag, []).append((event.step, v.simple_value))
@@ -325,6 +383,10 @@ def test_tensorboard_events_hold_the_csv_columns_per_seed(run):
         mine = [r for r in rows if int(r["seed"]) == seed]
         assert set(scalars) == {k for k in mine[0] if k not in ("seed", "update", "env_steps")}
         for name, points in scalars.items():
-            expected = [(int(r["env_steps"]), float(r[name])) for r in mine if np.isfinite(float(r[name]))]
+            expected = [
+                (int(r["env_steps"]), float(r[name])) for r in mine if np.isfinite(float(r[name]))
+            ]
             assert [s for s, _ in points] == [s for s, _ in expected], name
-            np.testing.assert_allclose([v for _, v in points], [v for _, v in expected], rtol=1e-6, err_msg=name)
+            np.testing.assert_allclose(
+                [v for _, v in points], [v for _, v in expected], rtol=1e-6, err_msg=name
+            )

@@ -23,10 +23,24 @@ def _run_quick(tmp_path, names, extra=(), timeout=300):
     for name in names:
         out, log = tmp_path / f"{name}.json", tmp_path / f"{name}.log"
         with open(log.with_suffix(".out"), "w") as stdout, open(log, "w") as stderr:
-            procs[name] = (out, log, subprocess.Popen(
-                [sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--quick", "--out", str(out), *extra],
-                stdout=stdout, stderr=stderr, text=True, cwd=ROOT,
-            ))
+            procs[name] = (
+                out,
+                log,
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        str(ROOT / "benchmarks" / f"{name}.py"),
+                        "--quick",
+                        "--out",
+                        str(out),
+                        *extra,
+                    ],
+                    stdout=stdout,
+                    stderr=stderr,
+                    text=True,
+                    cwd=ROOT,
+                ),
+            )
     done = {}
     try:
         for name, (out, log, proc) in procs.items():
@@ -54,11 +68,22 @@ def _check_env_throughput(stdout, data):
     assert data["benchmark"] == "env_throughput"
     seen = {(r["env"], r["num_envs"]) for r in data["results"]}
     assert seen == {(e, n) for e in data["config"]["envs"] for n in data["config"]["sizes"]}
-    assert set(data["config"]["envs"]) == set(benchmark_envs()) - ({"jaxmarl"} if "--no-jaxmarl" in stdout else set())
+    assert set(data["config"]["envs"]) == set(benchmark_envs()) - (
+        {"jaxmarl"} if "--no-jaxmarl" in stdout else set()
+    )
     for r in data["results"]:
-        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and len(r["call_s"]) == data["config"]["repeats"]
-        assert r["raw_step"]["steps_per_s"] > 0 and len(r["raw_step"]["call_s"]) == data["config"]["repeats"]
-        assert r["auto_reset_cost"] == pytest.approx(r["raw_step"]["steps_per_s"] / r["steps_per_s"] - 1)
+        assert (
+            r["steps_per_s"] > 0
+            and r["compile_s"] > 0
+            and len(r["call_s"]) == data["config"]["repeats"]
+        )
+        assert (
+            r["raw_step"]["steps_per_s"] > 0
+            and len(r["raw_step"]["call_s"]) == data["config"]["repeats"]
+        )
+        assert r["auto_reset_cost"] == pytest.approx(
+            r["raw_step"]["steps_per_s"] / r["steps_per_s"] - 1
+        )
         assert f"{r['env']}" in stdout
     assert "reset cost" in stdout
 
@@ -81,8 +106,10 @@ def test_env_throughput_against_jaxmarl(tmp_path):
     _check_env_throughput(stdout, data)
     assert data["jaxmarl"]["available"] is True and "dynamics differ" in stdout
     assert {p["num_envs"] for p in data["jaxmarl"]["pairs"]} == set(data["config"]["sizes"])
-    assert all(p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
-               for p in data["jaxmarl"]["pairs"])
+    assert all(
+        p["ratio_ours_over_theirs"] > 0 and p["ratio_ours_noise1_over_theirs"] > 0
+        for p in data["jaxmarl"]["pairs"]
+    )
 
 
 @pytest.mark.slow  # the sweep CLI and tests/test_sweep.py cover vmapped seeds and levels in the default suite
@@ -95,8 +122,15 @@ def test_sweep_scaling_quick(tmp_path):
     axes = {r["axis"] for r in data["results"]}
     assert axes == {"seeds", "noise"}
     for r in data["results"]:
-        for k in ("n", "vmap_s", "sequential_s", "vmap_per_item_s", "sequential_per_item_s",
-                  "speedup_sequential_over_vmap", "compile_s"):
+        for k in (
+            "n",
+            "vmap_s",
+            "sequential_s",
+            "vmap_per_item_s",
+            "sequential_per_item_s",
+            "speedup_sequential_over_vmap",
+            "compile_s",
+        ):
             assert k in r, k
         assert r["vmap_s"] > 0 and r["sequential_s"] > 0
     assert data["compile_s"]["single"] > 0
@@ -110,17 +144,30 @@ def test_sweep_scaling_quick(tmp_path):
 def test_train_throughput_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["train_throughput"])["train_throughput"]
     _check_machine(stdout, data)
-    assert "env steps/s" in stdout and "ratio to none" in stdout and "pse/none" in stdout and "of matmul" in stdout
+    assert (
+        "env steps/s" in stdout
+        and "ratio to none" in stdout
+        and "pse/none" in stdout
+        and "of matmul" in stdout
+    )
     assert data["benchmark"] == "train_throughput"
     cfg = data["config"]
-    assert {(r["env"], r["mode"]) for r in data["training"]} == {(e, m) for e in cfg["envs"] for m in cfg["modes"]}
+    assert {(r["env"], r["mode"]) for r in data["training"]} == {
+        (e, m) for e in cfg["envs"] for m in cfg["modes"]
+    }
     for r in data["training"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and r["update_s"] > 0
         assert r["ratio_to_none"] > 0 and (r["mode"] != "none" or r["ratio_to_none"] == 1.0)
     assert [r["group"] for r in data["group_scaling"]] == cfg["groups"]
     for r in data["group_scaling"]:
         assert r["none_num_envs"] == r["pse_num_envs"] * r["group_size"]
-        for k in ("pse_update_s", "none_update_s", "ratio_pse_over_none", "pse_s_per_env_step", "none_s_per_env_step"):
+        for k in (
+            "pse_update_s",
+            "none_update_s",
+            "ratio_pse_over_none",
+            "pse_s_per_env_step",
+            "none_s_per_env_step",
+        ):
             assert r[k] > 0, k
     assert data["matmul"]["flops_per_s"] > 0
     for r in data["flops"]:
@@ -136,9 +183,15 @@ def test_mjx_throughput_quick(tmp_path):
     assert "MJX/C" in stdout and "control steps/s" in stdout
     assert data["benchmark"] == "mjx_throughput"
     cfg = data["config"]
-    assert {(r["impl"], r["num_envs"]) for r in data["results"]} == {(k, n) for k in cfg["kinds"] for n in cfg["sizes"]}
+    assert {(r["impl"], r["num_envs"]) for r in data["results"]} == {
+        (k, n) for k in cfg["kinds"] for n in cfg["sizes"]
+    }
     for r in data["results"]:
-        assert r["steps_per_s"] > 0 and r["c_steps_per_s_interleaved"] > 0 and r["ratio_mjx_over_c"] > 0
+        assert (
+            r["steps_per_s"] > 0
+            and r["c_steps_per_s_interleaved"] > 0
+            and r["ratio_mjx_over_c"] > 0
+        )
         assert len(r["call_s"]) == cfg["repeats"] and r["compile_s"] > 0
         assert r["memory"]["bytes_per_env"] > 0 and r["memory"]["argument_bytes"] > 0
     assert data["c_mujoco"]["steps_per_s"] > 0 and data["mode"] == "quick"
@@ -159,15 +212,27 @@ def test_alg_throughput_quick(tmp_path):
 def test_network_throughput_quick(tmp_path):
     out = tmp_path / "network_throughput.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "alg_throughput.py"), "--networks", "--quick", "--out", str(out)],
-        capture_output=True, text=True, cwd=ROOT, timeout=900,
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "alg_throughput.py"),
+            "--networks",
+            "--quick",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     data = json.loads(out.read_text())
     _check_machine(proc.stdout, data)
     assert data["benchmark"] == "network_throughput"
-    assert {(r["env"], r["alg"]) for r in data["results"]} == {("wildlife-egocentric", "mappo-mpn"),
-                                                               ("wildlife-egocentric", "mappo-eqmpn")}
+    assert {(r["env"], r["alg"]) for r in data["results"]} == {
+        ("wildlife-egocentric", "mappo-mpn"),
+        ("wildlife-egocentric", "mappo-eqmpn"),
+    }
     assert all(r["steps_per_s"] > 0 for r in data["results"])
 
 
@@ -175,8 +240,18 @@ def test_network_throughput_quick(tmp_path):
 def test_sweep_cli_benchmark_quick(tmp_path):
     out = tmp_path / "sweep_cli.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "sweep_scaling.py"), "--cli", "--quick", "--out", str(out)],
-        capture_output=True, text=True, cwd=ROOT, timeout=900,
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "sweep_scaling.py"),
+            "--cli",
+            "--quick",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     data = json.loads(out.read_text())
@@ -185,7 +260,9 @@ def test_sweep_cli_benchmark_quick(tmp_path):
     g, s = data["parts"]["group"], data["parts"]["sequential"]
     assert g["runs"] == s["runs"] == 4  # 2 levels x 2 seeds, the same runs on both sides
     for part in (g, s):
-        assert part["wall_s"] >= part["compile_s"] + part["train_s"] > 0 and part["peak_rss_mib"] > 0
+        assert (
+            part["wall_s"] >= part["compile_s"] + part["train_s"] > 0 and part["peak_rss_mib"] > 0
+        )
     assert s["compile_s"] > g["compile_s"]  # four compiles against one
 
 
@@ -197,8 +274,15 @@ def test_profile_update_quick(tmp_path):
     assert data["benchmark"] == "profile_update" and "busy ms / update" in stdout
     for r in data["results"].values():
         parts = r["parts"]
-        assert {"rollout", "gae", "optimizer", "loss: actor forward", "loss: actor backward",
-                "loss: critic forward", "loss: critic backward"} <= set(parts)
+        assert {
+            "rollout",
+            "gae",
+            "optimizer",
+            "loss: actor forward",
+            "loss: actor backward",
+            "loss: critic forward",
+            "loss: critic backward",
+        } <= set(parts)
         assert sum(p["share"] for p in parts.values()) == pytest.approx(1.0)
         assert sum(p["busy_ms"] for p in parts.values()) == pytest.approx(r["busy_ms_per_update"])
         assert r["wall_ms_per_update"] > 0 and r["top_ops"]
@@ -211,12 +295,23 @@ def test_profile_parts_from_scope_names():
 
     prefix = "jit(<lambda>)/vmap()/while/body/closed_call/"
     assert part(prefix + "rollout/while/body/closed_call/Actor/Torso_0/dot_general") == "rollout"
-    assert part(prefix + "while/body/closed_call/loss/jvp(Actor)/Torso_0/mul") == "loss: actor forward"
-    assert part(prefix + "while/body/closed_call/loss/transpose(jvp(Critic))/select_n") == "loss: critic backward"
+    assert (
+        part(prefix + "while/body/closed_call/loss/jvp(Actor)/Torso_0/mul") == "loss: actor forward"
+    )
+    assert (
+        part(prefix + "while/body/closed_call/loss/transpose(jvp(Critic))/select_n")
+        == "loss: critic backward"
+    )
     assert part(prefix + "while/body/loss/jvp(RecurrentQ)/dot_general") == "loss: agent Q forward"
-    assert part(prefix + "while/body/loss/transpose(jvp(ActionCritic))/add") == "loss: Q critic backward"
+    assert (
+        part(prefix + "while/body/loss/transpose(jvp(ActionCritic))/add")
+        == "loss: Q critic backward"
+    )
     assert part(prefix + "while/body/cond/branch_1_fun/while/body/sample/gather") == "sample"
-    assert part(prefix + "while/body/closed_call/jvp(loss)/jvp(jit(log_softmax))/exp") == "loss: augment, ratio, consistency forward"
+    assert (
+        part(prefix + "while/body/closed_call/jvp(loss)/jvp(jit(log_softmax))/exp")
+        == "loss: augment, ratio, consistency forward"
+    )
     assert part(prefix + "while/body/closed_call/optimizer/add") == "optimizer"
     assert part(prefix + "add").startswith("other")
 
@@ -227,8 +322,14 @@ def test_vmap_block_quick(tmp_path):
     _check_machine(stdout, data)
     assert data["benchmark"] == "vmap_block" and "one at a time" in stdout
     for r in data["results"]:
-        assert r["vmapped_ms_per_update"] > 0 and r["one_at_a_time_ms_per_update"] > 0 and r["rows"] > 0
-        assert r["speedup_one_at_a_time"] == pytest.approx(r["vmapped_ms_per_update"] / r["one_at_a_time_ms_per_update"])
+        assert (
+            r["vmapped_ms_per_update"] > 0
+            and r["one_at_a_time_ms_per_update"] > 0
+            and r["rows"] > 0
+        )
+        assert r["speedup_one_at_a_time"] == pytest.approx(
+            r["vmapped_ms_per_update"] / r["one_at_a_time_ms_per_update"]
+        )
         assert r["default_block"] == (1 if r["rows"] >= data["sequential_rows"] else r["runs"])
         assert all(len(v) == data["repeats"] for v in r["update_s"].values())
 
@@ -242,17 +343,29 @@ def test_formation_scripted_quick(tmp_path):
     cfg = data["config"]
     assert cfg["controller"]["stop_radius"] < cfg["env_goal_tolerance"]
     flat = data["terrains"]["flat"]
-    assert len(data["terrains"]) == 2 and {t["noise"] for t in data["terrains"].values()} == {0.0, cfg["noise"]}
+    assert len(data["terrains"]) == 2 and {t["noise"] for t in data["terrains"].values()} == {
+        0.0,
+        cfg["noise"],
+    }
     for t in data["terrains"].values():
         assert {(r["horizon"], r["tolerance"]) for r in t["results"]} == {
-            (h, tol) for h in cfg["horizons"] for tol in cfg["tolerances"]}
+            (h, tol) for h in cfg["horizons"] for tol in cfg["tolerances"]
+        }
         for r in t["results"]:
-            assert 0 <= r["formation_rate"] <= r["robots_within"] <= 1 and r["formation_rate"] <= r["ever_formed"]
+            assert (
+                0 <= r["formation_rate"] <= r["robots_within"] <= 1
+                and r["formation_rate"] <= r["ever_formed"]
+            )
             assert 0 <= r["risky_rate"] <= 1 and r["final_distance"] >= 0
         last = [r for r in t["results"] if r["horizon"] == max(cfg["horizons"])]
         ep = t["episodes"]
-        assert all(r["final_distance"] == pytest.approx(np.mean(ep["final_distance"]), abs=1e-3) for r in last)
-        assert t["results"][0]["initial_distance"] == pytest.approx(np.mean(ep["initial_distance"]), abs=1e-3)
+        assert all(
+            r["final_distance"] == pytest.approx(np.mean(ep["final_distance"]), abs=1e-3)
+            for r in last
+        )
+        assert t["results"][0]["initial_distance"] == pytest.approx(
+            np.mean(ep["initial_distance"]), abs=1e-3
+        )
         # no episode forms sooner than its farthest robot can drive there at top speed
         v = cfg["top_speed_m_per_step"]
         for d0, first in zip(ep["initial_distance"], ep["first_formed_step"]):
@@ -261,7 +374,10 @@ def test_formation_scripted_quick(tmp_path):
     assert flat["sign_check_right_faster_turns_ccw"]["agree_first_10_steps"] > 0.95
     # on flat ground every robot of every episode ends closer to its goal than it started
     assert flat["robots_closer_than_start"] == 1.0
-    d0, d1 = np.asarray(flat["episodes"]["initial_distance"]), np.asarray(flat["episodes"]["final_distance"])
+    d0, d1 = (
+        np.asarray(flat["episodes"]["initial_distance"]),
+        np.asarray(flat["episodes"]["final_distance"]),
+    )
     assert d0.shape == (cfg["num_envs"], 4) and np.all(d1 < d0) and d1.mean() < 0.5 * d0.mean()
 
 
@@ -275,10 +391,14 @@ def test_mjx_profile_quick(tmp_path):
     stages = data["stages"]
     assert [s["stage"] for s in stages][-1] == "+ integration (step)"
     assert all(s["ms_per_control_step_per_env"] > 0 for s in stages)
-    assert sum(s["part_ms"] for s in stages) == pytest.approx(stages[-1]["ms_per_control_step_per_env"])
+    assert sum(s["part_ms"] for s in stages) == pytest.approx(
+        stages[-1]["ms_per_control_step_per_env"]
+    )
     cfg = data["config"]
     assert [r["variant"] for r in data["results"]] == cfg["variants"]
     for r in data["results"]:
-        assert r["steps_per_s"] > 0 and r["c_steps_per_s"] > 0 and len(r["call_s"]) == cfg["repeats"]
+        assert (
+            r["steps_per_s"] > 0 and r["c_steps_per_s"] > 0 and len(r["call_s"]) == cfg["repeats"]
+        )
         assert r["checks"]["finite"] and 0.5 < r["checks"]["flat_straight_fraction_of_ideal"] < 1.05
     assert data["results"][0]["speedup_over_default"] == 1.0

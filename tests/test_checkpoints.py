@@ -18,8 +18,10 @@ class State:
     envs: dict
 
 
-OLD = State(params={"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)},
-            envs={"stats": {"risky_states": jnp.full((4,), 2.0)}, "t": jnp.arange(4)})
+OLD = State(
+    params={"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)},
+    envs={"stats": {"risky_states": jnp.full((4,), 2.0)}, "t": jnp.arange(4)},
+)
 
 
 def abstract(state):
@@ -35,12 +37,16 @@ def saved(tmp_path):
 
 def restore(folder, state, **kw):
     said = []
-    out = folder.restore_checkpoint(folder.checkpoint_manager(), abstract(state), warn=said.append, **kw)
+    out = folder.restore_checkpoint(
+        folder.checkpoint_manager(), abstract(state), warn=said.append, **kw
+    )
     return out, said
 
 
 def test_a_metric_added_to_the_env_stats_starts_at_zero(saved):
-    new = OLD.replace(envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}})
+    new = OLD.replace(
+        envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}}
+    )
     (step, state, config), said = restore(saved, new, optional=("envs",))
     assert step == 7 and config == {"note": "old"}
     np.testing.assert_array_equal(state.params["w"], OLD.params["w"])
@@ -64,16 +70,22 @@ def test_a_changed_policy_is_an_error_naming_the_field(saved):
     with pytest.raises(CheckpointError, match="the checkpoint has no params/g"):
         restore(saved, more, optional=("envs",))
     fewer = OLD.replace(params={"w": OLD.params["w"]})
-    with pytest.raises(CheckpointError, match="the checkpoint has params/b, which this code's state does not"):
+    with pytest.raises(
+        CheckpointError, match="the checkpoint has params/b, which this code's state does not"
+    ):
         restore(saved, fewer, optional=("envs",))
 
 
 def test_resuming_accepts_no_difference(saved):
-    new = OLD.replace(envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}})
+    new = OLD.replace(
+        envs={**OLD.envs, "stats": {**OLD.envs["stats"], "tipped_robots": jnp.ones(4)}}
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(CheckpointError, match="update 7"):
-            restore(saved, new)  # no optional fields: training state and checkpoint must agree exactly
+            restore(
+                saved, new
+            )  # no optional fields: training state and checkpoint must agree exactly
     (step, state, _), said = restore(saved, OLD)
     assert step == 7 and not said
 
@@ -83,12 +95,15 @@ def test_after_training_commands_say_an_unreadable_checkpoint_in_one_line(capsys
     from pse_jax.trained import run_command
 
     def unreadable():
-        raise CheckpointError("no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)")
+        raise CheckpointError(
+            "no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)"
+        )
 
     def bad_input():
         raise UsageError("episodes must be >= 1, got 0")
 
     assert run_command(unreadable) == 3
     assert capsys.readouterr().err.strip().splitlines() == [
-        "error: no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)"]
+        "error: no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)"
+    ]
     assert run_command(bad_input) == 2 and run_command(lambda: None) == 0

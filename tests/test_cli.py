@@ -15,7 +15,14 @@ import pytest
 
 from pse_jax.train import main
 
-TINY = ["alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=2", "seeds=2", "progress=false", "log_every=1"]
+TINY = [
+    "alg.num_envs=4",
+    "alg.rollout_len=25",
+    "alg.update_epochs=2",
+    "seeds=2",
+    "progress=false",
+    "log_every=1",
+]
 
 
 def _rows(path, timing=False):
@@ -36,9 +43,19 @@ def two_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     full, part = root / "full", root / "part"
     proc = subprocess.run(
-        [sys.executable, "-m", "pse_jax.train", "env=wildlife", "total_steps=300", "checkpoint_every=0",
-         f"out={full}", *TINY],
-        capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "pse_jax.train",
+            "env=wildlife",
+            "total_steps=300",
+            "checkpoint_every=0",
+            f"out={full}",
+            *TINY,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-6000:]
     (root / "stdout.txt").write_text(proc.stdout)
@@ -56,7 +73,9 @@ def test_cli_end_to_end(two_runs):
     for name in ("config.yaml", "metrics.csv", "curves.png", "summary.json", "checkpoints"):
         assert (full / name).exists(), name
     summary = json.loads((full / "summary.json").read_text())
-    assert summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
+    assert (
+        summary["seeds"] == 2 and summary["updates"] == 3 and summary["env_steps_per_seed"] == 300
+    )
     assert summary["task_metric"] == "capture"
     assert summary["software"]["jax"] == jax.__version__ and summary["software"]["backend"] == "cpu"
     for key in ("episode_return", "capture", "episode_length"):
@@ -65,8 +84,18 @@ def test_cli_end_to_end(two_runs):
     assert summary["compile_time_s"] > 0 and summary["env_steps_per_s"] > 0
     rows = _rows(full, timing=True)
     assert len(rows) == 2 * 3
-    assert {"seed", "update", "env_steps", "wall_time_s", "episode_return", "capture", "pg_loss", "value_loss",
-            "consistency", "consistency_weight"} <= set(rows[0])
+    assert {
+        "seed",
+        "update",
+        "env_steps",
+        "wall_time_s",
+        "episode_return",
+        "capture",
+        "pg_loss",
+        "value_loss",
+        "consistency",
+        "consistency_weight",
+    } <= set(rows[0])
     # the group's training clock: shared by the seeds of an update, growing with the updates
     clock = {int(r["update"]): float(r["wall_time_s"]) for r in rows}
     assert all(float(r["wall_time_s"]) == clock[int(r["update"])] for r in rows)
@@ -75,10 +104,25 @@ def test_cli_end_to_end(two_runs):
 
 @pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
 def test_cli_shards_seeds_over_devices(tmp_path):
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+    env = dict(
+        os.environ,
+        XLA_FLAGS=(
+            os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        ).strip(),
+    )
     proc = subprocess.run(
-        [sys.executable, "-m", "pse_jax.train", "total_steps=100", f"out={tmp_path / 'run'}", *TINY],
-        capture_output=True, text=True, timeout=600, env=env,
+        [
+            sys.executable,
+            "-m",
+            "pse_jax.train",
+            "total_steps=100",
+            f"out={tmp_path / 'run'}",
+            *TINY,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr
     assert "seeds sharded over 2 devices" in proc.stdout
@@ -98,8 +142,12 @@ def test_a_resumed_run_sums_its_segments_timings(two_runs):
     _, part = two_runs
     summary = json.loads((part / "summary.json").read_text())
     assert summary["segments"] == 2
-    assert summary["env_steps_per_s"] * summary["train_time_s"] == pytest.approx(3 * 100 * 2)  # every update, seed
-    assert summary["wall_time_s"] == pytest.approx(summary["train_time_s"] + summary["compile_time_s"])
+    assert summary["env_steps_per_s"] * summary["train_time_s"] == pytest.approx(
+        3 * 100 * 2
+    )  # every update, seed
+    assert summary["wall_time_s"] == pytest.approx(
+        summary["train_time_s"] + summary["compile_time_s"]
+    )
 
 
 def _copy(run, tmp_path):
@@ -119,10 +167,13 @@ def test_resuming_a_finished_run_changes_nothing(two_runs, tmp_path):
     assert _files(run) == before  # config, metrics, curves and the summary's timings as they were
 
 
-@pytest.mark.parametrize("damage, message", [
-    (["total_steps=100"], "it has done 3 updates"),
-    ("checkpoints", "its checkpoints/ folder is missing"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (["total_steps=100"], "it has done 3 updates"),
+        ("checkpoints", "its checkpoints/ folder is missing"),
+    ],
+)
 def test_resume_refusals_leave_the_run_as_it_was(damage, message, two_runs, tmp_path, capsys):
     import shutil
 
@@ -157,8 +208,12 @@ def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "todo.txt").write_text("x")
     (tmp_path / "a_file").write_text("x")
-    for out, message in [(mine, "already holds a run"), (tmp_path / "notes", "is not empty (not a run folder)"),
-                         (tmp_path / "a_file", "is a file"), (tmp_path / "a_file" / "sub", "cannot create")]:
+    for out, message in [
+        (mine, "already holds a run"),
+        (tmp_path / "notes", "is not empty (not a run folder)"),
+        (tmp_path / "a_file", "is a file"),
+        (tmp_path / "a_file" / "sub", "cannot create"),
+    ]:
         assert main([f"out={out}", *TINY]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
@@ -166,13 +221,18 @@ def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("damage", [pytest.param("data", marks=pytest.mark.slow), "manifest"])
-def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(damage, two_runs, tmp_path, capsys):
+def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(
+    damage, two_runs, tmp_path, capsys
+):
     """``full`` keeps checkpoints 2 and 3; the latest's data files (or its manifest) truncated
     to 0 bytes: resume warns, retrains update 3 from checkpoint 2 and ends as it was; with both
     damaged it is one line and a non-zero exit."""
     full, _ = two_runs
     run = _copy(full, tmp_path)
-    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [2, 3]
+    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [
+        2,
+        3,
+    ]
     pattern = "**/d/*" if damage == "data" else "**/manifest.ocdbt"
     for f in (run / "checkpoints" / "3" / "state").glob(pattern):
         f.write_bytes(b"")
@@ -200,7 +260,9 @@ def test_compare_draws_one_figure_and_a_table(two_runs, tmp_path, capsys):
     assert fig.stat().st_size > 0
     assert "full" in out and "part" in out and "random policy" in out
     assert compare([str(tmp_path)]) == 2  # not a run folder
-    assert compare([str(p) for p in two_runs] + ["--out", str(tmp_path / "missing" / "cmp.png")]) == 2
+    assert (
+        compare([str(p) for p in two_runs] + ["--out", str(tmp_path / "missing" / "cmp.png")]) == 2
+    )
     assert "does not exist" in capsys.readouterr().err
 
 
@@ -210,19 +272,32 @@ def test_default_job_learns(tmp_path):
     out = tmp_path / "default"
     proc = subprocess.run(
         [sys.executable, "-m", "pse_jax.train", "env=wildlife", f"out={out}", "progress=false"],
-        capture_output=True, text=True, timeout=900,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["final"]["capture"]["mean"] > summary["random_policy"]["capture"] + 0.3
-    assert summary["final"]["episode_length"]["mean"] < 0.3 * summary["random_policy"]["episode_length"]
+    assert (
+        summary["final"]["episode_length"]["mean"]
+        < 0.3 * summary["random_policy"]["episode_length"]
+    )
 
 
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
     # (plain MAPPO: what is tested is the signal handling, and its program compiles in half the time)
-    cmd = [sys.executable, "-m", "pse_jax.train", "pse=none", "total_steps=100000000", f"out={out}", *TINY]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pse_jax.train",
+        "pse=none",
+        "total_steps=100000000",
+        f"out={out}",
+        *TINY,
+    ]
     # PYTHONFAULTHANDLER: a run stuck before its first chunk prints every thread's stack on SIGABRT;
     # stderr goes to a file, not a pipe: a child that fills a pipe no one reads yet would block
     env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
@@ -236,7 +311,9 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         if not (out / "metrics.csv").exists():
             proc.send_signal(signal.SIGABRT)
             proc.wait(timeout=60)
-            pytest.fail(f"no metrics.csv row in 300 s (exit {proc.returncode}); its stderr:\n{log.read_text()[-6000:]}")
+            pytest.fail(
+                f"no metrics.csv row in 300 s (exit {proc.returncode}); its stderr:\n{log.read_text()[-6000:]}"
+            )
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=120)
@@ -303,7 +380,10 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["alg.hidden=[-5]"], "hidden widths must be whole numbers >= 1"),
         (["alg.num_minibatches=5000"], "num_minibatches (5000) exceeds"),
         (["seed=abc"], "could not be converted to Integer"),
-        (["env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"], "multiple of the group's 8"),
+        (
+            ["env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"],
+            "multiple of the group's 8",
+        ),
     ],
 )
 def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
@@ -314,13 +394,17 @@ def test_bad_input_exits_with_one_clear_line(args, message, capsys, tmp_path):
 
 
 @pytest.mark.parametrize("alg", ["mappo", pytest.param("qmix", marks=pytest.mark.slow)])
-def test_a_diverging_run_stops_with_one_line_and_keeps_the_last_good_checkpoint(alg, tmp_path, capsys):
+def test_a_diverging_run_stops_with_one_line_and_keeps_the_last_good_checkpoint(
+    alg, tmp_path, capsys
+):
     """``alg.lr=1e3`` turns the losses nan within a few updates: the run stops at the end of
     that chunk (exit 3, one line naming the update and the metric), writes no summary with a
     finite-looking return, keeps no checkpoint of the diverged state, and leaves the rows."""
     out = tmp_path / "run"
     tiny = [*TINY, "pse=none"] if alg == "mappo" else [*_off_policy_tiny("qmix"), "log_every=5"]
-    argv = ["alg.lr=1e3", "total_steps=4000", f"out={out}", *tiny] + (["alg.num_envs=8"] if alg == "mappo" else [])
+    argv = ["alg.lr=1e3", "total_steps=4000", f"out={out}", *tiny] + (
+        ["alg.num_envs=8"] if alg == "mappo" else []
+    )
     assert main(argv) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: training diverged at update "), err
@@ -335,13 +419,22 @@ def test_first_fault_skips_episode_metrics_and_updates_without_gradient_steps():
     from pse_jax.train import PARAMS_FINITE, first_fault
 
     nan = float("nan")
-    base = {"update": np.array([[1, 2, 3]] * 2), "env_steps": np.zeros((2, 3)),
-            "episode_return": np.full((2, 3), nan), "capture": np.full((2, 3), nan)}
+    base = {
+        "update": np.array([[1, 2, 3]] * 2),
+        "env_steps": np.zeros((2, 3)),
+        "episode_return": np.full((2, 3), nan),
+        "capture": np.full((2, 3), nan),
+    }
     assert first_fault({**base, "td_loss": np.ones((2, 3))}, ("capture",)) is None
     # before learning_starts the losses are nan by design; after, a nan is a fault
     losses = np.array([[nan, 1.0, 1.0], [nan, 1.0, np.inf]])
     steps = np.array([[0, 1, 1], [0, 1, 1]])
-    assert first_fault({**base, "td_loss": losses, "gradient_steps": steps}, ("capture",)) == (2, 1, "td_loss", np.inf)
+    assert first_fault({**base, "td_loss": losses, "gradient_steps": steps}, ("capture",)) == (
+        2,
+        1,
+        "td_loss",
+        np.inf,
+    )
     assert first_fault({**base, "td_loss": losses}, ("capture",))[:3] == (0, 0, "td_loss")
     # a parameter that is no longer finite, even where no loss shows it
     flags = np.array([[True, False, False], [True, True, True]])
@@ -356,17 +449,37 @@ OFF_POLICY_TINY = {
 
 def _off_policy_tiny(alg):
     return [
-        *OFF_POLICY_TINY[alg], "alg.num_envs=4", "alg.rollout_len=25", "alg.buffer_size=2000",
-        "alg.learning_starts=25", "seeds=2", "progress=false", "log_every=1",
+        *OFF_POLICY_TINY[alg],
+        "alg.num_envs=4",
+        "alg.rollout_len=25",
+        "alg.buffer_size=2000",
+        "alg.learning_starts=25",
+        "seeds=2",
+        "progress=false",
+        "log_every=1",
     ]
 
 
 @pytest.mark.slow  # QMIX's learner is tested in tests/test_offpolicy.py; the CLI path is MAPPO's
 def test_qmix_from_the_cli(tmp_path):
     out = tmp_path / "q"
-    assert main(["env=cooperative_navigation", "total_steps=200", f"out={out}", *_off_policy_tiny("qmix")]) == 0
+    assert (
+        main(
+            [
+                "env=cooperative_navigation",
+                "total_steps=200",
+                f"out={out}",
+                *_off_policy_tiny("qmix"),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["alg"] == "qmix" and summary["updates"] == 2 and summary["replay_buffer_bytes_per_seed"] > 0
+    assert (
+        summary["alg"] == "qmix"
+        and summary["updates"] == 2
+        and summary["replay_buffer_bytes_per_seed"] > 0
+    )
     rows = _rows(out)
     assert {"td_loss", "q_tot", "epsilon", "consistency", "landmarks_covered"} <= set(rows[0])
 
@@ -383,16 +496,24 @@ def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
     summary = json.loads((full / "summary.json").read_text())
     assert summary["alg"] == alg and summary["updates"] == 3
     # 2000 transitions of 3 agents' obs (104) and next obs, 2 global states (107), actions, rewards, flags
-    assert 2000 * (2 * 3 * 104 * 4 + 2 * 107 * 4) < summary["replay_buffer_bytes_per_seed"] < 2000 * 3500
+    assert (
+        2000 * (2 * 3 * 104 * 4 + 2 * 107 * 4)
+        < summary["replay_buffer_bytes_per_seed"]
+        < 2000 * 3500
+    )
     a, b = _rows(full), _rows(part)
     assert len(a) == len(b) == 6
     for x, y in zip(a, b):
-        assert x["episode_return"] == y["episode_return"] and x["critic_loss"] == y["critic_loss"], (x, y)
+        assert (
+            x["episode_return"] == y["episode_return"] and x["critic_loss"] == y["critic_loss"]
+        ), (x, y)
     assert any(r["critic_loss"] != "nan" for r in a[2:])  # gradient steps ran after learning_starts
 
 
 def test_replay_that_cannot_fit_is_refused(capsys, tmp_path):
-    assert main(["alg=maddpg", "alg.buffer_size=2000000000", "seeds=8", f"out={tmp_path / 'r'}"]) == 2
+    assert (
+        main(["alg=maddpg", "alg.buffer_size=2000000000", "seeds=8", f"out={tmp_path / 'r'}"]) == 2
+    )
     assert "lower alg.buffer_size or seeds" in capsys.readouterr().err
 
 
@@ -406,27 +527,44 @@ def test_the_memory_check_says_how_much_real_history_each_replay_option_keeps():
     env = core.make("wildlife", group="d4")  # |G| = 8
     cfg = lambda **pse: SimpleNamespace(buffer_size=80_000, num_envs=16, pse=PSEConfig(**pse))  # noqa: E731
     real = replay_history(cfg(mode="pse"), env)
-    assert "pse.replay=real" in real and "the last 5000 env steps per env" in real and "keep 625" in real
+    assert (
+        "pse.replay=real" in real
+        and "the last 5000 env steps per env" in real
+        and "keep 625" in real
+    )
     images = replay_history(cfg(mode="pse", replay="images"), env)
-    assert "the last 625 env steps per env" in images and "pse.replay=real would keep 5000" in images
+    assert (
+        "the last 625 env steps per env" in images and "pse.replay=real would keep 5000" in images
+    )
     assert replay_history(cfg(mode="none"), env) == ""
     assert replay_history(SimpleNamespace(pse=PSEConfig(mode="pse")), env) == ""  # MAPPO: no buffer
 
 
-def test_a_config_error_found_while_building_the_learner_is_one_line_and_leaves_nothing(capsys, tmp_path):
+def test_a_config_error_found_while_building_the_learner_is_one_line_and_leaves_nothing(
+    capsys, tmp_path
+):
     out = tmp_path / "q"
-    argv = ["env=cooperative_navigation", "env.actions=continuous", "alg=qmix", "alg.action_step=0.3", f"out={out}"]
+    argv = [
+        "env=cooperative_navigation",
+        "env.actions=continuous",
+        "alg=qmix",
+        "alg.action_step=0.3",
+        f"out={out}",
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: action_step 0.3 does not divide the action range [-1.0, 1.0] evenly"]
     assert not out.exists()
 
 
-@pytest.mark.parametrize("text, message", [
-    ("env: [unclosed\n", "is not valid YAML"),
-    ("hello: 1\n", "has no env.name"),
-    ("env: {name: wildlife}\nalg: {name: mappo}\n", "has no pse.mode"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("env: [unclosed\n", "is not valid YAML"),
+        ("hello: 1\n", "has no env.name"),
+        ("env: {name: wildlife}\nalg: {name: mappo}\n", "has no pse.mode"),
+    ],
+)
 def test_resume_of_a_broken_config_is_one_line(text, message, capsys, tmp_path):
     (tmp_path / "config.yaml").write_text(text)
     assert main([f"resume={tmp_path}"]) == 2
@@ -463,11 +601,14 @@ def jaxmarl_imported():
     return True
 
 
-@pytest.mark.parametrize("args, message", [
-    (["levels=[0,12]"], "noise level must be in [0, 9], got 12.0"),
-    (["levels=5"], "is not a ListConfig"),
-    (["env=jaxmarl", "levels=[0]"], "env 'jaxmarl'"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["levels=[0,12]"], "noise level must be in [0, 9], got 12.0"),
+        (["levels=5"], "is not a ListConfig"),
+        (["env=jaxmarl", "levels=[0]"], "env 'jaxmarl'"),
+    ],
+)
 def test_quantify_bad_levels_are_one_line(args, message, jaxmarl_imported, capsys, tmp_path):
     from pse_jax import quantify
 

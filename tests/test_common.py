@@ -61,7 +61,9 @@ def test_gae_lambda_one_no_ends_is_discounted_return():
     boot = jnp.array([[0.0], [0.0], [8.0]])
     z = jnp.zeros((3, 1))
     _, ret = gae(r, v, boot, z, z, 0.5, 1.0)
-    np.testing.assert_allclose(ret[:, 0], [1 + 0.5 + 0.25 + 0.125 * 8, 1 + 0.5 + 0.25 * 8, 1 + 0.5 * 8])
+    np.testing.assert_allclose(
+        ret[:, 0], [1 + 0.5 + 0.25 + 0.125 * 8, 1 + 0.5 + 0.25 * 8, 1 + 0.5 * 8]
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -129,7 +131,9 @@ def test_auto_reset_after_truncation(short_env, wrapped, wstep):
     stay = jnp.zeros((env.n_agents,), jnp.int32)  # nobody moves, the poacher stays: no capture
     first_state = state.env_state
     for t in range(2):
-        obs, state, reward, term, trunc, info = wstep(jax.random.PRNGKey(10 + t), state, stay, params)
+        obs, state, reward, term, trunc, info = wstep(
+            jax.random.PRNGKey(10 + t), state, stay, params
+        )
         assert not bool(info["done"])
         np.testing.assert_array_equal(obs, info["final_obs"])  # no reset yet
         assert int(state.stats.episode_length) == t + 1
@@ -151,7 +155,9 @@ def test_auto_reset_after_truncation(short_env, wrapped, wstep):
     np.testing.assert_array_equal(pre_state.agents, first_state.agents)  # everyone stayed
     np.testing.assert_array_equal(info["final_state"].agents, pre_state.agents)
     assert int(info["final_state"].t) == 3
-    assert float(env.global_state(info["final_state"])[-1]) == pytest.approx(1.0)  # t / max_steps = 3 / 3
+    assert float(env.global_state(info["final_state"])[-1]) == pytest.approx(
+        1.0
+    )  # t / max_steps = 3 / 3
     assert not np.array_equal(info["final_obs"], obs)
     # the finished episode's statistics, and fresh ones for the next
     ep = info["episode"]
@@ -168,10 +174,14 @@ def test_auto_reset_after_capture(short_env, wrapped, wstep):
     env = short_env
     params = env.default_params()
     s = WildlifeState(
-        agents=jnp.array([[3, 2], [4, 3], [0, 0]], jnp.int32), poacher=jnp.array([3, 3], jnp.int32), t=jnp.int32(1)
+        agents=jnp.array([[3, 2], [4, 3], [0, 0]], jnp.int32),
+        poacher=jnp.array([3, 3], jnp.int32),
+        t=jnp.int32(1),
     )
     stats = EpisodeStats(
-        episode_return=jnp.float32(-0.05), episode_length=jnp.int32(1), metrics={"capture": jnp.float32(0.0)}
+        episode_return=jnp.float32(-0.05),
+        episode_length=jnp.int32(1),
+        metrics={"capture": jnp.float32(0.0)},
     )
     obs, state, reward, term, trunc, info = wstep(
         jax.random.PRNGKey(1), AutoResetState(s, stats), jnp.array([1, 0, 0], jnp.int32), params
@@ -203,7 +213,9 @@ def test_step_envs_equals_vmapped_step(name, chunk):
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *params)
 
     def both(params, key):
-        obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
+        obs, state = jax.vmap(wrapped.reset, in_axes=(0, None))(
+            jax.random.split(key, num_envs), params
+        )
         if name == "wildlife":  # half start together, the others 1-3 steps into their episodes
             t = jnp.where(jnp.arange(num_envs) < 20, 0, jnp.arange(num_envs) % 4).astype(jnp.int32)
             state = state.replace(env_state=state.env_state.replace(t=t))
@@ -213,8 +225,12 @@ def test_step_envs_equals_vmapped_step(name, chunk):
             k_act, k_step, k_reset = jax.random.split(k, 3)
             actions = env.action_space.sample(k_act, (num_envs, env.n_agents))
             keys = jax.random.split(k_step, num_envs)
-            reset_keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(k_reset, jnp.arange(num_envs))
-            a = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None, 0))(keys, ref, actions, params, reset_keys)
+            reset_keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(
+                k_reset, jnp.arange(num_envs)
+            )
+            a = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None, 0))(
+                keys, ref, actions, params, reset_keys
+            )
             b = wrapped.step_envs(keys, new, actions, params, k_reset, reset_chunk=chunk)
             return (a[1], b[1]), (a, b)
 
@@ -223,14 +239,20 @@ def test_step_envs_equals_vmapped_step(name, chunk):
     ref, new = jax.jit(jax.vmap(both))(params, jax.random.split(jax.random.PRNGKey(3), 2))
     n_done = ref[5]["done"].sum(-1)
     if name == "wildlife":  # some of them, more than a large chunk (16) holds: both chunk sizes
-        assert bool(((n_done > 16) & (n_done < num_envs)).any()) and bool(((n_done > 0) & (n_done < 16)).any())
+        assert bool(((n_done > 16) & (n_done < num_envs)).any()) and bool(
+            ((n_done > 0) & (n_done < 16)).any()
+        )
     else:
         assert bool((n_done == num_envs).any())  # every env at once (the all-done path)
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(ref)[0], jax.tree_util.tree_leaves(new)):
+    for (path, a), b in zip(
+        jax.tree_util.tree_flatten_with_path(ref)[0], jax.tree_util.tree_leaves(new)
+    ):
         if name == "wildlife" or not jnp.issubdtype(a.dtype, jnp.floating):
             np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
         else:
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4, err_msg=jax.tree_util.keystr(path))
+            np.testing.assert_allclose(
+                a, b, rtol=1e-5, atol=1e-4, err_msg=jax.tree_util.keystr(path)
+            )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -243,7 +265,6 @@ def _info(done, ret, length, capture):
         "done": jnp.asarray(done, bool),
         "episode": EpisodeStats(
             episode_return=jnp.asarray(ret, jnp.float32),
-
             episode_length=jnp.asarray(length, jnp.int32),
             metrics={"capture": jnp.asarray(capture, jnp.float32)},
         ),
@@ -275,12 +296,17 @@ def test_episode_metrics_nan_when_none_finished():
 
 def test_random_policy_metrics():
     env = WildlifeMonitoring()
-    m = random_policy_metrics(env, env.default_params(), jax.random.PRNGKey(0), num_envs=16, num_steps=200)
+    m = random_policy_metrics(
+        env, env.default_params(), jax.random.PRNGKey(0), num_envs=16, num_steps=200
+    )
     assert float(m["episodes"]) > 10
     assert 0.0 < float(m["capture"]) < 1.0
     assert 1.0 <= float(m["episode_length"]) <= env.max_steps
     # return = -0.05 per step + at least 2 per capture
-    assert float(m["episode_return"]) >= -0.05 * float(m["episode_length"]) + 2 * float(m["capture"]) - 1e-4
+    assert (
+        float(m["episode_return"])
+        >= -0.05 * float(m["episode_length"]) + 2 * float(m["capture"]) - 1e-4
+    )
     # box actions are drawn uniformly from the box
     from envs import core
 
@@ -331,7 +357,9 @@ class _FlaxGRU(nn.Module):
 
     features: int
 
-    @functools.partial(nn.scan, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0)
+    @functools.partial(
+        nn.scan, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0
+    )
     @nn.compact
     def __call__(self, carry, xs):
         x, reset = xs
@@ -360,11 +388,15 @@ def test_gru_is_flax_gru_cell_with_its_gradients():
 
         return f
 
-    chex.assert_trees_all_close(ours.apply(params, h0, (x, resets)), ref.apply(params, h0, (x, resets)), atol=1e-6)
+    chex.assert_trees_all_close(
+        ours.apply(params, h0, (x, resets)), ref.apply(params, h0, (x, resets)), atol=1e-6
+    )
     grads = jax.grad(loss(ours), argnums=(0, 1, 2))(params, h0, x)
     ref_grads = jax.grad(loss(ref), argnums=(0, 1, 2))(params, h0, x)
     chex.assert_trees_all_close(grads, ref_grads, atol=1e-5)
-    assert float(jnp.abs(grads[1]).max()) > 1e-3  # the initial state's gradient is not trivially zero
+    assert (
+        float(jnp.abs(grads[1]).max()) > 1e-3
+    )  # the initial state's gradient is not trivially zero
 
 
 def test_feedforward_actor_and_critic_shapes():
@@ -390,7 +422,9 @@ def test_layer_norm_is_flax_layer_norm():
     ours, ref = LayerNorm(), nn.LayerNorm()
     params = ours.init(jax.random.PRNGKey(1), x)
     chex.assert_trees_all_equal_shapes_and_dtypes(params, ref.init(jax.random.PRNGKey(1), x))
-    params = jax.tree_util.tree_map(lambda p: p + jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+    params = jax.tree_util.tree_map(
+        lambda p: p + jax.random.normal(jax.random.PRNGKey(2), p.shape), params
+    )
     chex.assert_trees_all_close(ours.apply(params, x), ref.apply(params, x), atol=2e-5)
 
 
@@ -402,7 +436,11 @@ class _ConcatTorso(nn.Module):
     def __call__(self, x):
         x = nn.LayerNorm(name="LayerNorm_0")(x) if self.feature_norm else x
         for j, h in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(x))
+            x = nn.relu(
+                nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)), name=f"Dense_{j}")(
+                    x
+                )
+            )
         return x
 
 
@@ -414,7 +452,9 @@ class _ConcatCritic(nn.Module):
 
     @nn.compact
     def __call__(self, state, onehot):
-        x = _ConcatTorso(self.hidden, self.feature_norm, name="Torso_0")(jnp.concatenate([state, onehot], axis=-1))
+        x = _ConcatTorso(self.hidden, self.feature_norm, name="Torso_0")(
+            jnp.concatenate([state, onehot], axis=-1)
+        )
         return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="Dense_0")(x)[..., 0]
 
 
@@ -427,11 +467,16 @@ def test_critic_is_an_mlp_on_state_and_agent_id(hidden, feature_norm):
     state = jax.random.normal(jax.random.PRNGKey(0), (4, 5, d_s)) * 4.0 + 2.0
     onehot = jnp.broadcast_to(jnp.eye(n), state.shape[:-1] + (n, n))
     states = jnp.broadcast_to(state[..., None, :], state.shape[:-1] + (n, d_s))
-    critic, ref = Critic(n_agents=n, hidden=hidden, feature_norm=feature_norm), _ConcatCritic(hidden, feature_norm)
+    critic, ref = (
+        Critic(n_agents=n, hidden=hidden, feature_norm=feature_norm),
+        _ConcatCritic(hidden, feature_norm),
+    )
     # jitted: flax's eager init and apply dispatch op by op, which costs more than compiling them
     params = jax.jit(critic.init)(jax.random.PRNGKey(1), state)
     chex.assert_trees_all_equal(params, jax.jit(ref.init)(jax.random.PRNGKey(1), states, onehot))
-    params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
+    params = jax.tree_util.tree_map(
+        lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params
+    )
     ours = jax.jit(lambda p: critic.apply(p, state))
     reference = jax.jit(lambda p: ref.apply(p, states, onehot))
     values = ours(params)
@@ -450,7 +495,11 @@ def test_torso_is_flax_layer_norm_and_dense(hidden, feature_norm):
     ours, ref = Torso(hidden, "relu", feature_norm), _ConcatTorso(hidden, feature_norm)
     params = jax.jit(ours.init)(jax.random.PRNGKey(1), x)  # jitted: eager flax dispatches op by op
     chex.assert_trees_all_equal(params, jax.jit(ref.init)(jax.random.PRNGKey(1), x))
-    params = jax.tree_util.tree_map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)
-    chex.assert_trees_all_close(jax.jit(ours.apply)(params, x), jax.jit(ref.apply)(params, x), atol=1e-4, rtol=1e-5)
+    params = jax.tree_util.tree_map(
+        lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params
+    )
+    chex.assert_trees_all_close(
+        jax.jit(ours.apply)(params, x), jax.jit(ref.apply)(params, x), atol=1e-4, rtol=1e-5
+    )
     grad = lambda m: jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, x)))))  # noqa: E731
     chex.assert_trees_all_close(grad(ours)(params), grad(ref)(params), atol=1e-4, rtol=1e-4)

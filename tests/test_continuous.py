@@ -36,7 +36,9 @@ def test_continuous_navigation_is_equivariant_at_noise_zero(env):
     params = env.default_params()
     k_reset, k_a, k_step = jax.random.split(jax.random.PRNGKey(0), 3)
     _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, 16), params)
-    actions = jax.random.uniform(k_a, (16, env.n_agents, 2), minval=-1.5, maxval=1.5)  # some clipped
+    actions = jax.random.uniform(
+        k_a, (16, env.n_agents, 2), minval=-1.5, maxval=1.5
+    )  # some clipped
     keys = jax.random.split(k_step, 16)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     obs, s1, r, *_ = step(keys, state, actions, params)
@@ -46,7 +48,9 @@ def test_continuous_navigation_is_equivariant_at_noise_zero(env):
         np.testing.assert_allclose(obs_g, obs @ group.obs[g].T, atol=1e-4)
         np.testing.assert_allclose(r_g, r, atol=1e-4)
         np.testing.assert_allclose(
-            jax.vmap(env.global_state)(s1_g), jax.vmap(env.global_state)(s1) @ group.state[g].T, atol=1e-4
+            jax.vmap(env.global_state)(s1_g),
+            jax.vmap(env.global_state)(s1) @ group.state[g].T,
+            atol=1e-4,
         )
 
 
@@ -64,13 +68,20 @@ def test_gaussian_log_prob_entropy_and_consistency(env):
     expect = norm.logpdf(a, mean, jnp.exp(log_std)).sum(-1)
     np.testing.assert_allclose(dist.log_prob(mean, log_std, a), expect, rtol=1e-5)
     np.testing.assert_allclose(
-        dist.entropy(mean, log_std), np.sum(0.5 * np.log(2 * np.pi * np.e) + np.asarray(log_std)), rtol=1e-5
+        dist.entropy(mean, log_std),
+        np.sum(0.5 * np.log(2 * np.pi * np.e) + np.asarray(log_std)),
+        rtol=1e-5,
     )
     np.testing.assert_allclose(dist.env_action(jnp.array([2.0, -3.0, 0.5])), [1.0, -1.0, 0.5])
     group = env.group()
     equivariant = P.transform(group.action, mean)  # mu(L_g o) = K_g mu(o)
     assert float(dist.consistency(group, mean, equivariant, jnp.zeros(2))) < 1e-10
-    assert float(dist.consistency(group, mean, jnp.broadcast_to(mean, equivariant.shape), jnp.zeros(2))) > 0.1
+    assert (
+        float(
+            dist.consistency(group, mean, jnp.broadcast_to(mean, equivariant.shape), jnp.zeros(2))
+        )
+        > 0.1
+    )
     # a log-std that differs between the two axes is not symmetric under the quarter turns
     assert float(dist.consistency(group, mean, equivariant, log_std)) > 0.1
 
@@ -86,7 +97,9 @@ def test_equivariant_gaussian_policy_scores_exactly_zero(env):
     obs = jax.random.normal(jax.random.PRNGKey(2), (16, env.n_agents, env.obs_dim)) * 10
     mu = lambda o: o @ a_eq.T  # noqa: E731
     out, out_g = mu(obs), mu(P.augment_obs(group, obs))
-    np.testing.assert_allclose(out_g, P.transform(group.action, out), atol=1e-4)  # it is equivariant
+    np.testing.assert_allclose(
+        out_g, P.transform(group.action, out), atol=1e-4
+    )  # it is equivariant
     iso = jnp.full((2,), -0.5)
     assert float(dist.consistency(group, out, out_g, iso)) < 1e-9
     # the signed matrices would have scored it: r90 maps (-0.5, -0.5) to (0.5, -0.5)
@@ -97,14 +110,21 @@ def test_equivariant_gaussian_policy_scores_exactly_zero(env):
     w = jnp.zeros(group.size).at[1].set(1.0)
     np.testing.assert_allclose(
         float(dist.consistency(group, out, raw, iso, w)),
-        float(P.action_consistency(group, out, raw, w)), rtol=1e-6,
+        float(P.action_consistency(group, out, raw, w)),
+        rtol=1e-6,
     )
     assert float(dist.consistency(group, out, raw, iso, jnp.zeros(group.size))) == 0.0
 
 
 @pytest.mark.parametrize("mode", [pytest.param("none", marks=pytest.mark.slow), "pse"])
 def test_mappo_gaussian_update_runs(env, mode):
-    cfg = MAPPOConfig(total_steps=80, num_envs=4, rollout_len=20, hidden=(32, 32), pse=PSEConfig(mode=mode, weight=0.1))
+    cfg = MAPPOConfig(
+        total_steps=80,
+        num_envs=4,
+        rollout_len=20,
+        hidden=(32, 32),
+        pse=PSEConfig(mode=mode, weight=0.1),
+    )
     learner = mappo_learner(cfg, env)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     chex.assert_shape(state.train.params["log_std"], (2,))
@@ -115,17 +135,28 @@ def test_mappo_gaussian_update_runs(env, mode):
 
 @pytest.mark.slow  # ~50 s; the default run's learning checks are PSE-MAPPO's and the off-policy ones
 def test_mappo_gaussian_learns_on_a_tiny_budget(env):
-    cfg = MAPPOConfig(total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1))
+    cfg = MAPPOConfig(
+        total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1)
+    )
     _, m = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(0))
-    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(
+        jax.random.PRNGKey(3)
+    )
     got = float(np.nanmean(m["episode_return"][-5:]))
     assert got > float(rand["episode_return"]) + 10.0, (got, rand["episode_return"])
 
 
 def test_maddpg_continuous_update_runs(env):
     cfg = MADDPGConfig(
-        total_steps=60, num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, learning_starts=10,
-        buffer_size=400, hidden=(16, 16), pse=PSEConfig(mode="pse", weight=0.1),
+        total_steps=60,
+        num_envs=2,
+        rollout_len=10,
+        batch_size=16,
+        grad_steps=1,
+        learning_starts=10,
+        buffer_size=400,
+        hidden=(16, 16),
+        pse=PSEConfig(mode="pse", weight=0.1),
     )
     learner = maddpg_learner(cfg, env)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
@@ -141,13 +172,17 @@ def test_maddpg_continuous_update_runs(env):
 def test_discretised_grid_and_group(env):
     d = Discretised(env, 0.2)
     assert d.action_space.n == 121
-    np.testing.assert_allclose(np.unique(d.grid[:, 0]), np.round(np.arange(-1, 1.01, 0.2), 6), atol=1e-6)
+    np.testing.assert_allclose(
+        np.unique(d.grid[:, 0]), np.round(np.arange(-1, 1.01, 0.2), 6), atol=1e-6
+    )
     group = d.group()
     assert group.discrete and group.action.shape == (8, 121, 121)
     perm = np.asarray(group.action_perm)
     for g in range(group.size):  # a permutation that moves grid actions like K_g moves vectors
         assert sorted(perm[g]) == list(range(121))
-        np.testing.assert_allclose(d.grid[perm[g]], d.grid @ np.asarray(env.group().action[g]).T, atol=1e-6)
+        np.testing.assert_allclose(
+            d.grid[perm[g]], d.grid @ np.asarray(env.group().action[g]).T, atol=1e-6
+        )
     table = np.asarray(group.table)
     for g in range(group.size):
         for h in range(group.size):
@@ -161,7 +196,9 @@ def test_discretised_grid_and_group(env):
 def test_discretised_rejects_a_group_that_leaves_the_grid(env):
     from envs.discretised import grid_permutations
 
-    rot45 = np.array([[np.cos(np.pi / 4), -np.sin(np.pi / 4)], [np.sin(np.pi / 4), np.cos(np.pi / 4)]])
+    rot45 = np.array(
+        [[np.cos(np.pi / 4), -np.sin(np.pi / 4)], [np.sin(np.pi / 4), np.cos(np.pi / 4)]]
+    )
     with pytest.raises(GroupError, match="off the grid"):
         grid_permutations(action_grid(env.action_space, 0.2), np.stack([np.eye(2), rot45]))
 
@@ -169,8 +206,19 @@ def test_discretised_rejects_a_group_that_leaves_the_grid(env):
 @pytest.mark.slow  # the action grid and its group are checked in the default suite (test_discretised_grid_and_group)
 def test_qmix_runs_continuous_tasks_on_the_action_grid(env):
     cfg = QMIXConfig(
-        total_steps=40, num_envs=2, rollout_len=10, batch_size=4, seq_len=10, burn_in=2, grad_steps=1,
-        learning_starts=10, buffer_size=400, hidden=(16,), gru_features=16, mixer_embed=8, pse=PSEConfig(mode="pse", weight=0.1),
+        total_steps=40,
+        num_envs=2,
+        rollout_len=10,
+        batch_size=4,
+        seq_len=10,
+        burn_in=2,
+        grad_steps=1,
+        learning_starts=10,
+        buffer_size=400,
+        hidden=(16,),
+        gru_features=16,
+        mixer_embed=8,
+        pse=PSEConfig(mode="pse", weight=0.1),
     )
     learner = qmix_learner(cfg, env)
     assert isinstance(learner.env, Discretised) and learner.env.action_space.n == 121

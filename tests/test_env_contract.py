@@ -13,9 +13,15 @@ from envs.core import AutoReset, Box, Discrete
 from envs.rollout import random_policy, reset_envs, rollout
 
 SLOW = {"formation"}  # MJX: a minute of compile for the rollout
-VARIANTS = {"wildlife-egocentric": ("wildlife", {"obs": "egocentric"})}  # other observations of an env
-ENVS = [pytest.param((n, {}), id=n, marks=pytest.mark.slow) if n in SLOW else pytest.param((n, {}), id=n)
-        for n in core.available()] + [pytest.param(v, id=k) for k, v in VARIANTS.items()]
+VARIANTS = {
+    "wildlife-egocentric": ("wildlife", {"obs": "egocentric"})
+}  # other observations of an env
+ENVS = [
+    pytest.param((n, {}), id=n, marks=pytest.mark.slow)
+    if n in SLOW
+    else pytest.param((n, {}), id=n)
+    for n in core.available()
+] + [pytest.param(v, id=k) for k, v in VARIANTS.items()]
 NUM_ENVS = 2
 
 
@@ -32,7 +38,9 @@ def trace(request):
     def run(key):
         k_reset, k_roll = jax.random.split(key)
         envs = reset_envs(wrapped, k_reset, params, NUM_ENVS)
-        return rollout(wrapped, params, policy, envs, None, k_roll, env.max_steps + 1, keep_states=True)[-1]
+        return rollout(
+            wrapped, params, policy, envs, None, k_roll, env.max_steps + 1, keep_states=True
+        )[-1]
 
     return env, params, run(jax.random.PRNGKey(0))
 
@@ -43,7 +51,9 @@ def test_reset_and_step_jit_with_declared_shapes(trace):
     assert obs.shape == (env.n_agents, env.obs_dim)
     assert env.global_state(state).shape == (env.state_dim,)
     actions = env.action_space.sample(jax.random.PRNGKey(2), (env.n_agents,))
-    obs2, _, reward, terminated, truncated, info = jax.jit(env.step)(jax.random.PRNGKey(3), state, actions, params)
+    obs2, _, reward, terminated, truncated, info = jax.jit(env.step)(
+        jax.random.PRNGKey(3), state, actions, params
+    )
     assert obs2.shape == obs.shape and reward.shape == (env.n_agents,)
     assert terminated.shape == () and truncated.shape == () and terminated.dtype == jnp.bool_
     assert set(info["metrics"]) == set(env.metric_names)
@@ -56,7 +66,12 @@ def test_random_rollout_is_finite_and_hits_the_time_limit(trace):
     T = env.max_steps + 1
     assert steps.obs.shape == (T, NUM_ENVS, env.n_agents, env.obs_dim)
     assert steps.gstate.shape == (T, NUM_ENVS, env.state_dim)
-    for name, x in (("obs", steps.obs), ("gstate", steps.gstate), ("reward", steps.reward), ("next_obs", steps.next_obs)):
+    for name, x in (
+        ("obs", steps.obs),
+        ("gstate", steps.gstate),
+        ("reward", steps.reward),
+        ("next_obs", steps.next_obs),
+    ):
         assert np.isfinite(np.asarray(x)).all(), f"{name} has NaN or inf"
     # every env's first episode ended by step max_steps
     assert np.asarray(steps.done[: env.max_steps]).any(axis=0).all()
@@ -66,7 +81,9 @@ def test_observations_move_with_the_state_at_zero_noise(trace):
     env, _, steps = trace
     group = env.group()
     T = steps.done.shape[0]
-    pick = jax.tree_util.tree_map(lambda x: x[jnp.array([0, T // 2, T - 1])].reshape((-1,) + x.shape[2:]), steps.env_state)
+    pick = jax.tree_util.tree_map(
+        lambda x: x[jnp.array([0, T // 2, T - 1])].reshape((-1,) + x.shape[2:]), steps.env_state
+    )
 
     @jax.jit
     def moved(g):
@@ -76,5 +93,12 @@ def test_observations_move_with_the_state_at_zero_noise(trace):
     obs, gstate = jax.vmap(env.observe)(pick), jax.vmap(env.global_state)(pick)
     for g in range(group.size):
         obs_g, gstate_g = moved(g)
-        np.testing.assert_allclose(obs_g, obs @ np.asarray(group.obs[g]).T, atol=1e-5, err_msg=f"obs, element {g}")
-        np.testing.assert_allclose(gstate_g, gstate @ np.asarray(group.state[g]).T, atol=1e-5, err_msg=f"state, element {g}")
+        np.testing.assert_allclose(
+            obs_g, obs @ np.asarray(group.obs[g]).T, atol=1e-5, err_msg=f"obs, element {g}"
+        )
+        np.testing.assert_allclose(
+            gstate_g,
+            gstate @ np.asarray(group.state[g]).T,
+            atol=1e-5,
+            err_msg=f"state, element {g}",
+        )

@@ -30,10 +30,19 @@ def test_composed_defaults_are_the_dataclasses(alg):
 
 
 def test_every_field_can_be_overridden_and_reaches_the_config():
-    exp = build(compose([
-        "env=cooperative_navigation", "env.actions=continuous", "alg.init_log_std=-1.5", "pse.group=c4",
-        "alg.hidden=[32]", "total_steps=1e4", "seeds=3",
-    ]))
+    exp = build(
+        compose(
+            [
+                "env=cooperative_navigation",
+                "env.actions=continuous",
+                "alg.init_log_std=-1.5",
+                "pse.group=c4",
+                "alg.hidden=[32]",
+                "total_steps=1e4",
+                "seeds=3",
+            ]
+        )
+    )
     assert exp.alg.init_log_std == -1.5 and exp.alg.pse.group == "c4" and exp.group.size == 4
     assert exp.alg.hidden == (32,) and exp.alg.total_steps == 10_000 and exp.run.seeds == 3
 
@@ -44,9 +53,16 @@ def test_an_env_moves_the_run_defaults_and_the_command_line_wins():
     formation = compose(["env=formation"])
     assert formation["total_steps"] < RunConfig.total_steps
     assert compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000
-    for alg in ("mappo", "qmix", "maddpg"):  # formation's inputs are metres: no layer norm by default
+    for alg in (
+        "mappo",
+        "qmix",
+        "maddpg",
+    ):  # formation's inputs are metres: no layer norm by default
         assert compose(["env=formation", f"alg={alg}"])["alg"]["feature_norm"] is False
-        assert compose(["env=formation", f"alg={alg}", "alg.feature_norm=true"])["alg"]["feature_norm"] is True
+        assert (
+            compose(["env=formation", f"alg={alg}", "alg.feature_norm=true"])["alg"]["feature_norm"]
+            is True
+        )
         assert compose(["env=wildlife", f"alg={alg}"])["alg"]["feature_norm"] is True
     mappo = compose(["env=formation", "alg.update_epochs=3"])["alg"]  # one algorithm's options
     assert (mappo["update_epochs"], mappo["num_minibatches"]) == (3, 4)
@@ -64,10 +80,16 @@ def test_cfg_prints_the_composed_config(capsys):
 
 
 def test_resume_keeps_the_saved_config_and_lets_only_the_budget_grow():
-    saved = compose(["env=wildlife", "env.noise=3", "alg.hidden=[16,16]", "pse.weight=adaptive", "out=runs/x"])
+    saved = compose(
+        ["env=wildlife", "env.noise=3", "alg.hidden=[16,16]", "pse.weight=adaptive", "out=runs/x"]
+    )
     assert resume_config(saved, []) == saved
     grown = resume_config(saved, ["total_steps=400000", "progress=false"])
-    assert grown["total_steps"] == 400_000 and grown["progress"] is False and grown["env"] == saved["env"]
+    assert (
+        grown["total_steps"] == 400_000
+        and grown["progress"] is False
+        and grown["env"] == saved["env"]
+    )
     with pytest.raises(UsageError, match="alg.lr cannot change on resume"):
         resume_config(saved, ["alg.lr=0.1"])
     with pytest.raises(UsageError, match="env.noise cannot change on resume"):

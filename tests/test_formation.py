@@ -66,8 +66,11 @@ def hand_state(env, xy, heading, goals, obstacles=FAR_OBSTACLES, terrain=None, t
     nv = env.mj_model.nv
     return FormationState(
         qpos=env.initial_qpos(xy, jnp.asarray(heading, jnp.float32), terrain),
-        qvel=jnp.zeros(nv), qacc_warmstart=jnp.zeros(nv), terrain=terrain,
-        goals=jnp.asarray(goals, jnp.float32), obstacles=jnp.asarray(obstacles, jnp.float32),
+        qvel=jnp.zeros(nv),
+        qacc_warmstart=jnp.zeros(nv),
+        terrain=terrain,
+        goals=jnp.asarray(goals, jnp.float32),
+        obstacles=jnp.asarray(obstacles, jnp.float32),
         t=jnp.asarray(t, jnp.int32),
     )
 
@@ -78,7 +81,9 @@ SPREAD = [[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]]
 def run(jstep, state, actions, params, steps):
     rewards, obs, info = [], None, None
     for k in range(steps):
-        obs, state, reward, term, trunc, info = jstep(jax.random.PRNGKey(k), state, jnp.asarray(actions, jnp.float32), params)
+        obs, state, reward, term, trunc, info = jstep(
+            jax.random.PRNGKey(k), state, jnp.asarray(actions, jnp.float32), params
+        )
         rewards.append(reward)
     return obs, state, jnp.stack(rewards), info
 
@@ -116,7 +121,9 @@ def test_model_shapes_and_observation_definition(env, jreset):
     assert gs[-1] == 0.0
     # the goals are the corners of a regular polygon of radius formation_radius
     centre = goals.mean(axis=0)
-    np.testing.assert_allclose(np.linalg.norm(goals - centre, axis=1), env.formation_radius, atol=1e-5)
+    np.testing.assert_allclose(
+        np.linalg.norm(goals - centre, axis=1), env.formation_radius, atol=1e-5
+    )
 
 
 def test_rough_steps_without_nan_and_robots_rest_on_the_terrain(env, jstep, jreset):
@@ -124,7 +131,9 @@ def test_rough_steps_without_nan_and_robots_rest_on_the_terrain(env, jstep, jres
     assert float(s.terrain.max()) == pytest.approx(0.04, abs=1e-6)
     rng = np.random.default_rng(0)
     for k in range(60):
-        obs, s, reward, *_ = jstep(jax.random.PRNGKey(k), s, jnp.asarray(rng.uniform(-1, 1, (4, 2)), jnp.float32), P_ROUGH)
+        obs, s, reward, *_ = jstep(
+            jax.random.PRNGKey(k), s, jnp.asarray(rng.uniform(-1, 1, (4, 2)), jnp.float32), P_ROUGH
+        )
         assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(reward)).all()
         gap = np.asarray(env.heights(s) - env.ground_height(s.terrain, env.positions(s)))
         # the axle stays a wheel radius above the ground: not sinking, not floating away
@@ -145,7 +154,9 @@ def test_both_wheels_forward_drive_along_the_heading(env, jstep, heading):
     fwd = np.array([math.cos(heading), math.sin(heading)])
     along, across = d @ fwd, d @ np.array([-fwd[1], fwd[0]])
     # ideal 20 * 0.05 s * 0.129 m/s = 0.129 m, less the spin-up of the first steps
-    assert np.all(along > 0.8 * steps * DT * V_MAX) and np.all(along < 1.05 * steps * DT * V_MAX), along
+    assert np.all(along > 0.8 * steps * DT * V_MAX) and np.all(along < 1.05 * steps * DT * V_MAX), (
+        along
+    )
     assert np.all(np.abs(across) < 0.1 * np.abs(along)), across
     _, s3, _, _ = run(jstep, s, -np.ones((4, 2)), P_FLAT, 10)
     assert np.all(np.asarray(env.positions(s3) - env.positions(s)) @ fwd < -0.04)
@@ -178,7 +189,9 @@ def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
     # per-episode terrain comes from the reset key; a fixed seed gives one map for every key
     a, b = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0))) for k in (0, 1))
     assert not np.allclose(a, b)
-    fa, fb = (np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1))
+    fa, fb = (
+        np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1)
+    )
     np.testing.assert_array_equal(fa, fb)
     # the heightfield adds a raised 2-vertex wall ring and nothing else (obstacles are capsule geoms)
     hf = np.asarray(env.hfield(jnp.asarray(a)))
@@ -201,7 +214,9 @@ def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
     for k in range(140):  # at the columns after ~45 steps
         _, s, *_ = jstep(jax.random.PRNGKey(k), s, jnp.ones((4, 2)), P_FLAT)
         pos = np.asarray(env.positions(s))
-        nearest = min(nearest, np.linalg.norm(pos[:, None] - np.asarray(obstacles)[None], axis=-1).min())
+        nearest = min(
+            nearest, np.linalg.norm(pos[:, None] - np.asarray(obstacles)[None], axis=-1).min()
+        )
         lowest_up = min(lowest_up, np.asarray(env.upright(s)).min())
         highest = max(highest, np.asarray(env.heights(s)).max())
     assert nearest > env.obstacle_radius + 0.025, nearest  # no robot drove into a column
@@ -226,7 +241,10 @@ def test_walls_stop_robots_without_tipping_them(env, jstep):
             reach = max(reach, np.abs(np.asarray(env.positions(s))).max())
         assert lowest_up > 0.99, (slant, lowest_up)
         assert highest < WHEEL_RADIUS + 0.002, (slant, highest)  # nobody climbed the wall ring
-        assert env.wall - BODY_RADIUS - 0.005 < reach < env.wall - BODY_RADIUS + 0.003, (slant, reach)
+        assert env.wall - BODY_RADIUS - 0.005 < reach < env.wall - BODY_RADIUS + 0.003, (
+            slant,
+            reach,
+        )
 
 
 @pytest.mark.slow
@@ -237,10 +255,17 @@ def test_batched_terrain_is_per_env(env):
     params = make_params(4.0)
     obs, s = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     # the same start positions in both envs: only the terrain differs
-    s = s.replace(qpos=s.qpos.at[1].set(s.qpos[0]), goals=s.goals.at[1].set(s.goals[0]),
-                  obstacles=s.obstacles.at[1].set(s.obstacles[0]))
+    s = s.replace(
+        qpos=s.qpos.at[1].set(s.qpos[0]),
+        goals=s.goals.at[1].set(s.goals[0]),
+        obstacles=s.obstacles.at[1].set(s.obstacles[0]),
+    )
     xy = env.positions(jax.tree_util.tree_map(lambda x: x[0], s))
-    s = s.replace(qpos=jax.jit(jax.vmap(env.initial_qpos, in_axes=(None, None, 0)))(xy, jnp.zeros(4), s.terrain))
+    s = s.replace(
+        qpos=jax.jit(jax.vmap(env.initial_qpos, in_axes=(None, None, 0)))(
+            xy, jnp.zeros(4), s.terrain
+        )
+    )
     vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))
     actions = jnp.asarray([[0.6, 0.4]] * 4, jnp.float32)
     for k in range(15):
@@ -249,8 +274,10 @@ def test_batched_terrain_is_per_env(env):
         sb = jax.tree_util.tree_map(lambda x: x[b], s)
         gap = np.asarray(env.heights(sb) - env.ground_height(sb.terrain, env.positions(sb)))
         assert np.all(np.abs(gap - WHEEL_RADIUS) < 0.006), gap
-    z0, z1 = np.asarray(env.heights(jax.tree_util.tree_map(lambda x: x[0], s))), np.asarray(
-        env.heights(jax.tree_util.tree_map(lambda x: x[1], s)))
+    z0, z1 = (
+        np.asarray(env.heights(jax.tree_util.tree_map(lambda x: x[0], s))),
+        np.asarray(env.heights(jax.tree_util.tree_map(lambda x: x[1], s))),
+    )
     assert np.abs(z0 - z1).max() > 0.003  # different terrains carry the robots at different heights
 
 
@@ -261,7 +288,10 @@ def test_batched_terrain_is_per_env(env):
 
 def test_group_swaps_wheels_under_reflections(env):
     g = env.group()
-    assert g.names == ("e", "r90", "r180", "r270", "f", "r90f", "r180f", "r270f") and g.discrete is False
+    assert (
+        g.names == ("e", "r90", "r180", "r270", "f", "r90f", "r180f", "r270f")
+        and g.discrete is False
+    )
     swap = np.array([[0.0, 1.0], [1.0, 0.0]])
     for k in range(8):
         det = np.linalg.det(np.asarray(g.vec[k]))
@@ -281,17 +311,30 @@ def test_transform_state_moves_every_feature(env, jreset):
     s = s.replace(qvel=jax.random.normal(jax.random.PRNGKey(0), s.qvel.shape))
     for g in range(group.size):
         sg = env.transform_state(s, group, g)
-        np.testing.assert_allclose(np.asarray(env.global_state(sg)), np.asarray(group.state[g] @ env.global_state(s)), atol=1e-5)
-        np.testing.assert_allclose(np.asarray(env.observe(sg)), np.asarray(env.observe(s) @ group.obs[g].T), atol=1e-5)
-        np.testing.assert_array_equal(np.asarray(sg.terrain), np.asarray(s.terrain))  # terrain stays
+        np.testing.assert_allclose(
+            np.asarray(env.global_state(sg)),
+            np.asarray(group.state[g] @ env.global_state(s)),
+            atol=1e-5,
+        )
+        np.testing.assert_allclose(
+            np.asarray(env.observe(sg)), np.asarray(env.observe(s) @ group.obs[g].T), atol=1e-5
+        )
+        np.testing.assert_array_equal(
+            np.asarray(sg.terrain), np.asarray(s.terrain)
+        )  # terrain stays
         back = env.transform_state(sg, group, int(group.inverse[g]))
         for a, b in ((back.qvel, s.qvel), (back.goals, s.goals)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
         qa, qb = np.asarray(back.qpos).reshape(4, 9), np.asarray(s.qpos).reshape(4, 9)
         np.testing.assert_allclose(qa[:, :3], qb[:, :3], atol=1e-5)
-        np.testing.assert_allclose(np.abs(np.sum(qa[:, 3:7] * qb[:, 3:7], axis=1)), 1.0, atol=1e-5)  # same rotation
+        np.testing.assert_allclose(
+            np.abs(np.sum(qa[:, 3:7] * qb[:, 3:7], axis=1)), 1.0, atol=1e-5
+        )  # same rotation
         if np.linalg.det(np.asarray(group.vec[g])) < 0:
-            np.testing.assert_array_equal(np.asarray(sg.qvel).reshape(4, 8)[:, 6:], np.asarray(s.qvel).reshape(4, 8)[:, 6:][:, ::-1])
+            np.testing.assert_array_equal(
+                np.asarray(sg.qvel).reshape(4, 8)[:, 6:],
+                np.asarray(s.qvel).reshape(4, 8)[:, 6:][:, ::-1],
+            )
 
 
 def test_flat_dynamics_are_equivariant_under_every_element(env, jstep):
@@ -311,12 +354,19 @@ def test_flat_dynamics_are_equivariant_under_every_element(env, jstep):
     obs, nxt, reward, *_ = jstep(jax.random.PRNGKey(0), s, a, P_FLAT)
     errors = {}
     for g in range(group.size):
-        obs_g, nxt_g, reward_g, *_ = jstep(jax.random.PRNGKey(0), env.transform_state(s, group, g), a @ group.action[g].T, P_FLAT)
+        obs_g, nxt_g, reward_g, *_ = jstep(
+            jax.random.PRNGKey(0), env.transform_state(s, group, g), a @ group.action[g].T, P_FLAT
+        )
         e_obs = np.abs(np.asarray(obs_g) - np.asarray(obs @ group.obs[g].T)).max()
-        e_state = np.abs(np.asarray(env.global_state(nxt_g)) - np.asarray(group.state[g] @ env.global_state(nxt))).max()
+        e_state = np.abs(
+            np.asarray(env.global_state(nxt_g)) - np.asarray(group.state[g] @ env.global_state(nxt))
+        ).max()
         e_reward = np.abs(np.asarray(reward_g) - np.asarray(reward)).max()
         errors[group.names[g]] = (e_obs, e_state, e_reward)
-        assert e_obs < 3e-3 and e_state < 3e-3 and e_reward < 2e-2, (group.names[g], errors[group.names[g]])
+        assert e_obs < 3e-3 and e_state < 3e-3 and e_reward < 2e-2, (
+            group.names[g],
+            errors[group.names[g]],
+        )
     for name in ("e", "r180", "r90f", "r270f"):  # they keep the cell diagonal
         assert max(errors[name][:2]) < 1e-4, (name, errors[name])
     # and the actions matter: the reflected step with *unswapped* wheels is far off
@@ -336,11 +386,15 @@ def test_reward_is_centimetres_gained_toward_the_goal(env, jstep):
     goals = [[-0.1, -0.4], [0.4, -0.1], [0.4, 0.3], [-0.4, 0.3]]
     s = hand_state(env, xy, [0.0, math.pi / 2, 0.0, 0.0], goals)
     steps = 20
-    _, s2, rewards, _ = run(jstep, s, [[1.0, 1.0], [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]], P_FLAT, steps)
+    _, s2, rewards, _ = run(
+        jstep, s, [[1.0, 1.0], [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]], P_FLAT, steps
+    )
     total = np.asarray(rewards.sum(axis=0))
     d0, d1 = np.asarray(env.goal_distance(s)), np.asarray(env.goal_distance(s2))
     np.testing.assert_allclose(total, 100.0 * (d0 - d1), atol=1e-3)  # the sum telescopes
-    assert np.all(total[:2] > 0.8 * 100 * steps * DT * V_MAX) and np.all(total[:2] < 1.05 * 100 * steps * DT * V_MAX)
+    assert np.all(total[:2] > 0.8 * 100 * steps * DT * V_MAX) and np.all(
+        total[:2] < 1.05 * 100 * steps * DT * V_MAX
+    )
     assert np.all(np.abs(total[2:]) < 0.2)
 
 
@@ -356,24 +410,42 @@ def test_keepout_penalty_and_metrics(env, jstep):
     np.testing.assert_allclose(np.asarray(reward), [-0.35, 0.0, 0.0, 0.0], atol=0.05)
     m = {k: float(v) for k, v in info["metrics"].items()}
     assert m["obstacle_violations"] == 1 and m["risky_states"] == 1
-    assert m["final_distance"] == 0 and m["formation_reached"] == 0 and not bool(trunc) and not bool(term)
+    assert (
+        m["final_distance"] == 0
+        and m["formation_reached"] == 0
+        and not bool(trunc)
+        and not bool(term)
+    )
     # on the last step every robot is on its goal: formation reached, final distance ~0
     last = s.replace(t=jnp.asarray(env.max_steps - 1, jnp.int32))
     _, _, _, term, trunc, info = jstep(jax.random.PRNGKey(0), last, zero, P_FLAT)
     assert bool(trunc) and not bool(term)
-    assert float(info["metrics"]["formation_reached"]) == 1 and float(info["metrics"]["final_distance"]) < 0.005
+    assert (
+        float(info["metrics"]["formation_reached"]) == 1
+        and float(info["metrics"]["final_distance"]) < 0.005
+    )
     assert float(info["metrics"]["tipped_robots"]) == 0
     # robot 3 lying on its side (a quarter turn about its axle's normal, lifted clear of the ground):
     # tipped at the episode's end, and only counted there
-    q = last.qpos.reshape(4, -1).at[3, 2].add(0.03).at[3, 3:7].set([math.cos(math.pi / 4), math.sin(math.pi / 4), 0, 0])
+    q = (
+        last.qpos.reshape(4, -1)
+        .at[3, 2]
+        .add(0.03)
+        .at[3, 3:7]
+        .set([math.cos(math.pi / 4), math.sin(math.pi / 4), 0, 0])
+    )
     fallen = last.replace(qpos=q.reshape(-1))
     np.testing.assert_allclose(np.asarray(env.upright(fallen)), [1, 1, 1, 0], atol=1e-6)
     _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), fallen, zero, P_FLAT)
     assert float(info["metrics"]["tipped_robots"]) == 1
-    _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), fallen.replace(t=jnp.asarray(0, jnp.int32)), zero, P_FLAT)
+    _, _, _, _, _, info = jstep(
+        jax.random.PRNGKey(0), fallen.replace(t=jnp.asarray(0, jnp.int32)), zero, P_FLAT
+    )
     assert float(info["metrics"]["tipped_robots"]) == 0
     # the same robots moved 0.2 m off their goals: not reached, final distance 0.2
-    off = hand_state(env, np.asarray(xy) + [0.0, 0.2], [0.0] * 4, goals, obstacles, t=env.max_steps - 1)
+    off = hand_state(
+        env, np.asarray(xy) + [0.0, 0.2], [0.0] * 4, goals, obstacles, t=env.max_steps - 1
+    )
     _, _, _, _, _, info = jstep(jax.random.PRNGKey(0), off, zero, P_FLAT)
     assert float(info["metrics"]["formation_reached"]) == 0
     assert float(info["metrics"]["final_distance"]) == pytest.approx(0.2, abs=0.005)
@@ -386,8 +458,16 @@ def test_keepout_penalty_and_metrics(env, jstep):
 
 def test_registry_kwargs_and_bad_input():
     assert "formation" in core.available()
-    e = core.make("formation", n_agents=3, n_obstacles=1, max_steps=50, noise=1.5, terrain_seed=4, group="c4")
-    assert (e.n_agents, e.n_obstacles, e.max_steps, e.group_name, e.state_dim) == (3, 1, 50, "c4", 2 * 10 + 1)
+    e = core.make(
+        "formation", n_agents=3, n_obstacles=1, max_steps=50, noise=1.5, terrain_seed=4, group="c4"
+    )
+    assert (e.n_agents, e.n_obstacles, e.max_steps, e.group_name, e.state_dim) == (
+        3,
+        1,
+        50,
+        "c4",
+        2 * 10 + 1,
+    )
     assert float(e.default_params().noise) == 1.5 and int(e.default_params().terrain_seed) == 4
     with pytest.raises(ValueError, match="no option wheels"):
         core.make("formation", wheels=3)
@@ -410,7 +490,9 @@ def test_registry_kwargs_and_bad_input():
     cfg.pop("name")
     assert isinstance(core.make("formation", **cfg), FormationChange)
     assert conf["total_steps"] < 200_000 and conf["seeds"] >= 1
-    assert compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000  # the command line wins
+    assert (
+        compose(["env=formation", "total_steps=1000"])["total_steps"] == 1000
+    )  # the command line wins
     labels = [label for label, _, _ in core.make("formation").noise_sweeps([0.0, 2.0])]
     assert len(labels) == 2
 
@@ -419,7 +501,11 @@ def test_without_mujoco_the_registry_works_and_make_names_the_extra(monkeypatch)
     import importlib.util
 
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n.split(".")[0] == "mujoco" else real(n, *a))
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda n, *a: None if n.split(".")[0] == "mujoco" else real(n, *a),
+    )
     monkeypatch.setitem(sys.modules, "mujoco", None)
     monkeypatch.setitem(sys.modules, "mujoco.mjx", None)
     assert "formation" in core.registered() and "formation" not in core.available()
@@ -441,7 +527,9 @@ def test_render_episode_writes_a_gif(env, tmp_path):
     from envs.formation_render import greedy_policy, render_episode
 
     path = tmp_path / "episode.gif"
-    rewards = render_episode(env, make_params(2.0), greedy_policy, jax.random.PRNGKey(0), path, steps=40, max_frames=8)
+    rewards = render_episode(
+        env, make_params(2.0), greedy_policy, jax.random.PRNGKey(0), path, steps=40, max_frames=8
+    )
     assert rewards.shape == (40, 4) and np.isfinite(rewards).all()
     assert rewards.sum() > 0  # the greedy policy gets closer to the goals
     with Image.open(path) as im:
@@ -467,11 +555,15 @@ def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
     fr.save_movie(env, [("greedy: ", a), ("random: ", b)], tmp_path / "two.gif", max_frames=5)
     with Image.open(tmp_path / "one.gif") as one, Image.open(tmp_path / "two.gif") as two:
         assert two.n_frames == one.n_frames == 5
-        assert two.size[0] == pytest.approx(2 * one.size[0], rel=0.05) and two.size[1] == one.size[1]
+        assert (
+            two.size[0] == pytest.approx(2 * one.size[0], rel=0.05) and two.size[1] == one.size[1]
+        )
     fr.save_strip(env, [("greedy: ", a)], tmp_path / "row.png", frames=4)
     fr.save_strip(env, [("greedy: ", a), ("random: ", b)], tmp_path / "rows.png", frames=4)
     with Image.open(tmp_path / "row.png") as row, Image.open(tmp_path / "rows.png") as rows:
-        assert rows.size[0] == row.size[0] and rows.size[1] == pytest.approx(2 * row.size[1], rel=0.1)
+        assert rows.size[0] == row.size[0] and rows.size[1] == pytest.approx(
+            2 * row.size[1], rel=0.1
+        )
 
 
 def test_terrain_mesh_is_the_heightfield_with_upward_triangles(env):
@@ -558,22 +650,35 @@ def test_brax_page_draws_in_headless_chromium(env, greedy_episode, tmp_path):
         pytest.skip("needs chromium and npm")
     from envs.formation_brax import page
 
-    packages = {"three": "0.150.1", "lil-gui": "0.18.0", "pako": "2.1.0", "es-module-shims": "1.6.3"}
-    if subprocess.run([npm, "install", "--silent", "--prefix", str(tmp_path)]
-                      + [f"{k}@{v}" for k, v in packages.items()], capture_output=True, timeout=300).returncode:
+    packages = {
+        "three": "0.150.1",
+        "lil-gui": "0.18.0",
+        "pako": "2.1.0",
+        "es-module-shims": "1.6.3",
+    }
+    if subprocess.run(
+        [npm, "install", "--silent", "--prefix", str(tmp_path)]
+        + [f"{k}@{v}" for k, v in packages.items()],
+        capture_output=True,
+        timeout=300,
+    ).returncode:
         pytest.skip("npm could not install three.js")
     import brax
 
     shutil.copytree(Path(brax.__file__).parent / "visualizer" / "js", tmp_path / "brax")
-    local = {"https://unpkg.com/es-module-shims@1.6.3/dist/": "/node_modules/es-module-shims/dist/",
-             "https://unpkg.com/three@0.150.1/": "/node_modules/three/",
-             "https://cdn.jsdelivr.net/npm/lil-gui@0.18.0/+esm": "/node_modules/lil-gui/dist/lil-gui.esm.js",
-             "https://unpkg.com/pako@2.1.0/": "/node_modules/pako/"}
+    local = {
+        "https://unpkg.com/es-module-shims@1.6.3/dist/": "/node_modules/es-module-shims/dist/",
+        "https://unpkg.com/three@0.150.1/": "/node_modules/three/",
+        "https://cdn.jsdelivr.net/npm/lil-gui@0.18.0/+esm": "/node_modules/lil-gui/dist/lil-gui.esm.js",
+        "https://unpkg.com/pako@2.1.0/": "/node_modules/pako/",
+    }
     text = page(env, greedy_episode)
     for url, path in local.items():
         assert url in text
         text = text.replace(url, path)
-    text = re.sub(r"https://cdn\.jsdelivr\.net/gh/google/brax@[^\"]+/js/viewer\.js", "/brax/viewer.js", text)
+    text = re.sub(
+        r"https://cdn\.jsdelivr\.net/gh/google/brax@[^\"]+/js/viewer\.js", "/brax/viewer.js", text
+    )
     assert "https://" not in text
     (tmp_path / "episode.html").write_text(text)
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
@@ -581,16 +686,33 @@ def test_brax_page_draws_in_headless_chromium(env, greedy_episode, tmp_path):
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
         shot = tmp_path / "shot.png"
-        subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                        f"--user-data-dir={tmp_path / 'profile'}", "--window-size=800,600",
-                        "--virtual-time-budget=8000", f"--screenshot={shot}",
-                        f"http://127.0.0.1:{server.server_address[1]}/episode.html"],
-                       capture_output=True, timeout=120, check=True)
+        subprocess.run(
+            [
+                chromium,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                f"--user-data-dir={tmp_path / 'profile'}",
+                "--window-size=800,600",
+                "--virtual-time-budget=8000",
+                f"--screenshot={shot}",
+                f"http://127.0.0.1:{server.server_address[1]}/episode.html",
+            ],
+            capture_output=True,
+            timeout=120,
+            check=True,
+        )
     finally:
         server.shutdown()
     with Image.open(shot) as im:
-        below_menu = np.asarray(im.convert("RGB")).astype(int)[40:]  # the viewer's menu bar is on top
+        below_menu = np.asarray(im.convert("RGB")).astype(int)[
+            40:
+        ]  # the viewer's menu bar is on top
     background = np.median(below_menu.reshape(-1, 3), axis=0)
     drawn = (np.abs(below_menu - background).max(axis=-1) > 10).mean()
     assert drawn > 0.005, drawn  # the arena covers ~2 % of the default view; an empty scene 0
@@ -612,7 +734,9 @@ def test_long_random_rollouts_on_the_roughest_terrain_have_no_nan():
     def roll(s, key):
         def body(s, k):
             a = jax.random.uniform(k, (batch, env.n_agents, 2), minval=-1, maxval=1)
-            obs, s, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k, batch), s, a, params)
+            obs, s, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k, batch), s, a, params
+            )
             q = s.qpos.reshape(batch, env.n_agents, 9)
             up = jax.vmap(env.upright)(s)
             gap = q[..., 2] - jax.vmap(env.ground_height)(s.terrain, q[..., :2]) - WHEEL_RADIUS
@@ -649,15 +773,21 @@ def test_batched_mjx_step_does_not_hang():
         print("ok", data.qpos.shape)
     """)
     try:
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT
+        )
     except subprocess.TimeoutExpired:
-        pytest.fail("jit(vmap(mjx.step)) at batch 64 did not finish in 300 s: the batched-Cholesky hang is back")
+        pytest.fail(
+            "jit(vmap(mjx.step)) at batch 64 did not finish in 300 s: the batched-Cholesky hang is back"
+        )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ok (64, 36)" in out.stdout
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)  # six MJX compiles (train, yardstick, render, strip, evaluate): ~7 min alone
+@pytest.mark.timeout(
+    1800
+)  # six MJX compiles (train, yardstick, render, strip, evaluate): ~7 min alone
 def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     """PSE-MAPPO trains on formation from the CLI (50-step episodes: most of the time is MJX
     compiles); the checkpoint renders as a GIF and evaluate reads the run's own time limit."""
@@ -668,14 +798,29 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     from pse_jax.train import main as train
 
     out = tmp_path / "run"
-    args = ["env=formation", "env.max_steps=50", "total_steps=40", "seeds=1", "alg.num_envs=2", "alg.rollout_len=20",
-            "alg.update_epochs=1", "alg.hidden=[16,16]", "log_every=1", "progress=false", f"out={out}"]
+    args = [
+        "env=formation",
+        "env.max_steps=50",
+        "total_steps=40",
+        "seeds=1",
+        "alg.num_envs=2",
+        "alg.rollout_len=20",
+        "alg.update_epochs=1",
+        "alg.hidden=[16,16]",
+        "log_every=1",
+        "progress=false",
+        f"out={out}",
+    ]
     assert train(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env"] == "formation" and summary["updates"] == 1
     assert "final_distance" in summary["final"] and summary["random_policy"]["final_distance"] > 0
     rows = list(csv.DictReader(open(out / "metrics.csv")))
-    assert len(rows) == 1 and np.isfinite(float(rows[0]["pg_loss"])) and float(rows[0]["consistency"]) > 0
+    assert (
+        len(rows) == 1
+        and np.isfinite(float(rows[0]["pg_loss"]))
+        and float(rows[0]["consistency"]) > 0
+    )
     gif = tmp_path / "episode.gif"
     assert render([str(out), "--out", str(gif)]) == 0
     assert gif.stat().st_size > 0
@@ -691,7 +836,9 @@ def test_training_smoke_and_render_from_a_checkpoint(tmp_path):
     from pse_jax.evaluate import evaluate
 
     record = evaluate(out, episodes=2)
-    rate, count, length = (record["per_seed"][k][0] for k in ("risky_states_rate", "risky_states", "episode_length"))
+    rate, count, length = (
+        record["per_seed"][k][0] for k in ("risky_states_rate", "risky_states", "episode_length")
+    )
     assert length == 50 and 0.0 <= rate <= 1.0  # the run's own time limit
     assert rate == pytest.approx(count / length)
 
@@ -717,7 +864,10 @@ def test_robots_driving_off_a_rough_map_stay_upright():
 
     def drive(obs):  # turn toward the goal, drive when facing it (benchmarks/formation_scripted.py)
         heading, goal = obs[..., OBS_HEADING], obs[..., OBS_GOAL]
-        err = jnp.arctan2(heading[..., 0] * goal[..., 1] - heading[..., 1] * goal[..., 0], (heading * goal).sum(-1))
+        err = jnp.arctan2(
+            heading[..., 0] * goal[..., 1] - heading[..., 1] * goal[..., 0],
+            (heading * goal).sum(-1),
+        )
         turn, forward = jnp.clip(2.0 * err, -1, 1), jnp.maximum(jnp.cos(err), 0.0)
         return jnp.clip(jnp.stack([forward - turn, forward + turn], -1), -1, 1)
 
@@ -727,10 +877,14 @@ def test_robots_driving_off_a_rough_map_stay_upright():
 
         def body(carry, k):
             obs, state = carry
-            obs, state, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k, n), state, drive(obs), params)
+            obs, state, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k, n), state, drive(obs), params
+            )
             q = state.qpos.reshape(n, env.n_agents, 9)
             return (obs, state), 1 - 2 * (q[..., 4] ** 2 + q[..., 5] ** 2)  # the chassis' up-axis z
 
-        return jax.lax.scan(body, (obs, state), jax.random.split(jax.random.PRNGKey(1), 10))[1].min()
+        return jax.lax.scan(body, (obs, state), jax.random.split(jax.random.PRNGKey(1), 10))[
+            1
+        ].min()
 
     assert float(lowest_up(jax.random.split(jax.random.PRNGKey(0), n))) > 0.5

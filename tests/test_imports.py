@@ -9,10 +9,27 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pse_jax", "envs", "train")
 # what envs/ and train/ build on; a module added here by a new import from envs/ or train/ must
 # import neither of them
-FLOOR_INCLUDES = {"pse_jax.symmetry", "pse_jax.pse", "pse_jax.nets", "pse_jax.mpn", "pse_jax.equivariant",
-                  "pse_jax.breaking", "pse_jax.errors"}
-ABOVE = {"pse_jax.train", "pse_jax.sweep", "pse_jax.experiment", "pse_jax.quantify", "pse_jax.tabular",
-         "pse_jax.stats", "pse_jax.runs", "pse_jax.evaluate", "pse_jax.render", "pse_jax.export"}
+FLOOR_INCLUDES = {
+    "pse_jax.symmetry",
+    "pse_jax.pse",
+    "pse_jax.nets",
+    "pse_jax.mpn",
+    "pse_jax.equivariant",
+    "pse_jax.breaking",
+    "pse_jax.errors",
+}
+ABOVE = {
+    "pse_jax.train",
+    "pse_jax.sweep",
+    "pse_jax.experiment",
+    "pse_jax.quantify",
+    "pse_jax.tabular",
+    "pse_jax.stats",
+    "pse_jax.runs",
+    "pse_jax.evaluate",
+    "pse_jax.render",
+    "pse_jax.export",
+}
 
 
 def _module(path: Path) -> str:
@@ -34,8 +51,12 @@ def import_graph() -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 named.add(node.module)
                 named.update(f"{node.module}.{a.name}" for a in node.names)
-            elif (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "import_module"
-                  and node.args and isinstance(node.args[0], ast.Constant)):
+            elif (
+                isinstance(node, ast.Call)
+                and getattr(node.func, "attr", None) == "import_module"
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+            ):
                 named.add(node.args[0].value)
         deps = set()
         for n in named:
@@ -43,15 +64,26 @@ def import_graph() -> dict[str, set[str]]:
             if parts[0] not in PACKAGES:
                 continue
             # the longest prefix that is a module (``from pse_jax.pse import X`` -> pse_jax.pse)
-            deps.add(next(".".join(parts[:k]) for k in range(len(parts), 0, -1) if ".".join(parts[:k]) in files))
+            deps.add(
+                next(
+                    ".".join(parts[:k])
+                    for k in range(len(parts), 0, -1)
+                    if ".".join(parts[:k]) in files
+                )
+            )
         graph[name] = deps - {name}
     return graph
 
 
 def floor(graph) -> set[str]:
     """Every ``pse_jax`` module that ``envs`` or ``train`` import, and what those import."""
-    todo = [d for m, deps in graph.items() if m.split(".")[0] in ("envs", "train") for d in deps
-            if d.split(".")[0] == "pse_jax"]
+    todo = [
+        d
+        for m, deps in graph.items()
+        if m.split(".")[0] in ("envs", "train")
+        for d in deps
+        if d.split(".")[0] == "pse_jax"
+    ]
     seen = set()
     while todo:
         m = todo.pop()
@@ -63,23 +95,40 @@ def floor(graph) -> set[str]:
 
 def test_the_floor_holds_the_library_and_not_the_tools_on_top():
     base = floor(import_graph())
-    assert FLOOR_INCLUDES <= base, f"not imported by envs/ or train/: {sorted(FLOOR_INCLUDES - base)}"
-    assert not (ABOVE & base), f"CLIs or tools pulled into the floor by envs/ or train/: {sorted(ABOVE & base)}"
+    assert FLOOR_INCLUDES <= base, (
+        f"not imported by envs/ or train/: {sorted(FLOOR_INCLUDES - base)}"
+    )
+    assert not (ABOVE & base), (
+        f"CLIs or tools pulled into the floor by envs/ or train/: {sorted(ABOVE & base)}"
+    )
 
 
 def test_no_import_points_back_up():
     graph = import_graph()
     base = floor(graph)
-    up = [(m, d) for m in sorted(base) for d in sorted(graph[m]) if d.split(".")[0] in ("envs", "train")]
-    up += [(m, d) for m in sorted(graph) if m.split(".")[0] == "envs" for d in sorted(graph[m])
-           if d.split(".")[0] == "train"]
+    up = [
+        (m, d)
+        for m in sorted(base)
+        for d in sorted(graph[m])
+        if d.split(".")[0] in ("envs", "train")
+    ]
+    up += [
+        (m, d)
+        for m in sorted(graph)
+        if m.split(".")[0] == "envs"
+        for d in sorted(graph[m])
+        if d.split(".")[0] == "train"
+    ]
     assert not up, f"imports back up (floor < envs < train < tools): {up}"
 
 
 def test_the_import_graph_has_no_circle():
     graph = import_graph()
     # importing a package's module runs the package's __init__: those edges are not circles
-    edges = {m: {d for d in deps if not (d in PACKAGES and m.split(".")[0] == d)} for m, deps in graph.items()}
+    edges = {
+        m: {d for d in deps if not (d in PACKAGES and m.split(".")[0] == d)}
+        for m, deps in graph.items()
+    }
     state, path, circles = {}, [], []
 
     def visit(m):
@@ -87,7 +136,7 @@ def test_the_import_graph_has_no_circle():
         path.append(m)
         for d in sorted(edges[m]):
             if state.get(d) == "open":
-                circles.append(path[path.index(d):] + [d])
+                circles.append(path[path.index(d) :] + [d])
             elif d not in state:
                 visit(d)
         path.pop()
@@ -102,6 +151,10 @@ def test_the_import_graph_has_no_circle():
 def test_the_reader_sees_function_local_imports():
     """The checks above would pass vacuously if the reader missed imports inside functions."""
     graph = import_graph()
-    assert "train" in graph["pse_jax.experiment"]  # ``from train import ALGORITHMS, algorithm`` in a function
-    assert "train.replay" in graph["pse_jax.train"]  # ``from train.replay import buffer_bytes`` in a function
+    assert (
+        "train" in graph["pse_jax.experiment"]
+    )  # ``from train import ALGORITHMS, algorithm`` in a function
+    assert (
+        "train.replay" in graph["pse_jax.train"]
+    )  # ``from train.replay import buffer_bytes`` in a function
     assert "envs.rollout" in graph["pse_jax.quantify"]

@@ -28,12 +28,25 @@ def env():
 _SLOW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("mode, recurrent", [
-    pytest.param("none", False, marks=_SLOW), pytest.param("da", False, marks=_SLOW), pytest.param("pse", False, marks=_SLOW),
-    pytest.param("none", True, marks=_SLOW), pytest.param("da", True, marks=_SLOW), ("pse", True),
-])
+@pytest.mark.parametrize(
+    "mode, recurrent",
+    [
+        pytest.param("none", False, marks=_SLOW),
+        pytest.param("da", False, marks=_SLOW),
+        pytest.param("pse", False, marks=_SLOW),
+        pytest.param("none", True, marks=_SLOW),
+        pytest.param("da", True, marks=_SLOW),
+        ("pse", True),
+    ],
+)
 def test_update_runs_and_is_finite(env, mode, recurrent):
-    cfg = MAPPOConfig(total_steps=80, recurrent=recurrent, chunk_len=10, pse=PSEConfig(mode=mode, weight=0.1), **SMALL)
+    cfg = MAPPOConfig(
+        total_steps=80,
+        recurrent=recurrent,
+        chunk_len=10,
+        pse=PSEConfig(mode=mode, weight=0.1),
+        **SMALL,
+    )
     learner = make_learner(cfg, env)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     # eq. 5 needs no transformed behaviour streams, except for a GRU's transformed histories: the
@@ -65,17 +78,28 @@ def test_make_train_vmaps_over_seeds(env):
 
 def test_pse_mappo_learns_on_a_tiny_budget(env):
     """PSE-MAPPO beats the random policy's capture rate and time-to-capture within ~16k steps."""
-    cfg = MAPPOConfig(total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1))
-    _, metrics = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(jax.random.PRNGKey(0))
-    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    cfg = MAPPOConfig(
+        total_steps=16_000, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1)
+    )
+    _, metrics = jax.jit(make_train(cfg, env), compiler_options=RUNTIME_HEAVY)(
+        jax.random.PRNGKey(0)
+    )
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(
+        jax.random.PRNGKey(3)
+    )
     final_capture = float(np.mean(metrics["capture"][-3:]))
     final_length = float(np.mean(metrics["episode_length"][-3:]))
     assert final_capture > float(rand["capture"]) + 0.2, (final_capture, rand["capture"])
-    assert final_length < 0.6 * float(rand["episode_length"]), (final_length, rand["episode_length"])
+    assert final_length < 0.6 * float(rand["episode_length"]), (
+        final_length,
+        rand["episode_length"],
+    )
     for k in ("pg_loss", "value_loss", "entropy", "approx_kl", "grad_norm", "consistency"):
         assert np.all(np.isfinite(metrics[k])), k
     assert metrics["consistency"][0] > 0  # a random network is not equivariant
-    np.testing.assert_array_equal(metrics["env_steps"], np.arange(1, cfg.num_updates + 1) * cfg.steps_per_update)
+    np.testing.assert_array_equal(
+        metrics["env_steps"], np.arange(1, cfg.num_updates + 1) * cfg.steps_per_update
+    )
 
 
 @pytest.mark.slow  # the CLI's resume tests (tests/test_cli.py) round-trip checkpoints in the default suite
@@ -90,7 +114,9 @@ def test_checkpoint_round_trip_continues_identically(env, tmp_path):
     folder = RunFolder(tmp_path)
     manager = folder.checkpoint_manager()
     folder.save_checkpoint(manager, 1, state, {"note": "test"})
-    step, restored, _ = folder.restore_checkpoint(folder.checkpoint_manager(), jax.eval_shape(init, keys))
+    step, restored, _ = folder.restore_checkpoint(
+        folder.checkpoint_manager(), jax.eval_shape(init, keys)
+    )
     assert step == 1
     chex.assert_trees_all_equal(jax.device_get(state), jax.device_get(restored))
 
@@ -127,4 +153,7 @@ def test_runs_one_at_a_time_match_runs_vmapped(env):
     assert vmap_block(None, big, 4, sharded=False) == (1 if jax.default_backend() == "cpu" else 4)
     assert vmap_block(None, learner, 4, sharded=False) == 4
     assert vmap_block(None, big, 4, sharded=True) == 4
-    assert vmap_block(2, learner, 4, sharded=False) == 2 and vmap_block(9, learner, 4, sharded=False) == 4
+    assert (
+        vmap_block(2, learner, 4, sharded=False) == 2
+        and vmap_block(9, learner, 4, sharded=False) == 4
+    )

@@ -41,7 +41,9 @@ def jstep(env):
 
 def nav_state(agents, landmarks, t=0):
     return NavState(
-        agents=jnp.asarray(agents, jnp.float32), landmarks=jnp.asarray(landmarks, jnp.float32), t=jnp.asarray(t, jnp.int32)
+        agents=jnp.asarray(agents, jnp.float32),
+        landmarks=jnp.asarray(landmarks, jnp.float32),
+        t=jnp.asarray(t, jnp.int32),
     )
 
 
@@ -76,7 +78,10 @@ def test_reset_step_shapes_and_dtypes(env):
         assert env.obs_dim == 2 + 2 * (env.n_landmarks + n - 1) == 12
         assert env.state_dim == 2 * (n + env.n_landmarks) + 1 == 13
         chex.assert_shape([state.agents, state.landmarks], (3, 2))
-        assert env.metric_names == ("landmarks_covered", "collisions") and env.task_metric == "landmarks_covered"
+        assert (
+            env.metric_names == ("landmarks_covered", "collisions")
+            and env.task_metric == "landmarks_covered"
+        )
         # reset places every particle inside the arena
         assert float(jnp.abs(jnp.concatenate([state.agents, state.landmarks])).max()) <= LIM
     else:
@@ -147,7 +152,9 @@ def _rollout_fn(env, batch=64, steps=200):
 
 
 def rollout(env, seed, noise, fixed_obstacles):
-    return _rollout_fn(env)(jax.random.PRNGKey(seed), make_params(noise=noise), INTERIOR_OBSTACLES, fixed_obstacles)
+    return _rollout_fn(env)(
+        jax.random.PRNGKey(seed), make_params(noise=noise), INTERIOR_OBSTACLES, fixed_obstacles
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -189,7 +196,9 @@ def test_observation_and_state_hand_case():
     np.testing.assert_array_equal(o[1], [-3, 4, 13, -4, 3, 6, -7, -14, 4, -2, 8, -10])
     gs = np.asarray(NAV.global_state(s))
     np.testing.assert_allclose(gs, [1, 2, -3, 4, 5, -6, 10, 0, 0, 10, -10, -10, 0.2])
-    s = prey_state([[1, 2], [-3, 4], [5, -6]], [7, 7], [[0, -20], [-20, 0]], prey_velocity=[1.5, -2], t=10)
+    s = prey_state(
+        [[1, 2], [-3, 4], [5, -6]], [7, 7], [[0, -20], [-20, 0]], prey_velocity=[1.5, -2], t=10
+    )
     o = np.asarray(PP.observe(s))
     # own position, prey offset, prey velocity, other predators, obstacles
     np.testing.assert_array_equal(o[2], [5, -6, 2, 13, 1.5, -2, -4, 8, -8, 10, -5, -14, -25, 6])
@@ -209,7 +218,9 @@ def _special_prey_states_fn(env, batch):
     def fn(key, base):
         k1, k2, k3, k4, k5, k6, k7 = jax.random.split(key, 7)
         n = env.n_agents
-        near_prey = base.prey[:, None] + jax.random.uniform(k1, (batch, n, 2), minval=-7.0, maxval=7.0)
+        near_prey = base.prey[:, None] + jax.random.uniform(
+            k1, (batch, n, 2), minval=-7.0, maxval=7.0
+        )
         side = jax.random.choice(k2, jnp.array([-1.0, 1.0]), (batch, n, 2))
         wall = jnp.where(
             jax.random.bernoulli(k3, 0.5, (batch, n, 2)),
@@ -221,11 +232,15 @@ def _special_prey_states_fn(env, batch):
         rad = REACH + jax.random.uniform(k7, (batch, n), minval=-1.0, maxval=5.0)
         centre = jnp.take_along_axis(base.obstacles, j[..., None], axis=1)
         near_obst = centre + rad[..., None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
-        prey_near_obst = base.obstacles[:, 0] + (REACH + 2.0) * jnp.stack([jnp.cos(ang[:, 0]), jnp.sin(ang[:, 0])], -1)
+        prey_near_obst = base.obstacles[:, 0] + (REACH + 2.0) * jnp.stack(
+            [jnp.cos(ang[:, 0]), jnp.sin(ang[:, 0])], -1
+        )
         parts = [
             base.replace(agents=jnp.clip(near_prey, -LIM, LIM)),
             base.replace(agents=wall, prey=jnp.clip(base.prey, -LIM, LIM)),
-            base.replace(agents=jnp.clip(near_obst, -LIM, LIM), prey=jnp.clip(prey_near_obst, -LIM, LIM)),
+            base.replace(
+                agents=jnp.clip(near_obst, -LIM, LIM), prey=jnp.clip(prey_near_obst, -LIM, LIM)
+            ),
         ]
         return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
 
@@ -237,8 +252,14 @@ def equivariance_states(env):
     """States reached after 1, 3, 6 and 12 noisy random steps (random times), plus, for
     predator-prey, variants with predators next to the prey, at walls and next to obstacles."""
     states = rollout(env, 11, 1.0, False)[0]
-    base = jax.tree_util.tree_map(lambda x: x[jnp.array([0, 2, 5, 11])].reshape((-1,) + x.shape[2:]), states)
-    base = base.replace(t=jax.random.randint(jax.random.PRNGKey(12), base.t.shape, 0, env.max_steps).astype(jnp.int32))
+    base = jax.tree_util.tree_map(
+        lambda x: x[jnp.array([0, 2, 5, 11])].reshape((-1,) + x.shape[2:]), states
+    )
+    base = base.replace(
+        t=jax.random.randint(jax.random.PRNGKey(12), base.t.shape, 0, env.max_steps).astype(
+            jnp.int32
+        )
+    )
     if isinstance(env, PredatorPrey):
         special = _special_prey_states_fn(env, base.t.shape[0])(jax.random.PRNGKey(13), base)
         base = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), base, special)
@@ -250,8 +271,13 @@ def element(G, g):
     one compiled function)."""
     one = lambda x: x[g : g + 1]  # noqa: E731
     return G.replace(
-        vec=one(G.vec), obs=one(G.obs), state=one(G.state), action=one(G.action),
-        inverse=jnp.zeros(1, jnp.int32), table=jnp.zeros((1, 1), jnp.int32), names=("g",),
+        vec=one(G.vec),
+        obs=one(G.obs),
+        state=one(G.state),
+        action=one(G.action),
+        inverse=jnp.zeros(1, jnp.int32),
+        table=jnp.zeros((1, 1), jnp.int32),
+        names=("g",),
     )
 
 
@@ -260,7 +286,12 @@ def _equivariance_fn(env):
     def one(key, s, a, Gg):
         out = env.step(key, s, a, P0)
         out_g = env.step(key, env.transform_state(s, Gg, 0), Gg.action_perm[0][a], P0)
-        return out, out_g, env.global_state(env.transform_state(out[1], Gg, 0)), env.global_state(out[1])
+        return (
+            out,
+            out_g,
+            env.global_state(env.transform_state(out[1], Gg, 0)),
+            env.global_state(out[1]),
+        )
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
 
@@ -275,9 +306,12 @@ def test_step_equivariant_exactly_at_noise_zero(env, group):
     keys = jax.random.split(jax.random.PRNGKey(15), B)
     run = _equivariance_fn(env)
     for g in range(G.size):
-        (obs, s1, r, term, trunc, info), (obs_g, s1_g, r_g, term_g, trunc_g, info_g), moved, plain = run(
-            keys, states, actions, element(G, g)
-        )
+        (
+            (obs, s1, r, term, trunc, info),
+            (obs_g, s1_g, r_g, term_g, trunc_g, info_g),
+            moved,
+            plain,
+        ) = run(keys, states, actions, element(G, g))
         gs_g = jax.vmap(env.global_state)(s1_g)
         np.testing.assert_allclose(gs_g, moved, atol=1e-4, err_msg=f"g={G.names[g]}")
         np.testing.assert_allclose(obs_g, obs @ G.obs[g].T, atol=1e-4, err_msg=f"g={G.names[g]}")
@@ -285,7 +319,9 @@ def test_step_equivariant_exactly_at_noise_zero(env, group):
         np.testing.assert_array_equal(term_g, term)
         np.testing.assert_array_equal(trunc_g, trunc)
         for k in env.metric_names:
-            np.testing.assert_allclose(info_g["metrics"][k], info["metrics"][k], atol=1e-4, err_msg=f"{k} g={g}")
+            np.testing.assert_allclose(
+                info_g["metrics"][k], info["metrics"][k], atol=1e-4, err_msg=f"{k} g={g}"
+            )
         # transform_state agrees with the group's global-state matrices
         np.testing.assert_allclose(moved, plain @ G.state[g].T, atol=1e-4)
         if g > 0:
@@ -298,7 +334,9 @@ def test_step_equivariant_exactly_at_noise_zero(env, group):
         assert float(info["metrics"]["landmarks_covered"].max()) > 0
     else:
         assert float(info["metrics"]["touches"].max()) >= 2
-        d = np.linalg.norm(np.asarray(s1.agents)[:, :, None] - np.asarray(states.obstacles)[:, None], axis=-1)
+        d = np.linalg.norm(
+            np.asarray(s1.agents)[:, :, None] - np.asarray(states.obstacles)[:, None], axis=-1
+        )
         assert np.isclose(d, REACH, atol=1e-4).sum() > 10  # predators pushed onto an obstacle rim
 
 
@@ -399,14 +437,18 @@ def test_noise_roughness_only_and_zero_noise():
     d = np.asarray(_stay_fn(NAV)(keys, NAV_CENTRE, rough)["agents"])
     for i in range(3):
         _assert_mean_var(d[:, i], 0.0, 2.0, f"agent {i}")
-    prey = np.asarray(_stay_fn(PP1)(keys, PP1_STATE, rough)["prey"]) - np.array([PP1.prey_speed, 0.0])
+    prey = np.asarray(_stay_fn(PP1)(keys, PP1_STATE, rough)["prey"]) - np.array(
+        [PP1.prey_speed, 0.0]
+    )
     _assert_mean_var(prey, 0.0, 2.0, "prey")
     # noise 0: staying is exactly staying, and the prey's move is exactly the escape move
     d = _stay_fn(NAV)(keys[:64], NAV_CENTRE, make_params(noise=0))
     np.testing.assert_array_equal(d["agents"], 0.0)
     d = _stay_fn(PP1)(keys[:64], PP1_STATE, make_params(noise=0))
     np.testing.assert_array_equal(d["agents"], 0.0)
-    np.testing.assert_allclose(d["prey"], np.broadcast_to([PP1.prey_speed, 0.0], (64, 2)), atol=1e-5)
+    np.testing.assert_allclose(
+        d["prey"], np.broadcast_to([PP1.prey_speed, 0.0], (64, 2)), atol=1e-5
+    )
     # one intensity sets both parts; each part can be set apart
     p = make_params(noise=3)
     assert float(p.noise_mean) == 3.0 and float(p.noise_var) == 3.0
@@ -417,7 +459,10 @@ def test_noise_roughness_only_and_zero_noise():
 
 SYM_STATES = {
     CooperativeNavigation: (NAV_CENTRE, acts(UP, RIGHT, STAY)),
-    PredatorPrey: (prey_state([[-10, -3], [3, 10], [12, -8]], [0, 0], FAR_OBSTACLES), acts(UP, LEFT, STAY)),
+    PredatorPrey: (
+        prey_state([[-10, -3], [3, 10], [12, -8]], [0, 0], FAR_OBSTACLES),
+        acts(UP, LEFT, STAY),
+    ),
 }
 
 
@@ -445,14 +490,18 @@ def test_zero_mean_noise_keeps_transitions_symmetric(env):
     rough = make_params(noise=0, noise_mean=0, noise_var=2)
     ref = np.asarray(fn(jax.random.split(jax.random.PRNGKey(100), N_KEYS), 0, rough))
     if isinstance(env, CooperativeNavigation):  # the mean move is the action's displacement
-        np.testing.assert_allclose(ref.mean(0), np.asarray(s.agents) + 5.0 * np.array([[0, 1], [1, 0], [0, 0]]), atol=0.15)
+        np.testing.assert_allclose(
+            ref.mean(0), np.asarray(s.agents) + 5.0 * np.array([[0, 1], [1, 0], [0, 0]]), atol=0.15
+        )
     se_diff = np.sqrt(2 * 2.0 / N_KEYS)  # s.e. of a difference of two independent means
     for g in range(1, G.size):
         pos = np.asarray(fn(jax.random.split(jax.random.PRNGKey(100 + g), N_KEYS), g, rough))
         diff = pos.mean(0) - ref.mean(0)
         assert np.all(np.abs(diff) < 5 * se_diff), f"g={G.names[g]}: {diff}"
         se_var_diff = np.sqrt(2) * 2.0 * np.sqrt(2 / (N_KEYS - 1))
-        assert np.all(np.abs(pos.var(0, ddof=1) - ref.var(0, ddof=1)) < 5 * se_var_diff), f"g={G.names[g]}"
+        assert np.all(np.abs(pos.var(0, ddof=1) - ref.var(0, ddof=1)) < 5 * se_var_diff), (
+            f"g={G.names[g]}"
+        )
 
     # a slope (mean 2 on each coordinate) is not symmetric: after a quarter turn it pushes (m, m)
     # in the turned frame, which is (m, -m) mapped back: the mean differs by (0, -2m)
@@ -530,7 +579,9 @@ def test_rollout_stays_in_arena_and_out_of_obstacles(env):
     # noise 3 is a slope of 3 per coordinate: the particles pile up against the top and right walls
     assert np.isclose(np.asarray(states.agents), LIM).mean() > 0.3
     if isinstance(env, PredatorPrey):
-        np.testing.assert_array_equal(states.obstacles, np.broadcast_to(INTERIOR_OBSTACLES, states.obstacles.shape))
+        np.testing.assert_array_equal(
+            states.obstacles, np.broadcast_to(INTERIOR_OBSTACLES, states.obstacles.shape)
+        )
         _assert_out_of_obstacles(states)
 
 
@@ -574,7 +625,9 @@ def test_reset_layouts_keep_push_outs_valid():
     _, states = jax.jit(jax.vmap(PP.reset, in_axes=(0, None)))(keys, P0)
     assert float(jnp.abs(states.obstacles).max()) <= PP.obstacle_limit + 1e-5
     sep = jnp.linalg.norm(states.obstacles[:, 0] - states.obstacles[:, 1], axis=-1)
-    assert float(sep.min()) >= 2 * (PP.obstacle_radius + max(PP.agent_radius, PP.prey_radius)) - 1e-4
+    assert (
+        float(sep.min()) >= 2 * (PP.obstacle_radius + max(PP.agent_radius, PP.prey_radius)) - 1e-4
+    )
     d = jnp.linalg.norm(states.agents[:, :, None] - states.obstacles[:, None], axis=-1)
     assert float(d.min()) >= REACH - 1e-4
     assert float(jnp.abs(states.agents).max()) <= LIM + 1e-5
@@ -585,7 +638,9 @@ def test_random_layout_rollout_stays_in_arena_and_out_of_obstacles():
     bad = ~(jnp.abs(states.agents) <= LIM + 1e-5).all((-1, -2))
     d = jnp.linalg.norm(states.agents[..., :, None, :] - states.obstacles[..., None, :, :], axis=-1)
     bad |= (d < REACH - 1e-4).any((-1, -2))
-    assert not bool(bad.any()), f"{float(bad.mean()):.1%} of states have a predator out of the arena or in an obstacle"
+    assert not bool(bad.any()), (
+        f"{float(bad.mean()):.1%} of states have a predator out of the arena or in an obstacle"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -599,38 +654,54 @@ def test_navigation_rewards_and_metrics():
     step = jstep(NAV)
     three = acts(STAY, STAY, STAY)
     # every landmark covered exactly, no collision: reward exactly 0
-    _, s1, r, term, trunc, info = step(jax.random.PRNGKey(0), nav_state(LANDMARKS, LANDMARKS), three, P0)
+    _, s1, r, term, trunc, info = step(
+        jax.random.PRNGKey(0), nav_state(LANDMARKS, LANDMARKS), three, P0
+    )
     np.testing.assert_array_equal(r, [0, 0, 0])
     assert float(info["metrics"]["collisions"]) == 0
     assert float(info["metrics"]["landmarks_covered"]) == 0  # not the last step
     assert not bool(trunc) and not bool(term)
     # the last step (t = 24 before it) reports all 3 covered, and truncates
-    _, _, r, term, trunc, info = step(jax.random.PRNGKey(0), nav_state(LANDMARKS, LANDMARKS, t=24), three, P0)
+    _, _, r, term, trunc, info = step(
+        jax.random.PRNGKey(0), nav_state(LANDMARKS, LANDMARKS, t=24), three, P0
+    )
     assert float(info["metrics"]["landmarks_covered"]) == 3
     assert bool(trunc) and not bool(term)
     np.testing.assert_array_equal(r, [0, 0, 0])
     # one landmark 10 units from its nearest agent, the others covered: reward -10 / 10 = -1
-    _, _, r, *_ = step(jax.random.PRNGKey(0), nav_state([[-15, -15], [0, 15], [5, -5]], LANDMARKS), three, P0)
+    _, _, r, *_ = step(
+        jax.random.PRNGKey(0), nav_state([[-15, -15], [0, 15], [5, -5]], LANDMARKS), three, P0
+    )
     np.testing.assert_allclose(r, [-1.0] * 3, rtol=1e-6)
     # ... which an agent walking 5 units towards it halves; 5 away is not covered (< cover_radius)
     _, _, r, _, _, info = step(
-        jax.random.PRNGKey(0), nav_state([[-15, -15], [0, 15], [5, -5]], LANDMARKS, t=24), acts(STAY, STAY, RIGHT), P0
+        jax.random.PRNGKey(0),
+        nav_state([[-15, -15], [0, 15], [5, -5]], LANDMARKS, t=24),
+        acts(STAY, STAY, RIGHT),
+        P0,
     )
     np.testing.assert_allclose(r, [-0.5] * 3, rtol=1e-6)
     assert float(info["metrics"]["landmarks_covered"]) == 2
     # agents 0 and 1 overlap (3 apart < 2 * 2.5): one collision; the landmark (15, -5) is 13 from
     # agent 1 at (3, 0), the others are covered: reward -13/10 - 1
     _, _, r, _, _, info = step(
-        jax.random.PRNGKey(0), nav_state([[0, 0], [3, 0], [-15, -15]], [[0, 0], [-15, -15], [15, -5]]), three, P0
+        jax.random.PRNGKey(0),
+        nav_state([[0, 0], [3, 0], [-15, -15]], [[0, 0], [-15, -15], [15, -5]]),
+        three,
+        P0,
     )
     assert float(info["metrics"]["collisions"]) == 1
     np.testing.assert_allclose(r, [-2.3] * 3, rtol=1e-6)
     # three agents on one spot: three colliding pairs
-    _, _, r, _, _, info = step(jax.random.PRNGKey(0), nav_state([[0, 0]] * 3, [[0, 0]] * 3), three, P0)
+    _, _, r, _, _, info = step(
+        jax.random.PRNGKey(0), nav_state([[0, 0]] * 3, [[0, 0]] * 3), three, P0
+    )
     assert float(info["metrics"]["collisions"]) == 3
     np.testing.assert_allclose(r, [-3.0] * 3)
     # exactly 2 radii apart is not a collision
-    _, _, _, _, _, info = step(jax.random.PRNGKey(0), nav_state([[0, 0], [5, 0], [-15, -15]], LANDMARKS), three, P0)
+    _, _, _, _, _, info = step(
+        jax.random.PRNGKey(0), nav_state([[0, 0], [5, 0], [-15, -15]], LANDMARKS), three, P0
+    )
     assert float(info["metrics"]["collisions"]) == 0
 
 
@@ -660,13 +731,23 @@ def test_prey_escape_heuristic():
     np.testing.assert_allclose(s1.prey_velocity, [6.5, 0], atol=1e-6)
     # predators placed symmetrically around it: the escape direction is zero, the prey stays
     pp2 = core.make("predator_prey", n_agents=2)
-    _, s1, *_ = jax.jit(pp2.step)(jax.random.PRNGKey(0), prey_state([[-10, 3], [10, 3]], [0, 3], FAR_OBSTACLES), acts(0, 0), P0)
+    _, s1, *_ = jax.jit(pp2.step)(
+        jax.random.PRNGKey(0),
+        prey_state([[-10, 3], [10, 3]], [0, 3], FAR_OBSTACLES),
+        acts(0, 0),
+        P0,
+    )
     np.testing.assert_array_equal(s1.prey, [0, 3])
     np.testing.assert_array_equal(s1.prey_velocity, [0, 0])
     square = jnp.asarray([[-7.0, 0], [7, 0], [0, -7], [0, 7]])
     np.testing.assert_array_equal(PP.escape_direction(jnp.zeros(2), square), [0, 0])
     # the nearest predator weighs most: 5 west and 10 south give (1/5, 1/10) -> (2, 1) / sqrt 5
-    _, s1, *_ = jstep(PP)(jax.random.PRNGKey(0), prey_state([[-5, 0], [0, -10], [0, -10]], [0, 0], FAR_OBSTACLES), acts(0, 0, 0), P0)
+    _, s1, *_ = jstep(PP)(
+        jax.random.PRNGKey(0),
+        prey_state([[-5, 0], [0, -10], [0, -10]], [0, 0], FAR_OBSTACLES),
+        acts(0, 0, 0),
+        P0,
+    )
     # two predators 10 south weigh 2 * 1/10 = 1/5: direction (1, 1) / sqrt 2
     np.testing.assert_allclose(s1.prey, 6.5 * np.array([1, 1]) / np.sqrt(2), atol=1e-5)
     d = PP.escape_direction(jnp.zeros(2), jnp.asarray([[-5.0, 0], [0, -10], [20, 20]]))
@@ -674,7 +755,9 @@ def test_prey_escape_heuristic():
     np.testing.assert_allclose(d, v / np.linalg.norm(v), atol=1e-6)
     # moves are simultaneous: the prey flees from where the predators were, (-3, -4), not from
     # where the predator moves to, (-3, 1)
-    _, s1, *_ = jstep(PP1)(jax.random.PRNGKey(0), prey_state([[-3, -4]], [0, 0], FAR_OBSTACLES), acts(UP), P0)
+    _, s1, *_ = jstep(PP1)(
+        jax.random.PRNGKey(0), prey_state([[-3, -4]], [0, 0], FAR_OBSTACLES), acts(UP), P0
+    )
     np.testing.assert_allclose(s1.prey, [3.9, 5.2], atol=1e-5)
 
 
@@ -737,11 +820,17 @@ def test_episode_metrics_through_autoreset():
 def test_registry_and_bad_inputs():
     assert {"cooperative_navigation", "predator_prey"} <= set(core.registered())
     e = core.make("cooperative_navigation", n_agents=4, n_landmarks=2, max_steps=10, group="c4")
-    assert isinstance(e, CooperativeNavigation) and (e.n_agents, e.n_landmarks, e.max_steps) == (4, 2, 10)
+    assert isinstance(e, CooperativeNavigation) and (e.n_agents, e.n_landmarks, e.max_steps) == (
+        4,
+        2,
+        10,
+    )
     assert e.group().size == 4 and e.obs_dim == 2 + 2 * (2 + 3)
     e = core.make("predator_prey", n_obstacles=3, noise=1.0, noise_mean=0.0)
     assert isinstance(e, PredatorPrey) and e.n_obstacles == 3
-    assert float(e.default_params().noise_mean) == 0.0 and float(e.default_params().noise_var) == 1.0
+    assert (
+        float(e.default_params().noise_mean) == 0.0 and float(e.default_params().noise_var) == 1.0
+    )
     with pytest.raises(ValueError, match=r"MPE noise intensity must be >= 0, got -1"):
         make_params(noise=-1)
     with pytest.raises(ValueError, match=r"MPE noise intensity must be >= 0, got -0.5"):
@@ -754,7 +843,10 @@ def test_registry_and_bad_inputs():
         core.make("cooperative_navigation", group="c3")
     with pytest.raises(ValueError, match=r"unknown group 'hex'"):
         core.make("predator_prey", group="hex")
-    with pytest.raises(ValueError, match=r"env 'cooperative_navigation' has no option bogus: its options are .*noise"):
+    with pytest.raises(
+        ValueError,
+        match=r"env 'cooperative_navigation' has no option bogus: its options are .*noise",
+    ):
         core.make("cooperative_navigation", bogus=1)
     with pytest.raises(ValueError, match=r"n_agents must be >= 1, got 0"):
         core.make("predator_prey", n_agents=0)
@@ -773,7 +865,10 @@ def test_registry_and_bad_inputs():
 #   predator-prey  12k: 5.5 7.3 6.9 13.9 4.0 | 16k: 15.9 16.7 21.7 29.0 15.8 4.9 21.3 16.4 16.2
 #                  24k: 27.5 34.3 37.2 34.7 (touches take off between 8k and 16k; 24k is past it)
 LEARN = {
-    "cooperative_navigation": (12_000, 10.0),  # threshold -102.7; every measured run clears it by >= 10
+    "cooperative_navigation": (
+        12_000,
+        10.0,
+    ),  # threshold -102.7; every measured run clears it by >= 10
     "predator_prey": (24_000, 5.0),  # threshold 5.4 touches; every measured run clears it by >= 22
 }
 
@@ -781,15 +876,24 @@ LEARN = {
 # -m slow: the default suite's learning checks are MAPPO-PSE on wildlife (tests/test_mappo.py) and on
 # continuous navigation (tests/test_continuous.py); the sweeps (results/sweeps/navigation, predator-prey)
 # are the record of learning on these tasks
-@pytest.mark.parametrize("name", [pytest.param("cooperative_navigation", marks=pytest.mark.slow),
-                                  pytest.param("predator_prey", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("cooperative_navigation", marks=pytest.mark.slow),
+        pytest.param("predator_prey", marks=pytest.mark.slow),
+    ],
+)
 def test_pse_mappo_learns_on_a_tiny_budget(name):
     env = core.make(name)
     budget, margin = LEARN[name]
-    cfg = MAPPOConfig(total_steps=budget, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1))
+    cfg = MAPPOConfig(
+        total_steps=budget, num_envs=8, rollout_len=100, pse=PSEConfig(mode="pse", weight=0.1)
+    )
     _, metrics = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
     chex.assert_shape(metrics["episode_return"], (cfg.num_updates,))
-    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(
+        jax.random.PRNGKey(3)
+    )
     final = float(np.mean(metrics["episode_return"][-3:]))
     assert np.isfinite(final)
     if name == "predator_prey":  # the return counts touches (touch_reward 1)

@@ -14,8 +14,11 @@ from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error, graph_reps, messa
 
 ENV = make_wildlife(obs="egocentric")
 N = ENV.n_agents
-STATE = WildlifeState(agents=jnp.array([[6, 1], [0, 0], [5, 6]], jnp.int32), poacher=jnp.array([4, 4], jnp.int32),
-                      t=jnp.array(7, jnp.int32))
+STATE = WildlifeState(
+    agents=jnp.array([[6, 1], [0, 0], [5, 6]], jnp.int32),
+    poacher=jnp.array([4, 4], jnp.int32),
+    t=jnp.array(7, jnp.int32),
+)
 
 
 def _relabel(state, perm):
@@ -30,10 +33,15 @@ def test_relabelling_the_agents_relabels_actor_and_critic_outputs(perm):
     pc = critic.init(jax.random.PRNGKey(1), gstate)
     moved = _relabel(STATE, perm)
     _, logits = actor.apply(pa, jnp.zeros((N, 1)), obs[None], jnp.zeros((1, N), bool))
-    _, logits_p = actor.apply(pa, jnp.zeros((N, 1)), ENV.observe(moved)[None], jnp.zeros((1, N), bool))
+    _, logits_p = actor.apply(
+        pa, jnp.zeros((N, 1)), ENV.observe(moved)[None], jnp.zeros((1, N), bool)
+    )
     np.testing.assert_allclose(logits_p[0], logits[0][jnp.asarray(perm)], atol=1e-5)
-    np.testing.assert_allclose(critic.apply(pc, ENV.global_state(moved)), critic.apply(pc, gstate)[jnp.asarray(perm)],
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        critic.apply(pc, ENV.global_state(moved)),
+        critic.apply(pc, gstate)[jnp.asarray(perm)],
+        atol=1e-5,
+    )
 
 
 def test_messages_carry_the_other_agents_views_and_the_offsets():
@@ -43,7 +51,7 @@ def test_messages_carry_the_other_agents_views_and_the_offsets():
     obs = ENV.observe(STATE)
     params = net.init(jax.random.PRNGKey(0), obs)
     out = net.apply(params, obs)
-    other_view = obs.at[1, 2 * (N - 1):].set(jnp.roll(obs[1, 2 * (N - 1):], 3))
+    other_view = obs.at[1, 2 * (N - 1) :].set(jnp.roll(obs[1, 2 * (N - 1) :], 3))
     other_edge = obs.at[0, 0].add(1.0)
     assert not np.allclose(net.apply(params, other_view)[0], out[0], atol=1e-4)
     assert not np.allclose(net.apply(params, other_edge)[0], out[0], atol=1e-4)
@@ -60,11 +68,23 @@ def test_message_sum_is_the_concatenated_layers_summed_over_senders(n_agents):
     first = jax.random.normal(keys[2], (2 * w + e, w)), jax.random.normal(keys[3], (w,))
     second = jax.random.normal(keys[4], (w, out)), jax.random.normal(keys[5], (out,))
     senders = others(n_agents)
-    plain = jnp.stack([
-        sum(jax.nn.relu(jnp.concatenate([h[:, i], h[:, j], edges[:, i, k]], -1) @ first[0] + first[1]) @ second[0]
-            + second[1] for k, j in enumerate(senders[i]))
-        for i in range(n_agents)], axis=1)
-    np.testing.assert_allclose(message_sum(first, second, h, edges, jax.nn.relu), plain, rtol=1e-5, atol=1e-4)
+    plain = jnp.stack(
+        [
+            sum(
+                jax.nn.relu(
+                    jnp.concatenate([h[:, i], h[:, j], edges[:, i, k]], -1) @ first[0] + first[1]
+                )
+                @ second[0]
+                + second[1]
+                for k, j in enumerate(senders[i])
+            )
+            for i in range(n_agents)
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(
+        message_sum(first, second, h, edges, jax.nn.relu), plain, rtol=1e-5, atol=1e-4
+    )
 
 
 def test_graph_error_accepts_only_the_agent_graph():
@@ -74,8 +94,21 @@ def test_graph_error_accepts_only_the_agent_graph():
 
 @pytest.mark.slow  # EQ-MPN's training test runs MAPPO through the same MPNActor and MPNCritic
 def test_mappo_with_mpn_runs_an_update():
-    exp = build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=mpn", "pse=none", "alg.num_envs=2",
-                         "alg.rollout_len=10", "alg.num_minibatches=1", "total_steps=40", "seeds=1"]))
+    exp = build(
+        compose(
+            [
+                "env=wildlife",
+                "env.obs=egocentric",
+                "alg.network=mpn",
+                "pse=none",
+                "alg.num_envs=2",
+                "alg.rollout_len=10",
+                "alg.num_minibatches=1",
+                "total_steps=40",
+                "seeds=1",
+            ]
+        )
+    )
     learner = exp.learner()
     state, metrics = jax.jit(learner.update)(learner.init(jax.random.PRNGKey(0)))
     assert np.isfinite(float(metrics["pg_loss"])) and np.isfinite(float(metrics["value_loss"]))
@@ -85,7 +118,9 @@ def test_mappo_refuses_mpn_without_the_agent_graph_or_with_a_gru():
     with pytest.raises(UsageError, match="agent graph"):
         build(compose(["env=wildlife", "alg.network=mpn"]))
     with pytest.raises(UsageError, match="feed-forward"):
-        build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=mpn", "alg.recurrent=true"]))
+        build(
+            compose(["env=wildlife", "env.obs=egocentric", "alg.network=mpn", "alg.recurrent=true"])
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,18 +142,30 @@ def _equivariance_errors(actor, critic, params, env):
     moved_obs = jnp.einsum("gij,enj->geni", group.obs, obs)
     moved_logits = jax.vmap(logits)(moved_obs)
     want_logits = jnp.einsum("gij,enj->geni", group.action, logits(obs))
-    values = jax.vmap(lambda s: critic.apply(params["critic"], s))(jnp.einsum("gij,ej->gei", group.state, gstate))
-    return float(jnp.abs(moved_logits - want_logits).max()), float(jnp.abs(values - values[0]).max())
+    values = jax.vmap(lambda s: critic.apply(params["critic"], s))(
+        jnp.einsum("gij,ej->gei", group.state, gstate)
+    )
+    return float(jnp.abs(moved_logits - want_logits).max()), float(
+        jnp.abs(values - values[0]).max()
+    )
 
 
 def _init(actor, critic, env):
     n = env.n_agents
-    return {"actor": actor.init(jax.random.PRNGKey(0), jnp.zeros((n, 1)), jnp.zeros((1, n, env.obs_dim)),
-                                jnp.zeros((1, n), bool)),
-            "critic": critic.init(jax.random.PRNGKey(1), jnp.zeros((env.state_dim,)))}
+    return {
+        "actor": actor.init(
+            jax.random.PRNGKey(0),
+            jnp.zeros((n, 1)),
+            jnp.zeros((1, n, env.obs_dim)),
+            jnp.zeros((1, n), bool),
+        ),
+        "critic": critic.init(jax.random.PRNGKey(1), jnp.zeros((env.state_dim,))),
+    }
 
 
-@pytest.mark.parametrize("group", [pytest.param("c4", marks=pytest.mark.slow), "d4"])  # C4 is D4's subgroup
+@pytest.mark.parametrize(
+    "group", [pytest.param("c4", marks=pytest.mark.slow), "d4"]
+)  # C4 is D4's subgroup
 def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     env = make_wildlife(obs="egocentric", group=group)
     g = env.group()
@@ -133,8 +180,21 @@ def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
 
 @pytest.mark.slow  # equivariance at initialisation stays in the default suite (the weights are basis coefficients)
 def test_eqmpn_stays_equivariant_after_training_steps():
-    exp = build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=eqmpn", "pse=none", "alg.num_envs=4",
-                         "alg.rollout_len=10", "alg.lr=0.01", "total_steps=120", "seeds=1"]))
+    exp = build(
+        compose(
+            [
+                "env=wildlife",
+                "env.obs=egocentric",
+                "alg.network=eqmpn",
+                "pse=none",
+                "alg.num_envs=4",
+                "alg.rollout_len=10",
+                "alg.lr=0.01",
+                "total_steps=120",
+                "seeds=1",
+            ]
+        )
+    )
     learner = exp.learner()
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     start = state.train.params
@@ -144,28 +204,43 @@ def test_eqmpn_stays_equivariant_after_training_steps():
     moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), start, state.train.params)
     assert max(jax.tree.leaves(moved)) > 1e-3  # the weights did change
     g = exp.env.group()  # the networks the learner built (default widths, rounds and activation)
-    actor, critic = MPNActor(N, 5, reps=graph_reps(g, N, "policy")), MPNCritic(N, reps=graph_reps(g, N, "value"))
+    actor, critic = (
+        MPNActor(N, 5, reps=graph_reps(g, N, "policy")),
+        MPNCritic(N, reps=graph_reps(g, N, "value")),
+    )
     pi_err, v_err = _equivariance_errors(actor, critic, state.train.params, exp.env)
     assert pi_err < 1e-5 and v_err < 1e-4
 
 
 def _char_dim(out: Rep, inp: Rep) -> int:
     """Schur: ``dim Hom_G(inp, out) = mean_g tr out(g) tr inp(g)`` for real orthogonal reps."""
-    return int(round(np.mean(np.trace(out.mats, axis1=1, axis2=2) * np.trace(inp.mats, axis1=1, axis2=2))))
+    return int(
+        round(np.mean(np.trace(out.mats, axis1=1, axis2=2) * np.trace(inp.mats, axis1=1, axis2=2)))
+    )
 
 
 @pytest.mark.parametrize("group", ["c4", "d4"])
 def test_equivariant_basis_has_the_dimension_the_characters_give_and_commutes(group):
     g = make_wildlife(obs="egocentric", group=group).group()
     reps = graph_reps(g, N, "policy")
-    pairs = [(reps.hidden, reps.node[0]), (reps.hidden, reps.hidden), (reps.hidden, reps.edge),
-             (reps.out, reps.hidden), (trivial(g.size), reps.hidden)]
+    pairs = [
+        (reps.hidden, reps.node[0]),
+        (reps.hidden, reps.hidden),
+        (reps.hidden, reps.edge),
+        (reps.out, reps.hidden),
+        (trivial(g.size), reps.hidden),
+    ]
     for out, inp in pairs:
         basis = equivariant_basis(out, inp)
         assert len(basis) == _char_dim(out, inp) > 0
-        np.testing.assert_allclose(np.einsum("gij,kjl->gkil", out.mats, basis),
-                                   np.einsum("kij,gjl->gkil", basis, inp.mats), atol=1e-9)
-        np.testing.assert_allclose(np.einsum("kij,lij->kl", basis, basis), np.eye(len(basis)), atol=1e-9)
+        np.testing.assert_allclose(
+            np.einsum("gij,kjl->gkil", out.mats, basis),
+            np.einsum("kij,gjl->gkil", basis, inp.mats),
+            atol=1e-9,
+        )
+        np.testing.assert_allclose(
+            np.einsum("kij,lij->kl", basis, basis), np.eye(len(basis)), atol=1e-9
+        )
     # by hand: the maps from the regular rep to an invariant are multiples of the sum
     (only,) = equivariant_basis(trivial(g.size), reps.hidden)
     np.testing.assert_allclose(np.abs(only), np.full((1, g.size), 1 / np.sqrt(g.size)), atol=1e-9)
@@ -173,4 +248,14 @@ def test_equivariant_basis_has_the_dimension_the_characters_give_and_commutes(gr
 
 def test_mappo_refuses_eqmpn_widths_the_group_does_not_divide():
     with pytest.raises(UsageError, match="multiple of the group's 8 elements"):
-        build(compose(["env=wildlife", "env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"]))
+        build(
+            compose(
+                [
+                    "env=wildlife",
+                    "env.obs=egocentric",
+                    "env.group=d4",
+                    "alg.network=eqmpn",
+                    "alg.hidden=[60]",
+                ]
+            )
+        )

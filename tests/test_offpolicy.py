@@ -86,7 +86,9 @@ def test_episode_end_bootstraps_at_the_time_limit_unless_told_not_to():
         terminated=jnp.array([True, False, False]), done=jnp.array([True, True, False])
     )
     np.testing.assert_array_equal(episode_end(OffPolicyConfig(), batch), [True, False, False])
-    np.testing.assert_array_equal(episode_end(OffPolicyConfig(bootstrap_truncated=False), batch), [True, True, False])
+    np.testing.assert_array_equal(
+        episode_end(OffPolicyConfig(bootstrap_truncated=False), batch), [True, True, False]
+    )
 
 
 def test_gumbel_softmax_is_one_hot_forward_and_soft_backward():
@@ -177,14 +179,21 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
     n, A, L, E = env.n_agents, env.action_space.n, 12, 4
     tr = replay.transitions(_steps(env, 30, E, jax.random.PRNGKey(3)))
     qnet = RecurrentQ(A, (16,), 16)
-    params = qnet.init(jax.random.PRNGKey(0), jnp.zeros((n, 16)), jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool))
+    params = qnet.init(
+        jax.random.PRNGKey(0),
+        jnp.zeros((n, 16)),
+        jnp.zeros((1, n, env.obs_dim)),
+        jnp.zeros((1, n), bool),
+    )
     model = QMIXModel(qnet, MonotonicMixer(8), env.group(), n, A, env.max_steps)
     fast = jax.jit(lambda p, b, fresh: agent_q(model, p, b.obs, b.start, b.next_obs, fresh))
     step = lambda h, o: qnet.apply(params, h, o[None], jnp.zeros((1, E * n), bool))[1][0]  # noqa: E731
     for t0, time_limits in ((14, 3), (17, 2)):
-        b = jax.tree_util.tree_map(lambda x: x[t0:t0 + L], tr)  # [L, E, ...] consecutive steps
+        b = jax.tree_util.tree_map(lambda x: x[t0 : t0 + L], tr)  # [L, E, ...] consecutive steps
         fresh = b.done & ~b.terminated
-        assert int(fresh[:-1].sum(0).max()) == time_limits and bool(b.terminated.any()) == (t0 == 17)
+        assert int(fresh[:-1].sum(0).max()) == time_limits and bool(b.terminated.any()) == (
+            t0 == 17
+        )
         q, q_next = fast(params, b, fresh)
         resets = jnp.broadcast_to(b.start[..., None], (L, E, n)).reshape(L, E * n)
         hs, q_ref = qnet.apply(params, jnp.zeros((E * n, 16)), b.obs.reshape(L, E * n, -1), resets)
@@ -205,16 +214,29 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
     env = core.make("wildlife", max_steps=5)
     group, L, E = env.group(), 12, 4
     tr = replay.transitions(_steps(env, 40, E, jax.random.PRNGKey(3)))
-    batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[14:14 + L], 0, 1), tr)  # [E, L, ...]
+    batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[14 : 14 + L], 0, 1), tr)  # [E, L, ...]
     small = dict(SMALL_QMIX, seq_len=L, burn_in=2)
-    cfg, cfg_da = (QMIXConfig(total_steps=60, pse=PSEConfig(mode=m, weight=0.5, images="all", replay="images"), **small)
-                   for m in ("pse", "da"))
+    cfg, cfg_da = (
+        QMIXConfig(
+            total_steps=60,
+            pse=PSEConfig(mode=m, weight=0.5, images="all", replay="images"),
+            **small,
+        )
+        for m in ("pse", "da")
+    )
     alg, alg_da = qmix_algorithm(cfg, env), qmix_algorithm(cfg_da, env)
     params = alg.init_params(jax.random.PRNGKey(0))
     target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
     weight = jnp.array([0.0, 0.5, 0.25, 1.0])
     share = jnp.ones(group.size) / group.size
-    model = QMIXModel(alg_da.loss.keywords["model"].qnet, MonotonicMixer(8), group, env.n_agents, env.action_space.n, 5)
+    model = QMIXModel(
+        alg_da.loss.keywords["model"].qnet,
+        MonotonicMixer(8),
+        group,
+        env.n_agents,
+        env.action_space.n,
+        5,
+    )
     take = lambda q, a: jnp.take_along_axis(q, a[..., None], axis=-1)[..., 0]  # noqa: E731
 
     def reference(p):
@@ -225,12 +247,19 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
         gaps = []
         for g in range(1, group.size):
             q_g, _ = agent_q(model, p["agent"], P.augment_obs(group, b.obs)[g], b.start)
-            a_g, s_g = P.augment_discrete_actions(group, b.action)[g], P.augment_state(group, b.gstate)[g]
-            gap = jnp.square(model.mixer.apply(p["mixer"], take(q_g, a_g), s_g) - q_tot)[cfg.burn_in:]
+            a_g, s_g = (
+                P.augment_discrete_actions(group, b.action)[g],
+                P.augment_state(group, b.gstate)[g],
+            )
+            gap = jnp.square(model.mixer.apply(p["mixer"], take(q_g, a_g), s_g) - q_tot)[
+                cfg.burn_in :
+            ]
             gaps.append(weight[g] * gap.mean())
         return td + sum(gaps) / group.size, td
 
-    fused = jax.jit(jax.value_and_grad(lambda p: alg.loss(p, target, batch, None, weight, share), has_aux=True))
+    fused = jax.jit(
+        jax.value_and_grad(lambda p: alg.loss(p, target, batch, None, weight, share), has_aux=True)
+    )
     (loss, stats), grads = fused(params)
     (loss_ref, td_ref), grads_ref = jax.jit(jax.value_and_grad(reference, has_aux=True))(params)
     assert float(stats["consistency"]) > 0
@@ -243,7 +272,7 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
 def _replay_window(env, L, E=4, start=14):
     """A sample of ``E`` real sequences of ``L`` steps from a random rollout, ``[E, L, ...]``."""
     tr = replay.transitions(_steps(env, 40, E, jax.random.PRNGKey(3)))
-    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[start:start + L], 0, 1), tr)
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[start : start + L], 0, 1), tr)
 
 
 @pytest.mark.parametrize("mode", ["da", "pse"])
@@ -257,15 +286,27 @@ def test_qmix_real_replay_makes_the_images_a_stored_buffer_would_hold(mode):
     group, L = env.group(), 12
     batch = _replay_window(env, L)
     small = dict(SMALL_QMIX, seq_len=L, burn_in=2)
-    real, stored = (qmix_algorithm(QMIXConfig(total_steps=60, pse=PSEConfig(mode=mode, weight=0.5, images="all",
-                                                                                replay=r), **small), env)
-                    for r in ("real", "images"))
+    real, stored = (
+        qmix_algorithm(
+            QMIXConfig(
+                total_steps=60,
+                pse=PSEConfig(mode=mode, weight=0.5, images="all", replay=r),
+                **small,
+            ),
+            env,
+        )
+        for r in ("real", "images")
+    )
     params = real.init_params(jax.random.PRNGKey(0))
     target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
     share, weight = jnp.ones(group.size), jnp.full(group.size, 0.5 if mode == "pse" else 0.0)
     _, got = jax.jit(real.loss)(params, target, batch, jax.random.PRNGKey(1), weight, share)
-    copies = replay.augment(group, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch))  # [G, L, E, ...]
-    rows = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), copies)
+    copies = replay.augment(
+        group, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)
+    )  # [G, L, E, ...]
+    rows = jax.tree_util.tree_map(
+        lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), copies
+    )
     _, want = jax.jit(stored.loss)(params, target, rows, jax.random.PRNGKey(1), weight, share)
     np.testing.assert_allclose(float(got["td_loss"]), float(want["td_loss"]), rtol=1e-5)
     assert (float(got["consistency"]) > 0) == (mode == "pse")
@@ -275,30 +316,58 @@ def test_qmix_real_replay_makes_the_images_a_stored_buffer_would_hold(mode):
 def test_real_replay_with_one_drawn_image_averages_to_every_image(alg):
     """``pse.replay=real``, ``pse.images=1``: the loss of a fixed replay sample, averaged over the
     draws, is its all-image loss within Monte Carlo error (TD, actor and consistency terms)."""
-    env = core.make("cooperative_navigation", actions="continuous") if alg == "maddpg" else core.make("wildlife", max_steps=5)
+    env = (
+        core.make("cooperative_navigation", actions="continuous")
+        if alg == "maddpg"
+        else core.make("wildlife", max_steps=5)
+    )
     group = env.group()
     if alg == "qmix":
-        batch, small, make = _replay_window(env, 12), dict(SMALL_QMIX, seq_len=12, burn_in=2), qmix_algorithm
+        batch, small, make = (
+            _replay_window(env, 12),
+            dict(SMALL_QMIX, seq_len=12, burn_in=2),
+            qmix_algorithm,
+        )
         cls = QMIXConfig
     else:
         from envs.core import AutoReset
         from envs.rollout import reset_envs, rollout
 
         wrapped, p = AutoReset(env), env.default_params()
-        policy = lambda c, k, obs, starts: (c, jax.random.uniform(k, obs.shape[:2] + (2,), minval=-1, maxval=1), {})  # noqa: E731
-        steps = rollout(wrapped, p, policy, reset_envs(wrapped, jax.random.PRNGKey(3), p, 16), jnp.zeros(()),
-                        jax.random.PRNGKey(4), 3)[3]
-        batch = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1)[:, :1], replay.transitions(steps))  # [16, 1, ...]
+        policy = lambda c, k, obs, starts: (
+            c,
+            jax.random.uniform(k, obs.shape[:2] + (2,), minval=-1, maxval=1),
+            {},
+        )  # noqa: E731
+        steps = rollout(
+            wrapped,
+            p,
+            policy,
+            reset_envs(wrapped, jax.random.PRNGKey(3), p, 16),
+            jnp.zeros(()),
+            jax.random.PRNGKey(4),
+            3,
+        )[3]
+        batch = jax.tree_util.tree_map(
+            lambda x: jnp.swapaxes(x, 0, 1)[:, :1], replay.transitions(steps)
+        )  # [16, 1, ...]
         small, make, cls = SMALL_MADDPG, maddpg_algorithm, MADDPGConfig
-    algs = {k: make(cls(total_steps=60, pse=PSEConfig(mode="pse", weight=0.5, images=k), **small), env) for k in (1, "all")}
+    algs = {
+        k: make(cls(total_steps=60, pse=PSEConfig(mode="pse", weight=0.5, images=k), **small), env)
+        for k in (1, "all")
+    }
     params = algs[1].init_params(jax.random.PRNGKey(0))
     target = jax.tree_util.tree_map(lambda x: x * 0.9, params)
     share = jnp.linspace(1.0, 0.2, group.size)
     weight = 0.1 * share
     loss = lambda a, key: a.loss(params, target, batch, key, weight, share)[0]  # noqa: E731
     exact = float(jax.jit(functools.partial(loss, algs["all"]))(jax.random.PRNGKey(5)))
-    draws = np.asarray(jax.jit(jax.vmap(functools.partial(loss, algs[1])))(
-        jax.random.split(jax.random.PRNGKey(6), 2000)), np.float64)
+    draws = np.asarray(
+        jax.jit(jax.vmap(functools.partial(loss, algs[1])))(
+            jax.random.split(jax.random.PRNGKey(6), 2000)
+        ),
+        np.float64,
+    )
     se = draws.std(ddof=1) / np.sqrt(draws.size)
     assert se > 0 and abs(draws.mean() - exact) < 4.5 * se, (draws.mean(), exact, se)
 
@@ -315,12 +384,19 @@ def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
     def fill(tr):
         s_plain = replay.add_rollout(plain, plain.init(ex), tr, None)
         s_aug = replay.add_rollout(aug, aug.init(ex), tr, group)
-        moved = P.augment_obs(group, tr.obs), P.augment_discrete_actions(group, tr.action)  # [G, T, E, ...]
+        moved = (
+            P.augment_obs(group, tr.obs),
+            P.augment_discrete_actions(group, tr.action),
+        )  # [G, T, E, ...]
         return s_plain, s_aug, moved
 
     s_plain, s_aug, (obs_g, action_g) = fill(tr)
-    assert abs(replay.buffer_bytes(s_aug) - replay.buffer_bytes(s_plain)) <= 0.01 * replay.buffer_bytes(s_plain)
-    rows = jax.device_get(s_aug.experience)  # [G*E, time, ...]: row g*E + e is env e moved by element g
+    assert abs(
+        replay.buffer_bytes(s_aug) - replay.buffer_bytes(s_plain)
+    ) <= 0.01 * replay.buffer_bytes(s_plain)
+    rows = jax.device_get(
+        s_aug.experience
+    )  # [G*E, time, ...]: row g*E + e is env e moved by element g
     for g in range(group.size):
         for e in range(E):
             np.testing.assert_allclose(rows.obs[g * E + e, :T], obs_g[g, :, e], atol=1e-6)
@@ -334,20 +410,45 @@ def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
 # Learners
 # ----------------------------------------------------------------------------------------------
 
-SMALL_QMIX = dict(num_envs=2, rollout_len=10, batch_size=4, seq_len=10, burn_in=2, grad_steps=1, learning_starts=10,
-                  buffer_size=400, hidden=(16,), gru_features=16, mixer_embed=8)
-SMALL_MADDPG = dict(num_envs=2, rollout_len=10, batch_size=16, grad_steps=1, learning_starts=10, buffer_size=400,
-                    hidden=(16, 16))
+SMALL_QMIX = dict(
+    num_envs=2,
+    rollout_len=10,
+    batch_size=4,
+    seq_len=10,
+    burn_in=2,
+    grad_steps=1,
+    learning_starts=10,
+    buffer_size=400,
+    hidden=(16,),
+    gru_features=16,
+    mixer_embed=8,
+)
+SMALL_MADDPG = dict(
+    num_envs=2,
+    rollout_len=10,
+    batch_size=16,
+    grad_steps=1,
+    learning_starts=10,
+    buffer_size=400,
+    hidden=(16, 16),
+)
 
 
 # pse's update holds none's and da's; those run with -m slow
-@pytest.mark.parametrize("alg, mode", [
-    pytest.param("qmix", "none", marks=pytest.mark.slow), pytest.param("qmix", "da", marks=pytest.mark.slow),
-    ("qmix", "pse"), pytest.param("maddpg", "none", marks=pytest.mark.slow), ("maddpg", "pse"),
-])
+@pytest.mark.parametrize(
+    "alg, mode",
+    [
+        pytest.param("qmix", "none", marks=pytest.mark.slow),
+        pytest.param("qmix", "da", marks=pytest.mark.slow),
+        ("qmix", "pse"),
+        pytest.param("maddpg", "none", marks=pytest.mark.slow),
+        ("maddpg", "pse"),
+    ],
+)
 def test_update_runs_and_is_finite(wildlife, alg, mode):
     make, small, cfg_cls = {
-        "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig), "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig)
+        "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig),
+        "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig),
     }[alg]
     # MADDPG's learning also waits for its buffer: 10 steps per stream per update, ready from the third
     waits = alg == "maddpg"
@@ -356,7 +457,9 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
     learner = make(cfg, wildlife)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     # pse.replay=real: real transitions only, the whole capacity for them
-    chex.assert_shape(state.buffer.experience.obs, (2, 400 // 2, wildlife.n_agents, wildlife.obs_dim))
+    chex.assert_shape(
+        state.buffer.experience.obs, (2, 400 // 2, wildlife.n_agents, wildlife.obs_dim)
+    )
     update = jax.jit(learner.update)
     counts = []
     for _ in range(4 if waits else 2):
@@ -372,7 +475,10 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
         assert m["consistency"] == 0
     # the online network learned: it has left its target (hard copies come every 200 steps, and
     # Polyak averaging trails it)
-    assert not np.allclose(jax.tree_util.tree_leaves(state.target_params)[0], jax.tree_util.tree_leaves(state.params)[0])
+    assert not np.allclose(
+        jax.tree_util.tree_leaves(state.target_params)[0],
+        jax.tree_util.tree_leaves(state.params)[0],
+    )
 
 
 def test_bad_configs_are_refused(wildlife):
@@ -383,19 +489,28 @@ def test_bad_configs_are_refused(wildlife):
     # none and da have no consistency term: the adaptive default weight is ignored, not refused
     assert not QMIXConfig(pse=PSEConfig(mode="da")).pse.adaptive
     with pytest.raises(ValueError, match="learning_starts"):
-        maddpg_learner(MADDPGConfig(buffer_size=400, num_envs=2, learning_starts=300, pse=PSEConfig(mode="none")), wildlife)
+        maddpg_learner(
+            MADDPGConfig(
+                buffer_size=400, num_envs=2, learning_starts=300, pse=PSEConfig(mode="none")
+            ),
+            wildlife,
+        )
 
 
 def _learns(train_fn, cfg, env, metric, key=0):
     _, m = jax.jit(train_fn(cfg, env))(jax.random.PRNGKey(key))
-    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(jax.random.PRNGKey(3))
+    rand = jax.jit(lambda k: random_policy_metrics(env, env.default_params(), k))(
+        jax.random.PRNGKey(3)
+    )
     return float(np.nanmean(m[metric][-5:])), float(rand[metric])
 
 
 @pytest.mark.slow  # ~50 s of QMIX compiling; QMIX's updates are checked in the default suite
 def test_qmix_learns_wildlife_on_a_tiny_budget(wildlife):
     """Capture rate clearly above the random policy's within 15k steps (PSE on)."""
-    got, rand = _learns(make_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture")
+    got, rand = _learns(
+        make_train, QMIXConfig(total_steps=15_000, eps_anneal=0.5), wildlife, "capture"
+    )
     assert got > rand + 0.2, (got, rand)
 
 
@@ -408,15 +523,21 @@ def test_maddpg_learns_wildlife(wildlife):
 
 
 # the off-policy learning checks run with -m slow (~35 s each); their updates are checked by default
-@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow), pytest.param("maddpg", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "alg",
+    [pytest.param("qmix", marks=pytest.mark.slow), pytest.param("maddpg", marks=pytest.mark.slow)],
+)
 def test_learns_cooperative_navigation_on_a_tiny_budget(navigation, alg):
     """Return clearly above the random policy's within 16k (QMIX) or 30k (MADDPG) steps, PSE on."""
     if alg == "qmix":
-        got, rand = _learns(make_train, QMIXConfig(total_steps=16_000, eps_anneal=0.5), navigation, "episode_return")
+        got, rand = _learns(
+            make_train, QMIXConfig(total_steps=16_000, eps_anneal=0.5), navigation, "episode_return"
+        )
     else:
-        got, rand = _learns(make_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return")
+        got, rand = _learns(
+            make_train, MADDPGConfig(total_steps=30_000), navigation, "episode_return"
+        )
     assert got > rand + 10.0, (got, rand)
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -428,7 +549,9 @@ def test_sample_weights_hand_case():
     share = jnp.asarray([1.0, 0.5, 0.0, 1.0])
     w = np.asarray(sample_weights(share, jnp.asarray([0, 1, 2, 2])))
     np.testing.assert_allclose(w, np.array([1.0, 0.5, 0.0, 0.0]) / 0.375)  # normalised to mean 1
-    np.testing.assert_allclose(np.asarray(sample_weights(jnp.ones(4), jnp.asarray([3, 0]))), [1.0, 1.0])
+    np.testing.assert_allclose(
+        np.asarray(sample_weights(jnp.ones(4), jnp.asarray([3, 0]))), [1.0, 1.0]
+    )
 
 
 def test_replay_copies_carry_their_element(wildlife):
@@ -460,8 +583,10 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     ex = replay.example(wildlife, True)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (2, L) + x.shape), ex)
     batch = batch._replace(
-        obs=jax.random.uniform(k_o, batch.obs.shape), next_obs=jax.random.uniform(k_o, batch.obs.shape) * 0.5,
-        action=jax.random.randint(k_a, batch.action.shape, 0, 5), reward=jax.random.normal(k_r, batch.reward.shape),
+        obs=jax.random.uniform(k_o, batch.obs.shape),
+        next_obs=jax.random.uniform(k_o, batch.obs.shape) * 0.5,
+        action=jax.random.randint(k_a, batch.action.shape, 0, 5),
+        reward=jax.random.normal(k_r, batch.reward.shape),
         element=jnp.asarray([[0] * L, [3] * L]),
     )
     G = wildlife.group().size
@@ -473,24 +598,47 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     _, alone = loss(params, params, real, jax.random.PRNGKey(2), zero, jnp.ones(G))
     np.testing.assert_allclose(float(both[key_stat]), float(alone[key_stat]), rtol=1e-5)
     _, full = loss(params, params, batch, jax.random.PRNGKey(2), zero, jnp.ones(G))
-    assert abs(float(full[key_stat]) - float(alone[key_stat])) > 1e-4  # the copy's row does count at full trust
+    assert (
+        abs(float(full[key_stat]) - float(alone[key_stat])) > 1e-4
+    )  # the copy's row does count at full trust
 
 
 # QMIX's variant compiles for ~65 s on 2 cores: slow; MADDPG's covers the shared off-policy path
 # test_distrusted_copies_drop_out_of_the_td_loss checks the off-policy weights in the default suite
-@pytest.mark.parametrize("alg", [pytest.param("qmix", marks=pytest.mark.slow),
-                                 pytest.param("maddpg", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "alg",
+    [pytest.param("qmix", marks=pytest.mark.slow), pytest.param("maddpg", marks=pytest.mark.slow)],
+)
 def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
     """Drift 8 on wildlife under D4: the quarter turns lose their trust, the reflection f keeps it."""
     env = core.make("wildlife", group="d4", noise=8)
     pcfg = PSEConfig(mode="pse", weight="adaptive", measure_samples=16, remeasure_every=1)
     if alg == "qmix":
-        cfg = QMIXConfig(total_steps=200, num_envs=2, rollout_len=50, buffer_size=1600, seq_len=20, burn_in=2,
-                         learning_starts=20, batch_size=4, hidden=(16,), gru_features=16, pse=pcfg)
+        cfg = QMIXConfig(
+            total_steps=200,
+            num_envs=2,
+            rollout_len=50,
+            buffer_size=1600,
+            seq_len=20,
+            burn_in=2,
+            learning_starts=20,
+            batch_size=4,
+            hidden=(16,),
+            gru_features=16,
+            pse=pcfg,
+        )
         learner = qmix_learner(cfg, env)
     else:
-        cfg = MADDPGConfig(total_steps=200, num_envs=2, rollout_len=50, buffer_size=1600, learning_starts=20,
-                           batch_size=16, hidden=(16,), pse=pcfg)
+        cfg = MADDPGConfig(
+            total_steps=200,
+            num_envs=2,
+            rollout_len=50,
+            buffer_size=1600,
+            learning_starts=20,
+            batch_size=16,
+            hidden=(16,),
+            pse=pcfg,
+        )
         learner = maddpg_learner(cfg, env)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     chex.assert_shape(state.trust, (8,))
@@ -510,7 +658,9 @@ def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
 def test_feature_norm_off_drops_every_input_layer_norm(wildlife, alg):
     """``alg.feature_norm=false`` (formation's default): no layer norm of an observation or a
     global state is left in any network (agent Q and mixer, actor and critic); on, they are there."""
-    make, config = (qmix_algorithm, QMIXConfig) if alg == "qmix" else (maddpg_algorithm, MADDPGConfig)
+    make, config = (
+        (qmix_algorithm, QMIXConfig) if alg == "qmix" else (maddpg_algorithm, MADDPGConfig)
+    )
 
     def norms(feature_norm):
         algo = make(config(hidden=(16,), feature_norm=feature_norm), wildlife)

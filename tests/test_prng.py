@@ -23,7 +23,12 @@ def test_threefry_known_answers(key, count, expected):
 
 def test_random_draws_compile_without_a_loop():
     assert pse_jax.UNROLLED_THREEFRY
-    hlo = jax.jit(lambda k: jax.random.normal(k, (3,))).lower(jax.random.PRNGKey(0)).compile().as_text()
+    hlo = (
+        jax.jit(lambda k: jax.random.normal(k, (3,)))
+        .lower(jax.random.PRNGKey(0))
+        .compile()
+        .as_text()
+    )
     assert "while" not in hlo
 
 
@@ -35,4 +40,7 @@ def test_large_hashes_with_batched_keys_keep_the_loop():
     assert "while" in draw.lower(keys).compile().as_text()
     one_key = jax.jit(lambda k: jax.random.uniform(k, (8192, 6)))
     assert "while" not in one_key.lower(keys[0]).compile().as_text()
-    np.testing.assert_array_equal(np.asarray(draw(keys))[[0, 4097]], np.stack([jax.random.uniform(keys[i], (6,)) for i in (0, 4097)]))
+    np.testing.assert_array_equal(
+        np.asarray(draw(keys))[[0, 4097]],
+        np.stack([jax.random.uniform(keys[i], (6,)) for i in (0, 4097)]),
+    )

@@ -65,15 +65,29 @@ def test_augment_moves_each_field_by_its_role(env, G, obs_batch):
     obs, states = obs_batch
     B = obs.shape[0]
     batch = Batch(
-        obs=obs, gstate=jax.vmap(env.global_state)(states), action=jnp.arange(B * env.n_agents).reshape(B, -1) % 5,
-        element=jnp.zeros((B,), jnp.int32), reward=jnp.linspace(0, 1, B), extra=jnp.ones((3, B)),
+        obs=obs,
+        gstate=jax.vmap(env.global_state)(states),
+        action=jnp.arange(B * env.n_agents).reshape(B, -1) % 5,
+        element=jnp.zeros((B,), jnp.int32),
+        reward=jnp.linspace(0, 1, B),
+        extra=jnp.ones((3, B)),
     )
-    roles = {"obs": pse.OBS, "gstate": pse.STATE, "action": pse.ACTION, "element": pse.ELEMENT, "extra": pse.KEEP}
+    roles = {
+        "obs": pse.OBS,
+        "gstate": pse.STATE,
+        "action": pse.ACTION,
+        "element": pse.ELEMENT,
+        "extra": pse.KEEP,
+    }
     aug = pse.augment(G, batch, roles)
     for g in range(G.size):
         np.testing.assert_allclose(aug.obs[g], obs @ np.asarray(G.obs[g]).T, atol=1e-6)
-        np.testing.assert_allclose(aug.gstate[g], batch.gstate @ np.asarray(G.state[g]).T, atol=1e-6)
-        np.testing.assert_array_equal(aug.action[g], np.asarray(G.action_perm[g])[np.asarray(batch.action)])
+        np.testing.assert_allclose(
+            aug.gstate[g], batch.gstate @ np.asarray(G.state[g]).T, atol=1e-6
+        )
+        np.testing.assert_array_equal(
+            aug.action[g], np.asarray(G.action_perm[g])[np.asarray(batch.action)]
+        )
         np.testing.assert_array_equal(aug.element[g], np.full((B,), g))
         np.testing.assert_array_equal(aug.reward[g], batch.reward)
     assert aug.extra.shape == (3, B) and aug.element.dtype == jnp.int32
@@ -123,7 +137,9 @@ def test_transform_gathers_signed_permutations_exactly_and_falls_back_to_matrice
     rot = jnp.asarray([[[1.0, 0.0], [0.0, 1.0]], [[c, -c], [c, c]]])
     assert pse.signed_permutation(rot) is None
     v = jax.random.normal(jax.random.PRNGKey(1), (5, 2))
-    np.testing.assert_allclose(pse.transform(rot, v), jnp.einsum("gij,...j->g...i", rot, v), rtol=1e-6)
+    np.testing.assert_allclose(
+        pse.transform(rot, v), jnp.einsum("gij,...j->g...i", rot, v), rtol=1e-6
+    )
     np.testing.assert_allclose(jax.jit(pse.transform)(G.obs, x), dense, atol=1e-6)
 
 
@@ -200,7 +216,9 @@ def test_policy_consistency_zero_for_equivariant_policy(G, obs_batch, seed):
     const = jnp.broadcast_to(jnp.array([0.0, 2.0, 0.0, 0.0, 0.0]), obs.shape[:-1] + (5,))
     assert float(policy_consistency(G, const, broadcast_group(G.size, const))) > 0.1
     uniform = jnp.zeros(obs.shape[:-1] + (5,))
-    assert float(policy_consistency(G, uniform, broadcast_group(G.size, uniform))) == pytest.approx(0.0, abs=1e-7)
+    assert float(policy_consistency(G, uniform, broadcast_group(G.size, uniform))) == pytest.approx(
+        0.0, abs=1e-7
+    )
 
 
 def test_policy_consistency_is_kl_of_transformed_policy(G):
@@ -233,7 +251,9 @@ def test_value_consistency(G, obs_batch):
     assert float(loss) == pytest.approx(0.0, abs=1e-6)
     assert float(value_consistency(v_raw(obs), v_raw(aug))) > 0.1
     # hand case: V(s) = [1, 2], V(L_g s) = [[1, 2], [3, 2]] -> ((0 + 0) + (4 + 0)) / 4 = 1
-    assert float(value_consistency(jnp.array([1.0, 2.0]), jnp.array([[1.0, 2.0], [3.0, 2.0]]))) == 1.0
+    assert (
+        float(value_consistency(jnp.array([1.0, 2.0]), jnp.array([[1.0, 2.0], [3.0, 2.0]]))) == 1.0
+    )
 
 
 def test_q_consistency_hand_case():
@@ -283,7 +303,9 @@ def test_consistency_weight_jittable():
 
 
 def test_consistency_weight_unknown_schedule():
-    with pytest.raises(ValueError, match=r"unknown consistency schedule 'exp': choose one of fixed, linear, cosine"):
+    with pytest.raises(
+        ValueError, match=r"unknown consistency schedule 'exp': choose one of fixed, linear, cosine"
+    ):
         consistency_weight("exp", 1.0, 0.0, jnp.float32(0.5))
 
 

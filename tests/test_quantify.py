@@ -103,16 +103,22 @@ def test_mmd2_unbiased_hand_case():
     expected = sxx + syy - 2 * sxy
     got = float(mmd2_unbiased(jnp.asarray(x), jnp.asarray(y), bw))
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(float(mmd2_unbiased(jnp.asarray(y), jnp.asarray(x), bw)), expected, rtol=1e-5)
+    np.testing.assert_allclose(
+        float(mmd2_unbiased(jnp.asarray(y), jnp.asarray(x), bw)), expected, rtol=1e-5
+    )
     # two points per side, 2-D, the same sample on both sides: 2 k12 - (2 + 2 k12) / 2 = k12 - 1
     z = jnp.asarray([[0.0, 0.0], [1.0, 1.0]])
     kz = math.exp(-2.0 / (2 * 1.0))
-    np.testing.assert_allclose(float(mmd2_unbiased(z, z, 1.0)), kz + kz - 2 * (2 + 2 * kz) / 4, rtol=1e-5)
+    np.testing.assert_allclose(
+        float(mmd2_unbiased(z, z, 1.0)), kz + kz - 2 * (2 + 2 * kz) / 4, rtol=1e-5
+    )
 
 
 def test_median_bandwidth_hand_cases():
     # pairwise distances 3, 4, 5 -> median 4
-    assert float(median_bandwidth(jnp.asarray([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]))) == pytest.approx(4.0)
+    assert float(
+        median_bandwidth(jnp.asarray([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]))
+    ) == pytest.approx(4.0)
     # 1-D points 0, 1, 3, 7: distances 1, 3, 7, 2, 6, 4 -> median of six = (3 + 4) / 2
     assert float(median_bandwidth(jnp.asarray([[0.0], [1.0], [3.0], [7.0]]))) == pytest.approx(3.5)
     # identical points: floored at 1e-3
@@ -128,7 +134,11 @@ def assert_zero_eps(b):
     """An invariant deterministic reward: zero up to float32 rounding of the means of ``K`` equal
     rewards (measured: navigation eps_max 4.9e-7 with rewards ~ -5, wildlife 1.5e-9; not exactly
     0.0 as the module docstring says, because XLA rounds the per-row means differently)."""
-    assert b.eps_mean < 1e-7 and b.eps_max < 2e-6 and b.eps_floor < 2e-6, (b.eps_mean, b.eps_max, b.eps_floor)
+    assert b.eps_mean < 1e-7 and b.eps_max < 2e-6 and b.eps_floor < 2e-6, (
+        b.eps_mean,
+        b.eps_max,
+        b.eps_floor,
+    )
 
 
 def test_measure_exact_symmetry_deterministic_navigation():
@@ -143,9 +153,16 @@ def test_measure_exact_symmetry_deterministic_navigation():
 @pytest.mark.parametrize(
     "make_env, params",
     [
-        pytest.param(nav, mpe.make_params(0.0, 0.0, 2.0), id="navigation-isotropic"),  # zero mean, variance 2: rough but flat ground
+        pytest.param(
+            nav, mpe.make_params(0.0, 0.0, 2.0), id="navigation-isotropic"
+        ),  # zero mean, variance 2: rough but flat ground
         # uniform slip (-m slow: test_proposition1_uniform_slip_is_symmetric_in_distribution checks it exactly, also slow)
-        pytest.param(functools.partial(wild, "uniform"), wildlife.make_params(6), id="wildlife-uniform-slip", marks=pytest.mark.slow),
+        pytest.param(
+            functools.partial(wild, "uniform"),
+            wildlife.make_params(6),
+            id="wildlife-uniform-slip",
+            marks=pytest.mark.slow,
+        ),
     ],
 )
 def test_measure_zero_mean_noise_is_symmetric_in_distribution(make_env, params):
@@ -202,13 +219,27 @@ def test_measure_with_given_states_and_no_permutations():
     states = jax.jit(lambda p, k: sample_states(env, p, k, n))(params, k_s)
     actions = jax.random.randint(k_a, (n, env.n_agents), 0, env.action_space.n)
     fn = jax.jit(
-        lambda p, k, s, a: quantify.measure(env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0)
+        lambda p, k, s, a: quantify.measure(
+            env, p, k, states=s, actions=a, samples=SAMPLES, num_permutations=0
+        )
     )
     given_ = jax.device_get(quantify.pooled(fn(params, KEY, states, actions)))
     internal = measured(env, params)
     assert np.isnan(given_.p_value) and not np.isnan(internal.p_value)
-    for f in ("eps_mean", "eps_max", "eps_floor", "delta", "mmd2", "mmd2_se", "bound", "bandwidth", "reward_std"):
-        np.testing.assert_allclose(getattr(given_, f), getattr(internal, f), rtol=1e-4, atol=1e-7, err_msg=f)
+    for f in (
+        "eps_mean",
+        "eps_max",
+        "eps_floor",
+        "delta",
+        "mmd2",
+        "mmd2_se",
+        "bound",
+        "bandwidth",
+        "reward_std",
+    ):
+        np.testing.assert_allclose(
+            getattr(given_, f), getattr(internal, f), rtol=1e-4, atol=1e-7, err_msg=f
+        )
     # other states (here: all the same reset state) give other numbers
     _, s0 = env.reset(jax.random.PRNGKey(3), params)
     same = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), s0)
@@ -227,7 +258,11 @@ def test_sweep_wildlife_drift_levels_in_one_call():
     levels = [0, 3, 6, 9]
     label, env, stacked = wild().noise_sweeps(levels)[0]
     assert env.slip == "drift"
-    fn = jax.jit(lambda p, k: quantify.sweep(env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=50))
+    fn = jax.jit(
+        lambda p, k: quantify.sweep(
+            env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=50
+        )
+    )
     per_element = jax.device_get(fn(stacked, KEY))
     for f in per_element._fields:
         assert np.shape(getattr(per_element, f)) == (4, env.group().size), f
@@ -252,7 +287,11 @@ def wildlife_d4_drift():
     """Per-element breaking of wildlife with east drift at levels 0, 3, 9 under D4 (one call)."""
     levels = [0, 3, 9]
     _, env, stacked = core.make("wildlife", group="d4").noise_sweeps(levels)[0]
-    fn = jax.jit(lambda p, k: quantify.sweep(env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=PERMS))
+    fn = jax.jit(
+        lambda p, k: quantify.sweep(
+            env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=PERMS
+        )
+    )
     b = fn(stacked, KEY)
     return env.group().names, jax.device_get(b), jax.device_get(quantify.exact_elements(b))
 
@@ -274,10 +313,16 @@ def test_per_element_drift_keeps_the_reflection_that_fixes_its_axis():
     for i in (1, 2):  # drift 3 and 9: measured MMD²/s.e. >= 7 for every broken element
         for g in ("r90", "r180", "r270", "r90f", "r180f", "r270f"):
             j = names.index(g)
-            assert b.p_value[i, j] <= 0.02 and b.mmd2[i, j] > 5 * b.mmd2_se[i, j], (i, g, b.mmd2[i, j])
+            assert b.p_value[i, j] <= 0.02 and b.mmd2[i, j] > 5 * b.mmd2_se[i, j], (
+                i,
+                g,
+                b.mmd2[i, j],
+            )
             assert not exact[i, j]
         # the broken elements' delta dwarfs the exact one's
-        assert b.delta[i, f] < 0.4 * b.delta[i, names.index("r90")]  # measured <= 0.31 (key 1, level 3)
+        assert (
+            b.delta[i, f] < 0.4 * b.delta[i, names.index("r90")]
+        )  # measured <= 0.31 (key 1, level 3)
     # the identity is a null control: never significantly above zero
     assert np.all(b.mmd2[:, 0] < 3 * b.mmd2_se[:, 0]) and np.all(exact[:, 0])
 
@@ -300,9 +345,18 @@ def test_pooled_hand_case():
     G = 3
     z = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
     b = quantify.Breaking(
-        eps_mean=z(0.0, 0.0, 0.4), eps_max=z(0.0, 1.0, 3.0), eps_floor=z(0.1, 0.1, 0.3), eps_se=z(0.01, 0.02, 0.04),
-        delta=z(0.0, 0.5, 0.1), delta_se=z(0.1, 0.1, 0.1), mmd2=z(0.0, 0.25, 0.01), mmd2_se=z(0.01, 0.03, 0.04),
-        p_value=z(0.8, 0.01, 0.3), bound=z(0.0, 10.0, 5.0), bandwidth=z(2.0, 2.0, 2.0), reward_std=z(1.0, 1.0, 1.0),
+        eps_mean=z(0.0, 0.0, 0.4),
+        eps_max=z(0.0, 1.0, 3.0),
+        eps_floor=z(0.1, 0.1, 0.3),
+        eps_se=z(0.01, 0.02, 0.04),
+        delta=z(0.0, 0.5, 0.1),
+        delta_se=z(0.1, 0.1, 0.1),
+        mmd2=z(0.0, 0.25, 0.01),
+        mmd2_se=z(0.01, 0.03, 0.04),
+        p_value=z(0.8, 0.01, 0.3),
+        bound=z(0.0, 10.0, 5.0),
+        bandwidth=z(2.0, 2.0, 2.0),
+        reward_std=z(1.0, 1.0, 1.0),
     )
     p = jax.device_get(quantify.pooled(b))
     assert p.eps_mean == pytest.approx(0.2) and p.eps_max == pytest.approx(3.0)  # identity left out
@@ -320,10 +374,17 @@ def test_pooled_hand_case():
 
 @pytest.mark.slow  # ~30 s: two D4 sweeps compiled; measure and sweep are checked in-process by default
 def test_quantify_cli_prints_elements_and_writes_them(tmp_path, capsys):
-    rc = quantify.main([
-        "env=wildlife", "env.group=d4", "levels=[0,6]", "num_samples=16", "samples=8", "permutations=20",
-        f"out={tmp_path}",
-    ])
+    rc = quantify.main(
+        [
+            "env=wildlife",
+            "env.group=d4",
+            "levels=[0,6]",
+            "num_samples=16",
+            "samples=8",
+            "permutations=20",
+            f"out={tmp_path}",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "per element" in out and "exact at every level" in out and "r270f" in out
@@ -381,10 +442,14 @@ def test_enumerate_states_and_state_index_round_trip():
     S = 9**3
     assert states.agents.shape == (S, 2, 2) and states.poacher.shape == (S, 2)
     np.testing.assert_array_equal(np.asarray(tabular.state_index(env, states)), np.arange(S))
-    rows = np.concatenate([np.asarray(states.agents).reshape(S, -1), np.asarray(states.poacher)], axis=1)
+    rows = np.concatenate(
+        [np.asarray(states.agents).reshape(S, -1), np.asarray(states.poacher)], axis=1
+    )
     assert len({tuple(r) for r in rows.tolist()}) == S  # every placement exactly once
     # hand case: agents at cells 1 = (0, 1) and 6 = (2, 0), poacher at 4 = (1, 1): 1*81 + 6*9 + 4
-    s = wildlife.WildlifeState(agents=jnp.asarray([[0, 1], [2, 0]]), poacher=jnp.asarray([1, 1]), t=jnp.int32(0))
+    s = wildlife.WildlifeState(
+        agents=jnp.asarray([[0, 1], [2, 0]]), poacher=jnp.asarray([1, 1]), t=jnp.int32(0)
+    )
     assert int(tabular.state_index(env, s)) == 139
     np.testing.assert_array_equal(np.asarray(states.agents[139]), [[0, 1], [2, 0]])
     np.testing.assert_array_equal(np.asarray(states.poacher[139]), [1, 1])
@@ -404,7 +469,9 @@ def test_noise_outcomes_probabilities_sum_to_one(slip, noise, move_prob):
     slips = np.asarray(outcomes.slips)
     for i in range(2):  # each agent's slip probability is noise / 10
         assert float(np.asarray(probs)[slips[:, i]].sum()) == pytest.approx(noise / 10, abs=1e-6)
-    assert float(np.asarray(probs)[np.asarray(outcomes.poacher_moves)].sum()) == pytest.approx(move_prob, abs=1e-6)
+    assert float(np.asarray(probs)[np.asarray(outcomes.poacher_moves)].sum()) == pytest.approx(
+        move_prob, abs=1e-6
+    )
 
 
 @pytest.mark.parametrize("slip", ["drift", "uniform"])
@@ -412,7 +479,9 @@ def test_noise_outcomes_match_sampled_next_states(slip):
     """The exact next-state distribution from ``noise_outcomes`` matches ``sample_noise`` frequencies."""
     env = wildlife.WildlifeMonitoring(size=5, n_agents=2, slip=slip)
     params = wildlife.make_params(5)
-    state = wildlife.WildlifeState(agents=jnp.asarray([[0, 0], [2, 3]]), poacher=jnp.asarray([4, 1]), t=jnp.int32(0))
+    state = wildlife.WildlifeState(
+        agents=jnp.asarray([[0, 0], [2, 3]]), poacher=jnp.asarray([4, 1]), t=jnp.int32(0)
+    )
     actions = jnp.asarray([1, 4])  # up, left
     outcomes, probs = env.noise_outcomes(params)
     nxt = lambda o: tabular.state_index(env, env.transition(state, actions, o, params)[0])  # noqa: E731
@@ -432,7 +501,11 @@ def test_noise_outcomes_match_sampled_next_states(slip):
     assert set(idx.tolist()) <= set(exact)  # nothing reachable that the outcomes miss
     freq = dict(zip(idx.tolist(), (counts / N).tolist()))
     for i, p in exact.items():
-        assert abs(freq.get(i, 0.0) - p) < 5 * math.sqrt(p * (1 - p) / N) + 1e-3, (i, p, freq.get(i))
+        assert abs(freq.get(i, 0.0) - p) < 5 * math.sqrt(p * (1 - p) / N) + 1e-3, (
+            i,
+            p,
+            freq.get(i),
+        )
     # and the raw slip frequency of sample_noise is the slip probability
     assert float(slips.mean()) == pytest.approx(0.5, abs=0.01)
 
@@ -456,7 +529,9 @@ def test_adaptive_trust_hand_cases():
     # rho = gamma * sqrt(mmd2 - 3 se) / (1 - gamma) = 0.9 * 0.2 / 0.1 = 1.8
     assert trust(mmd2=0.04 + 3e-3, se=1e-3, scale=1.8) == pytest.approx(0.5, rel=1e-4)
     # both terms: 0.5 / 2 + 1.8 = 2.05
-    assert trust(eps=0.5, reward=2.0, mmd2=0.043, se=1e-3, scale=2.05) == pytest.approx(0.5, rel=1e-4)
+    assert trust(eps=0.5, reward=2.0, mmd2=0.043, se=1e-3, scale=2.05) == pytest.approx(
+        0.5, rel=1e-4
+    )
 
 
 def test_adaptive_trust_ignores_eps_within_three_standard_errors():
@@ -478,11 +553,17 @@ HYP = settings(max_examples=30, deadline=None)
 
 @HYP
 @given(
-    a=st.floats(0.0, 1.0), b=st.floats(0.0, 1.0), gamma=st.floats(0.5, 0.99), scale=st.floats(0.1, 10.0)
+    a=st.floats(0.0, 1.0),
+    b=st.floats(0.0, 1.0),
+    gamma=st.floats(0.5, 0.99),
+    scale=st.floats(0.1, 10.0),
 )
 def test_adaptive_trust_decreases_with_delta(a, b, gamma, scale):
     lo, hi = min(a, b), max(a, b)
-    t_lo, t_hi = trust(mmd2=lo, se=1e-6, gamma=gamma, scale=scale), trust(mmd2=hi, se=1e-6, gamma=gamma, scale=scale)
+    t_lo, t_hi = (
+        trust(mmd2=lo, se=1e-6, gamma=gamma, scale=scale),
+        trust(mmd2=hi, se=1e-6, gamma=gamma, scale=scale),
+    )
     assert 0.0 < t_hi <= t_lo <= 1.0
     if hi - lo > 1e-3:
         assert t_hi < t_lo
@@ -490,7 +571,10 @@ def test_adaptive_trust_decreases_with_delta(a, b, gamma, scale):
 
 @HYP
 @given(
-    a=st.floats(0.0, 5.0), b=st.floats(0.0, 5.0), reward=st.floats(0.01, 10.0), scale=st.floats(0.1, 10.0),
+    a=st.floats(0.0, 5.0),
+    b=st.floats(0.0, 5.0),
+    reward=st.floats(0.01, 10.0),
+    scale=st.floats(0.1, 10.0),
     mmd2=st.floats(0.0, 0.5),
 )
 def test_adaptive_trust_decreases_with_eps(a, b, reward, scale, mmd2):
@@ -505,7 +589,10 @@ def test_adaptive_trust_decreases_with_eps(a, b, reward, scale, mmd2):
 def test_pse_config_adaptive_validation():
     cfg = PSEConfig(mode="pse", weight="adaptive")
     assert cfg.adaptive and cfg.augments
-    for mode in ("da", "none"):  # no consistency term: the weight is ignored (the CLI refuses it, test_cli)
+    for mode in (
+        "da",
+        "none",
+    ):  # no consistency term: the weight is ignored (the CLI refuses it, test_cli)
         assert not PSEConfig(mode=mode, weight="adaptive").adaptive
     with pytest.raises(ValueError, match="bogus"):
         PSEConfig(weight="bogus")
@@ -519,7 +606,9 @@ def test_element_weights_adaptive_and_fixed():
     trust = jnp.asarray([1.0, 1.0, 0.2, 0.0])
     for progress, early in ((0.0, 1.0), (0.25, 0.5), (0.5, 0.0), (1.0, 0.0)):
         w, share = jax.device_get(cfg.element_weights(progress, trust))
-        expected = np.asarray(trust) + (1 - np.asarray(trust)) * early  # full early, the measured trust after `fade`
+        expected = (
+            np.asarray(trust) + (1 - np.asarray(trust)) * early
+        )  # full early, the measured trust after `fade`
         np.testing.assert_allclose(share, expected, rtol=1e-6)
         np.testing.assert_allclose(w, 0.2 * expected, rtol=1e-6)
         assert share[0] == share[1] == 1.0  # exact elements keep full weight the whole run
@@ -533,7 +622,9 @@ def test_element_weights_adaptive_and_fixed():
         w, share = jax.device_get(fixed.element_weights(p, trust))
         np.testing.assert_allclose(w, 0.3, rtol=1e-6)
         np.testing.assert_array_equal(share, 1.0)
-    np.testing.assert_allclose(jax.device_get(lin_fixed.element_weights(0.5, trust))[0], 0.2, rtol=1e-6)
+    np.testing.assert_allclose(
+        jax.device_get(lin_fixed.element_weights(0.5, trust))[0], 0.2, rtol=1e-6
+    )
     with pytest.raises(ValueError, match="fade"):
         PSEConfig(weight="adaptive", fade=1.5)
 
@@ -550,8 +641,15 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
     env = core.make("wildlife", group="d4")
     names = env.group().names
     cfg = MAPPOConfig(
-        total_steps=400, num_envs=4, rollout_len=50, update_epochs=1, num_minibatches=1, hidden=(32, 32),
-        pse=PSEConfig(mode="pse", weight="adaptive", remeasure_every=1, measure_samples=16, fade=0.5),
+        total_steps=400,
+        num_envs=4,
+        rollout_len=50,
+        update_epochs=1,
+        num_minibatches=1,
+        hidden=(32, 32),
+        pse=PSEConfig(
+            mode="pse", weight="adaptive", remeasure_every=1, measure_samples=16, fade=0.5
+        ),
     )
     assert cfg.num_updates == 2
     # noise 0 and noise 8 (drift) as one vmap over env params: one compile
@@ -570,11 +668,17 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
     # weights: adaptive_max x (trust + (1 - trust) x (1 - progress / fade)); progress 0 then 1/2,
     # and 0 for an element below the floor (pse.floor)
     for g in names[1:]:
-        np.testing.assert_allclose(m[f"weight_{g}"][:, 0], 0.1, rtol=1e-5)  # full trust at the start
+        np.testing.assert_allclose(
+            m[f"weight_{g}"][:, 0], 0.1, rtol=1e-5
+        )  # full trust at the start
         t = m[f"trust_{g}"][:, 1]
         expected = np.where(t >= cfg.pse.floor, 0.1 * t, 0.0)
         np.testing.assert_allclose(m[f"weight_{g}"][:, 1], expected, rtol=1e-4, atol=1e-8)
-    assert any(m[f"weight_{g}"][1, 1] == 0.0 for g in names[1:])  # drift 8 breaks some element below the floor
-    np.testing.assert_allclose(ls.breaking[:, 1:, 1], np.stack([m[f"delta_{g}"][:, -1] for g in names[1:]], 1))
+    assert any(
+        m[f"weight_{g}"][1, 1] == 0.0 for g in names[1:]
+    )  # drift 8 breaks some element below the floor
+    np.testing.assert_allclose(
+        ls.breaking[:, 1:, 1], np.stack([m[f"delta_{g}"][:, -1] for g in names[1:]], 1)
+    )
     for k in ("pg_loss", "value_loss", "consistency", "symmetry_trust"):
         assert np.all(np.isfinite(m[k])), k

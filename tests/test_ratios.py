@@ -43,7 +43,9 @@ def log_softmax(z):
 
 
 W_OLD = np.array([[0.0, 0.0], [0.5, 1.0], [1.0, -0.5], [-0.3, 0.2], [0.2, 0.7]])  # behaviour policy
-W_NEW = W_OLD + np.array([[0.1, 0.0], [0.0, 0.2], [-0.2, 0.1], [0.0, 0.0], [0.3, -0.1]])  # after some steps
+W_NEW = W_OLD + np.array(
+    [[0.1, 0.0], [0.0, 0.2], [-0.2, 0.1], [0.0, 0.0], [0.3, -0.1]]
+)  # after some steps
 O, A = np.array([1.0, 2.0]), 2  # one sample: observation (1, 2), action "right"
 
 
@@ -74,7 +76,9 @@ def test_hand_case_sanity():
     assert r["eq5"][0] == pytest.approx(r["none"][0]) == pytest.approx(r["transformed"][0])
     # one value spelled out: identity, pi_new(right | (1, 2)) / pi_old(right | (1, 2))
     z_new, z_old = W_NEW @ O, W_OLD @ O
-    by_hand = (math.exp(z_new[2]) / np.exp(z_new).sum()) / (math.exp(z_old[2]) / np.exp(z_old).sum())
+    by_hand = (math.exp(z_new[2]) / np.exp(z_new).sum()) / (
+        math.exp(z_old[2]) / np.exp(z_old).sum()
+    )
     assert r["none"][0] == pytest.approx(by_hand, rel=1e-12)
     # the policy is not equivariant, so eq. 5 and the transformed ratio differ off the identity
     assert np.all(np.abs(r["eq5"][1:] - r["transformed"][1:]) > 1e-3)
@@ -84,11 +88,18 @@ def test_hand_case_sanity():
 def test_ratios_of_every_mode_match_the_hand_values(group, mode):
     """The library's path: augment the sample, score it with the new policy, divide by the
     behaviour log-probs the rollout would have recorded, as ``train.mappo`` does."""
-    pcfg = PSEConfig(mode=mode.split("-")[0], weight=0.1, ratio="transformed" if mode.endswith("transformed") else "behaviour")
+    pcfg = PSEConfig(
+        mode=mode.split("-")[0],
+        weight=0.1,
+        ratio="transformed" if mode.endswith("transformed") else "behaviour",
+    )
     dist = distribution(core.Discrete(5))
     obs, action = jnp.asarray(O, jnp.float32)[None, None], jnp.asarray([[A]])  # [L=1, B=1, ...]
     if pcfg.augments:
-        obs_g, action_g = P.augment_obs(group, obs), P.augment_actions(group, action)  # [G, 1, 1, ...]
+        obs_g, action_g = (
+            P.augment_obs(group, obs),
+            P.augment_actions(group, action),
+        )  # [G, 1, 1, ...]
     else:
         obs_g, action_g = obs[None], action[None]
     logits = lambda W, o: o @ jnp.asarray(W, jnp.float32).T  # noqa: E731
@@ -97,7 +108,9 @@ def test_ratios_of_every_mode_match_the_hand_values(group, mode):
     streams = group.size if pcfg.transformed_ratio else 1
     behaviour = dist.log_prob(logits(W_OLD, obs_g[:streams]), None, action_g[:streams])
     got = np.asarray(ppo_ratio(logp, behaviour, pcfg.transformed_ratio))[:, 0, 0]
-    expected = hand_ratios()[{"none": "none", "da": "eq5", "pse": "eq5", "pse-transformed": "transformed"}[mode]]
+    expected = hand_ratios()[
+        {"none": "none", "da": "eq5", "pse": "eq5", "pse-transformed": "transformed"}[mode]
+    ]
     np.testing.assert_allclose(got, expected, rtol=2e-5)
 
 
@@ -112,23 +125,44 @@ def wildlife():
 
 
 # none's and da's ratios are the learner's plain PPO ratio (also checked by hand above): -m slow
-@pytest.mark.parametrize("mode", [pytest.param("none", marks=pytest.mark.slow), pytest.param("da", marks=pytest.mark.slow),
-                                  "pse", "pse-transformed"])
+@pytest.mark.parametrize(
+    "mode",
+    [
+        pytest.param("none", marks=pytest.mark.slow),
+        pytest.param("da", marks=pytest.mark.slow),
+        "pse",
+        "pse-transformed",
+    ],
+)
 def test_learner_first_step_ratios(wildlife, mode):
     """One epoch of one minibatch: the only gradient step is taken at the behaviour parameters.
     There the real ratio is exactly 1, so is the transformed ablation's; eq. 5's ratio of an image
     is ``pi(K_g a | L_g o) / pi(a | o)``, not 1 for a network that is not equivariant."""
-    pcfg = PSEConfig(mode=mode.split("-")[0], weight=0.1, ratio="transformed" if mode.endswith("transformed") else "behaviour")
+    pcfg = PSEConfig(
+        mode=mode.split("-")[0],
+        weight=0.1,
+        ratio="transformed" if mode.endswith("transformed") else "behaviour",
+    )
     cfg = MAPPOConfig(
-        total_steps=40, num_envs=2, rollout_len=20, update_epochs=1, num_minibatches=1, hidden=(16,), pse=pcfg
+        total_steps=40,
+        num_envs=2,
+        rollout_len=20,
+        update_epochs=1,
+        num_minibatches=1,
+        hidden=(16,),
+        pse=pcfg,
     )
     learner = make_learner(cfg, wildlife)
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))
-    streams = wildlife.group().size if pcfg.transformed_ratio else 1  # feed-forward: no streams for eq. 5
+    streams = (
+        wildlife.group().size if pcfg.transformed_ratio else 1
+    )  # feed-forward: no streams for eq. 5
     assert state.hidden.shape[0] == streams
     _, m = jax.jit(learner.update)(state)
     if mode in ("none", "pse-transformed"):
-        assert float(m["approx_kl"]) < 1e-9 and float(m["clip_frac"]) == 0.0  # float32 rounding only
+        assert (
+            float(m["approx_kl"]) < 1e-9 and float(m["clip_frac"]) == 0.0
+        )  # float32 rounding only
     else:
         # eq. 5: images are scored against pi_old(a | o); a fresh policy is near uniform, so the
         # ratios are near 1 (measured approx_kl 4.6e-5), yet far from rounding

@@ -9,14 +9,25 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = {"results/x"}  # output folders in example commands, not stored results
-ROOMS = ["docs/usage.md", "docs/tasks.md", "docs/behaviour.md", "docs/design.md", "results/README.md",
-         "benchmarks/README.md", "CHANGELOG.md"]
+ROOMS = [
+    "docs/usage.md",
+    "docs/tasks.md",
+    "docs/behaviour.md",
+    "docs/design.md",
+    "results/README.md",
+    "benchmarks/README.md",
+    "CHANGELOG.md",
+]
 README_MAX_LINES = 250
 
 
 def _docs() -> dict[str, str]:
     """README.md and every room, by their path relative to the repository."""
-    paths = ["README.md"] + ROOMS + [str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").glob("*.md"))]
+    paths = (
+        ["README.md"]
+        + ROOMS
+        + [str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").glob("*.md"))]
+    )
     return {p: (ROOT / p).read_text() for p in dict.fromkeys(paths) if (ROOT / p).exists()}
 
 
@@ -31,10 +42,17 @@ def test_every_result_path_in_the_readme_and_the_rooms_exists():
     missing = []
     named = 0
     for page, text in _docs().items():
-        paths = set(re.findall(r"(?:benchmarks/)?results/[A-Za-z0-9_./=+-]*[A-Za-z0-9_]", text)) - EXAMPLES
+        paths = (
+            set(re.findall(r"(?:benchmarks/)?results/[A-Za-z0-9_./=+-]*[A-Za-z0-9_]", text))
+            - EXAMPLES
+        )
         named += len(paths)
         here = (ROOT / page).parent
-        missing += [f"{page}: {p}" for p in sorted(paths) if not (ROOT / p).exists() and not (here / p).exists()]
+        missing += [
+            f"{page}: {p}"
+            for p in sorted(paths)
+            if not (ROOT / p).exists() and not (here / p).exists()
+        ]
     assert named, "the pages name no result files"
     assert not missing, f"pages point to result files that are not in the repository: {missing}"
 
@@ -55,8 +73,11 @@ def test_the_docs_example_errors_are_what_the_cli_prints(capsys):
     examples = []
     for text in _docs().values():
         lines = text.splitlines()
-        examples += [(a[len("$ python -m pse_jax.train "):], b) for a, b in zip(lines, lines[1:])
-                     if a.startswith("$ python -m pse_jax.train ") and b.startswith("error: ")]
+        examples += [
+            (a[len("$ python -m pse_jax.train ") :], b)
+            for a, b in zip(lines, lines[1:])
+            if a.startswith("$ python -m pse_jax.train ") and b.startswith("error: ")
+        ]
     assert len(examples) >= 3
     for args, expected in examples:
         assert main(shlex.split(args)) == 2, args
@@ -66,19 +87,27 @@ def test_the_docs_example_errors_are_what_the_cli_prints(capsys):
 def test_every_row_of_what_happens_when_names_a_test_that_exists():
     text = (ROOT / "docs/behaviour.md").read_text()
     section = text.split("## What happens when...", 1)[1].split("\n## ", 1)[0]
-    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith(("| when", "|---"))]
+    rows = [
+        ln
+        for ln in section.splitlines()
+        if ln.startswith("| ") and not ln.startswith(("| when", "|---"))
+    ]
     assert len(rows) >= 30
     sources = "\n".join(p.read_text() for p in (ROOT / "tests").glob("test_*.py"))
     for row in rows:
         names = re.findall(r"(test_[a-z0-9_]+)`", row.split("|")[-2])
         assert names, row
         for name in names:
-            assert f"def {name}(" in sources, f"behaviour.md row names a test that does not exist: {name}"
+            assert f"def {name}(" in sources, (
+                f"behaviour.md row names a test that does not exist: {name}"
+            )
 
 
 def test_the_readme_is_a_short_page_without_dated_history():
     text = (ROOT / "README.md").read_text()
-    assert len(text.splitlines()) <= README_MAX_LINES, f"README.md has {len(text.splitlines())} lines"
+    assert len(text.splitlines()) <= README_MAX_LINES, (
+        f"README.md has {len(text.splitlines())} lines"
+    )
     dates = re.findall(r"20\d\d-\d\d-\d\d", text)
     assert not dates, f"README.md holds dates (history belongs in CHANGELOG.md): {dates}"
     hashes = re.findall(r"`[0-9a-f]{7,40}`", text)
@@ -96,7 +125,17 @@ _CITE = re.compile(r"design\.md`?\]?(?:\([^)\s]*\))?\s*§(\d+(?:\.\d+)?)")
 
 
 def _python_files():
-    skip = {".git", ".venv", "venv", "runs", "node_modules", "build", "dist", "__pycache__", ".pytest_cache"}
+    skip = {
+        ".git",
+        ".venv",
+        "venv",
+        "runs",
+        "node_modules",
+        "build",
+        "dist",
+        "__pycache__",
+        ".pytest_cache",
+    }
     for path in ROOT.rglob("*.py"):
         parts = path.relative_to(ROOT).parts
         if not any(p in skip or p.startswith(".") for p in parts[:-1]):
@@ -119,12 +158,16 @@ def test_every_design_section_cited_exists():
             for n in _CITE.findall((ROOT / extra).read_text()):
                 cited.setdefault(n, extra)
     missing = {n: where for n, where in cited.items() if n not in sections}
-    assert not missing, f"design.md sections cited but not in docs/design.md (section: first citer): {missing}"
+    assert not missing, (
+        f"design.md sections cited but not in docs/design.md (section: first citer): {missing}"
+    )
 
 
 def _slug(heading: str) -> str:
     """GitHub's anchor of a heading: lower case, markup and punctuation dropped, spaces to hyphens."""
-    text = re.sub(r"[`*_]|\[([^\]]*)\]\([^)]*\)", lambda m: m.group(1) or "", heading.strip()).lower()
+    text = re.sub(
+        r"[`*_]|\[([^\]]*)\]\([^)]*\)", lambda m: m.group(1) or "", heading.strip()
+    ).lower()
     text = re.sub(r"[^\w\- ]", "", text)
     return text.replace(" ", "-")
 
@@ -132,7 +175,9 @@ def _slug(heading: str) -> str:
 def _anchors(text: str) -> set[str]:
     seen: dict[str, int] = {}
     out = set()
-    for heading in re.findall(r"^#{1,6} (.+)$", re.sub(r"^```.*?^```", "", text, flags=re.M | re.S), flags=re.M):
+    for heading in re.findall(
+        r"^#{1,6} (.+)$", re.sub(r"^```.*?^```", "", text, flags=re.M | re.S), flags=re.M
+    ):
         slug = _slug(heading)
         out.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
         seen[slug] = seen.get(slug, 0) + 1

@@ -63,13 +63,19 @@ CHILD = SETUP + textwrap.dedent(
 
 def test_two_devices_shard_seeds_and_match_unsharded(tmp_path):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
     env["JAX_PLATFORMS"] = "cpu"
     out = tmp_path / "sharded.npz"
     with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
-        child = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=so, stderr=se, env=env)
+        child = subprocess.Popen(
+            [sys.executable, "-c", CHILD, str(out)], stdout=so, stderr=se, env=env
+        )
         scope: dict = {}
-        exec(SETUP, scope)  # the same program unsharded, on this process's one device, while the child runs
+        exec(
+            SETUP, scope
+        )  # the same program unsharded, on this process's one device, while the child runs
         plain = [np.asarray(x) for x in jax.tree_util.tree_leaves(scope["train"](scope["keys"]))]
         child.wait(timeout=300)
     stdout, stderr = (tmp_path / "stdout").read_text(), (tmp_path / "stderr").read_text()
@@ -94,6 +100,8 @@ def test_single_device_helpers():
     assert mesh.axis_names == ("seeds",) and mesh.devices.size == jax.device_count()
     n = jax.device_count()
     assert can_shard(n) and can_shard(4 * n) and not can_shard(0)
-    keys = shard_seeds({"k": jax.random.split(jax.random.PRNGKey(0), 2 * n), "s": jax.numpy.zeros(())}, mesh)
+    keys = shard_seeds(
+        {"k": jax.random.split(jax.random.PRNGKey(0), 2 * n), "s": jax.numpy.zeros(())}, mesh
+    )
     assert keys["k"].sharding.spec == jax.sharding.PartitionSpec("seeds")
     assert keys["s"].sharding.spec == jax.sharding.PartitionSpec()

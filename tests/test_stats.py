@@ -49,14 +49,28 @@ def test_a_curve_skips_updates_where_no_seed_finished_an_episode():
 
 def test_steps_to_threshold():
     steps = np.array([100, 200, 300, 400, 500])
-    values = np.array([
-        [0.0, 1.0, 1.0, 1.0, 1.0],  # trailing means of 2: 0, .5, 1, 1, 1 -> reaches 0.9 at 300
-        [0.0, 0.0, 0.0, 0.0, 0.5],  # never
-        [np.nan, 2.0, 2.0, 2.0, 2.0],  # an update without an episode is skipped: 2 at 200
-        [np.nan, 0.0, np.nan, 2.0, np.nan],  # episodes end every other update: means 0, 1 -> 400
-        [0.0, np.nan, 1.0, np.nan, 1.0],  # 0, .5 (over 0 and 1, the nan between skipped), 1 -> 500
-        [np.nan] * 5,  # no episode ever ended
-    ])
+    values = np.array(
+        [
+            [0.0, 1.0, 1.0, 1.0, 1.0],  # trailing means of 2: 0, .5, 1, 1, 1 -> reaches 0.9 at 300
+            [0.0, 0.0, 0.0, 0.0, 0.5],  # never
+            [np.nan, 2.0, 2.0, 2.0, 2.0],  # an update without an episode is skipped: 2 at 200
+            [
+                np.nan,
+                0.0,
+                np.nan,
+                2.0,
+                np.nan,
+            ],  # episodes end every other update: means 0, 1 -> 400
+            [
+                0.0,
+                np.nan,
+                1.0,
+                np.nan,
+                1.0,
+            ],  # 0, .5 (over 0 and 1, the nan between skipped), 1 -> 500
+            [np.nan] * 5,  # no episode ever ended
+        ]
+    )
     got = stats.steps_to_threshold(steps, values, 0.9, smooth=2)
     np.testing.assert_array_equal(got[[0, 2, 3, 4]], [300, 200, 400, 500])
     assert np.isnan(got[1]) and np.isnan(got[5])
@@ -68,12 +82,27 @@ def test_variant_names():
     assert stats.variant({**base, "pse": {"mode": "none"}}) == "none"
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "fixed"
     assert stats.variant({**base, "pse": {"mode": "pse"}}) == "adaptive"  # the default
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "adaptive_scale": 1.0}}) == "adaptive-scale1"
+    assert (
+        stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "adaptive_scale": 1.0}})
+        == "adaptive-scale1"
+    )
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "adaptive"  # the default
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.25}}) == "adaptive-fade0.25"
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}}) == "transformed"
-    assert stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}}) == "da-gru"
+    assert (
+        stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}})
+        == "adaptive"
+    )  # the default
+    assert (
+        stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.25}})
+        == "adaptive-fade0.25"
+    )
+    assert (
+        stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}})
+        == "transformed"
+    )
+    assert (
+        stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}})
+        == "da-gru"
+    )
     assert stats.variant({"alg": {"network": "mlp"}, "pse": {"mode": "none"}}) == "none"
     assert stats.variant({"alg": {"network": "eqmpn"}, "pse": {"mode": "none"}}) == "none-eqmpn"
     assert stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse"}}) == "adaptive-mpn"
@@ -86,12 +115,26 @@ def fake_run(path, mode, finals, level=0.0, updates=10):
     rows = []
     for s, f in enumerate(finals):
         for u in range(1, updates + 1):
-            rows.append({"seed": s, "update": u, "env_steps": 100 * u, "episode_return": f * min(1.0, u / 5), "capture": 1.0})
+            rows.append(
+                {
+                    "seed": s,
+                    "update": u,
+                    "env_steps": 100 * u,
+                    "episode_return": f * min(1.0, u / 5),
+                    "capture": 1.0,
+                }
+            )
     folder.append_metrics(rows)
-    conf = {"total_steps": 100 * updates, "env": {"name": "wildlife", "noise": level}, "alg": {"name": "mappo"},
-            "pse": {"mode": mode}}
+    conf = {
+        "total_steps": 100 * updates,
+        "env": {"name": "wildlife", "noise": level},
+        "alg": {"name": "mappo"},
+        "pse": {"mode": mode},
+    }
     (path / "config.yaml").write_text(yaml.safe_dump(conf))
-    (path / "summary.json").write_text(json.dumps({"random_policy": {"episode_return": 0.0}, "env_steps_per_s": 1000.0}))
+    (path / "summary.json").write_text(
+        json.dumps({"random_policy": {"episode_return": 0.0}, "env_steps_per_s": 1000.0})
+    )
 
 
 def test_cli_table_from_run_folders(tmp_path, capsys):
@@ -106,7 +149,11 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     assert "+1.000" in lines["`adaptive`"] and "includes 0" not in lines["`adaptive`"]
     assert "includes 0" in lines["`da`"]
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
-    assert "0.8k [" in lines["`adaptive`"] and "(4/4)" in lines["`adaptive`"] and "(0/4)" in lines["`none`"]
+    assert (
+        "0.8k [" in lines["`adaptive`"]
+        and "(4/4)" in lines["`adaptive`"]
+        and "(0/4)" in lines["`none`"]
+    )
     rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
     assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,facet,level,variant,seed,")
     assert (tmp_path / "out" / "levels.png").exists() and (tmp_path / "out" / "curves.png").exists()
@@ -117,8 +164,11 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
 def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_path, capsys):
     """MPN, EQ-MPN and MPN with PSE land in one table (the network is part of the variant, not a
     facet, and neither is the logger), differences go to ``--baseline``, and ``--metrics`` draws the named keys too."""
-    for name, network, mode, finals in [("m", "mpn", "none", [1.0, 1.1]), ("e", "eqmpn", "none", [0.5, 0.6]),
-                                        ("p", "mpn", "pse", [2.0, 2.1])]:
+    for name, network, mode, finals in [
+        ("m", "mpn", "none", [1.0, 1.1]),
+        ("e", "eqmpn", "none", [0.5, 0.6]),
+        ("p", "mpn", "pse", [2.0, 2.1]),
+    ]:
         fake_run(tmp_path / "runs" / name, mode, finals)
         conf_path = tmp_path / "runs" / name / "config.yaml"
         conf = yaml.safe_load(conf_path.read_text())
@@ -127,7 +177,15 @@ def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_pa
             conf["logger"] = "csv"  # a run made after the logger option existed: not a facet either
         conf_path.write_text(yaml.safe_dump(conf))
     out = tmp_path / "out"
-    argv = [str(tmp_path / "runs"), "--out", str(out), "--baseline", "none-mpn", "--metrics", "capture"]
+    argv = [
+        str(tmp_path / "runs"),
+        "--out",
+        str(out),
+        "--baseline",
+        "none-mpn",
+        "--metrics",
+        "capture",
+    ]
     assert stats.main(argv) == 0
     table = (out / "table.md").read_text()
     assert table.count("### ") == 1
@@ -135,14 +193,21 @@ def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_pa
     assert set(lines) == {"`none-mpn`", "`none-eqmpn`", "`adaptive-mpn`"}
     assert "+1.000" in lines["`adaptive-mpn`"] and "-0.500" in lines["`none-eqmpn`"]
     assert (out / "levels_capture.png").exists() and (out / "curves_capture.png").exists()
-    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--metrics", "nope"]) == 2
+    assert (
+        stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--metrics", "nope"])
+        == 2
+    )
     assert "metric 'nope' is not in every run" in capsys.readouterr().err
 
 
 def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
     for group in ("c4", "d4"):
         for mode in ("none", "pse"):
-            fake_run(tmp_path / "runs" / f"{group}-{mode}", mode, [1.0, 1.2] if mode == "none" else [2.0, 2.2])
+            fake_run(
+                tmp_path / "runs" / f"{group}-{mode}",
+                mode,
+                [1.0, 1.2] if mode == "none" else [2.0, 2.2],
+            )
             conf_path = tmp_path / "runs" / f"{group}-{mode}" / "config.yaml"
             conf = yaml.safe_load(conf_path.read_text())
             conf["env"]["group"] = group
@@ -151,7 +216,9 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
     assert sorted({r["facet"] for r in runs}) == ["group=c4", "group=d4"]
     _, cells = stats.analyse(runs)
     diffs = [c for c in cells if "diff" in c]
-    assert len(diffs) == 2 and all(c["diff"][0] == pytest.approx(1.0) for c in diffs)  # like with like
+    assert len(diffs) == 2 and all(
+        c["diff"][0] == pytest.approx(1.0) for c in diffs
+    )  # like with like
     table = stats.format_table(cells)
     assert "### wildlife, mappo, group=c4" in table and "### wildlife, mappo, group=d4" in table
     # two runs that would share a row keep apart, named by their folders
@@ -164,7 +231,11 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
 def test_a_field_an_older_run_lacks_counts_at_its_default(tmp_path):
     """A run saved before ``env.obs`` existed is compared with today's default (``obs=full``)
     run, and kept apart from an ``obs=egocentric`` one."""
-    for name, mode, obs in (("old", "none", None), ("new", "pse", "full"), ("ego", "pse", "egocentric")):
+    for name, mode, obs in (
+        ("old", "none", None),
+        ("new", "pse", "full"),
+        ("ego", "pse", "egocentric"),
+    ):
         fake_run(tmp_path / "runs" / name, mode, [1.0, 1.2])
         conf_path = tmp_path / "runs" / name / "config.yaml"
         conf = yaml.safe_load(conf_path.read_text())
@@ -202,15 +273,22 @@ def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
 def test_a_baseline_no_run_has_is_one_line(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1])
     fake_run(tmp_path / "runs" / "b", "pse", [1.2, 1.3])
-    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--baseline", "da"]) == 2
-    assert "--baseline da is not a variant of these runs (none, adaptive)" in capsys.readouterr().err
+    assert (
+        stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--baseline", "da"])
+        == 2
+    )
+    assert (
+        "--baseline da is not a variant of these runs (none, adaptive)" in capsys.readouterr().err
+    )
     assert not (tmp_path / "out").exists()
 
 
 def test_task_metric_read_from_the_summary():
     assert stats.task_metric({"task_metric": "final_distance", "final": {}}) == "final_distance"
     assert stats.task_metric({"task_metric": None, "final": {"episode_return": {}}}) is None
-    older = {"final": {"episode_return": {}, "capture": {}, "episode_length": {}}}  # before it was named
+    older = {
+        "final": {"episode_return": {}, "capture": {}, "episode_length": {}}
+    }  # before it was named
     assert stats.task_metric(older) == "capture"
     assert stats.task_metric({"final": {"episode_return": {}}}) is None
 
@@ -222,17 +300,34 @@ def test_eval_table_intervals_and_differences(tmp_path):
     for variant_name, returns in (("adaptive", [4.0, 5.0, 6.0]), ("none", [1.0, 2.0, 3.0])):
         path = tmp_path / variant_name
         (path / "eval").mkdir(parents=True)
-        record = {"policy": "greedy", "episodes_per_seed": 4,
-                  "per_seed": {"episode_return": returns, "episode_length": [10.0] * 3}}
+        record = {
+            "policy": "greedy",
+            "episodes_per_seed": 4,
+            "per_seed": {"episode_return": returns, "episode_length": [10.0] * 3},
+        }
         (path / "eval" / "greedy-episodes4-seed0.json").write_text(json.dumps(record))
-        runs.append({"env": "wildlife", "alg": "mappo", "facet": "", "level": 0.0, "variant": variant_name, "path": path})
+        runs.append(
+            {
+                "env": "wildlife",
+                "alg": "mappo",
+                "facet": "",
+                "level": 0.0,
+                "variant": variant_name,
+                "path": path,
+            }
+        )
     runs.append({**runs[0], "level": 3.0, "path": tmp_path / "not-evaluated"})  # no file: left out
     table = stats.eval_table(runs, "greedy-episodes4-seed0")
     rows = [ln for ln in table.splitlines() if ln.startswith("| 0 ")]
     # none first; mean 2 with t(2) = 4.303 * 1/sqrt(3); difference +3, Welch df 4: 2.776 * sqrt(2/3)
     assert rows[0] == "| 0 | episode_return | `none` | 3 | 2.000 [-0.484, 4.484] | — |"
-    assert rows[1] == "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
-    assert len(rows) == 2 and "\n| 3 |" not in table  # episode_length is not a row; level 3 has no file
+    assert (
+        rows[1]
+        == "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
+    )
+    assert (
+        len(rows) == 2 and "\n| 3 |" not in table
+    )  # episode_length is not a row; level 3 has no file
     assert stats.eval_table(runs, "greedy-episodes9-seed0") is None
 
 
@@ -245,13 +340,33 @@ def test_vary_compares_the_values_of_one_field(tmp_path, capsys):
         conf = yaml.safe_load(conf_path.read_text())
         conf["alg"]["explore_std"] = std
         conf_path.write_text(yaml.safe_dump(conf))
-    assert sorted(r["facet"] for r in stats.load_runs([tmp_path / "runs"])) == ["explore_std=0.1", "explore_std=0.3"]
+    assert sorted(r["facet"] for r in stats.load_runs([tmp_path / "runs"])) == [
+        "explore_std=0.1",
+        "explore_std=0.3",
+    ]
     out = tmp_path / "out"
-    argv = [str(tmp_path / "runs"), "--out", str(out), "--vary", "alg.explore_std", "--baseline", "none-explore_std0.1"]
+    argv = [
+        str(tmp_path / "runs"),
+        "--out",
+        str(out),
+        "--vary",
+        "alg.explore_std",
+        "--baseline",
+        "none-explore_std0.1",
+    ]
     assert stats.main(argv) == 0
     table = (out / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
-    assert set(lines) == {"`none-explore_std0.1`", "`none-explore_std0.3`"} and table.count("### ") == 1
-    assert "+1.000" in lines["`none-explore_std0.3`"] and "includes 0" not in lines["`none-explore_std0.3`"]
-    assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--vary", "alg.nope"]) == 2
+    assert (
+        set(lines) == {"`none-explore_std0.1`", "`none-explore_std0.3`"}
+        and table.count("### ") == 1
+    )
+    assert (
+        "+1.000" in lines["`none-explore_std0.3`"]
+        and "includes 0" not in lines["`none-explore_std0.3`"]
+    )
+    assert (
+        stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--vary", "alg.nope"])
+        == 2
+    )
     assert "--vary alg.nope" in capsys.readouterr().err

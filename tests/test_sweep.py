@@ -12,12 +12,22 @@ import yaml
 from pse_jax import sweep
 from pse_jax.experiment import UsageError
 
-TINY = ["seeds=2", "total_steps=200", "alg.num_envs=4", "alg.rollout_len=25", "alg.update_epochs=1",
-        "log_every=1", "checkpoint_every=0", "progress=false"]
+TINY = [
+    "seeds=2",
+    "total_steps=200",
+    "alg.num_envs=4",
+    "alg.rollout_len=25",
+    "alg.update_epochs=1",
+    "log_every=1",
+    "checkpoint_every=0",
+    "progress=false",
+]
 
 
 def test_parse_splits_sweeps_from_fixed_overrides():
-    fixed, swept = sweep.parse(["env=wildlife", "env.noise=0,3,6", "pse=none,da", "alg.hidden=[8,8]", "seed=range(0,4,2)"])
+    fixed, swept = sweep.parse(
+        ["env=wildlife", "env.noise=0,3,6", "pse=none,da", "alg.hidden=[8,8]", "seed=range(0,4,2)"]
+    )
     assert fixed == ["env=wildlife", "alg.hidden=[8,8]"]
     assert swept == {"env.noise": ["0", "3", "6"], "pse": ["none", "da"], "seed": ["0", "2"]}
     with pytest.raises(UsageError, match="option of the sweep itself"):
@@ -40,10 +50,14 @@ def test_env_params_share_a_group_and_static_config_does_not():
         assert sorted(plan.values[i]["env.noise"] for i in members) == [0.0, 3.0, 9.0]
     assert plan.level_key == "env.noise"
     # the symmetry group and the network are static: each value its own program
-    plan = sweep.make_plan(["env=wildlife", "env.group=c4,d4", "env.noise=0,6", "alg.hidden=[8],[16]", *TINY])
+    plan = sweep.make_plan(
+        ["env=wildlife", "env.group=c4,d4", "env.noise=0,6", "alg.hidden=[8],[16]", *TINY]
+    )
     assert len(plan.cells) == 8 and len(plan.groups) == 4
     # MPE: the noise mean and variance are params too
-    plan = sweep.make_plan(["env=cooperative_navigation", "env.noise=0,2", "env.noise_mean=null,0", *TINY])
+    plan = sweep.make_plan(
+        ["env=cooperative_navigation", "env.noise=0,2", "env.noise_mean=null,0", *TINY]
+    )
     assert len(plan.groups) == 1
 
 
@@ -75,14 +89,19 @@ def test_sweep_folder(small_sweep):
         summary = json.loads((folder / "summary.json").read_text())
         assert summary["compiled_runs"] == 4 and summary["seeds"] == 2
         conf = yaml.safe_load((folder / "config.yaml").read_text())
-        assert conf["env"]["noise"] == cell["values"]["env.noise"] and conf["pse"]["mode"] == cell["values"]["pse"]
+        assert (
+            conf["env"]["noise"] == cell["values"]["env.noise"]
+            and conf["pse"]["mode"] == cell["values"]["pse"]
+        )
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0])[:5] == ["cell", "env.noise", "pse", "seed", "update"]
     assert len(rows) == 4 * 2 * 2  # cells x seeds x updates
     table = (out / "table.md").read_text()
     da_rows = [ln for ln in table.splitlines() if "`da`" in ln]
-    assert len(da_rows) == 2 and all("[" in ln.split("|")[7] for ln in da_rows)  # a difference to none, with CI
+    assert len(da_rows) == 2 and all(
+        "[" in ln.split("|")[7] for ln in da_rows
+    )  # a difference to none, with CI
     assert sweep.main([f"out={out}", "env=wildlife", *TINY]) == 2  # the folder holds a sweep
 
 
@@ -98,12 +117,20 @@ def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
     assert len(a) == len(b)
     for x, y in zip(a, b):
         assert x["seed"] == y["seed"] and x["update"] == y["update"]
-        for k in set(x) - {"wall_time_s"}:  # a wider vmap may vectorise a reduction differently: float32 rounding only
+        for k in set(x) - {
+            "wall_time_s"
+        }:  # a wider vmap may vectorise a reduction differently: float32 rounding only
             np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
-    from pse_jax.trained import load_trained  # and the cell's trained policy loads back as the run's
+    from pse_jax.trained import (
+        load_trained,
+    )  # and the cell's trained policy loads back as the run's
 
-    for x, y in zip(*(jax.tree_util.tree_leaves(load_trained(p).states.train.params)
-                      for p in (tmp_path / "run", small_sweep / "cells" / "env.noise=9+pse=da"))):
+    for x, y in zip(
+        *(
+            jax.tree_util.tree_leaves(load_trained(p).states.train.params)
+            for p in (tmp_path / "run", small_sweep / "cells" / "env.noise=9+pse=da")
+        )
+    ):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
 
 
@@ -114,15 +141,23 @@ def test_a_cell_loads_back_as_its_own_seeds_of_the_group_checkpoint(small_sweep)
 
     cell = small_sweep / "cells" / "env.noise=9+pse=da"
     store, position, count = checkpoint_source(cell)
-    assert store == small_sweep / "groups" / "g1" and (position, count) == (1, 2)  # after noise=0 in the da group
+    assert store == small_sweep / "groups" / "g1" and (position, count) == (
+        1,
+        2,
+    )  # after noise=0 in the da group
     run = load_trained(cell)
     assert run.update == 2 and run.seeds == 2
     noise = np.asarray(run.states.env_params.noise)  # each run's env params travel in its state
     np.testing.assert_array_equal(noise, [9.0, 9.0])
     other = load_trained(small_sweep / "cells" / "env.noise=0+pse=da")
     np.testing.assert_array_equal(np.asarray(other.states.env_params.noise), [0.0, 0.0])
-    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(run.states.train.params),
-                                                        jax.tree_util.tree_leaves(other.states.train.params)))
+    assert any(
+        not np.array_equal(a, b)
+        for a, b in zip(
+            jax.tree_util.tree_leaves(run.states.train.params),
+            jax.tree_util.tree_leaves(other.states.train.params),
+        )
+    )
     with pytest.raises(UsageError, match="no checkpoint"):
         checkpoint_source(small_sweep / "cells")
     from pse_jax.evaluate import main as evaluate  # a cell's name holds "=": still the run folder
@@ -138,8 +173,10 @@ def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep,
     record = yaml.safe_load((out / "sweep.yaml").read_text())
     lost = [c["name"] for c in record["cells"] if c["group"] == 1]
     kept = [c["name"] for c in record["cells"] if c["group"] == 0]
-    untimed = lambda n: [{k: v for k, v in r.items() if k != "wall_time_s"}  # noqa: E731  (the clock differs)
-                         for r in csv.DictReader(open(out / "cells" / n / "metrics.csv"))]
+    untimed = lambda n: [
+        {k: v for k, v in r.items() if k != "wall_time_s"}  # noqa: E731  (the clock differs)
+        for r in csv.DictReader(open(out / "cells" / n / "metrics.csv"))
+    ]
     before = {n: untimed(n) for n in lost + kept}
     # as if killed during group 1's last chunk: its summaries and last checkpoint never written
     for n in lost:
@@ -147,9 +184,13 @@ def test_resume_skips_finished_groups_and_redoes_only_what_was_lost(small_sweep,
     ckpts = out / "groups" / "g1" / "checkpoints"
     shutil.rmtree(ckpts / str(max(int(p.name) for p in ckpts.iterdir() if p.name.isdigit())))
     stamp = {n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept}
-    assert sweep.main([f"resume={out}", "alg.lr=0.1"]) == 2  # only progress / checkpoint_every may change
+    assert (
+        sweep.main([f"resume={out}", "alg.lr=0.1"]) == 2
+    )  # only progress / checkpoint_every may change
     assert sweep.main([f"resume={out}"]) == 0
-    assert {n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept} == stamp  # not retrained
+    assert {
+        n: (out / "cells" / n / "summary.json").stat().st_mtime_ns for n in kept
+    } == stamp  # not retrained
     for n in lost + kept:
         assert untimed(n) == before[n], n
     assert sweep.main([f"resume={tmp_path}"]) == 2  # not a sweep folder
@@ -184,7 +225,11 @@ def test_compare_takes_sweep_folders(small_sweep, tmp_path, capsys):
     finals, curves = out.split("differences to ")
     assert finals.count("sw/env.noise=") == 4 and "random policy" in finals
     # the return curves against the first cell: area, steps to threshold, equal time and final, each with its difference
-    assert curves.count("sw/env.noise=") == 1 + 4 and "equal time" in curves and "mean return over training" in curves
+    assert (
+        curves.count("sw/env.noise=") == 1 + 4
+        and "equal time" in curves
+        and "mean return over training" in curves
+    )
     lines = [ln for ln in curves.splitlines()[1:] if ln.startswith("sw/env.noise=")]
     assert all(ln.count("[") == (4 if i == 0 else 8) for i, ln in enumerate(lines)), lines
     assert compare([str(small_sweep), "--out", str(tmp_path / "c.png"), "--baseline", "nope"]) == 2
@@ -196,10 +241,26 @@ def test_sweep_shards_runs_over_devices(tmp_path):
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+    env = dict(
+        os.environ,
+        XLA_FLAGS=(
+            os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+        ).strip(),
+    )
     proc = subprocess.run(
-        [sys.executable, "-m", "pse_jax.sweep", "env=wildlife", "env.noise=0,9", f"out={tmp_path / 'sw'}", *TINY],
-        capture_output=True, text=True, timeout=600, env=env,
+        [
+            sys.executable,
+            "-m",
+            "pse_jax.sweep",
+            "env=wildlife",
+            "env.noise=0,9",
+            f"out={tmp_path / 'sw'}",
+            *TINY,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr
     assert "4 runs (2 cells x 2 seeds) sharded over 2 devices" in proc.stdout
@@ -214,7 +275,9 @@ def test_sweep_shards_runs_over_devices(tmp_path):
         assert len(a) == len(b) == 4
         for x, y in zip(a, b):
             for k in set(x) - {"wall_time_s"}:  # (the clock differs)
-                np.testing.assert_allclose(float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k)
+                np.testing.assert_allclose(
+                    float(x[k]), float(y[k]), rtol=1e-4, atol=1e-6, err_msg=k
+                )
 
 
 def _fake_run(path, env, metrics):
@@ -222,11 +285,19 @@ def _fake_run(path, env, metrics):
     from pse_jax.runs import RunFolder, final_stats
 
     path.mkdir(parents=True)
-    rows = [{"seed": s, "update": u, "env_steps": 10 * u, **{k: float(s + u) for k in metrics}}
-            for u in (1, 2, 3) for s in (0, 1)]
+    rows = [
+        {"seed": s, "update": u, "env_steps": 10 * u, **{k: float(s + u) for k in metrics}}
+        for u in (1, 2, 3)
+        for s in (0, 1)
+    ]
     RunFolder(path).append_metrics(rows)
-    summary = {"env": env, "seeds": 2, "final": {k: final_stats(rows, k) for k in metrics},
-               "random_policy": {k: 0.0 for k in metrics}, "env_steps_per_s": 1.0}
+    summary = {
+        "env": env,
+        "seeds": 2,
+        "final": {k: final_stats(rows, k) for k in metrics},
+        "random_policy": {k: 0.0 for k in metrics},
+        "env_steps_per_s": 1.0,
+    }
     (path / "summary.json").write_text(json.dumps(summary))
 
 
@@ -235,7 +306,9 @@ def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
 
     _fake_run(tmp_path / "w", "wildlife", ["episode_return", "capture"])
     _fake_run(tmp_path / "n", "cooperative_navigation", ["episode_return", "landmarks_covered"])
-    assert compare([str(tmp_path / "w"), str(tmp_path / "n"), "--out", str(tmp_path / "c.png")]) == 0
+    assert (
+        compare([str(tmp_path / "w"), str(tmp_path / "n"), "--out", str(tmp_path / "c.png")]) == 0
+    )
     out = capsys.readouterr().out
     header, w, n = out.splitlines()[:3]
     assert "capture" in header and "landmarks_covered" in header

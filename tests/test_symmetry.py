@@ -103,7 +103,9 @@ def test_built_group_laws(env, name):
         d = mats.shape[-1]
         np.testing.assert_array_equal(mats[0], np.eye(d), err_msg=what)
         for g in range(n):
-            np.testing.assert_allclose(mats[g] @ mats[g].T, np.eye(d), atol=1e-6, err_msg=f"{what} {g}")
+            np.testing.assert_allclose(
+                mats[g] @ mats[g].T, np.eye(d), atol=1e-6, err_msg=f"{what} {g}"
+            )
             for h in range(n):
                 np.testing.assert_allclose(
                     mats[g] @ mats[h], mats[table[g, h]], atol=1e-6, err_msg=f"{what} {g} {h}"
@@ -220,7 +222,9 @@ def test_move_action_matrix_reflection_swaps_up_down():
 
 def test_layout_dim_mismatch_names_slices(env):
     layout = [Vec2("poacher"), Grid("grid", 3, channels=2), Invariant("time", 1)]  # 2 + 18 + 1 = 21
-    with pytest.raises(GroupError, match=r"covers 21 features.*has 20.*poacher\[0:2\], grid\[2:20\], time\[20:21\]"):
+    with pytest.raises(
+        GroupError, match=r"covers 21 features.*has 20.*poacher\[0:2\], grid\[2:20\], time\[20:21\]"
+    ):
         check_layout(layout, 20, "observation")
     check_layout(layout, 21, "observation")  # no error
     with pytest.raises(GroupError, match=r"observation layout covers .*poacher\[0:2\]"):
@@ -281,7 +285,9 @@ def test_validate_group_rep_not_orthogonal():
 def test_validate_group_rep_not_homomorphism():
     c4, _ = planar_group("c4")
     p = np.array([[0.0, 1.0], [1.0, 0.0]])  # orthogonal, but [I, P, P, P] is not a rep of C4
-    with pytest.raises(GroupError, match=r"action representation breaks closure: M\[1\] @ M\[1\] != M\[2\]"):
+    with pytest.raises(
+        GroupError, match=r"action representation breaks closure: M\[1\] @ M\[1\] != M\[2\]"
+    ):
         validate_group(c4, {"action": np.stack([np.eye(2), p, p, p])})
 
 

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from envs import core
-from envs.wildlife import WildlifeMonitoring, WildlifeState, distinct_cells, make_params, make_wildlife
+from envs.wildlife import (
+    WildlifeMonitoring,
+    WildlifeState,
+    distinct_cells,
+    make_params,
+    make_wildlife,
+)
 
 STAY, UP, RIGHT, DOWN, LEFT = range(5)
 
@@ -31,7 +37,9 @@ def det_params(env):
 
 def make_state(agents, poacher, t=0):
     return WildlifeState(
-        agents=jnp.asarray(agents, jnp.int32), poacher=jnp.asarray(poacher, jnp.int32), t=jnp.asarray(t, jnp.int32)
+        agents=jnp.asarray(agents, jnp.int32),
+        poacher=jnp.asarray(poacher, jnp.int32),
+        t=jnp.asarray(t, jnp.int32),
     )
 
 
@@ -39,8 +47,12 @@ def make_state(agents, poacher, t=0):
 def _batch_fn(env, batch):
     def fn(key):
         k_reset, k_t, k_a = jax.random.split(key, 3)
-        _, states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, batch), env.default_params())
-        states = states.replace(t=jax.random.randint(k_t, (batch,), 0, env.max_steps).astype(jnp.int32))
+        _, states = jax.vmap(env.reset, in_axes=(0, None))(
+            jax.random.split(k_reset, batch), env.default_params()
+        )
+        states = states.replace(
+            t=jax.random.randint(k_t, (batch,), 0, env.max_steps).astype(jnp.int32)
+        )
         actions = jax.random.randint(k_a, (batch, env.n_agents), 0, 5)
         return states, actions
 
@@ -101,14 +113,18 @@ def test_distinct_cells_is_a_uniform_sample_without_replacement(num_cells, k):
     position of 4)."""
     from scipy import stats
 
-    draws = np.asarray(jax.jit(jax.vmap(lambda key: distinct_cells(key, num_cells, k)))(
-        jax.random.split(jax.random.PRNGKey(0), 40_000)
-    ))
+    draws = np.asarray(
+        jax.jit(jax.vmap(lambda key: distinct_cells(key, num_cells, k)))(
+            jax.random.split(jax.random.PRNGKey(0), 40_000)
+        )
+    )
     assert draws.min() >= 0 and draws.max() < num_cells
     assert all(len(set(row)) == k for row in draws[:5000].tolist())
     if k == 2:
         counts = np.bincount(draws[:, 0] * num_cells + draws[:, 1], minlength=num_cells**2)
-        counts = counts[[a * num_cells + b for a in range(num_cells) for b in range(num_cells) if a != b]]
+        counts = counts[
+            [a * num_cells + b for a in range(num_cells) for b in range(num_cells) if a != b]
+        ]
         assert counts.sum() == len(draws)
         assert stats.chisquare(counts).pvalue > 1e-3
     for j in range(k):
@@ -175,8 +191,8 @@ def test_step_equivariant_exactly_at_noise_zero(env, det_params, group):
     keys = jax.random.split(jax.random.PRNGKey(4), batch)
     any_capture = False
     for g in range(G.size):
-        (obs, s1, r, term, trunc, info), (obs_g, s1_g, r_g, term_g, trunc_g, info_g), s1_moved = run(
-            keys, states, actions, g
+        (obs, s1, r, term, trunc, info), (obs_g, s1_g, r_g, term_g, trunc_g, info_g), s1_moved = (
+            run(keys, states, actions, g)
         )
         np.testing.assert_array_equal(s1_g.agents, s1_moved.agents, err_msg=f"g={g}")
         np.testing.assert_array_equal(s1_g.poacher, s1_moved.poacher, err_msg=f"g={g}")
@@ -376,12 +392,19 @@ def test_slip_probability(slip_env, noise, expected):
 
 
 def _step(step, params, agents, poacher, actions, t=0, key=0):
-    return step(jax.random.PRNGKey(key), make_state(agents, poacher, t), jnp.asarray(actions, jnp.int32), params)
+    return step(
+        jax.random.PRNGKey(key),
+        make_state(agents, poacher, t),
+        jnp.asarray(actions, jnp.int32),
+        params,
+    )
 
 
 def test_collision_sends_both_back(step, det_params):
     # agents 0 (1,1) right and 1 (3,1) left both target (2,1); agent 2 moves up freely
-    _, s, r, term, _, _ = _step(step, det_params, [[1, 1], [3, 1], [5, 5]], [6, 3], [RIGHT, LEFT, UP])
+    _, s, r, term, _, _ = _step(
+        step, det_params, [[1, 1], [3, 1], [5, 5]], [6, 3], [RIGHT, LEFT, UP]
+    )
     np.testing.assert_array_equal(s.agents, [[1, 1], [3, 1], [5, 6]])
     assert not bool(term)
     np.testing.assert_allclose(r, -0.05)
@@ -402,7 +425,9 @@ def test_collision_chain(step, det_params):
 def test_capture(step, env):
     params = env.default_params().replace(poacher_move_prob=jnp.float32(1.0))
     # agent 0 moves up onto the poacher (3,3); agent 1 at (4,3) is orthogonally adjacent; agent 2 far
-    _, s, r, term, trunc, info = _step(step, params, [[3, 2], [4, 3], [0, 0]], [3, 3], [UP, STAY, STAY])
+    _, s, r, term, trunc, info = _step(
+        step, params, [[3, 2], [4, 3], [0, 0]], [3, 3], [UP, STAY, STAY]
+    )
     assert bool(term) and not bool(trunc)
     chex.assert_shape(r, (3,))
     np.testing.assert_allclose(r, -0.05 + 2, rtol=1e-6)  # 2 capturing agents, every agent gets it
@@ -414,7 +439,9 @@ def test_capture(step, env):
     np.testing.assert_allclose(r, -0.05 + 3, rtol=1e-6)
     assert float(info["metrics"]["capture"]) == 1.0
     # capture at the last step is a termination, not a truncation
-    _, _, r, term, trunc, _ = _step(step, params, [[3, 2], [4, 3], [0, 0]], [3, 3], [UP, STAY, STAY], t=99)
+    _, _, r, term, trunc, _ = _step(
+        step, params, [[3, 2], [4, 3], [0, 0]], [3, 3], [UP, STAY, STAY], t=99
+    )
     assert bool(term) and not bool(trunc)
     # adjacency wraps around the torus: poacher (0,3), helper at (6,3)
     _, _, r, term, _, _ = _step(step, params, [[0, 2], [6, 3], [3, 0]], [0, 3], [UP, STAY, STAY])
@@ -424,13 +451,17 @@ def test_capture(step, env):
 
 def test_no_capture_diagonal_or_alone(step, det_params):
     # second agent only diagonally adjacent (4,4) to the poacher (3,3)
-    _, s, r, term, trunc, info = _step(step, det_params, [[3, 2], [4, 4], [0, 0]], [3, 3], [UP, STAY, STAY])
+    _, s, r, term, trunc, info = _step(
+        step, det_params, [[3, 2], [4, 4], [0, 0]], [3, 3], [UP, STAY, STAY]
+    )
     assert not bool(term) and not bool(trunc)
     np.testing.assert_allclose(r, -0.05)
     assert float(info["metrics"]["capture"]) == 0.0
     np.testing.assert_array_equal(s.agents[0], [3, 3])  # it is on the poacher, but alone
     # adjacent agents without one on the poacher do not capture
-    _, _, r, term, _, _ = _step(step, det_params, [[3, 1], [4, 3], [2, 3]], [3, 3], [UP, STAY, STAY])
+    _, _, r, term, _, _ = _step(
+        step, det_params, [[3, 1], [4, 3], [2, 3]], [3, 3], [UP, STAY, STAY]
+    )
     assert not bool(term)
     np.testing.assert_allclose(r, -0.05)
 
@@ -449,7 +480,9 @@ def test_truncation_short_episode():
     s = make_state([[0, 0], [0, 6], [6, 0]], [3, 3])
     flags = []
     for t in range(3):
-        _, s, _, term, trunc, _ = env.step(jax.random.PRNGKey(t), s, jnp.zeros(3, jnp.int32), params)
+        _, s, _, term, trunc, _ = env.step(
+            jax.random.PRNGKey(t), s, jnp.zeros(3, jnp.int32), params
+        )
         flags.append((bool(term), bool(trunc)))
     assert flags == [(False, False), (False, False), (False, True)]
 
@@ -493,10 +526,15 @@ def test_egocentric_observation_holds_the_offsets_and_the_poacher_alone():
     env = make_wildlife(obs="egocentric")
     n = env.size
     assert env.obs_dim == 2 * (env.n_agents - 1) + n * n
-    state = WildlifeState(agents=jnp.array([[6, 1], [0, 0], [5, 6]], jnp.int32), poacher=jnp.array([4, 4], jnp.int32),
-                          t=jnp.zeros((), jnp.int32))
+    state = WildlifeState(
+        agents=jnp.array([[6, 1], [0, 0], [5, 6]], jnp.int32),
+        poacher=jnp.array([4, 4], jnp.int32),
+        t=jnp.zeros((), jnp.int32),
+    )
     obs = np.asarray(env.observe(state))
-    np.testing.assert_array_equal(obs[0, :4], [1, -1, -1, -2])  # (0,0)-(6,1) and (5,6)-(6,1), wrapped
+    np.testing.assert_array_equal(
+        obs[0, :4], [1, -1, -1, -2]
+    )  # (0,0)-(6,1) and (5,6)-(6,1), wrapped
     image = np.zeros((n, n))
     image[3 - 2, 3 + 3] = 1.0  # the poacher at offset (-2, 3) from the centre cell (3, 3)
     np.testing.assert_array_equal(obs[0, 4:].reshape(n, n), image)

@@ -17,7 +17,9 @@ ALGORITHMS = {
 def algorithm(name: str):
     """``(ConfigClass, module)`` of a registered algorithm."""
     if name not in ALGORITHMS:
-        raise ConfigError(f"unknown alg {name!r}: available algorithms are {', '.join(sorted(ALGORITHMS))}")
+        raise ConfigError(
+            f"unknown alg {name!r}: available algorithms are {', '.join(sorted(ALGORITHMS))}"
+        )
     module_name, config_name = ALGORITHMS[name]
     module = importlib.import_module(module_name)
     return getattr(module, config_name), module

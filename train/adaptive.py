@@ -29,17 +29,38 @@ def initial(group: Group) -> tuple[jax.Array, jax.Array]:
     return jnp.ones((group.size,)), jnp.zeros((group.size, 4))
 
 
-def measure(env: Environment, group: Group, pcfg: P.PSEConfig, gamma: float, key, env_params, states, actions):
+def measure(
+    env: Environment,
+    group: Group,
+    pcfg: P.PSEConfig,
+    gamma: float,
+    key,
+    env_params,
+    states,
+    actions,
+):
     """``(trust [G], breaking [G, 4])`` of the measured ``states`` and ``actions``, ``breaking``
     holding ``(eps, delta, mmd2, mmd2_se)`` of each element."""
     b = breaking.measure(
-        env, env_params, key, group, states=states, actions=actions, samples=NEXT_STATES, num_permutations=0, gamma=gamma,
+        env,
+        env_params,
+        key,
+        group,
+        states=states,
+        actions=actions,
+        samples=NEXT_STATES,
+        num_permutations=0,
+        gamma=gamma,
     )
-    trust = P.adaptive_trust(b.eps_mean, b.eps_se, b.mmd2, b.mmd2_se, b.reward_std, gamma, pcfg.adaptive_scale)
+    trust = P.adaptive_trust(
+        b.eps_mean, b.eps_se, b.mmd2, b.mmd2_se, b.reward_std, gamma, pcfg.adaptive_scale
+    )
     return trust.at[0].set(1.0), jnp.stack([b.eps_mean, b.delta, b.mmd2, b.mmd2_se], axis=-1)
 
 
-def remeasure(env, group, pcfg, gamma, key, env_params, update, trust, breaking, env_states, actions):
+def remeasure(
+    env, group, pcfg, gamma, key, env_params, update, trust, breaking, env_states, actions
+):
     """Re-measure on ``measure_samples`` of a rollout's states ``[T, E, ...]`` and actions when
     ``update`` is a multiple of ``remeasure_every``; else keep ``(trust, breaking)``. Under a vmap
     over seeds the ``cond`` becomes a select: the measurement then runs every update."""
@@ -49,7 +70,16 @@ def remeasure(env, group, pcfg, gamma, key, env_params, update, trust, breaking,
     flat = lambda x: x.reshape((T * E,) + x.shape[2:])[pick]  # noqa: E731
     return jax.lax.cond(
         (update % pcfg.remeasure_every) == 0,
-        lambda: measure(env, group, pcfg, gamma, k_measure, env_params, jax.tree_util.tree_map(flat, env_states), flat(actions)),
+        lambda: measure(
+            env,
+            group,
+            pcfg,
+            gamma,
+            k_measure,
+            env_params,
+            jax.tree_util.tree_map(flat, env_states),
+            flat(actions),
+        ),
         lambda: (trust, breaking),
     )
 

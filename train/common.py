@@ -61,7 +61,9 @@ def gae(rewards, values, boot_values, terminated, dones, gamma: float, lam: floa
         adv = delta + gamma * lam * (1.0 - done) * next_adv
         return adv, adv
 
-    _, adv = jax.lax.scan(body, jnp.zeros_like(deltas[0]), (deltas, dones.astype(deltas.dtype)), reverse=True)
+    _, adv = jax.lax.scan(
+        body, jnp.zeros_like(deltas[0]), (deltas, dones.astype(deltas.dtype)), reverse=True
+    )
     return adv, adv + values
 
 

@@ -51,7 +51,9 @@ def scan_updates(learner: Learner, num_updates: int) -> Callable:
             state, metrics = learner.update(state, step)
             return (state, step + 1), metrics
 
-        (state, _), metrics = jax.lax.scan(body, (learner.init(key), jnp.zeros((), jnp.int32)), None, num_updates)
+        (state, _), metrics = jax.lax.scan(
+            body, (learner.init(key), jnp.zeros((), jnp.int32)), None, num_updates
+        )
         return state, metrics
 
     return train

@@ -37,7 +37,14 @@ from pse_jax.errors import ConfigError
 from pse_jax.nets import ActionCritic, Actor
 from pse_jax.symmetry import Group
 from train.common import gumbel_softmax
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, loss_images, make_offpolicy_learner, td_weights
+from train.offpolicy import (
+    Algorithm,
+    OffPolicyConfig,
+    episode_end,
+    loss_images,
+    make_offpolicy_learner,
+    td_weights,
+)
 from train.replay import TRANSITION_ROLES
 
 
@@ -47,7 +54,9 @@ class MADDPGConfig(OffPolicyConfig):
     rollout_len: int = 25
     buffer_size: int = 100_000
     batch_size: int = 256
-    grad_steps: int = 8  # one gradient step per 25 env steps (2 left wildlife near random: docs/design.md §12)
+    grad_steps: int = (
+        8  # one gradient step per 25 env steps (2 left wildlife near random: docs/design.md §12)
+    )
     learning_starts: int = 50
     lr: float = 1e-3  # critic
     actor_lr: float = 1e-3
@@ -56,12 +65,19 @@ class MADDPGConfig(OffPolicyConfig):
     gumbel_temperature: float = 1.0
     explore_std: float = 0.1  # continuous actions
     actor_reg: float = 1e-3
-    actor_consistency: float = 0.0  # pse=pse: weight of the actor's consistency term relative to the critic's
+    actor_consistency: float = (
+        0.0  # pse=pse: weight of the actor's consistency term relative to the critic's
+    )
 
     def __post_init__(self):
         super().__post_init__()
-        if self.gumbel_temperature <= 0 or min(self.explore_std, self.actor_reg, self.actor_consistency) < 0:
-            raise ConfigError("need gumbel_temperature > 0 and explore_std, actor_reg, actor_consistency >= 0")
+        if (
+            self.gumbel_temperature <= 0
+            or min(self.explore_std, self.actor_reg, self.actor_consistency) < 0
+        ):
+            raise ConfigError(
+                "need gumbel_temperature > 0 and explore_std, actor_reg, actor_consistency >= 0"
+            )
 
 
 class MADDPGModel(NamedTuple):
@@ -78,7 +94,9 @@ class MADDPGModel(NamedTuple):
 def actor_out(model: MADDPGModel, params, obs):
     """Actor outputs (logits, or pre-``tanh`` means) ``[..., N, A]`` of ``obs [..., N, d]``."""
     flat = obs.reshape(1, -1, obs.shape[-1])
-    _, out = model.actor.apply(params, jnp.zeros((flat.shape[1], 1)), flat, jnp.zeros(flat.shape[:2], bool))
+    _, out = model.actor.apply(
+        params, jnp.zeros((flat.shape[1], 1)), flat, jnp.zeros(flat.shape[:2], bool)
+    )
     return out.reshape(obs.shape[:-1] + (model.n_actions,))
 
 
@@ -93,7 +111,9 @@ def q_values(model: MADDPGModel, params, gstate, joint):
     lead = joint.shape[:-2]
     per_agent = lambda x: jnp.broadcast_to(x[..., None, :], lead + (n, x.shape[-1]))  # noqa: E731
     return model.critic.apply(
-        params, per_agent(gstate), per_agent(joint.reshape(lead + (n * A,))),
+        params,
+        per_agent(gstate),
+        per_agent(joint.reshape(lead + (n * A,))),
         jnp.broadcast_to(jnp.eye(n, dtype=jnp.float32), lead + (n, n)),
     )
 
@@ -104,17 +124,30 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
     actor's, weighted by ``weight [G]``. The images (``offpolicy.loss_images``) are TD and actor
     rows too with ``pse.replay=real`` (each by its data weight); with ``pse.replay=images`` the
     sampled rows are, each weighted by its element's ``share [G]``. Returns ``(loss, stats)``."""
-    group, n, A, discrete, pcfg = model.group, model.n_agents, model.n_actions, model.discrete, cfg.pse
+    group, n, A, discrete, pcfg = (
+        model.group,
+        model.n_agents,
+        model.n_actions,
+        model.discrete,
+        cfg.pse,
+    )
     pi = functools.partial(actor_out, model)
     q_of = functools.partial(q_values, model)
     b0 = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
     B = b0.obs.shape[0]
     images = loss_images(pcfg, group, weight, share, key, B)
     I = 1 if images is None else images.element.shape[0]
-    R = I if images is not None and pcfg.replay == "real" else 1  # image slots with TD and actor terms
-    moved = jax.tree_util.tree_map(lambda x: x[None], b0) if images is None else \
-        P.augment_each(group, b0, TRANSITION_ROLES, images.element)  # [I, B, ...]
-    b = jax.tree_util.tree_map(lambda x: x[:R].reshape((R * B,) + x.shape[2:]), moved)  # the TD rows
+    R = (
+        I if images is not None and pcfg.replay == "real" else 1
+    )  # image slots with TD and actor terms
+    moved = (
+        jax.tree_util.tree_map(lambda x: x[None], b0)
+        if images is None
+        else P.augment_each(group, b0, TRANSITION_ROLES, images.element)
+    )  # [I, B, ...]
+    b = jax.tree_util.tree_map(
+        lambda x: x[:R].reshape((R * B,) + x.shape[2:]), moved
+    )  # the TD rows
     w = td_weights(pcfg, images, share, b0.element)[:, None]  # [R B, 1]
     one_hot = lambda x: jax.nn.one_hot(x, A) if discrete else x  # noqa: E731
     a = one_hot(b.action)  # [R B, N, A]
@@ -128,7 +161,9 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
     out = pi(params["actor"], b.obs)
     own = jnp.eye(n, dtype=bool)[None, :, :, None]  # [1, i, j, 1]
     joint = jnp.where(own, act_vector(model, cfg, k_pi, out)[:, None], a[:, None])  # [R B, i, N, A]
-    q_pi = jax.vmap(lambda j: q_of(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(joint)
+    q_pi = jax.vmap(lambda j: q_of(jax.lax.stop_gradient(params["critic"]), b.gstate, j), 1, 1)(
+        joint
+    )
     q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [R B, N]
     actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
     if pcfg.mode == "pse" and images is not None:
@@ -149,8 +184,12 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
         cons_q = cons_pi = weighted = jnp.zeros(())
     consistency = cons_q + cfg.actor_consistency * cons_pi
     stats = {
-        "critic_loss": critic_loss, "actor_loss": actor_loss, "q": q.mean(),
-        "consistency": consistency, "q_consistency": cons_q, "policy_consistency": cons_pi,
+        "critic_loss": critic_loss,
+        "actor_loss": actor_loss,
+        "q": q.mean(),
+        "consistency": consistency,
+        "q_consistency": cons_q,
+        "policy_consistency": cons_pi,
     }
     return critic_loss + actor_loss + weighted, stats
 
@@ -161,21 +200,27 @@ def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
     n, E = env.n_agents, cfg.num_envs
     A = env.action_space.n if discrete else env.action_space.shape[-1]
     actor = Actor(A, cfg.hidden, feature_norm=cfg.feature_norm)
-    model = MADDPGModel(actor, ActionCritic(cfg.hidden, feature_norm=cfg.feature_norm), group, n, A, discrete)
+    model = MADDPGModel(
+        actor, ActionCritic(cfg.hidden, feature_norm=cfg.feature_norm), group, n, A, discrete
+    )
 
     def init_params(key):
         k_a, k_c = jax.random.split(key)
         obs = jnp.zeros((1, n, env.obs_dim))
         return {
             "actor": model.actor.init(k_a, jnp.zeros((n, 1)), obs, jnp.zeros((1, n), bool)),
-            "critic": model.critic.init(k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))),
+            "critic": model.critic.init(
+                k_c, jnp.zeros((1, env.state_dim)), jnp.zeros((1, n * A)), jnp.zeros((1, n))
+            ),
         }
 
     def sample(params, key, obs):
         out = actor_out(model, params["actor"], obs)
         if discrete:
             return jax.random.categorical(key, out).astype(jnp.int32)
-        return jnp.clip(jnp.tanh(out) + cfg.explore_std * jax.random.normal(key, out.shape), -1.0, 1.0)
+        return jnp.clip(
+            jnp.tanh(out) + cfg.explore_std * jax.random.normal(key, out.shape), -1.0, 1.0
+        )
 
     def policy(params, progress):
         def act(carry, key, obs, starts):

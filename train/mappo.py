@@ -64,7 +64,9 @@ def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> 
     """
     if transformed:
         if behaviour_logp.shape[0] != logp.shape[0]:
-            raise ValueError(f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}")
+            raise ValueError(
+                f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}"
+            )
         return jnp.exp(logp - behaviour_logp)
     return jnp.exp(logp - behaviour_logp[:1])
 
@@ -94,8 +96,15 @@ class PPOBatch(NamedTuple):
 
 # how PSE moves a minibatch (``pse.augment``): the behaviour log-probs, recurrent states and the
 # streams' elements keep their own stream axis; advantages, targets and starts are invariant
-PPO_ROLES = {"obs": P.OBS, "gstate": P.STATE, "action": P.ACTION, "logp": P.KEEP, "hidden": P.KEEP,
-             "element": P.KEEP, "element_q": P.KEEP}
+PPO_ROLES = {
+    "obs": P.OBS,
+    "gstate": P.STATE,
+    "action": P.ACTION,
+    "logp": P.KEEP,
+    "hidden": P.KEEP,
+    "element": P.KEEP,
+    "element_q": P.KEEP,
+}
 
 
 NETWORKS = ("mlp", "mpn", "eqmpn")
@@ -133,17 +142,25 @@ class MAPPOConfig(RolloutBudget):
     def __post_init__(self):
         self.check_counts("update_epochs", "num_minibatches", "chunk_len")
         if self.recurrent and self.rollout_len % self.chunk_len:
-            raise ConfigError(f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})")
+            raise ConfigError(
+                f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})"
+            )
         if self.activation not in ("relu", "tanh"):
             raise ConfigError(f"unknown activation {self.activation!r}: choose relu or tanh")
         if self.network not in NETWORKS:
-            raise ConfigError(f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}")
+            raise ConfigError(
+                f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}"
+            )
         if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
-            raise ConfigError(f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
-                             "hidden layers")
+            raise ConfigError(
+                f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
+                "hidden layers"
+            )
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:
-            what = "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
+            what = (
+                "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
+            )
             raise ConfigError(
                 f"num_minibatches ({self.num_minibatches}) exceeds the {sequences} env sequences of an update ({what})"
             )
@@ -167,7 +184,9 @@ class PPOModel(NamedTuple):
     sampled: bool = False
 
 
-def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PPOModel, cfg: MAPPOConfig):
+def ppo_loss(
+    params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PPOModel, cfg: MAPPOConfig
+):
     """The MAPPO loss of one minibatch of real samples, augmented here to ``[I, L, B, ...]``:
     the clipped surrogate with eq. 5's ratio (``ppo_ratio``), the entropy bonus, the Huber value
     loss on normalised targets and, for ``pse=pse``, the policy and value consistency terms.
@@ -188,7 +207,9 @@ def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PP
     rows = I * B * n  # the actor's batch: every image of every agent of every sequence
     _, logits = model.actor.apply(
         params["actor"],
-        mb.hidden.reshape(rows, -1) if mb.hidden.shape[0] == I else jnp.tile(mb.hidden[0].reshape(B * n, -1), (I, 1)),
+        mb.hidden.reshape(rows, -1)
+        if mb.hidden.shape[0] == I
+        else jnp.tile(mb.hidden[0].reshape(B * n, -1), (I, 1)),
         jnp.moveaxis(obs, 0, 1).reshape(L, rows, -1),
         jnp.broadcast_to(mb.start[:, None, :, None], (L, I, B, n)).reshape(L, rows),
     )
@@ -197,7 +218,10 @@ def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PP
     logp = dist.log_prob(logits, log_std, action)
     ratio = ppo_ratio(logp, mb.logp, pcfg.transformed_ratio)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    pg = -P.image_sum(images.data, jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    pg = -P.image_sum(
+        images.data,
+        jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv),
+    )
     entropy = P.image_sum(images.entropy, dist.entropy(logits, log_std))
     v = model.critic.apply(params["critic"], gstate)  # [I, L, B, N]
     v_loss = P.image_sum(images.data, optax.huber_loss(v, target, delta=cfg.huber_delta))
@@ -213,8 +237,12 @@ def ppo_loss(params, vnorm: ValueNorm, mb: PPOBatch, images: P.Images, model: PP
     consistency = cons_pi + pcfg.value_weight * cons_v
     total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + cons_loss
     stats = {
-        "pg_loss": pg, "value_loss": v_loss, "entropy": entropy,
-        "consistency": consistency, "policy_consistency": cons_pi, "value_consistency": cons_v,
+        "pg_loss": pg,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "consistency": consistency,
+        "policy_consistency": cons_pi,
+        "value_consistency": cons_v,
         "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
         "clip_frac": (jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
     }
@@ -226,12 +254,16 @@ class LearnerState:
     train: TrainState  # params {"actor", "critic"} and the optimiser
     value_norm: ValueNorm
     envs: EnvCarry  # env states, current observations, episode starts
-    hidden: jax.Array  # [S, E, N, h]: S = |G| behaviour streams when tracked (see `streams`), else 1
+    hidden: (
+        jax.Array
+    )  # [S, E, N, h]: S = |G| behaviour streams when tracked (see `streams`), else 1
     key: jax.Array
     update: jax.Array  # int32 number of updates done
     env_params: Any
     trust: jax.Array  # [G] adaptive PSE: measured trust per group element in [0, 1] (1 otherwise)
-    breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
+    breaking: (
+        jax.Array
+    )  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
     # a GRU under pse.images=K: each env's K image streams, their elements and the probability each
     # was drawn with (``StreamPlan``); None otherwise (so older checkpoints keep their layout)
     plan: Any = None
@@ -253,7 +285,10 @@ def draw_streams(key, plan: StreamPlan, share, starts) -> StreamPlan:
     q = P.draw_probabilities(share)
     logits = jnp.where(q > 0, jnp.log(jnp.maximum(q, 1e-30)), -jnp.inf)
     new = jax.random.categorical(key, logits, shape=plan.element.shape).astype(jnp.int32)
-    return StreamPlan(element=jnp.where(starts[None], new, plan.element), q=jnp.where(starts[None], q[new], plan.q))
+    return StreamPlan(
+        element=jnp.where(starts[None], new, plan.element),
+        q=jnp.where(starts[None], q[new], plan.q),
+    )
 
 
 def check_env(cfg: MAPPOConfig, env: Environment) -> None:
@@ -261,8 +296,13 @@ def check_env(cfg: MAPPOConfig, env: Environment) -> None:
     if cfg.network == "mlp":
         return
     if (why := graph_error(env)) is not None:
-        raise ConfigError(f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}")
-    if cfg.network == "eqmpn" and (why := equivariant_error(env.group(cfg.pse.group), cfg.hidden)) is not None:
+        raise ConfigError(
+            f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}"
+        )
+    if (
+        cfg.network == "eqmpn"
+        and (why := equivariant_error(env.group(cfg.pse.group), cfg.hidden)) is not None
+    ):
         raise ConfigError(f"alg.network=eqmpn cannot be built for this env's group: {why}")
 
 
@@ -285,14 +325,28 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     check_env(cfg, env)
     if cfg.network in ("mpn", "eqmpn"):
         eq = cfg.network == "eqmpn"
-        policy, value = (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
-        actor = MPNActor(n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy)
+        policy, value = (
+            (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
+        )
+        actor = MPNActor(
+            n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy
+        )
         critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value)
     else:
-        actor = Actor(n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features)
+        actor = Actor(
+            n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features
+        )
         critic = Critic(n, cfg.hidden, cfg.activation, cfg.feature_norm)
     E, T, L = cfg.num_envs, cfg.rollout_len, cfg.seq_len
-    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=G > 1, n_agents=n, sampled=sampled)
+    model = PPOModel(
+        actor=actor,
+        critic=critic,
+        dist=dist,
+        group=group,
+        augments=G > 1,
+        n_agents=n,
+        sampled=sampled,
+    )
 
     def lr_schedule(count):
         if not cfg.anneal_lr:
@@ -300,12 +354,18 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         per_update = cfg.update_epochs * cfg.num_minibatches
         return cfg.lr * (1.0 - jnp.minimum(count // per_update, cfg.num_updates) / cfg.num_updates)
 
-    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps))
+    tx = optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr_schedule, eps=cfg.adam_eps)
+    )
 
     def init(key) -> LearnerState:
-        k_actor, k_critic, k_env, _, key = jax.random.split(key, 5)  # (5: every seed draws as before)
+        k_actor, k_critic, k_env, _, key = jax.random.split(
+            key, 5
+        )  # (5: every seed draws as before)
         h0 = actor.initial_hidden((1, E * n))
-        actor_params = actor.init(k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool))
+        actor_params = actor.init(
+            k_actor, h0[0], jnp.zeros((1, E * n, env.obs_dim)), jnp.zeros((1, E * n), bool)
+        )
         critic_params = critic.init(k_critic, jnp.zeros((1, env.state_dim)))
         params = {"actor": actor_params, "critic": critic_params}
         if not dist.discrete:  # state-independent log-std of the Gaussian policy
@@ -322,7 +382,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             env_params=env_params,
             trust=trust,
             breaking=breaking,
-            plan=StreamPlan(element=jnp.ones((K, E), jnp.int32), q=jnp.ones((K, E))) if planned else None,
+            plan=StreamPlan(element=jnp.ones((K, E), jnp.int32), q=jnp.ones((K, E)))
+            if planned
+            else None,
         )
 
     # ------------------------------------------------------------------ rollout
@@ -334,10 +396,14 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             if planned:
                 (hidden_in, plan), (key, k_draw) = carry, jax.random.split(key)
                 plan = draw_streams(k_draw, plan, share, starts)
-                obs_streams = jnp.concatenate([obs[None], P.transform_each(group.obs, plan.element, obs)])
+                obs_streams = jnp.concatenate(
+                    [obs[None], P.transform_each(group.obs, plan.element, obs)]
+                )
             else:
                 hidden_in = carry
-                obs_streams = P.augment_obs(group, obs) if streams > 1 else obs[None]  # [S, E, N, d]
+                obs_streams = (
+                    P.augment_obs(group, obs) if streams > 1 else obs[None]
+                )  # [S, E, N, d]
             resets = jnp.broadcast_to(starts[None, :, None], (streams, E, n))
             hidden, logits = actor.apply(
                 params["actor"],
@@ -350,9 +416,17 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             action = dist.sample(key, logits[0], log_std)  # stream 0 is the identity element
             if planned:  # eq. 5's ratio only needs the real stream's log-prob
                 logp = dist.log_prob(logits[:1], log_std, action[None])
-                extra = {"logp": logp, "hidden": hidden_in, "action": action, "element": plan.element, "q": plan.q}
+                extra = {
+                    "logp": logp,
+                    "hidden": hidden_in,
+                    "action": action,
+                    "element": plan.element,
+                    "q": plan.q,
+                }
                 return (hidden.reshape(streams, E, n, -1), plan), dist.env_action(action), extra
-            stream_actions = P.augment_actions(group, action)[:streams] if streams > 1 else action[None]
+            stream_actions = (
+                P.augment_actions(group, action)[:streams] if streams > 1 else action[None]
+            )
             logp = dist.log_prob(logits, log_std, stream_actions)
             extra = {"logp": logp, "hidden": hidden_in, "action": action}
             return hidden.reshape(streams, E, n, -1), dist.env_action(action), extra
@@ -361,7 +435,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
 
     # ------------------------------------------------------------------ loss
     # ------------------------------------------------------------------ update
-    no_plan = jnp.zeros((0, L, T // L * E), jnp.int32)  # PPOBatch.element when no streams are planned
+    no_plan = jnp.zeros(
+        (0, L, T // L * E), jnp.int32
+    )  # PPOBatch.element when no streams are planned
 
     def to_sequences(x, lead=0):
         """``[..., T, E, ...]`` (``lead`` axes before T) -> ``[..., L, T/L*E, ...]``."""
@@ -391,9 +467,17 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         # the named scopes label the compiled program's parts in a profile (benchmarks/profile_update.py)
         with jax.named_scope("rollout"):
             carry = (ls.hidden, ls.plan) if planned else ls.hidden
-            behaviour_share = pcfg.element_weights(progress, ls.trust)[1]  # the trust of the last measurement
+            behaviour_share = pcfg.element_weights(progress, ls.trust)[
+                1
+            ]  # the trust of the last measurement
             envs, carry, key, traj = rollout(
-                wrapped, ls.env_params, behaviour(params, behaviour_share), ls.envs, carry, ls.key, T,
+                wrapped,
+                ls.env_params,
+                behaviour(params, behaviour_share),
+                ls.envs,
+                carry,
+                ls.key,
+                T,
                 keep_states=pcfg.adaptive,
             )
         hidden, plan = carry if planned else (carry, ls.plan)
@@ -402,7 +486,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             value = ls.value_norm.denormalize(critic.apply(params["critic"], traj.gstate))
             boot = ls.value_norm.denormalize(critic.apply(params["critic"], traj.next_gstate))
             adv, ret = gae(
-                traj.reward, value, boot, traj.terminated[..., None], traj.done[..., None], cfg.gamma, cfg.gae_lambda
+                traj.reward,
+                value,
+                boot,
+                traj.terminated[..., None],
+                traj.done[..., None],
+                cfg.gamma,
+                cfg.gae_lambda,
             )
         vnorm = ls.value_norm.update(ret) if cfg.value_norm else ls.value_norm
         data = PPOBatch(
@@ -414,8 +504,12 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             ret=to_sequences(ret),
             start=to_sequences(traj.start),
             hidden=to_sequences(jnp.moveaxis(traj.extra["hidden"], 1, 0), lead=1)[:, 0],
-            element=to_sequences(jnp.moveaxis(traj.extra["element"], 1, 0), lead=1) if planned else no_plan,
-            element_q=to_sequences(jnp.moveaxis(traj.extra["q"], 1, 0), lead=1) if planned else no_plan.astype(jnp.float32),
+            element=to_sequences(jnp.moveaxis(traj.extra["element"], 1, 0), lead=1)
+            if planned
+            else no_plan,
+            element_q=to_sequences(jnp.moveaxis(traj.extra["q"], 1, 0), lead=1)
+            if planned
+            else no_plan.astype(jnp.float32),
         )
         num_seqs = T // L * E
         mb_size = num_seqs // cfg.num_minibatches
@@ -424,8 +518,17 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             key, k_measure = jax.random.split(ls.key)
             with jax.named_scope("adaptive"):
                 trust, breaking = adaptive.remeasure(
-                    env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
-                    traj.env_state, traj.action,
+                    env,
+                    group,
+                    pcfg,
+                    cfg.gamma,
+                    k_measure,
+                    ls.env_params,
+                    done,
+                    trust,
+                    breaking,
+                    traj.env_state,
+                    traj.action,
                 )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
@@ -437,6 +540,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             k_images = None
             if sampled and not planned:  # (split only here: the other modes draw as before)
                 k_perm, k_images = jax.random.split(k_perm)
+
             def split(x, ax, perm):
                 x = x if perm is None else jnp.take(x, perm, axis=ax)
                 x = x.reshape(x.shape[:ax] + (cfg.num_minibatches, mb_size) + x.shape[ax + 1 :])
@@ -447,25 +551,42 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 perm = None
                 if cfg.num_minibatches > 1:
                     perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
-                mbs = PPOBatch(**{k: split(v, PPOBatch.SEQ_AXIS.get(k, 1), perm) for k, v in data._asdict().items()})
+                mbs = PPOBatch(
+                    **{
+                        k: split(v, PPOBatch.SEQ_AXIS.get(k, 1), perm)
+                        for k, v in data._asdict().items()
+                    }
+                )
 
             def minibatch(train, xs):
                 mb, k = xs
                 with jax.named_scope("loss"):
                     images = images_of(coef, share, weight, mb, k)
-                    grads, stats = jax.grad(ppo_loss, has_aux=True)(train.params, vnorm, mb, images, model, cfg)
+                    grads, stats = jax.grad(ppo_loss, has_aux=True)(
+                        train.params, vnorm, mb, images, model, cfg
+                    )
                 with jax.named_scope("optimizer"):
                     stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                     return train.apply_gradients(grads=grads), stats
 
-            mb_keys = jnp.zeros((cfg.num_minibatches, 2), jnp.uint32) if k_images is None else \
-                jax.random.split(k_images, cfg.num_minibatches)
+            mb_keys = (
+                jnp.zeros((cfg.num_minibatches, 2), jnp.uint32)
+                if k_images is None
+                else jax.random.split(k_images, cfg.num_minibatches)
+            )
             train, stats = jax.lax.scan(minibatch, train, (mbs, mb_keys))
             return (train, key), stats
 
         key, k_epochs = jax.random.split(ls.key)
         (train, _), stats = jax.lax.scan(epoch, (ls.train, k_epochs), None, cfg.update_epochs)
-        ls = ls.replace(train=train, value_norm=vnorm, key=key, update=ls.update + 1, trust=trust, breaking=breaking)
+        ls = ls.replace(
+            train=train,
+            value_norm=vnorm,
+            key=key,
+            update=ls.update + 1,
+            trust=trust,
+            breaking=breaking,
+        )
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update(episode_metrics(traj.info, env.metric_names))
         metrics.update(adaptive.metrics(group, pcfg, trust, breaking, weight))
@@ -495,5 +616,13 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return actor.initial_hidden((n,)), act
 
     rows = (1 + K if sampled else G) * n * L * (T // L * E // cfg.num_minibatches)
-    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=greedy, batch_rows=rows,
-                   params=lambda ls: ls.train.params, explore=explore)
+    return Learner(
+        init=init,
+        update=update,
+        cfg=cfg,
+        env=env,
+        greedy=greedy,
+        batch_rows=rows,
+        params=lambda ls: ls.train.params,
+        explore=explore,
+    )

@@ -34,7 +34,9 @@ class OffPolicyConfig(RolloutBudget):
     total_steps: int = 200_000  # env steps per seed
     num_envs: int = 8
     rollout_len: int = 25
-    buffer_size: int = 50_000  # transitions (each holding every agent), the same with and without PSE
+    buffer_size: int = (
+        50_000  # transitions (each holding every agent), the same with and without PSE
+    )
     batch_size: int = 32  # sampled sequences (QMIX) or transitions (MADDPG) per gradient step
     grad_steps: int = 1  # gradient steps per update
     learning_starts: int = 100  # steps per buffer stream before the first gradient step
@@ -97,7 +99,9 @@ class OffPolicyState:
     grad_steps: jax.Array  # int32 gradient steps taken
     env_params: Any
     trust: jax.Array  # [G] adaptive PSE: measured trust per group element (1 otherwise)
-    breaking: jax.Array  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
+    breaking: (
+        jax.Array
+    )  # [G, 4] adaptive PSE: last measured (eps, delta, mmd2, mmd2_se) per element
 
 
 def episode_end(cfg: OffPolicyConfig, batch):
@@ -118,7 +122,9 @@ def sample_weights(share: jax.Array, element: jax.Array) -> jax.Array:
     return w / jnp.maximum(w.mean(), 1e-8)
 
 
-def loss_images(pcfg: P.PSEConfig, group: Group, weight, share, key, batch_size: int) -> P.Images | None:
+def loss_images(
+    pcfg: P.PSEConfig, group: Group, weight, share, key, batch_size: int
+) -> P.Images | None:
     """The images of a replay sample's ``batch_size`` rows that a loss reads (``pse.Images``,
     ``[I, B]``, image 0 the rows themselves), or ``None`` when it reads none.
 
@@ -133,7 +139,9 @@ def loss_images(pcfg: P.PSEConfig, group: Group, weight, share, key, batch_size:
         return None
     coef = P.element_coefficients(share, weight)
     if pcfg.sampled:
-        return P.sample_images(jax.random.fold_in(key, 1), coef, share, pcfg.num_images(group.size), (batch_size,))
+        return P.sample_images(
+            jax.random.fold_in(key, 1), coef, share, pcfg.num_images(group.size), (batch_size,)
+        )
     return P.all_images(coef, (batch_size,))
 
 
@@ -154,17 +162,23 @@ def target_update(cfg: OffPolicyConfig, params, target, step):
     return optax.incremental_update(params, target, cfg.tau)
 
 
-def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, alg: Algorithm) -> Learner:
+def make_offpolicy_learner(
+    cfg: OffPolicyConfig, env: Environment, env_params, alg: Algorithm
+) -> Learner:
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     E, T = cfg.num_envs, cfg.rollout_len
-    stored = pcfg.augments and pcfg.replay == "images" and group.size > 1  # every image in the buffer (supplement §6)
+    stored = (
+        pcfg.augments and pcfg.replay == "images" and group.size > 1
+    )  # every image in the buffer (supplement §6)
     rows = E * group.size if stored else E
     buffer = replay.make_buffer(cfg.buffer_size, rows, cfg.batch_size, alg.seq_len)
     if cfg.learning_starts * rows > cfg.buffer_size:
-        raise ConfigError(f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer")
+        raise ConfigError(
+            f"learning_starts ({cfg.learning_starts} steps per stream) exceeds the buffer"
+        )
     tx = alg.optimizer or optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=cfg.adam_eps)
     )
@@ -195,7 +209,9 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         with jax.named_scope("sample"):
             batch = buffer.sample(buffer_state, k_sample).experience
         with jax.named_scope("loss"):
-            grads, stats = jax.grad(alg.loss, has_aux=True)(params, target, batch, k_loss, weight, share)
+            grads, stats = jax.grad(alg.loss, has_aux=True)(
+                params, target, batch, k_loss, weight, share
+            )
         with jax.named_scope("optimizer"):
             stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
             updates, opt_state = tx.update(grads, opt_state, params)
@@ -212,7 +228,13 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
         with jax.named_scope("rollout"):
             envs, carry, key, steps = rollout(
-                wrapped, ls.env_params, alg.policy(ls.params, progress), ls.envs, ls.carry, ls.key, T,
+                wrapped,
+                ls.env_params,
+                alg.policy(ls.params, progress),
+                ls.envs,
+                ls.carry,
+                ls.key,
+                T,
                 keep_states=pcfg.adaptive,
             )
         with jax.named_scope("replay"):
@@ -224,8 +246,17 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
             key, k_measure = jax.random.split(key)
             with jax.named_scope("adaptive"):
                 trust, breaking = adaptive.remeasure(
-                    env, group, pcfg, cfg.gamma, k_measure, ls.env_params, done, trust, breaking,
-                    steps.env_state, steps.action,
+                    env,
+                    group,
+                    pcfg,
+                    cfg.gamma,
+                    k_measure,
+                    ls.env_params,
+                    done,
+                    trust,
+                    breaking,
+                    steps.env_state,
+                    steps.action,
                 )
         weight, share = pcfg.element_weights(progress, trust)
         if pcfg.mode != "pse":
@@ -234,20 +265,36 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         grad_keys = jax.random.split(k_grad, cfg.grad_steps)
         learn = (done + 1) * T >= ready_at
 
-        def learn_all(c):  # the buffer is read, not carried: a carried buffer is copied every update
-            return jax.lax.scan(lambda c, k: gradient_step(c, k, buffer_state, weight, share), c, grad_keys)
+        def learn_all(
+            c,
+        ):  # the buffer is read, not carried: a carried buffer is copied every update
+            return jax.lax.scan(
+                lambda c, k: gradient_step(c, k, buffer_state, weight, share), c, grad_keys
+            )
 
         c0 = (ls.params, ls.target_params, ls.opt_state, ls.grad_steps)
         stats_shape = jax.eval_shape(learn_all, c0)[1]
         (params, target, opt_state, n_grad), stats = jax.lax.cond(
             learn,
             learn_all,
-            lambda c: (c, jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), stats_shape)),
+            lambda c: (
+                c,
+                jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), stats_shape),
+            ),
             c0,
         )
         ls = ls.replace(
-            params=params, target_params=target, opt_state=opt_state, buffer=buffer_state, envs=envs,
-            carry=carry, key=key, update=ls.update + 1, grad_steps=n_grad, trust=trust, breaking=breaking,
+            params=params,
+            target_params=target,
+            opt_state=opt_state,
+            buffer=buffer_state,
+            envs=envs,
+            carry=carry,
+            key=key,
+            update=ls.update + 1,
+            grad_steps=n_grad,
+            trust=trust,
+            breaking=breaking,
         )
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update({k: v.mean() for k, v in steps.extra.items()})
@@ -258,5 +305,12 @@ def make_offpolicy_learner(cfg: OffPolicyConfig, env: Environment, env_params, a
         metrics["env_steps"] = ls.update * cfg.steps_per_update
         return ls, metrics
 
-    return Learner(init=init, update=update, cfg=cfg, env=env, greedy=lambda ls: alg.greedy(ls.params),
-                   params=lambda ls: ls.params, explore=lambda ls: alg.explore(ls.params))
+    return Learner(
+        init=init,
+        update=update,
+        cfg=cfg,
+        env=env,
+        greedy=lambda ls: alg.greedy(ls.params),
+        params=lambda ls: ls.params,
+        explore=lambda ls: alg.explore(ls.params),
+    )

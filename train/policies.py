@@ -49,7 +49,9 @@ class Distribution(NamedTuple):
         if self.discrete:
             logp = jax.nn.log_softmax(out)
             return -(jnp.exp(logp) * logp).sum(-1)
-        return jnp.broadcast_to(jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e)), out.shape[:-1])
+        return jnp.broadcast_to(
+            jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e)), out.shape[:-1]
+        )
 
     def consistency(self, group: Group, out, out_transformed, log_std, weights=None):
         """Mean policy consistency; ``out [...]`` on original, ``out_transformed [G, ...]`` on
@@ -57,8 +59,12 @@ class Distribution(NamedTuple):
         if self.discrete:
             return P.policy_consistency(group, out, out_transformed, weights)
         # the log-std is state-independent: its own per-element gap, [G]
-        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(-1)
-        return P.action_consistency(group, out, out_transformed, weights) + P.element_mean(log_std_gap, weights)
+        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(
+            -1
+        )
+        return P.action_consistency(group, out, out_transformed, weights) + P.element_mean(
+            log_std_gap, weights
+        )
 
     def consistency_gap(self, group: Group, element, out, log_std):
         """Per-sample policy consistency ``[I, ...]`` of each image, ``out [I, ...]`` the
@@ -68,13 +74,19 @@ class Distribution(NamedTuple):
         of the whole group. (A categorical's log-probs are moved, not its logits: log-softmax
         commutes with a permutation, and the log-probs of every image are what the surrogate
         and the entropy compute already.)"""
-        move = (lambda m, x: P.transform(m, x)) if element is None else (lambda m, x: P.transform_each(m, element, x))
+        move = (
+            (lambda m, x: P.transform(m, x))
+            if element is None
+            else (lambda m, x: P.transform_each(m, element, x))
+        )
         if self.discrete:
             logp = jax.nn.log_softmax(out)
             moved = move(group.action, logp[0])
             return jnp.sum(move(group.action, jnp.exp(logp[0])) * (moved - logp), axis=-1)
         gap = jnp.square(out - move(group.action, out[0])).sum(-1)
-        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(-1)  # [G]
+        log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(
+            -1
+        )  # [G]
         per = log_std_gap if element is None else log_std_gap[element]
         return gap + per.reshape(per.shape + (1,) * (gap.ndim - per.ndim))
 

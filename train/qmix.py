@@ -42,7 +42,14 @@ from pse_jax import pse as P
 from pse_jax.errors import ConfigError
 from pse_jax.nets import MonotonicMixer, RecurrentQ
 from pse_jax.symmetry import Group
-from train.offpolicy import Algorithm, OffPolicyConfig, episode_end, loss_images, make_offpolicy_learner, td_weights
+from train.offpolicy import (
+    Algorithm,
+    OffPolicyConfig,
+    episode_end,
+    loss_images,
+    make_offpolicy_learner,
+    td_weights,
+)
 from train.replay import TRANSITION_ROLES
 
 
@@ -79,7 +86,11 @@ def epsilon_greedy(q, key, eps, space):
     """``argmax q`` over the last axis, replaced by a uniformly random action with probability ``eps``."""
     k_explore, k_random = jax.random.split(key)
     greedy = jnp.argmax(q, axis=-1)
-    return jnp.where(jax.random.uniform(k_explore, greedy.shape) < eps, space.sample(k_random, greedy.shape), greedy)
+    return jnp.where(
+        jax.random.uniform(k_explore, greedy.shape) < eps,
+        space.sample(k_random, greedy.shape),
+        greedy,
+    )
 
 
 def epsilon(cfg: QMIXConfig, progress):
@@ -99,7 +110,9 @@ class QMIXModel(NamedTuple):
     group: Group
     n_agents: int
     n_actions: int
-    max_steps: int  # the env's time limit: time-limit ends in a sequence are at least this far apart
+    max_steps: (
+        int  # the env's time limit: time-limit ends in a sequence are at least this far apart
+    )
 
 
 def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
@@ -134,7 +147,9 @@ def agent_q(model: QMIXModel, params, obs, start, next_obs=None, fresh=None):
         t, b = jnp.nonzero(fresh.at[-1].set(False), size=budget, fill_value=L)
         h_t = jax.lax.stop_gradient(hs.reshape(T, B, n, h))[t, b].reshape(1, budget * n, h)
         o_t = next_obs[jnp.minimum(t, L - 1), b].reshape(1, budget * n, -1)
-        _, q_t = model.qnet.apply(jax.lax.stop_gradient(params), h_t[0], o_t, jnp.zeros((1, budget * n), bool))
+        _, q_t = model.qnet.apply(
+            jax.lax.stop_gradient(params), h_t[0], o_t, jnp.zeros((1, budget * n), bool)
+        )
         q_next = q_next.at[t, b].set(q_t.reshape(budget, n, model.n_actions), mode="drop")
     return q[:L], q_next
 
@@ -155,11 +170,20 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     B = batch.obs.shape[0]
     images = loss_images(pcfg, group, weight, share, key, B)
     I = 1 if images is None else images.element.shape[0]
-    td_rows = I * B if images is not None and pcfg.replay == "real" else B  # the first td_rows rows have a TD term
-    moved = jax.tree_util.tree_map(lambda x: x[None], batch) if images is None else \
-        P.augment_each(group, batch, TRANSITION_ROLES, images.element)  # [I, B, L, ...]
-    b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x.reshape((I * B,) + x.shape[2:]), 0, 1), moved)  # [L, I B, ...]
-    w = td_weights(pcfg, images, share, batch.element[:, 0])  # [td_rows]: a sequence stays in one element's row
+    td_rows = (
+        I * B if images is not None and pcfg.replay == "real" else B
+    )  # the first td_rows rows have a TD term
+    moved = (
+        jax.tree_util.tree_map(lambda x: x[None], batch)
+        if images is None
+        else P.augment_each(group, batch, TRANSITION_ROLES, images.element)
+    )  # [I, B, L, ...]
+    b = jax.tree_util.tree_map(
+        lambda x: jnp.swapaxes(x.reshape((I * B,) + x.shape[2:]), 0, 1), moved
+    )  # [L, I B, ...]
+    w = td_weights(
+        pcfg, images, share, batch.element[:, 0]
+    )  # [td_rows]: a sequence stays in one element's row
     end = episode_end(cfg, b)
     fresh = (b.done & ~end)[:, :td_rows]  # ended here, and the target bootstraps from the final obs
     next_in = b.next_obs.at[:, td_rows:].set(0.0)  # the consistency's images read no bootstrap
@@ -177,8 +201,13 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     if pcfg.mode == "pse" and images is not None:
         per = q_tot_all.reshape(cfg.seq_len, I, B)
         # per image and sequence over the burn-in mask; the real rows' own term is zero
-        gap = jnp.moveaxis(mask[:, :, None] * jnp.square(per - per[:, :1]) / mask.mean(), 0, -1)  # [I, B, L]
-        consistency, weighted = P.image_sum(images.entropy, gap), P.image_sum(images.consistency, gap)
+        gap = jnp.moveaxis(
+            mask[:, :, None] * jnp.square(per - per[:, :1]) / mask.mean(), 0, -1
+        )  # [I, B, L]
+        consistency, weighted = (
+            P.image_sum(images.entropy, gap),
+            P.image_sum(images.consistency, gap),
+        )
     else:
         consistency = weighted = jnp.zeros(())
     stats = {"td_loss": td, "consistency": consistency, "q_tot": q_tot.mean(), "target": y.mean()}
@@ -187,7 +216,9 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
 
 def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
     if not isinstance(env.action_space, Discrete):
-        raise ConfigError("QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised")
+        raise ConfigError(
+            "QMIX needs discrete actions: wrap a continuous env in envs.discretised.Discretised"
+        )
     pcfg = cfg.pse
     group = env.group(pcfg.group)
     n, n_act, E = env.n_agents, env.action_space.n, cfg.num_envs
@@ -237,7 +268,9 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
         greedy=greedy,
         explore=explore,
         policy=policy,
-        loss=functools.partial(qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act, env.max_steps), cfg=cfg),
+        loss=functools.partial(
+            qmix_loss, model=QMIXModel(qnet, mixer, group, n, n_act, env.max_steps), cfg=cfg
+        ),
         seq_len=cfg.seq_len,
         discrete=True,
     )

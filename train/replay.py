@@ -43,15 +43,26 @@ class Transition(NamedTuple):
 def transitions(steps: Step) -> Transition:
     """The replay record of a rollout, ``[T, E, ...]``."""
     return Transition(
-        obs=steps.obs, action=steps.action, reward=steps.reward, terminated=steps.terminated,
-        done=steps.done, start=steps.start, next_obs=steps.next_obs, gstate=steps.gstate, next_gstate=steps.next_gstate,
+        obs=steps.obs,
+        action=steps.action,
+        reward=steps.reward,
+        terminated=steps.terminated,
+        done=steps.done,
+        start=steps.start,
+        next_obs=steps.next_obs,
+        gstate=steps.gstate,
+        next_gstate=steps.next_gstate,
         element=jnp.zeros(steps.done.shape, jnp.int32),
     )
 
 
 # how PSE moves a replay record (``pse.augment``)
 TRANSITION_ROLES = {
-    "obs": P.OBS, "next_obs": P.OBS, "gstate": P.STATE, "next_gstate": P.STATE, "action": P.ACTION,
+    "obs": P.OBS,
+    "next_obs": P.OBS,
+    "gstate": P.STATE,
+    "next_gstate": P.STATE,
+    "action": P.ACTION,
     "element": P.ELEMENT,
 }
 
@@ -64,11 +75,22 @@ def augment(group: Group, tr: Transition) -> Transition:
 def example(env, discrete: bool) -> Transition:
     """One zero transition of ``env`` (the buffer's item layout)."""
     n = env.n_agents
-    action = jnp.zeros((n,), jnp.int32) if discrete else jnp.zeros((n,) + env.action_space.shape, jnp.float32)
+    action = (
+        jnp.zeros((n,), jnp.int32)
+        if discrete
+        else jnp.zeros((n,) + env.action_space.shape, jnp.float32)
+    )
     return Transition(
-        obs=jnp.zeros((n, env.obs_dim)), action=action, reward=jnp.zeros((n,)),
-        terminated=jnp.zeros((), bool), done=jnp.zeros((), bool), start=jnp.zeros((), bool), next_obs=jnp.zeros((n, env.obs_dim)),
-        gstate=jnp.zeros((env.state_dim,)), next_gstate=jnp.zeros((env.state_dim,)), element=jnp.zeros((), jnp.int32),
+        obs=jnp.zeros((n, env.obs_dim)),
+        action=action,
+        reward=jnp.zeros((n,)),
+        terminated=jnp.zeros((), bool),
+        done=jnp.zeros((), bool),
+        start=jnp.zeros((), bool),
+        next_obs=jnp.zeros((n, env.obs_dim)),
+        gstate=jnp.zeros((env.state_dim,)),
+        next_gstate=jnp.zeros((env.state_dim,)),
+        element=jnp.zeros((), jnp.int32),
     )
 
 
@@ -99,7 +121,9 @@ def add_rollout(buffer, buffer_state, tr: Transition, group: Group | None):
         rows = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tr)
     else:  # [G, T, E, ...] -> [G*E, T, ...]: element-major rows
         rows = jax.tree_util.tree_map(
-            lambda x: jnp.swapaxes(x, 1, 2).reshape((x.shape[0] * x.shape[2], x.shape[1]) + x.shape[3:]),
+            lambda x: jnp.swapaxes(x, 1, 2).reshape(
+                (x.shape[0] * x.shape[2], x.shape[1]) + x.shape[3:]
+            ),
             augment(group, tr),
         )
     return buffer.add(buffer_state, rows)

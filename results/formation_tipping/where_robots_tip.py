@@ -2,12 +2,15 @@
 reset key), the first step each robot's up-z falls below 0.9. From a checkout's root:
 
     python results/formation_tipping/where_robots_tip.py <run dir> [episodes per seed]"""
+
 import sys
+
 sys.path.insert(0, ".")
 import numpy as np
 from pathlib import Path
 from pse_jax.trained import load_trained
 from pse_jax.render import _policy_episode
+
 run = load_trained(Path(sys.argv[1]))
 env = run.exp.env
 eps = int(sys.argv[2]) if len(sys.argv) > 2 else 2
@@ -19,9 +22,13 @@ for seed in range(run.seeds):
         for i in range(env.n_agents):
             bad = np.nonzero(up[:, i] < 0.9)[0]
             if len(bad):
-                t = bad[0]; p = q[t, i, :2]
+                t = bad[0]
+                p = q[t, i, :2]
                 others = np.delete(q[t, :, :2], i, axis=0)
                 near_robot = np.linalg.norm(others - p, axis=1).min()
                 near_col = np.linalg.norm(ep.obstacles - p, axis=1).min()
-                print(f"seed {seed} ep {e} robot {i} tips at step {t} pos {p.round(3)} |max coord| {np.abs(p).max():.3f} "
-                      f"nearest robot {near_robot:.3f} nearest column {near_col:.3f} end up-z {up[-1, i]:.2f}", flush=True)
+                print(
+                    f"seed {seed} ep {e} robot {i} tips at step {t} pos {p.round(3)} |max coord| {np.abs(p).max():.3f} "
+                    f"nearest robot {near_robot:.3f} nearest column {near_col:.3f} end up-z {up[-1, i]:.2f}",
+                    flush=True,
+                )
