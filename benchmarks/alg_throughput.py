@@ -41,11 +41,11 @@ import time
 from pathlib import Path
 
 import jax
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 from envs.core import make
 from pse_jax.pse import PSEConfig
 from train import algorithm
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "alg_throughput.json"

@@ -37,14 +37,14 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-
-from envs.core import AutoReset, Box, Discrete, make
 from _common import (
     benchmark_envs,
     machine,
     print_machine,
     table,
 )  # benchmarks/ is on sys.path when run as a script
+
+from envs.core import AutoReset, Box, Discrete, make
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "env_throughput.json"

@@ -56,6 +56,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 from envs.formation import (
     AXLE_HALF,
@@ -69,7 +70,6 @@ from envs.formation import (
     WHEEL_RADIUS,
     make_params,
 )
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "formation_scripted.json"

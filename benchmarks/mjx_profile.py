@@ -35,7 +35,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 from mjx_throughput import CRunner, rate
 

@@ -32,10 +32,10 @@ import time
 from pathlib import Path
 
 import jax
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 from pse_jax.experiment import build, compose
 from pse_jax.train import chunk_program, vmap_block
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "profile_update.json"

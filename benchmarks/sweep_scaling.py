@@ -47,6 +47,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 from envs import core
 from envs.wildlife import make_params
@@ -54,7 +55,6 @@ from pse_jax.pse import PSEConfig
 from pse_jax.sharding import can_shard, shard_seeds
 from train import make_train
 from train.mappo import MAPPOConfig
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "sweep_scaling.json"

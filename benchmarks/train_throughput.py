@@ -44,16 +44,16 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-
-from envs.core import make
-from pse_jax.pse import PSEConfig
-from train.mappo import MAPPOConfig, make_learner
 from _common import (
     benchmark_envs,
     machine,
     print_machine,
     table,
 )  # benchmarks/ is on sys.path when run as a script
+
+from envs.core import make
+from pse_jax.pse import PSEConfig
+from train.mappo import MAPPOConfig, make_learner
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "train_throughput.json"

@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import jax
+from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 from pse_jax.experiment import build, compose
 from pse_jax.train import SEQUENTIAL_ROWS, chunk_program, vmap_block
-from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "vmap_block.json"

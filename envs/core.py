@@ -16,7 +16,8 @@ import abc
 import dataclasses
 import functools
 import inspect
-from typing import Any, Callable, Dict, Tuple
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +44,7 @@ class Discrete:
 class Box:
     low: float
     high: float
-    shape: Tuple[int, ...]
+    shape: tuple[int, ...]
 
     def sample(self, key, shape) -> jax.Array:
         """Uniformly random actions ``[*shape, *self.shape]``."""
@@ -65,12 +66,12 @@ class Environment(abc.ABC):
     state_dim: int
     max_steps: int  # time limit of an episode (it is truncated there)
     action_space: Discrete | Box
-    metric_names: Tuple[str, ...] = ()
+    metric_names: tuple[str, ...] = ()
     # The metric whose episode mean is the task's headline number (capture rate, ...).
     task_metric: str = ""
     # Metrics counted per step whose share of the episode's steps is also reported (evaluate:
     # ``<name>_rate``, e.g. formation's risky-state rate).
-    rate_metrics: Tuple[str, ...] = ()
+    rate_metrics: tuple[str, ...] = ()
     # envs of the random-policy yardstick every summary reports (``random_policy_metrics``), each
     # run for four episodes
     random_baseline_envs: int = 64
@@ -79,7 +80,7 @@ class Environment(abc.ABC):
     def default_params(self) -> Any: ...
 
     @abc.abstractmethod
-    def reset(self, key: jax.Array, params: Any) -> Tuple[jax.Array, Any]: ...
+    def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, Any]: ...
 
     @abc.abstractmethod
     def step(self, key: jax.Array, state: Any, actions: jax.Array, params: Any):
@@ -98,7 +99,7 @@ class Environment(abc.ABC):
     def state_layout(self) -> list:
         raise NotImplementedError
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def group(self, name: str | None = None) -> Group:
         """The group ``name`` (default: the env's) built from ``obs_layout()``, ``state_layout()``
         and ``moves``, and validated against the env's dimensions (a ``GroupError`` says which
@@ -117,10 +118,10 @@ class Environment(abc.ABC):
         """The env state moved by element ``g`` (an index into ``group``)."""
 
     # Noise levels a breaking sweep visits by default (``python -m pse_jax.quantify``).
-    noise_levels: Tuple[float, ...] = ()
+    noise_levels: tuple[float, ...] = ()
     # Factory options that only set ``default_params()``: configs differing only in these share
     # one compiled program, their params a vmap axis (``python -m pse_jax.sweep``).
-    param_fields: Tuple[str, ...] = ()
+    param_fields: tuple[str, ...] = ()
 
     def noise_sweeps(self, levels):
         """``[(label, env, stacked params)]``: the env's noise model over ``levels``, and a variant
@@ -192,7 +193,7 @@ class Wrapper(Environment):
 class EpisodeStats:
     episode_return: jax.Array  # running team return (mean over agents) of the current episode
     episode_length: jax.Array
-    metrics: Dict[str, jax.Array]
+    metrics: dict[str, jax.Array]
 
 
 @struct.dataclass
@@ -358,7 +359,7 @@ def stack_params(params_list):
 
 # name -> ("module:factory", optional package it needs). A module is imported only when its env
 # is made, so env modules depend on this one and never the other way round.
-_REGISTRY: Dict[str, Tuple[str | Callable[..., Environment], str | None]] = {
+_REGISTRY: dict[str, tuple[str | Callable[..., Environment], str | None]] = {
     "wildlife": ("envs.wildlife:make_wildlife", None),
     "cooperative_navigation": ("envs.mpe:make_cooperative_navigation", None),
     "predator_prey": ("envs.mpe:make_predator_prey", None),
@@ -391,11 +392,11 @@ def run_defaults(**defaults):
     return deco
 
 
-def registered() -> Tuple[str, ...]:
+def registered() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
-def available() -> Tuple[str, ...]:
+def available() -> tuple[str, ...]:
     """Registered envs whose optional packages are installed (what benchmarks loop over)."""
     import importlib.util
 

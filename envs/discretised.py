@@ -77,7 +77,7 @@ class Discretised(Wrapper):
     def step(self, key, state, actions, params):
         return self.env.step(key, state, self.continuous(actions), params)
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def group(self, name: str | None = None) -> Group:
         base = self.env.group(name)
         perms = grid_permutations(self.grid, np.asarray(base.action))

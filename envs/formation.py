@@ -646,7 +646,7 @@ class FormationChange(Environment):
             + [Invariant("time", 1)]
         )
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def group(self, name: str | None = None) -> Group:
         """Rotations and reflections of the plane; wheel speeds swap under reflections."""
         return build_group(

@@ -118,7 +118,7 @@ class ParticleWorld(Environment):
     def action_space(self) -> Discrete | Box:
         return Box(-1.0, 1.0, (2,)) if self.continuous else Discrete(len(MPE_MOVES))
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def group(self, name: str | None = None) -> Group:
         """Discrete moves are permuted by the group; a continuous velocity turns with the arena."""
         if not self.continuous:

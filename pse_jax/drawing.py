@@ -11,7 +11,8 @@ its own drawing with the terrain (``envs.formation_render``).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import numpy as np

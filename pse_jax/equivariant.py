@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -84,7 +84,7 @@ def regular(table) -> Rep:
     return Rep("regular", mats)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def equivariant_basis(out: Rep, inp: Rep) -> np.ndarray:
     """``(r, d_out, d_in)``: an orthonormal basis (in the Frobenius inner product) of the ``W``
     with ``out(g) W = W inp(g)`` for every element, ``r`` possibly 0."""

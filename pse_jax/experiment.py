@@ -22,7 +22,7 @@ import math
 import types
 import typing
 from dataclasses import field
-from typing import Any, List, Optional, Tuple, Union
+from typing import Any, Optional, Union
 
 from pse_jax.errors import ConfigError
 
@@ -50,18 +50,18 @@ class RunConfig:
 
     seeds: int = 4  # trained together in one compiled call (see vmap_runs)
     seed: int = 0  # base seed; seed i uses PRNGKey(seed) split into `seeds` keys
-    total_steps: Union[int, float] = (
+    total_steps: int | float = (
         200_000  # env steps per seed (rounded up to whole chunks of log_every updates)
     )
     log_every: int = 5  # updates per compiled chunk: one progress bar / CSV tick each
     checkpoint_every: float = 60.0  # seconds between checkpoints (also at the end and on Ctrl-C)
-    out: Optional[str] = None  # run folder; default runs/<env>-<alg>-<pse>-<date>-<time>
-    resume: Optional[str] = (
+    out: str | None = None  # run folder; default runs/<env>-<alg>-<pse>-<date>-<time>
+    resume: str | None = (
         None  # a run folder to continue (its saved config is used; total_steps may grow)
     )
     progress: bool = True  # show a progress bar
     compile_cache: bool = False  # persistent XLA cache in ~/.cache/pse_jax (faster second start)
-    vmap_runs: Optional[int] = (
+    vmap_runs: int | None = (
         None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
     )
     logger: str = "csv"  # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/ (pse_jax.tensorboard)
@@ -122,7 +122,7 @@ def _field_type(hint, default):
         hint = type(default) if default is not None else Any
     if hint is tuple or typing.get_origin(hint) is tuple:
         items = default or ()
-        return Tuple[float, ...] if any(isinstance(x, float) for x in items) else Tuple[int, ...]
+        return tuple[float, ...] if any(isinstance(x, float) for x in items) else tuple[int, ...]
     args = typing.get_args(hint)
     if typing.get_origin(hint) in (Union, types.UnionType) and args:
         rest = tuple(a for a in args if a is not type(None))
@@ -168,7 +168,7 @@ def factory_schema(env_name: str, factory):
     return _schema(f"{env_name.title().replace('_', '')}EnvNode", fields)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def register_configs() -> None:
     """Store the ``env``, ``alg`` and ``pse`` groups and the primary ``train`` config (once)."""
     from hydra.core.config_store import ConfigStore
@@ -214,7 +214,7 @@ def register_configs() -> None:
     @dataclasses.dataclass
     class TrainNode(run_node):
         # `_self_` first: an env's run_defaults (and the command line) override RunConfig's
-        defaults: List[Any] = field(
+        defaults: list[Any] = field(
             default_factory=lambda: [
                 "_self_",
                 {"env": "wildlife"},
@@ -234,9 +234,9 @@ def register_configs() -> None:
     class QuantifyNode:
         """``python -m pse_jax.quantify``: how much each group element's symmetry breaks."""
 
-        defaults: List[Any] = field(default_factory=lambda: [{"env": "wildlife"}, "_self_"])
+        defaults: list[Any] = field(default_factory=lambda: [{"env": "wildlife"}, "_self_"])
         env: Any = MISSING
-        levels: Optional[List[float]] = None  # noise levels to sweep; null: the env's own list
+        levels: list[float] | None = None  # noise levels to sweep; null: the env's own list
         num_samples: int = (
             64  # (s, a) pairs per level and element; states from random-policy rollouts
         )
@@ -244,7 +244,7 @@ def register_configs() -> None:
         permutations: int = 200  # permutation-test resamples
         gamma: float = 0.99  # discount in the Proposition-1 bound
         seed: int = 0
-        out: Optional[str] = (
+        out: str | None = (
             None  # folder for table.json and breaking.png; default quantify/<env>-<date>-<time>
         )
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +30,7 @@ import numpy as np
 from flax import linen as nn
 
 from pse_jax.equivariant import EquivariantDense, Rep, regular, rep, trivial
-from pse_jax.nets import ACTIVATIONS, LN_EPSILON, DenseParams, LayerNorm, orthogonal_dense
+from pse_jax.nets import ACTIVATIONS, LN_EPSILON, DenseParams, LayerNorm
 from pse_jax.symmetry import Group, Invariant, Vec2
 
 

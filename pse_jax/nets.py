@@ -12,8 +12,7 @@ biases; "feature normalisation" is a LayerNorm on the network input.
 
 from __future__ import annotations
 
-import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax

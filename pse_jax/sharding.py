@@ -18,7 +18,8 @@ pick a multiple of ``jax.device_count()``. Leaves without a leading axis (scalar
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np

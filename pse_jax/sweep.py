@@ -28,15 +28,15 @@ one line on stderr, before anything is written.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime
 import re
 import sys
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from pse_jax.experiment import UsageError, build, compose, flatten, make_env
 from pse_jax.errors import ConfigError
+from pse_jax.experiment import UsageError, build, compose, flatten, make_env
 from pse_jax.runs import CheckpointError, RunFolderBusy
 from pse_jax.train import Cell, TrainingFault, check_new_folder, fit, group_steps, group_updates
 
@@ -69,7 +69,7 @@ class Plan:
     groups: list  # cell indices per compiled group
     level_key: str  # the swept field drawn on the x axis
 
-    def at(self, root: Path) -> "Plan":
+    def at(self, root: Path) -> Plan:
         """The plan with its cell folders under the sweep folder ``root``."""
         cells = [Cell(c.exp, root / "cells" / n) for c, n in zip(self.cells, self.names)]
         return dataclasses.replace(self, cells=cells)

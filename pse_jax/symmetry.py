@@ -18,7 +18,8 @@ to ``M_g @ x``; augmenting a batch is one ``einsum`` (see ``pse_jax.pse``).
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence, Union
+from collections.abc import Sequence
+from typing import Union
 
 import jax
 import jax.numpy as jnp

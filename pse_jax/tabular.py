@@ -115,7 +115,7 @@ def check_proposition1(
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _compiled_check(
     size: int, n_agents: int, slip: str, group: str, gamma: float, tol: float, max_iterations: int
 ):

@@ -17,8 +17,8 @@ import time
 import warnings
 from pathlib import Path
 
-from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
 from pse_jax.errors import ConfigError
+from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
 from pse_jax.runs import CheckpointError, RunFolderBusy
 
 RANDOM_BASELINE_SEED = (

@@ -13,7 +13,8 @@ import pytest
 
 from envs.core import AutoReset
 from envs.mpe import make_cooperative_navigation, make_params
-from pse_jax.evaluate import episode_program, main as evaluate
+from pse_jax.evaluate import episode_program
+from pse_jax.evaluate import main as evaluate
 from pse_jax.train import main as train
 
 TINY = [

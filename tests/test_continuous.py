@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.scipy.stats import norm
+from xla_options import RUNTIME_HEAVY
 
 from envs import core
 from envs.discretised import Discretised, action_grid
@@ -22,7 +23,6 @@ from train.mappo import make_learner as mappo_learner
 from train.policies import distribution
 from train.qmix import QMIXConfig
 from train.qmix import make_learner as qmix_learner
-from xla_options import RUNTIME_HEAVY
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@
 
 import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from xla_options import RUNTIME_HEAVY
 
 from envs import core
 from envs.rollout import random_policy_metrics
@@ -12,7 +12,6 @@ from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder
 from train import make_train
 from train.mappo import MAPPOConfig, make_learner
-from xla_options import RUNTIME_HEAVY
 
 SMALL = dict(num_envs=4, rollout_len=20, update_epochs=2, num_minibatches=2, hidden=(32, 32))
 

@@ -34,7 +34,7 @@ def env(request):
     return core.make(request.param)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jstep(env):
     return jax.jit(env.step)
 
@@ -121,7 +121,7 @@ def test_reset_step_shapes_and_dtypes(env):
 INTERIOR_OBSTACLES = jnp.asarray([[-10.0, 2.0], [10.0, -2.0]])  # away from the walls and each other
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _rollout_fn(env, batch=64, steps=200):
     """A random-action rollout from resets: ``(states, reward, terminated, truncated, metrics)`` after
     every step. With ``fixed`` (predator-prey) the obstacles are ``obstacles`` instead of random."""
@@ -157,7 +157,7 @@ def rollout(env, seed, noise, fixed_obstacles):
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def noisy_rollout(env):
     """200 random steps at noise 3 (interior obstacles for predator-prey)."""
     return rollout(env, 21, 3.0, True)
@@ -211,7 +211,7 @@ def test_observation_and_state_hand_case():
 # ----------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _special_prey_states_fn(env, batch):
     """Predator-prey states with predators next to the prey, against walls and next to obstacles."""
 
@@ -247,7 +247,7 @@ def _special_prey_states_fn(env, batch):
     return jax.jit(fn)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def equivariance_states(env):
     """States reached after 1, 3, 6 and 12 noisy random steps (random times), plus, for
     predator-prey, variants with predators next to the prey, at walls and next to obstacles."""
@@ -281,7 +281,7 @@ def element(G, g):
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _equivariance_fn(env):
     def one(key, s, a, Gg):
         out = env.step(key, s, a, P0)
@@ -362,7 +362,7 @@ PP1 = core.make("predator_prey", n_agents=1)
 PP1_STATE = prey_state([[-15, 0]], [0, 0], FAR_OBSTACLES)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _stay_fn(env):
     def one(key, state, params):
         _, s1, *_ = env.step(key, state, jnp.zeros((env.n_agents,), jnp.int32), params)
@@ -466,7 +466,7 @@ SYM_STATES = {
 }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mapped_back_fn(env):
     """Next positions from ``g . s`` (acting ``K_g a``), mapped back by ``g^-1`` into the frame of ``s``."""
     G = env.group("d4")
@@ -761,7 +761,7 @@ def test_prey_escape_heuristic():
     np.testing.assert_allclose(s1.prey, [3.9, 5.2], atol=1e-5)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _autoreset_episode_fn(env):
     wrapped = core.AutoReset(env)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from envs.wildlife import WildlifeState, make_wildlife
-from pse_jax.experiment import UsageError, build, compose
 from pse_jax.equivariant import Rep, equivariant_basis, trivial
+from pse_jax.experiment import UsageError, build, compose
 from pse_jax.mpn import MPN, MPNActor, MPNCritic, graph_error, graph_reps, message_sum, others
 
 ENV = make_wildlife(obs="egocentric")

@@ -19,14 +19,14 @@ from envs import core, mpe, wildlife
 from envs.core import stack_params
 from envs.rollout import sample_states
 from pse_jax import quantify, tabular
-from pse_jax.pse import PSEConfig, adaptive_trust
 from pse_jax.breaking import median_bandwidth, mmd2_unbiased
+from pse_jax.pse import PSEConfig, adaptive_trust
 
 NUM_SAMPLES, SAMPLES, PERMS = 48, 24, 100
 KEY = jax.random.PRNGKey(0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def measure_fn(env, num_permutations=PERMS):
     """``measure`` jitted once per env; params and key are arguments (noise levels share a compile)."""
     return jax.jit(
@@ -282,7 +282,7 @@ def test_sweep_wildlife_drift_levels_in_one_call():
 # ----------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def wildlife_d4_drift():
     """Per-element breaking of wildlife with east drift at levels 0, 3, 9 under D4 (one call)."""
     levels = [0, 3, 9]
@@ -402,7 +402,7 @@ def test_quantify_cli_prints_elements_and_writes_them(tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def prop1(noise, slip="drift"):
     return tabular.check_proposition1(size=5, n_agents=2, noise=noise, slip=slip, gamma=0.9)
 

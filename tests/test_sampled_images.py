@@ -17,7 +17,6 @@ from train.common import ValueNorm
 from train.mappo import MAPPOConfig, PPOBatch, PPOModel, make_learner, ppo_loss
 from train.policies import distribution
 
-
 # ----------------------------------------------------------------------------------------------
 # Moving each sample by its own element
 # ----------------------------------------------------------------------------------------------
@@ -343,7 +342,8 @@ def test_a_run_saved_before_sampled_images_resumes_under_its_own_rule():
     checkpoints hold (no stream plan; QMIX's buffer rows ``E |G|``); ``stats`` keeps its label."""
     from pse_jax.experiment import resume_config
     from pse_jax.stats import variant
-    from train.qmix import QMIXConfig, make_learner as qmix_learner
+    from train.qmix import QMIXConfig
+    from train.qmix import make_learner as qmix_learner
 
     for alg in ("mappo", "qmix"):
         saved = compose(["env=wildlife", f"alg={alg}"])

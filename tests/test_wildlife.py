@@ -43,7 +43,7 @@ def make_state(agents, poacher, t=0):
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batch_fn(env, batch):
     def fn(key):
         k_reset, k_t, k_a = jax.random.split(key, 3)
@@ -260,7 +260,7 @@ def test_transform_state_is_group_action(env):
     np.testing.assert_array_equal(r.poacher, [4, 3])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _poacher_fn(env):
     G = env.group("c4")
 
@@ -314,7 +314,7 @@ def slip_env(request):
 FAR_STATE = make_state([[2, 2], [6, 6]], [2, 6])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _disp_fn(env):
     G = env.group("c4")
     perm = G.action_perm

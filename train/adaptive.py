@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import Environment
-from pse_jax import pse as P
 from pse_jax import breaking
+from pse_jax import pse as P
 from pse_jax.symmetry import Group
 
 NEXT_STATES = 16  # next states per side of each measured (s, a, g)

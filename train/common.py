@@ -77,7 +77,7 @@ class ValueNorm:
     beta: float = struct.field(pytree_node=False, default=0.99999)
 
     @classmethod
-    def create(cls, beta: float = 0.99999) -> "ValueNorm":
+    def create(cls, beta: float = 0.99999) -> ValueNorm:
         z = jnp.zeros((), jnp.float32)
         return cls(mean=z, mean_sq=z, debias=z, beta=beta)
 
@@ -87,7 +87,7 @@ class ValueNorm:
         var = jnp.maximum(self.mean_sq / d - mean**2, 1e-2)
         return mean, jnp.sqrt(var)
 
-    def update(self, x) -> "ValueNorm":
+    def update(self, x) -> ValueNorm:
         b = self.beta
         return self.replace(
             mean=b * self.mean + (1 - b) * x.mean(),

@@ -31,7 +31,7 @@ optimisers; with equal learning rates the difference is the shared clip only).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

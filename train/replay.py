@@ -21,10 +21,10 @@ import flashbax as fbx
 import jax
 import jax.numpy as jnp
 
+from envs.rollout import Step
 from pse_jax import pse as P
 from pse_jax.errors import ConfigError
 from pse_jax.symmetry import Group
-from envs.rollout import Step
 
 
 class Transition(NamedTuple):

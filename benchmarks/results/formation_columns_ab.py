@@ -1,5 +1,10 @@
 # control steps/s of env.step (MJX, 64 envs, scan of 50 steps) and of C MuJoCo (one model), this checkout's env
-import time, jax, jax.numpy as jnp, numpy as np, mujoco
+import time
+
+import jax
+import mujoco
+import numpy as np
+
 from envs import core
 from envs.formation import make_params
 

@@ -3,14 +3,19 @@ with the same env without a contact cap; print every robot's up-z and position a
 
     python results/formation_tipping/replay_without_cap.py <run dir> <seed> <episode> <t0>"""
 
-import sys, dataclasses
+import dataclasses
+import sys
 
 sys.path.insert(0, ".")
-import jax, jax.numpy as jnp, numpy as np
 from pathlib import Path
-from pse_jax.trained import load_trained
-from envs.rollout import rollout as rollout_envs, reset_envs
+
+import jax
+import numpy as np
+
 from envs.core import AutoReset
+from envs.rollout import reset_envs
+from envs.rollout import rollout as rollout_envs
+from pse_jax.trained import load_trained
 
 run = load_trained(Path(sys.argv[1]))
 seed, epi, t0 = map(int, sys.argv[2:5])

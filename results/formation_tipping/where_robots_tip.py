@@ -6,10 +6,12 @@ reset key), the first step each robot's up-z falls below 0.9. From a checkout's 
 import sys
 
 sys.path.insert(0, ".")
-import numpy as np
 from pathlib import Path
-from pse_jax.trained import load_trained
+
+import numpy as np
+
 from pse_jax.render import _policy_episode
+from pse_jax.trained import load_trained
 
 run = load_trained(Path(sys.argv[1]))
 env = run.exp.env
