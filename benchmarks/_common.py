@@ -32,8 +32,8 @@ def machine() -> dict:
 
 def print_machine(m: dict) -> None:
     print(
-        f"machine: jax {m['jax']} on {m['backend']}, devices={m['devices']}, cpu_count={m['cpu_count']}, "
-        f"loadavg={m['loadavg_1_5_15']}",
+        f"machine: jax {m['jax']} on {m['backend']}, devices={m['devices']}, "
+        f"cpu_count={m['cpu_count']}, loadavg={m['loadavg_1_5_15']}",
         flush=True,
     )
 

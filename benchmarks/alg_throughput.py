@@ -1,4 +1,5 @@
-"""Training throughput of every algorithm: MAPPO (feed-forward and GRU), QMIX and MADDPG with ``pse=none`` and ``pse=pse``.
+"""Training throughput of every algorithm: MAPPO (feed-forward and GRU), QMIX and MADDPG with
+``pse=none`` and ``pse=pse``.
 
 ``pse`` is the default PSE (``pse=pse``: adaptive weights, ``pse.images=1``, one drawn image per
 real sample); ``pse-all`` the same with ``pse.images=all`` (every element's image, the
@@ -9,14 +10,14 @@ sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
 What is timed: compiled ``learner.update`` s of each algorithm's *default* config (the one
 ``python -m pse_jax.train alg=<alg>`` runs; ``mappo-gru`` is MAPPO with ``alg.recurrent=true``),
 as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over ``--seeds`` seeds
-(default 1; the default job trains 4), per call (``pse_jax/train.py``). ``CHUNK`` is ``pse.remeasure_every``, so every timed call holds one of the
-adaptive PSE's measurements, as training does on average. For MAPPO an update is a rollout of 16 x 100 env steps and
-4 x 2 minibatch steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and
-``grad_steps`` gradient steps on replay samples (with a full-enough buffer: the state timed has
-been trained past ``learning_starts``). Env steps/s = ``steps_per_update`` / median time per
-update; "grad steps/s" counts the gradient steps. The algorithms do different amounts of
-learning per env step, so env steps/s compares what a user waits for at the default budgets, not
-implementation quality.
+(default 1; the default job trains 4), per call (``pse_jax/train.py``). ``CHUNK`` is
+``pse.remeasure_every``, so every timed call holds one of the adaptive PSE's measurements, as
+training does on average. For MAPPO an update is a rollout of 16 x 100 env steps and 4 x 2 minibatch
+steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and ``grad_steps``
+gradient steps on replay samples (with a full-enough buffer: the state timed has been trained past
+``learning_starts``). Env steps/s = ``steps_per_update`` / median time per update; "grad steps/s"
+counts the gradient steps. The algorithms do different amounts of learning per env step, so env
+steps/s compares what a user waits for at the default budgets, not implementation quality.
 
 How: every config is compiled once, advanced a few updates (so that the off-policy learners do
 their gradient steps), then all are timed interleaved, one update each per round, for
@@ -28,7 +29,8 @@ machine load; the median is reported.
 (``alg.network=mlp|mpn|eqmpn``), each with ``pse=none`` and ``pse=pse``; it writes
 ``results/network_throughput.json``.
 
-    python benchmarks/alg_throughput.py [--quick] [--networks] [--algs mappo,qmix] [--seeds 4] [--out PATH]
+    python benchmarks/alg_throughput.py [--quick] [--networks] [--algs mappo,qmix]
+        [--seeds 4] [--out PATH]
 """
 
 from __future__ import annotations
@@ -164,7 +166,7 @@ class Bench:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--quick", action="store_true", help="one env, pse=none, tiny configs (< 1 min)"
     )
@@ -219,7 +221,8 @@ def main(argv=None) -> int:
         base = none.get((r["env"], r["alg"]))
         r["pse_over_none_time"] = r["update_s"] / base["update_s"] if base else None
     print(
-        f"\n{'tiny (--quick)' if args.quick else 'default'} configs, {args.seeds} seed(s) per call, median of {cfg['repeats']} interleaved calls of {CHUNK} updates"
+        f"\n{'tiny (--quick)' if args.quick else 'default'} configs, {args.seeds} seed(s) per "
+        f"call, median of {cfg['repeats']} interleaved calls of {CHUNK} updates"
     )
     print(
         table(

@@ -94,8 +94,8 @@ def main(argv=None) -> int:
             }
             results.append(row)
             print(
-                f"  {name}: compile {med['rolled']['compile_time_s']:.1f} -> {med['unrolled']['compile_time_s']:.1f} s, "
-                f"speed x{row['speed_ratio']:.2f}",
+                f"  {name}: compile {med['rolled']['compile_time_s']:.1f} -> "
+                f"{med['unrolled']['compile_time_s']:.1f} s, speed x{row['speed_ratio']:.2f}",
                 flush=True,
             )
     print(

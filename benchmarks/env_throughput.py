@@ -19,9 +19,10 @@ built-in auto-reset ``step``, discrete actions) are timed the same way, interlea
 with our ``cooperative_navigation`` and ``predator_prey``, and the ratio ours/theirs of steps/s is
 printed; our env is also timed at noise 1, where MPE draws its Gaussian ground noise (at noise 0
 the draw is skipped when the params are shared by the batch, as here; in training the runs'
-params are a vmap axis and the draw always happens, so the noise-1 rate is the training one). The dynamics differ (JaxMARL follows PettingZoo's continuous physics with velocities and
-damping and in simple_tag also steps the prey as an agent; ours are discrete moves with scripted
-prey), so the ratio compares implementations of similar tasks, not the same computation.
+params are a vmap axis and the draw always happens, so the noise-1 rate is the training one). The
+dynamics differ (JaxMARL follows PettingZoo's continuous physics with velocities and damping and in
+simple_tag also steps the prey as an agent; ours are discrete moves with scripted prey), so the
+ratio compares implementations of similar tasks, not the same computation.
 
     python benchmarks/env_throughput.py [--quick] [--out PATH]
 """
@@ -110,7 +111,8 @@ class Runner:
 
 
 def ours(name: str, auto_reset: bool = True, **options):
-    """Our env's batched step: ``AutoReset.step_envs`` (as in training), or the raw ``vmap(step)``."""
+    """Our env's batched step: ``AutoReset.step_envs`` (as in training), or the
+    raw ``vmap(step)``."""
     env = make(name, **options)
     wrapped, params = AutoReset(env), env.default_params()
     space = env.action_space
@@ -205,8 +207,8 @@ def main(argv=None) -> int:
     info = machine()
     print_machine(info)
     print(
-        f"mode: {'quick' if args.quick else 'full'}; sizes {list(cfg['sizes'])}; median of {cfg['repeats']} calls; "
-        f"one env step = every agent of one env acting once",
+        f"mode: {'quick' if args.quick else 'full'}; sizes {list(cfg['sizes'])}; median of "
+        f"{cfg['repeats']} calls; one env step = every agent of one env acting once",
         flush=True,
     )
 
@@ -217,8 +219,8 @@ def main(argv=None) -> int:
             results.append(bench(name, n, cfg))
             r = results[-1]
             print(
-                f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s, raw step {rate(r['raw_step']['steps_per_s'])} "
-                f"(compile {r['compile_s']:.2f}s)",
+                f"  {name} N={n}: {rate(r['steps_per_s'])} steps/s, raw step "
+                f"{rate(r['raw_step']['steps_per_s'])} (compile {r['compile_s']:.2f}s)",
                 flush=True,
             )
     rows = [
@@ -236,8 +238,8 @@ def main(argv=None) -> int:
         for r in results
     ]
     print(
-        "\nenv throughput with auto-reset (env steps/s; agent steps/s = env steps/s x agents), and the raw "
-        "step without it"
+        "\nenv throughput with auto-reset (env steps/s; agent steps/s = env steps/s x agents), and "
+        "the raw step without it"
     )
     print(
         table(
@@ -261,7 +263,8 @@ def main(argv=None) -> int:
         import jaxmarl  # noqa: F401
     except ImportError:
         print(
-            '\njaxmarl is not installed (pip install -e ".[bench]"): skipping the JaxMARL comparison'
+            '\njaxmarl is not installed (pip install -e ".[bench]"): skipping the JaxMARL '
+            "comparison"
         )
         comparison["reason"] = "jaxmarl not installed"
     else:
@@ -299,8 +302,9 @@ def main(argv=None) -> int:
                     }
                 )
         print(
-            "\nours vs JaxMARL (interleaved). The dynamics differ: JaxMARL follows PettingZoo's continuous "
-            "physics;\nours are discrete moves (scripted prey), so this compares implementations, not equal work."
+            "\nours vs JaxMARL (interleaved). The dynamics differ: JaxMARL follows PettingZoo's "
+            "continuous physics;\nours are discrete moves (scripted prey), so this compares "
+            "implementations, not equal work."
         )
         print(
             table(

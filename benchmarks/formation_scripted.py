@@ -37,9 +37,10 @@ Also per terrain: the straight-line lower bound, initial distance / top speed
 (``MAX_WHEEL_SPEED * WHEEL_RADIUS`` = 0.129 m/s, 6.4 mm per 0.05 s step), in steps, for the mean
 robot and for the farthest robot of an episode (a formation cannot form sooner); the share of
 robots closer to their goal at ``H_max`` than at reset; tipping (a robot whose up-axis z falls below
-``TIPPED_UP_Z`` = 0.9 at any step, ``env.upright``; each one is listed with its step and the nearest obstacle and robot); and where the
-robots outside the env's tolerance at ``H_max`` are: against an obstacle column, against another
-robot or elsewhere, and how many of them are stalled (< 1 cm gained in the last 40 steps).
+``TIPPED_UP_Z`` = 0.9 at any step, ``env.upright``; each one is listed with its step and the nearest
+obstacle and robot); and where the robots outside the env's tolerance at ``H_max`` are: against an
+obstacle column, against another robot or elsewhere, and how many of them are stalled (< 1 cm gained
+in the last 40 steps).
 
     python benchmarks/formation_scripted.py [--quick] [--out PATH]
 """
@@ -180,8 +181,9 @@ def summarise(env, d0, tr, horizons, tolerances, v_step: float) -> dict:
         yaw_per_step_over_ideal=float(np.sum(yaw * diff) / max(np.sum(diff * diff), 1e-12) / ideal),
     )
 
-    # where the robots outside the env's tolerance are at the end: against an obstacle column, against
-    # another robot, or elsewhere; and whether they still move (> 1 cm toward the goal in the last 40 steps)
+    # where the robots outside the env's tolerance are at the end: against an obstacle column,
+    # against another robot, or elsewhere; and whether they still move (> 1 cm toward the goal
+    # in the last 40 steps)
     out_tol = dist[-1] >= env.goal_tolerance
     near_obstacle = np.linalg.norm(obs_next[-1][..., OBS_OBSTACLE], axis=-1) < (
         env.obstacle_radius + env.cell + BODY_RADIUS + 0.01
@@ -228,7 +230,9 @@ def summarise(env, d0, tr, horizons, tolerances, v_step: float) -> dict:
                 )
             )
     up = np.asarray(tr["up"])
-    tips = []  # every robot that tipped (up-axis z < TIPPED_UP_Z, 0.9): when, and how close the nearest obstacle and robot were
+    # every robot that tipped (up-axis z < TIPPED_UP_Z, 0.9): when, and how close the nearest
+    # obstacle and robot were
+    tips = []
     for e, i in np.argwhere(up.min(axis=0) < TIPPED_UP_Z):
         t = int(np.argmax(up[:, e, i] < TIPPED_UP_Z))
         o = obs_next[t, e, i] if t == 0 else obs_next[t - 1, e, i]
@@ -303,8 +307,8 @@ def main(argv=None) -> int:
         ),
     }
     print(
-        f"mode: {'quick' if args.quick else 'full'}; {cfg['num_envs']} episodes of {h_max} steps per terrain; "
-        f"stop radius {stop_radius:.3f} m; top speed {v_step * 1000:.2f} mm/step",
+        f"mode: {'quick' if args.quick else 'full'}; {cfg['num_envs']} episodes of {h_max} steps "
+        f"per terrain; stop radius {stop_radius:.3f} m; top speed {v_step * 1000:.2f} mm/step",
         flush=True,
     )
 
@@ -331,9 +335,10 @@ def main(argv=None) -> int:
         out_terrains[name] = s
         sc = s["sign_check_right_faster_turns_ccw"]
         print(
-            f"  {name}: {run_s:.1f}s ({s['steps_per_s']:.0f} env steps/s); right wheel faster turns ccw: "
-            f"{sc['agree_first_10_steps']:.3f} of steps 1-10, {sc['agree_all_steps']:.3f} of all, yaw "
-            f"{sc['yaw_per_step_over_ideal']:.2f} x ideal; min up-z {s['min_up_z']:.3f}",
+            f"  {name}: {run_s:.1f}s ({s['steps_per_s']:.0f} env steps/s); right wheel faster "
+            f"turns ccw: {sc['agree_first_10_steps']:.3f} of steps 1-10, "
+            f"{sc['agree_all_steps']:.3f} of all, yaw {sc['yaw_per_step_over_ideal']:.2f} x ideal; "
+            f"min up-z {s['min_up_z']:.3f}",
             flush=True,
         )
 
@@ -358,7 +363,8 @@ def main(argv=None) -> int:
                 ]
             )
     print(
-        "\nScripted go-to-goal controller (no learning); distances in metres, times in control steps of 0.05 s"
+        "\nScripted go-to-goal controller (no learning); distances in metres, times in control "
+        "steps of 0.05 s"
     )
     print(
         table(
@@ -380,9 +386,10 @@ def main(argv=None) -> int:
         )
     )
     print(
-        f"\nStraight-line lower bound, initial distance / top speed, in steps; robots at step {h_max}: closer to "
-        f"their goal than at reset, tipped (up-axis z < {TIPPED_UP_Z} at any step), outside {env.goal_tolerance:g} m and "
-        "against an obstacle column / another robot / elsewhere, of those stalled (< 1 cm gained in 40 steps)"
+        "\nStraight-line lower bound, initial distance / top speed, in steps; robots at step "
+        f"{h_max}: closer to their goal than at reset, tipped (up-axis z < {TIPPED_UP_Z} at any "
+        f"step), outside {env.goal_tolerance:g} m and against an obstacle column / another robot / "
+        "elsewhere, of those stalled (< 1 cm gained in 40 steps)"
     )
     bound_rows = []
     for n, s in out_terrains.items():

@@ -15,10 +15,10 @@ one setting changed at a time, at the same simulated time per control step (0.05
 compiled ``scan`` of random wheel speeds over ``N`` envs: three in four on 4 cm random terrain,
 one in four on flat ground driving straight ahead for its first 20 steps. Each variant is timed
 ``repeats`` times, the variants interleaved so that all of them see the same machine load; the
-same call checks the physics the env's tests check: no NaN, no robot tipped (``env.upright`` below ``TIPPED_UP_Z``),
-every axle within 1 cm of a wheel radius above the ground, and the flat envs' robots covering at
-least 80 % of the ideal 20-step straight-line distance (median). C MuJoCo steps the same variant
-model one env at a time (``mj_step`` in a Python loop) between the timed MJX calls.
+same call checks the physics the env's tests check: no NaN, no robot tipped (``env.upright`` below
+``TIPPED_UP_Z``), every axle within 1 cm of a wheel radius above the ground, and the flat envs'
+robots covering at least 80 % of the ideal 20-step straight-line distance (median). C MuJoCo steps
+the same variant model one env at a time (``mj_step`` in a Python loop) between the timed MJX calls.
 
     python benchmarks/mjx_profile.py [--quick] [--out PATH] [--skip-stages] [--variants NAME ...]
 """
@@ -78,8 +78,9 @@ QUICK = dict(
     variants=("default", "max_contact_points=16"),
 )
 FLAT_STEPS = 20  # the flat envs drive straight for this many control steps
-# axle height above the bilinear terrain minus a wheel radius: MJX's contact surface is the heightfield's
-# triangles, a few mm off the bilinear one on 4 cm terrain; sinking or riding up is centimetres
+# axle height above the bilinear terrain minus a wheel radius: MJX's contact surface is the
+# heightfield's triangles, a few mm off the bilinear one on 4 cm terrain; sinking or
+# riding up is centimetres
 MAX_GAP_ERROR = 0.01
 ROUGH_CM = 4.0
 
@@ -335,7 +336,8 @@ def main(argv=None) -> int:
                 ]
             )
         print(
-            "\nmjx.step cut short (ms per env and control step, cumulative; the part each stage adds)"
+            "\nmjx.step cut short (ms per env and control step, cumulative; the part each stage "
+            "adds)"
         )
         print(table(["stage", "cumulative ms", "part ms", "share"], rows))
     print("\nvariants (control steps/s, all envs together; C MuJoCo: one env of the same model)")

@@ -51,7 +51,8 @@ FULL = dict(
     c_steps=200,
     kinds=("mjx", "env"),
 )
-# for an accelerator: thousands of envs per call (on this CPU a call at 8192 envs would take ~10 min)
+# for an accelerator: thousands of envs per call (on this CPU a call at 8192
+# envs would take ~10 min)
 DEVICE = dict(
     sizes=(1, 256, 1024, 4096, 8192),
     work=65536,
@@ -151,7 +152,8 @@ class MJXRunner:
         return self.times[-1]
 
     def memory(self, num_envs: int) -> dict:
-        """XLA's buffer sizes of the compiled call (arguments, outputs, temporaries), and per env."""
+        """XLA's buffer sizes of the compiled call (arguments, outputs,
+        temporaries), and per env."""
         stats = self.compiled.memory_analysis()
         if stats is None:
             return {}
@@ -213,7 +215,10 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--device",
         action="store_true",
-        help="batches up to 8192 envs, for an accelerator (jax's default device; C MuJoCo on its host)",
+        help=(
+            "batches up to 8192 envs, for an accelerator (jax's default device; C MuJoCo on its "
+            "host)"
+        ),
     )
     ap.add_argument(
         "--out",
@@ -260,13 +265,15 @@ def main(argv=None) -> int:
             r["ratio_mjx_over_c"] = r["steps_per_s"] / r["c_steps_per_s_interleaved"]
             results.append(r)
             print(
-                f"  {kind} N={n}: {rate(r['steps_per_s'])} control steps/s, C {rate(r['c_steps_per_s_interleaved'])}"
-                f" (ratio {r['ratio_mjx_over_c']:.2f}, compile {r['compile_s']:.1f}s)",
+                f"  {kind} N={n}: {rate(r['steps_per_s'])} control steps/s, C "
+                f"{rate(r['c_steps_per_s_interleaved'])} (ratio {r['ratio_mjx_over_c']:.2f}, "
+                f"compile {r['compile_s']:.1f}s)",
                 flush=True,
             )
 
     print(
-        "\nMJX vs C MuJoCo (control steps/s; MJX counts all N copies; C steps one model, interleaved)"
+        "\nMJX vs C MuJoCo (control steps/s; MJX counts all N copies; C steps one model, "
+        "interleaved)"
     )
     print(
         table(

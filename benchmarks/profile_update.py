@@ -42,9 +42,9 @@ DEFAULT_OUT = HERE / "results" / "profile_update.json"
 CHUNK = 2
 
 JAXMARL_GRU = (
-    "env=jaxmarl pse=none seeds=1 alg.num_envs=16 alg.rollout_len=128 alg.num_minibatches=4 alg.lr=2e-3 "
-    "alg.anneal_lr=true alg.recurrent=true alg.gru_features=128 alg.chunk_len=128 alg.hidden=[128] "
-    "alg.activation=tanh alg.max_grad_norm=0.5 alg.vf_coef=0.5"
+    "env=jaxmarl pse=none seeds=1 alg.num_envs=16 alg.rollout_len=128 alg.num_minibatches=4 "
+    "alg.lr=2e-3 alg.anneal_lr=true alg.recurrent=true alg.gru_features=128 alg.chunk_len=128 "
+    "alg.hidden=[128] alg.activation=tanh alg.max_grad_norm=0.5 alg.vf_coef=0.5"
 )
 CONFIGS = {
     "default job (env=wildlife, pse=pse, 4 seeds)": "env=wildlife",
@@ -52,7 +52,9 @@ CONFIGS = {
     "MAPPO-GRU at JaxMARL's settings (1 seed)": JAXMARL_GRU,
 }
 QUICK = {
-    "env=wildlife pse=none alg.num_envs=4 (1 seed)": "env=wildlife pse=none seeds=1 alg.num_envs=4 alg.rollout_len=20"
+    "env=wildlife pse=none alg.num_envs=4 (1 seed)": (
+        "env=wildlife pse=none seeds=1 alg.num_envs=4 alg.rollout_len=20"
+    )
 }
 
 SCOPES = (
@@ -155,7 +157,8 @@ def profile(overrides: str) -> dict:
                 if event.name.startswith(
                     ("ThunkExecutor", "while", "conditional", "cond.", "call", "end: ")
                 ):
-                    continue  # containers (their bodies are counted) and the ends of asynchronous ones
+                    # containers (their bodies are counted) and the ends of asynchronous ones
+                    continue
                 op_name = scopes.get(event.name, "")
                 busy[part(op_name)] += event.duration_ns
                 ops[(event.name, op_name)] += event.duration_ns
@@ -205,8 +208,8 @@ def main(argv=None) -> int:
     for label, overrides in configs.items():
         r = results[label] = profile(overrides)
         print(
-            f"\n{label}: {r['wall_ms_per_update']:.1f} ms per update (wall), {r['busy_ms_per_update']:.1f} ms busy "
-            f"over XLA's threads",
+            f"\n{label}: {r['wall_ms_per_update']:.1f} ms per update (wall), "
+            f"{r['busy_ms_per_update']:.1f} ms busy over XLA's threads",
             flush=True,
         )
         print(

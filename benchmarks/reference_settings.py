@@ -64,8 +64,8 @@ ROWS = [
     ("JaxMARL MAPPO-FF", f"{JAXMARL_PPO} alg.lr=2.5e-4", "JaxMARL IPPO-FF", 37900.0, 1.0),
     (
         "JaxMARL QMIX",
-        "alg=qmix alg.num_envs=8 alg.rollout_len=26 alg.grad_steps=1 alg.batch_size=32 alg.lr=0.005 "
-        "alg.gamma=0.9 alg.seq_len=26 alg.burn_in=0",
+        "alg=qmix alg.num_envs=8 alg.rollout_len=26 alg.grad_steps=1 alg.batch_size=32 "
+        "alg.lr=0.005 alg.gamma=0.9 alg.seq_len=26 alg.burn_in=0",
         "JaxMARL QMIX-GRU",
         9300.0,
         2.0,
@@ -105,7 +105,8 @@ def main(argv=None) -> int:
         import jaxmarl  # noqa: F401
     except ImportError:
         print(
-            'jaxmarl is not installed (pip install -e ".[bench]"): these settings train on env=jaxmarl'
+            'jaxmarl is not installed (pip install -e ".[bench]"): these settings train on '
+            "env=jaxmarl"
         )
         return 1
     info = machine()

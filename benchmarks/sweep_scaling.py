@@ -1,4 +1,5 @@
-"""Sweep scaling: many MAPPO runs in one compiled ``jit(vmap(train))`` call versus one after another.
+"""Sweep scaling: many MAPPO runs in one compiled ``jit(vmap(train))`` call
+versus one after another.
 
 What is timed (wildlife, a small MAPPO config, plain MAPPO ``pse=none`` unless ``--mode``; ``none``
 keeps ``--quick`` within a minute of compiling on 2 CPU cores, ``pse`` compiles ~1.4x longer):
@@ -18,8 +19,8 @@ initial resets and, with adaptive PSE, the first measurement) and stores them in
 ``LearnerState.env_params``, which the rollout steps with, so calling it under ``vmap`` over
 stacked params (``envs.core.stack_params``) sweeps the dynamics end to end. This is checked: the
 noise-0 run equals the concrete-params seed run, noise 0 and noise 9 differ, and (full mode) the
-noise-9 run equals ``make_train`` built with concrete noise-9 params. (Vmapping ``init`` over keys and
-then replacing ``env_params`` in the state would leave the initial resets on the default params:
+noise-9 run equals ``make_train`` built with concrete noise-9 params. (Vmapping ``init`` over keys
+and then replacing ``env_params`` in the state would leave the initial resets on the default params:
 the same for wildlife, whose reset ignores the noise, but not in general.)
 
     python benchmarks/sweep_scaling.py [--quick] [--out PATH] [--mode none|da|pse]
@@ -248,7 +249,7 @@ def cli_main(args) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--quick", action="store_true", help="4 seeds, noise 0 and 9, a tiny budget (< 1 min)"
     )
@@ -279,9 +280,9 @@ def main(argv=None) -> int:
         total_steps=opt["total_steps"], pse=PSEConfig(mode=args.mode, weight=0.1), **SMALL
     )
     print(
-        f"mode: {'quick' if args.quick else 'full'}; wildlife, MAPPO pse={args.mode}, {cfg.num_updates} updates x "
-        f"{cfg.steps_per_update} env steps per run; median of {opt['repeats']} interleaved rounds; "
-        f"compile not counted",
+        f"mode: {'quick' if args.quick else 'full'}; wildlife, MAPPO pse={args.mode}, "
+        f"{cfg.num_updates} updates x {cfg.steps_per_update} env steps per run; median of "
+        f"{opt['repeats']} interleaved rounds; compile not counted",
         flush=True,
     )
 
@@ -344,7 +345,8 @@ def main(argv=None) -> int:
         checks[f"noise{n}_level0_differs_from_level9"] = not close(first, last)
         results.append(r)
         print(
-            f"  noise levels={levels}: vmap {r['vmap_s']:.3f}s, sequential {r['sequential_s']:.3f}s",
+            f"  noise levels={levels}: vmap {r['vmap_s']:.3f}s, sequential "
+            f"{r['sequential_s']:.3f}s",
             flush=True,
         )
     if opt["verify_concrete"]:
@@ -367,7 +369,8 @@ def main(argv=None) -> int:
         for r in results
     ]
     print(
-        f"\nsweep scaling (compile of the single-run function: {compile_s['single']:.1f}s, not counted)"
+        f"\nsweep scaling (compile of the single-run function: {compile_s['single']:.1f}s, not "
+        "counted)"
     )
     print(
         table(
@@ -420,7 +423,8 @@ def main(argv=None) -> int:
     ok = all(v for k, v in checks.items() if k.endswith("differs_from_level9"))
     if not ok:
         print(
-            "error: the noise sweep did not change the result: swept params do not reach the dynamics",
+            "error: the noise sweep did not change the result: swept params do not reach the "
+            "dynamics",
             file=sys.stderr,
         )
     return 0 if ok else 1

@@ -1,4 +1,5 @@
-"""Training throughput: MAPPO env steps/s with ``pse=none``, ``da`` and ``pse``, PSE cost vs group size, FLOP/s.
+"""Training throughput: MAPPO env steps/s with ``pse=none``, ``da`` and ``pse``, PSE cost
+vs group size, FLOP/s.
 
 What is timed: one compiled ``learner.update`` (``train/mappo.py``): a rollout of
 ``num_envs x rollout_len`` env steps, GAE and ``update_epochs x num_minibatches`` gradient steps.
@@ -22,7 +23,8 @@ Env steps/s = ``steps_per_update`` / median time per update.
    iteration, so the raw count misses most of the work; a loop-corrected estimate is printed
    next to it: from the counts (of the lowered module) with ``num_minibatches`` m and 2m,
    count(m) = R + G/m, where G is one pass of gradient steps over all data and R the rest
-   (rollout step and GAE step, counted once each), and executed ~ rollout_len * R + update_epochs * G.
+   (rollout step and GAE step, counted once each), and executed ~ rollout_len * R +
+   update_epochs * G.
 
 How: every config is built and its update compiled once
 (``jax.jit(learner.update).lower(state).compile()``, timed on its own, shared between sections
@@ -187,7 +189,7 @@ def matmul_flops_per_s(n: int, repeats: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--quick", action="store_true", help="one env, no da, two groups, a tiny config (< 1 min)"
     )
@@ -198,9 +200,9 @@ def main(argv=None) -> int:
     info = machine()
     print_machine(info)
     print(
-        f"mode: {'quick' if args.quick else 'full'}; MAPPO num_envs={cfg['num_envs']} rollout_len={cfg['rollout_len']} "
-        f"update_epochs={cfg['update_epochs']} num_minibatches={cfg['num_minibatches']}; "
-        f"median of {cfg['repeats']} interleaved updates",
+        f"mode: {'quick' if args.quick else 'full'}; MAPPO num_envs={cfg['num_envs']} "
+        f"rollout_len={cfg['rollout_len']} update_epochs={cfg['update_epochs']} "
+        f"num_minibatches={cfg['num_minibatches']}; median of {cfg['repeats']} interleaved updates",
         flush=True,
     )
 
@@ -216,7 +218,8 @@ def main(argv=None) -> int:
         if key not in benches:
             benches[key] = b = Bench(env_name, mode, group, num_envs, cfg)
             print(
-                f"  compiled {env_name} pse={mode} group={b.group} N={num_envs}: {b.compile_s:.2f}s",
+                f"  compiled {env_name} pse={mode} group={b.group} N={num_envs}: "
+                f"{b.compile_s:.2f}s",
                 flush=True,
             )
         return benches[key]
@@ -250,7 +253,8 @@ def main(argv=None) -> int:
                 }
             )
     print(
-        "\n1. training throughput (env steps/s of one MAPPO update; ratio = steps/s over pse=none's)"
+        "\n1. training throughput (env steps/s of one MAPPO update; ratio = steps/s over "
+        "pse=none's)"
     )
     print(
         table(
@@ -288,8 +292,9 @@ def main(argv=None) -> int:
             }
         )
     print(
-        f"\n2. PSE cost vs group size on {SCALING_ENV}: pse=pse at N={cfg['num_envs']} next to pse=none at N x |G| "
-        "(same gradient-step data);\n   us/env step = training time per env step (time per update / steps per update)"
+        f"\n2. PSE cost vs group size on {SCALING_ENV}: pse=pse at N={cfg['num_envs']} next to "
+        "pse=none at N x |G| (same gradient-step data);\n   us/env step = training time per env "
+        "step (time per update / steps per update)"
     )
     print(
         table(
@@ -338,8 +343,8 @@ def main(argv=None) -> int:
     ]
     print(
         f"\n3. achieved FLOP/s of one update vs float32 matmul ({mm['n']}x{mm['n']} jnp.dot: "
-        f"{peak / 1e9:.1f} GFLOP/s)\n   XLA cost_analysis counts loop bodies once; 'corrected' scales them "
-        "by their trip counts (estimate, see docstring)"
+        f"{peak / 1e9:.1f} GFLOP/s)\n   XLA cost_analysis counts loop bodies once; 'corrected' "
+        "scales them by their trip counts (estimate, see docstring)"
     )
     print(
         table(

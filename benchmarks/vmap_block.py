@@ -38,13 +38,17 @@ FULL = dict(
         "env=wildlife pse=da": "env=wildlife pse=da seeds=4",
         "env=wildlife pse=none": "env=wildlife pse=none seeds=4",
         "navigation pse=pse": "env=cooperative_navigation seeds=4",
-        "navigation pse=none, the paper's batch (8 seeds)": f"env=cooperative_navigation pse=none seeds=8 {PAPER}",
+        "navigation pse=none, the paper's batch (8 seeds)": (
+            f"env=cooperative_navigation pse=none seeds=8 {PAPER}"
+        ),
     },
 )
 QUICK = dict(
     repeats=2,
     configs={
-        "wildlife pse=none, small": "env=wildlife pse=none seeds=2 alg.num_envs=4 alg.rollout_len=20"
+        "wildlife pse=none, small": (
+            "env=wildlife pse=none seeds=2 alg.num_envs=4 alg.rollout_len=20"
+        )
     },
 )
 
@@ -101,8 +105,9 @@ def main(argv=None) -> int:
             flush=True,
         )
     print(
-        f"\nruns vmapped together against one run at a time (median of {cfg['repeats']} alternating calls of "
-        f"{CHUNK} updates); the trainer runs one at a time on the CPU when rows >= {SEQUENTIAL_ROWS}"
+        f"\nruns vmapped together against one run at a time (median of {cfg['repeats']} "
+        f"alternating calls of {CHUNK} updates); the trainer runs one at a time on the CPU when "
+        f"rows >= {SEQUENTIAL_ROWS}"
     )
     print(
         table(

@@ -429,6 +429,7 @@ def make(name: str, **kwargs) -> Environment:
     unknown = sorted(set(kwargs) - set(accepted))
     if unknown:
         raise ConfigError(
-            f"env {name!r} has no option {', '.join(unknown)}: its options are {', '.join(accepted)}"
+            f"env {name!r} has no option {', '.join(unknown)}: its options are "
+            f"{', '.join(accepted)}"
         )
     return build(**kwargs)

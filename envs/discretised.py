@@ -1,10 +1,10 @@
 """A continuous-action env seen through a grid of atomic actions (for QMIX, supplement §6).
 
-Each action dimension of ``[low, high]`` is cut at ``action_step`` intervals (0.2 on [-1, 1]: 11 values)
-and a discrete action indexes the product grid, ``k^d`` actions per agent (121 for two wheels).
-The group's continuous action matrices ``K_g`` become permutations of the grid: ``K_g`` must map
-grid points onto grid points (signed permutations of the coordinates on a grid symmetric about
-zero do), otherwise building the group fails with a ``GroupError``.
+Each action dimension of ``[low, high]`` is cut at ``action_step`` intervals (0.2 on [-1, 1]: 11
+values) and a discrete action indexes the product grid, ``k^d`` actions per agent (121 for two
+wheels). The group's continuous action matrices ``K_g`` become permutations of the grid: ``K_g``
+must map grid points onto grid points (signed permutations of the coordinates on a grid symmetric
+about zero do), otherwise building the group fails with a ``GroupError``.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ def action_grid(space: Box, step: float) -> np.ndarray:
     values = np.linspace(space.low, space.high, count)
     if not np.allclose(np.diff(values), step):
         raise ConfigError(
-            f"action_step {step} does not divide the action range [{space.low}, {space.high}] evenly"
+            f"action_step {step} does not divide the action range [{space.low}, {space.high}] "
+            "evenly"
         )
     dims = int(np.prod(space.shape))
     return np.array(list(itertools.product(values, repeat=dims)), np.float32)

@@ -14,7 +14,8 @@ to the nearest obstacle centre, the offset to its own goal, the offset to the ne
 (4 ``Vec2`` blocks). Global state: ``[positions (2n), headings (cos, sin) (2n), goals (2n),
 obstacle centres (2 n_obstacles), t / max_steps]``. Actions: ``[n, 2]`` in ``[-1, 1]``, (left,
 right) wheel speed as a fraction of ``MAX_WHEEL_SPEED``. Reward (eqs. 6-8): centimetres gained
-toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an obstacle's keep-out zone.
+toward the own goal, minus ``avoid_penalty`` (0.35) on a step that ends in an
+obstacle's keep-out zone.
 
 The env state keeps ``qpos``, ``qvel`` and the solver warm start (not the whole ``mjx.Data``);
 ``transform_state`` moves positions, orientations, velocities, goals and obstacles, and swaps the
@@ -198,13 +199,14 @@ class FormationChange(Environment):
     solver_iterations: int = 4
     ls_iterations: int = 8
     solver: str = "Newton"  # or "CG"
-    # MJX keeps the deepest this-many contacts per friction dimension over the whole scene (None: all);
-    # a cap is one budget shared by all robots: at 16, a robot pressed against a wall took a spinning
-    # robot's wheel contacts 0.74 m away and flipped it (docs/design.md §11), so none is the default
+    # MJX keeps the deepest this-many contacts per friction dimension over the whole scene (None:
+    # all); a cap is one budget shared by all robots: at 16, a robot pressed against a wall took a
+    # spinning robot's wheel contacts 0.74 m away and flipped it (docs/design.md §11),
+    # so none is the default
     max_contact_points: int | None = None
     candidates: int = 16
-    # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX tipped
-    # 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
+    # metres from the highest ground under a robot to its wheels at reset: from 2 mm, float32 MJX
+    # tipped 8 of 256 robots driving off a 2 cm map in their first steps (docs/design.md §11)
     start_clearance: float = 0.0005
 
     metric_names = (
@@ -297,20 +299,23 @@ class FormationChange(Environment):
         # no terrain hides a column's foot and no robot reaches its cap; placeholder positions,
         # set per episode from ``state.obstacles``
         columns = "".join(
-            f'<geom name="column{j}" type="capsule" size="{self.obstacle_radius} {self.wall_height}" '
-            f'pos="{-0.5 + 0.25 * j} 0.5 0" contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
+            f'<geom name="column{j}" type="capsule" '
+            f'size="{self.obstacle_radius} {self.wall_height}" pos="{-0.5 + 0.25 * j} 0.5 0" '
+            f'contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
             for j in range(self.n_obstacles)
         )
         # the walls: planes facing the centre that only the chassis meets (the chassis reaches a
         # plane first on every heading; frictionless, so robots slide along them), condim 1 by
         # priority over the chassis' 3: one constraint row per contact
         walls = "".join(
-            f'<geom name="wall{k}" type="plane" size="0 0 1" pos="{self.wall * x} {self.wall * y} 0" '
-            f'zaxis="{-x} {-y} 0" contype="{CHASSIS_BIT}" conaffinity="0" condim="1" priority="1"/>'
+            f'<geom name="wall{k}" type="plane" size="0 0 1" '
+            f'pos="{self.wall * x} {self.wall * y} 0" zaxis="{-x} {-y} 0" contype="{CHASSIS_BIT}" '
+            'conaffinity="0" condim="1" priority="1"/>'
             for k, (x, y) in enumerate(((1, 0), (0, 1), (-1, 0), (0, -1)))
         )
         motors = "".join(
-            f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
+            f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" '
+            f'ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
             f'forcerange="{-MOTOR_TORQUE} {MOTOR_TORQUE}"/>'
             for i in range(self.n_agents)
             for side in ("left", "right")
@@ -318,7 +323,8 @@ class FormationChange(Environment):
         custom = (
             ""
             if self.max_contact_points is None
-            else f'<custom><numeric name="max_contact_points" data="{self.max_contact_points}"/></custom>'
+            else '<custom><numeric name="max_contact_points" '
+            f'data="{self.max_contact_points}"/></custom>'
         )
         return f"""<mujoco model="formation">
   <option timestep="{self.timestep}" integrator="implicitfast" solver="{self.solver}"
@@ -327,8 +333,8 @@ class FormationChange(Environment):
   <asset><hfield name="terrain" nrow="{self.grid}" ncol="{self.grid}"
                  size="{self.half_width} {self.half_width} {HFIELD_TOP} {HFIELD_BASE}"/></asset>
   <worldbody>
-    <geom name="ground" type="hfield" hfield="terrain" contype="{GROUND_BIT}" conaffinity="0" condim="1"
-          friction="{GROUND_FRICTION}"/>
+    <geom name="ground" type="hfield" hfield="terrain" contype="{GROUND_BIT}" conaffinity="0"
+          condim="1" friction="{GROUND_FRICTION}"/>
     {columns}
     {walls}
     {robots}
@@ -342,18 +348,23 @@ class FormationChange(Environment):
             f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" '
             f'conaffinity="{GROUND_BIT | COLUMN_BIT}" condim="3" friction="{WHEEL_FRICTION}"'
         )
-        caster = f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" conaffinity="{GROUND_BIT}" condim="1"'
+        caster = (
+            f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" '
+            f'conaffinity="{GROUND_BIT}" condim="1"'
+        )
         return f"""
     <body name="robot{i}" pos="{x} 0 {WHEEL_RADIUS}">
       <freejoint name="root{i}"/>
-      <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 {CHASSIS_Z}" mass="{CHASSIS_MASS}"
-            contype="{CHASSIS_BIT}" conaffinity="{CHASSIS_BIT}"/>
+      <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 {CHASSIS_Z}"
+            mass="{CHASSIS_MASS}" contype="{CHASSIS_BIT}" conaffinity="{CHASSIS_BIT}"/>
       <geom name="caster_front{i}" pos="{CASTER_X} 0 {CASTER_Z}" {caster}/>
       <geom name="caster_back{i}" pos="{-CASTER_X} 0 {CASTER_Z}" {caster}/>
       <body name="left_wheel{i}" pos="0 {AXLE_HALF} 0">
-        <joint name="left{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
+        <joint name="left{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}"
+               armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
       <body name="right_wheel{i}" pos="0 {-AXLE_HALF} 0">
-        <joint name="right{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}" armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
+        <joint name="right{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}"
+               armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
     </body>"""
 
     @functools.cached_property
@@ -759,7 +770,8 @@ def make_formation(
 ) -> FormationChange:
     """``env=formation`` (needs the mjx extra): ``noise`` is the peak terrain height in
     centimetres (0 = flat); ``terrain_seed`` null draws a new terrain every episode (symmetric in
-    distribution), an int fixes one map; ``group`` d4 | c4 | c2 | trivial. A control step is 0.05 s."""
+    distribution), an int fixes one map; ``group`` d4 | c4 | c2 | trivial. A
+    control step is 0.05 s."""
     return FormationChange(
         n_agents=int(n_agents),
         n_obstacles=int(n_obstacles),

@@ -76,7 +76,8 @@ def terrain_mesh(env: FormationChange, hfield: np.ndarray) -> tuple[np.ndarray, 
 
 
 def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
-    """The HTML text of brax's viewer playing ``ep`` (an ``envs.formation_render.FormationEpisode``)."""
+    """The HTML text of brax's viewer playing ``ep`` (an
+    ``envs.formation_render.FormationEpisode``)."""
     base, html, mjcf, brax_json = _import_brax()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -85,8 +86,8 @@ def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
     states = [types.SimpleNamespace(x=base.Transform(pos=p, rot=q)) for p, q in zip(pos, quat)]
     scene = json.loads(brax_json.dumps(system, states))
     vert, face = terrain_mesh(env, ep.hfield)
-    # the model's heightfield and its columns at their placeholder positions make way for the episode's;
-    # the wall planes are infinite, and the mesh's wall ring draws the walls
+    # the model's heightfield and its columns at their placeholder positions make way for the
+    # episode's; the wall planes are infinite, and the mesh's wall ring draws the walls
     world = [
         g
         for g in scene["geoms"].get("world", [])

@@ -4,9 +4,9 @@
 host then draws it with matplotlib (``save_movie``, ``save_strip``, one panel or row per episode, so
 two policies can be drawn side by side on the same seeded start): the terrain as a grey-scale
 image (the walls of the heightfield included), the obstacle columns (black discs) in their
-keep-out circles, each robot's goal (a cross in its colour), the robot (a disc of its body radius with a heading tick)
-and its trail. ``greedy_policy`` steers every robot straight at its goal from its observation;
-it is a baseline to look at and a policy for tests.
+keep-out circles, each robot's goal (a cross in its colour), the robot (a disc of its body radius
+with a heading tick) and its trail. ``greedy_policy`` steers every robot straight at its goal from
+its observation; it is a baseline to look at and a policy for tests.
 """
 
 from __future__ import annotations

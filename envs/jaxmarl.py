@@ -77,11 +77,13 @@ class JaxMARLAdapter(Environment):
         dims = {int(np.prod(inner.observation_space(a).shape)) for a in agents}
         if len(dims) != 1:
             raise ConfigError(
-                f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter needs homogeneous agents"
+                f"{self.scenario}: agents observe different sizes {sorted(dims)}; the adapter "
+                "needs homogeneous agents"
             )
         if self.group_name != "trivial" and (self.obs_layout_blocks is None or self.moves is None):
             raise ConfigError(
-                "a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks and moves"
+                "a non-trivial group on a JaxMARL env needs obs_layout_blocks, state_layout_blocks "
+                "and moves"
             )
         object.__setattr__(self, "_inner", inner)
         object.__setattr__(self, "_agents", agents)

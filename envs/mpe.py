@@ -47,7 +47,8 @@ class MPEParams:
 def make_params(
     noise: float = 0.0, noise_mean: float | None = None, noise_var: float | None = None
 ) -> MPEParams:
-    """``noise`` is the supplement's intensity ``m`` (mean = variance = m); either part may be set apart."""
+    """``noise`` is the supplement's intensity ``m`` (mean = variance = m); either part
+    may be set apart."""
     mean = noise if noise_mean is None else noise_mean
     var = noise if noise_var is None else noise_var
     if noise < 0:
@@ -71,8 +72,8 @@ def gaussian(key, shape) -> jax.Array:
 
 
 def grid_points(key, n: int) -> jax.Array:
-    """``[n, 2]`` points drawn uniformly from a grid of ``2^16`` levels per axis in ``(-1, 1)``, both
-    coordinates of a point from one 32-bit word: half the hashing of ``jax.random.uniform(key,
+    """``[n, 2]`` points drawn uniformly from a grid of ``2^16`` levels per axis in ``(-1, 1)``,
+    both coordinates of a point from one 32-bit word: half the hashing of ``jax.random.uniform(key,
     (n, 2))``, which dominates a reset on the CPU (docs/design.md §14). The levels
     ``(k + 1/2) / 2^15 - 1`` are closed under negation and the two axes are alike, so a draw is
     exactly as likely as its image under every element of D4."""
@@ -387,20 +388,22 @@ class PredatorPrey(ParticleWorld):
 
     @property
     def obstacle_limit(self) -> float:
-        """Obstacle centres stay this far inside: a particle pushed onto a rim stays in the arena."""
+        """Obstacle centres stay this far inside: a particle pushed onto a rim
+        stays in the arena."""
         return self.half_width - self.obstacle_radius - 2 * max(self.agent_radius, self.prey_radius)
 
     @property
     def obstacle_draws(self) -> int:
-        """Candidate centres a reset draws: one for the first obstacle, ``obstacle_candidates`` for each later one."""
+        """Candidate centres a reset draws: one for the first obstacle, ``obstacle_candidates``
+        for each later one."""
         return 1 + (self.n_obstacles - 1) * self.obstacle_candidates if self.n_obstacles else 0
 
     def place_obstacles(self, draws):
-        """Obstacle centres from ``draws`` (``[obstacle_draws, 2]`` points in the obstacle area): the
-        first draw, then for each later obstacle the first of its ``obstacle_candidates`` draws far
-        enough from the ones before it (``2 * (obstacle_radius + largest particle radius)``), so that
-        a push out of one obstacle cannot land in another. The rule depends on distances only, so a
-        transformed layout is as likely as the original."""
+        """Obstacle centres from ``draws`` (``[obstacle_draws, 2]`` points in the obstacle area):
+        the first draw, then for each later obstacle the first of its ``obstacle_candidates`` draws
+        far enough from the ones before it (``2 * (obstacle_radius + largest particle radius)``), so
+        that a push out of one obstacle cannot land in another. The rule depends on distances only,
+        so a transformed layout is as likely as the original."""
         sep = 2 * (self.obstacle_radius + max(self.agent_radius, self.prey_radius))
         placed = draws[:1]
         for j in range(1, self.n_obstacles):

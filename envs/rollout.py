@@ -129,7 +129,8 @@ def random_policy_metrics(
     env, env_params, key, num_envs: int | None = None, num_steps: int | None = None
 ):
     """Episode metrics of the uniformly random policy (discrete or box actions): the yardstick
-    every summary reports; by default ``env.random_baseline_envs`` envs for ``4 * max_steps`` steps."""
+    every summary reports; by default ``env.random_baseline_envs`` envs for
+    ``4 * max_steps`` steps."""
     wrapped = AutoReset(env)
     num_envs = num_envs or env.random_baseline_envs
     k_reset, key = jax.random.split(key)

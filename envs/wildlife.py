@@ -81,7 +81,8 @@ def distinct_cells(key, num_cells: int, k: int) -> jax.Array:
     ``jax.random.choice(key, num_cells, (k,), replace=False)`` (a uniform ordered sample without
     replacement), drawn without its full shuffle of ``num_cells`` elements (which costs a sort per
     reset, docs/design.md §14). The ``j``-th draw is uniform over the ``num_cells - j`` cells not
-    yet taken: draw a rank ``r`` among them and step it past the earlier picks in ascending order."""
+    yet taken: draw a rank ``r`` among them and step it past the earlier picks
+    in ascending order."""
     ranks = jax.random.randint(key, (k,), 0, num_cells - jnp.arange(k))
     picks = []
     for j in range(k):
@@ -257,7 +258,8 @@ class WildlifeMonitoring(Environment):
     def transition(
         self, state: WildlifeState, actions, noise: WildlifeNoise, params: WildlifeParams
     ):
-        """The step as a deterministic function of the noise: ``(state, reward, term, trunc, info)``."""
+        """The step as a deterministic function of the noise:
+        ``(state, reward, term, trunc, info)``."""
         n = self.size
         moves = jnp.asarray(MOVES_5, jnp.int32)
         intended = moves[actions]

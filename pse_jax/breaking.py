@@ -85,7 +85,8 @@ def mmd2_unbiased(x, y, bandwidth):
 
 
 def _next(env, params, state, actions, keys):
-    """Team rewards ``[K]`` and next global states ``[K, d]`` (before any reset) of one ``(s, a)``."""
+    """Team rewards ``[K]`` and next global states ``[K, d]`` (before any reset)
+    of one ``(s, a)``."""
 
     def one(k):
         _, nxt, reward, *_ = env.step(k, state, actions, params)
@@ -131,7 +132,8 @@ def measure_triples(env, params, group: Group, states, actions, elements, key, s
 
 def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
     """Unbiased MMD^2 of the first ``m`` rows against the rest, from their pooled kernel matrix
-    ``k [m + n, m + n]`` (a permutation test then permutes indices instead of recomputing kernels)."""
+    ``k [m + n, m + n]`` (a permutation test then permutes indices instead of
+    recomputing kernels)."""
     n = k.shape[0] - m
     kxx, kyy, kxy = k[:m, :m], k[m:, m:], k[:m, m:]
     sxx = (kxx.sum() - jnp.trace(kxx)) / (m * (m - 1))
@@ -142,7 +144,8 @@ def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
 def _element_breaking(
     eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float
 ) -> Breaking:
-    """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see ``measure_triples``)."""
+    """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see
+    ``measure_triples``)."""
     n, samples = x.shape[0], x.shape[1]
     pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
     kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(

@@ -97,7 +97,8 @@ def main(argv=None) -> int:
         )
     else:
         print(
-            f"(runs of {len(envs)} envs: {', '.join(sorted(envs))}; random policies in each run's summary.json)"
+            f"(runs of {len(envs)} envs: {', '.join(sorted(envs))}; random policies in each run's "
+            "summary.json)"
         )
     print("final: mean over the last 10 % of updates per seed; [95 % t-interval over seeds]")
     labels = [name for name, _, _ in loaded]

@@ -94,7 +94,8 @@ def equivariant_basis(out: Rep, inp: Rep) -> np.ndarray:
             f"{inp.name} {inp.size}"
         )
     a, b = out.dim, inp.dim
-    # row-major vec(A W B) = kron(A, B^T) vec(W); averaged over g (and so over g^-1) with A = out^T, B = inp
+    # row-major vec(A W B) = kron(A, B^T) vec(W); averaged over g (and so over g^-1)
+    # with A = out^T, B = inp
     projector = np.einsum("gij,gkl->ikjl", out.mats, inp.mats).reshape(a * b, a * b) / out.size
     values, vectors = np.linalg.eigh((projector + projector.T) / 2)
     return vectors[:, values > 0.5].T.reshape(-1, a, b)
@@ -132,7 +133,8 @@ class EquivariantDense(nn.Module):
         self.coefficients, self.bias_coefficients = coefficients, bias_coefficients
 
     def weights(self) -> tuple[jax.Array, jax.Array]:
-        """``(W [d_in, d_out], b [d_out])`` of ``x @ W + b`` (as a dense layer's kernel and bias)."""
+        """``(W [d_in, d_out], b [d_out])`` of ``x @ W + b`` (as a dense layer's
+        kernel and bias)."""
         rows, biases = [], []
         for o, (ro, mo) in enumerate(self.out_fields):
             cols = []

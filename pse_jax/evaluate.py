@@ -32,11 +32,15 @@ OPTIONS = {
     "greedy": True,
     "seed": 0,
 }  # the defaults; env.<field>= overrides besides
-USAGE = "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] [env.<field>=<value> ...]"
+USAGE = (
+    "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] "
+    "[env.<field>=<value> ...]"
+)
 
 
 def parse(argv: list[str]) -> tuple[Path, dict, list[str]]:
-    """``(run folder, options, env overrides)`` from the command line; ``UsageError`` for bad input."""
+    """``(run folder, options, env overrides)`` from the command line;
+    ``UsageError`` for bad input."""
     if (
         not argv or argv[0].startswith("-") or ("=" in argv[0] and not Path(argv[0]).is_dir())
     ):  # a cell: pse=pse
@@ -128,14 +132,15 @@ def evaluate(
     run = load_trained(run_dir)
     if not greedy and run.learner.explore is None:
         raise UsageError(
-            f"greedy=false: the {run.exp.conf['alg']['name']} learner has no exploring policy to sample"
+            f"greedy=false: the {run.exp.conf['alg']['name']} learner has no exploring policy to "
+            "sample"
         )
     env, env_params, applied = env_under(run, list(env_overrides))
     program = jax.jit(jax.vmap(episode_program(run.learner, env, env_params, episodes, greedy)))
     keys = jax.random.split(jax.random.PRNGKey(seed), run.seeds)
     print(
-        f"pse_jax evaluate: {run_dir} at update {run.update}, {run.seeds} seeds x {episodes} episodes, "
-        f"{'greedy' if greedy else 'exploring'} policy"
+        f"pse_jax evaluate: {run_dir} at update {run.update}, {run.seeds} seeds x {episodes} "
+        f"episodes, {'greedy' if greedy else 'exploring'} policy"
         + (f", {' '.join(applied)}" if applied else ""),
         file=out,
         flush=True,

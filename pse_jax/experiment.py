@@ -5,11 +5,11 @@ budget, logging, checkpoints), each algorithm's ``*Config`` (named in ``train.AL
 ``pse_jax.pse.PSEConfig``, and each env factory's signature (``envs.core``'s registry).
 ``register_configs`` turns them into Hydra structured configs in the ConfigStore — the groups
 ``env`` (one node per registered env), ``alg`` (one per algorithm) and ``pse`` (``none``, ``da``,
-``pse``) under the primary ``train`` and ``quantify`` configs — so every field can be overridden and OmegaConf checks
-its type; an env may also move the run's defaults (``envs.core.run_defaults``: formation's smaller
-budget, its inputs without a layer norm, MAPPO's 40 gradient steps per update there). ``build``
-runs once per command and returns an ``Experiment``; ``resume_config`` composes a run folder's
-saved config with new overrides. Bad input is a ``UsageError``: one line
+``pse``) under the primary ``train`` and ``quantify`` configs — so every field can be overridden and
+OmegaConf checks its type; an env may also move the run's defaults (``envs.core.run_defaults``:
+formation's smaller budget, its inputs without a layer norm, MAPPO's 40 gradient steps per update
+there). ``build`` runs once per command and returns an ``Experiment``; ``resume_config`` composes a
+run folder's saved config with new overrides. Bad input is a ``UsageError``: one line
 on stderr, exit status 2.
 """
 
@@ -64,7 +64,9 @@ class RunConfig:
     vmap_runs: int | None = (
         None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
     )
-    logger: str = "csv"  # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/ (pse_jax.tensorboard)
+    # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/
+    # (pse_jax.tensorboard)
+    logger: str = "csv"
 
     def __post_init__(self):
         t = self.total_steps
@@ -78,7 +80,8 @@ class RunConfig:
             raise ConfigError(f"log_every must be a positive integer, got {self.log_every!r}")
         if self.vmap_runs is not None and self.vmap_runs < 1:
             raise ConfigError(
-                f"vmap_runs must be a positive integer (or null for the default), got {self.vmap_runs!r}"
+                "vmap_runs must be a positive integer (or null for the default), got "
+                f"{self.vmap_runs!r}"
             )
         if self.checkpoint_every < 0:
             raise ConfigError(
@@ -134,7 +137,8 @@ def _field_type(hint, default):
 
 
 def _schema(name: str, fields: list[tuple[str, Any, Any]]):
-    """A plain (mutable) dataclass OmegaConf can type-check: ``fields`` of ``(name, hint, default)``."""
+    """A plain (mutable) dataclass OmegaConf can type-check: ``fields`` of
+    ``(name, hint, default)``."""
     spec = []
     for fname, hint, default in fields:
         typ = _field_type(hint, default)
@@ -259,7 +263,8 @@ def options(group: str) -> list[str]:
 
 
 def compose(overrides: list[str], config_name: str = "train") -> dict:
-    """The resolved config ``config_name`` under CLI ``overrides``; every bad one is a UsageError."""
+    """The resolved config ``config_name`` under CLI ``overrides``; every bad
+    one is a UsageError."""
     from hydra import compose as hydra_compose
     from hydra import initialize
     from hydra.errors import HydraException
@@ -390,7 +395,8 @@ def _override_value(v) -> str:
 
 
 def make_env(env_conf: dict):
-    """``(env, default params)`` from the resolved ``env`` config group; bad values -> UsageError."""
+    """``(env, default params)`` from the resolved ``env`` config group; bad
+    values -> UsageError."""
     from envs import core
 
     kwargs = dict(env_conf)
@@ -415,7 +421,8 @@ def build(conf: dict) -> Experiment:
         config_cls, module = algorithm(alg_kw.pop("name"))
         if conf["pse"]["mode"] != "pse" and conf["pse"]["weight"] == "adaptive":
             raise ConfigError(
-                f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={conf['pse']['mode']}"
+                "pse.weight=adaptive needs pse=pse (the consistency loss), not "
+                f"pse={conf['pse']['mode']}"
             )
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
@@ -423,7 +430,8 @@ def build(conf: dict) -> Experiment:
         if alg.pse.mode != "none" and group.size == 1:
             raise ConfigError(
                 f"pse={alg.pse.mode} needs a group with more than one element, and this one is the "
-                "identity alone (nothing to augment with): use pse=none, or another env.group / pse.group"
+                "identity alone (nothing to augment with): use pse=none, or another env.group / "
+                "pse.group"
             )
         if alg.pse.augments:
             alg.pse.num_images(group.size)  # pse.images within the group's non-identity elements

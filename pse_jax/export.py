@@ -158,8 +158,8 @@ def write_export(run, seed_index: int, out: Path) -> Path:
         else f" (no numpy version: {spec})"
     )
     print(
-        f"seed {seed_index} of {run.path} at update {run.update} -> {out / ARTIFACT} ({len(blob):,} bytes), "
-        f"{out / SIGNATURE}{extra}"
+        f"seed {seed_index} of {run.path} at update {run.update} -> {out / ARTIFACT} "
+        f"({len(blob):,} bytes), {out / SIGNATURE}{extra}"
     )
     return out
 

@@ -164,7 +164,10 @@ def equivariant_error(group: Group, hidden: Sequence[int]) -> str | None:
     if not group.discrete:
         return "its actions are continuous (EQ-MPN's logits permute by K_g)"
     if any(w % group.size for w in hidden):
-        return f"every alg.hidden width must be a multiple of the group's {group.size} elements (got {list(hidden)})"
+        return (
+            f"every alg.hidden width must be a multiple of the group's {group.size} elements "
+            f"(got {list(hidden)})"
+        )
     return None
 
 

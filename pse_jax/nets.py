@@ -23,7 +23,8 @@ ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh}
 
 
 def orthogonal_dense(features: int, gain: float) -> nn.Dense:
-    """A dense layer with orthogonal weights of ``gain`` and zero biases (MAPPO's initialisation)."""
+    """A dense layer with orthogonal weights of ``gain`` and zero biases
+    (MAPPO's initialisation)."""
     return nn.Dense(
         features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros
     )
@@ -58,7 +59,8 @@ def norm_affine(x: jax.Array, norm, kernel: jax.Array, bias: jax.Array) -> jax.A
 
 
 class _NormParams(nn.Module):
-    """The ``scale`` and ``bias`` of an ``nn.LayerNorm`` of the same name, returned rather than applied."""
+    """The ``scale`` and ``bias`` of an ``nn.LayerNorm`` of the same name, returned
+    rather than applied."""
 
     @nn.compact
     def __call__(self, features: int):
@@ -152,7 +154,8 @@ class _GRUWeights(nn.Module):
 
 def _gru_gates(w_h, b_h, h, x_r, x_z, x_n, reset):
     """One GRU step (``nn.GRUCell``'s arithmetic) after zeroing ``h`` where ``reset``: the new
-    state and what the backward pass needs (the state read, the gates r, z, n and ``W_hn h + b_hn``)."""
+    state and what the backward pass needs (the state read, the gates r, z, n and
+    ``W_hn h + b_hn``)."""
     f = h.shape[-1]
     h_read = jnp.where(reset[..., None], jnp.zeros_like(h), h)
     hp = h_read @ w_h + b_h
@@ -328,7 +331,8 @@ class RecurrentQ(nn.Module):
     """QMIX's shared agent network: ``obs -> MLP -> GRU -> Q-values``.
 
     ``apply(params, hidden [B, h], obs [L, B, d], resets [L, B])`` returns
-    ``(hidden_seq [L, B, h], q [L, B, A])``: ``hidden_seq[t]`` is the state after reading ``obs[t]``.
+    ``(hidden_seq [L, B, h], q [L, B, A])``: ``hidden_seq[t]`` is the state
+    after reading ``obs[t]``.
     """
 
     n_actions: int

@@ -114,7 +114,8 @@ def transform_each(mats: jax.Array, element: jax.Array, x: jax.Array) -> jax.Arr
 
 def actions_each(group: Group, element: jax.Array, actions: jax.Array) -> jax.Array:
     """``[I, *b, ...]`` images of actions, one element per image and sample (``transform_each``):
-    integer actions ``[*b, N]`` by the permutations ``K_g``, vectors ``[*b, N, d]`` by the matrices."""
+    integer actions ``[*b, N]`` by the permutations ``K_g``, vectors
+    ``[*b, N, d]`` by the matrices."""
     if not jnp.issubdtype(actions.dtype, jnp.integer):
         return transform_each(group.action, element, actions)
     perm = group.action_perm[element]  # [I, *b, A]
@@ -333,7 +334,8 @@ def value_consistency(values: jax.Array, values_transformed: jax.Array, weights=
 
 
 def q_consistency(q: jax.Array, q_transformed: jax.Array, weights=None) -> jax.Array:
-    """Supplement eq. 10: mean ``(Q(s, a) - Q(L_g s, K_g a))^2``; ``q [...]``, ``q_transformed [G, ...]``."""
+    """Supplement eq. 10: mean ``(Q(s, a) - Q(L_g s, K_g a))^2``; ``q [...]``,
+    ``q_transformed [G, ...]``."""
     return element_mean(jnp.square(q_transformed - q[None]), weights)
 
 
@@ -445,7 +447,8 @@ class PSEConfig:
             )
         if self.schedule not in SCHEDULES:
             raise ConfigError(
-                f"unknown consistency schedule {self.schedule!r}: choose one of {', '.join(SCHEDULES)}"
+                f"unknown consistency schedule {self.schedule!r}: choose one of "
+                f"{', '.join(SCHEDULES)}"
             )
         if isinstance(self.weight, str):
             if self.weight != "adaptive":
@@ -469,7 +472,8 @@ class PSEConfig:
             )
         if not 0 <= self.floor < 1:
             raise ConfigError(
-                f"pse.floor must be in [0, 1) (a trust below which an element is left out), got {self.floor}"
+                "pse.floor must be in [0, 1) (a trust below which an element is left out), got "
+                f"{self.floor}"
             )
         if self.replay not in REPLAYS:
             raise ConfigError(
@@ -477,8 +481,8 @@ class PSEConfig:
             )
         if self.sampled and self.ratio == "transformed":
             raise ConfigError(
-                "pse.ratio=transformed needs pse.images=all (its denominator is the behaviour policy on "
-                "every element's stream)"
+                "pse.ratio=transformed needs pse.images=all (its denominator is the behaviour "
+                "policy on every element's stream)"
             )
         if not 0 <= self.fade <= 1:
             raise ConfigError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
@@ -503,8 +507,8 @@ class PSEConfig:
             return group_size - 1
         if self.images > group_size - 1:
             raise ConfigError(
-                f"pse.images={self.images} exceeds the group's {group_size - 1} non-identity elements "
-                f"(|G| = {group_size}): use at most {group_size - 1}, or pse.images=all"
+                f"pse.images={self.images} exceeds the group's {group_size - 1} non-identity "
+                f"elements (|G| = {group_size}): use at most {group_size - 1}, or pse.images=all"
             )
         return self.images
 

@@ -96,13 +96,14 @@ def format_table(label: str, levels, table: dict) -> str:
     """The pooled table (one row per level, the mean over non-identity elements)."""
     lines = [
         f"{label}: mean over the non-identity elements",
-        f"  {'level':>6} {'eps':>8} {'(floor)':>8} {'delta ± se':>17} {'MMD² ± se':>19} {'min p':>6} {'bound':>9}",
+        f"  {'level':>6} {'eps':>8} {'(floor)':>8} {'delta ± se':>17} {'MMD² ± se':>19} "
+        f"{'min p':>6} {'bound':>9}",
     ]
     for i, level in enumerate(levels):
         lines.append(
             f"  {level:>6g} {table['eps_mean'][i]:>8.4f} {table['eps_floor'][i]:>8.4f} "
-            f"{table['delta'][i]:>8.4f} ± {table['delta_se'][i]:<6.4f} "
-            f"{table['mmd2'][i]:>9.5f} ± {table['mmd2_se'][i]:<7.5f} {table['p_value'][i]:>6.3f} {table['bound'][i]:>9.3f}"
+            f"{table['delta'][i]:>8.4f} ± {table['delta_se'][i]:<6.4f} {table['mmd2'][i]:>9.5f} ± "
+            f"{table['mmd2_se'][i]:<7.5f} {table['p_value'][i]:>6.3f} {table['bound'][i]:>9.3f}"
         )
     return "\n".join(lines)
 
@@ -112,7 +113,8 @@ def format_elements(label: str, levels, names, table: dict) -> str:
     noise (``exact_elements``), and which elements are exact at every level."""
     width = 15
     lines = [
-        f"{label}: per element, delta (p); * exact within the noise (MMD² < 3 s.e., eps within its floor)"
+        f"{label}: per element, delta (p); * exact within the noise (MMD² < 3 s.e., eps within its "
+        "floor)"
     ]
     lines.append(f"  {'level':>6} " + " ".join(f"{n:>{width}}" for n in names))
     for i, level in enumerate(levels):
@@ -134,7 +136,8 @@ def format_elements(label: str, levels, names, table: dict) -> str:
 
 
 def plot(results, levels, path, names=None) -> None:
-    """Pooled delta and bound per sweep (left, middle) and per-element delta of the first sweep (right)."""
+    """Pooled delta and bound per sweep (left, middle) and per-element delta of the
+    first sweep (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -211,9 +214,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     group = env.group()
     print(
-        f"pse_jax.quantify: env={conf['env']['name']} group {', '.join(group.names)} | levels {levels} | "
-        f"{conf['num_samples']} (s, a) pairs x every element x {conf['samples']} next states per side, "
-        f"{conf['permutations']} permutations | gamma {conf['gamma']}",
+        f"pse_jax.quantify: env={conf['env']['name']} group {', '.join(group.names)} | levels "
+        f"{levels} | {conf['num_samples']} (s, a) pairs x every element x {conf['samples']} next "
+        f"states per side, {conf['permutations']} permutations | gamma {conf['gamma']}",
         flush=True,
     )
     t0 = time.time()
@@ -230,8 +233,9 @@ def main(argv=None) -> int:
         print(format_table(label, levels, table))
         print(format_elements(label, levels, group.names, elements))
     print(
-        "eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, median "
-        "bandwidth of the first level); p: permutation test of MMD² = 0; bound: (eps + γ delta)/(1 − γ)"
+        "eps: mean reward gap less its noise floor; delta: root of the mean unbiased MMD² (RBF, "
+        "median bandwidth of the first level); p: permutation test of MMD² = 0; "
+        "bound: (eps + γ delta)/(1 − γ)"
     )
     sweeps = {label: {"pooled": t, "elements": e} for label, e, t in results}
     with open(out / "table.json", "w") as f:

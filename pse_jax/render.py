@@ -1,4 +1,5 @@
-"""``python -m pse_jax.render RUN [--compare RUN2] [--frames 8] [--out PATH]``: watch a trained policy.
+"""``python -m pse_jax.render RUN [--compare RUN2] [--frames 8] [--out PATH]``:
+watch a trained policy.
 
 Rebuilds the run's learner from its saved ``config.yaml``, restores the latest good checkpoint,
 takes one seed's policy without exploration (``learner.greedy``: the most likely action, the
@@ -64,8 +65,8 @@ def movie_writer(path: Path):
             matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
         except (ImportError, RuntimeError):
             raise UsageError(
-                f'cannot write {path}: an MP4 needs ffmpeg (install it, or pip install -e ".[video]"); '
-                "a .gif needs nothing"
+                f"cannot write {path}: an MP4 needs ffmpeg (install it, or pip install -e "
+                '".[video]"); a .gif needs nothing'
             ) from None
     return animation.FFMpegWriter
 
@@ -73,7 +74,10 @@ def movie_writer(path: Path):
 def _label(run) -> str:
     conf = run.exp.conf
     network = conf["alg"].get("network", "mlp")
-    return f"{conf['alg']['name']}{'' if network in (None, 'mlp') else '-' + network} pse={conf['pse']['mode']}: "
+    return (
+        f"{conf['alg']['name']}{'' if network in (None, 'mlp') else '-' + network} "
+        f"pse={conf['pse']['mode']}: "
+    )
 
 
 def render_run(
@@ -100,7 +104,8 @@ def render_run(
         other = load_trained(compare)
         if other.exp.conf["env"] != run.exp.conf["env"]:
             raise UsageError(
-                f"--compare needs a run of the same env config: {compare} differs from {run_dir} in env"
+                f"--compare needs a run of the same env config: {compare} differs from {run_dir} "
+                "in env"
             )
         runs.append(other)
     kind = "strip.png" if frames is not None else "episode.gif"
@@ -157,17 +162,22 @@ def render_run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "run",
         type=Path,
-        help="a run folder of python -m pse_jax.train, or a sweep cell folder (<sweep>/cells/<name>)",
+        help=(
+            "a run folder of python -m pse_jax.train, or a sweep cell folder (<sweep>/cells/<name>)"
+        ),
     )
     ap.add_argument(
         "--out",
         type=Path,
         default=None,
-        help="GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run folder)",
+        help=(
+            "GIF, MP4, formation .html or (with --frames) PNG path (default: a GIF in the run "
+            "folder)"
+        ),
     )
     ap.add_argument(
         "--compare",

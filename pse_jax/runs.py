@@ -136,13 +136,13 @@ class RunFolder:
                 continue
             if refilled:
                 warn(
-                    f"checkpoint {s} in {self.path / 'checkpoints'} was written by an earlier version of the "
-                    f"training state: {refilled}"
+                    f"checkpoint {s} in {self.path / 'checkpoints'} was written by an earlier "
+                    f"version of the training state: {refilled}"
                 )
             if failures:
                 warn(
-                    f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be read: "
-                    f"resuming from update {s} instead"
+                    f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be "
+                    f"read: resuming from update {s} instead"
                 )
             return s, state, restored["config"]
         manager.close()

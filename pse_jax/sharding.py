@@ -63,8 +63,9 @@ def shard_seeds(tree: Any, mesh: Mesh | None = None) -> Any:
             return jax.device_put(x, replicated)
         if shape[0] % n_dev:
             raise ValueError(
-                f"cannot shard {shape[0]} seeds over {n_dev} devices: the seed count must be a multiple of "
-                f"the device count, e.g. {-(-shape[0] // n_dev) * n_dev} (check with can_shard first)"
+                f"cannot shard {shape[0]} seeds over {n_dev} devices: the seed count must be a "
+                f"multiple of the device count, e.g. {-(-shape[0] // n_dev) * n_dev} (check with "
+                "can_shard first)"
             )
         return jax.device_put(x, split)
 

@@ -3,7 +3,8 @@ steps to a threshold, from finished run folders.
 
 ``python -m pse_jax.stats ROOT [ROOT ...] --out DIR`` reads every run folder under the roots
 (a sweep kept under ``results/sweeps/`` is read from its small files: each cell's summary and
-config, and the rows of its tidy ``metrics.csv.gz``), groups them by env, noise level and PSE variant, and writes
+config, and the rows of its tidy ``metrics.csv.gz``), groups them by env, noise level and
+PSE variant, and writes
 
 * ``cells.csv``: one row per run and seed — final return, final task metric, env steps to the
   threshold;
@@ -176,8 +177,8 @@ def variant(conf: dict) -> str:
     return name
 
 
-# Config fields that never make a facet: the variant (pse.*, alg.recurrent, alg.network), the level, and
-# options that do not change what is trained. A name ending in "." covers a section; any other
+# Config fields that never make a facet: the variant (pse.*, alg.recurrent, alg.network), the level,
+# and options that do not change what is trained. A name ending in "." covers a section; any other
 # is one field (``env.noise`` is the level, ``env.noise_mean`` may be a facet).
 NOT_FACETS = (
     "pse.",
@@ -217,7 +218,8 @@ def with_defaults(conf: dict, cache: dict) -> dict:
 
 def facets(confs: list[dict], level_key: str = "env.noise", vary: str | None = None) -> list[str]:
     """Per config, the fields besides level and variant (and ``vary``) in which it differs from
-    the other configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"`` (``""`` when none)."""
+    the other configs of its env and algorithm, as ``"group=d4, hidden=(64, 64)"``
+    (``""`` when none)."""
     cache: dict = {}
     flat = [with_defaults(c, cache) for c in confs]
     by_task = defaultdict(list)
@@ -332,7 +334,8 @@ def disambiguate(runs: list[dict]) -> list[dict]:
 
 def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[dict], list[dict]]:
     """``(per-seed rows, per-cell rows)`` for runs grouped by ``(env, alg, facet, level)``; each
-    cell's ``"metrics"`` holds the final value's mean interval of every logged key in ``metrics``."""
+    cell's ``"metrics"`` holds the final value's mean interval of every logged
+    key in ``metrics``."""
     groups = defaultdict(list)
     for r in runs:
         groups[(r["env"], r["alg"], r.get("facet", ""), r["level"])].append(r)
@@ -477,17 +480,22 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         metric = cs[0]["task_metric"]
         out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + "\n")
         out.append(
-            f"| level | variant | n | mean return over training [95 % CI] | difference to `{baseline}` | "
-            f"env steps to threshold [95 % CI] (reached) | difference | return at equal time [95 % CI] | difference | "
-            f"final return [95 % CI] | difference | final {metric or 'task metric'} [95 % CI] | env steps/s |"
+            "| level | variant | n | mean return over training [95 % CI] | difference to "
+            f"`{baseline}` | env steps to threshold [95 % CI] (reached) | difference | return at "
+            "equal time [95 % CI] | difference | final return [95 % CI] | difference | final "
+            f"{metric or 'task metric'} [95 % CI] | env steps/s |"
         )
         out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for c in sorted(cs, key=lambda c: (c["level"], _order(c["variant"]))):
             diff = lambda k: _difference(c[k]) if k in c else "—"  # noqa: E731
-            steps = f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, {c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
+            steps = (
+                f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, "
+                f"{c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
+            )
             steps_diff = (
                 (
-                    f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, {c['steps_diff'][2] / 1e3:+.1f}k]"
+                    f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, "
+                    f"{c['steps_diff'][2] / 1e3:+.1f}k]"
                     + (" (includes 0)" if c["steps_diff"][1] <= 0.0 <= c["steps_diff"][2] else "")
                 )
                 if "steps_diff" in c
@@ -501,31 +509,35 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
                 else "—"
             )
             out.append(
-                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['area'])} | {diff('area_diff')} | {steps} | "
-                f"{steps_diff} | {at_time} | {diff('at_time_diff')} | {_interval(c['return'])} | {diff('diff')} | {task} | {rate} |"
+                f"| {c['level']:g} | `{c['variant']}` | {c['n']} | {_interval(c['area'])} | "
+                f"{diff('area_diff')} | {steps} | {steps_diff} | {at_time} | "
+                f"{diff('at_time_diff')} | {_interval(c['return'])} | {diff('diff')} | {task} | "
+                f"{rate} |"
             )
         thresholds = sorted({c["level"]: round(c["threshold"], 3) for c in cs}.items())
         budgets = sorted({c["level"]: c.get("time_budget", math.nan) for c in cs}.items())
         out.append(
-            "\nThreshold per level (random policy + 90 % of the way to the best variant's final return): "
+            "\nThreshold per level (random policy + 90 % of the way to the best variant's final "
+            "return): "
             + ", ".join(f"{lv:g}: {t}" for lv, t in thresholds)
             + ". Seeds that never reach it count as the full budget."
         )
         if any(not math.isnan(t) for _, t in budgets):
             out.append(
-                "Equal time per level (the shortest training among the variants, in seconds per run: a compiled "
-                "group's clock over the runs it trains together): "
+                "Equal time per level (the shortest training among the variants, in seconds per "
+                "run: a compiled group's clock over the runs it trains together): "
                 + ", ".join(f"{lv:g}: {t:.1f}" for lv, t in budgets)
                 + "; the return there is the mean over the updates in its last 10 %."
             )
         else:
             out.append(
-                "Return at equal time: not every variant logged its clock (`wall_time_s`, runs made before it existed)."
+                "Return at equal time: not every variant logged its clock (`wall_time_s`, runs "
+                "made before it existed)."
             )
         if any(c.get("shared_machine") for c in cs):
             out.append(
-                "† trained while the machine was shared (mean load above 1.25 x the cores): its times, and "
-                "the comparison at equal time, are of a busier machine."
+                "† trained while the machine was shared (mean load above 1.25 x the cores): its "
+                "times, and the comparison at equal time, are of a busier machine."
             )
         out.append("")
     return "\n".join(out)
@@ -691,11 +703,12 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
         first = members[0][1]
         out.append(f"### {env}, {alg}" + (f", {facet}" if facet else "") + f": `{name}`\n")
         out.append(
-            f"{first['policy']} policy, {first['episodes_per_seed']} episodes per seed, mean over a seed's "
-            "episodes, then over seeds\n"
+            f"{first['policy']} policy, {first['episodes_per_seed']} episodes per seed, mean over "
+            "a seed's episodes, then over seeds\n"
         )
         out.append(
-            f"| level | metric | variant | n | mean [95 % CI] | difference to `{baseline}` [95 % CI] |"
+            f"| level | metric | variant | n | mean [95 % CI] | difference to `{baseline}` "
+            "[95 % CI] |"
         )
         out.append("|---|---|---|---|---|---|")
         levels = sorted({r["level"] for r, _ in members})
@@ -771,8 +784,8 @@ def main(argv=None) -> int:
     empty = [r["name"] for r in runs if not r["rows"]]
     if empty:
         print(
-            f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a kept sweep "
-            f"(cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)",
+            f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a "
+            "kept sweep (cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)",
             file=sys.stderr,
         )
         return 2
@@ -781,8 +794,8 @@ def main(argv=None) -> int:
         args.baseline = default_baseline(variants)
     elif args.baseline not in variants:
         print(
-            f"error: --baseline {args.baseline} is not a variant of these runs ({', '.join(variants)}): "
-            f"every difference would be empty",
+            f"error: --baseline {args.baseline} is not a variant of these runs "
+            f"({', '.join(variants)}): every difference would be empty",
             file=sys.stderr,
         )
         return 2
@@ -798,7 +811,8 @@ def main(argv=None) -> int:
         evaluated = eval_table(runs, args.eval, args.baseline)
         if evaluated is None:
             print(
-                f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate writes it)",
+                f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate "
+                "writes it)",
                 file=sys.stderr,
             )
             return 2

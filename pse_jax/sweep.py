@@ -118,7 +118,8 @@ def static_key(conf: dict, env) -> str:
 
 
 def make_plan(argv: list[str]) -> Plan:
-    """Every cell composed and built (bad input is a UsageError here, before any file is written)."""
+    """Every cell composed and built (bad input is a UsageError here, before any
+    file is written)."""
     import itertools
 
     import jax
@@ -159,7 +160,8 @@ def make_plan(argv: list[str]) -> Plan:
             if env_as_first != first.env or other != shape:
                 raise UsageError(
                     f"cells {names[members[0]]} and {names[i]} differ in more than env params "
-                    f"({', '.join(exp.env.param_fields)}): a bug in env {exp.conf['env']['name']}'s param_fields"
+                    f"({', '.join(exp.env.param_fields)}): a bug in env "
+                    f"{exp.conf['env']['name']}'s param_fields"
                 )
     return Plan(
         argv=list(argv),
@@ -270,9 +272,9 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
             exp = cells[0].exp
             updates = group_updates(exp)
             print(
-                f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): {len(cells)} cells x "
-                f"{exp.run.seeds} seeds = {len(cells) * exp.run.seeds} runs in one compiled call, {updates} updates x "
-                f"{exp.alg.steps_per_update} env steps per run",
+                f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): {len(cells)} "
+                f"cells x {exp.run.seeds} seeds = {len(cells) * exp.run.seeds} runs in one "
+                f"compiled call, {updates} updates x {exp.alg.steps_per_update} env steps per run",
                 file=out,
                 flush=True,
             )
@@ -352,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
             wrong = [a for a in changes if a.partition("=")[0] not in RESUMABLE]
             if wrong:
                 raise UsageError(
-                    f"{wrong[0].partition('=')[0]} cannot change on resume (only {', '.join(RESUMABLE)} may)"
+                    f"{wrong[0].partition('=')[0]} cannot change on resume (only "
+                    f"{', '.join(RESUMABLE)} may)"
                 )
             saved = yaml.safe_load((root / SWEEP_FILE).read_text())["argv"]
             changed = {a.partition("=")[0] for a in changes}

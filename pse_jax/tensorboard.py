@@ -28,7 +28,8 @@ def check_available() -> None:
 
 
 class EventLog:
-    """Scalars of CSV rows (``{"seed", "update", "env_steps", name: value, ...}``) as event files."""
+    """Scalars of CSV rows (``{"seed", "update", "env_steps", name: value, ...}``) as event
+    files."""
 
     def __init__(self, run_dir: Path):
         self.root, self.writers = Path(run_dir) / "tensorboard", {}

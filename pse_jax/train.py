@@ -278,7 +278,8 @@ def _fit(
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
     placement = dict(in_shardings=seed_sharding(), out_shardings=seed_sharding()) if shard else {}
     block = vmap_block(exp.run.vmap_runs, learner, runs, shard)
-    # the state is donated: a chunk updates it in place (the replay buffers would be copied otherwise)
+    # the state is donated: a chunk updates it in place (the replay buffers would
+    # be copied otherwise)
     step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), donate_argnums=0, **placement)
     if (
         resuming
@@ -461,13 +462,17 @@ def _fit(
             "env_steps_per_seed": total_updates * steps_per_update,
             "task_metric": env.task_metric or None,
             "final": {k: final_stats(rows, k) for k in metric_names},
-            "final_is": "mean over the last 10% of updates per seed, then mean, std and 95% t-interval over seeds",
+            "final_is": (
+                "mean over the last 10% of updates per seed, then mean, std and 95% t-interval "
+                "over seeds"
+            ),
             "random_policy": {k: rand[k] for k in metric_names},
             "compiled_runs": runs,
             "wall_time_s": train_time + compile_time,
             "compile_time_s": compile_time,
             "train_time_s": train_time,
-            "segments": segments,  # processes that trained it (a resumed run: more than 1); times are their sums
+            # processes that trained it (a resumed run: more than 1); times are their sums
+            "segments": segments,
             "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
             "load_average_1m": {
                 "mean": float(np.mean(loads)),
@@ -509,8 +514,8 @@ def _fault_message(
         else "no checkpoint kept (it diverged before the first one)"
     )
     return (
-        f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds the chunk "
-        "that diverged (lower alg.lr, check alg.gamma)"
+        f"training diverged at update {update} ({where}): {name} {what}; {kept}; metrics.csv holds "
+        "the chunk that diverged (lower alg.lr, check alg.gamma)"
     )
 
 
@@ -551,10 +556,11 @@ def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     conf, alg_cfg = exp.conf, exp.alg
     total_updates = group_updates(exp)
     print(
-        f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) alg={conf['alg']['name']} "
-        f"pse={alg_cfg.pse.mode} group={exp.group.size} elements | {exp.run.seeds} seeds in one compiled call | "
-        f"{total_updates} updates x {alg_cfg.steps_per_update} env steps = {total_updates * alg_cfg.steps_per_update:,} "
-        f"env steps per seed | run folder {run_dir}",
+        f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) "
+        f"alg={conf['alg']['name']} pse={alg_cfg.pse.mode} group={exp.group.size} elements | "
+        f"{exp.run.seeds} seeds in one compiled call | {total_updates} updates x "
+        f"{alg_cfg.steps_per_update} env steps = {total_updates * alg_cfg.steps_per_update:,} env "
+        f"steps per seed | run folder {run_dir}",
         file=out,
         flush=True,
     )
@@ -619,9 +625,10 @@ def check_memory(what: str, total: int, runs: int) -> None:
     per_run = total / runs
     fits = int(MEMORY_SHARE * physical // per_run)
     raise UsageError(
-        f"{what} would take about {total / 2**30:.1f} GiB for {runs} runs ({per_run / 2**20:.1f} MiB each), more than "
-        f"{MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at most {fits} runs fit at once "
-        "(lower seeds, or the cells of a sweep group, or the rollout: alg.num_envs, alg.rollout_len)"
+        f"{what} would take about {total / 2**30:.1f} GiB for {runs} runs ({per_run / 2**20:.1f} "
+        f"MiB each), more than {MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at "
+        f"most {fits} runs fit at once (lower seeds, or the cells of a sweep group, or the "
+        "rollout: alg.num_envs, alg.rollout_len)"
     )
 
 
@@ -656,13 +663,15 @@ def replay_history(alg_cfg, env) -> str:
         )
     return (
         f": real transitions (pse.replay=real), the last {real} env steps per env; "
-        f"pse.replay=images would keep {real // size} in the same memory, or need {size}x it for as many"
+        f"pse.replay=images would keep {real // size} in the same memory, or need {size}x it for "
+        "as many"
     )
 
 
 def replay_memory(abstract_state, seeds: int, out, history: str = "") -> int | None:
-    """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in memory.
-    ``history``: what the buffer keeps, appended to the line it prints (``replay_history``)."""
+    """Bytes of the replay buffer per seed (``None`` without one); refuses what cannot fit in
+    memory. ``history``: what the buffer keeps, appended to the line it prints
+    (``replay_history``)."""
     if not hasattr(abstract_state, "buffer"):
         return None
     from train.replay import buffer_bytes
@@ -672,11 +681,13 @@ def replay_memory(abstract_state, seeds: int, out, history: str = "") -> int | N
     physical = physical_memory()
     if physical and total > MEMORY_SHARE * physical:
         raise UsageError(
-            f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed x {seeds} seeds), "
-            f"more than this machine's {physical / 2**30:.0f} GiB allows: lower alg.buffer_size or seeds"
+            f"the replay buffers need {total / 2**30:.1f} GiB ({per_seed / 2**20:.0f} MiB per seed "
+            f"x {seeds} seeds), more than this machine's {physical / 2**30:.0f} GiB allows: lower "
+            "alg.buffer_size or seeds"
         )
     print(
-        f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} seeds){history}",
+        f"replay buffer {per_seed / 2**20:.0f} MiB per seed ({total / 2**20:.0f} MiB for {seeds} "
+        f"seeds){history}",
         file=out,
         flush=True,
     )
@@ -718,7 +729,8 @@ def _print_summary(summary: dict, names: list[str], out) -> None:
         f = summary["final"][k]
         low, high = f.get("ci95", (float("nan"), float("nan")))
         print(
-            f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random {summary['random_policy'][k]:9.3f}",
+            f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random "
+            f"{summary['random_policy'][k]:9.3f}",
             file=out,
         )
     rate = summary["env_steps_per_s"]
@@ -739,7 +751,8 @@ def _print_summary(summary: dict, names: list[str], out) -> None:
 
 
 def read_saved_config(path: Path) -> dict:
-    """A run folder's ``config.yaml`` as a dict; ``UsageError`` when it is not one this CLI wrote."""
+    """A run folder's ``config.yaml`` as a dict; ``UsageError`` when it is not
+    one this CLI wrote."""
     import yaml
 
     try:

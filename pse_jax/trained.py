@@ -130,7 +130,8 @@ def env_under(run: TrainedRun, overrides: list[str]):
     ]
     if bad:
         raise UsageError(
-            f"only env parameters can be changed for a trained policy (env.<field>=<value>), got {bad[0]!r}"
+            "only env parameters can be changed for a trained policy (env.<field>=<value>), got "
+            f"{bad[0]!r}"
         )
     if not overrides:
         return run.exp.env, run.exp.env_params, []
@@ -145,6 +146,7 @@ def env_under(run: TrainedRun, overrides: list[str]):
             )
     if env.action_space != trained.action_space:
         raise UsageError(
-            f"{' '.join(overrides)} changes the env's actions: the trained networks cannot act in it"
+            f"{' '.join(overrides)} changes the env's actions: the trained networks cannot act in "
+            "it"
         )
     return env, exp.env_params, list(overrides)

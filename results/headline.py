@@ -3,7 +3,8 @@ difference to plain training and to naive augmentation in the mean return over t
 area under the learning curve), at equal wall-clock training time, and in the final return,
 each with its 95 % Welch interval (``pse_jax.stats``).
 
-    python results/headline.py results/sweeps/wildlife-d4 results/sweeps/wildlife-c4 ... > results/headline.md
+    python results/headline.py results/sweeps/wildlife-d4 results/sweeps/wildlife-c4 ...
+        > results/headline.md
 """
 
 from __future__ import annotations
@@ -37,16 +38,17 @@ def rows(sweep: Path, pse: str = "adaptive") -> list[str]:
         )
         label = sweep.name + (f" ({c['facet']})" if c["facet"] else "")
         out.append(
-            f"| {label} | {c['level']:g} | {_diff(c.get('area_diff'))} | {_diff(d.get('area_diff'))} | "
-            f"{_diff(c.get('at_time_diff'))} | {_diff(c.get('diff'))} |"
+            f"| {label} | {c['level']:g} | {_diff(c.get('area_diff'))} | "
+            f"{_diff(d.get('area_diff'))} | {_diff(c.get('at_time_diff'))} | "
+            f"{_diff(c.get('diff'))} |"
         )
     return out
 
 
 def main(argv: list[str]) -> int:
     print(
-        "| sweep | level | mean return over training: PSE − `none` | PSE − `da` | at equal time: PSE − `none` "
-        "| final return: PSE − `none` |"
+        "| sweep | level | mean return over training: PSE − `none` | PSE − `da` | at equal time: "
+        "PSE − `none` | final return: PSE − `none` |"
     )
     print("|---|---|---|---|---|---|")
     for arg in argv:

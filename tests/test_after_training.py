@@ -1,7 +1,7 @@
 """After training: ``python -m pse_jax.evaluate`` (every seed's trained policy on fresh episodes,
 each env counted for its first episode, under the run's env or other env parameters) and
-``python -m pse_jax.render`` (a GIF or an MP4, two runs side by side, a strip of frames); bad input is one
-line."""
+``python -m pse_jax.render`` (a GIF or an MP4, two runs side by side, a strip of frames); bad input
+is one line."""
 
 import json
 import types

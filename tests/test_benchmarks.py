@@ -1,6 +1,7 @@
 """The benchmark scripts run (``--quick``), print their table and write JSON with the expected keys.
 
-Several scripts named at once run in parallel subprocesses (each is mostly single-threaded XLA compilation).
+Several scripts named at once run in parallel subprocesses (each is mostly
+single-threaded XLA compilation).
 """
 
 import importlib.util
@@ -88,7 +89,8 @@ def _check_env_throughput(stdout, data):
     assert "reset cost" in stdout
 
 
-@pytest.mark.slow  # ~25 s of compiling three envs; the other benchmark scripts' quick runs are slow too
+# ~25 s of compiling three envs; the other benchmark scripts' quick runs are slow too
+@pytest.mark.slow
 def test_benchmark_scripts_quick(tmp_path):
     stdout, data = _run_quick(tmp_path, ["env_throughput"], ["--no-jaxmarl"])["env_throughput"]
     _check_env_throughput(stdout, data)
@@ -112,7 +114,8 @@ def test_env_throughput_against_jaxmarl(tmp_path):
     )
 
 
-@pytest.mark.slow  # the sweep CLI and tests/test_sweep.py cover vmapped seeds and levels in the default suite
+# the sweep CLI and tests/test_sweep.py cover vmapped seeds and levels in the default suite
+@pytest.mark.slow
 def test_sweep_scaling_quick(tmp_path):
     runs = _run_quick(tmp_path, ["sweep_scaling"])
     stdout, data = runs["sweep_scaling"]
@@ -334,7 +337,8 @@ def test_vmap_block_quick(tmp_path):
         assert all(len(v) == data["repeats"] for v in r["update_s"].values())
 
 
-@pytest.mark.slow  # ~45 s: one MJX compile, then 4 episodes of 150 steps on flat and on rough ground
+# ~45 s: one MJX compile, then 4 episodes of 150 steps on flat and on rough ground
+@pytest.mark.slow
 def test_formation_scripted_quick(tmp_path):
     pytest.importorskip("mujoco.mjx")
     stdout, data = _run_quick(tmp_path, ["formation_scripted"])["formation_scripted"]

@@ -1,4 +1,5 @@
-"""The CLI end to end: run folder contents, resume equals an uninterrupted run, Ctrl-C, bad input."""
+"""The CLI end to end: run folder contents, resume equals an uninterrupted run,
+Ctrl-C, bad input."""
 
 import csv
 import json
@@ -26,7 +27,8 @@ TINY = [
 
 
 def _rows(path, timing=False):
-    """metrics.csv's rows; without ``wall_time_s`` (the clock, which no rerun repeats) unless ``timing``."""
+    """metrics.csv's rows; without ``wall_time_s`` (the clock, which no rerun repeats)
+    unless ``timing``."""
     with open(path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     return rows if timing else [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
@@ -102,7 +104,8 @@ def test_cli_end_to_end(two_runs):
     assert 0 < clock[1] < clock[2] < clock[3] <= summary["train_time_s"] + 1e-3
 
 
-@pytest.mark.slow  # tests/test_sharding.py shards the same runs over two devices in the default suite
+# tests/test_sharding.py shards the same runs over two devices in the default suite
+@pytest.mark.slow
 def test_cli_shards_seeds_over_devices(tmp_path):
     env = dict(
         os.environ,
@@ -288,7 +291,8 @@ def test_default_job_learns(tmp_path):
 def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
     out = tmp_path / "run"
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
-    # (plain MAPPO: what is tested is the signal handling, and its program compiles in half the time)
+    # (plain MAPPO: what is tested is the signal handling, and its program
+    # compiles in half the time)
     cmd = [
         sys.executable,
         "-m",
@@ -312,7 +316,8 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
             proc.send_signal(signal.SIGABRT)
             proc.wait(timeout=60)
             pytest.fail(
-                f"no metrics.csv row in 300 s (exit {proc.returncode}); its stderr:\n{log.read_text()[-6000:]}"
+                f"no metrics.csv row in 300 s (exit {proc.returncode}); its stderr:\n"
+                f"{log.read_text()[-6000:]}"
             )
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
@@ -484,7 +489,8 @@ def test_qmix_from_the_cli(tmp_path):
     assert {"td_loss", "q_tot", "epsilon", "consistency", "landmarks_covered"} <= set(rows[0])
 
 
-@pytest.mark.slow  # MAPPO's resume equality (test_resume_matches_uninterrupted_run) stays in the default suite
+# MAPPO's resume equality (test_resume_matches_uninterrupted_run) stays in the default suite
+@pytest.mark.slow
 def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
     """Replay buffers are part of the checkpoint: a resumed MADDPG run continues exactly."""
     alg = "maddpg"
@@ -495,7 +501,8 @@ def test_off_policy_cli_resume_matches_uninterrupted_run(tmp_path):
     assert main([f"resume={part}", "total_steps=300"]) == 0
     summary = json.loads((full / "summary.json").read_text())
     assert summary["alg"] == alg and summary["updates"] == 3
-    # 2000 transitions of 3 agents' obs (104) and next obs, 2 global states (107), actions, rewards, flags
+    # 2000 transitions of 3 agents' obs (104) and next obs, 2 global states (107),
+    # actions, rewards, flags
     assert (
         2000 * (2 * 3 * 104 * 4 + 2 * 107 * 4)
         < summary["replay_buffer_bytes_per_seed"]

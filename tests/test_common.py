@@ -1,4 +1,5 @@
-"""GAE, ValueNorm, AutoReset, episode metrics, the random baseline, and the recurrent actor's resets."""
+"""GAE, ValueNorm, AutoReset, episode metrics, the random baseline, and the
+recurrent actor's resets."""
 
 import functools
 
@@ -42,7 +43,8 @@ def test_gae_hand_computed():
             delta = rewards[t][e] + gamma * (1 - term[t][e]) * boot[t][e] - values[t][e]
             nxt = delta + gamma * lam * (1 - done[t][e]) * nxt
             exp_adv[t][e] = nxt
-    # worked by hand for env 0: deltas 1.4, 2.35, 1.5, 4.25 -> A = 1.4 + 0.72 * 3.43, 2.35 + 0.72 * 1.5, 1.5, 4.25
+    # worked by hand for env 0: deltas 1.4, 2.35, 1.5, 4.25
+    #   -> A = 1.4 + 0.72 * 3.43, 2.35 + 0.72 * 1.5, 1.5, 4.25
     # env 1: deltas 0.8, 5.3, 0.4, 2.7 -> A = 0.8 + 0.72 * 5.3, 5.3, 0.4 + 0.72 * 2.7, 2.7
     np.testing.assert_allclose(np.array(exp_adv)[:, 0], [3.8696, 3.43, 1.5, 4.25], rtol=1e-9)
     np.testing.assert_allclose(np.array(exp_adv)[:, 1], [4.616, 5.3, 2.344, 2.7], rtol=1e-9)
@@ -445,7 +447,8 @@ class _ConcatTorso(nn.Module):
 
 
 class _ConcatCritic(nn.Module):
-    """The critic as written before ``agent_first_layer``: flax's LayerNorm and MLP on ``[s; onehot(i)]``."""
+    """The critic as written before ``agent_first_layer``: flax's LayerNorm and MLP on
+    ``[s; onehot(i)]``."""
 
     hidden: tuple
     feature_norm: bool

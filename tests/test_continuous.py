@@ -133,7 +133,8 @@ def test_mappo_gaussian_update_runs(env, mode):
     assert (m["consistency"] > 0) == (mode == "pse")
 
 
-@pytest.mark.slow  # ~50 s; the default run's learning checks are PSE-MAPPO's and the off-policy ones
+# ~50 s; the default run's learning checks are PSE-MAPPO's and the off-policy ones
+@pytest.mark.slow
 def test_mappo_gaussian_learns_on_a_tiny_budget(env):
     cfg = MAPPOConfig(
         total_steps=40_000, num_envs=16, rollout_len=25, pse=PSEConfig(mode="pse", weight=0.1)
@@ -203,7 +204,8 @@ def test_discretised_rejects_a_group_that_leaves_the_grid(env):
         grid_permutations(action_grid(env.action_space, 0.2), np.stack([np.eye(2), rot45]))
 
 
-@pytest.mark.slow  # the action grid and its group are checked in the default suite (test_discretised_grid_and_group)
+# the action grid and its group are checked in the default suite (test_discretised_grid_and_group)
+@pytest.mark.slow
 def test_qmix_runs_continuous_tasks_on_the_action_grid(env):
     cfg = QMIXConfig(
         total_steps=40,

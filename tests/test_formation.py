@@ -193,17 +193,19 @@ def test_terrain_height_scales_with_noise_and_is_flat_at_zero(env):
         np.asarray(env.draw_terrain(jax.random.PRNGKey(k), make_params(2.0, 0))) for k in (0, 1)
     )
     np.testing.assert_array_equal(fa, fb)
-    # the heightfield adds a raised 2-vertex wall ring and nothing else (obstacles are capsule geoms)
+    # the heightfield adds a raised 2-vertex wall ring and nothing else
+    # (obstacles are capsule geoms)
     hf = np.asarray(env.hfield(jnp.asarray(a)))
     assert np.all(hf[:2] == env.wall_height) and np.all(hf[:, -2:] == env.wall_height)
     np.testing.assert_array_equal(hf[2:-2, 2:-2], a[2:-2, 2:-2])
 
 
 def test_obstacle_columns_stop_robots_without_tipping_them(env, jstep):
-    """The obstacles are columns (capsule geoms) placed from ``state.obstacles`` each step, and robots driving
-    at full speed into one with one wheel's width overlapping it slide past on their wheels. As
-    raised heightfield vertices, whose sides sloped over one 3 cm cell, the same start flipped
-    robot 3 over (its up axis' z fell to -0.94) and lifted it 1 cm onto the column's side."""
+    """The obstacles are columns (capsule geoms) placed from ``state.obstacles`` each step, and
+    robots driving at full speed into one with one wheel's width overlapping it slide past on their
+    wheels. As raised heightfield vertices, whose sides sloped over one 3 cm cell, the same start
+    flipped robot 3 over (its up axis' z fell to -0.94) and lifted it 1 cm onto
+    the column's side."""
     obstacles = [[0.0, 0.4], [0.0, -0.4]]
     xy = [[-0.3, 0.46], [0.3, 0.34], [0.3, -0.46], [-0.3, -0.34]]  # centres 6 cm beside a column's
     heading = [-0.15, math.pi - 0.15, math.pi + 0.15, 0.15]
@@ -425,8 +427,8 @@ def test_keepout_penalty_and_metrics(env, jstep):
         and float(info["metrics"]["final_distance"]) < 0.005
     )
     assert float(info["metrics"]["tipped_robots"]) == 0
-    # robot 3 lying on its side (a quarter turn about its axle's normal, lifted clear of the ground):
-    # tipped at the episode's end, and only counted there
+    # robot 3 lying on its side (a quarter turn about its axle's normal, lifted clear of the
+    # ground): tipped at the episode's end, and only counted there
     q = (
         last.qpos.reshape(4, -1)
         .at[3, 2]
@@ -568,7 +570,8 @@ def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
 
 def test_terrain_mesh_is_the_heightfield_with_upward_triangles(env):
     """brax's viewer draws no heightfields: the page's mesh has a vertex per hfield sample, at the
-    sample's x (column) and y (row), and every triangle faces up (counter-clockwise seen from above)."""
+    sample's x (column) and y (row), and every triangle faces up (counter-clockwise
+    seen from above)."""
     from envs.formation_brax import terrain_mesh
 
     n = env.grid
@@ -669,7 +672,9 @@ def test_brax_page_draws_in_headless_chromium(env, greedy_episode, tmp_path):
     local = {
         "https://unpkg.com/es-module-shims@1.6.3/dist/": "/node_modules/es-module-shims/dist/",
         "https://unpkg.com/three@0.150.1/": "/node_modules/three/",
-        "https://cdn.jsdelivr.net/npm/lil-gui@0.18.0/+esm": "/node_modules/lil-gui/dist/lil-gui.esm.js",
+        "https://cdn.jsdelivr.net/npm/lil-gui@0.18.0/+esm": (
+            "/node_modules/lil-gui/dist/lil-gui.esm.js"
+        ),
         "https://unpkg.com/pako@2.1.0/": "/node_modules/pako/",
     }
     text = page(env, greedy_episode)
@@ -778,7 +783,8 @@ def test_batched_mjx_step_does_not_hang():
         )
     except subprocess.TimeoutExpired:
         pytest.fail(
-            "jit(vmap(mjx.step)) at batch 64 did not finish in 300 s: the batched-Cholesky hang is back"
+            "jit(vmap(mjx.step)) at batch 64 did not finish in 300 s: the batched-Cholesky hang is "
+            "back"
         )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ok (64, 36)" in out.stdout

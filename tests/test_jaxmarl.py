@@ -1,4 +1,5 @@
-"""The JaxMARL adapter: shapes, auto-reset, and MAPPO training through it (skipped without jaxmarl)."""
+"""The JaxMARL adapter: shapes, auto-reset, and MAPPO training through it (skipped
+without jaxmarl)."""
 
 import importlib.util
 
@@ -46,7 +47,8 @@ def test_adapter_stacks_agents(env):
 
 @needs_jaxmarl
 def test_episode_ends_at_the_time_limit_as_truncation(env):
-    """After ``max_steps`` (25, the MPE limit) steps exactly: JaxMARL's own ``done`` comes a step later."""
+    """After ``max_steps`` (25, the MPE limit) steps exactly: JaxMARL's own ``done``
+    comes a step later."""
     assert env.max_steps == 25
     wrapped = core.AutoReset(env)
     params = env.default_params()

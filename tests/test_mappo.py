@@ -22,8 +22,8 @@ def env():
 
 
 # pse augments and adds the consistency loss on top of what none and da do: the default suite
-# runs pse with a GRU (the feed-forward pse update is checked by test_pse_mappo_learns_on_a_tiny_budget),
-# -m slow the rest of the grid
+# runs pse with a GRU (the feed-forward pse update is checked by
+# test_pse_mappo_learns_on_a_tiny_budget), -m slow the rest of the grid
 _SLOW = pytest.mark.slow
 
 
@@ -101,7 +101,8 @@ def test_pse_mappo_learns_on_a_tiny_budget(env):
     )
 
 
-@pytest.mark.slow  # the CLI's resume tests (tests/test_cli.py) round-trip checkpoints in the default suite
+# the CLI's resume tests (tests/test_cli.py) round-trip checkpoints in the default suite
+@pytest.mark.slow
 def test_checkpoint_round_trip_continues_identically(env, tmp_path):
     cfg = MAPPOConfig(total_steps=160, pse=PSEConfig(mode="pse", weight=0.1), **SMALL)
     learner = make_learner(cfg, env)

@@ -123,8 +123,9 @@ INTERIOR_OBSTACLES = jnp.asarray([[-10.0, 2.0], [10.0, -2.0]])  # away from the 
 
 @functools.cache
 def _rollout_fn(env, batch=64, steps=200):
-    """A random-action rollout from resets: ``(states, reward, terminated, truncated, metrics)`` after
-    every step. With ``fixed`` (predator-prey) the obstacles are ``obstacles`` instead of random."""
+    """A random-action rollout from resets: ``(states, reward, terminated, truncated, metrics)``
+    after every step. With ``fixed`` (predator-prey) the obstacles are ``obstacles``
+    instead of random."""
 
     def fn(key, params, obstacles, fixed):
         k_reset, k_run = jax.random.split(key)
@@ -348,7 +349,8 @@ N_KEYS = 4000
 
 
 def _assert_mean_var(x, mean, var, what, z=5.0):
-    """Per-column sample mean and variance of ``x [n, k]`` against ``mean`` and ``var`` within z s.e."""
+    """Per-column sample mean and variance of ``x [n, k]`` against ``mean`` and
+    ``var`` within z s.e."""
     n = x.shape[0]
     m, v = x.mean(axis=0), x.var(axis=0, ddof=1)
     se_m, se_v = np.sqrt(var / n), var * np.sqrt(2.0 / (n - 1))
@@ -468,7 +470,8 @@ SYM_STATES = {
 
 @functools.cache
 def _mapped_back_fn(env):
-    """Next positions from ``g . s`` (acting ``K_g a``), mapped back by ``g^-1`` into the frame of ``s``."""
+    """Next positions from ``g . s`` (acting ``K_g a``), mapped back by ``g^-1`` into
+    the frame of ``s``."""
     G = env.group("d4")
     s, a = SYM_STATES[type(env)]
 
@@ -607,7 +610,8 @@ def test_obstacle_hand_cases():
 @HYP
 @given(angle=st.floats(0, 2 * np.pi), depth=st.floats(0.5, REACH - 0.05), a=st.integers(1, 4))
 def test_obstacle_rim_property(angle, depth, a):
-    """A predator that lands ``depth`` from an obstacle centre ends ``REACH`` from it, on the same ray."""
+    """A predator that lands ``depth`` from an obstacle centre ends ``REACH`` from
+    it, on the same ray."""
     centre = np.array([0.0, 10.0], np.float32)
     u = np.array([np.cos(angle), np.sin(angle)], np.float32)
     move = PP.step_size * np.asarray([[0, 1], [0, -1], [-1, 0], [1, 0]], np.float32)[a - 1]
@@ -861,7 +865,8 @@ def test_registry_and_bad_inputs():
 # (budget in env steps, margin over the random policy's mean episode return) for PSE-MAPPO, seed 0.
 # Measured (mean return of the last 3 updates; several seeds, two revisions of train/mappo.py), with
 # the random policy at -112.7 (navigation) and 0.44 touches (predator-prey):
-#   navigation     8k: -98.0 -101.5 -100.7 | 12k: -85.1 -87.9 -92.2 -91.0 -92.0 -90.5 -91.5 -88.4 -91.7
+#   navigation     8k: -98.0 -101.5 -100.7 |
+#                 12k: -85.1 -87.9 -92.2 -91.0 -92.0 -90.5 -91.5 -88.4 -91.7
 #   predator-prey  12k: 5.5 7.3 6.9 13.9 4.0 | 16k: 15.9 16.7 21.7 29.0 15.8 4.9 21.3 16.4 16.2
 #                  24k: 27.5 34.3 37.2 34.7 (touches take off between 8k and 16k; 24k is past it)
 LEARN = {
@@ -873,9 +878,9 @@ LEARN = {
 }
 
 
-# -m slow: the default suite's learning checks are MAPPO-PSE on wildlife (tests/test_mappo.py) and on
-# continuous navigation (tests/test_continuous.py); the sweeps (results/sweeps/navigation, predator-prey)
-# are the record of learning on these tasks
+# -m slow: the default suite's learning checks are MAPPO-PSE on wildlife (tests/test_mappo.py) and
+# on continuous navigation (tests/test_continuous.py); the sweeps (results/sweeps/navigation,
+# predator-prey) are the record of learning on these tasks
 @pytest.mark.parametrize(
     "name",
     [

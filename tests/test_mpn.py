@@ -178,7 +178,8 @@ def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     assert pi_err > 1e-3 and v_err > 1e-2
 
 
-@pytest.mark.slow  # equivariance at initialisation stays in the default suite (the weights are basis coefficients)
+# equivariance at initialisation stays in the default suite (the weights are basis coefficients)
+@pytest.mark.slow
 def test_eqmpn_stays_equivariant_after_training_steps():
     exp = build(
         compose(

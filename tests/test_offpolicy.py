@@ -156,7 +156,8 @@ def test_buffer_insert_and_sample_with_vmapped_seeds(wildlife):
     state, batch = jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.PRNGKey(0), seeds))
     chex.assert_shape(batch.obs, (seeds, 5, L, wildlife.n_agents, wildlife.obs_dim))
     chex.assert_shape(batch.gstate, (seeds, 5, L, wildlife.state_dim))
-    # sampled steps are consecutive steps of one env: next obs is the following obs (no reset between)
+    # sampled steps are consecutive steps of one env: next obs is the following
+    # obs (no reset between)
     nxt, follow = np.asarray(batch.next_obs[:, :, :-1]), np.asarray(batch.obs[:, :, 1:])
     same = np.all(np.isclose(nxt, follow), axis=(-1, -2))
     np.testing.assert_array_equal(same, ~np.asarray(batch.start[:, :, 1:]))
@@ -205,10 +206,10 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
 
 def test_qmix_consistency_copies_ride_in_the_online_pass():
     """``pse=pse`` (every image, stored in the buffer as the supplement does): the transformed
-    copies run in the online network's pass over the sample (one scan of ``(1 + G - 1) B`` sequences). The loss and its gradients equal the TD loss without the
-    term (``pse=da``) plus the consistency of eq. 10 from a separate pass over the copies, and
-    the copies leave the bootstraps of the real sequences alone (5-step episodes: time limits
-    inside every 12-step window)."""
+    copies run in the online network's pass over the sample (one scan of ``(1 + G - 1) B``
+    sequences). The loss and its gradients equal the TD loss without the term (``pse=da``) plus the
+    consistency of eq. 10 from a separate pass over the copies, and the copies leave the bootstraps
+    of the real sequences alone (5-step episodes: time limits inside every 12-step window)."""
     from train.qmix import QMIXModel, agent_q
 
     env = core.make("wildlife", max_steps=5)
@@ -450,7 +451,8 @@ def test_update_runs_and_is_finite(wildlife, alg, mode):
         "qmix": (qmix_learner, SMALL_QMIX, QMIXConfig),
         "maddpg": (maddpg_learner, SMALL_MADDPG, MADDPGConfig),
     }[alg]
-    # MADDPG's learning also waits for its buffer: 10 steps per stream per update, ready from the third
+    # MADDPG's learning also waits for its buffer: 10 steps per stream per update,
+    # ready from the third
     waits = alg == "maddpg"
     small = dict(small, learning_starts=30) if waits else small
     cfg = cfg_cls(total_steps=200 if waits else 60, pse=PSEConfig(mode=mode, weight=0.1), **small)
@@ -610,7 +612,8 @@ def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     [pytest.param("qmix", marks=pytest.mark.slow), pytest.param("maddpg", marks=pytest.mark.slow)],
 )
 def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
-    """Drift 8 on wildlife under D4: the quarter turns lose their trust, the reflection f keeps it."""
+    """Drift 8 on wildlife under D4: the quarter turns lose their trust, the
+    reflection f keeps it."""
     env = core.make("wildlife", group="d4", noise=8)
     pcfg = PSEConfig(mode="pse", weight="adaptive", measure_samples=16, remeasure_every=1)
     if alg == "qmix":
@@ -657,7 +660,8 @@ def test_adaptive_offpolicy_trusts_each_element_by_its_breaking(alg):
 @pytest.mark.parametrize("alg", ["qmix", "maddpg"])
 def test_feature_norm_off_drops_every_input_layer_norm(wildlife, alg):
     """``alg.feature_norm=false`` (formation's default): no layer norm of an observation or a
-    global state is left in any network (agent Q and mixer, actor and critic); on, they are there."""
+    global state is left in any network (agent Q and mixer, actor and critic);
+    on, they are there."""
     make, config = (
         (qmix_algorithm, QMIXConfig) if alg == "qmix" else (maddpg_algorithm, MADDPGConfig)
     )

@@ -322,8 +322,9 @@ def test_pse_config():
 
 
 def test_the_default_pse_is_the_measured_adaptive_rule_and_da_ignores_the_weight():
-    """The default is the per-element adaptive rule with the sharper trust (results/README.md, "PSE variants across noise levels");
-    none and da have no consistency term, whatever ``weight`` holds."""
+    """The default is the per-element adaptive rule with the sharper trust (results/README.md, "PSE
+    variants across noise levels"); none and da have no consistency term, whatever
+    ``weight`` holds."""
     default = PSEConfig()
     assert default.mode == "pse" and default.adaptive and default.adaptive_scale == 0.1
     assert not PSEConfig(weight=0.1).adaptive

@@ -28,7 +28,8 @@ KEY = jax.random.PRNGKey(0)
 
 @functools.cache
 def measure_fn(env, num_permutations=PERMS):
-    """``measure`` jitted once per env; params and key are arguments (noise levels share a compile)."""
+    """``measure`` jitted once per env; params and key are arguments (noise levels
+    share a compile)."""
     return jax.jit(
         lambda p, k: quantify.measure(
             env, p, k, num_samples=NUM_SAMPLES, samples=SAMPLES, num_permutations=num_permutations
@@ -55,7 +56,8 @@ def wild(slip="drift"):
 
 
 def _gaussian_mmd2(shift, n=40, d=2, repeats=200, bw=1.0, key=jax.random.PRNGKey(7)):
-    """``repeats`` unbiased MMD^2 of ``N(0, I)`` against ``N(shift * e_1, I)``, ``n`` points per side."""
+    """``repeats`` unbiased MMD^2 of ``N(0, I)`` against ``N(shift * e_1, I)``,
+    ``n`` points per side."""
 
     def one(k):
         kx, ky = jax.random.split(k)
@@ -156,7 +158,8 @@ def test_measure_exact_symmetry_deterministic_navigation():
         pytest.param(
             nav, mpe.make_params(0.0, 0.0, 2.0), id="navigation-isotropic"
         ),  # zero mean, variance 2: rough but flat ground
-        # uniform slip (-m slow: test_proposition1_uniform_slip_is_symmetric_in_distribution checks it exactly, also slow)
+        # uniform slip (-m slow: test_proposition1_uniform_slip_is_symmetric_in_distribution checks
+        # it exactly, also slow)
         pytest.param(
             functools.partial(wild, "uniform"),
             wildlife.make_params(6),
@@ -253,7 +256,8 @@ def test_measure_with_given_states_and_no_permutations():
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # quantify.sweep's per-element levels stay in the default suite (wildlife_d4_drift, the CLI test)
+# quantify.sweep's per-element levels stay in the default suite (wildlife_d4_drift, the CLI test)
+@pytest.mark.slow
 def test_sweep_wildlife_drift_levels_in_one_call():
     levels = [0, 3, 6, 9]
     label, env, stacked = wild().noise_sweeps(levels)[0]
@@ -270,7 +274,8 @@ def test_sweep_wildlife_drift_levels_in_one_call():
     for f in b._fields:
         assert np.shape(getattr(b, f)) == (4,), f
     assert np.all(b.bandwidth == b.bandwidth[0])  # one scale for every level
-    # delta measured over keys 0, 1, 2: [0.024, 0.20, 0.41, 0.61], [0, 0.21, 0.41, 0.55], [0, 0.19, 0.39, 0.54]
+    # delta measured over keys 0, 1, 2: [0.024, 0.20, 0.41, 0.61], [0, 0.21, 0.41, 0.55],
+    # [0, 0.19, 0.39, 0.54]
     assert b.delta[0] < 0.1
     assert np.all(np.diff(b.delta) > 0.05), b.delta
     assert np.all(np.diff(b.bound) > 0), b.bound  # e.g. [2.4, 19.3, 41.8, 64.0]
@@ -296,7 +301,8 @@ def wildlife_d4_drift():
     return env.group().names, jax.device_get(b), jax.device_get(quantify.exact_elements(b))
 
 
-@pytest.mark.slow  # ~32 s; per-element trust under drift is in the default run's adaptive MAPPO test
+# ~32 s; per-element trust under drift is in the default run's adaptive MAPPO test
+@pytest.mark.slow
 def test_per_element_drift_keeps_the_reflection_that_fixes_its_axis():
     """East drift commutes with ``y -> -y`` (element ``f``): that element stays exact at every
     level, while every quarter turn (and every other reflection) breaks."""
@@ -365,14 +371,16 @@ def test_pooled_hand_case():
     assert p.eps_se == pytest.approx(0.03)
     assert p.p_value == pytest.approx(0.01) and p.bound == pytest.approx(7.5)
     exact = np.asarray(quantify.exact_elements(b))
-    # element 1: MMD² 0.25 > 3 x 0.03; element 2: MMD² within 3 s.e. but eps 0.4 > 0.1 x reward spread
+    # element 1: MMD² 0.25 > 3 x 0.03; element 2: MMD² within 3 s.e. but
+    # eps 0.4 > 0.1 x reward spread
     np.testing.assert_array_equal(exact, [True, False, False])
     b2 = b._replace(eps_mean=z(0.0, 0.0, 0.05))
     np.testing.assert_array_equal(np.asarray(quantify.exact_elements(b2)), [True, False, True])
     assert G == exact.shape[0]
 
 
-@pytest.mark.slow  # ~30 s: two D4 sweeps compiled; measure and sweep are checked in-process by default
+# ~30 s: two D4 sweeps compiled; measure and sweep are checked in-process by default
+@pytest.mark.slow
 def test_quantify_cli_prints_elements_and_writes_them(tmp_path, capsys):
     rc = quantify.main(
         [
@@ -476,7 +484,8 @@ def test_noise_outcomes_probabilities_sum_to_one(slip, noise, move_prob):
 
 @pytest.mark.parametrize("slip", ["drift", "uniform"])
 def test_noise_outcomes_match_sampled_next_states(slip):
-    """The exact next-state distribution from ``noise_outcomes`` matches ``sample_noise`` frequencies."""
+    """The exact next-state distribution from ``noise_outcomes`` matches
+    ``sample_noise`` frequencies."""
     env = wildlife.WildlifeMonitoring(size=5, n_agents=2, slip=slip)
     params = wildlife.make_params(5)
     state = wildlife.WildlifeState(

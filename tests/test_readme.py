@@ -120,7 +120,8 @@ def _design_sections() -> set[str]:
     return set(re.findall(r"^#{2,3} (\d+(?:\.\d+)?)\.? ", text, flags=re.M))
 
 
-# "design.md §5", "`docs/design.md` §2", "[docs/design.md](docs/design.md) §4", "[design.md §13](...)"
+# "design.md §5", "`docs/design.md` §2", "[docs/design.md](docs/design.md) §4",
+# "[design.md §13](...)"
 _CITE = re.compile(r"design\.md`?\]?(?:\([^)\s]*\))?\s*§(\d+(?:\.\d+)?)")
 
 
@@ -164,7 +165,8 @@ def test_every_design_section_cited_exists():
 
 
 def _slug(heading: str) -> str:
-    """GitHub's anchor of a heading: lower case, markup and punctuation dropped, spaces to hyphens."""
+    """GitHub's anchor of a heading: lower case, markup and punctuation dropped,
+    spaces to hyphens."""
     text = re.sub(
         r"[`*_]|\[([^\]]*)\]\([^)]*\)", lambda m: m.group(1) or "", heading.strip()
     ).lower()

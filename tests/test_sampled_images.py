@@ -1,5 +1,6 @@
 """``pse.images=K``: images drawn per real sample (``pse.sample_images``), moved per sample
-(``pse.transform_each``), and the MAPPO loss they give an unbiased estimate of the all-element loss."""
+(``pse.transform_each``), and the MAPPO loss they give an unbiased estimate of the
+all-element loss."""
 
 import chex
 import jax

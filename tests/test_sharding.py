@@ -20,8 +20,8 @@ from pse_jax.pse import PSEConfig
 from train import make_train
 from train.mappo import MAPPOConfig
 
-cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1, hidden=(16, 16),
-                  pse=PSEConfig(mode="none"))
+cfg = MAPPOConfig(total_steps=200, num_envs=4, rollout_len=25, update_epochs=1, num_minibatches=1,
+                  hidden=(16, 16), pse=PSEConfig(mode="none"))
 train = jax.jit(jax.vmap(make_train(cfg, core.make("wildlife"))))
 keys = jax.random.split(jax.random.PRNGKey(0), 2)
 """
@@ -55,7 +55,9 @@ CHILD = SETUP + textwrap.dedent(
         "metric_placement": placement(s_metrics["episode_return"]),
         "odd_error": odd_error,
         "can_shard": [can_shard(n, mesh) for n in (1, 2, 3, 4)],
-        "seeds_differ": not np.allclose(*np.asarray(jax.tree_util.tree_leaves(s_state.train.params)[0])),
+        "seeds_differ": not np.allclose(
+            *np.asarray(jax.tree_util.tree_leaves(s_state.train.params)[0])
+        ),
     }))
     """
 )

@@ -1,4 +1,5 @@
-"""``pse_jax.stats``: intervals on hand cases, env steps to a threshold, and the table from run folders."""
+"""``pse_jax.stats``: intervals on hand cases, env steps to a threshold, and the table
+from run folders."""
 
 import json
 import math
@@ -145,7 +146,8 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     table = (tmp_path / "out" / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
     assert set(lines) == {"`none`", "`adaptive`", "`da`"}
-    # final = mean of the last update (10 % of 10 updates): adaptive - none = 1.0, well away from zero
+    # final = mean of the last update (10 % of 10 updates):
+    # adaptive - none = 1.0, well away from zero
     assert "+1.000" in lines["`adaptive`"] and "includes 0" not in lines["`adaptive`"]
     assert "includes 0" in lines["`da`"]
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
@@ -163,7 +165,8 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
 
 def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_path, capsys):
     """MPN, EQ-MPN and MPN with PSE land in one table (the network is part of the variant, not a
-    facet, and neither is the logger), differences go to ``--baseline``, and ``--metrics`` draws the named keys too."""
+    facet, and neither is the logger), differences go to ``--baseline``, and ``--metrics`` draws
+    the named keys too."""
     for name, network, mode, finals in [
         ("m", "mpn", "none", [1.0, 1.1]),
         ("e", "eqmpn", "none", [0.5, 0.6]),
@@ -321,9 +324,8 @@ def test_eval_table_intervals_and_differences(tmp_path):
     rows = [ln for ln in table.splitlines() if ln.startswith("| 0 ")]
     # none first; mean 2 with t(2) = 4.303 * 1/sqrt(3); difference +3, Welch df 4: 2.776 * sqrt(2/3)
     assert rows[0] == "| 0 | episode_return | `none` | 3 | 2.000 [-0.484, 4.484] | — |"
-    assert (
-        rows[1]
-        == "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
+    assert rows[1] == (
+        "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
     )
     assert (
         len(rows) == 2 and "\n| 3 |" not in table

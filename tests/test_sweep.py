@@ -224,7 +224,8 @@ def test_compare_takes_sweep_folders(small_sweep, tmp_path, capsys):
     out = capsys.readouterr().out
     finals, curves = out.split("differences to ")
     assert finals.count("sw/env.noise=") == 4 and "random policy" in finals
-    # the return curves against the first cell: area, steps to threshold, equal time and final, each with its difference
+    # the return curves against the first cell: area, steps to threshold, equal time and final,
+    # each with its difference
     assert (
         curves.count("sw/env.noise=") == 1 + 4
         and "equal time" in curves

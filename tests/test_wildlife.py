@@ -274,7 +274,8 @@ def _poacher_fn(env):
 
 
 def _next_poacher_counts(env, params, state, g, n_keys, seed):
-    """Distribution of the poacher's next cell from ``g . state``, mapped back to the original frame."""
+    """Distribution of the poacher's next cell from ``g . state``, mapped back to
+    the original frame."""
     keys = jax.random.split(jax.random.PRNGKey(seed), n_keys)
     cells = _poacher_fn(env)(keys, state, g, params)
     return np.bincount(np.asarray(cells), minlength=env.size**2) / n_keys
@@ -424,7 +425,8 @@ def test_collision_chain(step, det_params):
 
 def test_capture(step, env):
     params = env.default_params().replace(poacher_move_prob=jnp.float32(1.0))
-    # agent 0 moves up onto the poacher (3,3); agent 1 at (4,3) is orthogonally adjacent; agent 2 far
+    # agent 0 moves up onto the poacher (3,3); agent 1 at (4,3) is orthogonally
+    # adjacent; agent 2 far
     _, s, r, term, trunc, info = _step(
         step, params, [[3, 2], [4, 3], [0, 0]], [3, 3], [UP, STAY, STAY]
     )

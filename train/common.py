@@ -33,9 +33,9 @@ class RolloutBudget:
         pse = getattr(self, "pse", None)
         if pse is not None and pse.adaptive and self.steps_per_update < pse.measure_samples:
             raise ConfigError(
-                f"the adaptive PSE measures on pse.measure_samples={pse.measure_samples} steps of each rollout, "
-                f"more than its num_envs x rollout_len = {self.steps_per_update}: lower pse.measure_samples or "
-                "enlarge the rollout"
+                f"the adaptive PSE measures on pse.measure_samples={pse.measure_samples} steps of "
+                f"each rollout, more than its num_envs x rollout_len = {self.steps_per_update}: "
+                "lower pse.measure_samples or enlarge the rollout"
             )
 
     @property

@@ -1,20 +1,22 @@
-"""MADDPG (Lowe et al. 2017) with PSE: decentralised actors, a centralised critic ``Q(s, a_1..a_N)``.
+"""MADDPG (Lowe et al. 2017) with PSE: decentralised actors, a centralised
+critic ``Q(s, a_1..a_N)``.
 
 Parameter sharing for homogeneous agents: one actor over each agent's observation, one critic
 ``Q_i(s, a_1..a_N) = Q(s, a, onehot(i))`` trained on agent ``i``'s own reward. Discrete actions
 are one-hot vectors: the rollout samples the actor's categorical, the losses use Gumbel-softmax
 samples with the straight-through estimator; continuous actions are ``tanh`` outputs with
 Gaussian exploration noise (``explore_std``) clipped to [-1, 1]. Targets use the target actor and
-critic, ``y_i = r_i + gamma (1 - end) Q_i^-(s', mu^-(o'))`` (``end``: see ``offpolicy.episode_end``), both target networks
-following the online ones by Polyak averaging (``tau``). Agent ``i``'s actor loss is
-``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents' actions from the buffer, plus a
-small penalty on the actor's raw outputs (``actor_reg``, as in the original code).
+critic, ``y_i = r_i + gamma (1 - end) Q_i^-(s', mu^-(o'))`` (``end``: see
+``offpolicy.episode_end``), both target networks following the online ones by Polyak averaging
+(``tau``). Agent ``i``'s actor loss is ``-Q_i(s, a_1, .., mu(o_i), .., a_N)`` with the other agents'
+actions from the buffer, plus a small penalty on the actor's raw outputs (``actor_reg``, as
+in the original code).
 
 PSE (``pse=pse``): the critic and the actor train on images of the replayed transitions too (made
 when a batch is drawn, ``pse.replay=real``; or stored in the buffer, ``pse.replay=images``), and
-the consistency terms are added over the drawn images (``pse.images``): supplement eq. 10 on the critic,
-``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, the actor term of docs/design.md §2
-— the KL between ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for discrete actions,
+the consistency terms are added over the drawn images (``pse.images``): supplement eq. 10 on the
+critic, ``(Q(s, a) - Q(L_g s, K_g a))^2``, and, weighted by ``actor_consistency``, the actor term of
+docs/design.md §2 — the KL between ``K_g pi(.|o)`` and ``pi(.|L_g o)`` for discrete actions,
 ``|K_g mu(o) - mu(L_g o)|^2`` for continuous ones. Both flow into both sides. ``pse=da``: the
 images only. The actor term is off by default: the actor's gradient
 through a straight-through sample of the critic is weak, so under Adam's normalised steps even a
@@ -106,7 +108,8 @@ def act_vector(model: MADDPGModel, cfg: MADDPGConfig, key, out):
 
 
 def q_values(model: MADDPGModel, params, gstate, joint):
-    """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``, ``joint [..., N, A]`` -> ``[..., N]``."""
+    """``Q_i(s, a)`` for every agent ``i``: ``gstate [..., d_s]``,
+    ``joint [..., N, A]`` -> ``[..., N]``."""
     n, A = model.n_agents, model.n_actions
     lead = joint.shape[:-2]
     per_agent = lambda x: jnp.broadcast_to(x[..., None, :], lead + (n, x.shape[-1]))  # noqa: E731

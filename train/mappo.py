@@ -1,8 +1,8 @@
 """MAPPO with parameter sharing and a centralised critic, with PSE fused into the update.
 
 ``make_learner(cfg, env)`` gives a ``train.learner.Learner``: ``init(key) -> LearnerState`` and
-``update(state, step=None) -> (state, metrics)``, one rollout of ``num_envs x rollout_len`` steps, GAE, and
-``update_epochs x num_minibatches`` gradient steps, all one jittable function.
+``update(state, step=None) -> (state, metrics)``, one rollout of ``num_envs x rollout_len`` steps,
+GAE, and ``update_epochs x num_minibatches`` gradient steps, all one jittable function.
 
 PSE (``cfg.pse``). Every minibatch holds whole real samples; with ``da`` or ``pse`` it is
 augmented inside the update by every group element with one ``einsum`` (observations, global
@@ -65,7 +65,8 @@ def ppo_ratio(logp: jax.Array, behaviour_logp: jax.Array, transformed: bool) -> 
     if transformed:
         if behaviour_logp.shape[0] != logp.shape[0]:
             raise ValueError(
-                f"the transformed ratio needs {logp.shape[0]} behaviour streams, got {behaviour_logp.shape[0]}"
+                f"the transformed ratio needs {logp.shape[0]} behaviour streams, got "
+                f"{behaviour_logp.shape[0]}"
             )
         return jnp.exp(logp - behaviour_logp)
     return jnp.exp(logp - behaviour_logp[:1])
@@ -135,7 +136,8 @@ class MAPPOConfig(RolloutBudget):
     gru_features: int = 64
     chunk_len: int = 10
     init_log_std: float = -0.5  # continuous actions: initial log-std of the Gaussian policy
-    network: str = "mlp"  # mlp | mpn (message passing over the agent graph) | eqmpn (equivariant MPN), pse_jax.mpn
+    # mlp | mpn (message passing over the agent graph) | eqmpn (equivariant MPN), pse_jax.mpn
+    network: str = "mlp"
     mpn_rounds: int = 2  # network=mpn|eqmpn: rounds of message passing
     pse: P.PSEConfig = P.PSEConfig()
 
@@ -143,7 +145,8 @@ class MAPPOConfig(RolloutBudget):
         self.check_counts("update_epochs", "num_minibatches", "chunk_len")
         if self.recurrent and self.rollout_len % self.chunk_len:
             raise ConfigError(
-                f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len ({self.chunk_len})"
+                f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len "
+                f"({self.chunk_len})"
             )
         if self.activation not in ("relu", "tanh"):
             raise ConfigError(f"unknown activation {self.activation!r}: choose relu or tanh")
@@ -153,8 +156,8 @@ class MAPPOConfig(RolloutBudget):
             )
         if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
             raise ConfigError(
-                f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 and "
-                "hidden layers"
+                f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 "
+                "and hidden layers"
             )
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:
@@ -162,7 +165,8 @@ class MAPPOConfig(RolloutBudget):
                 "num_envs x rollout_len / chunk_len" if self.recurrent else "num_envs x rollout_len"
             )
             raise ConfigError(
-                f"num_minibatches ({self.num_minibatches}) exceeds the {sequences} env sequences of an update ({what})"
+                f"num_minibatches ({self.num_minibatches}) exceeds the {sequences} env sequences "
+                f"of an update ({what})"
             )
 
     @property
@@ -297,7 +301,8 @@ def check_env(cfg: MAPPOConfig, env: Environment) -> None:
         return
     if (why := graph_error(env)) is not None:
         raise ConfigError(
-            f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): {why}"
+            f"alg.network={cfg.network} needs the agent graph (env=wildlife env.obs=egocentric): "
+            f"{why}"
         )
     if (
         cfg.network == "eqmpn"
@@ -464,7 +469,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         done = ls.update if step is None else step
         params = ls.train.params
         progress = ls.update.astype(jnp.float32) / cfg.num_updates
-        # the named scopes label the compiled program's parts in a profile (benchmarks/profile_update.py)
+        # the named scopes label the compiled program's parts in a profile
+        # (benchmarks/profile_update.py)
         with jax.named_scope("rollout"):
             carry = (ls.hidden, ls.plan) if planned else ls.hidden
             behaviour_share = pcfg.element_weights(progress, ls.trust)[
@@ -547,7 +553,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                 return jnp.moveaxis(x, ax, 0)
 
             with jax.named_scope("shuffle"):
-                # one minibatch of every sequence: its order cannot change the mean loss, so no shuffle
+                # one minibatch of every sequence: its order cannot change the
+                # mean loss, so no shuffle
                 perm = None
                 if cfg.num_minibatches > 1:
                     perm = jax.random.permutation(k_perm, num_seqs)[: mb_size * cfg.num_minibatches]
@@ -606,7 +613,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         return actor.initial_hidden((n,)), act
 
     def explore(ls: LearnerState):
-        """The trained policy as it acts in training (sampled) for one env, from a single seed's state."""
+        """The trained policy as it acts in training (sampled) for one env, from a
+        single seed's state."""
         params = ls.train.params
 
         def act(hidden, key, obs):

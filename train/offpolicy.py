@@ -73,7 +73,8 @@ class Algorithm(NamedTuple):
     ``discrete``: actions stored as integers; ``greedy(params) -> (carry, act)``: the policy
     without exploration for one env, ``act(carry, obs[N, d]) -> (carry, env actions)``;
     ``explore(params) -> (carry, act)``: the same as it explores at the end of training,
-    ``act(carry, key, obs[N, d])``; ``optimizer``: optional ``optax`` transformation (default: clipped Adam with ``cfg.lr``).
+    ``act(carry, key, obs[N, d])``; ``optimizer``: optional ``optax`` transformation (default:
+    clipped Adam with ``cfg.lr``).
     """
 
     init_params: Callable

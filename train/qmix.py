@@ -22,8 +22,8 @@ supplement §6); ``pse=pse`` adds the consistency term of supplement eq. 10 on `
 ``(Q_tot(s, a) - Q_tot(L_g s, K_g a))^2``, over the drawn images (``pse.images``), with gradients
 through both sides.
 
-Continuous-action tasks run through ``envs.discretised.Discretised`` (each action dimension of [-1, 1]
-at 0.2 steps, supplement §6).
+Continuous-action tasks run through ``envs.discretised.Discretised`` (each action dimension of
+[-1, 1] at 0.2 steps, supplement §6).
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ class QMIXConfig(OffPolicyConfig):
 
 
 def epsilon_greedy(q, key, eps, space):
-    """``argmax q`` over the last axis, replaced by a uniformly random action with probability ``eps``."""
+    """``argmax q`` over the last axis, replaced by a uniformly random action with
+    probability ``eps``."""
     k_explore, k_random = jax.random.split(key)
     greedy = jnp.argmax(q, axis=-1)
     return jnp.where(
@@ -277,7 +278,8 @@ def make_algorithm(cfg: QMIXConfig, env: Environment) -> Algorithm:
 
 
 def make_learner(cfg: QMIXConfig, env: Environment, env_params=None):
-    """The QMIX learner; a continuous-action env is seen through ``Discretised`` (``action_step``)."""
+    """The QMIX learner; a continuous-action env is seen through ``Discretised``
+    (``action_step``)."""
     if isinstance(env.action_space, Box):
         env = Discretised(env, cfg.action_step)
     return make_offpolicy_learner(cfg, env, env_params, make_algorithm(cfg, env))

@@ -102,8 +102,8 @@ def make_buffer(capacity: int, rows: int, batch_size: int, seq_len: int):
     length = capacity // rows
     if length < seq_len + 1:
         raise ConfigError(
-            f"buffer_size {capacity} over {rows} streams leaves {length} steps per stream, fewer than "
-            f"a sampled sequence needs ({seq_len + 1}): raise buffer_size"
+            f"buffer_size {capacity} over {rows} streams leaves {length} steps per stream, fewer "
+            f"than a sampled sequence needs ({seq_len + 1}): raise buffer_size"
         )
     return fbx.make_trajectory_buffer(
         add_batch_size=rows,

@@ -1,4 +1,5 @@
-# control steps/s of env.step (MJX, 64 envs, scan of 50 steps) and of C MuJoCo (one model), this checkout's env
+# control steps/s of env.step (MJX, 64 envs, scan of 50 steps) and of C MuJoCo (one
+# model), this checkout's env
 import time
 
 import jax
@@ -48,5 +49,6 @@ for k in range(1000):
         mujoco.mj_step(m, d)
 c = 1000 / (time.perf_counter() - t0)
 print(
-    f"mjx env.step 64 envs: {N * T / np.median(ts):.0f} control steps/s; C: {c:.0f}; ngeom {m.ngeom}"
+    f"mjx env.step 64 envs: {N * T / np.median(ts):.0f} control steps/s; C: {c:.0f}; ngeom "
+    f"{m.ngeom}"
 )

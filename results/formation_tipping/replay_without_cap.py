@@ -1,5 +1,5 @@
-"""Replay one greedy episode (reset key 100 + episode) of a trained formation run with its own env and
-with the same env without a contact cap; print every robot's up-z and position around step t0:
+"""Replay one greedy episode (reset key 100 + episode) of a trained formation run with its own env
+and with the same env without a contact cap; print every robot's up-z and position around step t0:
 
     python results/formation_tipping/replay_without_cap.py <run dir> <seed> <episode> <t0>"""
 

@@ -44,5 +44,6 @@ for slant_deg in (0, 20, 45, 70):
         low = np.minimum(low, np.asarray(env.upright(s)))
         high = np.maximum(high, np.asarray(env.heights(s)))
     print(
-        f"slant {slant_deg:2d} deg: lowest up-z {low.round(3).tolist()}  highest axle (m) {high.round(3).tolist()}"
+        f"slant {slant_deg:2d} deg: lowest up-z {low.round(3).tolist()}  highest axle (m) "
+        f"{high.round(3).tolist()}"
     )

@@ -30,7 +30,8 @@ for seed in range(run.seeds):
                 near_robot = np.linalg.norm(others - p, axis=1).min()
                 near_col = np.linalg.norm(ep.obstacles - p, axis=1).min()
                 print(
-                    f"seed {seed} ep {e} robot {i} tips at step {t} pos {p.round(3)} |max coord| {np.abs(p).max():.3f} "
-                    f"nearest robot {near_robot:.3f} nearest column {near_col:.3f} end up-z {up[-1, i]:.2f}",
+                    f"seed {seed} ep {e} robot {i} tips at step {t} pos {p.round(3)} |max coord| "
+                    f"{np.abs(p).max():.3f} nearest robot {near_robot:.3f} nearest column "
+                    f"{near_col:.3f} end up-z {up[-1, i]:.2f}",
                     flush=True,
                 )
