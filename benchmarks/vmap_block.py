@@ -69,7 +69,7 @@ def bench(overrides: str, repeats: int) -> dict:
             compile_s,
         ]  # warm-up
     for _ in range(repeats):
-        for block, entry in calls.items():
+        for _block, entry in calls.items():
             t = time.perf_counter()
             entry[1] = jax.block_until_ready(entry[0](entry[1])[0])
             entry[2].append((time.perf_counter() - t) / CHUNK)

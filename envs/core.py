@@ -99,7 +99,7 @@ class Environment(abc.ABC):
     def state_layout(self) -> list:
         raise NotImplementedError
 
-    @functools.cache
+    @functools.cache  # noqa: B019 (envs are frozen, hashable dataclasses kept for the process)
     def group(self, name: str | None = None) -> Group:
         """The group ``name`` (default: the env's) built from ``obs_layout()``, ``state_layout()``
         and ``moves``, and validated against the env's dimensions (a ``GroupError`` says which

@@ -78,7 +78,7 @@ class Discretised(Wrapper):
     def step(self, key, state, actions, params):
         return self.env.step(key, state, self.continuous(actions), params)
 
-    @functools.cache
+    @functools.cache  # noqa: B019 (envs are frozen, hashable dataclasses kept for the process)
     def group(self, name: str | None = None) -> Group:
         base = self.env.group(name)
         perms = grid_permutations(self.grid, np.asarray(base.action))

@@ -657,7 +657,7 @@ class FormationChange(Environment):
             + [Invariant("time", 1)]
         )
 
-    @functools.cache
+    @functools.cache  # noqa: B019 (envs are frozen, hashable dataclasses kept for the process)
     def group(self, name: str | None = None) -> Group:
         """Rotations and reflections of the plane; wheel speeds swap under reflections."""
         return build_group(

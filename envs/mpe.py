@@ -119,7 +119,7 @@ class ParticleWorld(Environment):
     def action_space(self) -> Discrete | Box:
         return Box(-1.0, 1.0, (2,)) if self.continuous else Discrete(len(MPE_MOVES))
 
-    @functools.cache
+    @functools.cache  # noqa: B019 (envs are frozen, hashable dataclasses kept for the process)
     def group(self, name: str | None = None) -> Group:
         """Discrete moves are permuted by the group; a continuous velocity turns with the arena."""
         if not self.continuous:

@@ -148,7 +148,7 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
         else math.nan
     )
     measures = {}
-    for name, summary, rows in same:
+    for name, _summary, rows in same:
         steps, values = per_seed(rows, "episode_return")
         reach = steps_to_threshold(steps, values, threshold)
         measures[name] = {

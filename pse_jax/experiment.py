@@ -131,8 +131,9 @@ def _field_type(hint, default):
         rest = tuple(a for a in args if a is not type(None))
         if float in rest and int not in rest:  # an int is a fine float
             rest = (int,) + rest
-        inner = rest[0] if len(rest) == 1 else Union[rest]
-        return Optional[inner] if type(None) in args else inner
+        # typing.Union / Optional objects built at runtime from a tuple of types (not annotations)
+        inner = rest[0] if len(rest) == 1 else Union[rest]  # noqa: UP007
+        return Optional[inner] if type(None) in args else inner  # noqa: UP045
     return hint
 
 

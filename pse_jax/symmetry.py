@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Union
 
 import jax
 import jax.numpy as jnp
@@ -119,7 +118,7 @@ class Invariant:
         return np.eye(self.size)
 
 
-Block = Union[Vec2, Grid, Invariant]
+Block = Vec2 | Grid | Invariant
 
 
 def grid_permutation(size: int, rot: np.ndarray) -> np.ndarray:

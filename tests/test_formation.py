@@ -270,7 +270,7 @@ def test_batched_terrain_is_per_env(env):
     )
     vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))
     actions = jnp.asarray([[0.6, 0.4]] * 4, jnp.float32)
-    for k in range(15):
+    for _k in range(15):
         obs, s, *_ = vstep(keys, s, actions, params)
     for b in range(2):
         sb = jax.tree_util.tree_map(lambda x: x[b], s)

@@ -222,17 +222,19 @@ def test_policy_consistency_zero_for_equivariant_policy(G, obs_batch, seed):
 
 
 def test_policy_consistency_is_kl_of_transformed_policy(G):
-    # one observation, logits l; the transformed-obs logits m_g: the loss is mean_g KL(K_g l || m_g)
-    l = jnp.array([1.0, 0.0, -1.0, 0.5, 2.0])
+    # one observation's logits; the transformed-obs logits m_g: the loss is
+    # mean_g KL(K_g logits || m_g)
+    logits = jnp.array([1.0, 0.0, -1.0, 0.5, 2.0])
     m = jax.random.normal(jax.random.PRNGKey(3), (G.size, 5))
     perm = np.asarray(G.action_perm)
     expected = 0.0
     for g in range(G.size):
         p = np.zeros(5)
-        p[perm[g]] = np.exp(np.asarray(l)) / np.exp(np.asarray(l)).sum()  # (K_g pi)(K_g a) = pi(a)
+        # (K_g pi)(K_g a) = pi(a)
+        p[perm[g]] = np.exp(np.asarray(logits)) / np.exp(np.asarray(logits)).sum()
         q = np.exp(np.asarray(m[g])) / np.exp(np.asarray(m[g])).sum()
         expected += (p * np.log(p / q)).sum() / G.size
-    assert float(policy_consistency(G, l, m)) == pytest.approx(expected, rel=1e-5)
+    assert float(policy_consistency(G, logits, m)) == pytest.approx(expected, rel=1e-5)
 
 
 def test_value_consistency(G, obs_batch):

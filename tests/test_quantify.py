@@ -55,7 +55,7 @@ def wild(slip="drift"):
 # ----------------------------------------------------------------------------------------------
 
 
-def _gaussian_mmd2(shift, n=40, d=2, repeats=200, bw=1.0, key=jax.random.PRNGKey(7)):
+def _gaussian_mmd2(shift, n=40, d=2, repeats=200, bw=1.0, key=None):
     """``repeats`` unbiased MMD^2 of ``N(0, I)`` against ``N(shift * e_1, I)``,
     ``n`` points per side."""
 
@@ -65,6 +65,7 @@ def _gaussian_mmd2(shift, n=40, d=2, repeats=200, bw=1.0, key=jax.random.PRNGKey
         y = jax.random.normal(ky, (n, d)).at[:, 0].add(shift)
         return mmd2_unbiased(x, y, bw)
 
+    key = jax.random.PRNGKey(7) if key is None else key
     return np.asarray(jax.jit(jax.vmap(one))(jax.random.split(key, repeats)))
 
 

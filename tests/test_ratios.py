@@ -46,7 +46,7 @@ W_OLD = np.array([[0.0, 0.0], [0.5, 1.0], [1.0, -0.5], [-0.3, 0.2], [0.2, 0.7]])
 W_NEW = W_OLD + np.array(
     [[0.1, 0.0], [0.0, 0.2], [-0.2, 0.1], [0.0, 0.0], [0.3, -0.1]]
 )  # after some steps
-O, A = np.array([1.0, 2.0]), 2  # one sample: observation (1, 2), action "right"
+OBS, A = np.array([1.0, 2.0]), 2  # one sample: observation (1, 2), action "right"
 
 
 @pytest.fixture(scope="module")
@@ -57,9 +57,9 @@ def group():
 def hand_ratios():
     """``{mode: [G] ratios}`` from the definitions, in float64."""
     logp = lambda W, o, a: log_softmax(W @ o)[a]  # noqa: E731
-    new = [logp(W_NEW, rotate(O, g), move_image(A, g)) for g in range(4)]  # log pi(K_g a | L_g o)
-    old_real = logp(W_OLD, O, A)  # log pi_old(a | o)
-    old_transformed = [logp(W_OLD, rotate(O, g), move_image(A, g)) for g in range(4)]
+    new = [logp(W_NEW, rotate(OBS, g), move_image(A, g)) for g in range(4)]  # log pi(K_g a | L_g o)
+    old_real = logp(W_OLD, OBS, A)  # log pi_old(a | o)
+    old_transformed = [logp(W_OLD, rotate(OBS, g), move_image(A, g)) for g in range(4)]
     return {
         "none": np.exp([new[0] - old_real]),
         "eq5": np.exp(np.array(new) - old_real),
@@ -75,7 +75,7 @@ def test_hand_case_sanity():
     # element 0 is the real sample: every mode agrees there
     assert r["eq5"][0] == pytest.approx(r["none"][0]) == pytest.approx(r["transformed"][0])
     # one value spelled out: identity, pi_new(right | (1, 2)) / pi_old(right | (1, 2))
-    z_new, z_old = W_NEW @ O, W_OLD @ O
+    z_new, z_old = W_NEW @ OBS, W_OLD @ OBS
     by_hand = (math.exp(z_new[2]) / np.exp(z_new).sum()) / (
         math.exp(z_old[2]) / np.exp(z_old).sum()
     )
@@ -94,7 +94,7 @@ def test_ratios_of_every_mode_match_the_hand_values(group, mode):
         ratio="transformed" if mode.endswith("transformed") else "behaviour",
     )
     dist = distribution(core.Discrete(5))
-    obs, action = jnp.asarray(O, jnp.float32)[None, None], jnp.asarray([[A]])  # [L=1, B=1, ...]
+    obs, action = jnp.asarray(OBS, jnp.float32)[None, None], jnp.asarray([[A]])  # [L=1, B=1, ...]
     if pcfg.augments:
         obs_g, action_g = (
             P.augment_obs(group, obs),

@@ -139,9 +139,9 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
     b0 = jax.tree_util.tree_map(lambda x: x[:, 0], batch)  # sequences of one step
     B = b0.obs.shape[0]
     images = loss_images(pcfg, group, weight, share, key, B)
-    I = 1 if images is None else images.element.shape[0]
+    n_images = 1 if images is None else images.element.shape[0]
     R = (
-        I if images is not None and pcfg.replay == "real" else 1
+        n_images if images is not None and pcfg.replay == "real" else 1
     )  # image slots with TD and actor terms
     moved = (
         jax.tree_util.tree_map(lambda x: x[None], b0)
@@ -170,8 +170,11 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
     q_pi = jnp.diagonal(q_pi, axis1=1, axis2=2)  # Q_i with agent i's policy action: [R B, N]
     actor_loss = -(w * q_pi).mean() + cfg.actor_reg * jnp.square(out).mean()
     if pcfg.mode == "pse" and images is not None:
-        if R == I:  # every image is a TD row already
-            q_all, out_all = q.reshape((I, B) + q.shape[1:]), out.reshape((I, B) + out.shape[1:])
+        if R == n_images:  # every image is a TD row already
+            q_all, out_all = (
+                q.reshape((n_images, B) + q.shape[1:]),
+                out.reshape((n_images, B) + out.shape[1:]),
+            )
         else:
             q_all = q_of(params["critic"], moved.gstate, one_hot(moved.action))  # [I, B, N]
             out_all = pi(params["actor"], moved.obs)  # [I, B, N, A]
@@ -200,7 +203,7 @@ def maddpg_loss(params, target, batch, key, weight, share, model: MADDPGModel, c
 def make_algorithm(cfg: MADDPGConfig, env: Environment) -> Algorithm:
     group = env.group(cfg.pse.group)
     discrete = isinstance(env.action_space, Discrete)
-    n, E = env.n_agents, cfg.num_envs
+    n = env.n_agents
     A = env.action_space.n if discrete else env.action_space.shape[-1]
     actor = Actor(A, cfg.hidden, feature_norm=cfg.feature_norm)
     model = MADDPGModel(

@@ -207,17 +207,17 @@ def ppo_loss(
         aug = P.augment(group if model.augments else None, mb, PPO_ROLES)
     obs, gstate, action, adv = aug.obs, aug.gstate, aug.action, aug.adv
     target = vnorm.normalize(aug.ret)
-    I, L, B = obs.shape[0], obs.shape[1], obs.shape[2]
-    rows = I * B * n  # the actor's batch: every image of every agent of every sequence
+    n_images, L, B = obs.shape[0], obs.shape[1], obs.shape[2]
+    rows = n_images * B * n  # the actor's batch: every image of every agent of every sequence
     _, logits = model.actor.apply(
         params["actor"],
         mb.hidden.reshape(rows, -1)
-        if mb.hidden.shape[0] == I
-        else jnp.tile(mb.hidden[0].reshape(B * n, -1), (I, 1)),
+        if mb.hidden.shape[0] == n_images
+        else jnp.tile(mb.hidden[0].reshape(B * n, -1), (n_images, 1)),
         jnp.moveaxis(obs, 0, 1).reshape(L, rows, -1),
-        jnp.broadcast_to(mb.start[:, None, :, None], (L, I, B, n)).reshape(L, rows),
+        jnp.broadcast_to(mb.start[:, None, :, None], (L, n_images, B, n)).reshape(L, rows),
     )
-    logits = jnp.moveaxis(logits.reshape(L, I, B, n, dist.size), 1, 0)  # [I, L, B, N, A]
+    logits = jnp.moveaxis(logits.reshape(L, n_images, B, n, dist.size), 1, 0)  # [I, L, B, N, A]
     log_std = params.get("log_std")
     logp = dist.log_prob(logits, log_std, action)
     ratio = ppo_ratio(logp, mb.logp, pcfg.transformed_ratio)

@@ -170,9 +170,9 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     pcfg, group, mixer = cfg.pse, model.group, model.mixer
     B = batch.obs.shape[0]
     images = loss_images(pcfg, group, weight, share, key, B)
-    I = 1 if images is None else images.element.shape[0]
+    n_images = 1 if images is None else images.element.shape[0]
     td_rows = (
-        I * B if images is not None and pcfg.replay == "real" else B
+        n_images * B if images is not None and pcfg.replay == "real" else B
     )  # the first td_rows rows have a TD term
     moved = (
         jax.tree_util.tree_map(lambda x: x[None], batch)
@@ -180,7 +180,7 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
         else P.augment_each(group, batch, TRANSITION_ROLES, images.element)
     )  # [I, B, L, ...]
     b = jax.tree_util.tree_map(
-        lambda x: jnp.swapaxes(x.reshape((I * B,) + x.shape[2:]), 0, 1), moved
+        lambda x: jnp.swapaxes(x.reshape((n_images * B,) + x.shape[2:]), 0, 1), moved
     )  # [L, I B, ...]
     w = td_weights(
         pcfg, images, share, batch.element[:, 0]
@@ -200,7 +200,7 @@ def qmix_loss(params, target, batch, key, weight, share, model: QMIXModel, cfg: 
     mask = (jnp.arange(cfg.seq_len) >= cfg.burn_in).astype(jnp.float32)[:, None]
     td = jnp.sum(mask * w * jnp.square(q_tot - y)) / (mask.sum() * td_rows)
     if pcfg.mode == "pse" and images is not None:
-        per = q_tot_all.reshape(cfg.seq_len, I, B)
+        per = q_tot_all.reshape(cfg.seq_len, n_images, B)
         # per image and sequence over the burn-in mask; the real rows' own term is zero
         gap = jnp.moveaxis(
             mask[:, :, None] * jnp.square(per - per[:, :1]) / mask.mean(), 0, -1

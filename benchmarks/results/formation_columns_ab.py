@@ -43,7 +43,7 @@ d = mujoco.MjData(m)
 d.qpos[:] = s0.qpos
 rng = np.random.default_rng(0)
 t0 = time.perf_counter()
-for k in range(1000):
+for _k in range(1000):
     d.ctrl[:] = rng.uniform(-6.28, 6.28, m.nu)
     for _ in range(5):
         mujoco.mj_step(m, d)
