@@ -30,7 +30,7 @@ GROUPS = ("env", "alg", "pse")
 PSE_MODES = {  # the pse group: what each mode sets on top of PSEConfig's defaults
     "none": {"mode": "none", "weight": 0.0, "value_weight": 0.0},
     "da": {"mode": "da", "weight": 0.0, "value_weight": 0.0},
-    "pse": {"mode": "pse"},
+    "pse": {"mode": "pse", "weight": "adaptive"},
 }
 RESUMABLE = (
     "total_steps",
@@ -420,11 +420,6 @@ def build(conf: dict) -> Experiment:
         env, env_params = make_env(conf["env"])
         alg_kw = dict(conf["alg"])
         config_cls, module = algorithm(alg_kw.pop("name"))
-        if conf["pse"]["mode"] != "pse" and conf["pse"]["weight"] == "adaptive":
-            raise ConfigError(
-                "pse.weight=adaptive needs pse=pse (the consistency loss), not "
-                f"pse={conf['pse']['mode']}"
-            )
         alg_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in alg_kw.items()}
         alg = config_cls(total_steps=int(run.total_steps), pse=PSEConfig(**conf["pse"]), **alg_kw)
         group = env.group(alg.pse.group)  # builds and validates the group against the env's layout

@@ -395,12 +395,13 @@ class PSEConfig:
     is the ablation ``pi(K_g a | L_g o) / pi_old(K_g a | L_g o)``, numerator and denominator
     both on the transformed sample (supplement section 2 calls this "not the correct value").
     ``group``: the env's group by name (``None``: the env's default). ``weight``:
-    ``"adaptive"`` (the default, for ``pse``): every group element gets its own trust from its
+    ``"adaptive"`` (the default under ``pse``): every group element gets its own trust from its
     measured breaking (see ``adaptive_trust`` and ``element_weights``), used for its consistency
     term and for the share of its augmented samples; or a number, the supplement's fixed
     consistency weight (0.1 there), annealed to ``weight_end`` by ``schedule``. The default was
-    chosen by measurement (docs/design.md §5). ``none`` and ``da`` have no consistency term and
-    ignore ``weight``. ``value_weight``: relative weight of the value-invariance term.
+    chosen by measurement (docs/design.md §5). ``none`` and ``da`` have no consistency term:
+    their ``weight`` defaults to 0, and ``"adaptive"`` there is refused. ``value_weight``:
+    relative weight of the value-invariance term.
 
     ``images``: how many images of each real sample the loss reads (``da`` and ``pse``): ``K``
     elements drawn per sample in proportion to their share, importance-weighted so that the
@@ -415,32 +416,34 @@ class PSEConfig:
     mode: str = "pse"
     group: str | None = None
     ratio: str = "behaviour"
-    weight: float | str = "adaptive"
+    # None: the mode's default, "adaptive" under pse (none and da have no consistency term: 0)
+    weight: float | str | None = None
     weight_end: float = 0.0
     schedule: str = "fixed"
     value_weight: float = 1.0
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
-    images: int | str = (
-        1  # da|pse: images per real sample, drawn by share ("all": every element once)
-    )
-    floor: float = (
-        0.05  # adaptive: an element trusted below this is left out (never drawn, weight 0)
-    )
-    replay: str = (
-        "real"  # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
-    )
-    fade: float = (
-        0.0  # adaptive: share of training over which an early full trust fades to the measured one
-    )
+    # da|pse: images per real sample, drawn by share ("all": every element once)
+    images: int | str = 1
+    # adaptive: an element trusted below this is left out (never drawn, weight 0)
+    floor: float = 0.05
+    # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
+    replay: str = "real"
+    # adaptive: share of training over which an early full trust fades to the measured one
+    fade: float = 0.0
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
-    measure_samples: int = (
-        32  # adaptive: (s, a) pairs per element and measurement, K = 16 next states
-    )
+    # adaptive: (s, a) pairs per element and measurement, K = 16 next states
+    measure_samples: int = 32
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ConfigError(f"unknown pse mode {self.mode!r}: choose one of {', '.join(MODES)}")
+        if self.weight is None:
+            object.__setattr__(self, "weight", "adaptive" if self.mode == "pse" else 0.0)
+        if self.mode != "pse" and self.weight == "adaptive":
+            raise ConfigError(
+                f"pse.weight=adaptive needs pse=pse (the consistency loss), not pse={self.mode}"
+            )
         if self.ratio not in RATIOS:
             raise ConfigError(
                 f"unknown pse.ratio {self.ratio!r}: choose one of {', '.join(RATIOS)}"

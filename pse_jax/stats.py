@@ -151,7 +151,9 @@ def variant(conf: dict) -> str:
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse":
-        name = "adaptive" if pse.get("weight", PSEConfig.weight) == "adaptive" else "fixed"
+        name = (
+            "adaptive" if pse.get("weight") in ("adaptive", None) else "fixed"
+        )  # None: pse's default
     if name == "adaptive":
         fade = pse.get("fade", PSEConfig.fade)
         if fade != PSEConfig.fade:

@@ -602,8 +602,11 @@ def test_pse_config_adaptive_validation():
     for mode in (
         "da",
         "none",
-    ):  # no consistency term: the weight is ignored (the CLI refuses it, test_cli)
-        assert not PSEConfig(mode=mode, weight="adaptive").adaptive
+    ):  # no consistency term: its weight defaults to 0, adaptive is refused
+        assert PSEConfig(mode=mode).weight == 0.0 and not PSEConfig(mode=mode).adaptive
+        with pytest.raises(ValueError, match="pse.weight=adaptive needs pse=pse"):
+            PSEConfig(mode=mode, weight="adaptive")
+    assert PSEConfig().weight == "adaptive"
     with pytest.raises(ValueError, match="bogus"):
         PSEConfig(weight="bogus")
     with pytest.raises(ValueError):
