@@ -20,6 +20,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from pse_jax.cli import run_command
+from pse_jax.errors import UsageError
 from pse_jax.intervals import mean_interval
 from pse_jax.runs import RunFolder, plot_curves
 
@@ -36,7 +38,7 @@ def run_folders(path: Path) -> list[tuple[str, Path]]:
     return [(path.name, path)]
 
 
-def main(argv=None) -> int:
+def _main(argv) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m pse_jax.compare", description=__doc__.splitlines()[0]
     )
@@ -56,19 +58,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():
-        print(f"error: --out {args.out}: its folder {out_dir} does not exist", file=sys.stderr)
-        return 2
+        raise UsageError(f"--out {args.out}: its folder {out_dir} does not exist")
 
     loaded = []
     for arg in args.runs:
         for label, path in run_folders(Path(arg)):
             folder = RunFolder(path)
             if not (folder.path / "summary.json").exists():
-                print(
-                    f"error: {path} has no summary.json (not a finished run or sweep folder)",
-                    file=sys.stderr,
-                )
-                return 2
+                raise UsageError(f"{path} has no summary.json (not a finished run or sweep folder)")
             loaded.append((label, folder.read_summary(), folder.read_metrics()))
 
     keys = []
@@ -104,15 +101,14 @@ def main(argv=None) -> int:
     labels = [name for name, _, _ in loaded]
     baseline = args.baseline or labels[0]
     if baseline not in labels:
-        print(
-            f"error: --baseline {baseline!r} is none of the runs: {', '.join(labels)}",
-            file=sys.stderr,
-        )
-        return 2
+        raise UsageError(f"--baseline {baseline!r} is none of the runs: {', '.join(labels)}")
     print()
     print(curve_table(loaded, baseline))
     print(f"figure: {Path(args.out)}")
-    return 0
+
+
+def main(argv=None) -> int:
+    return run_command(lambda: _main(argv))
 
 
 def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> str:

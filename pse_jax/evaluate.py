@@ -24,8 +24,8 @@ import json
 import sys
 from pathlib import Path
 
+from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
-from pse_jax.trained import run_command
 
 OPTIONS = {
     "episodes": 1000,

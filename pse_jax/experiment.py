@@ -24,7 +24,7 @@ import typing
 from dataclasses import field
 from typing import Any, Optional, Union
 
-from pse_jax.errors import ConfigError
+from pse_jax.errors import ConfigError, UsageError
 
 GROUPS = ("env", "alg", "pse")
 PSE_MODES = {  # the pse group: what each mode sets on top of PSEConfig's defaults
@@ -38,10 +38,6 @@ RESUMABLE = (
     "checkpoint_every",
     "logger",
 )  # what may change when a run is resumed
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit status 2."""
 
 
 @dataclasses.dataclass(frozen=True)

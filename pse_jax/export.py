@@ -26,8 +26,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
-from pse_jax.trained import run_command
 
 ARTIFACT, SIGNATURE, WEIGHTS, FORWARD = "policy.jax", "policy.json", "weights.npz", "forward.py"
 ACTING_NETWORK = {"mappo": "actor", "qmix": "agent", "maddpg": "actor"}  # in Learner.params(state)

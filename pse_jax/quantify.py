@@ -168,7 +168,7 @@ def plot(results, levels, path, names=None) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def _main(argv) -> None:
     import datetime
     import json
     import sys
@@ -179,31 +179,25 @@ def main(argv=None) -> int:
     from pse_jax.experiment import UsageError, compose, make_env
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    conf = compose(argv, "quantify")
+    env, _ = make_env(conf["env"])
+    levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)
+    if not levels:
+        raise UsageError(f"env {conf['env']['name']!r} declares no noise levels: pass levels=[...]")
+    for k in ("num_samples", "samples", "permutations"):
+        if not isinstance(conf[k], int) or conf[k] < 2:
+            raise UsageError(f"{k} must be an integer >= 2, got {conf[k]!r}")
+    if not 0 < conf["gamma"] < 1:
+        raise UsageError(f"gamma must be in (0, 1), got {conf['gamma']}")
     try:
-        conf = compose(argv, "quantify")
-        env, _ = make_env(conf["env"])
-        levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)
-        if not levels:
-            raise UsageError(
-                f"env {conf['env']['name']!r} declares no noise levels: pass levels=[...]"
-            )
-        for k in ("num_samples", "samples", "permutations"):
-            if not isinstance(conf[k], int) or conf[k] < 2:
-                raise UsageError(f"{k} must be an integer >= 2, got {conf[k]!r}")
-        if not 0 < conf["gamma"] < 1:
-            raise UsageError(f"gamma must be in (0, 1), got {conf['gamma']}")
-        try:
-            env.noise_sweeps(levels)  # validates every level (e.g. a wildlife level above 9)
-        except ConfigError as e:
-            raise UsageError(str(e)) from None
-        except NotImplementedError:
-            raise UsageError(
-                f"env {conf['env']['name']!r} declares no noise model to sweep: quantify needs "
-                "env=wildlife, cooperative_navigation, predator_prey or formation"
-            ) from None
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        env.noise_sweeps(levels)  # validates every level (e.g. a wildlife level above 9)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    except NotImplementedError:
+        raise UsageError(
+            f"env {conf['env']['name']!r} declares no noise model to sweep: quantify needs "
+            "env=wildlife, cooperative_navigation, predator_prey or formation"
+        ) from None
 
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = (
@@ -246,7 +240,12 @@ def main(argv=None) -> int:
         )
     plot(results, levels, out / "breaking.png", list(group.names))
     print(f"{time.time() - t0:.0f}s | table {out / 'table.json'} | plot {out / 'breaking.png'}")
-    return 0
+
+
+def main(argv=None) -> int:
+    from pse_jax.cli import run_command
+
+    return run_command(lambda: _main(argv))
 
 
 if __name__ == "__main__":

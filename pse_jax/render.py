@@ -19,8 +19,8 @@ import functools
 import sys
 from pathlib import Path
 
+from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
-from pse_jax.trained import run_command
 
 
 def _policy_episode(run, seed_index: int, episode_seed: int):

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from pse_jax.errors import CheckpointError, RunFolderBusy
+
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
 CONFIG_FILE = "config.yaml"
@@ -219,14 +221,6 @@ def _match_structure(saved: Any, abstract: Any, optional: tuple[str, ...]) -> tu
     said = [f"{', '.join(zeros)} not in it (zeros here)"] if zeros else []
     said += [f"{', '.join('/'.join(n) for n in extra)} dropped"] if extra else []
     return jax.tree_util.tree_unflatten(treedef, leaves), "; ".join(said)
-
-
-class CheckpointError(RuntimeError):
-    """No checkpoint of a run folder can be read."""
-
-
-class RunFolderBusy(RuntimeError):
-    """Another process trains in this run folder."""
 
 
 def _number(v: str):

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pse_jax.cli import run_command
+from pse_jax.errors import UsageError
 from pse_jax.experiment import flatten
 from pse_jax.intervals import CONFIDENCE, band, curve, difference_interval, mean_interval  # noqa: F401 (re-exported)
 from pse_jax.pse import PSEConfig
@@ -736,7 +738,7 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
     return "\n".join(out)
 
 
-def main(argv=None) -> int:
+def _main(argv) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m pse_jax.stats", description=__doc__.splitlines()[0]
     )
@@ -775,54 +777,46 @@ def main(argv=None) -> int:
     try:
         runs = load_runs(args.roots, vary=args.vary)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(str(e)) from None
     if not runs:
-        print(
-            f"error: no finished run folder (with summary.json) under {', '.join(args.roots)}",
-            file=sys.stderr,
+        raise UsageError(
+            f"no finished run folder (with summary.json) under {', '.join(args.roots)}"
         )
-        return 2
     empty = [r["name"] for r in runs if not r["rows"]]
     if empty:
-        print(
-            f"error: {empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a "
-            "kept sweep (cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)",
-            file=sys.stderr,
+        raise UsageError(
+            f"{empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a "
+            "kept sweep (cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)"
         )
-        return 2
     variants = sorted({r["variant"] for r in runs}, key=_order)
     if args.baseline is None:  # runs without plain training (a pse-only sweep) get no differences
         args.baseline = default_baseline(variants)
     elif args.baseline not in variants:
-        print(
-            f"error: --baseline {args.baseline} is not a variant of these runs "
-            f"({', '.join(variants)}): every difference would be empty",
-            file=sys.stderr,
+        raise UsageError(
+            f"--baseline {args.baseline} is not a variant of these runs "
+            f"({', '.join(variants)}): every difference would be empty"
         )
-        return 2
     out = Path(args.out)
     try:
         table = write_report(runs, out, args.baseline, metrics=metrics)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(str(e)) from None
     print(table)
     written = [out / "cells.csv", out / "table.md", out / "levels.png", out / "curves.png"]
     if args.eval:
         evaluated = eval_table(runs, args.eval, args.baseline)
         if evaluated is None:
-            print(
-                f"error: no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate "
-                "writes it)",
-                file=sys.stderr,
+            raise UsageError(
+                f"no run folder has eval/{args.eval}.json (python -m pse_jax.evaluate writes it)"
             )
-            return 2
         (out / "eval.md").write_text(evaluated)
         print(evaluated)
         written.append(out / "eval.md")
     print(f"{len(runs)} runs | " + " | ".join(map(str, written)))
-    return 0
+
+
+def main(argv=None) -> int:
+    return run_command(lambda: _main(argv))
 
 
 if __name__ == "__main__":

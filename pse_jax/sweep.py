@@ -35,10 +35,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from pse_jax.errors import ConfigError
+from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
-from pse_jax.runs import CheckpointError, RunFolderBusy
-from pse_jax.train import Cell, TrainingFault, check_new_folder, fit, group_steps, group_updates
+from pse_jax.train import Cell, check_new_folder, fit, group_steps, group_updates
 
 SWEEP_FILE = "sweep.yaml"
 NOT_SWEPT = (
@@ -337,10 +336,12 @@ def report(root: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     root = None
-    try:
+
+    def action():
+        nonlocal root
         if "--help" in argv or "-h" in argv:
             print(__doc__.strip())
-            return 0
+            return
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
             import yaml
@@ -368,17 +369,8 @@ def main(argv: list[str] | None = None) -> int:
             root = Path(out_dir) if out_dir else default_sweep_dir(plan)
             check_new_folder(root, "sweep")
             run(plan.at(root), root, resuming=False)
-    except (UsageError, RunFolderBusy, ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (TrainingFault, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        hint = f": continue with  python -m pse_jax.sweep resume={root}" if root else ""
-        print(f"\ninterrupted{hint}", file=sys.stderr)
-        return 130
-    return 0
+
+    return run_command(action, lambda: f"python -m pse_jax.sweep resume={root}" if root else "")
 
 
 if __name__ == "__main__":

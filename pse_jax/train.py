@@ -17,9 +17,9 @@ import time
 import warnings
 from pathlib import Path
 
-from pse_jax.errors import ConfigError
+from pse_jax.cli import run_command
+from pse_jax.errors import ConfigError, TrainingFault
 from pse_jax.experiment import Experiment, UsageError, build, compose, resume_config
-from pse_jax.runs import CheckpointError, RunFolderBusy
 
 RANDOM_BASELINE_SEED = (
     12345  # the random-policy yardstick in every summary: one fixed draw for all runs
@@ -127,11 +127,6 @@ def all_finite(tree):
         if jnp.issubdtype(x.dtype, jnp.floating)
     ]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
-
-
-class TrainingFault(RuntimeError):
-    """A run diverged (NaN or inf in a loss, a gradient norm or the parameters): the message is
-    the one line the CLIs print."""
 
 
 def first_fault(metrics: dict, unchecked=()) -> tuple[int, int, str, float] | None:
@@ -795,68 +790,46 @@ def check_new_folder(path: Path, what: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import shutil
-
     argv = list(sys.argv[1:] if argv is None else argv)
-    run_dir = new_folder = None
-    try:
+    run_dir = None
+
+    def action():
+        nonlocal run_dir
         if "--help" in argv or "-h" in argv:
             print(__doc__.strip())
-            return 0
+            return
         if "--cfg" in argv:  # print the composed config (every option and its default) and stop
             import yaml
 
-            print(
-                yaml.safe_dump(
-                    compose([a for a in argv if a not in ("--cfg", "job")]), sort_keys=False
-                ),
-                end="",
-            )
-            return 0
+            conf = compose([a for a in argv if a not in ("--cfg", "job")])
+            print(yaml.safe_dump(conf, sort_keys=False), end="")
+            return
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
-            import yaml
-
             run_dir = Path(resume)
             saved = run_dir / "config.yaml"
             if not saved.exists():
                 raise UsageError(
                     f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)"
                 )
-            exp = build(resume_config(read_saved_config(saved), argv))
-            run(exp, run_dir, resuming=True)
-        else:
-            exp = build(compose(argv))  # validated before the file system is touched
-            run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
-            check_new_folder(run_dir, "run")
-            new_folder = run_dir
+            run(build(resume_config(read_saved_config(saved), argv)), run_dir, resuming=True)
+            return
+        exp = build(compose(argv))  # validated before the file system is touched
+        run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
+        check_new_folder(run_dir, "run")
+        try:
             run(exp, run_dir, resuming=False)
-    except (
-        UsageError,
-        ConfigError,
-    ) as e:  # a new run refused before training leaves no folder behind
-        if (
-            new_folder is not None
-            and new_folder.is_dir()
-            and not (new_folder / "metrics.csv").exists()
-        ):
-            shutil.rmtree(
-                new_folder
-            )  # it was empty or absent (check_new_folder): all in it is ours
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RunFolderBusy as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (TrainingFault, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        # Every finished chunk is already checkpointed (Orbax finalises a step atomically).
-        hint = f": continue with  python -m pse_jax.train resume={run_dir}" if run_dir else ""
-        print(f"\ninterrupted{hint}", file=sys.stderr)
-        return 130
-    return 0
+        except (UsageError, ConfigError):  # a new run refused before training leaves no folder
+            if run_dir.is_dir() and not (run_dir / "metrics.csv").exists():
+                import shutil
+
+                shutil.rmtree(run_dir)  # it was empty or absent (check_new_folder): all is ours
+            raise
+
+    # Every finished chunk is already checkpointed (Orbax finalises a step atomically).
+    return run_command(
+        action, lambda: f"python -m pse_jax.train resume={run_dir}" if run_dir else ""
+    )
 
 
 if __name__ == "__main__":

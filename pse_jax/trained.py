@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -98,23 +97,6 @@ def load_trained(run_dir: Path) -> TrainedRun:
         raise UsageError(f"{run_dir} has no checkpoint yet")
     states = jax.tree_util.tree_map(lambda x: x[position * seeds : (position + 1) * seeds], states)
     return TrainedRun(path=run_dir, exp=exp, learner=learner, states=states, update=int(update))
-
-
-def run_command(action: Callable[[], Any]) -> int:
-    """The exit status of an after-training command (``evaluate``, ``render``, ``export``) doing
-    ``action()``: 0; 2 with one line for bad input; 3 with one line for a run whose checkpoints
-    cannot be read."""
-    from pse_jax.runs import CheckpointError
-
-    try:
-        action()
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    return 0
 
 
 def env_under(run: TrainedRun, overrides: list[str]):

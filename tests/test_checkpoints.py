@@ -91,8 +91,8 @@ def test_resuming_accepts_no_difference(saved):
 
 
 def test_after_training_commands_say_an_unreadable_checkpoint_in_one_line(capsys):
+    from pse_jax.cli import run_command
     from pse_jax.experiment import UsageError
-    from pse_jax.trained import run_command
 
     def unreadable():
         raise CheckpointError(
