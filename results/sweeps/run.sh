@@ -27,7 +27,7 @@ declare -A SWEEP=(
   [wildlife-d4-gru-images-all]="env=wildlife env.group=d4 env.noise=0,6 alg.recurrent=true pse=pse pse.images=all"
   # how many images per sample (pse.images): the measurement behind the default K=1 (docs/design.md §2)
   [navigation-images]="env=cooperative_navigation env.noise=0,2 pse=pse pse.images=2,4,all"
-  [wildlife-d4-images]="env=wildlife env.group=d4 env.noise=0,6 pse=pse pse.images=2,4,all"
+  [wildlife-d4-images]="env=wildlife env.group=d4 env.noise=0,6 pse=pse pse.images=1,2,4,all"
   # ---- the sweeps below ran under the rules of their time (every image, pse.images=all; the
   # off-policy ones with every image stored, pse.replay=images): their folders are kept as they
   # were made; rerunning them today would train under the current defaults
