@@ -33,7 +33,8 @@ ABOVE = {
 
 
 def _module(path: Path) -> str:
-    return path.parent.name if path.stem == "__init__" else f"{path.parent.name}.{path.stem}"
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -41,7 +42,7 @@ def import_graph() -> dict[str, set[str]]:
     (also those inside functions) and ``importlib.import_module("...")`` with a literal name. The
     registries of envs and algorithms name their modules as data (``envs.core._REGISTRY``,
     ``train.ALGORITHMS``) and load them on demand within their own package: not counted."""
-    files = {_module(f): f for pkg in PACKAGES for f in sorted((ROOT / pkg).glob("*.py"))}
+    files = {_module(f): f for pkg in PACKAGES for f in sorted((ROOT / pkg).rglob("*.py"))}
     graph = {}
     for name, path in files.items():
         named = set()
@@ -125,10 +126,7 @@ def test_no_import_points_back_up():
 def test_the_import_graph_has_no_circle():
     graph = import_graph()
     # importing a package's module runs the package's __init__: those edges are not circles
-    edges = {
-        m: {d for d in deps if not (d in PACKAGES and m.split(".")[0] == d)}
-        for m, deps in graph.items()
-    }
+    edges = {m: {d for d in deps if not m.startswith(d + ".")} for m, deps in graph.items()}
     state, path, circles = {}, [], []
 
     def visit(m):
