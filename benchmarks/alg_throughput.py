@@ -1,5 +1,5 @@
 """Training throughput of every algorithm: MAPPO (feed-forward and GRU), QMIX and MADDPG with
-``pse=none`` and ``pse=pse``.
+``pse=none``, ``pse=pse`` (one drawn image) and every image.
 
 ``pse`` is the default PSE (``pse=pse``: adaptive weights, ``pse.images=1``, one drawn image per
 real sample); ``pse-all`` the same with ``pse.images=all`` (every element's image, the
@@ -20,9 +20,10 @@ counts the gradient steps. The algorithms do different amounts of learning per e
 steps/s compares what a user waits for at the default budgets, not implementation quality.
 
 How: every config is compiled once, advanced a few updates (so that the off-policy learners do
-their gradient steps), then all are timed interleaved, one update each per round, for
-``repeats`` rounds on the same input state (``block_until_ready``), so that all see the same
-machine load; the median is reported.
+their gradient steps), then all of one env's configs are timed interleaved, one update each per
+round, for ``repeats`` rounds on the same input state (``block_until_ready``), so that they see
+the same machine load; the median is reported. The envs run one after another, each env's
+programs freed before the next env's compile.
 
 ``--networks`` times MAPPO's networks instead, side by side on the input they are built for
 (wildlife's egocentric observation, ``env.obs=egocentric``): the MLP, the MPN and the EQ-MPN
@@ -30,12 +31,13 @@ machine load; the median is reported.
 ``results/network_throughput.json``.
 
     python benchmarks/alg_throughput.py [--quick] [--networks] [--algs mappo,qmix]
-        [--seeds 4] [--out PATH]
+        [--envs wildlife,wildlife-d4] [--seeds 4] [--out PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import statistics
 import sys
@@ -181,6 +183,11 @@ def main(argv=None) -> int:
         help="comma-separated subset of the algorithms (default: all of the grid's)",
     )
     ap.add_argument(
+        "--envs",
+        default=None,
+        help="comma-separated subset of the envs (default: all of the grid's)",
+    )
+    ap.add_argument(
         "--seeds",
         type=int,
         default=1,
@@ -201,21 +208,27 @@ def main(argv=None) -> int:
         ap.error(f"--seeds must be a positive integer, got {args.seeds}")
     if args.algs:
         cfg = {**cfg, "algs": tuple(a for a in cfg["algs"] if a in args.algs.split(","))}
+    if args.envs:
+        cfg = {**cfg, "envs": tuple(e for e in cfg["envs"] if e in args.envs.split(","))}
     name = "network_throughput" if args.networks else "alg_throughput"
     args.out = args.out or str(NETWORKS_OUT if args.networks else DEFAULT_OUT)
     info = machine()
     print_machine(info)
-    benches = []
-    for e in cfg["envs"]:
+    rows = []
+    for e in cfg["envs"]:  # one env's configs at a time, timed side by side, then freed
+        benches = []
         for a in cfg["algs"]:
             for m in cfg["modes"]:
                 b = Bench(e, a, m, cfg["overrides"].get(VARIANTS[a][0], {}), args.seeds)
                 print(f"  compiled {e} {a} pse={m}: {b.compile_s:.1f}s", flush=True)
                 benches.append(b)
-    for _ in range(cfg["repeats"]):
-        for b in benches:
-            b.time_once()
-    rows = [b.result() for b in benches]
+        for _ in range(cfg["repeats"]):
+            for b in benches:
+                b.time_once()
+        rows += [b.result() for b in benches]
+        del benches, b
+        gc.collect()
+        jax.clear_caches()  # dozens of compiled programs at once exhaust LLVM's code memory
     none = {(r["env"], r["alg"]): r for r in rows if r["mode"] == "none"}
     for r in rows:
         base = none.get((r["env"], r["alg"]))
