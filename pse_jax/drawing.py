@@ -6,7 +6,7 @@ The wildlife torus is a grid with the drones (numbered discs) and the poacher (a
 the MPE arena shows the agents (numbered discs of their radius), cooperative navigation's
 landmarks (crosses) and predator-prey's prey (red) and obstacles (grey). The poacher and the
 prey are drawn above the agents that reach them. Formation change has
-its own drawing with the terrain (``envs.formation_render``).
+its own drawing with the terrain (``envs.formation.render``).
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ Gaussian mean, QMIX's greedy grid action) and draws one episode: a GIF by defaul
 with ``--frames K`` a strip of ``K`` still frames (a PNG) for papers and READMEs. ``--compare RUN2``
 draws a second run's policy beside it on the same seeded episode (the same start; a run of the
 same env). Wildlife and the MPE tasks are drawn by ``pse_jax.drawing``; formation change by
-``envs.formation_render`` (with the terrain), and with ``--out NAME.html`` by
-``envs.formation_brax``: brax's interactive 3-D viewer of the episode on its terrain.
+``envs.formation.render`` (with the terrain), and with ``--out NAME.html`` by
+``envs.formation.brax``: brax's interactive 3-D viewer of the episode on its terrain.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _policy_episode(run, seed_index: int, episode_seed: int):
     carry, act = run.learner.greedy(run.seed_state(seed_index))
     key = jax.random.PRNGKey(episode_seed)
     if run.exp.conf["env"]["name"] == "formation":
-        from envs.formation_render import episode
+        from envs.formation.render import episode
 
         ep = episode(
             run.exp.env, run.exp.env_params, lambda c, k, obs: act(c, obs), key, policy_carry=carry
@@ -135,12 +135,12 @@ def render_run(
             raise UsageError(
                 f'cannot write {out}: the 3-D page needs brax (pip install -e ".[mjx]")'
             )
-        from envs.formation_brax import save_page
+        from envs.formation.brax import save_page
 
         save_movie = lambda episodes, path: save_page(run.exp.env, episodes[0][1], path)  # noqa: E731
         save_strip = None
     elif task == "formation":
-        from envs import formation_render as fr
+        from envs.formation import render as fr
 
         save_movie = functools.partial(fr.save_movie, run.exp.env, writer=writer)
         save_strip = functools.partial(fr.save_strip, run.exp.env)

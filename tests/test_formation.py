@@ -1,4 +1,4 @@
-"""The formation-change env (envs/formation.py, MuJoCo MJX): model, wheel kinematics, resting on
+"""The formation-change env (envs/formation/, MuJoCo MJX): model, wheel kinematics, resting on
 terrain, per-env batched terrain, D4 equivariance on flat ground, terrain scaling, rewards and
 metrics on hand-built cases, group action on wheel speeds, bad input, the registry without
 mujoco, the GIF renderer, long random rollouts without NaN and the batched-Cholesky hang.
@@ -526,7 +526,7 @@ def test_render_episode_writes_a_gif(env, tmp_path):
     pytest.importorskip("matplotlib")
     from PIL import Image
 
-    from envs.formation_render import greedy_policy, render_episode
+    from envs.formation.render import greedy_policy, render_episode
 
     path = tmp_path / "episode.gif"
     rewards = render_episode(
@@ -545,7 +545,7 @@ def test_two_policies_side_by_side_on_the_same_start(env, tmp_path):
     pytest.importorskip("matplotlib")
     from PIL import Image
 
-    from envs import formation_render as fr
+    from envs.formation import render as fr
 
     key, params = jax.random.PRNGKey(3), make_params(2.0)
     a = fr.episode(env, params, fr.greedy_policy, key, steps=20)
@@ -572,7 +572,7 @@ def test_terrain_mesh_is_the_heightfield_with_upward_triangles(env):
     """brax's viewer draws no heightfields: the page's mesh has a vertex per hfield sample, at the
     sample's x (column) and y (row), and every triangle faces up (counter-clockwise
     seen from above)."""
-    from envs.formation_brax import terrain_mesh
+    from envs.formation.brax import terrain_mesh
 
     n = env.grid
     hfield = np.random.default_rng(0).uniform(0.0, 0.05, (n, n))
@@ -600,7 +600,7 @@ def _page_scene(text: str) -> dict:
 
 @pytest.fixture(scope="module")
 def greedy_episode(env):
-    from envs import formation_render as fr
+    from envs.formation import render as fr
 
     return fr.episode(env, make_params(2.0), fr.greedy_policy, jax.random.PRNGKey(0), steps=20)
 
@@ -611,7 +611,7 @@ def test_brax_page_plays_the_episode_on_its_terrain(env, greedy_episode, tmp_pat
     it, the heightfield as a mesh (walls included), the columns at the episode's obstacles, a goal
     sphere per robot."""
     pytest.importorskip("brax")
-    from envs.formation_brax import save_page
+    from envs.formation.brax import save_page
 
     ep = greedy_episode
     save_page(env, ep, tmp_path / "episode.html")
@@ -651,7 +651,7 @@ def test_brax_page_draws_in_headless_chromium(env, greedy_episode, tmp_path):
     chromium, npm = shutil.which("chromium"), shutil.which("npm")
     if not (chromium and npm):
         pytest.skip("needs chromium and npm")
-    from envs.formation_brax import page
+    from envs.formation.brax import page
 
     packages = {
         "three": "0.150.1",

@@ -21,7 +21,8 @@ import warnings
 
 import numpy as np
 
-from envs.formation import BODY_RADIUS, FormationChange
+from envs.formation.env import FormationChange
+from envs.formation.model import BODY_RADIUS
 
 GOAL_RGBA = [
     (0.12, 0.47, 0.71),
@@ -77,7 +78,7 @@ def terrain_mesh(env: FormationChange, hfield: np.ndarray) -> tuple[np.ndarray, 
 
 def page(env: FormationChange, ep, height: int | str = "100vh") -> str:
     """The HTML text of brax's viewer playing ``ep`` (an
-    ``envs.formation_render.FormationEpisode``)."""
+    ``envs.formation.render.FormationEpisode``)."""
     base, html, mjcf, brax_json = _import_brax()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

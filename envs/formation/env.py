@@ -25,75 +25,39 @@ symmetry. The decisions the paper leaves open (arena, obstacles, goals, terrain,
 settings, risky states) are in ``docs/design.md`` §11.
 
 Requires the ``mjx`` extra (``pip install -e ".[mjx]"``); mujoco is imported when the env is made.
+
+This module holds the params and state, the ``FormationChange`` dataclass (options, spaces,
+sampling of obstacles, goals and starts, reset, physics, step, rewards and metrics, observations)
+and the registry's factory ``make_formation``; the MuJoCo model, the terrain and the symmetry are
+the mixins of ``model.py``, ``terrain.py`` and ``symmetry.py``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
-import io
 import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from envs.core import Box, Environment, run_defaults, stack_params
-from pse_jax.errors import ConfigError, MissingExtra
-from pse_jax.symmetry import Group, Invariant, Vec2, build_group, planar_group
-
-MJX_EXTRA_HINT = 'the formation env needs MuJoCo MJX: pip install -e ".[mjx]"'
-
-# e-puck geometry (metres, kilograms)
-WHEEL_RADIUS = 0.0205
-AXLE_HALF = 0.0265
-BODY_RADIUS = 0.035
-MAX_WHEEL_SPEED = 6.28  # rad/s
-CHASSIS_MASS, WHEEL_MASS = 0.13, 0.015
-# Motors: velocity servos with gain MOTOR_KV (N m s/rad) and torque limit MOTOR_TORQUE (N m; the
-# reaction on the chassis, twice the limit, stays below the restoring moment of the weight about a
-# caster, 0.16 kg * 9.81 * 0.025 m = 0.04 N m); a wheel armature WHEEL_ARMATURE (kg m^2, a geared
-# motor's rotor) keeps float32 MJX from tipping robots over (docs/design.md §11).
-MOTOR_KV, MOTOR_TORQUE = 0.002, 0.01
-WHEEL_ARMATURE = 1e-4
-WHEEL_DAMPING = 1e-5  # N m s/rad, the hinge's own friction
-# Casters: two small frictionless spheres in front of and behind the axle (an e-puck's sliders)
-CASTER_RADIUS, CASTER_MASS = 0.004, 0.001
-CASTER_X, CASTER_Z = 0.025, -0.0165  # offset from the axle centre (their bottoms touch the ground)
-CHASSIS_Z = 0.005  # chassis sphere centre above the axle
-TIPPED_UP_Z = (
-    0.9  # a robot whose up axis' z falls below this (leaning > 26 degrees) has tipped over
+from envs.formation.model import (
+    BODY_RADIUS,
+    MAX_WHEEL_SPEED,
+    QPOS_PER_ROBOT,
+    TIPPED_UP_Z,
+    WHEEL_RADIUS,
+    FormationModel,
+    _import_mjx,
 )
-# Friction (sliding, torsional, rolling): grippy wheels; a near-frictionless ground for the casters
-WHEEL_FRICTION, GROUND_FRICTION = "1 0.005 0.0001", "0.01 0.005 0.0001"
-HFIELD_TOP, HFIELD_BASE = 1.0, 0.05  # MJCF hfield size: top height scale and base depth (metres)
-# Collision bits (MuJoCo: two geoms touch when contype of one & conaffinity of the other != 0): the
-# heightfield touches wheels and casters, an obstacle column wheels and chassis, chassis each other
-# and the wall planes
-GROUND_BIT, CHASSIS_BIT, COLUMN_BIT = 1, 2, 4
-# how far a wheel's outer side reaches past the chassis sphere: the wall planes stand this much (and
-# 5 mm of contact softness) inside the foot of the heightfield's wall ring
-WHEEL_OVERHANG = AXLE_HALF + WHEEL_RADIUS - BODY_RADIUS
+from envs.formation.symmetry import FormationSymmetry
+from envs.formation.terrain import FormationTerrain
+from pse_jax.errors import ConfigError
+from pse_jax.symmetry import planar_group
 
-# where the parts of a robot's observation sit (``obs_layout``)
+# where the parts of a robot's observation sit (``observe``; ``obs_layout`` names them)
 OBS_HEADING, OBS_OBSTACLE, OBS_GOAL, OBS_ROBOT = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
-
-QPOS_PER_ROBOT = 9  # free joint (3 position + 4 quaternion), left wheel, right wheel
-QVEL_PER_ROBOT = 8  # free joint (3 linear world + 3 angular body), left wheel, right wheel
-
-
-def _import_mjx():
-    try:
-        import mujoco
-
-        # mujoco.mjx prints "Failed to import warp" when the optional GPU backend is absent
-        with contextlib.redirect_stdout(io.StringIO()):
-            from mujoco import mjx
-    except ImportError as err:  # pragma: no cover - exercised by the no-mujoco test via monkeypatch
-        raise MissingExtra(MJX_EXTRA_HINT) from err
-    return mujoco, mjx
 
 
 # ----------------------------------------------------------------------------------------------
@@ -128,50 +92,12 @@ class FormationState:
 
 
 # ----------------------------------------------------------------------------------------------
-# Terrain
-# ----------------------------------------------------------------------------------------------
-
-
-def _fade(t):
-    return t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
-
-
-def perlin(key, size: int, res: int) -> jax.Array:
-    """Perlin gradient noise ``[size, size]`` on a ``res x res`` lattice spanning the grid."""
-    angles = jax.random.uniform(key, (res + 1, res + 1), maxval=2 * math.pi)
-    grads = jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)  # [gy, gx, 2]
-    u = jnp.linspace(0.0, res, size)
-    i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, res - 1)
-    f = u - i0
-    fy, fx = f[:, None], f[None, :]
-    iy, ix = i0[:, None], i0[None, :]
-
-    def corner(dy, dx):
-        g = grads[iy + dy, ix + dx]
-        return g[..., 0] * (fx - dx) + g[..., 1] * (fy - dy)
-
-    sx, sy = _fade(fx), _fade(fy)
-    bottom = corner(0, 0) + sx * (corner(0, 1) - corner(0, 0))
-    top = corner(1, 0) + sx * (corner(1, 1) - corner(1, 0))
-    return bottom + sy * (top - bottom)
-
-
-def terrain_heights(key, size: int, noise_cm, base_res: int = 4, octaves: int = 2) -> jax.Array:
-    """Heights in metres, in ``[0, noise_cm / 100]``, exactly 0 when ``noise_cm == 0``."""
-    keys = jax.random.split(key, octaves)
-    p = sum(0.5**k * perlin(keys[k], size, base_res * 2**k) for k in range(octaves))
-    lo, hi = p.min(), p.max()
-    unit = (p - lo) / jnp.maximum(hi - lo, 1e-6)
-    return unit * (noise_cm / 100.0)
-
-
-# ----------------------------------------------------------------------------------------------
 # The environment
 # ----------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
-class FormationChange(Environment):
+class FormationChange(FormationModel, FormationTerrain, FormationSymmetry, Environment):
     """N e-puck robots on a heightfield reach the corners of a goal formation (see module doc)."""
 
     n_agents: int = 4
@@ -261,16 +187,6 @@ class FormationChange(Environment):
     def state_dim(self) -> int:
         return 2 * (3 * self.n_agents + self.n_obstacles) + 1
 
-    @property
-    def cell(self) -> float:
-        return 2 * self.half_width / (self.grid - 1)
-
-    @property
-    def wall(self) -> float:
-        """Distance from the centre to each wall plane (metres): a wheel's outer side stays clear of
-        the wall ring's slope, which starts two heightfield cells in from the edge."""
-        return self.half_width - 2 * self.cell - WHEEL_OVERHANG - 0.005
-
     def default_params(self) -> FormationParams:
         return make_params(self.noise, self.terrain_seed)
 
@@ -290,149 +206,7 @@ class FormationChange(Environment):
             ),
         ]
 
-    # ------------------------------------------------------------------ MuJoCo model
-    def mjcf(self) -> str:
-        """The MJCF of the arena: one heightfield and ``n_agents`` wheeled robots."""
-        robots = "".join(self._robot_xml(i) for i in range(self.n_agents))
-        # vertical capsules (MJX's sphere-capsule contact is closed-form, its sphere-cylinder one an
-        # iterative SDF search) whose straight side spans +-wall_height about the flat ground, so
-        # no terrain hides a column's foot and no robot reaches its cap; placeholder positions,
-        # set per episode from ``state.obstacles``
-        columns = "".join(
-            f'<geom name="column{j}" type="capsule" '
-            f'size="{self.obstacle_radius} {self.wall_height}" pos="{-0.5 + 0.25 * j} 0.5 0" '
-            f'contype="{COLUMN_BIT | CHASSIS_BIT}" conaffinity="0"/>'
-            for j in range(self.n_obstacles)
-        )
-        # the walls: planes facing the centre that only the chassis meets (the chassis reaches a
-        # plane first on every heading; frictionless, so robots slide along them), condim 1 by
-        # priority over the chassis' 3: one constraint row per contact
-        walls = "".join(
-            f'<geom name="wall{k}" type="plane" size="0 0 1" '
-            f'pos="{self.wall * x} {self.wall * y} 0" zaxis="{-x} {-y} 0" contype="{CHASSIS_BIT}" '
-            'conaffinity="0" condim="1" priority="1"/>'
-            for k, (x, y) in enumerate(((1, 0), (0, 1), (-1, 0), (0, -1)))
-        )
-        motors = "".join(
-            f'<velocity joint="{side}{i}" kv="{MOTOR_KV}" '
-            f'ctrlrange="{-MAX_WHEEL_SPEED} {MAX_WHEEL_SPEED}" '
-            f'forcerange="{-MOTOR_TORQUE} {MOTOR_TORQUE}"/>'
-            for i in range(self.n_agents)
-            for side in ("left", "right")
-        )
-        custom = (
-            ""
-            if self.max_contact_points is None
-            else '<custom><numeric name="max_contact_points" '
-            f'data="{self.max_contact_points}"/></custom>'
-        )
-        return f"""<mujoco model="formation">
-  <option timestep="{self.timestep}" integrator="implicitfast" solver="{self.solver}"
-          iterations="{self.solver_iterations}" ls_iterations="{self.ls_iterations}"/>
-  {custom}
-  <asset><hfield name="terrain" nrow="{self.grid}" ncol="{self.grid}"
-                 size="{self.half_width} {self.half_width} {HFIELD_TOP} {HFIELD_BASE}"/></asset>
-  <worldbody>
-    <geom name="ground" type="hfield" hfield="terrain" contype="{GROUND_BIT}" conaffinity="0"
-          condim="1" friction="{GROUND_FRICTION}"/>
-    {columns}
-    {walls}
-    {robots}
-  </worldbody>
-  <actuator>{motors}</actuator>
-</mujoco>"""
-
-    def _robot_xml(self, i: int) -> str:
-        x = -0.5 + 1.0 * i / max(self.n_agents, 1)  # placeholder pose; reset overwrites qpos
-        wheel = (
-            f'type="sphere" size="{WHEEL_RADIUS}" mass="{WHEEL_MASS}" contype="0" '
-            f'conaffinity="{GROUND_BIT | COLUMN_BIT}" condim="3" friction="{WHEEL_FRICTION}"'
-        )
-        caster = (
-            f'type="sphere" size="{CASTER_RADIUS}" mass="{CASTER_MASS}" contype="0" '
-            f'conaffinity="{GROUND_BIT}" condim="1"'
-        )
-        return f"""
-    <body name="robot{i}" pos="{x} 0 {WHEEL_RADIUS}">
-      <freejoint name="root{i}"/>
-      <geom name="chassis{i}" type="sphere" size="{BODY_RADIUS}" pos="0 0 {CHASSIS_Z}"
-            mass="{CHASSIS_MASS}" contype="{CHASSIS_BIT}" conaffinity="{CHASSIS_BIT}"/>
-      <geom name="caster_front{i}" pos="{CASTER_X} 0 {CASTER_Z}" {caster}/>
-      <geom name="caster_back{i}" pos="{-CASTER_X} 0 {CASTER_Z}" {caster}/>
-      <body name="left_wheel{i}" pos="0 {AXLE_HALF} 0">
-        <joint name="left{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}"
-               armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
-      <body name="right_wheel{i}" pos="0 {-AXLE_HALF} 0">
-        <joint name="right{i}" type="hinge" axis="0 1 0" damping="{WHEEL_DAMPING}"
-               armature="{WHEEL_ARMATURE}"/><geom {wheel}/></body>
-    </body>"""
-
-    @functools.cached_property
-    def mj_model(self):
-        mujoco, _ = _import_mjx()
-        return mujoco.MjModel.from_xml_string(self.mjcf())
-
-    @functools.cached_property
-    def _mjx(self):
-        _, mjx = _import_mjx()
-        with jax.ensure_compile_time_eval():
-            model = mjx.put_model(self.mj_model)
-            return model, mjx.make_data(model)
-
-    @property
-    def mjx_model(self):
-        return self._mjx[0]
-
-    # ------------------------------------------------------------------ heightfield
-    def vertex_coords(self) -> np.ndarray:
-        """Vertex coordinates along one axis, exactly antisymmetric about 0."""
-        n = self.grid
-        return self.half_width * (2 * np.arange(n) - (n - 1)) / (n - 1)
-
-    def hfield(self, terrain) -> jax.Array:
-        """Heights ``[grid, grid]`` (metres): the terrain inside a 2-vertex wall ring."""
-        n = self.grid
-        idx = np.arange(n)
-        ring = np.minimum(idx, n - 1 - idx) < 2
-        return jnp.where(jnp.asarray(ring[:, None] | ring[None, :]), self.wall_height, terrain)
-
-    @functools.cached_property
-    def column_geoms(self) -> np.ndarray:
-        """The obstacle columns' geom ids in ``mj_model``."""
-        return np.asarray(
-            [self.mj_model.geom(f"column{j}").id for j in range(self.n_obstacles)], np.int32
-        )
-
-    def episode_model(self, model, terrain, obstacles):
-        """``model`` (an ``mjx.Model``) with this episode's heightfield and obstacle positions."""
-        pos = model.geom_pos.at[self.column_geoms, :2].set(obstacles)
-        return model.replace(hfield_data=self.hfield(terrain).reshape(-1), geom_pos=pos)
-
-    def load_episode(self, mj_model, terrain, obstacles) -> None:
-        """Write this episode's heightfield and obstacle positions into a C ``mujoco.MjModel``."""
-        mj_model.hfield_data[:] = np.asarray(self.hfield(terrain), np.float32).reshape(-1)
-        mj_model.geom_pos[self.column_geoms, :2] = np.asarray(obstacles)
-
-    def ground_height(self, terrain, xy) -> jax.Array:
-        """Bilinear terrain height (metres) under points ``xy [k, 2]``."""
-        n = self.grid
-        u = (xy + self.half_width) / self.cell
-        i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, n - 2)
-        f = u - i0
-        cx, cy = i0[:, 0], i0[:, 1]
-        fx, fy = f[:, 0], f[:, 1]
-        h00, h01 = terrain[cy, cx], terrain[cy, cx + 1]
-        h10, h11 = terrain[cy + 1, cx], terrain[cy + 1, cx + 1]
-        return (1 - fy) * ((1 - fx) * h00 + fx * h01) + fy * ((1 - fx) * h10 + fx * h11)
-
-    def draw_terrain(self, key, params: FormationParams):
-        fixed = jax.random.PRNGKey(jnp.maximum(params.terrain_seed, 0))
-        k = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(params.terrain_seed >= 0, a, b), fixed, key
-        )
-        return terrain_heights(k, self.grid, params.noise)
-
-    # ------------------------------------------------------------------ layouts
+    # ------------------------------------------------------------------ sampling
     def _first_fit(self, draws, ok):
         """The first candidate (axis 0) whose ``ok`` holds, else the last one."""
         pick = jnp.where(ok.any(), jnp.argmax(ok), ok.shape[0] - 1)
@@ -642,104 +416,6 @@ class FormationChange(Environment):
                 (state.t / self.max_steps).astype(jnp.float32)[None],
             ]
         )
-
-    # ------------------------------------------------------------------ layouts and group
-    def obs_layout(self):
-        return [Vec2("heading"), Vec2("nearest_obstacle"), Vec2("goal"), Vec2("nearest_robot")]
-
-    def state_layout(self):
-        n = self.n_agents
-        return (
-            [Vec2(f"position{i}") for i in range(n)]
-            + [Vec2(f"heading{i}") for i in range(n)]
-            + [Vec2(f"goal{i}") for i in range(n)]
-            + [Vec2(f"obstacle{j}") for j in range(self.n_obstacles)]
-            + [Invariant("time", 1)]
-        )
-
-    @functools.cache  # noqa: B019 (envs are frozen, hashable dataclasses kept for the process)
-    def group(self, name: str | None = None) -> Group:
-        """Rotations and reflections of the plane; wheel speeds swap under reflections."""
-        return build_group(
-            name or self.group_name,
-            self.obs_layout(),
-            self.state_layout(),
-            wheel_action_matrix,
-            self.obs_dim,
-            self.state_dim,
-            discrete=False,
-        )
-
-    def transform_state(self, state: FormationState, group: Group, g):
-        rot = group.vec[g]
-        qpos = state.qpos.reshape(self.n_agents, QPOS_PER_ROBOT)
-        qvel = state.qvel.reshape(self.n_agents, QVEL_PER_ROBOT)
-        warm = state.qacc_warmstart.reshape(self.n_agents, QVEL_PER_ROBOT)
-        return state.replace(
-            qpos=jax.vmap(lambda q: transform_robot_qpos(q, rot))(qpos).reshape(-1),
-            qvel=jax.vmap(lambda v: transform_robot_qvel(v, rot))(qvel).reshape(-1),
-            qacc_warmstart=jax.vmap(lambda v: transform_robot_qvel(v, rot))(warm).reshape(-1),
-            goals=state.goals @ rot.T,
-            obstacles=state.obstacles @ rot.T,
-        )
-
-
-# ----------------------------------------------------------------------------------------------
-# Group action on wheel speeds and on one robot's joints
-# ----------------------------------------------------------------------------------------------
-
-
-def wheel_action_matrix(rot: np.ndarray) -> np.ndarray:
-    """Identity for rotations; left and right wheel swap under reflections."""
-    return np.eye(2) if np.linalg.det(rot) > 0 else np.array([[0.0, 1.0], [1.0, 0.0]])
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
-
-
-def _split_rotation(rot):
-    """``rot = Rz(phi) @ diag(1, det)``: the determinant and ``phi``."""
-    det = rot[0, 0] * rot[1, 1] - rot[0, 1] * rot[1, 0]
-    phi = jnp.arctan2(rot[1, 0], rot[0, 0])  # first column of rot = first column of Rz(phi)
-    return det, phi
-
-
-def transform_robot_qpos(q, rot):
-    """One robot's ``[x, y, z, quat(4), left, right]`` moved by the 2x2 group matrix ``rot``.
-
-    A reflection mirrors the robot too (its body y axis flips), so the new orientation is
-    ``G R D`` with ``G = diag(rot, 1)`` and ``D = diag(1, det, 1)``: for the quaternion, the
-    reflection across the xz plane maps ``(w, x, y, z)`` to ``(w, -x, y, -z)``, then ``Rz(phi)``
-    is applied; the wheels swap."""
-    det, phi = _split_rotation(rot)
-    xy = rot @ q[:2]
-    quat = q[3:7]
-    mirrored = jnp.stack([quat[0], -quat[1], quat[2], -quat[3]])
-    quat = jnp.where(det < 0, mirrored, quat)
-    quat = _quat_mul(jnp.stack([jnp.cos(phi / 2), 0.0, 0.0, jnp.sin(phi / 2)]), quat)
-    wheels = jnp.where(det < 0, q[7:9][::-1], q[7:9])
-    return jnp.concatenate([xy, q[2:3], quat, wheels])
-
-
-def transform_robot_qvel(v, rot):
-    """One robot's ``[v_world(3), omega_body(3), left, right]``: linear velocity rotates with
-    ``rot``; the body-frame angular velocity is unchanged by rotations and becomes
-    ``(-wx, wy, -wz)`` under reflections; wheel rates swap under reflections."""
-    det, _ = _split_rotation(rot)
-    lin = jnp.concatenate([rot @ v[:2], v[2:3]])
-    ang = v[3:6] * jnp.stack([det, 1.0, det])
-    wheels = jnp.where(det < 0, v[6:8][::-1], v[6:8])
-    return jnp.concatenate([lin, ang, wheels])
 
 
 # ----------------------------------------------------------------------------------------------

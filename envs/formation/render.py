@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import AutoReset
-from envs.formation import BODY_RADIUS, OBS_GOAL, OBS_HEADING, FormationChange
+from envs.formation.env import OBS_GOAL, OBS_HEADING, FormationChange
+from envs.formation.model import BODY_RADIUS
 from envs.rollout import reset_envs
 from envs.rollout import rollout as rollout_envs
 
