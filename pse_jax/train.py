@@ -16,6 +16,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any, Protocol
 
 from pse_jax.cli import run_command
 from pse_jax.errors import ConfigError, TrainingFault
@@ -204,37 +205,78 @@ def _fit(
     checkpointed in ``checkpoint_dir/checkpoints``; each cell's rows go to its own folder.
     ``bar``: a tqdm bar counting env steps (one of its own when ``None``).
     """
+    group = _group(cells, checkpoint_dir, out)
+    buffer_bytes = _plan_state_memory(group, out)
+    start = _resume(group, resuming, out)
+    if start.finished is not None:
+        return start.finished
+    _write_configs(group, fresh=start.state is None)
+    state, compiled, compile_time, random_metrics = _compile_and_init(group, start.state)
+    totals = _Totals.carried(start.timing, compile_time)
+    loads = _train_chunks(group, compiled, state, start.manager, totals, bar)
+    return _write_summaries(group, random_metrics, totals, loads, buffer_bytes)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Group:
+    """A compiled group's fixed parts: its cells, their run folders, the folder of its
+    checkpoints, the flat run axis (``cells x seeds``) and the jitted init and chunk."""
+
+    cells: list[Cell]
+    folders: list  # a RunFolder per cell
+    store: Any  # the RunFolder holding checkpoints/
+    keys: Any  # a PRNG key per run: seed i of every cell has the key of seed i
+    params: Any  # env params per run: run i is cell i // seeds, seed i % seeds
+    shard: bool  # the run axis is split over the devices
+    init: Any  # jitted (keys, params) -> learner states
+    abstract: Any  # the learner states' shapes and dtypes
+    step_chunk: Any  # jitted states -> (states, metrics), its input donated
+
+    @property
+    def exp(self) -> Experiment:
+        return self.cells[0].exp
+
+    @property
+    def seeds(self) -> int:
+        return self.exp.run.seeds
+
+    @property
+    def runs(self) -> int:
+        return len(self.cells) * self.seeds
+
+    @property
+    def total_updates(self) -> int:
+        return group_updates(self.exp)
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.runs * self.exp.run.log_every * self.exp.alg.steps_per_update
+
+    @property
+    def metric_names(self) -> list[str]:
+        """The metrics of the progress bar, the curves and the summary."""
+        env = self.exp.env
+        if env.task_metric:
+            return ["episode_return", env.task_metric, "episode_length"]
+        return ["episode_return"]
+
+
+def _group(cells: list[Cell], checkpoint_dir: Path, out) -> _Group:
+    """The group's run axis and its jitted init and chunk (nothing compiled yet); says how the
+    runs are placed when there are several devices."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
-    from omegaconf import OmegaConf
-    from tqdm import tqdm
 
     from envs.core import stack_params
-    from envs.rollout import random_policy_metrics
-    from pse_jax.runs import (
-        CONFIG_FILE,
-        CURVES_FILE,
-        SUMMARY_FILE,
-        RunFolder,
-        final_stats,
-        plot_curves,
-        software_versions,
-    )
+    from pse_jax.runs import RunFolder
     from pse_jax.sharding import can_shard, seed_sharding, shard_seeds
-    from pse_jax.tensorboard import EventLog
 
     exp = cells[0].exp
     env, alg_cfg = exp.env, exp.alg
     if exp.run.compile_cache:
         enable_compile_cache()
-    folders = [RunFolder(c.folder) for c in cells]
-    store = RunFolder(checkpoint_dir)
-
     num_cells, seeds, chunk = len(cells), exp.run.seeds, exp.run.log_every
     runs = num_cells * seeds
-    total_updates = group_updates(exp)
-    steps_per_update = alg_cfg.steps_per_update
 
     learner = exp.learner()  # its update steps the envs with the params kept in the state
     seed_keys = jax.random.split(jax.random.PRNGKey(exp.run.seed), seeds)
@@ -264,10 +306,6 @@ def _fit(
         jax.vmap(lambda k, p: exp.module.make_learner(alg_cfg, env, p).init(k)), **placed
     )
     abstract = jax.eval_shape(init, keys, params)
-    buffer_bytes = replay_memory(abstract, runs, out, replay_history(alg_cfg, env))
-    check_memory(
-        "the learner states", tree_bytes(abstract), runs
-    )  # once: a chunk updates them in place
 
     # sharded: every leaf of the state and the metrics carries the run axis; pinning both sides
     # keeps the outputs placed as the inputs were, so the compiled chunk accepts its own output
@@ -276,6 +314,63 @@ def _fit(
     # the state is donated: a chunk updates it in place (the replay buffers would
     # be copied otherwise)
     step_chunk = jax.jit(chunk_program(learner, chunk, runs, block), donate_argnums=0, **placement)
+    return _Group(
+        cells=cells,
+        folders=[RunFolder(c.folder) for c in cells],
+        store=RunFolder(checkpoint_dir),
+        keys=keys,
+        params=params,
+        shard=shard,
+        init=init,
+        abstract=abstract,
+        step_chunk=step_chunk,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Memory plan
+# ----------------------------------------------------------------------------------------------
+
+
+def _plan_state_memory(group: _Group, out) -> int | None:
+    """Refuse learner states (replay buffers included) that cannot fit in memory, before
+    anything is compiled; ``-> replay buffer bytes per run`` (``None`` without one)."""
+    exp = group.exp
+    buffer_bytes = replay_memory(group.abstract, group.runs, out, replay_history(exp.alg, exp.env))
+    check_memory(
+        "the learner states", tree_bytes(group.abstract), group.runs
+    )  # once: a chunk updates them in place
+    return buffer_bytes
+
+
+def _check_compiled_memory(what: str, compiled, runs: int) -> None:
+    """Refuse a compiled call whose XLA memory plan does not fit (``check_memory``)."""
+    check_memory(what, _planned_bytes(compiled), runs)
+
+
+# ----------------------------------------------------------------------------------------------
+# Resume
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Start:
+    """Where training starts: the checkpoint manager, the restored state (``None``: from update
+    0), the timing totals carried over, and the summaries of a finished run (nothing to train)."""
+
+    manager: Any
+    state: Any = None
+    timing: dict = dataclasses.field(default_factory=dict)
+    finished: list[dict] | None = None
+
+
+def _resume(group: _Group, resuming: bool, out) -> _Start:
+    """Restore the latest checkpoint of a resumed run and cut its CSVs back to it; refuses
+    (``UsageError``) a folder with rows but no checkpoints, or a budget below what was done."""
+    from pse_jax.runs import SUMMARY_FILE
+    from pse_jax.sharding import shard_seeds
+
+    store, folders = group.store, group.folders
     if (
         resuming
         and not (store.path / "checkpoints").is_dir()
@@ -286,105 +381,224 @@ def _fit(
             "missing: start a new run with another out="
         )
     manager = store.checkpoint_manager()  # creates checkpoints/ (empty until the first save)
-    state, timing = None, {}
-    if resuming:
-        done_step, state, saved = store.restore_checkpoint(
-            manager, abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)
+    if not resuming:
+        return _Start(manager)
+    done_step, state, saved = store.restore_checkpoint(
+        manager, group.abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)
+    )
+    if state is not None and done_step > group.total_updates:
+        raise UsageError(
+            f"cannot resume {store.path} with total_steps={group.exp.run.total_steps}: it has done "
+            f"{done_step} updates ({done_step * group.exp.alg.steps_per_update:,} env steps per "
+            "seed) already"
         )
-        if state is not None and done_step > total_updates:
-            raise UsageError(
-                f"cannot resume {store.path} with total_steps={exp.run.total_steps}: it has done "
-                f"{done_step} updates ({done_step * steps_per_update:,} env steps per seed) already"
-            )
-        if (
-            state is not None
-            and done_step == total_updates
-            and all((f.path / SUMMARY_FILE).exists() for f in folders)
-        ):
-            print(
-                f"{store.path} is finished (update {done_step}): nothing left to train",
-                file=out,
-                flush=True,
-            )
-            return [f.read_summary() for f in folders]
-        timing = (saved or {}).get("timing", {})
-        if state is not None and shard:
-            state = shard_seeds(state)
-        if state is not None:
-            for folder in folders:
-                folder.truncate_metrics(done_step)
-            print(f"resuming from update {done_step}", file=out, flush=True)
-    for cell, folder in zip(
-        cells, folders
-    ):  # the config trained from here on (total_steps may have grown)
-        OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
-    if state is None:  # initialised below, while the chunk compiles
+    if (
+        state is not None
+        and done_step == group.total_updates
+        and all((f.path / SUMMARY_FILE).exists() for f in folders)
+    ):
+        print(
+            f"{store.path} is finished (update {done_step}): nothing left to train",
+            file=out,
+            flush=True,
+        )
+        return _Start(manager, finished=[f.read_summary() for f in folders])
+    timing = (saved or {}).get("timing", {})
+    if state is not None and group.shard:
+        state = shard_seeds(state)
+    if state is not None:
         for folder in folders:
+            folder.truncate_metrics(done_step)
+        print(f"resuming from update {done_step}", file=out, flush=True)
+    return _Start(manager, state, timing)
+
+
+def _write_configs(group: _Group, fresh: bool) -> None:
+    """Save each cell's config as trained from here on (``total_steps`` may have grown); a run
+    starting from update 0 (``fresh``) drops the rows of any earlier try."""
+    from omegaconf import OmegaConf
+
+    from pse_jax.runs import CONFIG_FILE
+
+    for cell, folder in zip(group.cells, group.folders):
+        OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
+    if fresh:  # initialised below, while the chunk compiles
+        for folder in group.folders:
             if folder.metrics_path.exists():
                 folder.metrics_path.unlink()
 
-    # the chunk compiles (from the state's shapes) in a thread while the state is initialised
-    # and the random-policy yardstick measured: XLA compiles with the GIL released
+
+# ----------------------------------------------------------------------------------------------
+# Compile and initialise
+# ----------------------------------------------------------------------------------------------
+
+
+def _compile_and_init(group: _Group, state):
+    """Compile the chunk in a background thread while the state is initialised (unless
+    restored) and the random-policy yardstick measured: XLA compiles with the GIL released.
+    ``-> (state, compiled chunk, compile seconds, random-policy metrics per cell)``."""
+
     def compile_chunk():
         t0 = time.time()
-        return step_chunk.lower(abstract).compile(), time.time() - t0
+        return group.step_chunk.lower(group.abstract).compile(), time.time() - t0
 
     compiling = _in_background(compile_chunk)
     if state is None:
-        init_compiled = init.lower(keys, params).compile()
+        init_compiled = group.init.lower(group.keys, group.params).compile()
         try:
-            check_memory("initialising the learners", _planned_bytes(init_compiled), runs)
+            _check_compiled_memory("initialising the learners", init_compiled, group.runs)
         except UsageError:
             compiling()  # an XLA compile must not be running when the interpreter exits
             raise
-        state = init_compiled(keys, params)
+        state = init_compiled(group.keys, group.params)
+    random_metrics = _random_policy(group)
+    compiled, compile_time = compiling()
+    _check_compiled_memory("a compiled chunk's buffers", compiled, group.runs)
+    return state, compiled, compile_time, random_metrics
+
+
+def _random_policy(group: _Group) -> list[dict]:
+    """The random-policy metrics of each cell's env (one fixed draw: ``RANDOM_BASELINE_SEED``)."""
+    import jax
+
+    from envs.rollout import random_policy_metrics
+
+    env = group.exp.env
     random_fn = jax.jit(
         lambda p: random_policy_metrics(env, p, jax.random.PRNGKey(RANDOM_BASELINE_SEED))
     )
-    random_metrics = [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in cells]
-    compiled, compile_time = compiling()
-    check_memory("a compiled chunk's buffers", _planned_bytes(compiled), runs)
+    return [{k: float(v) for k, v in random_fn(c.exp.env_params).items()} for c in group.cells]
 
-    start_update = int(np.asarray(state.update)[0])
-    metric_names = (
-        ["episode_return", env.task_metric, "episode_length"]
-        if env.task_metric
-        else ["episode_return"]
-    )
-    steps_per_chunk = runs * chunk * steps_per_update
+
+# ----------------------------------------------------------------------------------------------
+# Loggers
+# ----------------------------------------------------------------------------------------------
+
+
+class MetricsLog(Protocol):
+    """Where a run folder's CSV rows (``_rows``) go, a chunk at a time."""
+
+    def write(self, rows: list[dict]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class CsvLog:
+    """Rows appended to a run folder's ``metrics.csv`` (``RunFolder.append_metrics``)."""
+
+    def __init__(self, folder):
+        self.folder = folder
+
+    def write(self, rows: list[dict]) -> None:
+        self.folder.append_metrics(rows)
+
+    def close(self) -> None:
+        pass  # every write opens and closes the file
+
+
+def open_loggers(logger: str, folder) -> list[MetricsLog]:
+    """The loggers of one run folder under ``run.logger``: its CSV always, and with
+    ``tensorboard`` also event files (``pse_jax.tensorboard.EventLog``)."""
+    from pse_jax.tensorboard import EventLog
+
+    logs: list[MetricsLog] = [CsvLog(folder)]
+    if logger == "tensorboard":
+        logs.append(EventLog(folder.path))
+    return logs
+
+
+# ----------------------------------------------------------------------------------------------
+# The chunk loop
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Totals:
+    """Timing totals over every segment (process) of a run, kept in each checkpoint."""
+
+    train_time: float
+    compile_time: float
+    steps_done: int
+    segments: int
+
+    @classmethod
+    def carried(cls, timing: dict, compile_time: float) -> _Totals:
+        """The totals a checkpoint carried (``timing``; none: a new run) plus this segment's."""
+        return cls(
+            train_time=timing.get("train_time_s", 0.0),
+            compile_time=compile_time + timing.get("compile_time_s", 0.0),
+            steps_done=timing.get("env_steps", 0),
+            segments=timing.get("segments", 0) + 1,
+        )
+
+    def as_json(self) -> dict:
+        return {
+            "train_time_s": self.train_time,
+            "compile_time_s": self.compile_time,
+            "env_steps": self.steps_done,
+            "segments": self.segments,
+        }
+
+
+class _Checkpoints:
+    """Saves the group's state with the totals: every ``checkpoint_every`` seconds, at the end,
+    and on Ctrl-C unless the last finished chunk is saved already."""
+
+    def __init__(self, group: _Group, manager, totals: _Totals, saved: int):
+        self.group, self.manager, self.totals = group, manager, totals
+        self.saved, self.last_save = saved, time.time()
+
+    def save(self, done: int, state) -> None:
+        config = {**_checkpoint_config(self.group.cells), "timing": self.totals.as_json()}
+        self.group.store.save_checkpoint(self.manager, done, state, config)
+        self.saved, self.last_save = done, time.time()
+
+    def after_chunk(self, done: int, state) -> None:
+        """Save at the end of training or when ``checkpoint_every`` seconds have passed."""
+        every = self.group.exp.run.checkpoint_every
+        if done >= self.group.total_updates or time.time() - self.last_save >= every:
+            self.save(done, state)
+
+    def on_interrupt(self, done: int, state) -> None:
+        """Keep the last finished chunk (the CSVs already hold it)."""
+        if done != self.saved:
+            self.save(done, state)
+
+
+def _progress_bar(group: _Group, bar, start_update: int):
+    """``bar``, or one of its own (``-> (bar, own)``), advanced past what a resumed run did."""
+    from tqdm import tqdm
+
     own_bar = bar is None
     if own_bar:
         bar = tqdm(
-            total=group_steps(cells),
+            total=group_steps(group.cells),
             unit="step",
             unit_scale=True,
-            disable=not exp.run.progress,
+            disable=not group.exp.run.progress,
             file=sys.stderr,
             dynamic_ncols=True,
         )
-    bar.update(start_update * runs * steps_per_update)  # what a resumed run has done already
-    # totals over every segment of a resumed run (kept in each checkpoint)
-    train_time, steps_done = timing.get("train_time_s", 0.0), timing.get("env_steps", 0)
-    compile_time += timing.get("compile_time_s", 0.0)
-    segments = timing.get("segments", 0) + 1
+    bar.update(start_update * group.runs * group.exp.alg.steps_per_update)
+    return bar, own_bar
 
-    def checkpoint_json():
-        return {
-            **_checkpoint_config(cells),
-            "timing": {
-                "train_time_s": train_time,
-                "compile_time_s": compile_time,
-                "env_steps": steps_done,
-                "segments": segments,
-            },
-        }
 
-    saved, last_save = start_update, time.time()
-    loads = []  # the 1-minute load average after each chunk: was the machine otherwise idle?
+def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar) -> list[float]:
+    """Run compiled chunks until the budget is done: log each chunk's rows, stop at a NaN or inf
+    (``TrainingFault``), checkpoint at the cadence, show progress. The first Ctrl-C stops after
+    the running chunk and saves it; a second one during a chunk keeps the last checkpoint.
+    ``-> the 1-minute load average after each chunk`` (was the machine otherwise idle?)."""
+    import jax
+    import numpy as np
+
+    start_update = int(np.asarray(state.update)[0])
+    bar, own_bar = _progress_bar(group, bar, start_update)
+    checkpoints = _Checkpoints(group, manager, totals, saved=start_update)
+    loads = []
     stop = _GracefulStop()
-    events = [EventLog(f.path) for f in folders] if exp.run.logger == "tensorboard" else None
+    loggers = [open_loggers(group.exp.run.logger, f) for f in group.folders]
     try:
-        while int(np.asarray(state.update)[0]) < total_updates:
+        while int(np.asarray(state.update)[0]) < group.total_updates:
             if stop.requested:
                 raise KeyboardInterrupt
             t = time.time()
@@ -393,103 +607,147 @@ def _fit(
             metrics = jax.device_get(metrics)
             jax.block_until_ready(new_state)
             elapsed = time.time() - t
-            latest = []
             loads.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
-            for c, folder in enumerate(folders):
-                rows = _rows(
-                    jax.tree_util.tree_map(lambda x: x[c * seeds : (c + 1) * seeds], metrics),
-                    seeds,
-                    chunk,
-                    train_time,
-                    elapsed,
-                )
-                folder.append_metrics(rows)
-                if events is not None:
-                    events[c].write(rows)
-                latest += rows[-seeds:]
-            fault = first_fault(metrics, env.metric_names)
-            if (
-                fault is not None
-            ):  # the diverged state is not saved: the last checkpoint is the last good one
-                raise TrainingFault(_fault_message(fault, saved, cells, seeds, metrics, store.path))
+            latest = _log_chunk(group, loggers, metrics, totals.train_time, elapsed)
+            _check_fault(group, metrics, checkpoints.saved)
             state = new_state
-            train_time += elapsed
-            steps_done += steps_per_chunk
-            done = int(np.asarray(state.update)[0])
-            if done >= total_updates or time.time() - last_save >= exp.run.checkpoint_every:
-                store.save_checkpoint(manager, done, state, checkpoint_json())
-                saved, last_save = done, time.time()
-            with warnings.catch_warnings():  # no episode finished yet in this chunk
-                warnings.simplefilter("ignore", RuntimeWarning)
-                shown = {k: np.nanmean([r[k] for r in latest]) for k in metric_names}
-            bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
-            bar.update(steps_per_chunk)
+            totals.train_time += elapsed
+            totals.steps_done += group.steps_per_chunk
+            checkpoints.after_chunk(int(np.asarray(state.update)[0]), state)
+            _show_progress(bar, latest, group.metric_names, group.steps_per_chunk)
     except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
         if state is not None:  # None: a second Ctrl-C during a chunk, the last checkpoint stays
-            done = int(np.asarray(state.update)[0])
-            if done != saved:
-                store.save_checkpoint(manager, done, state, checkpoint_json())
+            checkpoints.on_interrupt(int(np.asarray(state.update)[0]), state)
         raise
     finally:
         stop.restore()
         if own_bar:
             bar.close()
-        for log in events or ():
-            log.close()
+        for logs in loggers:
+            for log in logs:
+                log.close()
+    return loads
+
+
+def _log_chunk(group: _Group, loggers, metrics: dict, trained_s: float, chunk_s: float) -> list:
+    """Write each cell's rows of a chunk to its loggers; ``-> the rows of its last update``."""
+    import jax
+
+    seeds, latest = group.seeds, []
+    for c, logs in enumerate(loggers):
+        rows = _rows(
+            jax.tree_util.tree_map(lambda x: x[c * seeds : (c + 1) * seeds], metrics),
+            seeds,
+            group.exp.run.log_every,
+            trained_s,
+            chunk_s,
+        )
+        for log in logs:
+            log.write(rows)
+        latest += rows[-seeds:]
+    return latest
+
+
+def _check_fault(group: _Group, metrics: dict, saved: int) -> None:
+    """``TrainingFault`` at a chunk's first NaN or inf: the diverged state is not saved, the last
+    checkpoint is the last good one."""
+    fault = first_fault(metrics, group.exp.env.metric_names)
+    if fault is not None:
+        raise TrainingFault(
+            _fault_message(fault, saved, group.cells, group.seeds, metrics, group.store.path)
+        )
+
+
+def _show_progress(bar, latest: list[dict], metric_names: list[str], steps: int) -> None:
+    """Advance the bar by a chunk's env steps, showing its last update's mean metrics."""
+    import numpy as np
+
+    with warnings.catch_warnings():  # no episode finished yet in this chunk
+        warnings.simplefilter("ignore", RuntimeWarning)
+        shown = {k: np.nanmean([r[k] for r in latest]) for k in metric_names}
+    bar.set_postfix({k.replace("episode_", ""): f"{v:.3f}" for k, v in shown.items()})
+    bar.update(steps)
+
+
+# ----------------------------------------------------------------------------------------------
+# Summary
+# ----------------------------------------------------------------------------------------------
+
+
+def _write_summaries(
+    group: _Group, random_metrics: list[dict], totals: _Totals, loads: list, buffer_bytes
+) -> list[dict]:
+    """Each cell's curves and ``summary.json`` from its ``metrics.csv``; ``-> summaries``."""
+    from pse_jax.runs import CURVES_FILE, plot_curves
 
     summaries = []
-    for cell, folder, rand in zip(cells, folders, random_metrics):
+    for cell, folder, rand in zip(group.cells, group.folders, random_metrics):
         conf = cell.exp.conf
         rows = folder.read_metrics()
         plot_curves(
             [(f"{conf['alg']['name']} pse={conf['pse']['mode']}", rows)],
-            metric_names,
+            group.metric_names,
             folder.path / CURVES_FILE,
             rand,
         )
-        summary = {
-            "env": conf["env"]["name"],
-            "alg": conf["alg"]["name"],
-            "pse": conf["pse"]["mode"],
-            "noise": conf["env"].get("noise"),
-            "seeds": seeds,
-            "updates": total_updates,
-            "env_steps_per_seed": total_updates * steps_per_update,
-            "task_metric": env.task_metric or None,
-            "final": {k: final_stats(rows, k) for k in metric_names},
-            "final_is": (
-                "mean over the last 10% of updates per seed, then mean, std and 95% t-interval "
-                "over seeds"
-            ),
-            "random_policy": {k: rand[k] for k in metric_names},
-            "compiled_runs": runs,
-            "wall_time_s": train_time + compile_time,
-            "compile_time_s": compile_time,
-            "train_time_s": train_time,
-            # processes that trained it (a resumed run: more than 1); times are their sums
-            "segments": segments,
-            "env_steps_per_s": steps_done / train_time if train_time > 0 else None,
-            "load_average_1m": {
-                "mean": float(np.mean(loads)),
-                "max": float(np.max(loads)),
-                "cores": os.cpu_count(),
-                "of": "this segment's chunks",
-            }
-            if loads
-            else None,
-            "replay_buffer_bytes_per_seed": buffer_bytes,
-            "run_dir": str(folder.path),
-            "checkpoint": str(store.path / "checkpoints"),
-            "curves": str(folder.path / CURVES_FILE),
-            "software": software_versions(),
-        }
-        if runs > seeds:
-            summary["compiled_with"] = (
-                f"{num_cells} cells x {seeds} seeds in one compiled call; timings are the group's"
-            )
+        summary = _summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes)
         folder.write_summary(summary)
         summaries.append(summary)
     return summaries
+
+
+def _summary(group: _Group, conf, folder, rows, rand, totals: _Totals, loads, buffer_bytes):
+    """One cell's ``summary.json``: final metrics, the random policy's, timings and where its
+    files are."""
+    import numpy as np
+
+    from pse_jax.runs import CURVES_FILE, final_stats, software_versions
+
+    seeds, runs, metric_names = group.seeds, group.runs, group.metric_names
+    total_updates, steps_per_update = group.total_updates, group.exp.alg.steps_per_update
+    train_time, compile_time = totals.train_time, totals.compile_time
+    summary = {
+        "env": conf["env"]["name"],
+        "alg": conf["alg"]["name"],
+        "pse": conf["pse"]["mode"],
+        "noise": conf["env"].get("noise"),
+        "seeds": seeds,
+        "updates": total_updates,
+        "env_steps_per_seed": total_updates * steps_per_update,
+        "task_metric": group.exp.env.task_metric or None,
+        "final": {k: final_stats(rows, k) for k in metric_names},
+        "final_is": (
+            "mean over the last 10% of updates per seed, then mean, std and 95% t-interval "
+            "over seeds"
+        ),
+        "random_policy": {k: rand[k] for k in metric_names},
+        "compiled_runs": runs,
+        "wall_time_s": train_time + compile_time,
+        "compile_time_s": compile_time,
+        "train_time_s": train_time,
+        # processes that trained it (a resumed run: more than 1); times are their sums
+        "segments": totals.segments,
+        "env_steps_per_s": totals.steps_done / train_time if train_time > 0 else None,
+        "load_average_1m": {
+            "mean": float(np.mean(loads)),
+            "max": float(np.max(loads)),
+            "cores": os.cpu_count(),
+            "of": "this segment's chunks",
+        }
+        if loads
+        else None,
+        "replay_buffer_bytes_per_seed": buffer_bytes,
+        "run_dir": str(folder.path),
+        "checkpoint": str(group.store.path / "checkpoints"),
+        "curves": str(folder.path / CURVES_FILE),
+        "software": software_versions(),
+    }
+    if runs > seeds:
+        summary["compiled_with"] = (
+            f"{len(group.cells)} cells x {seeds} seeds in one compiled call; timings are the "
+            "group's"
+        )
+    return summary
 
 
 def _fault_message(
