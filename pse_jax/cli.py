@@ -1,7 +1,7 @@
 """How every command line of pse_jax ends: one wrapper maps the errors to exit statuses.
 
-``run_command(action)`` runs a CLI's body and returns its exit status: 0 (or what ``action``
-returns); 2 with one ``error:`` line for bad input (``UsageError``, ``ConfigError``,
+``run_command(action)`` runs a CLI's body and returns its exit status: 0 (or the integer
+``action`` returns); 2 with one ``error:`` line for bad input (``UsageError``, ``ConfigError``,
 ``RunFolderBusy``); 3 with one line for a diverged run or unreadable checkpoints
 (``TrainingFault``, ``CheckpointError``); 130 after Ctrl-C, with the command that continues the
 work when ``resume_hint()`` names one. Any other exception is a fault of the code and keeps its
@@ -44,4 +44,5 @@ def run_command(
                 print(f"error: {e}", file=sys.stderr)
                 return code
         raise
-    return 0 if status is None else status
+    # a body returns None or its exit status; anything else (a path it wrote) means success
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0

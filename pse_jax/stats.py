@@ -149,7 +149,9 @@ def variant(conf: dict) -> str:
     (``none-eqmpn`` is EQ-MPN alone), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not
     the default and ``-floor<x>`` when an adaptive run's ``pse.floor`` is not. Fields a config
     leaves out take ``PSEConfig``'s defaults, except that a run saved before ``pse.images`` and
-    ``pse.floor`` existed (it read every element's image) keeps the label it had."""
+    ``pse.floor`` existed (it read every element's image) keeps the label it had, also once a
+    resume has written their old values into its config (``images=all``, ``floor=0``,
+    ``replay=images``: that rule, chosen today, has the same label)."""
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse":
@@ -162,14 +164,16 @@ def variant(conf: dict) -> str:
             name += f"-fade{fade:g}"
         if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
             name += f"-scale{pse['adaptive_scale']:g}"
-    if (
-        name != "none" and "images" in pse and pse["images"] != PSEConfig.images
-    ):  # (older runs: every image)
+    # the rule of runs saved before these options (every image, no floor, every image stored),
+    # also after a resume filled them in, keeps the label those runs had
+    old_rule = (pse.get("images"), pse.get("floor"), pse.get("replay")) == ("all", 0.0, "images")
+    if name != "none" and "images" in pse and pse["images"] != PSEConfig.images and not old_rule:
         name += f"-images{pse['images']}"
     if (
         name.startswith("adaptive")
         and pse.get("floor", PSEConfig.floor) not in (PSEConfig.floor, None)
         and "floor" in pse
+        and not old_rule
     ):
         name += f"-floor{pse['floor']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":

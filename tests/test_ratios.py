@@ -92,6 +92,8 @@ def test_ratios_of_every_mode_match_the_hand_values(group, mode):
         mode=mode.split("-")[0],
         weight=0.1,
         ratio="transformed" if mode.endswith("transformed") else "behaviour",
+        # the ablation reads every element's behaviour stream
+        images="all" if mode.endswith("transformed") else 1,
     )
     dist = distribution(core.Discrete(5))
     obs, action = jnp.asarray(OBS, jnp.float32)[None, None], jnp.asarray([[A]])  # [L=1, B=1, ...]
@@ -142,6 +144,8 @@ def test_learner_first_step_ratios(wildlife, mode):
         mode=mode.split("-")[0],
         weight=0.1,
         ratio="transformed" if mode.endswith("transformed") else "behaviour",
+        # the ablation reads every element's behaviour stream
+        images="all" if mode.endswith("transformed") else 1,
     )
     cfg = MAPPOConfig(
         total_steps=40,
