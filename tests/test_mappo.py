@@ -35,7 +35,8 @@ _SLOW = pytest.mark.slow
         pytest.param("pse", False, marks=_SLOW),
         pytest.param("none", True, marks=_SLOW),
         pytest.param("da", True, marks=_SLOW),
-        ("pse", True),
+        # the default run's GRU PSE update is test_sampled_images.py's (the same update, D4)
+        pytest.param("pse", True, marks=_SLOW),
     ],
 )
 def test_update_runs_and_is_finite(env, mode, recurrent):
