@@ -10,7 +10,7 @@ sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
 What is timed: compiled ``learner.update`` s of each algorithm's *default* config (the one
 ``python -m pse_jax.train alg=<alg>`` runs; ``mappo-gru`` is MAPPO with ``alg.recurrent=true``),
 as the trainer runs them: a ``lax.scan`` over ``CHUNK`` updates, vmapped over ``--seeds`` seeds
-(default 1; the default job trains 4), per call (``pse_jax/train.py``). ``CHUNK`` is
+(default 1; the default job trains 4), per call (``pse_jax/chunks.py``). ``CHUNK`` is
 ``pse.remeasure_every``, so every timed call holds one of the adaptive PSE's measurements, as
 training does on average. For MAPPO an update is a rollout of 16 x 100 env steps and 4 x 2 minibatch
 steps; for QMIX and MADDPG a rollout of 8 x 25 env steps, the replay insert and ``grad_steps``
@@ -120,7 +120,7 @@ class Bench:
         self.seeds = seeds
         state = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), seeds))
 
-        def chunk(state, start):  # the update count unbatched, as in pse_jax/train.py
+        def chunk(state, start):  # the update count unbatched, as in pse_jax/chunks.py
             def body(carry, _):
                 s, step = carry
                 s, metrics = learner.update(s, step)

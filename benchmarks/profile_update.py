@@ -2,7 +2,7 @@
 
 What is profiled: the call ``python -m pse_jax.train`` runs for a config — a ``lax.scan`` over
 ``CHUNK`` updates of each of the config's seeds, vmapped or one at a time as the trainer
-decides (``pse_jax.train.chunk_program`` and ``vmap_block``) — compiled, run once to warm up,
+decides (``pse_jax.chunks.chunk_program`` and ``vmap_block``) — compiled, run once to warm up,
 then once under ``jax.profiler.trace``. The trace's events on XLA's CPU threads
 are the compiled program's operations (fusions, matmuls, loops); each is attributed to a part of
 the update by the ``jax.named_scope`` its HLO instruction carries (``train/mappo.py``: rollout,
@@ -34,8 +34,8 @@ from pathlib import Path
 import jax
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
+from pse_jax.chunks import chunk_program, vmap_block
 from pse_jax.experiment import build, compose
-from pse_jax.train import chunk_program, vmap_block
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "profile_update.json"

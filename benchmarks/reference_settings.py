@@ -80,7 +80,7 @@ def rate(x: float) -> str:
 def train_rate(overrides: list[str], folder: Path) -> dict:
     """One ``train`` run of ``overrides``: its summary's timings."""
     from pse_jax.experiment import build, compose
-    from pse_jax.train import Cell, fit
+    from pse_jax.fit import Cell, fit
 
     exp = build(compose(overrides))
     summary = fit([Cell(exp, folder)], folder, resuming=False, out=io.StringIO())[0]

@@ -26,7 +26,7 @@ the same for wildlife, whose reset ignores the noise, but not in general.)
     python benchmarks/sweep_scaling.py [--quick] [--out PATH] [--mode none|da|pse]
 
 ``--cli`` times the sweep command's own path instead (``pse_jax.sweep.make_plan`` and
-``pse_jax.train.fit``, checkpoints and CSVs included): one compiled group of 4 wildlife noise
+``pse_jax.fit.fit``, checkpoints and CSVs included): one compiled group of 4 wildlife noise
 levels x 8 seeds (default MAPPO, ``pse=none``, a short budget) against the same 32 runs as 32
 single-seed ``fit`` calls one after another, which is what 32 ``python -m pse_jax.train`` commands
 do (each compiles), less process start-up. Each side runs in a fresh subprocess, so its peak
@@ -153,8 +153,8 @@ def cli_part(part: str, opt: dict) -> dict:
     import resource
     import tempfile
 
+    from pse_jax.fit import fit
     from pse_jax.sweep import make_plan
-    from pse_jax.train import fit
 
     base = ["env=wildlife", "pse=none", f"total_steps={opt['total_steps']}", "progress=false"]
     levels = ",".join(str(x) for x in opt["levels"])

@@ -1,11 +1,11 @@
 """Several runs in one compiled call: all vmapped together, or one run at a time.
 
-What is timed: the function ``pse_jax.train.fit`` compiles (``pse_jax.train.chunk_program``), a
+What is timed: the function ``pse_jax.fit.fit`` compiles (``pse_jax.chunks.chunk_program``), a
 chunk of ``CHUNK`` updates for every one of a config's seeds, with the seeds vmapped together
 (block = all) and with one seed at a time (block 1: a ``lax.map`` over them, one run's program
 each). Both are compiled once, then called alternately ``repeats`` times on their own outputs
 (``block_until_ready``); the median time per update is reported, and ``rows``, the network rows a
-gradient step of one run reads (``Learner.batch_rows``), which ``pse_jax.train.vmap_block``
+gradient step of one run reads (``Learner.batch_rows``), which ``pse_jax.chunks.vmap_block``
 decides by. Results are the same to float rounding either way; only the speed differs.
 
     python benchmarks/vmap_block.py [--quick] [--out PATH]
@@ -23,8 +23,8 @@ from pathlib import Path
 import jax
 from _common import machine, print_machine, table  # benchmarks/ is on sys.path when run as a script
 
+from pse_jax.chunks import SEQUENTIAL_ROWS, chunk_program, vmap_block
 from pse_jax.experiment import build, compose
-from pse_jax.train import SEQUENTIAL_ROWS, chunk_program, vmap_block
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "vmap_block.json"

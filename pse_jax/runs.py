@@ -12,6 +12,7 @@ Layout of ``<run>/``::
 from __future__ import annotations
 
 import csv
+import datetime
 import json
 import math
 import os
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from pse_jax.errors import CheckpointError, RunFolderBusy
+from pse_jax.errors import CheckpointError, RunFolderBusy, UsageError
 
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
@@ -340,3 +341,60 @@ def plot_curves(
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# New and saved run folders
+# ----------------------------------------------------------------------------------------------
+
+
+def default_run_dir(conf: dict) -> Path:
+    """``runs/<env>-<alg>-<mode>-<time stamp>``: a new run's folder when ``out=`` is not given."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return (
+        Path("runs") / f"{conf['env']['name']}-{conf['alg']['name']}-{conf['pse']['mode']}-{stamp}"
+    )
+
+
+def read_saved_config(path: Path) -> dict:
+    """A run folder's ``config.yaml`` as a dict; ``UsageError`` when it is not
+    one this CLI wrote."""
+    import yaml
+
+    try:
+        saved = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        why = type(e).__name__
+        raise UsageError(
+            f"cannot read {path.parent}: its config.yaml is not valid YAML ({why})"
+        ) from None
+    needed = {
+        "env": "name",
+        "alg": "name",
+        "pse": "mode",
+    }  # what resume_config chooses the groups by
+    missing = [
+        f"{k}.{v}"
+        for k, v in needed.items()
+        if not isinstance(saved, dict) or not isinstance(saved.get(k), dict) or v not in saved[k]
+    ]
+    if missing:
+        raise UsageError(
+            f"cannot read {path.parent}: its config.yaml has no {missing[0]} (is it a run folder?)"
+        )
+    return saved
+
+
+def check_new_folder(path: Path, what: str) -> None:
+    """Refuse (``UsageError``) a new run's or sweep's folder that is a file, holds anything, or
+    cannot be created; creates it (empty) otherwise."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"out={path} is a file, not a folder: pick another out=")
+    if path.is_dir() and any(path.iterdir()):
+        if (path / "config.yaml").exists() or (path / "sweep.yaml").exists():
+            raise UsageError(f"{path} already holds a {what}: pick another out= or resume={path}")
+        raise UsageError(f"{path} exists and is not empty (not a {what} folder): pick another out=")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the {what} folder {path}: {e.strerror}") from None

@@ -5,7 +5,7 @@ Any override may list several values with Hydra's sweep syntax (``a,b,c``, ``ran
 the sweep is their Cartesian product, one *cell* per combination. Cells that differ only in env
 params (the env's ``param_fields``: noise level, noise mean, terrain map) form one *group*: one
 compiled program, ``cells x seeds`` runs as one ``vmap`` axis over ``(key, env params)``
-(``pse_jax.train.fit``), sharded over devices when there are several. Cells that change static
+(``pse_jax.fit.fit``), sharded over devices when there are several. Cells that change static
 config (PSE mode, group, network, budget) are compiled once per group. Seed ``i`` of a cell uses
 the key ``python -m pse_jax.train`` gives seed ``i``, so a cell is the run ``train`` makes of it.
 
@@ -37,7 +37,8 @@ from pathlib import Path
 
 from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
-from pse_jax.train import Cell, check_new_folder, fit, group_steps, group_updates
+from pse_jax.fit import Cell, fit, group_steps, group_updates
+from pse_jax.runs import check_new_folder
 
 SWEEP_FILE = "sweep.yaml"
 NOT_SWEPT = (
@@ -64,7 +65,7 @@ class Plan:
     swept: dict  # key -> values as written
     names: list  # cell folder names
     values: list  # per cell, {swept key: resolved value}
-    cells: list  # pse_jax.train.Cell per cell
+    cells: list  # pse_jax.fit.Cell per cell
     groups: list  # cell indices per compiled group
     level_key: str  # the swept field drawn on the x axis
 

@@ -29,7 +29,7 @@ def check_available() -> None:
 
 class EventLog:
     """Scalars of CSV rows (``{"seed", "update", "env_steps", name: value, ...}``) as event
-    files: a ``pse_jax.train.MetricsLog``."""
+    files: a ``pse_jax.metrics_log.MetricsLog``."""
 
     def __init__(self, run_dir: Path):
         self.root, self.writers = Path(run_dir) / "tensorboard", {}

@@ -69,8 +69,7 @@ def load_trained(run_dir: Path) -> TrainedRun:
     import jax.numpy as jnp
 
     from pse_jax.experiment import build, resume_config
-    from pse_jax.runs import CONFIG_FILE, RunFolder
-    from pse_jax.train import read_saved_config
+    from pse_jax.runs import CONFIG_FILE, RunFolder, read_saved_config
 
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG_FILE).exists():

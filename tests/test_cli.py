@@ -421,7 +421,7 @@ def test_a_diverging_run_stops_with_one_line_and_keeps_the_last_good_checkpoint(
 
 
 def test_first_fault_skips_episode_metrics_and_updates_without_gradient_steps():
-    from pse_jax.train import PARAMS_FINITE, first_fault
+    from pse_jax.chunks import PARAMS_FINITE, first_fault
 
     nan = float("nan")
     base = {
@@ -528,8 +528,8 @@ def test_the_memory_check_says_how_much_real_history_each_replay_option_keeps():
     from types import SimpleNamespace
 
     from envs import core
+    from pse_jax.memory import replay_history
     from pse_jax.pse import PSEConfig
-    from pse_jax.train import replay_history
 
     env = core.make("wildlife", group="d4")  # |G| = 8
     cfg = lambda **pse: SimpleNamespace(buffer_size=80_000, num_envs=16, pse=PSEConfig(**pse))  # noqa: E731

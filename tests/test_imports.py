@@ -20,6 +20,11 @@ FLOOR_INCLUDES = {
 }
 ABOVE = {
     "pse_jax.train",
+    "pse_jax.fit",
+    "pse_jax.chunks",
+    "pse_jax.memory",
+    "pse_jax.metrics_log",
+    "pse_jax.run_summary",
     "pse_jax.sweep",
     "pse_jax.experiment",
     "pse_jax.quantify",
@@ -153,6 +158,6 @@ def test_the_reader_sees_function_local_imports():
         "train" in graph["pse_jax.experiment"]
     )  # ``from train import ALGORITHMS, algorithm`` in a function
     assert (
-        "train.replay" in graph["pse_jax.train"]
+        "train.replay" in graph["pse_jax.memory"]
     )  # ``from train.replay import buffer_bytes`` in a function
     assert "envs.rollout" in graph["pse_jax.quantify"]

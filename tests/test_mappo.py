@@ -141,7 +141,7 @@ def test_runs_one_at_a_time_match_runs_vmapped(env):
     """``fit``'s compiled chunk gives every run the same result whether the runs are vmapped
     together or advanced one at a time (``lax.map``), to float rounding; and ``vmap_block``
     picks one at a time only for large gradient steps, on the CPU, unsharded."""
-    from pse_jax.train import SEQUENTIAL_ROWS, chunk_program, vmap_block
+    from pse_jax.chunks import SEQUENTIAL_ROWS, chunk_program, vmap_block
 
     cfg = MAPPOConfig(total_steps=80, pse=PSEConfig(mode="da"), **{**SMALL, "update_epochs": 1})
     learner = make_learner(cfg, env)

@@ -31,10 +31,10 @@ class Learner(NamedTuple):
     greedy: Callable
     # rows a gradient step's network passes read for one run (MAPPO: every agent's copy under
     # every group element of a minibatch's samples); 0 when not counted. Decides how many runs
-    # a compiled call vmaps together (``pse_jax.train.vmap_block``).
+    # a compiled call vmaps together (``pse_jax.chunks.vmap_block``).
     batch_rows: int = 0
     # ``params(state)``: the trained parameters of a state, checked for NaN and inf after every
-    # update (``pse_jax.train.first_fault``); ``None``: not checked
+    # update (``pse_jax.chunks.first_fault``); ``None``: not checked
     params: Callable | None = None
     # ``explore(state) -> (carry, act)``: the policy as it acts in training, for one env, from a
     # single seed's state: ``act(carry, key, obs[N, d]) -> (carry, env actions)`` (sampled from
