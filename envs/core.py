@@ -89,6 +89,13 @@ class Environment(abc.ABC):
     @abc.abstractmethod
     def global_state(self, state: Any) -> jax.Array: ...
 
+    def breaking_state(self, state: Any) -> jax.Array:
+        """The features by which the breaking measurement (``pse_jax.breaking``) compares next
+        states: the Markov state, whatever the agents and the critic see (default:
+        ``global_state``). An env whose global state is a relative view (wildlife's egocentric
+        one, blind to the direction of a drift) returns its absolute state here."""
+        return self.global_state(state)
+
     # Displacement of each discrete move action, ``(n_actions, 2)``: how the group permutes actions.
     moves: Any = None
     group_name: str = "c4"
@@ -164,6 +171,9 @@ class Wrapper(Environment):
 
     def global_state(self, state):
         return self.env.global_state(state)
+
+    def breaking_state(self, state):
+        return self.env.breaking_state(state)
 
     def observe(self, state):
         return self.env.observe(state)
@@ -346,6 +356,9 @@ class AutoReset:
 
     def global_state(self, state: AutoResetState):
         return self.env.global_state(state.env_state)
+
+    def breaking_state(self, state: AutoResetState):
+        return self.env.breaking_state(state.env_state)
 
 
 def stack_params(params_list):

@@ -322,9 +322,17 @@ class WildlifeMonitoring(Environment):
         return jax.vmap(one)(idx, others_idx)
 
     def global_state(self, state: WildlifeState):
-        time = (state.t / self.max_steps).astype(jnp.float32)[None]
         if self.obs == "egocentric":
+            time = (state.t / self.max_steps).astype(jnp.float32)[None]
             return jnp.concatenate([self.observe(state).reshape(-1), time])
+        return self.breaking_state(state)
+
+    def breaking_state(self, state: WildlifeState):
+        """The absolute state (the full observation mode's global state) under either ``obs``:
+        the egocentric view holds only offsets between agents, whose change under independent
+        east slips is symmetric in sign, and one-hot poacher images, at one RBF distance for a
+        shift of one cell or two, so an MMD on it barely sees a drift (docs/design.md §4)."""
+        time = (state.t / self.max_steps).astype(jnp.float32)[None]
         c = (self.size - 1) / 2.0
         centred = jnp.concatenate([state.agents.reshape(-1), state.poacher]).astype(jnp.float32) - c
         images = jnp.concatenate([self._image(state.agents), self._image(state.poacher[None])])

@@ -84,20 +84,21 @@ def mmd2_unbiased(x, y, bandwidth):
     return sxx + syy - 2.0 * kxy.mean()
 
 
-def _next(env, params, state, actions, keys):
-    """Team rewards ``[K]`` and next global states ``[K, d]`` (before any reset)
-    of one ``(s, a)``."""
+def _next(env, params, group, state, actions, keys, back):
+    """Team rewards ``[K]`` and the breaking features ``[K, d]`` (``env.breaking_state``) of the
+    next states of one ``(s, a)`` (before any reset), each next state first moved by the group
+    element ``back``."""
 
     def one(k):
         _, nxt, reward, *_ = env.step(k, state, actions, params)
-        return reward.mean(), env.global_state(nxt)
+        return reward.mean(), env.breaking_state(env.transform_state(nxt, group, back))
 
     return jax.vmap(one)(keys)
 
 
 def measure_triples(env, params, group: Group, states, actions, elements, key, samples: int):
     """Per-triple reward gaps ``eps [n]``, their noise floor ``[n]``, rewards ``[n, 2K]`` of both
-    sides (their spread is the reward scale) and next states ``x, y [n, K, d]``.
+    sides (their spread is the reward scale) and next states' breaking features ``x, y [n, K, d]``.
 
     Three independent sets of ``K`` keys: ``(s, a)`` with the first (rewards and next states
     ``x``), ``(gs, ga)`` with the second (rewards and next states, mapped back by ``g^-1``: ``y``),
@@ -110,14 +111,11 @@ def measure_triples(env, params, group: Group, states, actions, elements, key, s
         ga = group.action_perm[g][act] if group.discrete else act @ group.action[g].T
         # one traced step for the three sides: (s, a), (gs, ga), (s, a) again
         triple = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b, a]), state, gs)
-        rewards, nxt = jax.vmap(lambda st, ac, ks: _next(env, params, st, ac, ks))(
-            triple, jnp.stack([act, ga, act]), keys
-        )
+        back = jnp.stack([0, group.inverse[g], 0])  # (gs, ga)'s next states mapped back by g^-1
+        rewards, (x, y, _) = jax.vmap(
+            lambda st, ac, ks, b: _next(env, params, group, st, ac, ks, b)
+        )(triple, jnp.stack([act, ga, act]), keys, back)
         r_x, r_y, r_x2 = rewards
-        x, y = (
-            nxt[0],
-            nxt[1] @ group.state[group.inverse[g]].T,
-        )  # map (gs, ga)'s next states back by g^-1
         return (
             jnp.abs(r_x.mean() - r_y.mean()),
             jnp.abs(r_x.mean() - r_x2.mean()),
@@ -210,8 +208,9 @@ def measure(
     leading sample axis, e.g. an agent's own rollout); ``actions``: uniform draws from the action
     space when not given.
     ``num_permutations=0`` skips the permutation test (``p_value`` is nan). ``bandwidth``: the RBF
-    bandwidth; the median heuristic over the sampled states' global states when ``None`` (pass
-    one value to compare several noise levels on one scale).
+    bandwidth; the median heuristic over the sampled states' breaking features
+    (``env.breaking_state``) when ``None`` (pass one value to compare several noise levels on one
+    scale).
     """
     group = env.group() if group is None else group
     _, k_a, k_m, k_p = jax.random.split(key, 4)
@@ -219,7 +218,7 @@ def measure(
     if actions is None:
         actions = env.action_space.sample(k_a, (n, env.n_agents))
     if bandwidth is None:
-        bandwidth = median_bandwidth(jax.vmap(env.global_state)(states))
+        bandwidth = median_bandwidth(jax.vmap(env.breaking_state)(states))
 
     def element(g, k_perm):
         eps, floor, rewards, x, y = measure_triples(

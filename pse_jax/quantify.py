@@ -45,7 +45,7 @@ def sweep(env: Environment, stacked_params, key, **kwargs) -> Breaking:
     k_bw, k = jax.random.split(key)
     if kwargs.get("bandwidth") is None:
         states = sample_states(env, first, k_bw, kwargs.get("num_samples", 128))
-        kwargs["bandwidth"] = median_bandwidth(jax.vmap(env.global_state)(states))
+        kwargs["bandwidth"] = median_bandwidth(jax.vmap(env.breaking_state)(states))
     return jax.vmap(lambda p: measure(env, p, k, **kwargs))(stacked_params)
 
 

@@ -695,3 +695,37 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
     )
     for k in ("pg_loss", "value_loss", "consistency", "symmetry_trust"):
         assert np.all(np.isfinite(m[k])), k
+
+
+def test_egocentric_trust_does_not_leak_to_elements_that_reverse_the_drift():
+    """Under east drift (levels 6 and 8, D4, the default measurement size) every element that maps
+    east to west (r180, and the reflection across the vertical axis) is distrusted (< 0.05) on
+    the egocentric observation, while the reflection across the drift axis keeps its trust. The
+    measurement compares absolute next states (``breaking_state``, the full observation mode's
+    global state): the egocentric global state's relative offsets hide the drift's direction."""
+    from train import adaptive
+
+    pcfg = PSEConfig(mode="pse")
+    env, full = (core.make("wildlife", group="d4", obs=obs) for obs in ("egocentric", "full"))
+    group = env.group()
+    params = stack_params([wildlife.make_params(6), wildlife.make_params(8)])
+
+    def one(p):
+        states = sample_states(env, p, jax.random.PRNGKey(1), pcfg.measure_samples)
+        actions = env.action_space.sample(
+            jax.random.PRNGKey(2), (pcfg.measure_samples, env.n_agents)
+        )
+        trust = adaptive.measure(env, group, pcfg, 0.99, jax.random.PRNGKey(3), p, states, actions)
+        seen = jax.vmap(env.breaking_state)(states), jax.vmap(full.global_state)(states)
+        return trust[0], seen
+
+    trust, (ego, absolute) = jax.device_get(jax.jit(jax.vmap(one))(params))  # trust [levels, G]
+    np.testing.assert_array_equal(ego, absolute)
+    east = np.array([1, 0])
+    images = np.asarray(group.vec) @ east  # [G, 2]: where each element sends east
+    reverses = [g for g in range(group.size) if np.array_equal(images[g], -east)]
+    keeps = [g for g in range(group.size) if np.array_equal(images[g], east)]
+    assert {group.names[g] for g in reverses} == {"r180", "r180f"}
+    assert {group.names[g] for g in keeps} == {"e", "f"}  # f: the reflection across the drift axis
+    assert np.all(trust[:, reverses] < 0.05), trust
+    assert np.all(trust[:, keeps] > 0.5), trust
