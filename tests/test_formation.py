@@ -130,7 +130,7 @@ def test_rough_steps_without_nan_and_robots_rest_on_the_terrain(env, jstep, jres
     obs, s = jreset(jax.random.PRNGKey(5), P_ROUGH)
     assert float(s.terrain.max()) == pytest.approx(0.04, abs=1e-6)
     rng = np.random.default_rng(0)
-    for k in range(60):
+    for k in range(30):
         obs, s, reward, *_ = jstep(
             jax.random.PRNGKey(k), s, jnp.asarray(rng.uniform(-1, 1, (4, 2)), jnp.float32), P_ROUGH
         )

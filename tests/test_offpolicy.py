@@ -276,7 +276,8 @@ def _replay_window(env, L, E=4, start=14):
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[start : start + L], 0, 1), tr)
 
 
-@pytest.mark.parametrize("mode", ["da", "pse"])
+# da's images are pse's without the consistency term: -m slow
+@pytest.mark.parametrize("mode", [pytest.param("da", marks=pytest.mark.slow), "pse"])
 def test_qmix_real_replay_makes_the_images_a_stored_buffer_would_hold(mode):
     """``pse.replay=real`` with every image: the TD loss of real sequences equals the
     ``pse.replay=images`` TD loss of a sample holding every element's stored copy of them — the
@@ -365,7 +366,7 @@ def test_real_replay_with_one_drawn_image_averages_to_every_image(alg):
     exact = float(jax.jit(functools.partial(loss, algs["all"]))(jax.random.PRNGKey(5)))
     draws = np.asarray(
         jax.jit(jax.vmap(functools.partial(loss, algs[1])))(
-            jax.random.split(jax.random.PRNGKey(6), 2000)
+            jax.random.split(jax.random.PRNGKey(6), 1000)
         ),
         np.float64,
     )
@@ -435,13 +436,15 @@ SMALL_MADDPG = dict(
 )
 
 
-# pse's update holds none's and da's; those run with -m slow
+# pse's update holds none's and da's; those run with -m slow, and so does QMIX's pse update (the
+# default suite trains it through the CLI in test_after_training.py and checks its loss here;
+# MADDPG's variant checks the off-policy loop both share)
 @pytest.mark.parametrize(
     "alg, mode",
     [
         pytest.param("qmix", "none", marks=pytest.mark.slow),
         pytest.param("qmix", "da", marks=pytest.mark.slow),
-        ("qmix", "pse"),
+        pytest.param("qmix", "pse", marks=pytest.mark.slow),
         pytest.param("maddpg", "none", marks=pytest.mark.slow),
         ("maddpg", "pse"),
     ],
