@@ -16,6 +16,13 @@ group (``pse_jax.equivariant``): node inputs in the rep the group's observation 
 view, edges in ``R_g``, hidden features ``channels`` copies of the regular representation,
 logits in the action rep ``K_g`` and values in the trivial one, so that
 ``pi(K_g a | L_g o) = pi(a | o)`` and ``V(L_g s) = V(s)`` hold for any weights.
+
+``alg.network=rpp`` is the approximately equivariant rival (a residual pathway prior, after
+Finzi et al., NeurIPS 2021): every EQ-MPN layer plus an unconstrained one, ``W = W_eq + s U``,
+whose weights a penalty ``lambda ||s U||^2`` (``alg.rpp_penalty``) keeps small. The free path is
+written with the prior's scale outside the parameters, ``s = 1 / sqrt(1 + lambda)``
+(docs/design.md §18): Adam rescales each parameter's gradient, so a penalty alone would let its
+first steps move a free weight by about the learning rate whatever ``lambda`` is.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from pse_jax.equivariant import EquivariantDense, Rep, regular, rep, trivial
+from pse_jax.equivariant import EquivariantDense, Fields, Rep, field_dim, regular, rep, trivial
 from pse_jax.nets import ACTIVATIONS, LN_EPSILON, DenseParams, LayerNorm
 from pse_jax.symmetry import Group, Invariant, Vec2
 
@@ -171,6 +178,52 @@ def equivariant_error(group: Group, hidden: Sequence[int]) -> str | None:
     return None
 
 
+FREE_PARAMS = ("free_kernel", "free_bias")  # the unconstrained path of an ``RPPDense``
+
+
+class RPPDense(nn.Module):
+    """An ``EquivariantDense`` plus an unconstrained dense layer scaled by ``free_scale``:
+    ``x @ (W_eq + s U) + (b_eq + s c)``. The initial variance ``gain^2 / fan_in`` is split
+    between the paths, ``1 - s^2`` to the equivariant one and ``s^2`` to the free one, so that
+    ``s = 1`` (no penalty) starts as an MPN layer and ``s -> 0`` is an EQ-MPN layer."""
+
+    out_fields: Fields
+    in_fields: Fields
+    gain: float = 1.0
+    free_scale: float = 1.0
+
+    def setup(self):
+        s = self.free_scale
+        eq_gain = self.gain * math.sqrt(1.0 - s * s)
+        self.eq = EquivariantDense(self.out_fields, self.in_fields, eq_gain)
+        d_in, d_out = field_dim(self.in_fields), field_dim(self.out_fields)
+        self.free_kernel = self.param(
+            "free_kernel", nn.initializers.orthogonal(self.gain), (d_in, d_out), jnp.float32
+        )
+        self.free_bias = self.param("free_bias", nn.initializers.zeros, (d_out,), jnp.float32)
+
+    def weights(self) -> tuple[jax.Array, jax.Array]:
+        """``(W [d_in, d_out], b [d_out])``, as ``EquivariantDense.weights``."""
+        kernel, bias = self.eq.weights()
+        s = self.free_scale
+        return kernel + s * self.free_kernel, bias + s * self.free_bias
+
+    def __call__(self, x):
+        kernel, bias = self.weights()
+        return x @ kernel + bias
+
+
+def free_path_norm(params) -> jax.Array:
+    """``||U||^2 + ||c||^2`` over every ``RPPDense`` of ``params`` (0 without one)."""
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    free = [
+        jnp.sum(jnp.square(x))
+        for path, x in leaves
+        if getattr(path[-1], "key", None) in FREE_PARAMS
+    ]
+    return sum(free, jnp.zeros(()))
+
+
 def rms_normalise(x, eps: float = LN_EPSILON):
     """``x`` over its root mean square: a scale the group's orthogonal matrices do not change."""
     return x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + eps)
@@ -179,7 +232,8 @@ def rms_normalise(x, eps: float = LN_EPSILON):
 class EQMPN(nn.Module):
     """``MPN`` with every layer equivariant (module docstring): widths ``hidden`` are features,
     ``hidden[i] / |G|`` copies of the regular rep; ``feature_norm`` divides the view by its root
-    mean square (a learned per-feature scale would break the equivariance)."""
+    mean square (a learned per-feature scale would break the equivariance). With ``free_scale``
+    every layer is an ``RPPDense`` of that scale (``alg.network=rpp``)."""
 
     n_agents: int
     reps: GraphReps
@@ -188,27 +242,30 @@ class EQMPN(nn.Module):
     activation: str = "relu"
     feature_norm: bool = True
     head_gain: float = 0.01
+    free_scale: float | None = None
 
     @nn.compact
     def __call__(self, obs):
         act, gain, reg = ACTIVATIONS[self.activation], math.sqrt(2.0), self.reps.hidden
+
+        def layer(out_fields, in_fields, g=gain):
+            if self.free_scale is None:
+                return EquivariantDense(out_fields, in_fields, g)
+            return RPPDense(out_fields, in_fields, g, self.free_scale)
+
         edges, h = split_graph(obs, self.n_agents)
         if self.feature_norm:
             h = rms_normalise(h)
         fields = tuple((r, 1) for r in self.reps.node)
         for features in self.hidden:
-            h = act(EquivariantDense(((reg, features // reg.dim),), fields, gain)(h))
+            h = act(layer(((reg, features // reg.dim),), fields)(h))
             fields = ((reg, features // reg.dim),)
         for _ in range(self.rounds):
-            first = EquivariantDense(
-                fields, fields + fields + ((self.reps.edge, 1),), gain
-            ).weights()
-            m = message_sum(first, EquivariantDense(fields, fields, gain).weights(), h, edges, act)
-            u = act(
-                EquivariantDense(fields, fields + fields, gain)(jnp.concatenate([h, m], axis=-1))
-            )
-            h = h + EquivariantDense(fields, fields, gain)(u)
-        return EquivariantDense(((self.reps.out, 1),), fields, self.head_gain)(act(h))
+            first = layer(fields, fields + fields + ((self.reps.edge, 1),)).weights()
+            m = message_sum(first, layer(fields, fields).weights(), h, edges, act)
+            u = act(layer(fields, fields + fields)(jnp.concatenate([h, m], axis=-1)))
+            h = h + layer(fields, fields)(u)
+        return layer(((self.reps.out, 1),), fields, self.head_gain)(act(h))
 
 
 class MPNActor(nn.Module):
@@ -216,7 +273,7 @@ class MPNActor(nn.Module):
     obs [L, R, d], resets [L, R]) -> (hidden, logits [L, R, A])``, the rows ``R`` agent-major
     innermost (``R = batch * N``, as every caller lays them out). Feed-forward: ``hidden`` and
     ``resets`` pass through unused. With ``reps`` (``graph_reps(group, N, "policy")``) it is an
-    ``EQMPN``."""
+    ``EQMPN``, with ``free_scale`` too its residual-pathway version."""
 
     n_agents: int
     n_actions: int
@@ -225,6 +282,7 @@ class MPNActor(nn.Module):
     activation: str = "relu"
     feature_norm: bool = True
     reps: GraphReps | None = None
+    free_scale: float | None = None
 
     @nn.compact
     def __call__(self, hidden, obs, resets):
@@ -247,6 +305,7 @@ class MPNActor(nn.Module):
                 self.rounds,
                 self.activation,
                 self.feature_norm,
+                free_scale=self.free_scale,
             )
         logits = net(graphs)
         return hidden, logits.reshape(L, R, self.n_actions)
@@ -258,7 +317,8 @@ class MPNActor(nn.Module):
 class MPNCritic(nn.Module):
     """MAPPO's critic as an MPN, with ``nets.Critic``'s interface: ``global_state [..., d_s] ->
     values [..., N]``, the state being every agent's observation then the time fraction. With
-    ``reps`` (``graph_reps(group, N, "value")``) it is an ``EQMPN`` (invariant values)."""
+    ``reps`` (``graph_reps(group, N, "value")``) it is an ``EQMPN`` (invariant values), with
+    ``free_scale`` too its residual-pathway version."""
 
     n_agents: int
     hidden: Sequence[int] = (64, 64)
@@ -266,6 +326,7 @@ class MPNCritic(nn.Module):
     activation: str = "relu"
     feature_norm: bool = True
     reps: GraphReps | None = None
+    free_scale: float | None = None
 
     @nn.compact
     def __call__(self, global_state):
@@ -293,6 +354,7 @@ class MPNCritic(nn.Module):
                 self.activation,
                 self.feature_norm,
                 1.0,
+                free_scale=self.free_scale,
             )
         values = net(graphs)
         return values[..., 0]

@@ -144,14 +144,15 @@ def shared_machine(summary: dict) -> bool:
 def variant(conf: dict) -> str:
     """The PSE variant of a run config: ``none``, ``da``, ``fixed`` (PSE at a fixed consistency
     weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
-    when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE),
-    with ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` for a message-passing network
-    (``none-eqmpn`` is EQ-MPN alone), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not
-    the default and ``-floor<x>`` when an adaptive run's ``pse.floor`` is not. Fields a config
-    leaves out take ``PSEConfig``'s defaults, except that a run saved before ``pse.images`` and
-    ``pse.floor`` existed (it read every element's image) keeps the label it had, also once a
-    resume has written their old values into its config (``images=all``, ``floor=0``,
-    ``replay=images``: that rule, chosen today, has the same label)."""
+    when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE), with
+    ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` / ``-rpp`` for a message-passing
+    network (``none-eqmpn`` is EQ-MPN alone; ``-rpp<lambda>`` when ``alg.rpp_penalty`` is not
+    the default), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not the default and
+    ``-floor<x>`` when an adaptive run's ``pse.floor`` is not. Fields a config leaves out take
+    ``PSEConfig``'s defaults, except that a run saved before ``pse.images`` and ``pse.floor``
+    existed (it read every element's image) keeps the label it had, also once a resume has
+    written their old values into its config (``images=all``, ``floor=0``, ``replay=images``:
+    that rule, chosen today, has the same label)."""
     pse = conf["pse"]
     name = pse["mode"]
     if name == "pse":
@@ -182,6 +183,12 @@ def variant(conf: dict) -> str:
         name += "-gru"
     if conf["alg"].get("network", "mlp") != "mlp":
         name += f"-{conf['alg']['network']}"
+    if conf["alg"].get("network") == "rpp":
+        from train.mappo import MAPPOConfig
+
+        penalty = conf["alg"].get("rpp_penalty", MAPPOConfig.rpp_penalty)
+        if penalty != MAPPOConfig.rpp_penalty:
+            name += f"{penalty:g}"
     return name
 
 
@@ -192,6 +199,7 @@ NOT_FACETS = (
     "pse.",
     "alg.recurrent",
     "alg.network",
+    "alg.rpp_penalty",
     "env.noise",
     "out",
     "resume",

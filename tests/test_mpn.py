@@ -260,3 +260,124 @@ def test_mappo_refuses_eqmpn_widths_the_group_does_not_divide():
                 ]
             )
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# RPP (alg.network=rpp): EQ-MPN plus a penalised unconstrained path
+# ---------------------------------------------------------------------------------------------
+
+
+def _rpp_learner(penalty: float):
+    exp = build(
+        compose(
+            [
+                "env=wildlife",
+                "env.obs=egocentric",
+                "alg.network=rpp",
+                f"alg.rpp_penalty={penalty}",
+                "alg.hidden=[16,16]",
+                "pse=none",
+                "alg.num_envs=4",
+                "alg.rollout_len=10",
+                "alg.lr=0.01",
+                "total_steps=120",
+                "seeds=1",
+            ]
+        )
+    )
+    g = exp.env.group()
+    scale = 1.0 / np.sqrt(1.0 + penalty)
+    nets = (
+        MPNActor(N, 5, (16, 16), reps=graph_reps(g, N, "policy"), free_scale=scale),
+        MPNCritic(N, (16, 16), reps=graph_reps(g, N, "value"), free_scale=scale),
+    )
+    return exp, nets
+
+
+def test_rpp_with_a_large_penalty_stays_equivariant_after_training_steps():
+    """A penalty of 1e12 scales the free path by 1e-6: after updates at a large learning rate the
+    outputs are EQ-MPN's to within 1e-4, while every free weight has moved; with no penalty the
+    same network starts as far from equivariant as an MPN."""
+    exp, (actor, critic) = _rpp_learner(1e12)
+    learner = exp.learner()
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
+    start = state.train.params
+    update = jax.jit(learner.update)
+    for _ in range(3):
+        state, metrics = update(state)
+    assert np.isfinite(metrics["pg_loss"])
+    moved = jax.tree_util.tree_map_with_path(
+        lambda path, a, b: float(jnp.abs(a - b).max()) if "free_kernel" in str(path) else None,
+        start,
+        state.train.params,
+    )
+    assert min(jax.tree.leaves(moved)) > 1e-4  # the penalty pulled every free kernel
+    pi_err, v_err = _equivariance_errors(actor, critic, state.train.params, exp.env)
+    assert pi_err < 1e-4 and v_err < 1e-4
+    _, (free_actor, free_critic) = _rpp_learner(0.0)
+    params = _init(free_actor, free_critic, exp.env)
+    pi_err, v_err = _equivariance_errors(free_actor, free_critic, params, exp.env)
+    assert pi_err > 1e-3 and v_err > 1e-2
+
+
+def _fit(net, obs, target, steps=300):
+    """Final mean squared error of ``net``'s logits on ``target`` after Adam steps."""
+    import optax
+
+    n = obs.shape[1]
+    h, resets = jnp.zeros((obs.shape[0] * n, 1)), jnp.zeros((1, obs.shape[0] * n), bool)
+    rows = obs.reshape(1, -1, obs.shape[-1])
+
+    def loss(params):
+        out = net.apply(params, h, rows, resets)[1].reshape(target.shape)
+        return jnp.mean(jnp.square(out - target))
+
+    params = net.init(jax.random.PRNGKey(0), h, rows, resets)
+    opt = optax.adam(3e-3)
+
+    def step(carry, _):
+        params, opt_state = carry
+        grads = jax.grad(loss)(params)
+        updates, opt_state = opt.update(grads, opt_state)
+        return (optax.apply_updates(params, updates), opt_state), None
+
+    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, steps)
+    return float(loss(params))
+
+
+@pytest.mark.slow  # three small networks trained for 300 steps each
+def test_rpp_without_a_penalty_fits_a_non_equivariant_target_as_an_mpn_does():
+    """The target is a random MPN's logits, which no equivariant network can fit: with no penalty
+    the RPP fits it as closely as an MPN of the same widths; EQ-MPN cannot."""
+    env = make_wildlife(obs="egocentric")
+    g = env.group()
+    obs = jax.random.normal(jax.random.PRNGKey(5), (64, N, env.obs_dim))
+    teacher = MPNActor(N, 5, (16, 16))
+    h, resets = jnp.zeros((64 * N, 1)), jnp.zeros((1, 64 * N), bool)
+    rows = obs.reshape(1, -1, env.obs_dim)
+    teacher_params = teacher.init(jax.random.PRNGKey(9), h, rows, resets)
+    target = 30.0 * teacher.apply(teacher_params, h, rows, resets)[1].reshape(64, N, 5)
+    mpn = _fit(MPNActor(N, 5, (16, 16)), obs, target)
+    rpp = _fit(
+        MPNActor(N, 5, (16, 16), reps=graph_reps(g, N, "policy"), free_scale=1.0), obs, target
+    )
+    eq = _fit(MPNActor(N, 5, (16, 16), reps=graph_reps(g, N, "policy")), obs, target)
+    assert rpp <= 1.25 * mpn + 1e-3, (rpp, mpn)
+    assert eq > 3.0 * max(rpp, mpn), (eq, rpp, mpn)
+
+
+def test_rpp_penalty_out_of_range_is_one_line():
+    for bad in ("-1", "nan", "inf"):
+        with pytest.raises(UsageError, match="rpp_penalty must be a finite number >= 0"):
+            build(
+                compose(
+                    [
+                        "env=wildlife",
+                        "env.obs=egocentric",
+                        "alg.network=rpp",
+                        f"alg.rpp_penalty={bad}",
+                    ]
+                )
+            )
+    with pytest.raises(UsageError, match="alg.network=rpp cannot be built for this env's group"):
+        build(compose(["env=wildlife", "env.obs=egocentric", "alg.network=rpp", "alg.hidden=[30]"]))

@@ -31,6 +31,7 @@ optimisers; with equal learning rates the difference is the shared clip only).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -43,7 +44,14 @@ from envs.core import AutoReset, Environment
 from envs.rollout import EnvCarry, episode_metrics, reset_envs, rollout
 from pse_jax import pse as P
 from pse_jax.errors import ConfigError
-from pse_jax.mpn import MPNActor, MPNCritic, equivariant_error, graph_error, graph_reps
+from pse_jax.mpn import (
+    MPNActor,
+    MPNCritic,
+    equivariant_error,
+    free_path_norm,
+    graph_error,
+    graph_reps,
+)
 from pse_jax.nets import Actor, Critic
 from pse_jax.symmetry import Group
 from train import adaptive
@@ -108,7 +116,9 @@ PPO_ROLES = {
 }
 
 
-NETWORKS = ("mlp", "mpn", "eqmpn")
+NETWORKS = ("mlp", "mpn", "eqmpn", "rpp")
+GRAPH_NETWORKS = ("mpn", "eqmpn", "rpp")  # over the agent graph (pse_jax.mpn)
+EQUIVARIANT_NETWORKS = ("eqmpn", "rpp")  # built from the group's equivariant layers
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,9 +146,13 @@ class MAPPOConfig(RolloutBudget):
     gru_features: int = 64
     chunk_len: int = 10
     init_log_std: float = -0.5  # continuous actions: initial log-std of the Gaussian policy
-    # mlp | mpn (message passing over the agent graph) | eqmpn (equivariant MPN), pse_jax.mpn
+    # mlp | mpn (message passing over the agent graph) | eqmpn (equivariant MPN) | rpp (EQ-MPN
+    # plus a penalised unconstrained path: approximately equivariant), pse_jax.mpn
     network: str = "mlp"
-    mpn_rounds: int = 2  # network=mpn|eqmpn: rounds of message passing
+    mpn_rounds: int = 2  # network=mpn|eqmpn|rpp: rounds of message passing
+    # network=rpp: lambda of the penalty lambda ||B||^2 on the unconstrained path B (0: free;
+    # large: EQ-MPN), docs/design.md §18
+    rpp_penalty: float = 0.1
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
@@ -154,6 +168,8 @@ class MAPPOConfig(RolloutBudget):
             raise ConfigError(
                 f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}"
             )
+        if not (math.isfinite(self.rpp_penalty) and self.rpp_penalty >= 0):
+            raise ConfigError(f"rpp_penalty must be a finite number >= 0, got {self.rpp_penalty}")
         if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
             raise ConfigError(
                 f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 "
@@ -186,6 +202,17 @@ class PPOModel(NamedTuple):
     augments: bool
     n_agents: int
     sampled: bool = False
+
+
+def free_scale(penalty: float) -> float:
+    """``s = 1 / sqrt(1 + lambda)``: the scale of ``alg.network=rpp``'s unconstrained path."""
+    return 1.0 / math.sqrt(1.0 + penalty)
+
+
+def rpp_penalty(params, penalty: float) -> jax.Array:
+    """``lambda ||B||^2`` of the unconstrained path ``B = s U`` of every layer of ``params``
+    (``pse_jax.mpn.RPPDense``): ``lambda s^2 ||U||^2``, a scalar."""
+    return penalty * free_scale(penalty) ** 2 * free_path_norm(params)
 
 
 def ppo_loss(
@@ -240,6 +267,8 @@ def ppo_loss(
         cons_pi = cons_v = cons_loss = jnp.zeros(())
     consistency = cons_pi + pcfg.value_weight * cons_v
     total = pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss + cons_loss
+    if cfg.network == "rpp":
+        total = total + rpp_penalty(params, cfg.rpp_penalty)
     stats = {
         "pg_loss": pg,
         "value_loss": v_loss,
@@ -305,10 +334,10 @@ def check_env(cfg: MAPPOConfig, env: Environment) -> None:
             f"{why}"
         )
     if (
-        cfg.network == "eqmpn"
+        cfg.network in EQUIVARIANT_NETWORKS
         and (why := equivariant_error(env.group(cfg.pse.group), cfg.hidden)) is not None
     ):
-        raise ConfigError(f"alg.network=eqmpn cannot be built for this env's group: {why}")
+        raise ConfigError(f"alg.network={cfg.network} cannot be built for this env's group: {why}")
 
 
 def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner:
@@ -328,15 +357,18 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     wrapped = AutoReset(env)
     env_params = env.default_params() if env_params is None else env_params
     check_env(cfg, env)
-    if cfg.network in ("mpn", "eqmpn"):
-        eq = cfg.network == "eqmpn"
+    if cfg.network in GRAPH_NETWORKS:
+        eq = cfg.network in EQUIVARIANT_NETWORKS
         policy, value = (
             (graph_reps(group, n, "policy"), graph_reps(group, n, "value")) if eq else (None, None)
         )
+        free = free_scale(cfg.rpp_penalty) if cfg.network == "rpp" else None
         actor = MPNActor(
-            n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy
+            n, n_act, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, policy, free
         )
-        critic = MPNCritic(n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value)
+        critic = MPNCritic(
+            n, cfg.hidden, cfg.mpn_rounds, cfg.activation, cfg.feature_norm, value, free
+        )
     else:
         actor = Actor(
             n_act, cfg.hidden, cfg.activation, cfg.feature_norm, cfg.recurrent, cfg.gru_features
