@@ -5,11 +5,15 @@ Each row is one ``python -m pse_jax.train`` command (``train.fit``: compiled chu
 ``log_every`` updates) run in a fresh process, once with ``PSE_JAX_ROLLED_THREEFRY=1`` (JAX's
 default: every random draw a five-round while loop) and once without, alternating, ``--repeats``
 times; the medians of the run's ``compile_time_s`` and ``env_steps_per_s`` (from its
-``summary.json``) are reported with their ratios. Every run has a compilation cache of its own
-(``PSE_JAX_CACHE``), so that every run compiles. The random bits are the same either way, so
-each pair of runs gives the same metrics.
+``summary.json``) are reported with their ratios. ``--parts`` instead splits the default job's
+compile by what its update holds: the default (adaptive PSE), a fixed consistency weight (no
+breaking measurement), naive augmentation and plain training, each with the unrolled lowering
+and the default job's 4 seeds, into ``compile_parts.json``. Every run has a compilation cache
+of its own (``PSE_JAX_CACHE``), so that every run compiles. The random bits are the same either
+way, so each pair of runs gives the same metrics.
 
     python benchmarks/compile_time.py [--repeats N] [--out PATH]
+    python benchmarks/compile_time.py --parts [--repeats N]
 """
 
 from __future__ import annotations
@@ -34,10 +38,16 @@ ROWS = [
     ("navigation QMIX pse=pse", "env=cooperative_navigation alg=qmix"),
     ("wildlife MADDPG pse=none", "env=wildlife alg=maddpg pse=none"),
 ]
+PARTS = [
+    ("default job: adaptive PSE (measurement every 10 updates)", "env=wildlife"),
+    ("PSE at a fixed weight (no measurement)", "env=wildlife pse.weight=0.1"),
+    ("naive augmentation (pse=da)", "env=wildlife pse=da"),
+    ("plain MAPPO (pse=none)", "env=wildlife pse=none"),
+]
 STEPS = 16_000
 
 
-def run(overrides: str, rolled: bool, folder: Path) -> dict:
+def run(overrides: str, rolled: bool, folder: Path, seeds: int = 2) -> dict:
     # a fresh compilation cache per run, so that every run compiles
     env = dict(
         os.environ,
@@ -50,7 +60,7 @@ def run(overrides: str, rolled: bool, folder: Path) -> dict:
         "pse_jax.train",
         *overrides.split(),
         f"total_steps={STEPS}",
-        "seeds=2",
+        f"seeds={seeds}",
         "progress=false",
         f"out={folder}",
     ]
@@ -59,13 +69,59 @@ def run(overrides: str, rolled: bool, folder: Path) -> dict:
     return {"compile_time_s": s["compile_time_s"], "env_steps_per_s": s["env_steps_per_s"]}
 
 
+def parts(args, info) -> int:
+    """``--parts``: compile seconds of the default job's variants, unrolled lowering, 4 seeds."""
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (name, overrides) in enumerate(PARTS):
+            runs = [
+                run(overrides, False, Path(tmp) / f"p{i}-{r}", seeds=4) for r in range(args.repeats)
+            ]
+            med = statistics.median(x["compile_time_s"] for x in runs)
+            results.append(
+                {
+                    "name": name,
+                    "command": f"python -m pse_jax.train {overrides} total_steps={STEPS} seeds=4",
+                    "runs": runs,
+                    "median_compile_time_s": med,
+                }
+            )
+            print(f"  {name}: compile {med:.1f} s", flush=True)
+    print(
+        table(
+            ["run", "compile s (median)"],
+            [[r["name"], f"{r['median_compile_time_s']:.1f}"] for r in results],
+        )
+    )
+    out = Path(args.out or HERE / "results" / "compile_parts.json")
+    out.write_text(
+        json.dumps(
+            {
+                "benchmark": "compile_time --parts",
+                "machine": info,
+                "steps": STEPS,
+                "repeats": args.repeats,
+                "results": results,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    print(f"\nwrote {out}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default=str(DEFAULT_OUT))
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--parts", action="store_true", help="the default job's compile, part by part")
     args = ap.parse_args(argv)
     info = machine()
     print_machine(info)
+    if args.parts:
+        return parts(args, info)
+    args.out = args.out or str(DEFAULT_OUT)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, overrides) in enumerate(ROWS):

@@ -39,7 +39,9 @@ from pse_jax.experiment import build, compose
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "profile_update.json"
-CHUNK = 2
+# one chunk per pse.remeasure_every (10): the profiled call (updates 10-19, after the warm-up's
+# 0-9) holds one adaptive measurement, as every 10 updates of training do
+CHUNK = 10
 
 JAXMARL_GRU = (
     "env=jaxmarl pse=none seeds=1 alg.num_envs=16 alg.rollout_len=128 alg.num_minibatches=4 "
@@ -48,6 +50,7 @@ JAXMARL_GRU = (
 )
 CONFIGS = {
     "default job (env=wildlife, pse=pse, 4 seeds)": "env=wildlife",
+    "env=wildlife env.group=d4, pse=pse (4 seeds)": "env=wildlife env.group=d4",
     "env=wildlife pse=none (4 seeds)": "env=wildlife pse=none",
     "MAPPO-GRU at JaxMARL's settings (1 seed)": JAXMARL_GRU,
 }
