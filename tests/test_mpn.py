@@ -163,9 +163,12 @@ def _init(actor, critic, env):
     }
 
 
+# C4 is D4's subgroup; D4's EQ-MPN layers are checked after training steps in the default suite
+# (test_rpp_with_a_large_penalty_stays_equivariant_after_training_steps): both -m slow
 @pytest.mark.parametrize(
-    "group", [pytest.param("c4", marks=pytest.mark.slow), "d4"]
-)  # C4 is D4's subgroup
+    "group",
+    [pytest.param("c4", marks=pytest.mark.slow), pytest.param("d4", marks=pytest.mark.slow)],
+)
 def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     env = make_wildlife(obs="egocentric", group=group)
     g = env.group()
@@ -273,6 +276,7 @@ def _rpp_learner(penalty: float):
             [
                 "env=wildlife",
                 "env.obs=egocentric",
+                "env.group=d4",
                 "alg.network=rpp",
                 f"alg.rpp_penalty={penalty}",
                 "alg.hidden=[16,16]",
@@ -295,9 +299,10 @@ def _rpp_learner(penalty: float):
 
 
 def test_rpp_with_a_large_penalty_stays_equivariant_after_training_steps():
-    """A penalty of 1e12 scales the free path by 1e-6: after updates at a large learning rate the
-    outputs are EQ-MPN's to within 1e-4, while every free weight has moved; with no penalty the
-    same network starts as far from equivariant as an MPN."""
+    """Under D4, a penalty of 1e12 scales the free path by 1e-6: after updates at a large learning
+    rate the outputs are equivariant for every element to within 1e-4, as EQ-MPN's are, while
+    every free weight has moved; with no penalty the same network starts as far from equivariant
+    as an MPN."""
     exp, (actor, critic) = _rpp_learner(1e12)
     learner = exp.learner()
     state = jax.jit(learner.init)(jax.random.PRNGKey(0))

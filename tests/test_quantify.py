@@ -178,10 +178,13 @@ def test_measure_zero_mean_noise_is_symmetric_in_distribution(make_env, params):
     assert b.p_value > 0.01  # measured 0.42-0.76 (navigation), 0.55-0.86 (wildlife)
 
 
+# wildlife's drift: -m slow (the default suite measures it per element in
+# test_egocentric_trust_does_not_leak_to_elements_that_reverse_the_drift, and the permutation
+# test on navigation's slope here)
 @pytest.mark.parametrize(
     "make_env, params",
     [
-        (wild, wildlife.make_params(6)),  # drift slip east
+        pytest.param(wild, wildlife.make_params(6), marks=pytest.mark.slow),  # drift slip east
         (nav, mpe.make_params(2.0)),  # mean = variance = 2: a slope
     ],
     ids=["wildlife-drift", "navigation-slope"],
