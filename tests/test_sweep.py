@@ -4,6 +4,7 @@ cell is the run ``train`` makes of its config."""
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -323,3 +324,18 @@ def test_help_prints_the_usage(capsys):
 
     assert sweep.main(["--help"]) == 0 and "python -m pse_jax.sweep" in capsys.readouterr().out
     assert train(["-h"]) == 0 and "python -m pse_jax.train" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # ~1 s per sweep: every cell of every sweep is composed and built
+def test_every_sweep_of_run_sh_builds():
+    """``results/sweeps/run.sh``'s sweep definitions are valid sweeps: a typo in one would
+    otherwise surface only when its turn comes, hours into a run of the script."""
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "results" / "sweeps" / "run.sh").read_text()
+    specs = dict(re.findall(r'^\s*\[([\w.-]+)\]="([^"]*)"', text, re.M))
+    assert len(specs) > 40 and "figure3-d4-eq" in specs
+    for name, spec in specs.items():
+        plan = sweep.make_plan([*shlex.split(spec), "seeds=8"])
+        assert plan.cells, name

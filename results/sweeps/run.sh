@@ -57,7 +57,15 @@ declare -A SWEEP=(
   # the default since then (pse.fade=0) on the MPE tasks, whose pse groups ran with fade 0.25
   [navigation-fade0]="env=cooperative_navigation env.noise=0,1,2,4 env.noise_mean=null,0 pse=pse pse.fade=0"
   [predator-prey-fade0]="env=predator_prey env.noise=0,1,2,4 env.noise_mean=null,0 pse=pse pse.fade=0"
-  # the supplement's Figure 3 (results/figure3/): MPN, MPN with PSE, EQ-MPN; and the 5x5 check
+  # Figure 3 under the current rule (breaking on the absolute state, images=1), C4 and D4, with
+  # the approximately equivariant rival (alg.network=rpp); two static configs per sweep
+  [figure3-d4-mpn]="env=wildlife env.obs=egocentric env.group=d4 env.noise=0,2,4,6,8 alg.network=mpn pse=none,pse"
+  [figure3-d4-eq]="env=wildlife env.obs=egocentric env.group=d4 env.noise=0,2,4,6,8 alg.network=eqmpn,rpp pse=none"
+  [figure3-c4-mpn]="env=wildlife env.obs=egocentric env.group=c4 env.noise=0,2,4,6,8 alg.network=mpn pse=none,pse"
+  [figure3-c4-eq]="env=wildlife env.obs=egocentric env.group=c4 env.noise=0,2,4,6,8 alg.network=eqmpn,rpp pse=none"
+  # the supplement's Figure 3 under the earlier rule (C4, pse.fade=0.25, every image, the egocentric
+  # measurement that trusted drift-reversing elements; results/figure3/): MPN, MPN with PSE,
+  # EQ-MPN; and the 5x5 check
   # (MPN-PSE costs ~4x the MPN, ~35 min per level on 2 cores: one sweep per level)
   [figure3-mpn]="env=wildlife env.obs=egocentric env.noise=0,2,4,6,8 alg.network=mpn pse=none"
   [figure3-mpn-pse-0]="env=wildlife env.obs=egocentric env.noise=0 alg.network=mpn pse=pse"
@@ -92,7 +100,8 @@ declare -A SWEEP=(
   [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
 )
 sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-prey navigation-images wildlife-d4-images
-  wildlife-d4-gru wildlife-d4-gru-images-all maddpg-navigation maddpg-wildlife qmix-navigation qmix-wildlife
+  maddpg-navigation qmix-navigation maddpg-wildlife qmix-wildlife wildlife-d4-gru wildlife-d4-gru-images-all
+  figure3-d4-mpn figure3-d4-eq figure3-c4-mpn figure3-c4-eq
   wildlife-c4-fade0 wildlife-c4-fade0-low wildlife-d4-fade0
   navigation-fade0 predator-prey-fade0
   offpolicy-wildlife-qmix-none-da offpolicy-wildlife-qmix-pse figure3-5x5-mpn figure3-5x5-eqmpn figure3-eqmpn figure3-mpn figure3-mpn-pse-8
