@@ -91,7 +91,9 @@ def pse_config(mode: str, group) -> PSEConfig:
     """``none``, ``da``, ``pse`` or ``pse-transformed`` (the ratio ablation); ``pse`` at the
     supplement's fixed weight, so that an update is timed without the adaptive measurement."""
     base, _, ratio = mode.partition("-")
-    return PSEConfig(mode=base, group=group, ratio=ratio or "behaviour", weight=0.1)
+    if ratio:  # the ablation's denominator reads every element's behaviour stream
+        return PSEConfig(mode=base, group=group, ratio=ratio, weight=0.1, images="all")
+    return PSEConfig(mode=base, group=group, weight=0.1)
 
 
 def rate(x: float) -> str:

@@ -145,7 +145,8 @@ def test_runs_one_at_a_time_match_runs_vmapped(env):
 
     cfg = MAPPOConfig(total_steps=80, pse=PSEConfig(mode="da"), **{**SMALL, "update_epochs": 1})
     learner = make_learner(cfg, env)
-    assert learner.batch_rows == env.group().size * env.n_agents * 4 * 20 // 2
+    # the real sample and one drawn image (pse.images=1) of every agent of every env step
+    assert learner.batch_rows == 2 * env.n_agents * 4 * 20 // 2
     states = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.PRNGKey(0), 3))
     vmapped, one_at_a_time = (jax.jit(chunk_program(learner, 1, 3, b))(states) for b in (3, 1))
     chex.assert_trees_all_close(one_at_a_time, vmapped, atol=1e-4, rtol=1e-4)

@@ -870,10 +870,9 @@ def test_registry_and_bad_inputs():
 #   predator-prey  12k: 5.5 7.3 6.9 13.9 4.0 | 16k: 15.9 16.7 21.7 29.0 15.8 4.9 21.3 16.4 16.2
 #                  24k: 27.5 34.3 37.2 34.7 (touches take off between 8k and 16k; 24k is past it)
 LEARN = {
-    "cooperative_navigation": (
-        12_000,
-        10.0,
-    ),  # threshold -102.7; every measured run clears it by >= 10
+    # one drawn image per sample (pse.images=1): at 12k env steps 4 seeds gained only 6.1-7.4 over
+    # the random policy (every image: 12.8-16.1), at 16k 13.0-17.4
+    "cooperative_navigation": (16_000, 10.0),
     "predator_prey": (24_000, 5.0),  # threshold 5.4 touches; every measured run clears it by >= 22
 }
 
