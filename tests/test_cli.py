@@ -379,6 +379,11 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
         (["pse=da", "pse.group=trivial"], "pse=da needs a group with more than one element"),
         (["alg.lr=-1"], "lr must be a finite number > 0"),
         (["alg=qmix", "alg.lr=0"], "lr must be a finite number > 0"),
+        (
+            ["env.obs=egocentric", "alg.network=rpp", "alg.rpp_penalty=-1"],
+            "rpp_penalty must be a finite number >= 0",
+        ),
+        (["alg.network=rpp"], "alg.network=rpp needs the agent graph"),
         (["alg.gamma=2"], "gamma must be in (0, 1]"),
         (["alg=maddpg", "alg.gamma=0"], "gamma must be in (0, 1]"),
         (["alg.hidden=[0]"], "hidden widths must be whole numbers >= 1"),
