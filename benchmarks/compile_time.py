@@ -69,6 +69,14 @@ def run(overrides: str, rolled: bool, folder: Path, seeds: int = 2) -> dict:
     return {"compile_time_s": s["compile_time_s"], "env_steps_per_s": s["env_steps_per_s"]}
 
 
+def write(out: Path, name: str, info: dict, args, results: list) -> int:
+    """The benchmark's JSON: its name, the machine, the budget, the repeats and the rows."""
+    record = {"benchmark": name, "machine": info, "steps": STEPS, "repeats": args.repeats}
+    out.write_text(json.dumps({**record, "results": results}, indent=2) + "\n")
+    print(f"\nwrote {out}")
+    return 0
+
+
 def parts(args, info) -> int:
     """``--parts``: compile seconds of the default job's variants, unrolled lowering, 4 seeds."""
     results = []
@@ -94,21 +102,7 @@ def parts(args, info) -> int:
         )
     )
     out = Path(args.out or HERE / "results" / "compile_parts.json")
-    out.write_text(
-        json.dumps(
-            {
-                "benchmark": "compile_time --parts",
-                "machine": info,
-                "steps": STEPS,
-                "repeats": args.repeats,
-                "results": results,
-            },
-            indent=2,
-        )
-        + "\n"
-    )
-    print(f"\nwrote {out}")
-    return 0
+    return write(out, "compile_time --parts", info, args, results)
 
 
 def main(argv=None) -> int:
@@ -177,21 +171,7 @@ def main(argv=None) -> int:
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "benchmark": "compile_time",
-                "machine": info,
-                "steps": STEPS,
-                "repeats": args.repeats,
-                "results": results,
-            },
-            indent=2,
-        )
-        + "\n"
-    )
-    print(f"\nwrote {out}")
-    return 0
+    return write(out, "compile_time", info, args, results)
 
 
 if __name__ == "__main__":

@@ -128,6 +128,17 @@ def test_mappo_refuses_mpn_without_the_agent_graph_or_with_a_gru():
 # ---------------------------------------------------------------------------------------------
 
 
+# plain MAPPO for 3 small updates at a large learning rate: the weights move visibly
+FEW_UPDATES = (
+    "pse=none",
+    "alg.num_envs=4",
+    "alg.rollout_len=10",
+    "alg.lr=0.01",
+    "total_steps=120",
+    "seeds=1",
+)
+
+
 def _equivariance_errors(actor, critic, params, env):
     """Max ``|logits(L_g o) - K_g logits(o)|`` and ``|V(L_g s) - V(s)|`` over every element ``g``
     of ``env``'s group, on random observations and states (4 graphs)."""
@@ -190,12 +201,7 @@ def test_eqmpn_stays_equivariant_after_training_steps():
                 "env=wildlife",
                 "env.obs=egocentric",
                 "alg.network=eqmpn",
-                "pse=none",
-                "alg.num_envs=4",
-                "alg.rollout_len=10",
-                "alg.lr=0.01",
-                "total_steps=120",
-                "seeds=1",
+                *FEW_UPDATES,
             ]
         )
     )
@@ -280,12 +286,7 @@ def _rpp_learner(penalty: float):
                 "alg.network=rpp",
                 f"alg.rpp_penalty={penalty}",
                 "alg.hidden=[16,16]",
-                "pse=none",
-                "alg.num_envs=4",
-                "alg.rollout_len=10",
-                "alg.lr=0.01",
-                "total_steps=120",
-                "seeds=1",
+                *FEW_UPDATES,
             ]
         )
     )
