@@ -73,7 +73,8 @@ class Distribution(NamedTuple):
         ``element [I, *b]`` names each image's element; ``None``: image ``g`` is element ``g``
         of the whole group. (A categorical's log-probs are moved, not its logits: log-softmax
         commutes with a permutation, and the log-probs of every image are what the surrogate
-        and the entropy compute already.)"""
+        and the entropy compute already; the moved probabilities are the moved log-probs'
+        exponential, since ``K_g`` permutes.)"""
         move = (
             (lambda m, x: P.transform(m, x))
             if element is None
@@ -82,7 +83,7 @@ class Distribution(NamedTuple):
         if self.discrete:
             logp = jax.nn.log_softmax(out)
             moved = move(group.action, logp[0])
-            return jnp.sum(move(group.action, jnp.exp(logp[0])) * (moved - logp), axis=-1)
+            return jnp.sum(jnp.exp(moved) * (moved - logp), axis=-1)
         gap = jnp.square(out - move(group.action, out[0])).sum(-1)
         log_std_gap = jnp.square(P.transform(jnp.abs(group.action), log_std) - log_std[None]).sum(
             -1
