@@ -55,6 +55,15 @@ class Breaking(NamedTuple):
     )  # spread of per-step team rewards of both sides of the triples: the reward scale
 
 
+class PerState(NamedTuple):
+    """The breaking of each measured ``(s, a)`` (one triple per element and state), before it is
+    averaged into ``Breaking``: ``[..., n]`` per element. ``pse.trust=local`` smooths these over
+    the states a loss reads (``train.adaptive.local_trust``)."""
+
+    eps: jax.Array  # reward gap less that state's noise floor (may be negative)
+    mmd2: jax.Array  # unbiased MMD^2 of the state's next states against its image's
+
+
 # ----------------------------------------------------------------------------------------------
 # MMD
 # ----------------------------------------------------------------------------------------------
@@ -149,9 +158,9 @@ def mmd2_from_kernel(k: jax.Array, m: int) -> jax.Array:
 
 def _element_breaking(
     eps, floor, rewards, x, y, bandwidth, key, num_permutations: int, gamma: float
-) -> Breaking:
+) -> tuple[Breaking, PerState]:
     """``Breaking`` of one group element from its triples (``x, y [n, K, d]``, see
-    ``measure_triples``)."""
+    ``measure_triples``), and each triple's own numbers (``PerState``)."""
     n, samples = x.shape[0], x.shape[1]
     pooled = jnp.concatenate([x, y], axis=1)  # [n, 2K, d]
     kernels = jax.vmap(lambda z: jnp.exp(-sq_dists(z, z) / (2.0 * bandwidth**2)))(
@@ -186,10 +195,10 @@ def _element_breaking(
         bound=(eps_mean + gamma * delta) / (1.0 - gamma),
         bandwidth=jnp.asarray(bandwidth, jnp.float32),
         reward_std=rewards.std(),
-    )
+    ), PerState(eps=eps - floor, mmd2=mmd2)
 
 
-def measure(
+def measure_states(
     env,
     params,
     key,
@@ -201,8 +210,10 @@ def measure(
     num_permutations: int = 200,
     gamma: float = 0.99,
     bandwidth=None,
-) -> Breaking:
-    """Measure the symmetry breaking of ``env`` under ``params``, **per group element** (jittable).
+) -> tuple[Breaking, PerState]:
+    """Measure the symmetry breaking of ``env`` under ``params``, **per group element** (jittable):
+    ``(Breaking [G], PerState [G, n])``, the second each measured state's own numbers
+    (``measure`` returns the first alone).
 
     Every field of the result has a leading element axis ``[|G|]``: element ``g``'s numbers come
     from the same states and actions moved by ``g`` (vmapped over elements, with
@@ -237,6 +248,12 @@ def measure(
         )
 
     return jax.vmap(element)(jnp.arange(group.size), jax.random.split(k_p, group.size))
+
+
+def measure(env, params, key, group: Group | None = None, **kwargs) -> Breaking:
+    """The per-element ``Breaking`` of ``measure_states`` (same arguments), without the numbers
+    of each state."""
+    return measure_states(env, params, key, group, **kwargs)[0]
 
 
 def pooled(b: Breaking) -> Breaking:

@@ -202,7 +202,8 @@ class ElementWeights(NamedTuple):
     the identity): ``data`` of each element's image in the surrogate and the value loss (the
     shares, normalised to sum 1), ``entropy`` in the entropy bonus (uniform over the elements
     that are used), ``consistency`` in the consistency terms (the element's consistency weight
-    over ``G``, as ``element_mean``)."""
+    over ``G``, as ``element_mean``). Under ``pse.trust=local`` every sample has its own:
+    ``[*b, G]``."""
 
     data: jax.Array
     entropy: jax.Array
@@ -222,53 +223,63 @@ class Images(NamedTuple):
 
 
 def element_coefficients(share: jax.Array, weight: jax.Array) -> ElementWeights:
-    """``ElementWeights`` from the shares ``[G]`` (identity 1; 0 for an element left out) and
-    the consistency weights ``[G]`` of ``PSEConfig.element_weights``."""
+    """``ElementWeights`` from the shares ``[..., G]`` (identity 1; 0 for an element left out)
+    and the consistency weights ``[..., G]`` of ``PSEConfig.element_weights``."""
     share = jnp.asarray(share, jnp.float32)
-    used = (share > 0).astype(jnp.float32).at[0].set(1.0)
+    used = (share > 0).astype(jnp.float32).at[..., 0].set(1.0)
     return ElementWeights(
-        data=share / share.sum(),
-        entropy=used / used.sum(),
-        consistency=jnp.asarray(weight, jnp.float32) * used / share.shape[0],
+        data=share / share.sum(-1, keepdims=True),
+        entropy=used / used.sum(-1, keepdims=True),
+        consistency=jnp.asarray(weight, jnp.float32) * used / share.shape[-1],
     )
 
 
 def all_images(coef: ElementWeights, batch_shape: tuple) -> Images:
     """Every element once per sample (``pse.images=all``): ``[G, *batch_shape]``."""
-    G = coef.data.shape[0]
-    spread = lambda c: jnp.broadcast_to(
-        c.reshape((G,) + (1,) * len(batch_shape)), (G,) + tuple(batch_shape)
-    )  # noqa: E731
+    G = coef.data.shape[-1]
+    batch_shape = tuple(batch_shape)
+    spread = lambda c: jnp.moveaxis(jnp.broadcast_to(c, batch_shape + (G,)), -1, 0)  # noqa: E731
     return Images(
         jnp.broadcast_to(
             jnp.arange(G, dtype=jnp.int32).reshape((G,) + (1,) * len(batch_shape)),
-            (G,) + tuple(batch_shape),
+            (G,) + batch_shape,
         ),
         *(spread(c) for c in coef),
     )
 
 
 def draw_probabilities(share: jax.Array) -> jax.Array:
-    """``q [G]``: the probability of drawing each non-identity element (``q[0] = 0``), in
-    proportion to its share; uniform when every share is 0 (then every image weighs 0)."""
-    rest = jnp.asarray(share, jnp.float32).at[0].set(0.0)
-    total = rest.sum()
-    uniform = jnp.ones_like(rest).at[0].set(0.0) / jnp.maximum(rest.shape[0] - 1, 1)
+    """``q [..., G]``: the probability of drawing each non-identity element (``q[..., 0] = 0``),
+    in proportion to its share; uniform when every share is 0 (then every image weighs 0)."""
+    rest = jnp.asarray(share, jnp.float32).at[..., 0].set(0.0)
+    total = rest.sum(-1, keepdims=True)
+    G = rest.shape[-1]
+    uniform = jnp.ones_like(rest).at[..., 0].set(0.0) / max(G - 1, 1)
     return jnp.where(total > 0, rest / jnp.maximum(total, 1e-30), uniform)
+
+
+def pick(c: jax.Array, element: jax.Array) -> jax.Array:
+    """``c[element]`` for per-element values ``c [G]``, or each sample's own for ``c [*b, G]``
+    and ``element [K, *b]``: ``[K, *b]``."""
+    if c.ndim == 1:
+        return c[element]
+    c = jnp.broadcast_to(c, element.shape[1:] + c.shape[-1:])
+    return jnp.take_along_axis(c[None], element[..., None], axis=-1)[..., 0]
 
 
 def drawn_images(coef: ElementWeights, element: jax.Array, q: jax.Array) -> Images:
     """The real sample plus ``K`` drawn images: ``element [K, *b]`` drawn with probabilities
     ``q [K, *b]`` (each the probability its element had when it was drawn). An image of element
     ``g`` weighs ``c_g / (K q)`` in each part of the loss, the importance weight that makes
-    ``sum_images`` an unbiased estimate of the all-element loss (``c_0`` for the real sample)."""
+    ``sum_images`` an unbiased estimate of the all-element loss (``c_0`` for the real sample).
+    Coefficients ``[G]`` or per sample ``[*b, G]``."""
     K = element.shape[0]
     b = element.shape[1:]
     real = jnp.zeros((1,) + b, jnp.int32)
     scale = 1.0 / (K * jnp.maximum(q, 1e-30))
 
     def weights(c):
-        return jnp.concatenate([jnp.broadcast_to(c[0], (1,) + b), c[element] * scale])
+        return jnp.concatenate([jnp.broadcast_to(c[..., 0], (1,) + b), pick(c, element) * scale])
 
     return Images(jnp.concatenate([real, element.astype(jnp.int32)]), *(weights(c) for c in coef))
 
@@ -277,11 +288,12 @@ def sample_images(
     key: jax.Array, coef: ElementWeights, share: jax.Array, k: int, batch_shape: tuple
 ) -> Images:
     """``pse.images=k``: the real sample and ``k`` non-identity elements per sample, drawn with
-    replacement in proportion to ``share`` (``draw_probabilities``), ``[1 + k, *batch_shape]``."""
+    replacement in proportion to ``share`` (``draw_probabilities``; ``[G]``, or per sample
+    ``[*batch_shape, G]``), ``[1 + k, *batch_shape]``."""
     q = draw_probabilities(share)
     logits = jnp.where(q > 0, jnp.log(jnp.maximum(q, 1e-30)), -jnp.inf)
     element = jax.random.categorical(key, logits, shape=(k,) + tuple(batch_shape)).astype(jnp.int32)
-    return drawn_images(coef, element, q[element])
+    return drawn_images(coef, element, pick(q, element))
 
 
 def image_sum(weights: jax.Array, x: jax.Array) -> jax.Array:
@@ -381,6 +393,7 @@ def consistency_weight(schedule: str, start: float, end: float, progress: jax.Ar
 MODES = ("none", "da", "pse")
 RATIOS = ("behaviour", "transformed")
 REPLAYS = ("real", "images")
+TRUSTS = ("global", "local")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -411,6 +424,9 @@ class PSEConfig:
     whose trust is below it gets share and weight 0, so it is never drawn and costs nothing.
     ``replay`` (QMIX, MADDPG): ``real`` keeps only real transitions in the buffer and makes
     images when a batch is drawn; ``images`` stores every element's copy (supplement §6).
+    ``trust``: under the adaptive weight, ``global`` gives each element one trust; ``local``
+    (MAPPO) one per element and sample, from the measured states near that sample
+    (``train.adaptive.local_trust``; docs/design.md §19).
     """
 
     mode: str = "pse"
@@ -429,6 +445,8 @@ class PSEConfig:
     floor: float = 0.05
     # QMIX/MADDPG: "real" transitions only (images made when sampled) or "images" stored
     replay: str = "real"
+    # adaptive: one trust per element ("global") or per element and sample ("local", MAPPO)
+    trust: str = "global"
     # adaptive: share of training over which an early full trust fades to the measured one
     fade: float = 0.0
     remeasure_every: int = 10  # adaptive: updates between measurements on the agent's own states
@@ -487,6 +505,15 @@ class PSEConfig:
                 "pse.ratio=transformed needs pse.images=all (its denominator is the behaviour "
                 "policy on every element's stream)"
             )
+        if self.trust not in TRUSTS:
+            raise ConfigError(
+                f"unknown pse.trust {self.trust!r}: choose one of {', '.join(TRUSTS)}"
+            )
+        if self.trust == "local" and not self.adaptive:
+            raise ConfigError(
+                "pse.trust=local needs pse=pse with pse.weight=adaptive (its trust is measured), "
+                f"not pse={self.mode} pse.weight={self.weight}"
+            )
         if not 0 <= self.fade <= 1:
             raise ConfigError(f"pse.fade must be in [0, 1] (a share of training), got {self.fade}")
 
@@ -536,7 +563,7 @@ class PSEConfig:
             w = consistency_weight(self.schedule, self.weight, self.weight_end, progress)
             return jnp.full(trust.shape, w, jnp.float32), jnp.ones_like(trust)
         t = element_trust(trust, progress, self.fade)
-        t = jnp.where(t >= self.floor, t, 0.0).at[0].set(1.0)
+        t = jnp.where(t >= self.floor, t, 0.0).at[..., 0].set(1.0)
         return self.adaptive_max * t, t
 
 

@@ -144,7 +144,8 @@ def shared_machine(summary: dict) -> bool:
 def variant(conf: dict) -> str:
     """The PSE variant of a run config: ``none``, ``da``, ``fixed`` (PSE at a fixed consistency
     weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
-    when those differ from the defaults) or ``transformed`` (the ratio ablation of fixed PSE), with
+    and ``-local`` (``pse.trust=local``) when those differ from the defaults) or ``transformed``
+    (the ratio ablation of fixed PSE), with
     ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` / ``-rpp`` for a message-passing
     network (``none-eqmpn`` is EQ-MPN alone; ``-rpp<lambda>`` when ``alg.rpp_penalty`` is not
     the default), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not the default and
@@ -165,6 +166,8 @@ def variant(conf: dict) -> str:
             name += f"-fade{fade:g}"
         if pse.get("adaptive_scale", PSEConfig.adaptive_scale) != PSEConfig.adaptive_scale:
             name += f"-scale{pse['adaptive_scale']:g}"
+        if pse.get("trust", PSEConfig.trust) != PSEConfig.trust:
+            name += f"-{pse['trust']}"
     # the rule of runs saved before these options (every image, no floor, every image stored),
     # also after a resume filled them in, keeps the label those runs had
     old_rule = (pse.get("images"), pse.get("floor"), pse.get("replay")) == ("all", 0.0, "images")

@@ -107,6 +107,11 @@ def test_variant_names():
     assert stats.variant({"alg": {"network": "mlp"}, "pse": {"mode": "none"}}) == "none"
     assert stats.variant({"alg": {"network": "eqmpn"}, "pse": {"mode": "none"}}) == "none-eqmpn"
     assert stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse"}}) == "adaptive-mpn"
+    assert stats.variant({**base, "pse": {"mode": "pse", "trust": "global"}}) == "adaptive"
+    assert (
+        stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse", "trust": "local"}})
+        == "adaptive-local-mpn"
+    )
 
 
 def fake_run(path, mode, finals, level=0.0, updates=10):

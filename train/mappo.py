@@ -300,6 +300,8 @@ class LearnerState:
     # a GRU under pse.images=K: each env's K image streams, their elements and the probability each
     # was drawn with (``StreamPlan``); None otherwise (so older checkpoints keep their layout)
     plan: Any = None
+    # pse.trust=local: the last measurement state by state (``adaptive.Local``); None otherwise
+    local: Any = None
 
 
 @struct.dataclass
@@ -350,6 +352,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
     # recurrent states of the transformed histories (every element's, or the K drawn ones')
     tracked = pcfg.augments and (pcfg.transformed_ratio or cfg.recurrent) and G > 1
     planned = tracked and sampled  # a GRU under pse.images=K: K streams of drawn elements
+    local = pcfg.adaptive and pcfg.trust == "local" and G > 1  # a trust per element and sample
     streams = (1 + K if planned else group.size) if tracked else 1
     n = env.n_agents
     dist = distribution(env.action_space)
@@ -422,6 +425,9 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             plan=StreamPlan(element=jnp.ones((K, E), jnp.int32), q=jnp.ones((K, E)))
             if planned
             else None,
+            local=adaptive.initial_local(group, pcfg.measure_samples, env.state_dim)
+            if local
+            else None,
         )
 
     # ------------------------------------------------------------------ rollout
@@ -488,7 +494,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         """The images ``ppo_loss`` reads for minibatch ``mb`` (``pse.Images``)."""
         shape = mb.start.shape  # [L, B]
         if G == 1:  # no augmentation: the real samples alone
-            return P.all_images(P.element_coefficients(share[:1], weight[:1]), shape)
+            return P.all_images(P.element_coefficients(share[..., :1], weight[..., :1]), shape)
         if planned:  # the GRU's tracked streams: their elements, weighted by how they were drawn
             return P.drawn_images(coef, mb.element, mb.element_q)
         if sampled:  # feed-forward: K elements drawn afresh per sample in every minibatch
@@ -551,11 +557,11 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
         )
         num_seqs = T // L * E
         mb_size = num_seqs // cfg.num_minibatches
-        trust, breaking = ls.trust, ls.breaking
+        trust, breaking, local_breaking = ls.trust, ls.breaking, ls.local
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(ls.key)
             with jax.named_scope("adaptive"):
-                trust, breaking = adaptive.remeasure(
+                trust, breaking, local_breaking = adaptive.remeasure(
                     env,
                     group,
                     pcfg,
@@ -567,6 +573,8 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
                     breaking,
                     traj.env_state,
                     traj.action,
+                    ls.local,
+                    traj.gstate.reshape(T, E, -1) if local else None,
                 )
             ls = ls.replace(key=key)
         weight, share = pcfg.element_weights(progress, trust)
@@ -600,10 +608,24 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             def minibatch(train, xs):
                 mb, k = xs
                 with jax.named_scope("loss"):
-                    images = images_of(coef, share, weight, mb, k)
+                    if local:  # every sample's own trust per element, from the states near it
+                        trust_b = adaptive.local_trust(
+                            local_breaking,
+                            mb.gstate.reshape(mb.gstate.shape[:2] + (-1,)),
+                            cfg.gamma,
+                            pcfg.adaptive_scale,
+                        )  # [L, B, G]
+                        weight_b, share_b = pcfg.element_weights(progress, trust_b)
+                        coef_b = P.element_coefficients(share_b, weight_b)
+                        images = images_of(coef_b, share_b, weight_b, mb, k)
+                    else:
+                        images = images_of(coef, share, weight, mb, k)
                     grads, stats = jax.grad(ppo_loss, has_aux=True)(
                         train.params, vnorm, mb, images, model, cfg
                     )
+                    if local:
+                        for j, name in enumerate(group.names[1:], start=1):
+                            stats[f"local_trust_{name}"] = trust_b[..., j].mean()
                 with jax.named_scope("optimizer"):
                     stats["grad_norm"] = optax.tree_utils.tree_norm(grads)
                     return train.apply_gradients(grads=grads), stats
@@ -625,6 +647,7 @@ def make_learner(cfg: MAPPOConfig, env: Environment, env_params=None) -> Learner
             update=ls.update + 1,
             trust=trust,
             breaking=breaking,
+            local=local_breaking,
         )
         metrics = {k: v.mean() for k, v in stats.items()}
         metrics.update(episode_metrics(traj.info, env.metric_names))

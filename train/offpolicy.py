@@ -54,6 +54,11 @@ class OffPolicyConfig(RolloutBudget):
 
     def __post_init__(self):
         self.check_counts("buffer_size", "batch_size", "grad_steps")
+        if self.pse.trust == "local":
+            raise ConfigError(
+                "pse.trust=local is built for MAPPO (alg=mappo); QMIX and MADDPG trust each "
+                "element globally (pse.trust=global)"
+            )
         if not 0.0 < self.tau <= 1.0:
             raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
         if self.target_period < 0 or self.learning_starts < 0:
@@ -247,7 +252,7 @@ def make_offpolicy_learner(
         if pcfg.adaptive:  # re-measured on the states and actions of this rollout
             key, k_measure = jax.random.split(key)
             with jax.named_scope("adaptive"):
-                trust, breaking = adaptive.remeasure(
+                trust, breaking, _ = adaptive.remeasure(
                     env,
                     group,
                     pcfg,
