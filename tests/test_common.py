@@ -506,3 +506,30 @@ def test_torso_is_flax_layer_norm_and_dense(hidden, feature_norm):
     )
     grad = lambda m: jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, x)))))  # noqa: E731
     chex.assert_trees_all_close(grad(ours)(params), grad(ref)(params), atol=1e-4, rtol=1e-4)
+
+
+def test_every_numeric_option_of_every_algorithm_has_its_range_in_one_place():
+    """A numeric option added to an algorithm without a valid range in ``train.common.RANGES``
+    fails here; and each range refuses a value just outside it with a line naming the field."""
+    import dataclasses
+
+    from pse_jax.errors import ConfigError
+    from train.common import RANGES
+    from train.maddpg import MADDPGConfig
+    from train.mappo import MAPPOConfig
+    from train.qmix import QMIXConfig
+
+    for config in (MAPPOConfig, QMIXConfig, MADDPGConfig):
+        for field in dataclasses.fields(config):
+            default = field.default
+            numeric = isinstance(default, int | float) and not isinstance(default, bool)
+            if numeric and field.name != "total_steps":
+                assert field.name in RANGES, f"{config.__name__}.{field.name} has no range"
+            valid = RANGES.get(field.name)
+            if valid is None:
+                continue
+            assert valid.holds(default), (config.__name__, field.name, default)
+            outside = (valid.low - 1 if valid.low_ok else valid.low) if valid.low > -1e9 else None
+            if outside is not None:
+                with pytest.raises(ConfigError, match=rf"^{field.name} must be "):
+                    config(**{field.name: outside})

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -11,22 +13,99 @@ from flax import struct
 from pse_jax.errors import ConfigError
 
 
+class Range(NamedTuple):
+    """A numeric option's valid values: ``low`` to ``high``, each end allowed or not; ``whole``
+    for counts. Infinite ends are never allowed: every option must be a finite number."""
+
+    low: float
+    low_ok: bool
+    high: float = math.inf
+    high_ok: bool = False
+    whole: bool = False
+
+    def holds(self, x) -> bool:
+        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+            return False
+        if self.whole and float(x) != int(x):
+            return False
+        above = x >= self.low if self.low_ok else x > self.low
+        below = x <= self.high if self.high_ok else x < self.high
+        return above and below
+
+    def __str__(self) -> str:
+        if self.whole:
+            return f"a whole number >= {int(self.low)}"
+        if math.isinf(self.high):
+            return f"a finite number {'>=' if self.low_ok else '>'} {self.low:g}"
+        return (
+            f"in {'[' if self.low_ok else '('}{self.low:g}, {self.high:g}"
+            f"{']' if self.high_ok else ')'}"
+        )
+
+
+POSITIVE = Range(0.0, False)
+NON_NEGATIVE = Range(0.0, True)
+FINITE = Range(-math.inf, False)
+COUNT = Range(1, True, whole=True)
+COUNT_OR_ZERO = Range(0, True, whole=True)
+# Every numeric option of every algorithm (MAPPO, QMIX, MADDPG) and its valid values, checked in
+# one place (``RolloutBudget.check_ranges``) when a config is built: a value outside makes
+# training meaningless (a negative clip range clips every ratio; a gradient-norm cap of 0 zeroes
+# every step) and is refused in one line. Relations between options are checked by each config.
+RANGES = {
+    "num_envs": COUNT,
+    "rollout_len": COUNT,
+    "update_epochs": COUNT,
+    "num_minibatches": COUNT,
+    "chunk_len": COUNT,
+    "gru_features": COUNT,
+    "mpn_rounds": COUNT,
+    "buffer_size": COUNT,
+    "batch_size": COUNT,
+    "grad_steps": COUNT,
+    "mixer_embed": COUNT,
+    "seq_len": COUNT,
+    "burn_in": COUNT_OR_ZERO,
+    "learning_starts": COUNT_OR_ZERO,
+    "target_period": COUNT_OR_ZERO,
+    "lr": POSITIVE,
+    "actor_lr": POSITIVE,
+    "adam_eps": POSITIVE,
+    "max_grad_norm": POSITIVE,  # (a large cap turns clipping off)
+    "clip_eps": POSITIVE,
+    "huber_delta": POSITIVE,
+    "vf_coef": POSITIVE,
+    "gumbel_temperature": POSITIVE,
+    "action_step": POSITIVE,
+    "ent_coef": NON_NEGATIVE,
+    "rpp_penalty": NON_NEGATIVE,
+    "explore_std": NON_NEGATIVE,
+    "actor_reg": NON_NEGATIVE,
+    "actor_consistency": NON_NEGATIVE,
+    "init_log_std": FINITE,
+    "gamma": Range(0.0, False, 1.0, True),
+    "gae_lambda": Range(0.0, True, 1.0, True),
+    "tau": Range(0.0, False, 1.0, True),
+    "eps_start": Range(0.0, True, 1.0, True),
+    "eps_end": Range(0.0, True, 1.0, True),
+    "eps_anneal": Range(0.0, False, 1.0, True),
+}
+
+
 class RolloutBudget:
     """What every algorithm config shares: a budget of ``total_steps`` env steps per seed spent in
-    updates of ``num_envs x rollout_len`` steps, and the check of its counts."""
+    updates of ``num_envs x rollout_len`` steps, and the check of its options' ranges."""
 
-    def check_counts(self, *names: str) -> None:
-        """Counts >= 1 (``names`` besides the rollout's), a finite positive budget and learning
-        rate, a discount in (0, 1] and hidden widths >= 1: a ``ValueError`` naming the field."""
+    def check_ranges(self) -> None:
+        """A whole positive budget, every numeric option in its ``RANGES`` entry and hidden
+        widths >= 1: a ``ConfigError`` naming the field, its valid values and the value given."""
         if not (isinstance(self.total_steps, int) and self.total_steps > 0):
             raise ConfigError(f"total_steps must be a whole number > 0, got {self.total_steps}")
-        for name in ("num_envs", "rollout_len") + names:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ConfigError(f"lr must be a finite number > 0, got {self.lr}")
-        if not 0 < self.gamma <= 1:
-            raise ConfigError(f"gamma must be in (0, 1], got {self.gamma}")
+        for field in dataclasses.fields(self):
+            valid = RANGES.get(field.name)
+            value = getattr(self, field.name)
+            if valid is not None and not valid.holds(value):
+                raise ConfigError(f"{field.name} must be {valid}, got {value!r}")
         hidden = getattr(self, "hidden", ())
         if any(not isinstance(w, int) or w < 1 for w in hidden):
             raise ConfigError(f"hidden widths must be whole numbers >= 1, got {list(hidden)}")

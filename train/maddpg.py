@@ -35,7 +35,6 @@ import optax
 
 from envs.core import Discrete, Environment
 from pse_jax import pse as P
-from pse_jax.errors import ConfigError
 from pse_jax.nets import ActionCritic, Actor
 from pse_jax.symmetry import Group
 from train.common import gumbel_softmax
@@ -70,16 +69,6 @@ class MADDPGConfig(OffPolicyConfig):
     actor_consistency: float = (
         0.0  # pse=pse: weight of the actor's consistency term relative to the critic's
     )
-
-    def __post_init__(self):
-        super().__post_init__()
-        if (
-            self.gumbel_temperature <= 0
-            or min(self.explore_std, self.actor_reg, self.actor_consistency) < 0
-        ):
-            raise ConfigError(
-                "need gumbel_temperature > 0 and explore_std, actor_reg, actor_consistency >= 0"
-            )
 
 
 class MADDPGModel(NamedTuple):

@@ -156,7 +156,7 @@ class MAPPOConfig(RolloutBudget):
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
-        self.check_counts("update_epochs", "num_minibatches", "chunk_len")
+        self.check_ranges()
         if self.recurrent and self.rollout_len % self.chunk_len:
             raise ConfigError(
                 f"rollout_len ({self.rollout_len}) must be a multiple of chunk_len "
@@ -168,12 +168,9 @@ class MAPPOConfig(RolloutBudget):
             raise ConfigError(
                 f"unknown network {self.network!r}: choose one of {', '.join(NETWORKS)}"
             )
-        if not (math.isfinite(self.rpp_penalty) and self.rpp_penalty >= 0):
-            raise ConfigError(f"rpp_penalty must be a finite number >= 0, got {self.rpp_penalty}")
-        if self.network != "mlp" and (self.recurrent or self.mpn_rounds < 1 or not self.hidden):
+        if self.network != "mlp" and (self.recurrent or not self.hidden):
             raise ConfigError(
-                f"network={self.network} is feed-forward (recurrent=false), with mpn_rounds >= 1 "
-                "and hidden layers"
+                f"network={self.network} is feed-forward (recurrent=false), with hidden layers"
             )
         sequences = self.rollout_len // self.seq_len * self.num_envs
         if self.num_minibatches > sequences:

@@ -53,16 +53,12 @@ class OffPolicyConfig(RolloutBudget):
     pse: P.PSEConfig = P.PSEConfig()
 
     def __post_init__(self):
-        self.check_counts("buffer_size", "batch_size", "grad_steps")
+        self.check_ranges()
         if self.pse.trust == "local":
             raise ConfigError(
                 "pse.trust=local is built for MAPPO (alg=mappo); QMIX and MADDPG trust each "
                 "element globally (pse.trust=global)"
             )
-        if not 0.0 < self.tau <= 1.0:
-            raise ConfigError(f"tau must be in (0, 1], got {self.tau}")
-        if self.target_period < 0 or self.learning_starts < 0:
-            raise ConfigError("target_period and learning_starts must be >= 0")
 
 
 class Algorithm(NamedTuple):

@@ -76,10 +76,12 @@ class QMIXConfig(OffPolicyConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if not 0 <= self.burn_in < self.seq_len:
-            raise ConfigError(f"burn_in ({self.burn_in}) must be in [0, seq_len={self.seq_len})")
-        if not (0 <= self.eps_end <= self.eps_start <= 1 and 0 < self.eps_anneal <= 1):
-            raise ConfigError("need 0 <= eps_end <= eps_start <= 1 and 0 < eps_anneal <= 1")
+        if self.burn_in >= self.seq_len:
+            raise ConfigError(f"burn_in ({self.burn_in}) must be below seq_len ({self.seq_len})")
+        if self.eps_end > self.eps_start:
+            raise ConfigError(
+                f"eps_end ({self.eps_end}) must be at most eps_start ({self.eps_start})"
+            )
 
 
 def epsilon_greedy(q, key, eps, space):
