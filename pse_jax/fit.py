@@ -413,7 +413,7 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
     try:
         while int(np.asarray(state.update)[0]) < group.total_updates:
             if stop.requested:
-                raise KeyboardInterrupt
+                raise stop.exception()
             t = time.time()
             new_state, metrics = compiled(state)
             state = None  # donated to the chunk: only its output is valid
@@ -429,7 +429,8 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
             checkpoints.after_chunk(int(np.asarray(state.update)[0]), state)
             _show_progress(bar, latest, group.metric_names, group.steps_per_chunk)
     except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
-        if state is not None:  # None: a second Ctrl-C during a chunk, the last checkpoint stays
+        # (Ctrl-C or SIGTERM; None: a second one during a chunk, the last checkpoint stays)
+        if state is not None:
             checkpoints.on_interrupt(int(np.asarray(state.update)[0]), state)
         raise
     finally:

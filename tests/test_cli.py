@@ -288,7 +288,16 @@ def test_default_job_learns(tmp_path):
     )
 
 
-def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
+@pytest.mark.parametrize(
+    "sent, status, said",
+    [
+        (signal.SIGINT, 130, "interrupted"),
+        pytest.param(signal.SIGTERM, 143, "terminated (SIGTERM)", marks=pytest.mark.slow),
+    ],
+)
+def test_ctrl_c_keeps_the_last_checkpoint(tmp_path, sent, status, said):
+    """Ctrl-C, and SIGTERM (what a scheduler sends) alike: the chunk running finishes, the last
+    chunk is checkpointed, and the command says how to resume."""
     out = tmp_path / "run"
     # a budget it cannot finish before the signal (tiny updates take milliseconds)
     # (plain MAPPO: what is tested is the signal handling, and its program
@@ -320,15 +329,15 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path):
                 f"{log.read_text()[-6000:]}"
             )
         time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sent)
         proc.wait(timeout=120)
     finally:  # a run that outlived the test would train on (its budget is 1e8 steps)
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     err = log.read_text()
-    assert proc.returncode == 130, err
-    assert f"resume={out}" in err
+    assert proc.returncode == status, err
+    assert f"{said}: continue with" in err and f"resume={out}" in err
     steps = [int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit()]
     assert steps, "no checkpoint left"
     # every row up to the checkpoint is there (a resume cuts the CSV back to it: two_runs)
