@@ -349,14 +349,19 @@ NEWER_OPTIONS = {
 
 def resume_config(saved: dict, overrides: list[str]) -> dict:
     """A run folder's saved config under new ``overrides``: composed like a new run from the saved
-    choices and values (an option the run predates takes its ``NEWER_OPTIONS`` value), then only
-    ``RESUMABLE`` fields may differ from what was saved."""
+    choices and values (an option the run predates takes its ``NEWER_OPTIONS`` value, or else its
+    default, which is what every other option added since means for a run that predates it), then
+    only ``RESUMABLE`` fields may differ from what was saved."""
     saved = {k: dict(v) if isinstance(v, dict) else v for k, v in saved.items()}
     for (section, key), value in NEWER_OPTIONS.items():
         saved.setdefault(section, {}).setdefault(key, value)
-    conf = compose(saved_overrides(saved) + [o for o in overrides if not o.startswith("resume=")])
+    given = [o for o in overrides if not o.startswith("resume=")]
+    conf = compose(saved_overrides(saved) + given)
     before, after = flatten(saved), flatten(conf)
+    asked = {o.partition("=")[0].lstrip("+~") for o in given}
     for key in sorted(set(before) | set(after)):
+        if key not in before and key not in asked:
+            continue  # an option added since, at its default: the meaning the run was trained with
         if key not in RESUMABLE + ("resume",) and before.get(key) != after.get(key):
             raise UsageError(f"{key} cannot change on resume (the run keeps its saved config)")
     return conf

@@ -2,6 +2,7 @@
 every field can be overridden and is type-checked, and a resumed run keeps its saved config."""
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -99,6 +100,32 @@ def test_resume_keeps_the_saved_config_and_lets_only_the_budget_grow():
         old = compose([f"env={env}", "alg=qmix", "out=runs/x"])
         del old["alg"]["feature_norm"]
         assert resume_config(old, [])["alg"]["feature_norm"] is True
+
+
+def test_every_kind_of_stored_run_config_resumes_as_it_was_saved():
+    """The run configs kept under results/ were written by every earlier version of the trainer:
+    one of each set of fields resumes, keeping every saved value (an option added since takes
+    its default or its ``NEWER_OPTIONS`` value), and an option added since can still be set
+    where it is resumable only."""
+    import yaml
+
+    from pse_jax.experiment import RESUMABLE, flatten
+
+    root = Path(__file__).resolve().parent.parent / "results"
+    kinds = {}
+    for path in sorted(root.rglob("config.yaml")):
+        saved = yaml.safe_load(path.read_text())
+        kinds.setdefault(frozenset(flatten(saved)), (path, saved))
+    assert len(kinds) >= 5, len(kinds)  # the stored history holds several generations
+    for path, saved in kinds.values():
+        conf = flatten(resume_config(saved, []))
+        kept = {k: v for k, v in flatten(saved).items() if k not in RESUMABLE + ("resume",)}
+        assert {k: conf[k] for k in kept} == kept, path
+    old = compose(["env=wildlife", "out=runs/x"])
+    del old["pse"]["trust"]
+    assert resume_config(old, [])["pse"]["trust"] == "global"
+    with pytest.raises(UsageError, match="pse.trust cannot change on resume"):
+        resume_config(old, ["pse.trust=local"])
 
 
 def test_wildlife_observation_is_an_env_option():
