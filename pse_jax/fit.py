@@ -243,6 +243,7 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
     manager = store.checkpoint_manager()  # creates checkpoints/ (empty until the first save)
     if not resuming:
         return _Start(manager)
+    _check_trained_config(group, store.checkpoint_config(manager))
     done_step, state, saved = store.restore_checkpoint(
         manager, group.abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)
     )
@@ -271,6 +272,31 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
             folder.truncate_metrics(done_step)
         print(f"resuming from update {done_step}", file=out, flush=True)
     return _Start(manager, state, timing)
+
+
+def _check_trained_config(group: _Group, saved: dict | None) -> None:
+    """Refuse (``UsageError``) to resume when the config the run resumes with differs from the
+    one its checkpoint was trained with (a hand-edited ``config.yaml``), outside the fields a
+    resume may change; options a checkpoint predates are not compared."""
+    from pse_jax.experiment import RESUMABLE, flatten
+
+    if not saved:
+        return
+    current = _checkpoint_config(group.cells)
+    if "configs" in current:
+        pairs = list(zip(saved.get("configs", []), current["configs"]))
+    else:
+        pairs = [(saved, current)]
+    free = set(RESUMABLE) | {"out", "resume", "timing"}
+    for trained, now in pairs:
+        trained, now = flatten(trained), flatten(now)
+        for key in sorted(set(trained) & set(now)):
+            if key not in free and trained[key] != now[key]:
+                raise UsageError(
+                    f"cannot resume {group.store.path}: its config.yaml says {key}={now[key]!r} "
+                    f"but its checkpoint was trained with {key}={trained[key]!r}; put it back "
+                    f"(a resume may change only {', '.join(RESUMABLE)})"
+                )
 
 
 def _write_configs(group: _Group, fresh: bool) -> None:

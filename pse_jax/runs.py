@@ -99,6 +99,21 @@ class RunFolder:
         )
         manager.wait_until_finished()
 
+    def checkpoint_config(self, manager) -> dict | None:
+        """The config saved with the latest checkpoint whose config can be read (``None`` when
+        there is none), read without the state: what the checkpoint was trained with."""
+        import orbax.checkpoint as ocp
+
+        for step in sorted(manager.all_steps(), reverse=True):
+            try:
+                restored = manager.restore(
+                    step, args=ocp.args.Composite(config=ocp.args.JsonRestore())
+                )
+            except Exception:  # noqa: BLE001  a damaged step: restore_checkpoint says which
+                continue
+            return restored["config"]
+        return None
+
     def restore_checkpoint(
         self,
         manager,

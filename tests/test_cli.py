@@ -175,14 +175,31 @@ def test_resuming_a_finished_run_changes_nothing(two_runs, tmp_path):
     [
         (["total_steps=100"], "it has done 3 updates"),
         ("checkpoints", "its checkpoints/ folder is missing"),
+        (
+            ("alg", "lr", 0.5),
+            "its config.yaml says alg.lr=0.5 but its checkpoint was trained with alg.lr=0.0007",
+        ),
+        (("env", "noise", 9.0), "says env.noise=9.0 but its checkpoint was trained with"),
+        (("env", "size", 9), "says env.size=9 but its checkpoint was trained with env.size=7"),
     ],
 )
 def test_resume_refusals_leave_the_run_as_it_was(damage, message, two_runs, tmp_path, capsys):
+    """Refused in one line, before anything is read or written: a budget below what was done, a
+    folder whose checkpoints are gone, and a config.yaml edited by hand (a resume trains what the
+    checkpoint was trained with, or nothing)."""
     import shutil
+
+    import yaml
 
     run = _copy(two_runs[0], tmp_path)
     if damage == "checkpoints":
         shutil.rmtree(run / "checkpoints")
+        damage = []
+    elif isinstance(damage, tuple):  # the config.yaml edited by hand
+        section, key, value = damage
+        conf = yaml.safe_load((run / "config.yaml").read_text())
+        conf[section][key] = value
+        (run / "config.yaml").write_text(yaml.safe_dump(conf))
         damage = []
     before = _files(run)
     assert main([f"resume={run}", *damage]) == 2
