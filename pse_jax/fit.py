@@ -245,7 +245,10 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
         return _Start(manager)
     _check_trained_config(group, store.checkpoint_config(manager))
     done_step, state, saved = store.restore_checkpoint(
-        manager, group.abstract, warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)
+        manager,
+        group.abstract,
+        warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True),
+        drop_unreadable=True,
     )
     if state is not None and done_step > group.total_updates:
         raise UsageError(

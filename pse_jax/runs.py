@@ -16,6 +16,7 @@ import datetime
 import json
 import math
 import os
+import shutil
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -98,6 +99,12 @@ class RunFolder:
             ),
         )
         manager.wait_until_finished()
+        if step not in manager.all_steps():  # Orbax skips a step below one it holds already
+            raise CheckpointError(
+                f"the checkpoint of update {step} was not written to {self.path / 'checkpoints'} "
+                f"(it holds update {manager.latest_step()}): remove the later step folders "
+                "that are not this run's"
+            )
 
     def checkpoint_config(self, manager) -> dict | None:
         """The config saved with the latest checkpoint whose config can be read (``None`` when
@@ -121,6 +128,7 @@ class RunFolder:
         step: int | None = None,
         warn=warnings.warn,
         optional: tuple[str, ...] = (),
+        drop_unreadable: bool = False,
     ):
         """``(step, state, saved json)`` of the latest (or given) checkpoint, ``(None, None, None)``
         when there is none. A latest checkpoint that cannot be read (a truncated data file, a
@@ -131,7 +139,11 @@ class RunFolder:
         it lacks start as zeros, leaves it has beyond them are dropped, said through ``warn``), for
         a reader that never uses them: after training, the rollout's env state and episode
         statistics, which change whenever an env gains a metric. Any other difference is an
-        error that names the first differing field."""
+        error that names the first differing field.
+
+        ``drop_unreadable`` (a resuming trainer): the unreadable checkpoints after the one read
+        are removed, so that the saves from there on are written (Orbax skips a step below the
+        latest it holds) and the run's last checkpoint is its last update."""
         import orbax.checkpoint as ocp
 
         steps = sorted(manager.all_steps(), reverse=True) if step is None else [step]
@@ -158,9 +170,15 @@ class RunFolder:
                     f"version of the training state: {refilled}"
                 )
             if failures:
+                dropped = ""
+                if drop_unreadable:
+                    for bad in steps[: steps.index(s)]:
+                        shutil.rmtree(self.path / "checkpoints" / str(bad), ignore_errors=True)
+                    manager.reload()
+                    dropped = " (removed, to be trained and saved again)"
                 warn(
                     f"checkpoint {', '.join(failures)} in {self.path / 'checkpoints'} cannot be "
-                    f"read: resuming from update {s} instead"
+                    f"read{dropped}: resuming from update {s} instead"
                 )
             return s, state, restored["config"]
         manager.close()

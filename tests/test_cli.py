@@ -4,6 +4,7 @@ Ctrl-C, bad input."""
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -240,13 +241,23 @@ def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
     assert (mine / "config.yaml").read_text() == "my own\n" and len(list(tmp_path.iterdir())) == 3
 
 
-@pytest.mark.parametrize("damage", [pytest.param("data", marks=pytest.mark.slow), "manifest"])
+@pytest.mark.parametrize(
+    "damage",
+    [
+        pytest.param("data", marks=pytest.mark.slow),
+        "manifest",
+        pytest.param("stray", marks=pytest.mark.slow),
+    ],
+)
 def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(
     damage, two_runs, tmp_path, capsys
 ):
     """``full`` keeps checkpoints 2 and 3; the latest's data files (or its manifest) truncated
-    to 0 bytes: resume warns, retrains update 3 from checkpoint 2 and ends as it was; with both
-    damaged it is one line and a non-zero exit."""
+    to 0 bytes, or a stray empty ``checkpoints/999`` beside a deleted 3: resume warns, retrains
+    update 3 from checkpoint 2, saves it as the latest checkpoint (the unreadable one removed) and
+    ends as it was; with both damaged it is one line and a non-zero exit."""
+    from pse_jax.runs import RunFolder
+
     full, _ = two_runs
     run = _copy(full, tmp_path)
     assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [
@@ -254,13 +265,23 @@ def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(
         3,
     ]
     pattern = "**/d/*" if damage == "data" else "**/manifest.ocdbt"
+    if damage == "stray":
+        shutil.rmtree(run / "checkpoints" / "3")
+        (run / "checkpoints" / "999").mkdir()
     for f in (run / "checkpoints" / "3" / "state").glob(pattern):
         f.write_bytes(b"")
     (run / "summary.json").unlink()  # so that resume has update 3 to redo
     assert main([f"resume={run}"]) == 0
     err = capsys.readouterr().err
-    assert "warning: checkpoint update 3" in err and "resuming from update 2 instead" in err
+    bad = "999" if damage == "stray" else "3"
+    assert f"warning: checkpoint update {bad}" in err and "resuming from update 2 instead" in err
     assert _rows(run) == _rows(full)
+    import orbax.checkpoint as ocp
+
+    manager = RunFolder(run).checkpoint_manager()
+    assert manager.latest_step() == 3  # the last update is the latest checkpoint, and it reads
+    manager.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    manager.close()
     if damage == "manifest":
         for step in ("2", "3"):
             for f in (run / "checkpoints" / step / "state").glob(pattern):
