@@ -72,6 +72,8 @@ class RunConfig:
             )
         if self.seeds < 1:
             raise ConfigError(f"seeds must be a positive integer, got {self.seeds!r}")
+        if self.seed < 0:  # PRNGKey wraps it: seed=-1 would draw the keys of seed=4294967295
+            raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
         if self.log_every < 1:
             raise ConfigError(f"log_every must be a positive integer, got {self.log_every!r}")
         if self.vmap_runs is not None and self.vmap_runs < 1:
@@ -277,7 +279,10 @@ def compose(overrides: list[str], config_name: str = "train") -> dict:
         with initialize(version_base=None, config_path=None):
             cfg = hydra_compose(config_name=config_name, overrides=list(overrides))
     except (HydraException, OmegaConfBaseException) as e:
-        raise UsageError(_unknown_key(overrides, config_name) or _one_line(e)) from None
+        line = _unknown_key(overrides, config_name) or _one_line(e)
+        if line.startswith("Ambiguous value for argument"):
+            line += ": several values make a grid, trained by python -m pse_jax.sweep"
+        raise UsageError(line) from None
     conf = OmegaConf.to_container(cfg, resolve=True)
     conf.pop("defaults", None)
     return conf

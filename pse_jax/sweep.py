@@ -97,6 +97,8 @@ def parse(argv: list[str]) -> tuple[list[str], dict[str, list[str]]]:
         if key in swept:
             raise UsageError(f"{key} is swept twice")
         values = list(o.sweep_string_iterator())
+        if not values:
+            raise UsageError(f"{key} lists no value ({o.input_line or key}): give at least one")
         if len(set(values)) != len(values):
             raise UsageError(f"{key} lists a value twice: {','.join(values)}")
         swept[key] = values
@@ -136,8 +138,15 @@ def make_plan(argv: list[str]) -> Plan:
             raise UsageError(f"{e}{where}") from None
         name = cell_name(chosen)
         flat = flatten(exp.conf)
+        resolved = {k: flat.get(k, chosen[k]) for k in keys}
+        if resolved in values:
+            twin = names[values.index(resolved)]
+            raise UsageError(
+                f"cells {twin} and {name} are the same config (their values resolve alike): "
+                "list each value once"
+            )
         names.append(name)
-        values.append({k: flat.get(k, chosen[k]) for k in keys})
+        values.append(resolved)
         cells.append(Cell(exp, Path("cells") / name))
         by_key.setdefault(static_key(exp.conf, exp.env), []).append(len(cells) - 1)
     groups = list(by_key.values())

@@ -35,6 +35,10 @@ def test_parse_splits_sweeps_from_fixed_overrides():
         sweep.parse(["out=a,b"])
     with pytest.raises(UsageError, match="lists a value twice"):
         sweep.parse(["env.noise=3,3"])
+    with pytest.raises(UsageError, match=r"seed lists no value \(seed=range\(0,0\)\)"):
+        sweep.parse(["seed=range(0,0)"])
+    with pytest.raises(UsageError, match="cells env.noise=0 and env.noise=0.0 are the same config"):
+        sweep.make_plan(["env=wildlife", "env.noise=0,0.0"])
 
 
 def test_cell_names_are_folder_safe():
