@@ -7,6 +7,9 @@ checks that it runs).
     carry = policy.initial_carry(B)         # B envs at once; zeros again at an episode's start
     carry, actions = policy(carry, obs)     # obs [B, N, d] float32 -> actions [B, N] or [B, N, a]
 
+Observations of another shape, or holding NaN or inf, are refused with a ``ValueError`` naming
+the expected shape.
+
 The network is read from the weights: an MLP (``Torso_0``: a layer norm of the input when
 ``LayerNorm_0`` is there, then ``Dense_k`` layers with the activation), a GRU when ``ResetGRU_0``
 is there (``nn.GRUCell``'s gates r, z, n), then a linear head ``Dense_0``; ``policy.json``'s
@@ -42,7 +45,27 @@ class Policy:
     def initial_carry(self, batch):
         return np.zeros([batch] + self.spec["carry_shape"], np.float32)
 
+    def check(self, carry, obs):
+        """``obs [B, N, d]`` as trained (``N`` agents of ``d`` features), finite, and a carry
+        ``[B, ...]`` of ``initial_carry``'s shape: a ``ValueError`` naming what is expected."""
+        spec, obs = self.spec, np.asarray(obs)
+        want = ("B", spec["n_agents"], spec["obs_dim"])
+        if obs.ndim != 3 or tuple(obs.shape[1:]) != want[1:]:
+            raise ValueError(
+                f"obs must be [B, {want[1]}, {want[2]}] (B envs, {want[1]} agents, "
+                f"{want[2]} features each), got shape {list(obs.shape)}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("obs holds NaN or inf: the policy was trained on finite observations")
+        carry_shape = [obs.shape[0]] + list(spec["carry_shape"])
+        if list(np.shape(carry)) != carry_shape:
+            raise ValueError(
+                f"carry must be {carry_shape} (initial_carry({obs.shape[0]})), got shape "
+                f"{list(np.shape(carry))}"
+            )
+
     def __call__(self, carry, obs):
+        self.check(carry, obs)
         w, x = self.w, np.asarray(obs, np.float32)
         if "Torso_0/LayerNorm_0/scale" in w:
             mean = x.mean(-1, keepdims=True)

@@ -297,6 +297,19 @@ def _check_exported_equals_greedy(trained, state, folder, steps=3, batch=5):
             np.testing.assert_array_equal(a_np, np.asarray(a_ref))
         else:
             np.testing.assert_allclose(a_np, np.asarray(a_ref), rtol=1e-4, atol=1e-5)
+    # the numpy pass refuses what the artifact refuses: another agent count, no batch axis,
+    # a non-finite observation, a carry of another batch
+    n, d = env.n_agents, env.obs_dim
+    good = np.zeros((batch, n, d), np.float32)
+    shape = rf"obs must be \[B, {n}, {d}\]"
+    for obs, carry, message in [
+        (np.zeros((batch, n + 1, d), np.float32), c_np, shape),
+        (np.zeros((n, d), np.float32), c_np, shape),
+        (np.where(np.arange(d) == 0, np.nan, good), c_np, "NaN or inf"),
+        (good, numpy_policy.initial_carry(batch + 1), r"carry must be \["),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            numpy_policy(carry, obs)
 
 
 def test_export_of_a_run_acts_as_its_greedy_policy(run, tmp_path, capsys):
