@@ -55,10 +55,15 @@ def _main(argv) -> None:
         default=None,
         help="the run the differences are taken to (a label as printed; default: the first run)",
     )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     args = parser.parse_args(argv)
     out_dir = Path(args.out).parent
     if not out_dir.is_dir():
         raise UsageError(f"--out {args.out}: its folder {out_dir} does not exist")
+    if Path(args.out).exists() and not args.overwrite:
+        raise UsageError(
+            f"--out {args.out} exists: pass --overwrite to replace it, or pick another path"
+        )
 
     loaded = []
     for arg in args.runs:

@@ -87,12 +87,17 @@ def render_run(
     episode_seed: int = 0,
     compare: Path | None = None,
     frames: int | None = None,
+    overwrite: bool = False,
 ) -> Path:
     from pse_jax.drawing import DRAWN
     from pse_jax.trained import load_trained
 
     if frames is not None and frames < 1:
         raise UsageError(f"--frames must be >= 1, got {frames}")
+    if out is not None and Path(out).exists() and not overwrite:
+        raise UsageError(
+            f"--out {out} exists: pass --overwrite to replace it, or pick another path"
+        )
     run = load_trained(run_dir)
     task = run.exp.conf["env"]["name"]
     if task not in DRAWN + ("formation",):
@@ -195,10 +200,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--episode-seed", type=int, default=0, help="PRNG seed of the drawn episode's start"
     )
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     args = ap.parse_args(argv)
     return run_command(
         lambda: render_run(
-            args.run, args.out, args.seed_index, args.episode_seed, args.compare, args.frames
+            args.run,
+            args.out,
+            args.seed_index,
+            args.episode_seed,
+            args.compare,
+            args.frames,
+            args.overwrite,
         )
     )
 

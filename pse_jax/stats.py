@@ -788,6 +788,11 @@ def _main(argv) -> None:
         "(e.g. alg.explore_std: none-explore_std0.3 against none-explore_std0.1)",
     )
     args = parser.parse_args(argv)
+    if (Path(args.out) / "sweep.yaml").exists():
+        raise UsageError(
+            f"--out {args.out} is a sweep folder (its cells.csv and table.md are the sweep's "
+            f"own): write elsewhere, e.g. --out {Path(args.out) / 'metrics'}"
+        )
     metrics = tuple(k for k in args.metrics.split(",") if k)
     try:
         runs = load_runs(args.roots, vary=args.vary)

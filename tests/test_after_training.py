@@ -196,6 +196,15 @@ def test_render_draws_a_gif_of_the_whole_episode_and_a_strip(run, tmp_path, caps
     assert render([str(run), "--frames", "4", "--out", str(tmp_path / "strip.png")]) == 0
     with Image.open(tmp_path / "strip.png") as strip:
         assert strip.width > 3 * strip.height  # four frames in a row
+    before = (tmp_path / "strip.png").read_bytes()
+    capsys.readouterr()
+    assert render([str(run), "--frames", "2", "--out", str(tmp_path / "strip.png")]) == 2
+    assert "exists: pass --overwrite" in capsys.readouterr().err
+    assert (tmp_path / "strip.png").read_bytes() == before
+    assert (
+        render([str(run), "--frames", "2", "--out", str(tmp_path / "strip.png"), "--overwrite"])
+        == 0
+    )
 
 
 @pytest.mark.slow  # a third episode and its frames; the default run draws the GIF and the strip

@@ -299,6 +299,10 @@ def test_compare_draws_one_figure_and_a_table(two_runs, tmp_path, capsys):
     assert compare([str(p) for p in two_runs] + ["--out", str(fig)]) == 0
     out = capsys.readouterr().out
     assert fig.stat().st_size > 0
+    assert compare([str(p) for p in two_runs] + ["--out", str(fig)]) == 2  # it exists
+    assert "exists: pass --overwrite" in capsys.readouterr().err
+    assert compare([str(p) for p in two_runs] + ["--out", str(fig), "--overwrite"]) == 0
+    capsys.readouterr()
     assert "full" in out and "part" in out and "random policy" in out
     assert compare([str(tmp_path)]) == 2  # not a run folder
     assert (

@@ -377,3 +377,16 @@ def test_vary_compares_the_values_of_one_field(tmp_path, capsys):
         == 2
     )
     assert "--vary alg.nope" in capsys.readouterr().err
+
+
+def test_stats_refuses_to_write_into_a_sweep_folder(tmp_path, capsys):
+    """A sweep folder's cells.csv and table.md are the sweep's own (with its swept columns):
+    ``--out`` there is refused in one line and nothing is rewritten."""
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "sweep.yaml").write_text("argv: []\n")
+    (sweep / "table.md").write_text("the sweep's\n")
+    assert stats.main([str(tmp_path), "--out", str(sweep)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a sweep folder" in err[0] and "metrics" in err[0], err
+    assert (sweep / "table.md").read_text() == "the sweep's\n"
