@@ -272,9 +272,24 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
         state = shard_seeds(state)
     if state is not None:
         for folder in folders:
-            folder.truncate_metrics(done_step)
+            _say_lost_rows(folder, folder.truncate_metrics(done_step), done_step)
         print(f"resuming from update {done_step}", file=out, flush=True)
     return _Start(manager, state, timing)
+
+
+def _say_lost_rows(folder, torn: int, done_step: int) -> None:
+    """Warn about a torn last row dropped from ``metrics.csv`` and about updates with no row."""
+    warn = lambda m: print(f"warning: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    if torn:
+        warn(f"{folder.metrics_path}: dropped {torn} torn row(s) (written when the run stopped)")
+    missing = folder.missing_updates(done_step)
+    if missing:
+        seed, updates = next(iter(missing.items()))
+        warn(
+            f"{folder.metrics_path} has no row for {len(updates)} update(s) up to {done_step} of "
+            f"seed {seed} (first {updates[0]}; {len(missing)} seed(s) in all), cut by hand or "
+            "lost: the curves and the summary skip them"
+        )
 
 
 def _check_trained_config(group: _Group, saved: dict | None) -> None:

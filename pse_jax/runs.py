@@ -59,17 +59,44 @@ class RunFolder:
             writer.writerows(rows)
 
     def read_metrics(self) -> list[dict]:
-        if not self.metrics_path.exists():
-            return []
-        with open(self.metrics_path, newline="") as f:
-            return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        """The rows of ``metrics.csv``, numbers parsed; a torn last row (a crash mid-write: no
+        line end, or fields missing) is left out."""
+        return self._read_rows()[0]
 
-    def truncate_metrics(self, last_update: int) -> None:
-        """Drop rows past ``last_update`` (written after the checkpoint a resume starts from)."""
-        rows = [r for r in self.read_metrics() if r["update"] <= last_update]
+    def _read_rows(self) -> tuple[list[dict], int]:
+        """``(rows, torn)``: the complete rows and how many torn ones were left out."""
+        if not self.metrics_path.exists():
+            return [], 0
+        with open(self.metrics_path, newline="") as f:
+            lines = f.read().splitlines(keepends=True)
+        torn = 0
+        if len(lines) > 1 and not lines[-1].endswith(("\n", "\r")):
+            lines, torn = lines[:-1], 1  # every complete row ends with its line end
+        rows = []
+        for row in csv.DictReader(lines):
+            if None in row.values() or None in row:  # too few or too many fields
+                torn += 1
+                continue
+            rows.append({k: _number(v) for k, v in row.items()})
+        return rows, torn
+
+    def truncate_metrics(self, last_update: int) -> int:
+        """Drop rows past ``last_update`` (written after the checkpoint a resume starts from) and
+        torn rows; returns how many rows were torn."""
+        rows, torn = self._read_rows()
+        rows = [r for r in rows if r["update"] <= last_update]
         if self.metrics_path.exists():
             self.metrics_path.unlink()
         self.append_metrics(rows)
+        return torn
+
+    def missing_updates(self, last_update: int) -> dict[int, list[int]]:
+        """Per seed, the updates up to ``last_update`` that have no row (cut by hand or lost)."""
+        seen = {}
+        for r in self.read_metrics():
+            seen.setdefault(int(r["seed"]), set()).add(int(r["update"]))
+        want = set(range(1, last_update + 1))
+        return {s: sorted(want - got) for s, got in sorted(seen.items()) if want - got}
 
     # ------------------------------------------------------------------ summary
     def write_summary(self, summary: dict) -> None:

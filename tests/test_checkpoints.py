@@ -107,3 +107,27 @@ def test_after_training_commands_say_an_unreadable_checkpoint_in_one_line(capsys
         "error: no checkpoint in runs/x/checkpoints can be read: update 3 (ValueError: ...)"
     ]
     assert run_command(bad_input) == 2 and run_command(lambda: None) == 0
+
+
+def test_a_torn_last_metrics_row_is_dropped_and_missing_updates_are_named(tmp_path):
+    """A crash mid-write leaves a last row without its line end (or with fields missing): it is
+    left out when read and dropped when a resume rewrites the CSV; updates with no row (cut by
+    hand) are named per seed."""
+    from pse_jax.runs import RunFolder
+
+    folder = RunFolder(tmp_path)
+    folder.append_metrics(
+        [{"seed": s, "update": u, "r": 0.5 * u} for u in (1, 2, 3) for s in (0, 1)]
+    )
+    with open(folder.metrics_path, "a") as f:
+        f.write("0,4,2.")  # torn: the crash came mid-number
+    rows = folder.read_metrics()
+    assert len(rows) == 6 and rows[-1] == {"seed": 1, "update": 3, "r": 1.5}
+    assert folder.truncate_metrics(3) == 1
+    assert folder.metrics_path.read_text().endswith("\n") and len(folder.read_metrics()) == 6
+    with open(folder.metrics_path, "a") as f:
+        f.write("1,4\r\n")  # fields missing, line end written
+    assert len(folder.read_metrics()) == 6
+    lines = folder.metrics_path.read_text().splitlines(keepends=True)
+    folder.metrics_path.write_text("".join(lines[:3] + lines[5:7]))  # update 2 of both seeds cut
+    assert folder.missing_updates(3) == {0: [2], 1: [2]}
