@@ -259,6 +259,22 @@ def facets(confs: list[dict], level_key: str = "env.noise", vary: str | None = N
     return out
 
 
+def unfinished_runs(roots) -> list[Path]:
+    """Run folders under ``roots`` (a ``config.yaml``) that have no ``summary.json`` yet: still
+    training, or stopped; ``load_runs`` leaves them out."""
+    found = []
+    for root in roots:
+        root = Path(root)
+        for config in (
+            [root / "config.yaml"]
+            if (root / "config.yaml").exists()
+            else sorted(root.glob("**/config.yaml"))
+        ):
+            if not (config.parent / "summary.json").exists():
+                found.append(config.parent)
+    return found
+
+
 def load_runs(roots, level_key: str = "env.noise", vary: str | None = None) -> list[dict]:
     """Every finished run folder (with ``summary.json``) under ``roots`` (a path to one run
     folder is fine too). ``vary``: a config field (``alg.explore_std``) whose value becomes part
@@ -788,6 +804,13 @@ def _main(argv) -> None:
         "(e.g. alg.explore_std: none-explore_std0.3 against none-explore_std0.1)",
     )
     args = parser.parse_args(argv)
+    skipped = unfinished_runs(args.roots)
+    if skipped:
+        print(
+            f"skipped {len(skipped)} unfinished run folder(s) (no summary.json yet): "
+            f"{', '.join(map(str, skipped[:3]))}{' ...' if len(skipped) > 3 else ''}",
+            file=sys.stderr,
+        )
     if (Path(args.out) / "sweep.yaml").exists():
         raise UsageError(
             f"--out {args.out} is a sweep folder (its cells.csv and table.md are the sweep's "

@@ -57,6 +57,12 @@ def main(argv: list[str] | None = None) -> int:
         resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
         if resume:
             run_dir = Path(resume)
+            sweep = run_dir.parent.parent
+            if run_dir.parent.name == "cells" and (sweep / "sweep.yaml").exists():
+                raise UsageError(
+                    f"{run_dir} is a cell of the sweep {sweep}, trained with its group: "
+                    f"continue it with  python -m pse_jax.sweep resume={sweep}"
+                )
             saved = run_dir / "config.yaml"
             if not saved.exists():
                 raise UsageError(

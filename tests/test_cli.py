@@ -701,3 +701,17 @@ def test_render_of_a_folder_with_a_bogus_config_is_one_line(capsys, tmp_path):
     assert render([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not valid YAML" in err[0], err
+
+
+def test_train_resume_of_a_sweep_cell_points_to_the_sweep(tmp_path, capsys):
+    """A sweep's cell is trained with its compiled group (its checkpoints are the group's):
+    ``train resume=`` it says so and gives the sweep's resume command, writing nothing."""
+    cell = tmp_path / "sweep" / "cells" / "env.noise=0"
+    cell.mkdir(parents=True)
+    (tmp_path / "sweep" / "sweep.yaml").write_text("argv: []\n")
+    (cell / "config.yaml").write_text("env: {name: wildlife}\n")
+    assert main([f"resume={cell}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a cell of the sweep" in err[0], err
+    assert f"python -m pse_jax.sweep resume={tmp_path / 'sweep'}" in err[0]
+    assert sorted(p.name for p in cell.iterdir()) == ["config.yaml"]

@@ -147,7 +147,10 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1, 0.9, 1.0])
     fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])  # the default: adaptive
     fake_run(tmp_path / "runs" / "c", "da", [1.0, 1.2, 0.8, 1.05])
+    fake_run(tmp_path / "runs" / "d", "da", [1.0, 1.2, 0.8, 1.05])
+    (tmp_path / "runs" / "d" / "summary.json").unlink()  # still training: left out, and said
     assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    assert "skipped 1 unfinished run folder(s)" in capsys.readouterr().err
     table = (tmp_path / "out" / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
     assert set(lines) == {"`none`", "`adaptive`", "`da`"}
