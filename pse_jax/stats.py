@@ -621,6 +621,10 @@ def plot_levels(
     plt.close(fig)
 
 
+CURVE_COLUMNS = 6  # plot_level_curves: panels per row
+CURVE_LEVELS = 36  # plot_level_curves: levels drawn at most
+
+
 def plot_level_curves(
     runs: list[dict], path, key: str = "episode_return", level_name: str = "noise"
 ) -> None:
@@ -632,17 +636,28 @@ def plot_level_curves(
     import matplotlib.pyplot as plt
 
     panels = _panels(runs)
-    levels = sorted({r["level"] for r in runs})
+    every = sorted({r["level"] for r in runs})
+    # a readable figure whatever the grid: at most CURVE_COLUMNS panels a row (more levels wrap
+    # onto further rows) and CURVE_LEVELS levels, evenly spaced (every level is in table.md)
+    pick = np.unique(np.linspace(0, len(every) - 1, min(len(every), CURVE_LEVELS)).round())
+    levels = [every[int(i)] for i in pick]
+    cols = min(len(levels), CURVE_COLUMNS)
+    wraps = -(-len(levels) // cols)  # rows per panel
     fig, axes = plt.subplots(
-        len(panels),
-        len(levels),
-        figsize=(3.6 * len(levels), 3.0 * len(panels)),
+        len(panels) * wraps,
+        cols,
+        figsize=(3.6 * cols, 3.0 * len(panels) * wraps),
         squeeze=False,
         sharey="row",
     )
+    for i in range(len(panels)):  # the cells of each panel's last row that no level fills
+        for k in range(len(levels), wraps * cols):
+            axes[i * wraps + k // cols][k % cols].set_visible(False)
+    if len(levels) < len(every):
+        fig.suptitle(f"{len(levels)} of {len(every)} levels, evenly spaced (all in table.md)")
     for i, panel in enumerate(panels):
         for j, level in enumerate(levels):
-            ax = axes[i][j]
+            ax = axes[i * wraps + j // cols][j % cols]
             members = [
                 r
                 for r in runs
@@ -662,7 +677,7 @@ def plot_level_curves(
             )
             ax.set_xlabel("env steps per seed")
             ax.grid(alpha=0.3)
-            if j == 0:
+            if j % cols == 0:
                 ax.set_ylabel(key.replace("_", " "))
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()

@@ -393,3 +393,18 @@ def test_stats_refuses_to_write_into_a_sweep_folder(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is a sweep folder" in err[0] and "metrics" in err[0], err
     assert (sweep / "table.md").read_text() == "the sweep's\n"
+
+
+def test_curves_of_many_levels_stay_a_readable_figure(tmp_path):
+    """200 levels drew a 72,000-pixel-wide curves.png (50 here): at most CURVE_COLUMNS panels a
+    row and CURVE_LEVELS levels, evenly spaced."""
+    from PIL import Image
+
+    for level in range(50):
+        fake_run(tmp_path / f"r{level}", "none", [1.0, 1.1], level=float(level), updates=3)
+    runs = stats.load_runs([tmp_path])
+    stats.plot_level_curves(runs, tmp_path / "curves.png")
+    with Image.open(tmp_path / "curves.png") as im:
+        width, height = im.size
+    assert width <= 3.6 * 100 * stats.CURVE_COLUMNS + 10, width
+    assert height <= 3.0 * 100 * -(-stats.CURVE_LEVELS // stats.CURVE_COLUMNS) + 10, height
