@@ -372,7 +372,8 @@ def plot_curves(
     runs: list[tuple[str, list[dict]]], keys: list[str], path: str | os.PathLike, baselines=None
 ):
     """One panel per metric: mean over seeds with its 95 % t band, one line per run; a run
-    without a metric is left out of that panel.
+    without a metric is left out of that panel. Each run keeps its colour in every panel, and
+    every panel's legend names the runs it draws.
 
     ``baselines``: optional ``{metric: value}`` drawn as a dashed line (the random policy).
     """
@@ -383,6 +384,8 @@ def plot_curves(
 
     from pse_jax.intervals import curve
 
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colour = {label: palette[i % len(palette)] for i, (label, _) in enumerate(runs)}
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for label, rows in runs:
@@ -390,14 +393,15 @@ def plot_curves(
                 continue
             steps, values = per_seed(rows, key)
             steps, mean, low, high = curve(steps, values)
-            (line,) = ax.plot(steps, mean, label=f"{label} (n={values.shape[0]})")
-            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
+            ax.plot(steps, mean, color=colour[label], label=f"{label} (n={values.shape[0]})")
+            ax.fill_between(steps, low, high, color=colour[label], alpha=0.2)
         if baselines and key in baselines:
             ax.axhline(baselines[key], color="grey", linestyle="--", label="random policy")
         ax.set_xlabel("env steps per seed")
         ax.set_title(key.replace("_", " "))
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

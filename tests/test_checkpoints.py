@@ -131,3 +131,34 @@ def test_a_torn_last_metrics_row_is_dropped_and_missing_updates_are_named(tmp_pa
     lines = folder.metrics_path.read_text().splitlines(keepends=True)
     folder.metrics_path.write_text("".join(lines[:3] + lines[5:7]))  # update 2 of both seeds cut
     assert folder.missing_updates(3) == {0: [2], 1: [2]}
+
+
+def test_plot_curves_keeps_each_run_colour_in_every_panel(tmp_path, monkeypatch):
+    """A run that lacks a metric used to shift the colour cycle of that panel (an orange line
+    labelled with one run drew another's data) and only the first panel had a legend."""
+    import matplotlib.axes
+
+    from pse_jax.runs import plot_curves
+
+    drawn = []
+    plot = matplotlib.axes.Axes.plot
+
+    def spy(self, *args, **kwargs):
+        lines = plot(self, *args, **kwargs)
+        drawn.append((self, kwargs.get("label"), lines[0].get_color()))
+        return lines
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    rows = lambda keys: [  # noqa: E731
+        {"seed": s, "update": u, "env_steps": 10 * u, **{k: float(u) for k in keys}}
+        for s in (0, 1)
+        for u in (1, 2, 3)
+    ]
+    runs = [("N", rows(["a"])), ("Q", rows(["a", "b"])), ("M", rows(["a", "b"]))]
+    plot_curves(runs, ["a", "b"], tmp_path / "c.png")
+    colours = {}
+    for _, label, colour in drawn:
+        colours.setdefault(label.split(" ")[0], set()).add(colour)
+    assert all(len(c) == 1 for c in colours.values()) and len(set.union(*colours.values())) == 3
+    panels = {ax for ax, _, _ in drawn}
+    assert len(panels) == 2 and all(ax.get_legend() is not None for ax in panels)
