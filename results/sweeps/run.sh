@@ -98,6 +98,9 @@ declare -A SWEEP=(
   # (one sweep per mode: ~30 and ~55 min alone on 2 cores, from the capsule columns' rates)
   [formation-rough-192k-none]="env=formation env.noise=2 env.terrain_seed=0 pse=none total_steps=192000"
   [formation-rough-192k-pse]="env=formation env.noise=2 env.terrain_seed=0 pse=pse total_steps=192000"
+  # local against global per-element trust on the rough map, where the terrain breaks the
+  # symmetry only in places (docs/design.md §19); today's default images=1 in both arms
+  [formation-rough-local]="env=formation env.noise=2 env.terrain_seed=0 pse=pse pse.trust=global,local total_steps=96000"
 )
 sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-prey navigation-images wildlife-d4-images
   maddpg-navigation qmix-navigation maddpg-wildlife qmix-wildlife wildlife-d4-gru wildlife-d4-gru-images-all
@@ -108,7 +111,7 @@ sweeps=${SWEEPS:-"wildlife-d4 wildlife-c4 navigation navigation-rough predator-p
   figure3-mpn-pse-0 figure3-mpn-pse-4 figure3-mpn-pse-2 figure3-mpn-pse-6 formation-flat formation-rough
   formation-qmix-none formation-maddpg-none formation-qmix-pse formation-maddpg-pse
   formation-maddpg-96k-none formation-maddpg-96k-pse formation-maddpg-96k-explore03 formation-qmix-96k-none formation-qmix-96k-pse
-  formation-rough-192k-none formation-rough-192k-pse"}
+  formation-rough-192k-none formation-rough-192k-pse formation-rough-local"}
 
 for name in $sweeps; do
   dir=runs/sweeps/$name keep=results/sweeps/$name
