@@ -282,6 +282,9 @@ def compose(overrides: list[str], config_name: str = "train") -> dict:
         line = _unknown_key(overrides, config_name) or _one_line(e)
         if line.startswith("Ambiguous value for argument"):
             line += ": several values make a grid, trained by python -m pse_jax.sweep"
+        elif "token recognition error" in line:
+            key = line.split(": ", 2)[1].partition("=")[0] if line.count(": ") >= 2 else "key"
+            line += f" (quote a value with spaces or non-ASCII letters: \"{key}='...'\")"
         raise UsageError(line) from None
     conf = OmegaConf.to_container(cfg, resolve=True)
     conf.pop("defaults", None)

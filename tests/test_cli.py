@@ -452,6 +452,7 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path, sent, status, said):
         (["alg.num_minibatches=5000"], "num_minibatches (5000) exceeds"),
         (["seed=abc"], "could not be converted to Integer"),
         (["seed=-1"], "seed must be a whole number >= 0, got -1"),
+        (["out=/tmp/résumé"], "quote a value with spaces or non-ASCII letters: \"out='...'\""),
         (["env.noise=0,3"], "several values make a grid, trained by python -m pse_jax.sweep"),
         (
             ["env.obs=egocentric", "env.group=d4", "alg.network=eqmpn", "alg.hidden=[60]"],
