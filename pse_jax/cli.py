@@ -3,14 +3,16 @@
 ``run_command(action)`` runs a CLI's body and returns its exit status: 0 (or the integer
 ``action`` returns); 2 with one ``error:`` line for bad input (``UsageError``, ``ConfigError``,
 ``RunFolderBusy``); 3 with one line for a diverged run or unreadable checkpoints
-(``TrainingFault``, ``CheckpointError``); 130 after Ctrl-C and 143 after SIGTERM (what a scheduler
-sends; training keeps its last chunk either way), with the command that continues the work when
-``resume_hint()`` names one. Any other exception is a fault of the code and keeps its
-traceback (docs/behaviour.md lists every case).
+(``TrainingFault``, ``CheckpointError``) and for a full disk; 130 after Ctrl-C and 143 after
+SIGTERM (what a scheduler sends; training keeps its last chunk either way), with the command
+that continues the work when ``resume_hint()`` names one. Any other exception is a fault of the
+code and keeps its traceback (docs/behaviour.md lists every case).
 """
 
 from __future__ import annotations
 
+import errno
+import os
 import signal
 import sys
 import threading
@@ -32,12 +34,37 @@ EXIT_STATUS = (
 )
 
 
+DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)  # no space, file size limit, quota
+
+
+def disk_full(e: BaseException) -> OSError | None:
+    """The ``OSError`` of a full disk (or a file-size limit) behind ``e``, if any: Orbax wraps
+    it in its own exceptions, and tensorstore reports it as a ``ValueError`` naming the
+    ``os_error_code`` and the file."""
+    import re
+
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in DISK_FULL:
+            return e
+        code = re.search(r"os_error_code='(\d+)'", str(e))
+        if code and int(code.group(1)) in DISK_FULL:
+            path = re.search(r'Failed writing: "([^"]+)"', str(e))
+            number = int(code.group(1))
+            return OSError(number, os.strerror(number), path.group(1) if path else None)
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def run_command(
     action: Callable[[], int | None], resume_hint: Callable[[], str] | None = None
 ) -> int:
     """The exit status of a command line doing ``action()`` (see the module docstring)."""
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, raise_terminated) if in_main else None
+    if in_main and hasattr(signal, "SIGXFSZ"):  # a file-size limit: an OSError, not a kill
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
         status = action()
     except KeyboardInterrupt as e:
@@ -50,6 +77,15 @@ def run_command(
             if isinstance(e, kinds):
                 print(f"error: {e}", file=sys.stderr)
                 return code
+        full = disk_full(e)
+        if full is not None:
+            where = f" writing {full.filename}" if full.filename else ""
+            print(
+                f"error: no space left{where} ({full.strerror}): free some, then resume (the "
+                "last checkpoint and the metrics rows before it are kept)",
+                file=sys.stderr,
+            )
+            return FAULT
         raise
     finally:
         if in_main:

@@ -716,3 +716,26 @@ def test_train_resume_of_a_sweep_cell_points_to_the_sweep(tmp_path, capsys):
     assert len(err) == 1 and "is a cell of the sweep" in err[0], err
     assert f"python -m pse_jax.sweep resume={tmp_path / 'sweep'}" in err[0]
     assert sorted(p.name for p in cell.iterdir()) == ["config.yaml"]
+
+
+@pytest.mark.slow
+def test_a_full_disk_ends_the_run_with_one_error_line_and_exit_3(tmp_path):
+    """A file-size limit (as ``ulimit -f``: what a full disk looks like to the writes) hit while a
+    checkpoint is written: exit 3, the last line naming the file, the run resumable."""
+    import resource
+
+    out = tmp_path / "run"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (100 * 1024, 100 * 1024))
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", "total_steps=300", f"out={out}", *TINY],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        preexec_fn=limit,
+    )
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 3, proc.stderr[-3000:]
+    assert last.startswith("error: no space left writing ") and "then resume" in last, last
