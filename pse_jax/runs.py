@@ -341,7 +341,30 @@ def software_versions() -> dict:
             found[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
+    found.update(code_commit())
     return found
+
+
+def code_commit() -> dict:
+    """``{"commit": sha, "dirty": bool}`` of the git checkout this package runs from (``dirty``:
+    tracked files changed since that commit), or ``{"commit": None}`` outside a checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+
+    def git(*args):
+        return subprocess.run(
+            ["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10
+        )
+
+    try:
+        head = git("rev-parse", "HEAD")
+        if head.returncode != 0:
+            return {"commit": None}
+        changed = git("status", "--porcelain", "--untracked-files=no")
+        return {"commit": head.stdout.strip(), "dirty": bool(changed.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None}
 
 
 def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:

@@ -81,6 +81,8 @@ def test_cli_end_to_end(two_runs):
     )
     assert summary["task_metric"] == "capture"
     assert summary["software"]["jax"] == jax.__version__ and summary["software"]["backend"] == "cpu"
+    commit = summary["software"]["commit"]  # the checkout's commit (None outside a git checkout)
+    assert commit is None or (len(commit) == 40 and isinstance(summary["software"]["dirty"], bool))
     for key in ("episode_return", "capture", "episode_length"):
         assert len(summary["final"][key]["per_seed"]) == 2
         assert key in summary["random_policy"]
