@@ -214,28 +214,54 @@ class RunFolder:
         )
 
     # ------------------------------------------------------------------ lock
-    def lock(self):
+    def lock(self) -> FolderLock:
         """Hold ``<run>/.lock`` (``flock``, released when the process ends, even by kill -9);
-        ``RunFolderBusy`` when another process holds it."""
+        ``RunFolderBusy`` when another process holds it. ``close()`` releases it and removes the
+        file, so no lock file is left after any exit but a kill."""
         import fcntl
 
         self.path.mkdir(parents=True, exist_ok=True)
-        handle = open(self.path / LOCK_FILE, "a+")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            pid = handle.read().strip() or "?"
+        path = self.path / LOCK_FILE
+        while True:
+            handle = open(path, "a+")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                pid = handle.read().strip() or "?"
+                handle.close()
+                raise RunFolderBusy(
+                    f"{self.path} is being trained by another process (pid {pid}): wait for it "
+                    "or stop it before resuming"
+                ) from None
+            try:  # the file locked must still be the one at the path (a holder removes it)
+                same = os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
             handle.close()
-            raise RunFolderBusy(
-                f"{self.path} is being trained by another process (pid {pid}): wait for it or "
-                "stop it before resuming"
-            ) from None
         handle.seek(0)
         handle.truncate()
         handle.write(str(os.getpid()))
         handle.flush()
-        return handle  # the lock lasts as long as the handle stays open
+        return FolderLock(path, handle)
+
+
+class FolderLock:
+    """A held ``RunFolder.lock``: ``close()`` removes the lock file, then releases it."""
+
+    def __init__(self, path: Path, handle):
+        self.path, self.handle = path, handle
+
+    def close(self) -> None:
+        if self.handle.closed:
+            return
+        try:
+            self.path.unlink()  # while still held: a waiting locker then sees another file
+        except FileNotFoundError:
+            pass
+        self.handle.close()
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:

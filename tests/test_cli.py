@@ -215,13 +215,17 @@ def test_a_busy_run_folder_is_refused(two_runs, tmp_path, capsys):
     from pse_jax.runs import RunFolder
 
     run = _copy(two_runs[0], tmp_path)
+    assert not (run / ".lock").exists()  # the run that made it left no lock file
     held = RunFolder(run).lock()  # as a training process holds it
     try:
         assert main([f"resume={run}", "total_steps=400"]) == 2
-        assert "is being trained by another process" in capsys.readouterr().err
+        assert f"is being trained by another process (pid {os.getpid()})" in (
+            capsys.readouterr().err
+        )
     finally:
         held.close()
-    assert len(_rows(run)) == 6
+    assert len(_rows(run)) == 6 and not (run / ".lock").exists()
+    RunFolder(run).lock().close()  # free again once released
 
 
 def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
