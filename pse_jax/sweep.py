@@ -283,7 +283,13 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
             print(
                 f"group {g + 1}/{len(plan.groups)} ({group_label(plan, members)}): {len(cells)} "
                 f"cells x {exp.run.seeds} seeds = {len(cells) * exp.run.seeds} runs in one "
-                f"compiled call, {updates} updates x {exp.alg.steps_per_update} env steps per run",
+                f"compiled call, {updates} updates x {exp.alg.steps_per_update} env steps per run"
+                + (
+                    f" ({updates * exp.alg.steps_per_update:,} env steps: total_steps="
+                    f"{exp.run.total_steps:,} rounded up to whole updates and chunks)"
+                    if updates * exp.alg.steps_per_update != exp.run.total_steps
+                    else ""
+                ),
                 file=out,
                 flush=True,
             )

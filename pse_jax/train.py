@@ -24,12 +24,19 @@ def run(exp: Experiment, run_dir: Path, resuming: bool, out=sys.stdout) -> dict:
     """``python -m pse_jax.train``: one config, its seeds in one compiled call, into ``run_dir``."""
     conf, alg_cfg = exp.conf, exp.alg
     total_updates = group_updates(exp)
+    steps = total_updates * alg_cfg.steps_per_update
+    rounded = (
+        f" (total_steps={exp.run.total_steps:,} rounded up to whole updates of "
+        f"{alg_cfg.steps_per_update} steps and chunks of log_every={exp.run.log_every})"
+        if steps != exp.run.total_steps
+        else ""
+    )
     print(
         f"pse_jax: env={conf['env']['name']} (noise {conf['env'].get('noise', 0)}) "
         f"alg={conf['alg']['name']} pse={alg_cfg.pse.mode} group={exp.group.size} elements | "
         f"{exp.run.seeds} seeds in one compiled call | {total_updates} updates x "
-        f"{alg_cfg.steps_per_update} env steps = {total_updates * alg_cfg.steps_per_update:,} env "
-        f"steps per seed | run folder {run_dir}",
+        f"{alg_cfg.steps_per_update} env steps = {steps:,} env steps per seed{rounded} | "
+        f"run folder {run_dir}",
         file=out,
         flush=True,
     )

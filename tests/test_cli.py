@@ -81,6 +81,7 @@ def test_cli_end_to_end(two_runs):
     )
     assert summary["task_metric"] == "capture"
     assert summary["software"]["jax"] == jax.__version__ and summary["software"]["backend"] == "cpu"
+    assert "rounded up" not in stdout  # 300 steps are 3 whole updates of 4 x 25
     commit = summary["software"]["commit"]  # the checkout's commit (None outside a git checkout)
     assert commit is None or (len(commit) == 40 and isinstance(summary["software"]["dirty"], bool))
     for key in ("episode_return", "capture", "episode_length"):
