@@ -81,7 +81,11 @@ def _fit(
     if start.finished is not None:
         return start.finished
     _write_configs(group, fresh=start.state is None)
+    print("compiling (first call) ...", file=out, flush=True)
     state, compiled, compile_time, random_metrics = _compile_and_init(group, start.state)
+    if _compile_ticker(group) is not None:
+        print(file=sys.stderr)  # end the counter's line
+    print(f"compiled in {compile_time:.1f} s", file=out, flush=True)
     totals = _Totals.carried(start.timing, compile_time)
     loads = _train_chunks(group, compiled, state, start.manager, totals, bar)
     return write_summaries(group, random_metrics, totals, loads, buffer_bytes)
@@ -332,6 +336,17 @@ def _write_configs(group: _Group, fresh: bool) -> None:
                 folder.metrics_path.unlink()
 
 
+def _compile_ticker(group: _Group):
+    """On a terminal with progress shown, the seconds spent compiling, counted on one line."""
+    if not (group.exp.run.progress and sys.stderr.isatty()):
+        return None
+
+    def tick(seconds):
+        print(f"\rcompiling (first call) ... {seconds:.0f} s", end="", file=sys.stderr, flush=True)
+
+    return tick
+
+
 def _compile_and_init(group: _Group, state):
     """Compile the chunk in a background thread while the state is initialised (unless
     restored) and the random-policy yardstick measured: XLA compiles with the GIL released.
@@ -351,7 +366,7 @@ def _compile_and_init(group: _Group, state):
             raise
         state = init_compiled(group.keys, group.params)
     random_metrics = _random_policy(group)
-    compiled, compile_time = compiling()
+    compiled, compile_time = compiling(tick=_compile_ticker(group))
     _check_compiled_memory("a compiled chunk's buffers", compiled, group.runs)
     return state, compiled, compile_time, random_metrics
 

@@ -62,9 +62,16 @@ def in_background(fn):
     thread = threading.Thread(target=target, daemon=True)
     thread.start()
 
-    def wait():
+    def wait(tick=None):
+        """The result; ``tick(seconds waited)`` is called about once a second meanwhile."""
+        import time
+
+        start = last = time.time()
         while thread.is_alive():
             thread.join(0.1)  # a short timeout keeps Ctrl-C responsive
+            if tick is not None and time.time() - last >= 1.0:
+                last = time.time()
+                tick(last - start)
         if "error" in box:
             raise box["error"]
         return box["result"]
