@@ -113,6 +113,22 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
     return run
 
 
+def _check_fits(compiled, episodes: int, seeds: int) -> None:
+    """Refuse (``UsageError``) an evaluation whose XLA memory plan does not fit in this machine's
+    memory (``pse_jax.memory``), naming how many episodes per seed would."""
+    from pse_jax.memory import MEMORY_SHARE, physical_memory, planned_bytes
+
+    total, physical = planned_bytes(compiled), physical_memory()
+    if not physical or total <= MEMORY_SHARE * physical:
+        return
+    fits = int(MEMORY_SHARE * physical // (total / episodes))
+    raise UsageError(
+        f"{episodes:,} episodes per seed ({seeds} seeds) would take about {total / 2**30:.1f} GiB, "
+        f"more than {MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at most "
+        f"{fits:,} episodes per seed fit at once (lower episodes=)"
+    )
+
+
 def evaluate(
     run_dir: Path,
     episodes: int = 1000,
@@ -145,7 +161,9 @@ def evaluate(
         file=out,
         flush=True,
     )
-    per_episode = jax.tree_util.tree_map(np.asarray, program(run.states, keys))
+    compiled = program.lower(run.states, keys).compile()
+    _check_fits(compiled, episodes, run.seeds)
+    per_episode = jax.tree_util.tree_map(np.asarray, compiled(run.states, keys))
     if not per_episode.pop("finished").all():
         raise RuntimeError("an evaluation env did not finish its episode within the time limit")
     per_seed = {k: v.mean(axis=1) for k, v in per_episode.items()}

@@ -113,6 +113,7 @@ def test_evaluate_under_other_env_params_and_exploring(run):
         (["episodes"], "is not key=value"),
         (["env.size=5"], "changes the env's obs_dim"),
         (["env.noise=99"], "noise"),
+        (["episodes=100000000"], "episodes per seed fit at once (lower episodes=)"),
     ],
 )
 def test_bad_input_is_one_line(run, args, message, capsys):
