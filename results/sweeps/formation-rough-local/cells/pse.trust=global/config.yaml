@@ -1,0 +1,65 @@
+seeds: 8
+seed: 0
+total_steps: 96000
+log_every: 5
+checkpoint_every: 60.0
+out: null
+resume: null
+progress: false
+compile_cache: false
+vmap_runs: null
+logger: csv
+env:
+  name: formation
+  n_agents: 4
+  n_obstacles: 2
+  max_steps: 400
+  noise: 2.0
+  terrain_seed: 0
+  group: d4
+alg:
+  name: mappo
+  num_envs: 16
+  rollout_len: 100
+  update_epochs: 10
+  num_minibatches: 4
+  lr: 0.0007
+  anneal_lr: false
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_eps: 0.2
+  ent_coef: 0.01
+  vf_coef: 1.0
+  max_grad_norm: 10.0
+  huber_delta: 10.0
+  adam_eps: 1.0e-05
+  hidden:
+  - 64
+  - 64
+  activation: relu
+  feature_norm: false
+  value_norm: true
+  recurrent: false
+  gru_features: 64
+  chunk_len: 10
+  init_log_std: -0.5
+  network: mlp
+  mpn_rounds: 2
+  rpp_penalty: 0.1
+pse:
+  mode: pse
+  group: null
+  ratio: behaviour
+  weight: adaptive
+  weight_end: 0.0
+  schedule: fixed
+  value_weight: 1.0
+  adaptive_max: 0.1
+  adaptive_scale: 0.1
+  images: 1
+  floor: 0.05
+  replay: real
+  trust: global
+  fade: 0.0
+  remeasure_every: 10
+  measure_samples: 32
