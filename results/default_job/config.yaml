@@ -3,9 +3,9 @@ seed: 0
 total_steps: 200000
 log_every: 5
 checkpoint_every: 60.0
-out: /tmp/dj_main
+out: null
 resume: null
-progress: false
+progress: true
 compile_cache: false
 vmap_runs: null
 logger: csv
@@ -46,6 +46,7 @@ alg:
   init_log_std: -0.5
   network: mlp
   mpn_rounds: 2
+  rpp_penalty: 0.1
 pse:
   mode: pse
   group: null
@@ -56,6 +57,10 @@ pse:
   value_weight: 1.0
   adaptive_max: 0.1
   adaptive_scale: 0.1
+  images: 1
+  floor: 0.05
+  replay: real
+  trust: global
   fade: 0.0
   remeasure_every: 10
   measure_samples: 32
