@@ -8,6 +8,9 @@ import platform
 import jax
 
 from envs.core import available
+from pse_jax.threefry_cpu import use_unrolled_threefry_on_cpu
+
+use_unrolled_threefry_on_cpu()  # as the command lines do (benchmarks time this project's programs)
 
 # Envs timed by a benchmark of their own (an MJX step is ~1000x a kinematic one on this CPU).
 TIMED_ELSEWHERE = {"formation": "benchmarks/mjx_throughput.py"}

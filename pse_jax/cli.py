@@ -26,6 +26,7 @@ from pse_jax.errors import (
     UsageError,
 )
 from pse_jax.interrupt import Terminated, raise_terminated
+from pse_jax.threefry_cpu import use_unrolled_threefry_on_cpu
 
 BAD_INPUT, FAULT, INTERRUPTED, TERMINATED = 2, 3, 130, 143
 EXIT_STATUS = (
@@ -61,6 +62,7 @@ def run_command(
     action: Callable[[], int | None], resume_hint: Callable[[], str] | None = None
 ) -> int:
     """The exit status of a command line doing ``action()`` (see the module docstring)."""
+    use_unrolled_threefry_on_cpu()  # this project's programs compile JAX's hash faster on CPU
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, raise_terminated) if in_main else None
     if in_main and hasattr(signal, "SIGXFSZ"):  # a file-size limit: an OSError, not a kill

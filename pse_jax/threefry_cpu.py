@@ -5,7 +5,8 @@ On CPU, JAX lowers its PRNG hash as a ``fori_loop`` over five rounds (to keep th
 elsewhere it emits the unrolled rounds as one out-of-line function. Every random draw of a
 rollout step (action sampling, env noise, resets, key splits) is then a small while loop of its
 own, and XLA compiles those loops more slowly than the out-of-line hash
-(``benchmarks/compile_time.py``). Importing ``pse_jax`` registers a CPU lowering that uses the
+(``benchmarks/compile_time.py``). ``use_unrolled_threefry_on_cpu()`` (called by this project's
+command lines, tests and benchmarks, never on import) registers a CPU lowering that uses the
 unrolled hash, except where a hash has at least ``ROLLED_FROM`` outputs and batched keys (one key
 per env, broadcast against the counters, as in a vmapped env's noise draw at thousands of envs):
 there the unrolled hash ran about half as fast as the loop (``benchmarks/env_throughput.py`` at
@@ -23,8 +24,14 @@ ENV_VAR = "PSE_JAX_ROLLED_THREEFRY"  # set to 1 to keep JAX's rolled CPU lowerin
 ROLLED_FROM = 32768  # outputs of a batched-key hash from which the rolled loop is kept
 
 
+_registered = []  # whether the lowering is registered in this process (a lowering rule is)
+
+
 def use_unrolled_threefry_on_cpu() -> bool:
-    """Register the CPU lowering described above; ``False`` when it was not registered."""
+    """Register the CPU lowering described above (once per process); ``False`` when it was not
+    registered (``PSE_JAX_ROLLED_THREEFRY=1``, or JAX's internals moved)."""
+    if _registered:
+        return True
     if os.environ.get(ENV_VAR) == "1":
         return False
     try:
@@ -41,4 +48,5 @@ def use_unrolled_threefry_on_cpu() -> bool:
         return (rolled if batched_keys and large else unrolled)(ctx, *args)
 
     mlir.register_lowering(prng.threefry2x32_p, lowering, platform="cpu", inline=False)
+    _registered.append(True)
     return True

@@ -33,3 +33,6 @@ def pytest_configure(config):
         os.environ["XLA_FLAGS"] = (
             os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
         ).strip()
+    from pse_jax.threefry_cpu import use_unrolled_threefry_on_cpu
+
+    use_unrolled_threefry_on_cpu()  # as the command lines do; importing pse_jax does not

@@ -1,5 +1,9 @@
 """The Threefry lowering ``pse_jax`` registers for CPU: the same bits, no loop."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import numpy as np
 import pytest
@@ -21,8 +25,24 @@ def test_threefry_known_answers(key, count, expected):
     assert tuple(int(x) for x in np.asarray(out)) == expected
 
 
+def test_importing_pse_jax_leaves_jax_as_it_was():
+    """A library must not change its host's compilation on import: a fresh process that imports
+    pse_jax still lowers a random draw as JAX's rolled loop; the CLIs' call changes it."""
+    code = (
+        "import jax, pse_jax\n"
+        "f = jax.jit(lambda k: jax.random.normal(k, (3,))).lower(jax.random.PRNGKey(0))\n"
+        "assert 'while' in f.compile().as_text()\n"
+        "assert pse_jax.use_unrolled_threefry_on_cpu()\n"
+        "f = jax.jit(lambda k: jax.random.uniform(k, (3,))).lower(jax.random.PRNGKey(0))\n"
+        "assert 'while' not in f.compile().as_text()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PSE_JAX_ROLLED_THREEFRY"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
 def test_random_draws_compile_without_a_loop():
-    assert pse_jax.UNROLLED_THREEFRY
+    assert pse_jax.use_unrolled_threefry_on_cpu()  # the suite's conftest registered it
     hlo = (
         jax.jit(lambda k: jax.random.normal(k, (3,)))
         .lower(jax.random.PRNGKey(0))
