@@ -116,12 +116,13 @@ def episode_program(learner, env, env_params, episodes: int, greedy: bool):
 def _check_fits(compiled, episodes: int, seeds: int) -> None:
     """Refuse (``UsageError``) an evaluation whose XLA memory plan does not fit in this machine's
     memory (``pse_jax.memory``), naming how many episodes per seed would."""
-    from pse_jax.memory import MEMORY_SHARE, physical_memory, planned_bytes
+    from pse_jax.memory import MEMORY_SHARE, how_many_fit, physical_memory, planned_bytes
 
-    total, physical = planned_bytes(compiled), physical_memory()
-    if not physical or total <= MEMORY_SHARE * physical:
+    total = planned_bytes(compiled)
+    fits = how_many_fit(total, episodes)
+    if fits is None:
         return
-    fits = int(MEMORY_SHARE * physical // (total / episodes))
+    physical = physical_memory()
     raise UsageError(
         f"{episodes:,} episodes per seed ({seeds} seeds) would take about {total / 2**30:.1f} GiB, "
         f"more than {MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at most "

@@ -82,8 +82,9 @@ def _fit(
         return start.finished
     _write_configs(group, fresh=start.state is None)
     print("compiling (first call) ...", file=out, flush=True)
-    state, compiled, compile_time, random_metrics = _compile_and_init(group, start.state)
-    if _compile_ticker(group) is not None:
+    ticker = _compile_ticker(group)
+    state, compiled, compile_time, random_metrics = _compile_and_init(group, start.state, ticker)
+    if ticker is not None:
         print(file=sys.stderr)  # end the counter's line
     print(f"compiled in {compile_time:.1f} s", file=out, flush=True)
     totals = _Totals.carried(start.timing, compile_time)
@@ -347,9 +348,10 @@ def _compile_ticker(group: _Group):
     return tick
 
 
-def _compile_and_init(group: _Group, state):
+def _compile_and_init(group: _Group, state, tick=None):
     """Compile the chunk in a background thread while the state is initialised (unless
-    restored) and the random-policy yardstick measured: XLA compiles with the GIL released.
+    restored) and the random-policy yardstick measured: XLA compiles with the GIL released;
+    ``tick(seconds)`` is called about once a second meanwhile (``_compile_ticker``).
     ``-> (state, compiled chunk, compile seconds, random-policy metrics per cell)``."""
 
     def compile_chunk():
@@ -366,7 +368,7 @@ def _compile_and_init(group: _Group, state):
             raise
         state = init_compiled(group.keys, group.params)
     random_metrics = _random_policy(group)
-    compiled, compile_time = compiling(tick=_compile_ticker(group))
+    compiled, compile_time = compiling(tick=tick)
     _check_compiled_memory("a compiled chunk's buffers", compiled, group.runs)
     return state, compiled, compile_time, random_metrics
 

@@ -26,14 +26,22 @@ def tree_bytes(tree) -> int:
     return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize for x in leaves))
 
 
+def how_many_fit(total: int, count: int) -> int | None:
+    """``None`` when a plan of ``total`` bytes for ``count`` alike parts (runs, episodes) fits in
+    ``MEMORY_SHARE`` of this machine's memory (or the memory is unknown); else how many fit."""
+    physical = physical_memory()
+    if not physical or total <= MEMORY_SHARE * physical:
+        return None
+    return int(MEMORY_SHARE * physical // (total / count))
+
+
 def check_memory(what: str, total: int, runs: int) -> None:
     """Refuse (``UsageError``) a plan of ``total`` bytes for ``runs`` runs that does not fit in
     ``MEMORY_SHARE`` of this machine's memory, naming how many runs would."""
-    physical = physical_memory()
-    if not physical or total <= MEMORY_SHARE * physical:
+    fits = how_many_fit(total, runs)
+    if fits is None:
         return
-    per_run = total / runs
-    fits = int(MEMORY_SHARE * physical // per_run)
+    physical, per_run = physical_memory(), total / runs
     raise UsageError(
         f"{what} would take about {total / 2**30:.1f} GiB for {runs} runs ({per_run / 2**20:.1f} "
         f"MiB each), more than {MEMORY_SHARE:.0%} of this machine's {physical / 2**30:.0f} GiB: at "
