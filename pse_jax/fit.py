@@ -13,6 +13,15 @@ from pathlib import Path
 from typing import Any
 
 from pse_jax.chunks import chunk_program, enable_compile_cache, first_fault, vmap_block
+from pse_jax.distributed import (
+    agree,
+    barrier,
+    check_runs_split,
+    gather,
+    is_multiprocess,
+    is_primary,
+    on_primary,
+)
 from pse_jax.errors import TrainingFault, UsageError
 from pse_jax.experiment import Experiment
 from pse_jax.interrupt import GracefulStop, in_background
@@ -49,14 +58,18 @@ def fit(
     cells: list[Cell], checkpoint_dir: Path, resuming: bool, out=sys.stdout, bar=None
 ) -> list[dict]:
     """``_fit`` holding the lock of every folder it writes (``RunFolder.lock``): a second process
-    on the same run folder is refused (``RunFolderBusy``) before anything is written."""
+    on the same run folder is refused (``RunFolderBusy``) before anything is written. A job of
+    several processes: process 0 holds the locks, and every process is refused when it cannot
+    take them."""
     from pse_jax.runs import RunFolder
 
     paths = {str(p): p for p in [checkpoint_dir, *(c.folder for c in cells)]}
     locks = []
     try:
         for p in paths.values():
-            locks.append(RunFolder(p).lock())
+            lock = on_primary(RunFolder(p).lock)
+            if is_primary():
+                locks.append(lock)
         return _fit(cells, checkpoint_dir, resuming, out, bar)
     finally:
         for handle in locks:
@@ -89,7 +102,11 @@ def _fit(
     print(f"compiled in {compile_time:.1f} s", file=out, flush=True)
     totals = _Totals.carried(start.timing, compile_time)
     loads = _train_chunks(group, compiled, state, start.manager, totals, bar)
-    return write_summaries(group, random_metrics, totals, loads, buffer_bytes)
+    summaries = (
+        write_summaries(group, random_metrics, totals, loads, buffer_bytes) if is_primary() else []
+    )
+    barrier("pse_jax: summaries written")
+    return summaries or [f.read_summary() for f in group.folders]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,13 +177,18 @@ def _group(cells: list[Cell], checkpoint_dir: Path, out) -> _Group:
         [c.exp.env_params for c in cells]
     )  # run i: cell i // seeds, seed i % seeds
     params = jax.tree_util.tree_map(lambda x: jnp.repeat(x, seeds, axis=0), per_cell)
+    if is_multiprocess():  # every process feeds its block of the run axis
+        check_runs_split(
+            runs, jax.device_count(), jax.process_count(), f"training {checkpoint_dir}"
+        )
     shard = jax.device_count() > 1 and can_shard(runs)
     what = (
         f"{seeds} seeds" if num_cells == 1 else f"{runs} runs ({num_cells} cells x {seeds} seeds)"
     )
     if shard:  # JAX's SPMD over the run axis: the same jitted program, partitioned by its inputs
         keys, params = shard_seeds(keys), shard_seeds(params)
-        print(f"{what} sharded over {jax.device_count()} devices", file=out, flush=True)
+        processes = f" of {jax.process_count()} processes" if is_multiprocess() else ""
+        print(f"{what} sharded over {jax.device_count()} devices{processes}", file=out, flush=True)
     elif jax.device_count() > 1:
         print(
             f"{what} do not split over {jax.device_count()} devices: running on one "
@@ -233,7 +255,6 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
     """Restore the latest checkpoint of a resumed run and cut its CSVs back to it; refuses
     (``UsageError``) a folder with rows but no checkpoints, or a budget below what was done."""
     from pse_jax.runs import SUMMARY_FILE
-    from pse_jax.sharding import shard_seeds
 
     store, folders = group.store, group.folders
     if (
@@ -251,7 +272,7 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
     _check_trained_config(group, store.checkpoint_config(manager))
     done_step, state, saved = store.restore_checkpoint(
         manager,
-        group.abstract,
+        _placed(group.abstract, group.shard),
         warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True),
         drop_unreadable=True,
     )
@@ -273,13 +294,25 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
         )
         return _Start(manager, finished=[f.read_summary() for f in folders])
     timing = (saved or {}).get("timing", {})
-    if state is not None and group.shard:
-        state = shard_seeds(state)
-    if state is not None:
+    if state is not None and is_primary():
         for folder in folders:
             _say_lost_rows(folder, folder.truncate_metrics(done_step), done_step)
         print(f"resuming from update {done_step}", file=out, flush=True)
     return _Start(manager, state, timing)
+
+
+def _placed(abstract, shard: bool):
+    """``abstract`` with the placement a restored state takes: split over the devices (of every
+    process), or on the first device. Orbax restores a checkpoint saved by any number of devices
+    or processes into it."""
+    import jax
+
+    from pse_jax.sharding import seed_sharding
+
+    sharding = seed_sharding() if shard else jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree_util.tree_map(
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding), abstract
+    )
 
 
 def _say_lost_rows(folder, torn: int, done_step: int) -> None:
@@ -329,6 +362,8 @@ def _write_configs(group: _Group, fresh: bool) -> None:
 
     from pse_jax.runs import CONFIG_FILE
 
+    if not is_primary():
+        return
     for cell, folder in zip(group.cells, group.folders):
         OmegaConf.save(OmegaConf.create(cell.exp.conf), folder.path / CONFIG_FILE)
     if fresh:  # initialised below, while the chunk compiles
@@ -339,7 +374,7 @@ def _write_configs(group: _Group, fresh: bool) -> None:
 
 def _compile_ticker(group: _Group):
     """On a terminal with progress shown, the seconds spent compiling, counted on one line."""
-    if not (group.exp.run.progress and sys.stderr.isatty()):
+    if not (group.exp.run.progress and sys.stderr.isatty() and is_primary()):
         return None
 
     def tick(seconds):
@@ -427,11 +462,10 @@ class _Checkpoints:
         self.group.store.save_checkpoint(self.manager, done, state, config)
         self.saved, self.last_save = done, time.time()
 
-    def after_chunk(self, done: int, state) -> None:
-        """Save at the end of training or when ``checkpoint_every`` seconds have passed."""
+    def due(self, done: int) -> bool:
+        """At the end of training, or ``checkpoint_every`` seconds after the last save."""
         every = self.group.exp.run.checkpoint_every
-        if done >= self.group.total_updates or time.time() - self.last_save >= every:
-            self.save(done, state)
+        return done >= self.group.total_updates or time.time() - self.last_save >= every
 
     def on_interrupt(self, done: int, state) -> None:
         """Keep the last finished chunk (the CSVs already hold it)."""
@@ -449,7 +483,7 @@ def _progress_bar(group: _Group, bar, start_update: int):
             total=group_steps(group.cells),
             unit="step",
             unit_scale=True,
-            disable=not group.exp.run.progress,
+            disable=not group.exp.run.progress or not is_primary(),
             file=sys.stderr,
             dynamic_ncols=True,
         )
@@ -463,22 +497,24 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
     the running chunk and saves it; a second one during a chunk keeps the last checkpoint.
     ``-> the 1-minute load average after each chunk`` (was the machine otherwise idle?)."""
     import jax
-    import numpy as np
 
-    start_update = int(np.asarray(state.update)[0])
+    start_update = updates_done(state)
     bar, own_bar = _progress_bar(group, bar, start_update)
     checkpoints = _Checkpoints(group, manager, totals, saved=start_update)
     loads = []
     stop = GracefulStop()
-    loggers = [open_loggers(group.exp.run.logger, f) for f in group.folders]
+    loggers = [open_loggers(group.exp.run.logger, f) if is_primary() else [] for f in group.folders]
+    several = is_multiprocess()
+    stop_agreed = False  # several processes stop together, after the same chunk
     try:
-        while int(np.asarray(state.update)[0]) < group.total_updates:
-            if stop.requested:
+        while updates_done(state) < group.total_updates:
+            if stop_agreed or (stop.requested and not several):
+                stop_agreed = True
                 raise stop.exception()
             t = time.time()
             new_state, metrics = compiled(state)
             state = None  # donated to the chunk: only its output is valid
-            metrics = jax.device_get(metrics)
+            metrics = gather(metrics)
             jax.block_until_ready(new_state)
             elapsed = time.time() - t
             loads.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
@@ -487,12 +523,16 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
             state = new_state
             totals.train_time += elapsed
             totals.steps_done += group.steps_per_chunk
-            checkpoints.after_chunk(int(np.asarray(state.update)[0]), state)
+            done = updates_done(state)
+            save, stop_agreed = agree(checkpoints.due(done), stop.requested)
+            if save:
+                checkpoints.save(done, state)
             _show_progress(bar, latest, group.metric_names, group.steps_per_chunk)
     except KeyboardInterrupt:  # keep the last finished chunk (the CSVs already hold it)
-        # (Ctrl-C or SIGTERM; None: a second one during a chunk, the last checkpoint stays)
-        if state is not None:
-            checkpoints.on_interrupt(int(np.asarray(state.update)[0]), state)
+        # (Ctrl-C or SIGTERM; None: a second one during a chunk, the last checkpoint stays;
+        # several processes save only when they stop together: Orbax's save is collective)
+        if state is not None and (stop_agreed or not several):
+            checkpoints.on_interrupt(updates_done(state), state)
         raise
     finally:
         stop.restore()
@@ -502,6 +542,14 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
             for log in logs:
                 log.close()
     return loads
+
+
+def updates_done(state) -> int:
+    """The updates a (possibly split, possibly multi-process) learner state has done: every run
+    of a group is at the same update, so this process's first block says it."""
+    import numpy as np
+
+    return int(np.asarray(state.update.addressable_shards[0].data).reshape(-1)[0])
 
 
 def _log_chunk(group: _Group, loggers, metrics: dict, trained_s: float, chunk_s: float) -> list:

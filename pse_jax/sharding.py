@@ -14,6 +14,11 @@ Indivisible seed counts: ``shard_seeds`` raises a ``ValueError`` naming the numb
 devices rather than silently replicating (a replicated seed axis would make every device compute
 every seed: correct, but no faster, and easy not to notice). Check with ``can_shard`` first, or
 pick a multiple of ``jax.device_count()``. Leaves without a leading axis (scalars) are replicated.
+
+Several processes (``pse_jax.distributed``): the mesh spans the devices of every process, each
+process computes the same host arrays and ``shard_seeds`` feeds each device only its own block
+(``jax.make_array_from_callback``); the outputs are global arrays, read back with
+``pse_jax.distributed.gather``.
 """
 
 from __future__ import annotations
@@ -60,6 +65,9 @@ def shard_seeds(tree: Any, mesh: Mesh | None = None) -> Any:
     def place(x):
         shape = np.shape(x)
         if len(shape) == 0:
+            if jax.process_count() > 1:
+                host = np.asarray(x)
+                return jax.make_array_from_callback(shape, replicated, lambda index: host)
             return jax.device_put(x, replicated)
         if shape[0] % n_dev:
             raise ValueError(
@@ -67,6 +75,9 @@ def shard_seeds(tree: Any, mesh: Mesh | None = None) -> Any:
                 f"multiple of the device count, e.g. {-(-shape[0] // n_dev) * n_dev} (check with "
                 "can_shard first)"
             )
+        if jax.process_count() > 1:  # each process places only its devices' blocks
+            host = np.asarray(x)
+            return jax.make_array_from_callback(shape, split, lambda index: host[index])
         return jax.device_put(x, split)
 
     return jax.tree_util.tree_map(place, tree)

@@ -30,12 +30,14 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime
+import os
 import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 from pse_jax.cli import run_command
+from pse_jax.distributed import check_job_split, is_primary, launch, on_primary
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
 from pse_jax.fit import Cell, fit, group_steps, group_updates
 from pse_jax.runs import check_new_folder
@@ -203,6 +205,11 @@ def default_sweep_dir(plan: Plan) -> Path:
     return Path("sweeps") / f"{envs[0] if len(envs) == 1 else 'mixed'}-{stamp}"
 
 
+def group_runs(plan: Plan) -> list[int]:
+    """The runs (cells x seeds) of each compiled group."""
+    return [len(members) * plan.cells[members[0]].exp.run.seeds for members in plan.groups]
+
+
 def describe(plan: Plan) -> str:
     seeds = plan.cells[0].exp.run.seeds
     grid = " x ".join(f"{k} {','.join(v)}" for k, v in plan.swept.items()) or "one config"
@@ -227,11 +234,12 @@ def run(plan: Plan, root: Path, resuming: bool, out=sys.stdout) -> None:
     """Train every group of ``plan`` not yet done into ``root`` (locked meanwhile), then report."""
     from pse_jax.runs import RunFolder
 
-    lock = RunFolder(root).lock()  # held while this process trains the sweep
+    lock = on_primary(RunFolder(root).lock)  # held while this job trains the sweep
     try:
         _run(plan, root, resuming, out)
     finally:
-        lock.close()
+        if is_primary():
+            lock.close()
 
 
 def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
@@ -250,7 +258,8 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
             for n in [plan.names[i]]
         ],
     }
-    (root / SWEEP_FILE).write_text(yaml.safe_dump(record, sort_keys=False))
+    if is_primary():
+        (root / SWEEP_FILE).write_text(yaml.safe_dump(record, sort_keys=False))
     print(f"pse_jax sweep: {describe(plan)} | sweep folder {root}", file=out, flush=True)
     done = [
         all((plan.cells[i].folder / "summary.json").exists() for i in members)
@@ -264,7 +273,7 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
         initial=initial,
         unit="step",
         unit_scale=True,
-        disable=not progress,
+        disable=not progress or not is_primary(),
         file=sys.stderr,
         dynamic_ncols=True,
     )
@@ -297,6 +306,8 @@ def _run(plan: Plan, root: Path, resuming: bool, out) -> None:
             fit(cells, group_folder(root, g), resuming, out, bar)
     finally:
         bar.close()
+    if not is_primary():
+        return
     table = report(root)
     print("\n" + table, file=out)
     print(
@@ -358,7 +369,9 @@ def main(argv: list[str] | None = None) -> int:
         if "--help" in argv or "-h" in argv:
             print(__doc__.strip())
             return
-        resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
+        args = launch(argv)  # the dist.* options out; a job of several processes joined
+        out = sys.stdout if is_primary() else open(os.devnull, "w")
+        resume = next((a.partition("=")[2] for a in args if a.startswith("resume=")), None)
         if resume:
             import yaml
 
@@ -367,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(
                     f"cannot resume {root}: no {SWEEP_FILE} there (is it a sweep folder?)"
                 )
-            changes = [a for a in argv if not a.startswith("resume=")]
+            changes = [a for a in args if not a.startswith("resume=")]
             wrong = [a for a in changes if a.partition("=")[0] not in RESUMABLE]
             if wrong:
                 raise UsageError(
@@ -377,14 +390,21 @@ def main(argv: list[str] | None = None) -> int:
             saved = yaml.safe_load((root / SWEEP_FILE).read_text())["argv"]
             changed = {a.partition("=")[0] for a in changes}
             plan = make_plan([a for a in saved if a.partition("=")[0] not in changed] + changes)
-            run(plan.at(root), root, resuming=True)
+            check_job_split(group_runs(plan), f"resume={root}")
+            run(plan.at(root), root, resuming=True, out=out)
         else:
-            out_dir = next((a.partition("=")[2] for a in argv if a.startswith("out=")), None)
-            rest = [a for a in argv if not a.startswith("out=")]
+            out_dir = next((a.partition("=")[2] for a in args if a.startswith("out=")), None)
+            rest = [a for a in args if not a.startswith("out=")]
             plan = make_plan(rest)  # validated before the file system is touched
-            root = Path(out_dir) if out_dir else default_sweep_dir(plan)
-            check_new_folder(root, "sweep")
-            run(plan.at(root), root, resuming=False)
+            check_job_split(group_runs(plan), "the sweep")
+
+            def new_folder():  # one name for every process of a job: process 0's
+                path = Path(out_dir) if out_dir else default_sweep_dir(plan)
+                check_new_folder(path, "sweep")
+                return path
+
+            root = Path(on_primary(new_folder))
+            run(plan.at(root), root, resuming=False, out=out)
 
     return run_command(action, lambda: f"python -m pse_jax.sweep resume={root}" if root else "")
 

@@ -4,15 +4,19 @@ The host loop only logs, checkpoints and shows progress: each tick runs one comp
 ``log_every`` updates for every seed at once (``jit(vmap(scan(update)))``). Bad input exits with
 status 2 and one line on stderr. Ctrl-C saves the last finished chunk; ``resume=<run folder>``
 continues from it and ends where an uninterrupted run would. A grid of configs (noise levels, modes)
-is ``python -m pse_jax.sweep``, which trains through the same ``pse_jax.fit.fit``.
+is ``python -m pse_jax.sweep``, which trains through the same ``pse_jax.fit.fit``. Every process
+of a multi-process job runs the same command (``dist.*`` launch options or srun/mpirun: see
+docs/cluster.md); process 0 writes the run folder and prints, the others print only errors.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 from pse_jax.cli import run_command
+from pse_jax.distributed import check_job_split, is_primary, launch, on_primary
 from pse_jax.errors import ConfigError, UsageError
 from pse_jax.experiment import Experiment, build, compose, resume_config
 from pse_jax.fit import Cell, fit, group_updates
@@ -61,7 +65,9 @@ def main(argv: list[str] | None = None) -> int:
             conf = compose([a for a in argv if a not in ("--cfg", "job")])
             print(yaml.safe_dump(conf, sort_keys=False), end="")
             return
-        resume = next((a.partition("=")[2] for a in argv if a.startswith("resume=")), None)
+        args = launch(argv)  # the dist.* options out; a job of several processes joined
+        out = sys.stdout if is_primary() else open(os.devnull, "w")
+        resume = next((a.partition("=")[2] for a in args if a.startswith("resume=")), None)
         if resume:
             run_dir = Path(resume)
             sweep = run_dir.parent.parent
@@ -75,15 +81,23 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(
                     f"cannot resume {run_dir}: no config.yaml there (is it a run folder?)"
                 )
-            run(build(resume_config(read_saved_config(saved), argv)), run_dir, resuming=True)
+            exp = build(resume_config(read_saved_config(saved), args))
+            check_job_split([exp.run.seeds], f"resume={run_dir}")
+            run(exp, run_dir, resuming=True, out=out)
             return
-        exp = build(compose(argv))  # validated before the file system is touched
-        run_dir = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
-        check_new_folder(run_dir, "run")
+        exp = build(compose(args))  # validated before the file system is touched
+        check_job_split([exp.run.seeds], "seeds")
+
+        def new_folder():  # one name for every process of a job: process 0's
+            path = Path(exp.run.out) if exp.run.out else default_run_dir(exp.conf)
+            check_new_folder(path, "run")
+            return path
+
+        run_dir = Path(on_primary(new_folder))
         try:
-            run(exp, run_dir, resuming=False)
+            run(exp, run_dir, resuming=False, out=out)
         except (UsageError, ConfigError):  # a new run refused before training leaves no folder
-            if run_dir.is_dir() and not (run_dir / "metrics.csv").exists():
+            if is_primary() and run_dir.is_dir() and not (run_dir / "metrics.csv").exists():
                 import shutil
 
                 shutil.rmtree(run_dir)  # it was empty or absent (check_new_folder): all is ours
