@@ -1,0 +1,62 @@
+seeds: 8
+seed: 0
+total_steps: 200000
+log_every: 5
+checkpoint_every: 60.0
+out: null
+resume: null
+progress: false
+compile_cache: false
+vmap_runs: null
+logger: csv
+env:
+  name: cooperative_navigation
+  n_agents: 3
+  n_landmarks: 3
+  max_steps: 25
+  noise: 2.0
+  noise_mean: null
+  noise_var: null
+  group: d4
+  actions: discrete
+alg:
+  name: maddpg
+  num_envs: 8
+  rollout_len: 25
+  buffer_size: 100000
+  batch_size: 256
+  grad_steps: 8
+  learning_starts: 50
+  lr: 0.001
+  max_grad_norm: 10.0
+  adam_eps: 1.0e-05
+  gamma: 0.99
+  tau: 0.01
+  target_period: 0
+  hidden:
+  - 64
+  - 64
+  feature_norm: true
+  bootstrap_truncated: true
+  actor_lr: 0.001
+  gumbel_temperature: 1.0
+  explore_std: 0.1
+  actor_reg: 0.001
+  actor_consistency: 0.0
+pse:
+  mode: da
+  group: null
+  ratio: behaviour
+  weight: 0.0
+  weight_end: 0.0
+  schedule: fixed
+  value_weight: 0.0
+  adaptive_max: 0.1
+  adaptive_scale: 0.1
+  images: 1
+  floor: 0.05
+  replay: real
+  trust: global
+  fade: 0.0
+  remeasure_every: 10
+  measure_samples: 32
