@@ -167,7 +167,8 @@ class JaxMARLAdapter(Environment):
 
 
 def make_jaxmarl(
-    scenario: str = JaxMARLAdapter.scenario,
+    scenario: str = JaxMARLAdapter.scenario,  # a JaxMARL env name (jaxmarl.make)
+    # treat JaxMARL's done as a time limit (bootstrap through it): its MPE episodes only time out
     done_is_truncation: bool = JaxMARLAdapter.done_is_truncation,
 ) -> JaxMARLAdapter:
     """``env=jaxmarl`` (needs the bench extra): any JaxMARL MultiAgentEnv with homogeneous agents

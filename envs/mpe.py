@@ -515,14 +515,14 @@ _N, _P = CooperativeNavigation, PredatorPrey  # their field defaults are the opt
 
 
 def make_cooperative_navigation(
-    n_agents: int = _N.n_agents,
-    n_landmarks: int = _N.n_landmarks,
-    max_steps: int = _N.max_steps,
-    noise: float = _N.noise,
-    noise_mean: float | None = _N.noise_mean,
-    noise_var: float | None = _N.noise_var,
-    group: str = _N.group_name,
-    actions: str = "discrete",
+    n_agents: int = _N.n_agents,  # agents
+    n_landmarks: int = _N.n_landmarks,  # landmarks to cover
+    max_steps: int = _N.max_steps,  # episode length limit
+    noise: float = _N.noise,  # intensity m: per-coordinate Gaussian noise, mean m, variance m
+    noise_mean: float | None = _N.noise_mean,  # the noise's mean apart (a slope); null: noise
+    noise_var: float | None = _N.noise_var,  # the noise's variance apart (roughness); null: noise
+    group: str = _N.group_name,  # symmetry group: d4 | c4 | c2 | trivial
+    actions: str = "discrete",  # discrete (5 moves) | continuous (a velocity in [-1, 1]^2)
 ) -> CooperativeNavigation:
     """``env=cooperative_navigation``: ``noise`` is the intensity m, Gaussian noise of mean m and
     variance m on each coordinate (``noise_mean`` / ``noise_var`` set one apart: a slope or only
@@ -535,14 +535,14 @@ def make_cooperative_navigation(
 
 
 def make_predator_prey(
-    n_agents: int = _P.n_agents,
-    n_obstacles: int = _P.n_obstacles,
-    max_steps: int = _P.max_steps,
-    noise: float = _P.noise,
-    noise_mean: float | None = _P.noise_mean,
-    noise_var: float | None = _P.noise_var,
-    group: str = _P.group_name,
-    actions: str = "discrete",
+    n_agents: int = _P.n_agents,  # learning predators
+    n_obstacles: int = _P.n_obstacles,  # fixed obstacles
+    max_steps: int = _P.max_steps,  # episode length limit
+    noise: float = _P.noise,  # intensity m: per-coordinate Gaussian noise, mean m, variance m
+    noise_mean: float | None = _P.noise_mean,  # the noise's mean apart (a slope); null: noise
+    noise_var: float | None = _P.noise_var,  # the noise's variance apart (roughness); null: noise
+    group: str = _P.group_name,  # symmetry group: d4 | c4 | c2 | trivial
+    actions: str = "discrete",  # discrete (5 moves) | continuous (a velocity in [-1, 1]^2)
 ) -> PredatorPrey:
     """``env=predator_prey``: learning predators chase a faster heuristic prey; the options are
     cooperative navigation's."""

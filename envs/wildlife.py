@@ -353,13 +353,13 @@ _W = WildlifeMonitoring  # its field defaults are the options' defaults
 
 
 def make_wildlife(
-    size: int = _W.size,
-    n_agents: int = _W.n_agents,
-    max_steps: int = _W.max_steps,
-    noise: float = _W.noise,
-    slip: str = _W.slip,
-    group: str = _W.group_name,
-    obs: str = _W.obs,
+    size: int = _W.size,  # grid side, odd (C4 turns about the centre cell)
+    n_agents: int = _W.n_agents,  # drones
+    max_steps: int = _W.max_steps,  # episode length limit
+    noise: float = _W.noise,  # slip level 0..9: a move slips with probability noise/10
+    slip: str = _W.slip,  # drift (east slips: breaks the symmetry) | uniform (symmetric)
+    group: str = _W.group_name,  # symmetry group: trivial | c2 | c4 | d4
+    obs: str = _W.obs,  # full | egocentric (poacher image + offsets, for alg.network=mpn)
 ) -> WildlifeMonitoring:
     """``env=wildlife``: ``noise`` is the slip level 0..9 (each move slips with probability
     noise/10); ``slip`` drift (a fixed direction: breaks the symmetry) or uniform (symmetric in

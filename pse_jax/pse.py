@@ -429,14 +429,15 @@ class PSEConfig:
     (``train.adaptive.local_trust``; docs/design.md §19).
     """
 
-    mode: str = "pse"
-    group: str | None = None
-    ratio: str = "behaviour"
-    # None: the mode's default, "adaptive" under pse (none and da have no consistency term: 0)
+    mode: str = "pse"  # none (plain) | da (images, no consistency term) | pse (images + term)
+    group: str | None = None  # the env's group by name (null: the env's env.group)
+    ratio: str = "behaviour"  # PPO ratio of an image: behaviour (supplement eq. 5) | transformed
+    # adaptive (each element's trust from its measured breaking) | a number (the supplement's
+    # fixed weight, 0.1) | null: the mode's default (adaptive under pse, 0 under none and da)
     weight: float | str | None = None
-    weight_end: float = 0.0
-    schedule: str = "fixed"
-    value_weight: float = 1.0
+    weight_end: float = 0.0  # a fixed weight: its value at the end of training (see schedule)
+    schedule: str = "fixed"  # a fixed weight: fixed | linear | cosine (to weight_end)
+    value_weight: float = 1.0  # weight of the value-invariance term relative to the policy's
     adaptive_max: float = 0.1  # adaptive: the consistency weight of a fully trusted element
     adaptive_scale: float = 0.1  # adaptive: relative breaking rho at which trust halves
     # da|pse: images per real sample, drawn by share ("all": every element once)

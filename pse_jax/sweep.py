@@ -40,6 +40,7 @@ from pse_jax.cli import run_command
 from pse_jax.distributed import check_job_split, is_primary, launch, on_primary
 from pse_jax.experiment import UsageError, build, compose, flatten, make_env
 from pse_jax.fit import Cell, fit, group_steps, group_updates
+from pse_jax.options_help import help_text
 from pse_jax.runs import check_new_folder
 
 SWEEP_FILE = "sweep.yaml"
@@ -367,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     def action():
         nonlocal root
         if "--help" in argv or "-h" in argv:
-            print(__doc__.strip())
+            fixed, _ = parse([a for a in argv if a not in ("--help", "-h")])
+            print(help_text(__doc__, fixed, sweep=True))
             return
         args = launch(argv)  # the dist.* options out; a job of several processes joined
         out = sys.stdout if is_primary() else open(os.devnull, "w")

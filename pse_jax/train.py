@@ -20,6 +20,7 @@ from pse_jax.distributed import check_job_split, is_primary, launch, on_primary
 from pse_jax.errors import ConfigError, UsageError
 from pse_jax.experiment import Experiment, build, compose, resume_config
 from pse_jax.fit import Cell, fit, group_updates
+from pse_jax.options_help import help_text
 from pse_jax.run_summary import print_summary
 from pse_jax.runs import check_new_folder, default_run_dir, read_saved_config
 
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     def action():
         nonlocal run_dir
         if "--help" in argv or "-h" in argv:
-            print(__doc__.strip())
+            print(help_text(__doc__, [a for a in argv if a not in ("--help", "-h")]))
             return
         if "--cfg" in argv:  # print the composed config (every option and its default) and stop
             import yaml

@@ -4,6 +4,8 @@ cell is the run ``train`` makes of its config."""
 import csv
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +13,7 @@ import pytest
 import yaml
 
 from pse_jax import sweep
-from pse_jax.experiment import UsageError
+from pse_jax.experiment import UsageError, compose
 
 TINY = [
     "seeds=2",
@@ -323,11 +325,31 @@ def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
     assert "runs of 2 envs" in out and (tmp_path / "c.png").exists()
 
 
-def test_help_prints_the_usage(capsys):
+def test_help_lists_every_option_with_its_meaning(capsys):
+    from pse_jax.options_help import missing_meanings
     from pse_jax.train import main as train
 
     assert sweep.main(["--help"]) == 0 and "python -m pse_jax.sweep" in capsys.readouterr().out
-    assert train(["-h"]) == 0 and "python -m pse_jax.train" in capsys.readouterr().out
+    assert train(["-h", "env=cooperative_navigation", "alg=maddpg"]) == 0
+    text = capsys.readouterr().out
+    assert "python -m pse_jax.train" in text and "dist.num_processes=N" in text
+    # values as composed for the env and algorithm asked for, each beside its meaning
+    assert "alg.actor_lr=0.001" in text and "actor's Adam learning rate" in text
+    assert "env.n_landmarks=3" in text and "landmarks to cover" in text
+    for env in ("wildlife", "cooperative_navigation", "predator_prey", "formation", "jaxmarl"):
+        for alg in ("mappo", "qmix", "maddpg"):
+            conf = compose([f"env={env}", f"alg={alg}"])
+            assert missing_meanings(conf) == [], (env, alg)
+
+
+def test_help_starts_no_jax_backend():
+    code = (
+        "import contextlib, io; from pse_jax.train import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()): main(['--help'])\n"
+        "import jax._src.xla_bridge as xb; print('backends', len(xb._backends))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "backends 0" in proc.stdout, proc.stderr[-2000:]
 
 
 @pytest.mark.slow  # ~1 s per sweep: every cell of every sweep is composed and built

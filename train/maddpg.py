@@ -60,12 +60,12 @@ class MADDPGConfig(OffPolicyConfig):
     )
     learning_starts: int = 50
     lr: float = 1e-3  # critic
-    actor_lr: float = 1e-3
+    actor_lr: float = 1e-3  # actor's Adam learning rate
     tau: float = 0.01
     hidden: tuple = (64, 64)
-    gumbel_temperature: float = 1.0
+    gumbel_temperature: float = 1.0  # discrete actions: Gumbel-softmax temperature of the actor
     explore_std: float = 0.1  # continuous actions
-    actor_reg: float = 1e-3
+    actor_reg: float = 1e-3  # weight of the actor's squared-logits (or actions) regulariser
     actor_consistency: float = (
         0.0  # pse=pse: weight of the actor's consistency term relative to the critic's
     )

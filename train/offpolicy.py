@@ -33,21 +33,21 @@ from train.learner import Learner
 @dataclasses.dataclass(frozen=True)
 class OffPolicyConfig(RolloutBudget):
     total_steps: int = 200_000  # env steps per seed
-    num_envs: int = 8
-    rollout_len: int = 25
+    num_envs: int = 8  # parallel envs per seed
+    rollout_len: int = 25  # env steps per env between updates
     buffer_size: int = (
         50_000  # transitions (each holding every agent), the same with and without PSE
     )
     batch_size: int = 32  # sampled sequences (QMIX) or transitions (MADDPG) per gradient step
     grad_steps: int = 1  # gradient steps per update
     learning_starts: int = 100  # steps per buffer stream before the first gradient step
-    lr: float = 5e-4
-    max_grad_norm: float = 10.0
-    adam_eps: float = 1e-5
-    gamma: float = 0.99
+    lr: float = 5e-4  # Adam learning rate
+    max_grad_norm: float = 10.0  # global gradient-norm clip
+    adam_eps: float = 1e-5  # Adam epsilon
+    gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak step of the target networks (used when target_period is 0)
     target_period: int = 0  # > 0: hard target copy every this many gradient steps instead
-    hidden: tuple = (64, 64)
+    hidden: tuple = (64, 64)  # hidden layer widths
     feature_norm: bool = True  # layer norm of the networks' inputs (observations, global states)
     bootstrap_truncated: bool = True  # bootstrap at the time limit (see ``episode_end``)
     pse: P.PSEConfig = P.PSEConfig()

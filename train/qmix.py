@@ -63,15 +63,15 @@ class QMIXConfig(OffPolicyConfig):
     learning_starts: int = 50
     lr: float = 5e-4
     target_period: int = 200  # hard target copies, as in pymarl
-    hidden: tuple = (64,)
-    gru_features: int = 64
-    mixer_embed: int = 32
-    seq_len: int = 60
-    burn_in: int = 10
-    eps_start: float = 1.0
-    eps_end: float = 0.05
+    hidden: tuple = (64,)  # agent network widths before its GRU
+    gru_features: int = 64  # agent network GRU width
+    mixer_embed: int = 32  # monotonic mixer's embedding width (hypernetworks of the state)
+    seq_len: int = 60  # sampled sequence length (env steps)
+    burn_in: int = 10  # steps of a sequence that only warm the GRU up (no loss)
+    eps_start: float = 1.0  # epsilon-greedy exploration at the start
+    eps_end: float = 0.05  # ... and after eps_anneal of training
     eps_anneal: float = 0.2  # fraction of training over which epsilon anneals
-    double_q: bool = True
+    double_q: bool = True  # double Q-learning targets (online argmax, target value)
     action_step: float = 0.2  # continuous-action tasks: grid step of each action dimension
 
     def __post_init__(self):

@@ -437,12 +437,12 @@ _F = FormationChange  # its field defaults are the options' defaults
     mappo={"update_epochs": 10, "num_minibatches": 4},
 )
 def make_formation(
-    n_agents: int = _F.n_agents,
-    n_obstacles: int = _F.n_obstacles,
-    max_steps: int = _F.max_steps,
-    noise: float = _F.noise,
-    terrain_seed: int | None = _F.terrain_seed,
-    group: str = _F.group_name,
+    n_agents: int = _F.n_agents,  # e-puck robots
+    n_obstacles: int = _F.n_obstacles,  # obstacles on the arena
+    max_steps: int = _F.max_steps,  # episode length limit (control steps of 0.05 s)
+    noise: float = _F.noise,  # peak terrain height in centimetres (0: flat)
+    terrain_seed: int | None = _F.terrain_seed,  # null: a new terrain per episode; int: one map
+    group: str = _F.group_name,  # symmetry group: d4 | c4 | c2 | trivial
 ) -> FormationChange:
     """``env=formation`` (needs the mjx extra): ``noise`` is the peak terrain height in
     centimetres (0 = flat); ``terrain_seed`` null draws a new terrain every episode (symmetric in
