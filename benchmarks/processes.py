@@ -1,14 +1,16 @@
 """What the extra processes of a multi-process job cost: one sweep trained as 1 process on 2 cores
 against 2 processes on 1 core each (``pse_jax.distributed``), on this machine.
 
-Three ways of training the same sweep (wildlife, ``env.noise=0,3``, 4 seeds: 8 runs in one
+Four ways of training the same sweep (wildlife, ``env.noise=0,3``, 4 seeds: 8 runs in one
 compiled group, the default MAPPO with adaptive PSE, a short budget), each a fresh
 ``python -m pse_jax.sweep`` command pinned to the cores it may use (``os.sched_setaffinity``):
 
   * ``1 process, 1 device``: today's default, both cores, XLA's own threads;
   * ``1 process, 2 devices``: the run axis split over 2 forced host devices (``pse_jax.sharding``);
   * ``2 processes x 1 device``: a job of 2 (``dist.*`` options, a coordinator on localhost), each
-    process pinned to its own core.
+    process pinned to its own core;
+  * ``1 process, 1 device, 1 core``: every run on one core, the yardstick for what a second
+    process (with a core of its own, as on a second host) adds.
 
 Per way: the command's wall time (the slowest process), and from the sweep's ``summary.json`` the
 compile and the training seconds and env steps per second. The ways run interleaved, ``--rounds``
@@ -35,7 +37,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, print_machine, table  # noqa: E402
 
 SWEEP = ["env=wildlife", "env.noise=0,3", "seeds=4", "progress=false", "checkpoint_every=600"]
-WAYS = ("1 process, 1 device", "1 process, 2 devices", "2 processes x 1 device")
+WAYS = (
+    "1 process, 1 device",
+    "1 process, 2 devices",
+    "2 processes x 1 device",
+    "1 process, 1 device, 1 core",
+)
 
 
 def free_port() -> int:
@@ -70,6 +77,8 @@ def run_way(way: str, total_steps: int, folder: Path) -> dict:
             )
             for i in range(2)
         ]
+    elif way == WAYS[3]:
+        jobs = [(args, {cores[0]}, 1)]
     else:
         jobs = [(args, set(cores), 1 if way == WAYS[0] else 2)]
     start = time.perf_counter()
@@ -138,8 +147,10 @@ def main() -> None:
         )
     )
     record = {
+        "benchmark": "processes",
+        "quick": args.quick,
         "what": "one sweep (wildlife env.noise=0,3, 4 seeds, default MAPPO + adaptive PSE) "
-        "trained three ways on this machine's 2 cores; medians over rounds",
+        "trained four ways on this machine's 2 cores; medians over rounds",
         "command": "python benchmarks/processes.py" + (" --quick" if args.quick else ""),
         "sweep": [*SWEEP, f"total_steps={total_steps}"],
         "rounds": rounds,

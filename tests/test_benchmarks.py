@@ -406,3 +406,19 @@ def test_mjx_profile_quick(tmp_path):
         )
         assert r["checks"]["finite"] and 0.5 < r["checks"]["flat_straight_fraction_of_ideal"] < 1.05
     assert data["results"][0]["speedup_over_default"] == 1.0
+
+
+@pytest.mark.slow
+def test_processes_benchmark_quick(tmp_path):
+    """The same sweep trained 1 process x 2 cores, 1 x 2 devices, 2 processes x 1 core and 1 x 1
+    core: every way's timings stored, the sweep each trained finished."""
+    stdout, data = _run_quick(tmp_path, ["processes"], timeout=900)["processes"]
+    assert data["machine"]["cpu_count"] >= 1 and "train time vs 1 process" in stdout
+    assert set(data["median"]) == {
+        "1 process, 1 device",
+        "1 process, 2 devices",
+        "2 processes x 1 device",
+        "1 process, 1 device, 1 core",
+    }
+    for way in data["median"].values():
+        assert way["wall_s"] >= way["compile_s"] + way["train_s"] > 0 and way["env_steps_per_s"] > 0
