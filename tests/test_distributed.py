@@ -118,8 +118,11 @@ def child_env(devices: int) -> dict:
     return env
 
 
-def start_job(args: list[str], processes: int, logs: Path, devices: int = 1) -> list:
-    """``python -m pse_jax.sweep args`` as a job of ``processes`` processes (one: no dist.*)."""
+def start_job(
+    args: list[str], processes: int, logs: Path, devices: int = 1, command: str = "sweep"
+) -> list:
+    """``python -m pse_jax.<command> args`` as a job of ``processes`` processes (one: no
+    dist.*), each with ``devices`` forced host devices."""
     port = free_port()
     procs = []
     for i in range(processes):
@@ -132,7 +135,7 @@ def start_job(args: list[str], processes: int, logs: Path, devices: int = 1) -> 
         log = open(logs.parent / f"{logs.name}.p{i}.log", "w")
         procs.append(
             subprocess.Popen(
-                [sys.executable, "-m", "pse_jax.sweep", *args, *launch],
+                [sys.executable, "-m", f"pse_jax.{command}", *args, *launch],
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 env=child_env(devices),
@@ -205,12 +208,14 @@ def test_two_processes_train_the_sweep_one_process_trains(two_and_one):
 def test_a_job_of_several_refuses_runs_its_devices_cannot_divide(tmp_path):
     odd = [a for a in SWEEP if not a.startswith(("seeds=", "env.noise="))] + ["seeds=3"]
     procs = start_job([*odd, "env.noise=0,3,6", f"out={tmp_path / 'odd'}"], 2, tmp_path / "o")
-    assert wait_job(procs, timeout=120) == [2, 2]
+    one = start_job([*odd, f"out={tmp_path / 'one'}"], 2, tmp_path / "t", command="train")
+    assert wait_job(procs, timeout=120) == [2, 2] and wait_job(one, timeout=120) == [2, 2]
     for i in range(2):
         assert "9 runs cannot be split over the 2 devices of 2 processes" in read_log(
             tmp_path / "o", i
         )
-    assert not (tmp_path / "odd").exists()
+        assert "3 runs cannot be split" in read_log(tmp_path / "t", i)
+    assert not (tmp_path / "odd").exists() and not (tmp_path / "one").exists()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -272,3 +277,19 @@ def test_a_folder_another_job_trains_is_refused_on_every_process(tmp_path):
         first[0].kill()
     for i in range(2):
         assert "is being trained by another process" in read_log(tmp_path / "second", i)
+
+
+@pytest.mark.slow
+def test_train_as_a_job_of_two_processes_is_the_run_of_one_process(tmp_path):
+    args = [a for a in SWEEP if not a.startswith("env.noise=")] + ["total_steps=800"]
+    two = start_job([*args, f"out={tmp_path / 'two'}"], 2, tmp_path / "two", command="train")
+    one = start_job([*args, f"out={tmp_path / 'one'}"], 1, tmp_path / "one", 2, command="train")
+    assert wait_job(two) == [0, 0] and wait_job(one) == [0], read_log(tmp_path / "two", 1)
+
+    def rows(run):
+        with open(run / "metrics.csv") as f:
+            return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(f)]
+
+    assert rows(tmp_path / "two") == rows(tmp_path / "one") and len(rows(tmp_path / "one")) == 32
+    assert "result (mean over 4 seeds" in read_log(tmp_path / "two", 0)
+    assert "result" not in read_log(tmp_path / "two", 1)
