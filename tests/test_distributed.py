@@ -181,7 +181,7 @@ def files(folder: Path) -> list[str]:
 def two_and_one(tmp_path_factory):
     """The sweep as 2 processes of 1 device, and in one process with 2 devices, side by side."""
     root = tmp_path_factory.mktemp("dist")
-    args = [*SWEEP, "total_steps=800"]
+    args = [*SWEEP, "total_steps=800", "log_every=4", "checkpoint_every=600"]  # saved at the end
     two = start_job([*args, f"out={root / 'two'}"], 2, root / "two")
     one = start_job([*args, f"out={root / 'one'}"], 1, root / "one", devices=2)
     return root, wait_job(two), wait_job(one)

@@ -1,6 +1,6 @@
 """Seed sharding: 2 seeds of MAPPO on 2 (forced host) devices equal the unsharded run (plain MAPPO:
-the run axis is split the same way whatever the update computes; ``-m slow`` shards the default
-PSE job through the CLI and a sweep)."""
+the run axis is split the same way whatever the update computes; ``-m slow``, with the default PSE
+job through the CLI and a sweep; the default suite shards in tests/test_distributed.py)."""
 
 import json
 import os
@@ -10,6 +10,7 @@ import textwrap
 
 import jax
 import numpy as np
+import pytest
 
 from pse_jax.sharding import can_shard, seed_mesh, shard_seeds
 
@@ -30,6 +31,7 @@ CHILD = SETUP + textwrap.dedent(
     """
     import json, sys
     import numpy as np
+import pytest
     from pse_jax.sharding import can_shard, seed_mesh, shard_seeds
 
     mesh = seed_mesh()
@@ -63,6 +65,9 @@ CHILD = SETUP + textwrap.dedent(
 )
 
 
+# the default suite shards runs over 2 devices in tests/test_distributed.py (one process of 2
+# devices and a job of 2 processes train the same sweep, bit for bit)
+@pytest.mark.slow
 def test_two_devices_shard_seeds_and_match_unsharded(tmp_path):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
