@@ -23,6 +23,7 @@ from pathlib import Path
 from pse_jax.cli import run_command
 from pse_jax.errors import UsageError
 from pse_jax.intervals import mean_interval
+from pse_jax.options_help import STYLES
 from pse_jax.runs import RunFolder, plot_curves
 
 SWEEP_FILE = "sweep.yaml"
@@ -40,7 +41,7 @@ def run_folders(path: Path) -> list[tuple[str, Path]]:
 
 def _main(argv) -> None:
     parser = argparse.ArgumentParser(
-        prog="python -m pse_jax.compare", description=__doc__.splitlines()[0]
+        prog="python -m pse_jax.compare", description=__doc__.splitlines()[0], epilog=STYLES
     )
     parser.add_argument(
         "runs",

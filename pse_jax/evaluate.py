@@ -20,6 +20,7 @@ steps, ``<name>_rate``: formation's ``risky_states_rate`` is the supplement's ri
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -27,11 +28,17 @@ from pathlib import Path
 from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
 
-OPTIONS = {
-    "episodes": 1000,
-    "greedy": True,
-    "seed": 0,
-}  # the defaults; env.<field>= overrides besides
+
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """``evaluate``'s own options (``env.<field>=`` overrides besides)."""
+
+    episodes: int = 1000  # fresh episodes per seed, all in one vmapped call
+    greedy: bool = True  # act without exploration; false: sample as in training
+    seed: int = 0  # key of the episodes' resets and of the exploring policy's draws
+
+
+OPTIONS = dataclasses.asdict(EvalOptions())  # the defaults
 USAGE = (
     "usage: python -m pse_jax.evaluate RUN [episodes=1000] [greedy=true|false] [seed=0] "
     "[env.<field>=<value> ...]"
@@ -207,7 +214,14 @@ def evaluate(
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in ("-h", "--help"):
-        print(__doc__.strip())
+        from pse_jax.options_help import STYLES, dataclass_help
+
+        print(f"{__doc__.strip()}\n\n{USAGE}\n{STYLES}\n")
+        print(dataclass_help("evaluate options", EvalOptions))
+        print(
+            "  env.<field>=<value>  evaluate under other env params (`python -m pse_jax.train "
+            "--help env=<env>` lists them)"
+        )
         return 0
 
     def action():

@@ -246,7 +246,7 @@ def register_configs() -> None:
         samples: int = 32  # next-state samples per side of each triple (K)
         permutations: int = 200  # permutation-test resamples
         gamma: float = 0.99  # discount in the Proposition-1 bound
-        seed: int = 0
+        seed: int = 0  # key of the random-policy rollouts and the tests' draws
         out: str | None = (
             None  # folder for table.json and breaking.png; default quantify/<env>-<date>-<time>
         )

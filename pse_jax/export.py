@@ -28,6 +28,7 @@ from pathlib import Path
 
 from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
+from pse_jax.options_help import STYLES
 
 ARTIFACT, SIGNATURE, WEIGHTS, FORWARD = "policy.jax", "policy.json", "weights.npz", "forward.py"
 ACTING_NETWORK = {"mappo": "actor", "qmix": "agent", "maddpg": "actor"}  # in Learner.params(state)
@@ -165,13 +166,18 @@ def write_export(run, seed_index: int, out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m pse_jax.export", description=__doc__.split("\n")[0], epilog=STYLES
+    )
     ap.add_argument("run", type=Path, help="a run folder of python -m pse_jax.train")
     ap.add_argument(
         "--out",
         type=Path,
         required=True,
-        help="a new (or empty) folder for policy.jax and policy.json",
+        help=(
+            "a new (or empty) folder for policy.jax, policy.json and (MLP and GRU networks) "
+            "weights.npz and forward.py"
+        ),
     )
     ap.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds to export")
     args = ap.parse_args(argv)

@@ -77,6 +77,12 @@ def _value(v) -> str:
     return str(v)
 
 
+STYLES = (
+    "Argument styles: train, sweep, evaluate and quantify take key=value (a config's options, "
+    "Hydra's syntax); compare, stats, render and export read finished folders and take --flags."
+)
+
+
 def _section(title: str, rows: list[tuple[str, str]]) -> list[str]:
     width = min(36, max((len(r[0]) for r in rows), default=0))
     out = [title]
@@ -163,8 +169,52 @@ def help_text(doc: str, argv: list[str], sweep: bool = False) -> str:
         [
             doc.strip(),
             f"Options: key=value (values as composed here{lists}). `--help env=formation "
-            "alg=qmix` shows another env's and algorithm's; `--cfg` prints the composed config.",
+            "alg=qmix` shows another env's and algorithm's; `--cfg` prints the composed config. "
+            + STYLES,
             options_text(conf),
             LAUNCH_HELP,
         ]
     )
+
+
+def quantify_help(doc: str, argv: list[str]) -> str:
+    """``python -m pse_jax.quantify --help``: its docstring, its own options and the env's."""
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    from envs import core
+    from pse_jax.experiment import compose
+
+    conf = compose(argv, "quantify")
+    node = OmegaConf.get_type(ConfigStore.instance().repo["quantify.yaml"].node)
+    own = {k: v for k, v in conf.items() if k != "env"}
+    env_name = conf["env"]["name"]
+    env_rows = field_meanings(core.factory(env_name))
+    blocks = [
+        _section(
+            "quantify options",
+            [(f"{k}={_value(v)}", field_meanings(node).get(k, "")) for k, v in own.items()],
+        ),
+        _section(
+            f"env options (env={env_name}; env= one of {', '.join(core.registered())})",
+            [
+                (f"env.{k}={_value(v)}", env_rows.get(k, ""))
+                for k, v in conf["env"].items()
+                if k != "name"
+            ],
+        ),
+    ]
+    return "\n\n".join(
+        [doc.strip(), "Options: key=value. " + STYLES, *("\n".join(b) for b in blocks)]
+    )
+
+
+def dataclass_help(title: str, cls) -> str:
+    """One section of a dataclass's options with their defaults and meanings."""
+    import dataclasses
+
+    meanings = field_meanings(cls)
+    rows = [
+        (f"{f.name}={_value(f.default)}", meanings.get(f.name, "")) for f in dataclasses.fields(cls)
+    ]
+    return "\n".join(_section(title, rows))

@@ -17,6 +17,11 @@ from pse_jax import breaking
 from pse_jax.breaking import FIELDS, Breaking, exact_elements, median_bandwidth, pooled
 from pse_jax.symmetry import Group
 
+USAGE = """``python -m pse_jax.quantify env=wildlife [levels=[0,3,6,9]] [env.group=d4] ...``: how
+broken each group element's symmetry is at every noise level of a task, measured on random-policy
+states: eps (reward), delta (the next-state MMD, with a permutation test) and the Proposition-1
+bound per element. Prints the table and writes table.json and breaking.png to out=."""
+
 __all__ = ["Breaking", "exact_elements", "measure", "pooled", "run_sweeps", "sweep"]
 
 
@@ -179,6 +184,11 @@ def _main(argv) -> None:
     from pse_jax.experiment import UsageError, compose, make_env
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "--help" in argv or "-h" in argv:
+        from pse_jax.options_help import quantify_help
+
+        print(quantify_help(USAGE, [a for a in argv if a not in ("--help", "-h")]))
+        return
     conf = compose(argv, "quantify")
     env, _ = make_env(conf["env"])
     levels = conf["levels"] if conf["levels"] is not None else list(env.noise_levels)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
+from pse_jax.options_help import STYLES
 
 
 def _policy_episode(run, seed_index: int, episode_seed: int):
@@ -167,7 +168,9 @@ def render_run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m pse_jax.render", description=__doc__.split("\n\n")[0], epilog=STYLES
+    )
     ap.add_argument(
         "run",
         type=Path,

@@ -47,6 +47,7 @@ from pse_jax.cli import run_command
 from pse_jax.errors import UsageError
 from pse_jax.experiment import flatten
 from pse_jax.intervals import CONFIDENCE, band, curve, difference_interval, mean_interval  # noqa: F401 (re-exported)
+from pse_jax.options_help import STYLES
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
 
@@ -786,7 +787,7 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
 
 def _main(argv) -> None:
     parser = argparse.ArgumentParser(
-        prog="python -m pse_jax.stats", description=__doc__.splitlines()[0]
+        prog="python -m pse_jax.stats", description=__doc__.splitlines()[0], epilog=STYLES
     )
     parser.add_argument(
         "roots", nargs="+", help="folders holding finished run folders (searched recursively)"

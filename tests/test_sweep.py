@@ -340,6 +340,21 @@ def test_help_lists_every_option_with_its_meaning(capsys):
         for alg in ("mappo", "qmix", "maddpg"):
             conf = compose([f"env={env}", f"alg={alg}"])
             assert missing_meanings(conf) == [], (env, alg)
+    # the other key=value commands, and the --flags ones say why they differ
+    from pse_jax import evaluate, quantify
+
+    assert evaluate.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "episodes=1000  fresh episodes per seed" in text and "Argument styles" in text
+    assert quantify.main(["--help", "env=formation"]) == 0
+    text = capsys.readouterr().out
+    assert "permutations=200  permutation-test resamples" in text
+    assert "env.noise=0.0" in text and "peak terrain height in centimetres" in text
+    from pse_jax import compare
+
+    with pytest.raises(SystemExit):
+        compare.main(["--help"])
+    assert "Argument styles" in capsys.readouterr().out
 
 
 def test_help_starts_no_jax_backend():
