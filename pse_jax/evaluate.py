@@ -13,9 +13,11 @@ noise). ``env.<field>=<value>`` evaluates under other env parameters than the ru
 env (same agents, observation, state and actions).
 
 Prints per seed and over seeds (mean and 95 % t-interval, ``pse_jax.intervals``) the episode
-return, length and the task's metrics, and writes them to ``RUN/eval/<name>.json``. A metric the
-env counts per step (``Environment.rate_metrics``) is also given as its share of the episode's
-steps, ``<name>_rate``: formation's ``risky_states_rate`` is the supplement's risky-state rate.
+return, length and the task's metrics, and writes them to ``RUN/eval/<name>-update<U>.json``
+(``U``: the checkpoint's update: evaluating again after more training keeps the first file). A
+metric the env counts per step (``Environment.rate_metrics``) is also given as its share of the
+episode's steps, ``<name>_rate``: formation's ``risky_states_rate`` is the supplement's risky-state
+rate.
 """
 
 from __future__ import annotations
@@ -194,7 +196,9 @@ def evaluate(
         "over_seeds": over,
         "interval": "95 % Student-t interval of the mean over seeds",
     }
-    path = Path(run_dir) / "eval" / f"{name}.json"
+    path = (
+        Path(run_dir) / "eval" / f"{name}-update{run.update}.json"
+    )  # a later checkpoint: a new file
     path.parent.mkdir(exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=1))
@@ -209,6 +213,25 @@ def evaluate(
         )
     print(f"-> {path}", file=out, flush=True)
     return record
+
+
+def find_evaluation(run_dir: Path, name: str) -> Path | None:
+    """The evaluation ``name`` (``greedy-episodes32-seed0``) of a run: ``eval/<name>.json`` as
+    named before files carried the update, else the ``eval/<name>-update<U>.json`` of the latest
+    update, or that exact file when ``name`` ends in ``-update<U>``; ``None`` when there is none."""
+    import glob
+    import re
+
+    folder = Path(run_dir) / "eval"
+    exact = folder / f"{name}.json"
+    if exact.exists():
+        return exact
+    updates = []
+    for p in folder.glob(f"{glob.escape(name)}-update*.json"):
+        m = re.fullmatch(re.escape(name) + r"-update(\d+)\.json", p.name)
+        if m:
+            updates.append((int(m.group(1)), p))
+    return max(updates)[1] if updates else None
 
 
 def main(argv: list[str] | None = None) -> int:

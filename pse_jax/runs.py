@@ -511,3 +511,10 @@ def check_new_folder(path: Path, what: str) -> None:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UsageError(f"cannot create the {what} folder {path}: {e.strerror}") from None
+    import tempfile
+
+    try:  # a read-only folder (or file system) is refused now, not at the first file written
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        raise UsageError(f"cannot write in the {what} folder {path}: {e.strerror}") from None

@@ -739,11 +739,10 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
     includes zero. Runs without that file are left out; ``None`` when none has it."""
     import json
 
-    found = [
-        (r, json.loads((Path(r["path"]) / "eval" / f"{name}.json").read_text()))
-        for r in runs
-        if (Path(r["path"]) / "eval" / f"{name}.json").exists()
-    ]
+    from pse_jax.evaluate import find_evaluation
+
+    files = [(r, find_evaluation(Path(r["path"]), name)) for r in runs]
+    found = [(r, json.loads(path.read_text())) for r, path in files if path is not None]
     if not found:
         return None
     out = []

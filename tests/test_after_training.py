@@ -13,7 +13,7 @@ import pytest
 
 from envs.core import AutoReset
 from envs.mpe import make_cooperative_navigation, make_params
-from pse_jax.evaluate import episode_program
+from pse_jax.evaluate import episode_program, find_evaluation
 from pse_jax.evaluate import main as evaluate
 from pse_jax.train import main as train
 
@@ -69,7 +69,7 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
     # a metric counted per step is also given per step of the episode (formation's risky states)
     monkeypatch.setattr(WildlifeMonitoring, "rate_metrics", ("capture",))
     assert evaluate([str(run), "episodes=16"]) == 0
-    record = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
+    record = json.loads(find_evaluation(run, "greedy-episodes16-seed0").read_text())
     assert (
         record["seeds"] == 2 and record["episodes_per_seed"] == 16 and record["policy"] == "greedy"
     )
@@ -85,22 +85,41 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
         assert 0 <= rate <= capture and (rate > 0) == (
             capture > 0
         )  # one capture step per episode of >= 1 steps
-    assert "greedy-episodes16-seed0.json" in capsys.readouterr().out
+    update = record["update"]  # the file is named by the checkpoint's update
+    assert f"greedy-episodes16-seed0-update{update}.json" in capsys.readouterr().out
     assert evaluate([str(run), "episodes=16"]) == 0  # the same call, the same numbers
     assert (
-        json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())["per_seed"]
+        json.loads(find_evaluation(run, "greedy-episodes16-seed0").read_text())["per_seed"]
         == record["per_seed"]
     )
+
+
+def test_an_evaluation_of_a_later_checkpoint_keeps_the_earlier_one(tmp_path):
+    """Files carry the checkpoint's update: a run evaluated, trained further and evaluated again
+    keeps both; the name without the update finds the latest, and files named before updates
+    were part of the name are still found."""
+    folder = tmp_path / "eval"
+    folder.mkdir()
+    assert find_evaluation(tmp_path, "greedy-episodes16-seed0") is None
+    for update in (40, 125, 9):
+        (folder / f"greedy-episodes16-seed0-update{update}.json").write_text("{}")
+    (folder / "greedy-env.noise=9-episodes16-seed0-update200.json").write_text("{}")  # another
+    assert find_evaluation(tmp_path, "greedy-episodes16-seed0").name.endswith("-update125.json")
+    exact = find_evaluation(tmp_path, "greedy-episodes16-seed0-update40")
+    assert exact.name == "greedy-episodes16-seed0-update40.json"
+    (folder / "greedy-episodes16-seed0.json").write_text("{}")  # an evaluation stored earlier
+    old = find_evaluation(tmp_path, "greedy-episodes16-seed0")
+    assert old.name == "greedy-episodes16-seed0.json"
 
 
 @pytest.mark.slow  # another compile of the evaluation; the default run checks the greedy one
 def test_evaluate_under_other_env_params_and_exploring(run):
     assert evaluate([str(run), "episodes=16", "greedy=false", "env.noise=9"]) == 0
-    record = json.loads((run / "eval" / "explore-env.noise=9-episodes16-seed0.json").read_text())
+    record = json.loads(find_evaluation(run, "explore-env.noise=9-episodes16-seed0").read_text())
     assert record["env_overrides"] == ["env.noise=9"] and record["policy"] == "explore"
-    if not (run / "eval" / "greedy-episodes16-seed0.json").exists():  # written by the test above
+    if find_evaluation(run, "greedy-episodes16-seed0") is None:  # written by the test above
         assert evaluate([str(run), "episodes=16"]) == 0
-    greedy = json.loads((run / "eval" / "greedy-episodes16-seed0.json").read_text())
+    greedy = json.loads(find_evaluation(run, "greedy-episodes16-seed0").read_text())
     assert record["per_seed"]["episode_return"] != greedy["per_seed"]["episode_return"]
 
 

@@ -248,6 +248,22 @@ def test_out_that_is_not_a_run_folder_is_refused(tmp_path, capsys):
     assert (mine / "config.yaml").read_text() == "my own\n" and len(list(tmp_path.iterdir())) == 3
 
 
+def test_out_a_read_only_folder_is_one_line(tmp_path, capsys, monkeypatch):
+    """``out=`` a folder this user cannot write in (faked: root ignores chmod) is refused before
+    anything is compiled, not with a PermissionError traceback at the first file."""
+    import tempfile
+
+    def read_only(*args, dir=None, **kwargs):
+        raise PermissionError(13, "Permission denied", str(dir))
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", read_only)
+    out = tmp_path / "ro"
+    out.mkdir()
+    assert main([f"out={out}", *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: cannot write in the run folder {out}: Permission denied"], err
+
+
 @pytest.mark.parametrize(
     "damage",
     [

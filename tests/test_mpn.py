@@ -147,18 +147,22 @@ def _equivariance_errors(actor, critic, params, env):
     gstate = jax.random.normal(jax.random.PRNGKey(4), (4, env.state_dim))
     h, resets = jnp.zeros((4 * n, 1)), jnp.zeros((1, 4 * n), bool)
 
-    def logits(o):
-        return actor.apply(params["actor"], h, o.reshape(1, 4 * n, -1), resets)[1].reshape(4, n, -1)
+    @jax.jit  # one compile: eagerly, the vmapped applies over |G| elements take seconds
+    def errors(params):
+        def logits(o):
+            out = actor.apply(params["actor"], h, o.reshape(1, 4 * n, -1), resets)[1]
+            return out.reshape(4, n, -1)
 
-    moved_obs = jnp.einsum("gij,enj->geni", group.obs, obs)
-    moved_logits = jax.vmap(logits)(moved_obs)
-    want_logits = jnp.einsum("gij,enj->geni", group.action, logits(obs))
-    values = jax.vmap(lambda s: critic.apply(params["critic"], s))(
-        jnp.einsum("gij,ej->gei", group.state, gstate)
-    )
-    return float(jnp.abs(moved_logits - want_logits).max()), float(
-        jnp.abs(values - values[0]).max()
-    )
+        moved_obs = jnp.einsum("gij,enj->geni", group.obs, obs)
+        moved_logits = jax.vmap(logits)(moved_obs)
+        want_logits = jnp.einsum("gij,enj->geni", group.action, logits(obs))
+        values = jax.vmap(lambda s: critic.apply(params["critic"], s))(
+            jnp.einsum("gij,ej->gei", group.state, gstate)
+        )
+        return jnp.abs(moved_logits - want_logits).max(), jnp.abs(values - values[0]).max()
+
+    pi_err, v_err = errors(params)
+    return float(pi_err), float(v_err)
 
 
 def _init(actor, critic, env):

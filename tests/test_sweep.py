@@ -167,10 +167,11 @@ def test_a_cell_loads_back_as_its_own_seeds_of_the_group_checkpoint(small_sweep)
     )
     with pytest.raises(UsageError, match="no checkpoint"):
         checkpoint_source(small_sweep / "cells")
+    from pse_jax.evaluate import find_evaluation
     from pse_jax.evaluate import main as evaluate  # a cell's name holds "=": still the run folder
 
     assert evaluate([str(cell), "episodes=2"]) == 0
-    record = json.loads((cell / "eval" / "greedy-episodes2-seed0.json").read_text())
+    record = json.loads(find_evaluation(cell, "greedy-episodes2-seed0").read_text())
     assert record["update"] == 2 and len(record["per_seed"]["episode_return"]) == 2
 
 
