@@ -76,6 +76,11 @@ class Environment(abc.ABC):
     # run for four episodes
     random_baseline_envs: int = 64
 
+    def metric_bounds(self) -> dict[str, tuple]:
+        """The range of each metric's episode value, ``{name: (low, high)}`` (``None``: open on
+        that side; a metric left out: unbounded). Confidence intervals stay inside it."""
+        return {}
+
     @abc.abstractmethod
     def default_params(self) -> Any: ...
 
@@ -154,6 +159,7 @@ class Wrapper(Environment):
     metric_names = property(lambda self: self.env.metric_names)
     task_metric = property(lambda self: self.env.task_metric)
     rate_metrics = property(lambda self: self.env.rate_metrics)
+    metric_bounds = property(lambda self: self.env.metric_bounds)
     random_baseline_envs = property(lambda self: self.env.random_baseline_envs)
     noise_levels = property(lambda self: self.env.noise_levels)
     param_fields = property(lambda self: self.env.param_fields)
@@ -433,6 +439,17 @@ def factory(name: str) -> Callable[..., Environment]:
         module, _, attr = target.partition(":")
         target = getattr(importlib.import_module(module), attr)
     return target
+
+
+def bounds_of(env: Environment, name: str) -> tuple | None:
+    """The range of metric ``name`` of ``env`` (``Environment.metric_bounds``), with those every
+    env shares: an episode's length is in ``[1, max_steps]`` and a ``<metric>_rate`` in
+    ``[0, 1]``; ``None`` when unbounded (the return)."""
+    if name == "episode_length":
+        return (1, env.max_steps)
+    if name.endswith("_rate") and name[: -len("_rate")] in env.rate_metrics:
+        return (0, 1)
+    return env.metric_bounds().get(name)
 
 
 def make(name: str, **kwargs) -> Environment:

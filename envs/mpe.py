@@ -266,6 +266,9 @@ class CooperativeNavigation(ParticleWorld):
     metric_names = ("landmarks_covered", "collisions")
     task_metric = "landmarks_covered"
 
+    def metric_bounds(self):
+        return {"landmarks_covered": (0, self.n_landmarks), "collisions": (0, None)}
+
     def entity_names(self):
         return [f"landmark{j}" for j in range(self.n_landmarks)] + [
             f"other{j}" for j in range(self.n_agents - 1)
@@ -367,6 +370,10 @@ class PredatorPrey(ParticleWorld):
     vector_fields: tuple = ("agents", "prey", "prey_velocity", "obstacles")
 
     metric_names = ("touches",)
+
+    def metric_bounds(self):
+        return {"touches": (0, None)}
+
     task_metric = "touches"
 
     def entity_names(self):

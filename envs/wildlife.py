@@ -117,6 +117,10 @@ class WildlifeMonitoring(Environment):
 
     metric_names = ("capture",)
     task_metric = "capture"
+
+    def metric_bounds(self):
+        return {"capture": (0, 1)}  # a capture ends the episode
+
     moves = MOVES_5
     noise_levels = tuple(range(MAX_NOISE + 1))
     param_fields = ("noise",)

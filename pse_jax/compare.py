@@ -22,7 +22,7 @@ from pathlib import Path
 
 from pse_jax.cli import run_command
 from pse_jax.errors import UsageError
-from pse_jax.intervals import mean_interval
+from pse_jax.intervals import format_interval, mean_interval
 from pse_jax.options_help import STYLES
 from pse_jax.runs import RunFolder, plot_curves
 
@@ -74,6 +74,21 @@ def _main(argv) -> None:
                 raise UsageError(f"{path} has no summary.json (not a finished run or sweep folder)")
             loaded.append((label, folder.read_summary(), folder.read_metrics()))
 
+    differ = [
+        f"{what} ({', '.join(sorted(map(str, values)))})"
+        for what, values in (
+            ("env", {s.get("env") for _, s, _ in loaded}),
+            ("algorithm", {s.get("alg") for _, s, _ in loaded}),
+            ("env steps per seed", {s.get("env_steps_per_seed") for _, s, _ in loaded}),
+        )
+        if len(values) > 1
+    ]
+    if differ:
+        print(
+            f"warning: the runs differ in {'; '.join(differ)}: their differences are not PSE's "
+            "alone",
+            file=sys.stderr,
+        )
     keys = []
     for _, summary, _ in loaded:  # every metric any run has, in first-seen order
         keys += [k for k in summary["final"] if k not in keys]
@@ -87,8 +102,9 @@ def _main(argv) -> None:
         cells = ""
         for k in keys:
             if k in summary["final"]:
-                m, lo, hi = mean_interval(summary["final"][k]["per_seed"])
-                cells += f"{f'{m:.3f} [{lo:.3f}, {hi:.3f}]':>30}"
+                final = summary["final"][k]
+                m, lo, hi = mean_interval(final["per_seed"], bounds=final.get("range"))
+                cells += f"{f'{m:.3f} ' + format_interval(lo, hi):>30}"
             else:
                 cells += f"{'—':>30}"
         rate = summary.get("env_steps_per_s") or float("nan")
@@ -123,7 +139,7 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
 
     import numpy as np
 
-    from pse_jax.intervals import difference_interval
+    from pse_jax.intervals import NO_INTERVAL, difference_interval
     from pse_jax.runs import final_stats, per_seed
     from pse_jax.stats import (
         THRESHOLD_SHARE,
@@ -150,6 +166,7 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
         else math.nan
     )
     measures = {}
+    budget_steps = max(float(per_seed(rows, "episode_return")[0][-1]) for _, _, rows in same)
     for name, _summary, rows in same:
         steps, values = per_seed(rows, "episode_return")
         reach = steps_to_threshold(steps, values, threshold)
@@ -179,12 +196,13 @@ def curve_table(loaded: list[tuple[str, dict, list[dict]]], baseline: str) -> st
             if x is None:
                 cells += f"{'—':>46}"
                 continue
-            m, lo, hi = mean_interval(x)
-            text = (
-                f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
-                if key != "steps"
-                else f"{m / 1e3:.1f}k [{lo / 1e3:.1f}k, {hi / 1e3:.1f}k]"
-            )
+            m, lo, hi = mean_interval(x, bounds=(0, budget_steps) if key == "steps" else None)
+            if math.isnan(lo):
+                text = f"{m:.3f} [{NO_INTERVAL}]"
+            elif key != "steps":
+                text = f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
+            else:
+                text = f"{m / 1e3:.1f}k [{lo / 1e3:.1f}k, {hi / 1e3:.1f}k]"
             if name != baseline:
                 d, dlo, dhi = difference_interval(x, base)
                 scale, unit = (1e3, "k") if key == "steps" else (1.0, "")

@@ -152,7 +152,8 @@ def evaluate(
     import jax
     import numpy as np
 
-    from pse_jax.intervals import mean_interval
+    from envs.core import bounds_of
+    from pse_jax.intervals import MIN_SEEDS, NO_INTERVAL, format_interval, mean_interval
     from pse_jax.trained import env_under, load_trained
 
     run = load_trained(run_dir)
@@ -179,8 +180,9 @@ def evaluate(
     per_seed = {k: v.mean(axis=1) for k, v in per_episode.items()}
     over = {}
     for k, v in per_seed.items():
-        mean, low, high = mean_interval(v)
-        over[k] = {"mean": mean, "ci95": [low, high]}
+        bounds = bounds_of(env, k)
+        mean, low, high = mean_interval(v, bounds=bounds)
+        over[k] = {"mean": mean, "ci95": [low, high], **({"range": list(bounds)} if bounds else {})}
     name = "-".join(
         ["greedy" if greedy else "explore", *applied, f"episodes{episodes}", f"seed{seed}"]
     )
@@ -194,7 +196,7 @@ def evaluate(
         "seed": seed,
         "per_seed": {k: v.tolist() for k, v in per_seed.items()},
         "over_seeds": over,
-        "interval": "95 % Student-t interval of the mean over seeds",
+        "interval": "95 % Student-t interval of the mean over seeds, inside the metric's range",
     }
     path = (
         Path(run_dir) / "eval" / f"{name}-update{run.update}.json"
@@ -205,12 +207,13 @@ def evaluate(
     tmp.replace(path)
     width = max(len(k) for k in over)
     for k, v in over.items():
-        lo, hi = v["ci95"]
         print(
-            f"  {k:<{width}}  {v['mean']:9.3f}  [{lo:.3f}, {hi:.3f}]   per seed: "
+            f"  {k:<{width}}  {v['mean']:9.3f}  {format_interval(*v['ci95'])}   per seed: "
             + " ".join(f"{x:.3f}" for x in per_seed[k]),
             file=out,
         )
+    if run.seeds < MIN_SEEDS:
+        print(f"  ({run.seeds} seeds: {NO_INTERVAL}; train with seeds=8 to compare)", file=out)
     print(f"-> {path}", file=out, flush=True)
     return record
 

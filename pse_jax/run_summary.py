@@ -36,6 +36,7 @@ def cell_summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes) -
     files are."""
     import numpy as np
 
+    from envs.core import bounds_of
     from pse_jax.runs import CURVES_FILE, final_stats, software_versions
 
     seeds, runs, metric_names = group.seeds, group.runs, group.metric_names
@@ -50,7 +51,9 @@ def cell_summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes) -
         "updates": total_updates,
         "env_steps_per_seed": total_updates * steps_per_update,
         "task_metric": group.exp.env.task_metric or None,
-        "final": {k: final_stats(rows, k) for k in metric_names},
+        "final": {
+            k: final_stats(rows, k, bounds=bounds_of(group.exp.env, k)) for k in metric_names
+        },
         "final_is": (
             "mean over the last 10% of updates per seed, then mean, std and 95% t-interval "
             "over seeds"
@@ -86,6 +89,8 @@ def cell_summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes) -
 
 
 def print_summary(summary: dict, names: list[str], out) -> None:
+    from pse_jax.intervals import MIN_SEEDS, format_interval
+
     seeds = summary["seeds"]
     print(
         f"\nresult (mean over {seeds} seeds [95 % interval]; random policy for comparison)",
@@ -95,8 +100,14 @@ def print_summary(summary: dict, names: list[str], out) -> None:
         f = summary["final"][k]
         low, high = f.get("ci95", (float("nan"), float("nan")))
         print(
-            f"  {k:<16} {f['mean']:9.3f} [{low:.3f}, {high:.3f}]   random "
+            f"  {k:<16} {f['mean']:9.3f} {format_interval(low, high)}   random "
             f"{summary['random_policy'][k]:9.3f}",
+            file=out,
+        )
+    if seeds < MIN_SEEDS:
+        print(
+            f"  ({seeds} seed{'s' if seeds > 1 else ''}: a 95 % interval needs {MIN_SEEDS} or more "
+            "to mean anything; train with seeds=8 to compare variants)",
             file=out,
         )
     rate = summary["env_steps_per_s"]

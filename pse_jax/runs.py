@@ -393,9 +393,10 @@ def code_commit() -> dict:
         return {"commit": None}
 
 
-def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
+def final_stats(rows: list[dict], key: str, tail: float = 0.1, bounds=None) -> dict:
     """Mean over the last ``tail`` share of updates (at least one) per seed, then mean, std and
-    the 95 % t-interval (``ci95``) over seeds."""
+    the 95 % t-interval (``ci95``) over seeds, inside the metric's ``bounds`` (kept as
+    ``range``; ``pse_jax.intervals``)."""
     from pse_jax.intervals import mean_interval
 
     _, values = per_seed(rows, key)
@@ -403,13 +404,16 @@ def final_stats(rows: list[dict], key: str, tail: float = 0.1) -> dict:
     with warnings.catch_warnings():  # no episode finished in a tiny run: nan, said as such
         warnings.simplefilter("ignore", RuntimeWarning)
         seed_means = np.nanmean(values[:, -k:], axis=1)
-    _, low, high = mean_interval(seed_means)
-    return {
+    _, low, high = mean_interval(seed_means, bounds=bounds)
+    stats = {
         "mean": float(np.mean(seed_means)),
         "std": float(np.std(seed_means)),
         "ci95": [low, high],
         "per_seed": [float(x) for x in seed_means],
     }
+    if bounds is not None:
+        stats["range"] = list(bounds)
+    return stats
 
 
 # ----------------------------------------------------------------------------------------------

@@ -46,7 +46,14 @@ import numpy as np
 from pse_jax.cli import run_command
 from pse_jax.errors import UsageError
 from pse_jax.experiment import flatten
-from pse_jax.intervals import CONFIDENCE, band, curve, difference_interval, mean_interval  # noqa: F401 (re-exported)
+from pse_jax.intervals import (  # noqa: F401 (re-exported)
+    CONFIDENCE,
+    NO_INTERVAL,
+    band,
+    curve,
+    difference_interval,
+    mean_interval,
+)
 from pse_jax.options_help import STYLES
 from pse_jax.pse import PSEConfig
 from pse_jax.runs import RunFolder, final_stats, per_seed
@@ -443,15 +450,18 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
                 "n": len(final),
                 "return": mean_interval(final),
                 "threshold": threshold,
-                "steps": mean_interval(reach_filled),
+                "steps": mean_interval(reach_filled, bounds=(0, budget)),
                 "reached": int(np.sum(~np.isnan(reach))),
                 "budget": budget,
                 "task_metric": metric,
-                "task": mean_interval(task) if metric else None,
+                "task": mean_interval(task, bounds=metric_range(r, metric)) if metric else None,
                 "steps_per_s": r["summary"].get("env_steps_per_s"),
                 "name": r["name"],
                 "metrics": {
-                    k: mean_interval(final_stats(r["rows"], k)["per_seed"]) for k in metrics
+                    k: mean_interval(
+                        final_stats(r["rows"], k)["per_seed"], bounds=metric_range(r, k)
+                    )
+                    for k in metrics
                 },
                 "area": mean_interval(areas[r["variant"]]),
                 "time_budget": time_budget,
@@ -491,16 +501,26 @@ def _order(v: str) -> tuple:
     return (ORDER.index(head) if head in ORDER else len(ORDER), v)
 
 
-def _interval(t) -> str:
-    """``mean [low, high]`` to 3 decimals."""
-    return f"{t[0]:.3f} [{t[1]:.3f}, {t[2]:.3f}]"
+def metric_range(run: dict, metric: str):
+    """The range of ``metric`` its run's ``summary.json`` records (``None``: none recorded, as in
+    summaries written before ranges were)."""
+    final = run["summary"].get("final", {}).get(metric, {})
+    return tuple(final["range"]) if final.get("range") else None
 
 
-def _difference(d) -> str:
+def _interval(t, scale: float = 1.0, unit: str = "", sign: bool = False) -> str:
+    """``mean [low, high]`` to 3 decimals (``scale``/``unit``: ``1e3``/``"k"`` to 1), or the mean
+    and why there is no interval (fewer than ``MIN_SEEDS`` seeds)."""
+    f = (lambda x: f"{x / scale:{'+' if sign else ''}.1f}{unit}") if unit else None
+    f = f or (lambda x: f"{x:{'+' if sign else ''}.3f}")
+    if math.isnan(t[1]) or math.isnan(t[2]):
+        return f"{f(t[0])} [{NO_INTERVAL}]"
+    return f"{f(t[0])} [{f(t[1])}, {f(t[2])}]"
+
+
+def _difference(d, scale: float = 1.0, unit: str = "") -> str:
     """A signed difference with its interval, marked when the interval includes zero."""
-    return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]" + (
-        " (includes 0)" if d[1] <= 0.0 <= d[2] else ""
-    )
+    return _interval(d, scale, unit, sign=True) + (" (includes 0)" if d[1] <= 0.0 <= d[2] else "")
 
 
 def format_table(cells: list[dict], baseline: str = "none") -> str:
@@ -524,19 +544,8 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
         out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for c in sorted(cs, key=lambda c: (c["level"], _order(c["variant"]))):
             diff = lambda k: _difference(c[k]) if k in c else "—"  # noqa: E731
-            steps = (
-                f"{c['steps'][0] / 1e3:.1f}k [{c['steps'][1] / 1e3:.1f}k, "
-                f"{c['steps'][2] / 1e3:.1f}k] ({c['reached']}/{c['n']})"
-            )
-            steps_diff = (
-                (
-                    f"{c['steps_diff'][0] / 1e3:+.1f}k [{c['steps_diff'][1] / 1e3:+.1f}k, "
-                    f"{c['steps_diff'][2] / 1e3:+.1f}k]"
-                    + (" (includes 0)" if c["steps_diff"][1] <= 0.0 <= c["steps_diff"][2] else "")
-                )
-                if "steps_diff" in c
-                else "—"
-            )
+            steps = f"{_interval(c['steps'], 1e3, 'k')} ({c['reached']}/{c['n']})"
+            steps_diff = _difference(c["steps_diff"], 1e3, "k") if "steps_diff" in c else "—"
             at_time = _interval(c["at_time"]) if c.get("at_time") is not None else "—"
             task = _interval(c["task"]) if c["task"] else "—"
             rate = (

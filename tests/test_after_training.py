@@ -77,8 +77,10 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
         per_seed, over = record["per_seed"][key], record["over_seeds"][key]
         assert len(per_seed) == 2
         assert over["mean"] == pytest.approx(np.mean(per_seed), rel=1e-6)
-        low, high = over["ci95"]
-        assert low <= over["mean"] <= high
+        assert np.isnan(over["ci95"]).all()  # 2 seeds: no interval (said on the output)
+    assert record["over_seeds"]["capture"]["range"] == [0, 1]
+    assert record["over_seeds"]["episode_length"]["range"] == [1, 100]
+    assert "episode_return" not in [k for k, v in record["over_seeds"].items() if "range" in v]
     assert all(0 <= c <= 1 for c in record["per_seed"]["capture"])
     assert all(1 <= n <= 100 for n in record["per_seed"]["episode_length"])
     for rate, capture in zip(record["per_seed"]["capture_rate"], record["per_seed"]["capture"]):
@@ -86,7 +88,9 @@ def test_evaluate_writes_per_seed_metrics_with_intervals(run, capsys, monkeypatc
             capture > 0
         )  # one capture step per episode of >= 1 steps
     update = record["update"]  # the file is named by the checkpoint's update
-    assert f"greedy-episodes16-seed0-update{update}.json" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"greedy-episodes16-seed0-update{update}.json" in printed
+    assert "[no interval below 3 seeds]" in printed and "2 seeds: no interval" in printed
     assert evaluate([str(run), "episodes=16"]) == 0  # the same call, the same numbers
     assert (
         json.loads(find_evaluation(run, "greedy-episodes16-seed0").read_text())["per_seed"]

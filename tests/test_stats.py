@@ -22,6 +22,28 @@ def test_mean_interval_hand_case():
     assert stats.mean_interval([1.0, 1.0, 1.0]) == (1.0, 1.0, 1.0)
 
 
+def test_intervals_stay_in_the_metric_range_and_need_three_seeds():
+    # capture rates 1, 1, 1, 0.5: the t interval's top (1.27) is not a rate; clipped, it is 1
+    m, lo, hi = stats.mean_interval([1.0, 1.0, 1.0, 0.5])
+    assert hi > 1.0
+    m, lo_b, hi_b = stats.mean_interval([1.0, 1.0, 1.0, 0.5], bounds=(0, 1))
+    assert (lo_b, hi_b) == (pytest.approx(lo), 1.0)
+    # counts >= 0 (predator-prey's touches at 2 seeds went to -23.9 before)
+    assert stats.mean_interval([0.0, 0.0, 0.0, 9.0], bounds=(0, None))[1] == 0.0
+    # a difference of two rates lies in [-1, 1]
+    d, dlo, dhi = stats.difference_interval([1.0, 1.0, 0.0], [0.0, 0.0, 1.0], bounds=(0, 1))
+    assert d == pytest.approx(1 / 3) and -1.0 <= dlo and dhi <= 1.0
+    # fewer than 3 seeds: the mean, and no interval (nan bounds, printed as such)
+    m, lo, hi = stats.mean_interval([0.2, 0.9], bounds=(0, 1))
+    assert m == pytest.approx(0.55) and math.isnan(lo) and math.isnan(hi)
+    assert math.isnan(stats.difference_interval([1.0, 2.0], [1.0, 2.0, 3.0])[1])
+    from pse_jax.intervals import format_interval
+
+    assert format_interval(lo, hi) == "[no interval below 3 seeds]"
+    assert format_interval(0.25, 1.0) == "[0.250, 1.000]"
+    assert stats._interval((4500.0, lo, hi), 1e3, "k") == "4.5k [no interval below 3 seeds]"
+
+
 def test_difference_interval_hand_case():
     x, y = np.array([1.0, 2.0, 3.0, 4.0]), np.array([2.0, 4.0, 6.0])
     d, lo, hi = stats.difference_interval(x, y)
@@ -39,13 +61,16 @@ def test_difference_interval_hand_case():
 def test_a_curve_skips_updates_where_no_seed_finished_an_episode():
     # formation: most updates end no episode; a nan column must not break the plotted line
     nan = math.nan
-    values = np.array([[1.0, nan, 3.0, nan], [3.0, nan, nan, nan]])
-    steps, mean, low, high = stats.curve([10, 20, 30, 40], values)
-    np.testing.assert_array_equal(steps, [10, 30])
-    np.testing.assert_allclose(mean, [2.0, 3.0])
-    half = 12.706205 * math.sqrt(2.0) / math.sqrt(2.0)  # t(0.975, 1) * sd / sqrt(n), sd = sqrt(2)
+    values = np.array(
+        [[1.0, nan, 3.0, nan, 1.0], [3.0, nan, nan, nan, 2.0], [2.0, nan, nan, nan, nan]]
+    )
+    steps, mean, low, high = stats.curve([10, 20, 30, 40, 50], values)
+    np.testing.assert_array_equal(steps, [10, 30, 50])
+    np.testing.assert_allclose(mean, [2.0, 3.0, 1.5])
+    half = 4.302653 * 1.0 / math.sqrt(3.0)  # t(0.975, 2) * sd / sqrt(n), sd = 1
     np.testing.assert_allclose([low[0], high[0]], [2.0 - half, 2.0 + half], rtol=1e-6)
-    assert math.isnan(low[1]) and math.isnan(high[1])  # one seed: a point without a band
+    # one seed, or two (below MIN_SEEDS): a point without a band
+    assert np.isnan(low[1:]).all() and np.isnan(high[1:]).all()
 
 
 def test_steps_to_threshold():

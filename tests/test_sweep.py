@@ -322,7 +322,7 @@ def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
     header, w, n = out.splitlines()[:3]
     assert "capture" in header and "landmarks_covered" in header
     assert "—" in w and "—" in n  # each lacks the other's task metric
-    assert "3.500 [" in w  # seeds end at 3 and 4: mean 3.5 with a t interval
+    assert "3.500 [no interval below 3 seeds]" in w  # seeds end at 3 and 4: too few for one
     assert "runs of 2 envs" in out and (tmp_path / "c.png").exists()
 
 

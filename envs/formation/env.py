@@ -143,6 +143,16 @@ class FormationChange(FormationModel, FormationTerrain, FormationSymmetry, Envir
         "tipped_robots",
     )
     task_metric = "final_distance"
+
+    def metric_bounds(self):
+        counts = ("risky_states", "obstacle_violations")
+        return {
+            "final_distance": (0, None),
+            "formation_reached": (0, 1),
+            "tipped_robots": (0, self.n_agents),
+            **{k: (0, None) for k in counts},
+        }
+
     rate_metrics = (
         "risky_states",
     )  # the supplement's risky-state rate: share of steps with two robots < 5 cm apart
