@@ -318,12 +318,13 @@ def test_compare_mixes_envs_with_different_metrics(tmp_path, capsys):
     assert (
         compare([str(tmp_path / "w"), str(tmp_path / "n"), "--out", str(tmp_path / "c.png")]) == 0
     )
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     header, w, n = out.splitlines()[:3]
     assert "capture" in header and "landmarks_covered" in header
     assert "—" in w and "—" in n  # each lacks the other's task metric
     assert "3.500 [no interval below 3 seeds]" in w  # seeds end at 3 and 4: too few for one
     assert "runs of 2 envs" in out and (tmp_path / "c.png").exists()
+    assert "warning: the runs differ in env (cooperative_navigation, wildlife)" in err
 
 
 def test_help_lists_every_option_with_its_meaning(capsys):
