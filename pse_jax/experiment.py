@@ -60,8 +60,8 @@ class RunConfig:
     vmap_runs: int | None = (
         None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
     )
-    # "tensorboard": also TensorBoard event files, per seed, in <run>/tensorboard/
-    # (pse_jax.tensorboard)
+    # csv | tensorboard (also event files per seed in <run>/tensorboard/, pse_jax.tensorboard) |
+    # wandb (also a wandb run per seed, grouped by the run folder, pse_jax.wandb_log)
     logger: str = "csv"
 
     def __post_init__(self):
@@ -85,12 +85,11 @@ class RunConfig:
             raise ConfigError(
                 f"checkpoint_every must be a number of seconds >= 0, got {self.checkpoint_every!r}"
             )
-        from pse_jax.tensorboard import LOGGERS, check_available
+        from pse_jax.metrics_log import LOGGERS, check_logger
 
         if self.logger not in LOGGERS:
             raise ConfigError(f"logger must be one of {', '.join(LOGGERS)}, got {self.logger!r}")
-        if self.logger == "tensorboard":
-            check_available()
+        check_logger(self.logger)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Where a run's per-update metrics go: the CSV rows of a chunk (``chunk_rows``) and the loggers
-that write them (``metrics.csv`` always, TensorBoard event files with ``run.logger=tensorboard``),
-behind one protocol."""
+that write them (``metrics.csv`` always, TensorBoard event files with ``logger=tensorboard``, wandb
+runs with ``logger=wandb``), behind one protocol."""
 
 from __future__ import annotations
 
@@ -30,14 +30,33 @@ class CsvLog:
         pass  # every write opens and closes the file
 
 
-def open_loggers(logger: str, folder) -> list[MetricsLog]:
-    """The loggers of one run folder under ``run.logger``: its CSV always, and with
-    ``tensorboard`` also event files (``pse_jax.tensorboard.EventLog``)."""
-    from pse_jax.tensorboard import EventLog
+LOGGERS = ("csv", "tensorboard", "wandb")
 
+
+def check_logger(logger: str) -> None:
+    """``MissingExtra`` naming the extra a logger needs when it is not installed."""
+    if logger == "tensorboard":
+        from pse_jax.tensorboard import check_available
+    elif logger == "wandb":
+        from pse_jax.wandb_log import check_available
+    else:
+        return
+    check_available()
+
+
+def open_loggers(logger: str, folder) -> list[MetricsLog]:
+    """The loggers of one run folder under ``run.logger``: its CSV always, with ``tensorboard``
+    also event files (``pse_jax.tensorboard.EventLog``), with ``wandb`` also a wandb run per seed
+    (``pse_jax.wandb_log.WandbLog``)."""
     logs: list[MetricsLog] = [CsvLog(folder)]
     if logger == "tensorboard":
+        from pse_jax.tensorboard import EventLog
+
         logs.append(EventLog(folder.path))
+    elif logger == "wandb":
+        from pse_jax.wandb_log import WandbLog
+
+        logs.append(WandbLog(folder.path))
     return logs
 
 

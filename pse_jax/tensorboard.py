@@ -13,7 +13,6 @@ from pathlib import Path
 
 from pse_jax.errors import MissingExtra
 
-LOGGERS = ("csv", "tensorboard")
 SKIP = ("seed", "update", "env_steps")  # the row's coordinates, not scalars
 
 

@@ -5,6 +5,7 @@ is one line."""
 
 import json
 import types
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -437,3 +438,90 @@ def test_tensorboard_events_hold_the_csv_columns_per_seed(run):
             np.testing.assert_allclose(
                 [v for _, v in points], [v for _, v in expected], rtol=1e-6, err_msg=name
             )
+
+
+# ----------------------------------------------------------------------------------------------
+# logger=wandb (offline)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_wandb_runs_hold_the_csv_columns_per_seed(run, tmp_path, monkeypatch):
+    """The shared run's rows through ``WandbLog`` with wandb offline: one wandb run per seed,
+    grouped by the run folder, the resolved config and the folder's path as config, every CSV
+    column under its name against env_steps, and the same wandb runs again on resume."""
+    import csv
+    import shutil
+
+    import wandb
+
+    from pse_jax.wandb_log import WandbLog, run_id
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    folder = tmp_path / "run"
+    folder.mkdir()
+    shutil.copy(run / "config.yaml", folder / "config.yaml")
+    rows = [
+        {k: float(v) if k not in ("seed", "update") else int(v) for k, v in r.items()}
+        for r in csv.DictReader(open(run / "metrics.csv"))
+    ]
+    inits, logged, real_init = [], {}, wandb.init
+
+    def init(**kwargs):
+        inits.append(kwargs)
+        started = real_init(**kwargs)
+        real_log = started.log
+
+        def log(data):
+            logged.setdefault(kwargs["id"], []).append(data)
+            return real_log(data)
+
+        started.log = log
+        return started
+
+    monkeypatch.setattr(wandb, "init", init)
+    log = WandbLog(folder)
+    log.write(rows)
+    log.close()
+    assert [i["id"] for i in inits] == [run_id(folder, 0), run_id(folder, 1)]
+    assert {i["group"] for i in inits} == {"run"} and inits[1]["name"] == "run-seed1"
+    assert inits[0]["config"]["alg"]["name"] == "mappo"
+    assert inits[0]["config"]["run_dir"] == str(folder.resolve())
+    for seed in (0, 1):
+        mine = [r for r in rows if r["seed"] == seed]
+        points = logged[run_id(folder, seed)]
+        assert [p["env_steps"] for p in points] == [r["env_steps"] for r in mine]
+        for p, r in zip(points, mine):
+            kept = {k: v for k, v in r.items() if k not in ("seed", "update") and np.isfinite(v)}
+            assert p == kept
+    assert sorted(p.name.split("-")[-1] for p in (folder / "wandb").glob("offline-run-*")) == [
+        "seed0",
+        "seed1",
+    ]
+    assert run_id(folder, 0) == run_id(Path(str(folder) + "/."), 0)  # stable: resume appends
+
+
+def test_logger_wandb_without_wandb_names_the_extra(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
+    assert train(["logger=wandb", f"out={tmp_path / 'r'}", *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ['error: logger=wandb needs wandb: pip install -e ".[wandb]"'], err
+
+
+@pytest.mark.slow  # a training run of its own
+def test_train_with_logger_wandb_end_to_end(tmp_path, monkeypatch):
+    """A run with logger=wandb (offline) and its resume: every segment logs to the wandb run of
+    each seed's id (``wandb sync`` joins them)."""
+    from pse_jax.wandb_log import run_id
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = tmp_path / "r"
+    assert train(["env=wildlife", "pse=none", "logger=wandb", f"out={out}", *TINY]) == 0
+    assert train([f"resume={out}", "total_steps=400"]) == 0
+    for seed in (0, 1):
+        files = list((out / "wandb").glob(f"offline-run-*-{run_id(out, seed)}/*.wandb"))
+        assert files and all(f.stat().st_size > 0 for f in files)
+    assert len(list((out / "wandb").glob("offline-run-*"))) in (2, 4)  # a folder per seed/segment

@@ -430,7 +430,7 @@ def test_ctrl_c_keeps_the_last_checkpoint(tmp_path, sent, status, said):
         (["totl_steps=5"], "unknown option totl_steps: did you mean total_steps?"),
         (["seeds=true"], "could not be converted to Integer"),
         (["progress=maybe"], "is not a valid bool"),
-        (["logger=wandb"], "logger must be one of csv, tensorboard, got 'wandb'"),
+        (["logger=mlflow"], "logger must be one of csv, tensorboard, wandb, got 'mlflow'"),
         (["total_steps=2.5"], "total_steps must be a positive whole number"),
         (["alg.hidden=wide"], "alg.hidden"),
         (["pse.schedule=zigzag"], "unknown consistency schedule"),
