@@ -292,13 +292,26 @@ def _resume(group: _Group, resuming: bool, out) -> _Start:
             file=out,
             flush=True,
         )
-        return _Start(manager, finished=[f.read_summary() for f in folders])
+        return _Start(manager, finished=[_here(f.read_summary(), f, store) for f in folders])
     timing = (saved or {}).get("timing", {})
     if state is not None and is_primary():
         for folder in folders:
             _say_lost_rows(folder, folder.truncate_metrics(done_step), done_step)
         print(f"resuming from update {done_step}", file=out, flush=True)
     return _Start(manager, state, timing)
+
+
+def _here(summary: dict, folder, store) -> dict:
+    """A stored summary with its paths where the run folder is now (it may have been moved since,
+    or be resumed from another directory)."""
+    from pse_jax.runs import CURVES_FILE
+
+    return {
+        **summary,
+        "run_dir": str(folder.path),
+        "checkpoint": str(store.path / "checkpoints"),
+        "curves": str(folder.path / CURVES_FILE),
+    }
 
 
 def _placed(abstract, shard: bool):

@@ -167,11 +167,14 @@ def _files(run):
     return {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != ".lock"}
 
 
-def test_resuming_a_finished_run_changes_nothing(two_runs, tmp_path):
-    run = _copy(two_runs[0], tmp_path)
+def test_resuming_a_finished_run_changes_nothing(two_runs, tmp_path, capsys):
+    run = _copy(two_runs[0], tmp_path)  # a finished run moved elsewhere
     before = _files(run)
     assert main([f"resume={run}"]) == 0
     assert _files(run) == before  # config, metrics, curves and the summary's timings as they were
+    printed = capsys.readouterr().out  # the paths of where it is now, not where it was trained
+    assert f"summary    {run / 'summary.json'}" in printed
+    assert f"checkpoint {run / 'checkpoints'}" in printed and str(two_runs[0]) not in printed
 
 
 @pytest.mark.parametrize(
