@@ -855,6 +855,17 @@ def _main(argv) -> None:
             f"{empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a "
             "kept sweep (cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)"
         )
+    differ = [
+        f"{what} ({', '.join(sorted(map(str, values)))})"
+        for what, values in (
+            ("env", {r["env"] for r in runs}),
+            ("algorithm", {r["alg"] for r in runs}),
+            ("total_steps", {r["total_steps"] for r in runs}),
+        )
+        if len(values) > 1
+    ]
+    if differ:  # each gets tables of its own (env, algorithm) or facets (budget); said anyway
+        print(f"warning: the runs differ in {'; '.join(differ)}", file=sys.stderr)
     variants = sorted({r["variant"] for r in runs}, key=_order)
     if args.baseline is None:  # runs without plain training (a pse-only sweep) get no differences
         args.baseline = default_baseline(variants)

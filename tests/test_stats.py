@@ -175,7 +175,12 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "d", "da", [1.0, 1.2, 0.8, 1.05])
     (tmp_path / "runs" / "d" / "summary.json").unlink()  # still training: left out, and said
     assert stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
-    assert "skipped 1 unfinished run folder(s)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "skipped 1 unfinished run folder(s)" in err and "differ" not in err
+    fake_run(tmp_path / "longer" / "e", "none", [1.0, 1.1, 0.9, 1.0], updates=20)
+    args = [str(tmp_path / "runs"), str(tmp_path / "longer"), "--out", str(tmp_path / "o3")]
+    assert stats.main(args) == 0
+    assert "warning: the runs differ in total_steps (1000, 2000)" in capsys.readouterr().err
     table = (tmp_path / "out" / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
     assert set(lines) == {"`none`", "`adaptive`", "`da`"}
