@@ -29,6 +29,7 @@ from pathlib import Path
 
 from pse_jax.cli import run_command
 from pse_jax.experiment import UsageError
+from pse_jax.runs import find_evaluation  # noqa: F401 (stats reads evaluations through it)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,25 +217,6 @@ def evaluate(
         print(f"  ({run.seeds} seeds: {NO_INTERVAL}; train with seeds=8 to compare)", file=out)
     print(f"-> {path}", file=out, flush=True)
     return record
-
-
-def find_evaluation(run_dir: Path, name: str) -> Path | None:
-    """The evaluation ``name`` (``greedy-episodes32-seed0``) of a run: ``eval/<name>.json`` as
-    named before files carried the update, else the ``eval/<name>-update<U>.json`` of the latest
-    update, or that exact file when ``name`` ends in ``-update<U>``; ``None`` when there is none."""
-    import glob
-    import re
-
-    folder = Path(run_dir) / "eval"
-    exact = folder / f"{name}.json"
-    if exact.exists():
-        return exact
-    updates = []
-    for p in folder.glob(f"{glob.escape(name)}-update*.json"):
-        m = re.fullmatch(re.escape(name) + r"-update(\d+)\.json", p.name)
-        if m:
-            updates.append((int(m.group(1)), p))
-    return max(updates)[1] if updates else None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -522,3 +522,22 @@ def check_new_folder(path: Path, what: str) -> None:
             pass
     except OSError as e:
         raise UsageError(f"cannot write in the {what} folder {path}: {e.strerror}") from None
+
+
+def find_evaluation(run_dir: Path, name: str) -> Path | None:
+    """The evaluation ``name`` (``greedy-episodes32-seed0``) of a run: ``eval/<name>.json`` as
+    named before files carried the update, else the ``eval/<name>-update<U>.json`` of the latest
+    update, or that exact file when ``name`` ends in ``-update<U>``; ``None`` when there is none."""
+    import glob
+    import re
+
+    folder = Path(run_dir) / "eval"
+    exact = folder / f"{name}.json"
+    if exact.exists():
+        return exact
+    updates = []
+    for p in folder.glob(f"{glob.escape(name)}-update*.json"):
+        m = re.fullmatch(re.escape(name) + r"-update(\d+)\.json", p.name)
+        if m:
+            updates.append((int(m.group(1)), p))
+    return max(updates)[1] if updates else None

@@ -748,7 +748,7 @@ def eval_table(runs: list[dict], name: str, baseline: str = "none") -> str | Non
     includes zero. Runs without that file are left out; ``None`` when none has it."""
     import json
 
-    from pse_jax.evaluate import find_evaluation
+    from pse_jax.runs import find_evaluation
 
     files = [(r, find_evaluation(Path(r["path"]), name)) for r in runs]
     found = [(r, json.loads(path.read_text())) for r, path in files if path is not None]

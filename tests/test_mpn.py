@@ -178,12 +178,9 @@ def _init(actor, critic, env):
     }
 
 
-# C4 is D4's subgroup; D4's EQ-MPN layers are checked after training steps in the default suite
-# (test_rpp_with_a_large_penalty_stays_equivariant_after_training_steps): both -m slow
-@pytest.mark.parametrize(
-    "group",
-    [pytest.param("c4", marks=pytest.mark.slow), pytest.param("d4", marks=pytest.mark.slow)],
-)
+# C4 is D4's subgroup (-m slow); after training steps: -m slow
+# (test_eqmpn_stays_equivariant_after_training_steps, test_rpp_with_a_large_penalty_...)
+@pytest.mark.parametrize("group", [pytest.param("c4", marks=pytest.mark.slow), "d4"])
 def test_eqmpn_is_equivariant_for_every_element_and_the_mpn_is_not(group):
     env = make_wildlife(obs="egocentric", group=group)
     g = env.group()
@@ -303,6 +300,7 @@ def _rpp_learner(penalty: float):
     return exp, nets
 
 
+@pytest.mark.slow  # a D4 EQ-MPN learner compiled: ~1 min; equivariance at init stays default
 def test_rpp_with_a_large_penalty_stays_equivariant_after_training_steps():
     """Under D4, a penalty of 1e12 scales the free path by 1e-6: after updates at a large learning
     rate the outputs are equivariant for every element to within 1e-4, as EQ-MPN's are, while

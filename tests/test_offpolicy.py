@@ -569,7 +569,8 @@ def test_replay_copies_carry_their_element(wildlife):
     assert int(tr.element.max()) == 0
 
 
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+# the weights are the shared off-policy code's (td_weights); MADDPG's case -m slow
+@pytest.mark.parametrize("alg", ["qmix", pytest.param("maddpg", marks=pytest.mark.slow)])
 def test_distrusted_copies_drop_out_of_the_td_loss(wildlife, alg):
     """share = (1, 0, ...): a batch of a real row and a stored copy's row (``pse.replay=images``)
     gives the real row's TD loss."""
