@@ -29,18 +29,16 @@ def _relabel(state, perm):
 def test_relabelling_the_agents_relabels_actor_and_critic_outputs(perm):
     actor, critic = MPNActor(N, 5), MPNCritic(N)
     obs, gstate = ENV.observe(STATE), ENV.global_state(STATE)
-    pa = actor.init(jax.random.PRNGKey(0), jnp.zeros((N, 1)), obs[None], jnp.zeros((1, N), bool))
-    pc = critic.init(jax.random.PRNGKey(1), gstate)
+    h, resets = jnp.zeros((N, 1)), jnp.zeros((1, N), bool)
+    pa = jax.jit(actor.init)(jax.random.PRNGKey(0), h, obs[None], resets)
+    pc = jax.jit(critic.init)(jax.random.PRNGKey(1), gstate)
     moved = _relabel(STATE, perm)
-    _, logits = actor.apply(pa, jnp.zeros((N, 1)), obs[None], jnp.zeros((1, N), bool))
-    _, logits_p = actor.apply(
-        pa, jnp.zeros((N, 1)), ENV.observe(moved)[None], jnp.zeros((1, N), bool)
-    )
+    act, value = jax.jit(actor.apply), jax.jit(critic.apply)  # eagerly: seconds per call
+    _, logits = act(pa, h, obs[None], resets)
+    _, logits_p = act(pa, h, ENV.observe(moved)[None], resets)
     np.testing.assert_allclose(logits_p[0], logits[0][jnp.asarray(perm)], atol=1e-5)
     np.testing.assert_allclose(
-        critic.apply(pc, ENV.global_state(moved)),
-        critic.apply(pc, gstate)[jnp.asarray(perm)],
-        atol=1e-5,
+        value(pc, ENV.global_state(moved)), value(pc, gstate)[jnp.asarray(perm)], atol=1e-5
     )
 
 

@@ -112,6 +112,8 @@ def test_sweep_folder(small_sweep):
     assert sweep.main([f"out={out}", "env=wildlife", *TINY]) == 2  # the folder holds a sweep
 
 
+@pytest.mark.slow  # a train run of its own; measured at the default job's size in
+# results/reproducibility/cell_vs_train.json (identical with vmap_runs=1)
 def test_a_cell_is_the_train_run_of_its_config(small_sweep, tmp_path):
     import jax
 
