@@ -74,19 +74,21 @@ def _main(argv) -> None:
                 raise UsageError(f"{path} has no summary.json (not a finished run or sweep folder)")
             loaded.append((label, folder.read_summary(), folder.read_metrics()))
 
-    differ = [
-        f"{what} ({', '.join(sorted(map(str, values)))})"
-        for what, values in (
-            ("env", {s.get("env") for _, s, _ in loaded}),
-            ("algorithm", {s.get("alg") for _, s, _ in loaded}),
-            ("env steps per seed", {s.get("env_steps_per_seed") for _, s, _ in loaded}),
-        )
-        if len(values) > 1
-    ]
+    from pse_jax.stats import differences
+
+    differ = differences(
+        {
+            what: [s.get(key) for _, s, _ in loaded]
+            for what, key in (
+                ("env", "env"),
+                ("algorithm", "alg"),
+                ("env steps per seed", "env_steps_per_seed"),
+            )
+        }
+    )
     if differ:
         print(
-            f"warning: the runs differ in {'; '.join(differ)}: their differences are not PSE's "
-            "alone",
+            f"warning: the runs differ in {differ}: their differences are not PSE's alone",
             file=sys.stderr,
         )
     keys = []

@@ -501,6 +501,16 @@ def _order(v: str) -> tuple:
     return (ORDER.index(head) if head in ORDER else len(ORDER), v)
 
 
+def differences(fields: dict[str, list]) -> str:
+    """``"env (a, b); total_steps (1000, 2000)"``: the fields whose values differ across runs
+    (``{field: [value per run]}``), for a warning; empty when they all agree."""
+    return "; ".join(
+        f"{what} ({', '.join(sorted(map(str, set(values))))})"
+        for what, values in fields.items()
+        if len(set(values)) > 1
+    )
+
+
 def metric_range(run: dict, metric: str):
     """The range of ``metric`` its run's ``summary.json`` records (``None``: none recorded, as in
     summaries written before ranges were)."""
@@ -855,17 +865,15 @@ def _main(argv) -> None:
             f"{empty[0]} has a summary.json but no metrics.csv rows, and is not a cell of a "
             "kept sweep (cells/<cell>/ beside the sweep's sweep.yaml and metrics.csv.gz)"
         )
-    differ = [
-        f"{what} ({', '.join(sorted(map(str, values)))})"
-        for what, values in (
-            ("env", {r["env"] for r in runs}),
-            ("algorithm", {r["alg"] for r in runs}),
-            ("total_steps", {r["total_steps"] for r in runs}),
-        )
-        if len(values) > 1
-    ]
+    differ = differences(
+        {
+            "env": [r["env"] for r in runs],
+            "algorithm": [r["alg"] for r in runs],
+            "total_steps": [r["total_steps"] for r in runs],
+        }
+    )
     if differ:  # each gets tables of its own (env, algorithm) or facets (budget); said anyway
-        print(f"warning: the runs differ in {'; '.join(differ)}", file=sys.stderr)
+        print(f"warning: the runs differ in {differ}", file=sys.stderr)
     variants = sorted({r["variant"] for r in runs}, key=_order)
     if args.baseline is None:  # runs without plain training (a pse-only sweep) get no differences
         args.baseline = default_baseline(variants)
