@@ -49,12 +49,13 @@ def test_each_env_counts_its_first_episode_with_the_env_own_return():
     assert bool(out["finished"].all())
     np.testing.assert_array_equal(out["episode_length"], np.full(E, env.max_steps))
     wrapped = AutoReset(env)
-    _, state = jax.vmap(wrapped.reset, in_axes=(0, None))(
+    _, state = jax.jit(jax.vmap(wrapped.reset, in_axes=(0, None)))(
         jax.random.split(jax.random.split(key)[0], E), params
     )
     state, total = state.env_state, np.zeros(E)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))  # compiled once for every step
     for t in range(env.max_steps):
-        _, state, reward, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+        _, state, reward, *_ = step(
             jax.random.split(jax.random.PRNGKey(t), E),
             state,
             jnp.broadcast_to(action, (E, env.n_agents)),

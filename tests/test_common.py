@@ -298,8 +298,8 @@ def test_episode_metrics_nan_when_none_finished():
 
 def test_random_policy_metrics():
     env = WildlifeMonitoring()
-    m = random_policy_metrics(
-        env, env.default_params(), jax.random.PRNGKey(0), num_envs=16, num_steps=200
+    m = jax.jit(lambda p, k: random_policy_metrics(env, p, k, num_envs=16, num_steps=200))(
+        env.default_params(), jax.random.PRNGKey(0)
     )
     assert float(m["episodes"]) > 10
     assert 0.0 < float(m["capture"]) < 1.0
@@ -313,7 +313,9 @@ def test_random_policy_metrics():
     from envs import core
 
     nav = core.make("cooperative_navigation", actions="continuous")
-    m = random_policy_metrics(nav, nav.default_params(), jax.random.PRNGKey(0), num_envs=8)
+    m = jax.jit(lambda p, k: random_policy_metrics(nav, p, k, num_envs=8))(
+        nav.default_params(), jax.random.PRNGKey(0)
+    )
     assert float(m["episodes"]) >= 8 and float(m["episode_return"]) < 0
 
 
@@ -380,8 +382,9 @@ def test_gru_is_flax_gru_cell_with_its_gradients():
     h0 = jax.random.normal(ks[2], (B, h))
     w_seq, w_last = jax.random.normal(ks[3], (L, B, h)), jax.random.normal(ks[4], (B, h))
     ours, ref = ResetGRU(h), _FlaxGRU(h)
-    params = ours.init(ks[5], h0, (x, resets))
-    chex.assert_trees_all_equal(params, ref.init(ks[5], h0, (x, resets)))
+    # (jitted: one compile each, instead of one per eager operation)
+    params = jax.jit(ours.init)(ks[5], h0, (x, resets))
+    chex.assert_trees_all_equal(params, jax.jit(ref.init)(ks[5], h0, (x, resets)))
 
     def loss(model):
         def f(params, h0, x):
@@ -391,10 +394,12 @@ def test_gru_is_flax_gru_cell_with_its_gradients():
         return f
 
     chex.assert_trees_all_close(
-        ours.apply(params, h0, (x, resets)), ref.apply(params, h0, (x, resets)), atol=1e-6
+        jax.jit(ours.apply)(params, h0, (x, resets)),
+        jax.jit(ref.apply)(params, h0, (x, resets)),
+        atol=1e-6,
     )
-    grads = jax.grad(loss(ours), argnums=(0, 1, 2))(params, h0, x)
-    ref_grads = jax.grad(loss(ref), argnums=(0, 1, 2))(params, h0, x)
+    grads = jax.jit(jax.grad(loss(ours), argnums=(0, 1, 2)))(params, h0, x)
+    ref_grads = jax.jit(jax.grad(loss(ref), argnums=(0, 1, 2)))(params, h0, x)
     chex.assert_trees_all_close(grads, ref_grads, atol=1e-5)
     assert (
         float(jnp.abs(grads[1]).max()) > 1e-3

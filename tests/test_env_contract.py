@@ -12,7 +12,8 @@ from envs import core
 from envs.core import AutoReset, Box, Discrete
 from envs.rollout import random_policy, reset_envs, rollout
 
-SLOW = {"formation"}  # MJX: a minute of compile for the rollout
+# MJX: a minute of compile for the rollout; JaxMARL's adapter: tests/test_jaxmarl.py
+SLOW = {"formation", "jaxmarl"}
 VARIANTS = {
     "wildlife-egocentric": ("wildlife", {"obs": "egocentric"})
 }  # other observations of an env
@@ -90,7 +91,7 @@ def test_observations_move_with_the_state_at_zero_noise(trace):
         sg = jax.vmap(lambda s: env.transform_state(s, group, g))(pick)
         return jax.vmap(env.observe)(sg), jax.vmap(env.global_state)(sg)
 
-    obs, gstate = jax.vmap(env.observe)(pick), jax.vmap(env.global_state)(pick)
+    obs, gstate = jax.jit(lambda p: (jax.vmap(env.observe)(p), jax.vmap(env.global_state)(p)))(pick)
     for g in range(group.size):
         obs_g, gstate_g = moved(g)
         np.testing.assert_allclose(

@@ -19,9 +19,14 @@ def test_a_flat_kernel_gives_every_sample_the_global_trust_of_the_same_measureme
     global trust of the measurement it smooths: same means, same standard errors."""
     exp = build(compose(["env=wildlife", "env.group=d4", "env.noise=6", "pse.measure_samples=16"]))
     env, group, params = exp.env, exp.group, exp.env_params
-    states = sample_states(env, params, jax.random.PRNGKey(1), 16)
-    actions = env.action_space.sample(jax.random.PRNGKey(2), (16, env.n_agents))
-    features = jax.vmap(env.global_state)(states).reshape(16, -1)
+
+    @jax.jit  # one compile, not one per eager operation
+    def measured_on():
+        states = sample_states(env, params, jax.random.PRNGKey(1), 16)
+        actions = env.action_space.sample(jax.random.PRNGKey(2), (16, env.n_agents))
+        return states, actions, jax.vmap(env.global_state)(states).reshape(16, -1)
+
+    states, actions, features = measured_on()
     pcfg = PSEConfig()
     trust, _, local = jax.jit(
         lambda k: adaptive.measure(env, group, pcfg, GAMMA, k, params, states, actions, features)
@@ -29,7 +34,7 @@ def test_a_flat_kernel_gives_every_sample_the_global_trust_of_the_same_measureme
     assert local.eps.shape == local.mmd2.shape == (group.size, 16)
     assert float(trust[1:].min()) < 0.5  # the drift breaks something: the check has power
     flat = local.replace(bandwidth=jnp.asarray(1e6))
-    every = adaptive.local_trust(flat, features[:5], GAMMA, SCALE)  # [5, G]
+    every = jax.jit(lambda f: adaptive.local_trust(flat, f, GAMMA, SCALE))(features[:5])  # [5, G]
     np.testing.assert_allclose(every, jnp.broadcast_to(trust, every.shape), rtol=2e-4, atol=1e-6)
 
 

@@ -164,6 +164,10 @@ def _equivariance_errors(actor, critic, params, env):
 
 
 def _init(actor, critic, env):
+    return jax.jit(lambda: _init_params(actor, critic, env))()  # one compile, not one per op
+
+
+def _init_params(actor, critic, env):
     n = env.n_agents
     return {
         "actor": actor.init(

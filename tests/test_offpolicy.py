@@ -135,12 +135,16 @@ def _steps(env, T, E, key):
 
     wrapped = AutoReset(env)
     params = env.default_params()
-    envs = reset_envs(wrapped, key, params, E)
 
     def policy(carry, k, obs, starts):
         return carry, jax.random.randint(k, obs.shape[:2], 0, env.action_space.n), {}
 
-    return rollout(wrapped, params, policy, envs, jnp.zeros(()), key, T)[3]
+    @jax.jit  # one compile, instead of one per eager operation of the reset
+    def record(key):
+        envs = reset_envs(wrapped, key, params, E)
+        return rollout(wrapped, params, policy, envs, jnp.zeros(()), key, T)[3]
+
+    return record(key)
 
 
 def test_buffer_insert_and_sample_with_vmapped_seeds(wildlife):
@@ -180,7 +184,7 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
     n, A, L, E = env.n_agents, env.action_space.n, 12, 4
     tr = replay.transitions(_steps(env, 30, E, jax.random.PRNGKey(3)))
     qnet = RecurrentQ(A, (16,), 16)
-    params = qnet.init(
+    params = jax.jit(qnet.init)(
         jax.random.PRNGKey(0),
         jnp.zeros((n, 16)),
         jnp.zeros((1, n, env.obs_dim)),
@@ -189,6 +193,14 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
     model = QMIXModel(qnet, MonotonicMixer(8), env.group(), n, A, env.max_steps)
     fast = jax.jit(lambda p, b, fresh: agent_q(model, p, b.obs, b.start, b.next_obs, fresh))
     step = lambda h, o: qnet.apply(params, h, o[None], jnp.zeros((1, E * n), bool))[1][0]  # noqa: E731
+
+    @jax.jit
+    def reference(b):  # every step's q, and each next_obs read from the hidden state before it
+        resets = jnp.broadcast_to(b.start[..., None], (L, E, n)).reshape(L, E * n)
+        hs, q_ref = qnet.apply(params, jnp.zeros((E * n, 16)), b.obs.reshape(L, E * n, -1), resets)
+        next_ref = jax.vmap(step)(hs, b.next_obs.reshape(L, E * n, -1)).reshape(L, E, n, A)
+        return q_ref, next_ref
+
     for t0, time_limits in ((14, 3), (17, 2)):
         b = jax.tree_util.tree_map(lambda x: x[t0 : t0 + L], tr)  # [L, E, ...] consecutive steps
         fresh = b.done & ~b.terminated
@@ -196,14 +208,13 @@ def test_qmix_bootstrap_reads_each_final_obs_from_its_own_state():
             t0 == 17
         )
         q, q_next = fast(params, b, fresh)
-        resets = jnp.broadcast_to(b.start[..., None], (L, E, n)).reshape(L, E * n)
-        hs, q_ref = qnet.apply(params, jnp.zeros((E * n, 16)), b.obs.reshape(L, E * n, -1), resets)
-        next_ref = jax.vmap(step)(hs, b.next_obs.reshape(L, E * n, -1)).reshape(L, E, n, A)
+        q_ref, next_ref = reference(b)
         np.testing.assert_allclose(q, q_ref.reshape(L, E, n, A), atol=1e-5)
         used = np.asarray(~b.terminated)  # a terminal step's bootstrap is multiplied by zero
         np.testing.assert_allclose(np.asarray(q_next)[used], np.asarray(next_ref)[used], atol=1e-5)
 
 
+@pytest.mark.slow  # pse.replay=images with every image, the supplement's setting (not the default)
 def test_qmix_consistency_copies_ride_in_the_online_pass():
     """``pse=pse`` (every image, stored in the buffer as the supplement does): the transformed
     copies run in the online network's pass over the sample (one scan of ``(1 + G - 1) B``
@@ -245,18 +256,18 @@ def test_qmix_consistency_copies_ride_in_the_online_pass():
         b = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), batch)
         q, _ = agent_q(model, p["agent"], b.obs, b.start)
         q_tot = model.mixer.apply(p["mixer"], take(q, b.action), b.gstate)
-        gaps = []
-        for g in range(1, group.size):
-            q_g, _ = agent_q(model, p["agent"], P.augment_obs(group, b.obs)[g], b.start)
-            a_g, s_g = (
-                P.augment_discrete_actions(group, b.action)[g],
-                P.augment_state(group, b.gstate)[g],
-            )
-            gap = jnp.square(model.mixer.apply(p["mixer"], take(q_g, a_g), s_g) - q_tot)[
-                cfg.burn_in :
-            ]
-            gaps.append(weight[g] * gap.mean())
-        return td + sum(gaps) / group.size, td
+
+        def gap(obs_g, action_g, state_g):  # of one element's images (vmapped: one compile)
+            q_g, _ = agent_q(model, p["agent"], obs_g, b.start)
+            q_tot_g = model.mixer.apply(p["mixer"], take(q_g, action_g), state_g)
+            return jnp.square(q_tot_g - q_tot)[cfg.burn_in :].mean()
+
+        gaps = jax.vmap(gap)(
+            P.augment_obs(group, b.obs)[1:],
+            P.augment_discrete_actions(group, b.action)[1:],
+            P.augment_state(group, b.gstate)[1:],
+        )
+        return td + jnp.sum(weight[1:] * gaps) / group.size, td
 
     fused = jax.jit(
         jax.value_and_grad(lambda p: alg.loss(p, target, batch, None, weight, share), has_aux=True)
@@ -314,7 +325,8 @@ def test_qmix_real_replay_makes_the_images_a_stored_buffer_would_hold(mode):
     assert (float(got["consistency"]) > 0) == (mode == "pse")
 
 
-@pytest.mark.parametrize("alg", ["qmix", "maddpg"])
+# MADDPG draws its images the same way (train/offpolicy.py): -m slow
+@pytest.mark.parametrize("alg", ["qmix", pytest.param("maddpg", marks=pytest.mark.slow)])
 def test_real_replay_with_one_drawn_image_averages_to_every_image(alg):
     """``pse.replay=real``, ``pse.images=1``: the loss of a fixed replay sample, averaged over the
     draws, is its all-image loss within Monte Carlo error (TD, actor and consistency terms)."""
@@ -374,6 +386,7 @@ def test_real_replay_with_one_drawn_image_averages_to_every_image(alg):
     assert se > 0 and abs(draws.mean() - exact) < 4.5 * se, (draws.mean(), exact, se)
 
 
+@pytest.mark.slow  # pse.replay=images, the supplement's buffer (not the default)
 def test_pse_adds_the_transformed_copies_in_the_same_capacity(wildlife):
     group = wildlife.group()
     T, E = 10, 2

@@ -112,9 +112,11 @@ def test_augment_obs_matches_loop(env, G, obs_batch):
 def test_augment_obs_equals_observation_of_transformed_state(env, G, obs_batch):
     obs, states = obs_batch
     aug = augment_obs(G, obs)
+    observe_moved = jax.jit(  # one compile for every element
+        lambda g: jax.vmap(lambda s: env.observe(env.transform_state(s, G, g)))(states)
+    )
     for g in range(G.size):
-        moved = jax.vmap(lambda s: env.observe(env.transform_state(s, G, g)))(states)
-        np.testing.assert_allclose(aug[g], moved, atol=1e-6)
+        np.testing.assert_allclose(aug[g], observe_moved(g), atol=1e-6)
 
 
 def test_augment_state_matches_loop(env, G, obs_batch):

@@ -118,14 +118,13 @@ def test_mmd2_unbiased_hand_case():
 
 
 def test_median_bandwidth_hand_cases():
+    bandwidth = jax.jit(median_bandwidth)  # one compile per shape, not one per operation
     # pairwise distances 3, 4, 5 -> median 4
-    assert float(
-        median_bandwidth(jnp.asarray([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]))
-    ) == pytest.approx(4.0)
+    assert float(bandwidth(jnp.asarray([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]]))) == pytest.approx(4.0)
     # 1-D points 0, 1, 3, 7: distances 1, 3, 7, 2, 6, 4 -> median of six = (3 + 4) / 2
-    assert float(median_bandwidth(jnp.asarray([[0.0], [1.0], [3.0], [7.0]]))) == pytest.approx(3.5)
+    assert float(bandwidth(jnp.asarray([[0.0], [1.0], [3.0], [7.0]]))) == pytest.approx(3.5)
     # identical points: floored at 1e-3
-    assert float(median_bandwidth(jnp.zeros((5, 3)))) == pytest.approx(1e-3)
+    assert float(bandwidth(jnp.zeros((5, 3)))) == pytest.approx(1e-3)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -700,6 +699,7 @@ def test_adaptive_mappo_trust_follows_measured_breaking_per_element():
         assert np.all(np.isfinite(m[k])), k
 
 
+@pytest.mark.slow
 def test_egocentric_trust_does_not_leak_to_elements_that_reverse_the_drift():
     """Under east drift (levels 6 and 8, D4, the default measurement size) every element that maps
     east to west (r180, and the reflection across the vertical axis) is distrusted (< 0.05) on

@@ -133,7 +133,7 @@ def wildlife():
         pytest.param("none", marks=pytest.mark.slow),
         pytest.param("da", marks=pytest.mark.slow),
         "pse",
-        "pse-transformed",
+        pytest.param("pse-transformed", marks=pytest.mark.slow),
     ],
 )
 def test_learner_first_step_ratios(wildlife, mode):

@@ -121,7 +121,21 @@ def _fixed_batch(env_name: str, continuous: bool):
     dist = distribution(env.action_space)
     actor = Actor(dist.size, (32, 32), "relu", True, False, 64)
     critic = Critic(n, (32, 32), "relu", True)
-    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    pcfg = PSEConfig(floor=0.05)
+
+    @jax.jit  # one compile for the batch, instead of one per eager operation
+    def arrays(key):
+        return _batch_arrays(env, actor, critic, dist, continuous, pcfg, key)
+
+    moved, mb, coef, share = arrays(jax.random.PRNGKey(0))
+    cfg = MAPPOConfig(pse=pcfg)
+    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=True, n_agents=n)
+    return moved, mb, model, cfg, coef, share
+
+
+def _batch_arrays(env, actor, critic, dist, continuous, pcfg, key):
+    n = env.n_agents
+    keys = jax.random.split(key, 8)
     obs, states = jax.vmap(env.reset, in_axes=(0, None))(
         jax.random.split(keys[0], B), env.default_params()
     )
@@ -167,12 +181,9 @@ def _fixed_batch(env_name: str, continuous: bool):
             list(jax.random.split(keys[6], len(jax.tree_util.tree_leaves(params)))),
         ),
     )
-    pcfg = PSEConfig(floor=0.05)
     trust = jnp.array([1.0, 0.8, 0.02, 0.4, 1.0, 0.15, 0.6, 0.3])  # r180 below the floor
     weight, share = pcfg.element_weights(0.5, trust)
-    cfg = MAPPOConfig(pse=pcfg)
-    model = PPOModel(actor=actor, critic=critic, dist=dist, group=group, augments=True, n_agents=n)
-    return moved, mb, model, cfg, P.element_coefficients(share, weight), share
+    return moved, mb, P.element_coefficients(share, weight), share
 
 
 def _loss_and_grad(params, mb, model, cfg, images):
@@ -245,6 +256,7 @@ def test_sampled_loss_and_gradient_average_to_the_all_element_ones(env_name, con
     assert np.mean(z_biased**2) > 4.0, np.mean(z_biased**2)
 
 
+@pytest.mark.slow  # the GRU's drawn streams; the default run checks the per-sample estimator above
 def test_streams_drawn_by_another_distribution_are_reweighted_without_bias():
     """A GRU's tracked streams were drawn with the shares of an earlier measurement
     (``drawn_images`` with the draw probabilities recorded): the estimate stays unbiased."""

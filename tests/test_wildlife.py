@@ -71,7 +71,7 @@ def random_batch(env, key, batch):
 
 def test_reset_step_shapes_and_dtypes(env, step):
     params = env.default_params()
-    obs, state = env.reset(jax.random.PRNGKey(0), params)
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)  # one compile, not one per op
     n = env.n_agents
     assert env.obs_dim == 2 + 2 * (n - 1) + 2 * env.size**2
     assert env.state_dim == 2 * n + 2 + 2 * env.size**2 + 1
@@ -81,7 +81,7 @@ def test_reset_step_shapes_and_dtypes(env, step):
     chex.assert_shape(state.poacher, (2,))
     chex.assert_shape(state.t, ())
     chex.assert_type([state.agents, state.poacher, state.t], jnp.int32)
-    gs = env.global_state(state)
+    gs = jax.jit(env.global_state)(state)
     chex.assert_shape(gs, (env.state_dim,))
     chex.assert_type(gs, jnp.float32)
     # reset places all agents and the poacher on distinct cells inside the grid
