@@ -411,8 +411,33 @@ def run_defaults(**defaults):
     return deco
 
 
+ENTRY_POINTS = "pse_jax.envs"  # the entry-point group through which another package adds envs
+
+
+@functools.cache
+def _entry_point_envs() -> dict[str, str]:
+    """``{name: "module:factory"}`` of the envs other installed packages declare (their
+    ``pyproject.toml``: ``[project.entry-points."pse_jax.envs"] name = "module:factory"``). A name
+    that is already a built-in env's is refused in one line."""
+    from importlib.metadata import entry_points
+
+    found = {}
+    for ep in entry_points(group=ENTRY_POINTS):
+        if ep.name in _REGISTRY:
+            raise ConfigError(
+                f"env {ep.name!r} of entry point {ep.value!r} ({ENTRY_POINTS}) has the name of a "
+                "built-in env: give it another name"
+            )
+        found[ep.name] = ep.value
+    return found
+
+
+def _registry() -> dict[str, tuple[str | Callable[..., Environment], str | None]]:
+    return {**_REGISTRY, **{n: (v, None) for n, v in _entry_point_envs().items()}}
+
+
 def registered() -> tuple[str, ...]:
-    return tuple(sorted(_REGISTRY))
+    return tuple(sorted(_registry()))
 
 
 def available() -> tuple[str, ...]:
@@ -421,7 +446,7 @@ def available() -> tuple[str, ...]:
 
     return tuple(
         n
-        for n, (_, req) in sorted(_REGISTRY.items())
+        for n, (_, req) in sorted(_registry().items())
         if req is None or importlib.util.find_spec(req) is not None
     )
 
@@ -430,14 +455,25 @@ def factory(name: str) -> Callable[..., Environment]:
     """The factory of a registered env (its module imported now)."""
     import importlib
 
-    if name not in _REGISTRY:
+    registry = _registry()
+    if name not in registry:
         raise ConfigError(
-            f"unknown env {name!r}: registered envs are {', '.join(sorted(_REGISTRY))}"
+            f"unknown env {name!r}: registered envs are {', '.join(sorted(registry))}"
         )
-    target = _REGISTRY[name][0]
+    target = registry[name][0]
     if isinstance(target, str):
         module, _, attr = target.partition(":")
-        target = getattr(importlib.import_module(module), attr)
+        if name in _REGISTRY:  # a built-in env: an ImportError names its missing package
+            return getattr(importlib.import_module(module), attr)
+        try:
+            target = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError(
+                f"env {name!r}: cannot load its factory {target!r} ({ENTRY_POINTS} entry point): "
+                f"{type(e).__name__}: {e}"
+            ) from None
+        if not callable(target):
+            raise ConfigError(f"env {name!r}: its factory {registry[name][0]!r} is not callable")
     return target
 
 
@@ -462,4 +498,10 @@ def make(name: str, **kwargs) -> Environment:
             f"env {name!r} has no option {', '.join(unknown)}: its options are "
             f"{', '.join(accepted)}"
         )
-    return build(**kwargs)
+    env = build(**kwargs)
+    if not isinstance(env, Environment):
+        raise ConfigError(
+            f"env {name!r}: its factory returned a {type(env).__name__}, not an "
+            "envs.core.Environment"
+        )
+    return env

@@ -6,7 +6,8 @@ The wildlife torus is a grid with the drones (numbered discs) and the poacher (a
 the MPE arena shows the agents (numbered discs of their radius), cooperative navigation's
 landmarks (crosses) and predator-prey's prey (red) and obstacles (grey). The poacher and the
 prey are drawn above the agents that reach them. Formation change has
-its own drawing with the terrain (``envs.formation.render``).
+its own drawing with the terrain (``envs.formation.render``). Any other env (your own:
+docs/add_an_env.md) is drawn as each agent's observation at every step, with the return so far.
 """
 
 from __future__ import annotations
@@ -65,10 +66,33 @@ def state_at(ep: Episode, t: int):
     return jax.tree_util.tree_map(lambda x: x[min(t, ep.length)], ep.states)
 
 
+def draw_observations(ax, env, state) -> None:
+    """Any env without a drawing of its own: each agent's observation of ``state``, one row per
+    agent (the global state in one row where the env has no ``observe``), on a colour scale
+    symmetric about 0 that the x label states."""
+    try:
+        values = np.asarray(env.observe(state), np.float32)
+        ylabel = "agent"
+    except NotImplementedError:
+        values = np.asarray(env.global_state(state), np.float32)[None]
+        ylabel = "global state"
+    scale = max(float(np.abs(values).max()), 1e-6)
+    ax.imshow(
+        values, cmap="coolwarm", vmin=-scale, vmax=scale, aspect="auto", interpolation="nearest"
+    )
+    ax.set_yticks(range(len(values)))
+    ax.set_ylabel(ylabel, fontsize=7)
+    ax.set_xlabel(f"feature (colour: -{scale:.3g} to {scale:.3g})", fontsize=7)
+
+
 def draw_state(ax, task: str, env, state) -> None:
-    """One state of ``env`` (the task ``task``, one of ``DRAWN``) on ``ax``."""
+    """One state of ``env`` on ``ax``: the task's own drawing where ``task`` is one of ``DRAWN``,
+    else its observations (``draw_observations``)."""
     from matplotlib.patches import Circle, Rectangle
 
+    if task not in DRAWN:
+        draw_observations(ax, env, state)
+        return
     colours = [f"C{i % 10}" for i in range(env.n_agents)]
     ax.set_xticks([]), ax.set_yticks([])
     if task == "wildlife":

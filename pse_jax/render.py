@@ -102,9 +102,7 @@ def render_run(
     run = load_trained(run_dir)
     task = run.exp.conf["env"]["name"]
     if task not in DRAWN + ("formation",):
-        raise UsageError(
-            f"{task} runs have no drawing (drawn: {', '.join(DRAWN + ('formation',))})"
-        )
+        print(f"{task} has no drawing of its own: each frame shows every agent's observation")
     runs = [run]
     if compare is not None:
         other = load_trained(compare)
