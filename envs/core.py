@@ -460,20 +460,20 @@ def factory(name: str) -> Callable[..., Environment]:
         raise ConfigError(
             f"unknown env {name!r}: registered envs are {', '.join(sorted(registry))}"
         )
-    target = registry[name][0]
-    if isinstance(target, str):
-        module, _, attr = target.partition(":")
-        if name in _REGISTRY:  # a built-in env: an ImportError names its missing package
-            return getattr(importlib.import_module(module), attr)
+    path = target = registry[name][0]
+    if isinstance(path, str):
+        module, _, attr = path.partition(":")
         try:
             target = getattr(importlib.import_module(module), attr)
         except (ImportError, AttributeError) as e:
+            if name in _REGISTRY:  # a built-in env: the ImportError names its missing package
+                raise
             raise ConfigError(
-                f"env {name!r}: cannot load its factory {target!r} ({ENTRY_POINTS} entry point): "
+                f"env {name!r}: cannot load its factory {path!r} ({ENTRY_POINTS} entry point): "
                 f"{type(e).__name__}: {e}"
             ) from None
         if not callable(target):
-            raise ConfigError(f"env {name!r}: its factory {registry[name][0]!r} is not callable")
+            raise ConfigError(f"env {name!r}: its factory {path!r} is not callable")
     return target
 
 
