@@ -3,7 +3,7 @@
 ``run_command(action)`` runs a CLI's body and returns its exit status: 0 (or the integer
 ``action`` returns); 2 with one ``error:`` line for bad input (``UsageError``, ``ConfigError``,
 ``RunFolderBusy``); 3 with one line for a diverged run or unreadable checkpoints
-(``TrainingFault``, ``CheckpointError``), for a full disk and for a lost peer of a multi-process
+(``TrainingFault``, ``CheckpointError``), for a full disk (``NoSpace``) and for a lost peer of a multi-process
 job (``PeerLost``); 130 after Ctrl-C and 143 after
 SIGTERM (what a scheduler sends; training keeps its last chunk either way), with the command
 that continues the work when ``resume_hint()`` names one. Any other exception is a fault of the
@@ -12,7 +12,6 @@ code and keeps its traceback (docs/behaviour.md lists every case).
 
 from __future__ import annotations
 
-import errno
 import os
 import signal
 import sys
@@ -23,9 +22,12 @@ from pse_jax.distributed import PeerLost, is_multiprocess, lost_peer
 from pse_jax.errors import (
     CheckpointError,
     ConfigError,
+    NoSpace,
     RunFolderBusy,
     TrainingFault,
     UsageError,
+    disk_full,
+    no_space_message,
 )
 from pse_jax.interrupt import Terminated, raise_terminated
 from pse_jax.threefry_cpu import use_unrolled_threefry_on_cpu
@@ -33,31 +35,8 @@ from pse_jax.threefry_cpu import use_unrolled_threefry_on_cpu
 BAD_INPUT, FAULT, INTERRUPTED, TERMINATED = 2, 3, 130, 143
 EXIT_STATUS = (
     ((UsageError, ConfigError, RunFolderBusy), BAD_INPUT),
-    ((TrainingFault, CheckpointError, PeerLost), FAULT),
+    ((TrainingFault, CheckpointError, NoSpace, PeerLost), FAULT),
 )
-
-
-DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)  # no space, file size limit, quota
-
-
-def disk_full(e: BaseException) -> OSError | None:
-    """The ``OSError`` of a full disk (or a file-size limit) behind ``e``, if any: Orbax wraps
-    it in its own exceptions, and tensorstore reports it as a ``ValueError`` naming the
-    ``os_error_code`` and the file."""
-    import re
-
-    seen = set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        if isinstance(e, OSError) and e.errno in DISK_FULL:
-            return e
-        code = re.search(r"os_error_code='(\d+)'", str(e))
-        if code and int(code.group(1)) in DISK_FULL:
-            path = re.search(r'Failed writing: "([^"]+)"', str(e))
-            number = int(code.group(1))
-            return OSError(number, os.strerror(number), path.group(1) if path else None)
-        e = e.__cause__ or e.__context__
-    return None
 
 
 def run_command(
@@ -118,14 +97,9 @@ def _run_command(action, resume_hint) -> int:
             if isinstance(e, kinds):
                 print(f"error: {e}", file=sys.stderr)
                 return code
-        full = disk_full(e)
+        full = disk_full(e)  # a write outside the checkpoint and metrics ones (which say more)
         if full is not None:
-            where = f" writing {full.filename}" if full.filename else ""
-            print(
-                f"error: no space left{where} ({full.strerror}): free some, then resume (the "
-                "last checkpoint and the metrics rows before it are kept)",
-                file=sys.stderr,
-            )
+            print(f"error: {no_space_message(full)}", file=sys.stderr)
             return FAULT
         raise
     finally:

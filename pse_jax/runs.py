@@ -11,12 +11,16 @@ Layout of ``<run>/``::
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime
+import errno
 import json
+import logging
 import math
 import os
 import shutil
+import sys
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -24,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from pse_jax.errors import CheckpointError, RunFolderBusy, UsageError
+from pse_jax.errors import (
+    CheckpointError,
+    NoSpace,
+    RunFolderBusy,
+    UsageError,
+    disk_full,
+    no_space_message,
+)
 
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
@@ -52,11 +63,18 @@ class RunFolder:
         ):  # a run resumed from an older version keeps its header; newer columns are left out
             with open(self.metrics_path, newline="") as f:
                 fields = next(csv.reader(f), fields)
-        with open(self.metrics_path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            writer.writerows(rows)
+        try:
+            with open(self.metrics_path, "a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+                if new:
+                    writer.writeheader()
+                writer.writerows(rows)
+        except OSError as e:
+            if disk_full(e) is None:
+                raise
+            e.filename = e.filename or str(self.metrics_path)
+            needs = sum(len(",".join(str(r.get(k, "")) for k in fields)) + 2 for r in rows)
+            raise NoSpace(no_space_message(e, needs, "the metrics rows")) from e
 
     def read_metrics(self) -> list[dict]:
         """The rows of ``metrics.csv``, numbers parsed; a torn last row (a crash mid-write: no
@@ -100,7 +118,7 @@ class RunFolder:
 
     # ------------------------------------------------------------------ summary
     def write_summary(self, summary: dict) -> None:
-        with open(self.path / SUMMARY_FILE, "w") as f:
+        with writing(self.path / SUMMARY_FILE), open(self.path / SUMMARY_FILE, "w") as f:
             json.dump(summary, f, indent=2, default=float)
 
     def read_summary(self) -> dict:
@@ -117,15 +135,29 @@ class RunFolder:
         return ocp.CheckpointManager((self.path / "checkpoints").absolute(), options=options)
 
     def save_checkpoint(self, manager, step: int, state: Any, config: dict) -> None:
+        """Write update ``step``'s checkpoint. A disk (or a file-size limit) too small for it is
+        ``NoSpace`` before anything is written when it can be seen ahead, else when Orbax's
+        write fails; either way the earlier checkpoints stay."""
         import orbax.checkpoint as ocp
 
-        manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)
-            ),
-        )
-        manager.wait_until_finished()
+        folder = (self.path / "checkpoints").absolute()
+        needs = sum(getattr(x, "nbytes", 0) for x in jax_leaves(state))
+        _check_room(folder, step, needs)
+        with _quiet_disk_full_noise() as quiet:
+            try:
+                manager.save(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)
+                    ),
+                )
+                manager.wait_until_finished()
+            except Exception as e:
+                full = disk_full(e)
+                if full is None:
+                    raise
+                quiet.keep()  # Orbax's threads go on printing after the save is given up
+                raise NoSpace(no_space_message(full, needs, "the checkpoint")) from e
         if step not in manager.all_steps():  # Orbax skips a step below one it holds already
             raise CheckpointError(
                 f"the checkpoint of update {step} was not written to {self.path / 'checkpoints'} "
@@ -262,6 +294,84 @@ class FolderLock:
         except FileNotFoundError:
             pass
         self.handle.close()
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike):
+    """A full disk met while writing ``path`` is ``NoSpace`` naming it."""
+    try:
+        yield
+    except OSError as e:
+        full = disk_full(e)
+        if full is None:
+            raise
+        full.filename = full.filename or str(path)
+        raise NoSpace(no_space_message(full)) from e
+
+
+def jax_leaves(tree) -> list:
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)
+
+
+def _check_room(folder: Path, step: int, needs: int) -> None:
+    """``NoSpace`` when the free disk space under ``folder``, or the process's file-size limit
+    (``ulimit -f``), is smaller than a checkpoint of ``needs`` bytes."""
+    import resource
+
+    where = folder / str(step)
+    probe = folder if folder.exists() else folder.parent
+    free = shutil.disk_usage(probe).free
+    if free < needs:
+        full = OSError(errno.ENOSPC, f"{free} bytes free", str(where))
+        raise NoSpace(no_space_message(full, needs, "the checkpoint"))
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and limit < needs:
+        full = OSError(errno.EFBIG, f"a file-size limit, ulimit -f, of {limit} bytes", str(where))
+        raise NoSpace(no_space_message(full, needs, "the checkpoint"))
+
+
+class _QuietNoise:
+    """While a checkpoint is written: drop the logged copies of a disk-full error (Orbax's
+    writer threads log each with a traceback, asyncio its futures never retrieved) and the
+    "Event loop is closed" errors tensorstore's callbacks raise once Orbax has given the save
+    up (printed as unraisable)."""
+
+    def __init__(self):
+        self.kept = False
+        self.previous_hook = sys.unraisablehook
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        return disk_full(error) is None and disk_full(ValueError(record.getMessage())) is None
+
+    def hook(self, unraisable) -> None:
+        if unraisable.exc_type is RuntimeError and str(unraisable.exc_value) == (
+            "Event loop is closed"
+        ):
+            return
+        self.previous_hook(unraisable)
+
+    def keep(self) -> None:
+        """Leave the filters on: the failed save's threads print after it returns."""
+        self.kept = True
+
+
+@contextlib.contextmanager
+def _quiet_disk_full_noise():
+    quiet = _QuietNoise()
+    loggers = [logging.getLogger(name) for name in ("absl", "asyncio")]
+    for logger in loggers:
+        logger.addFilter(quiet)
+    sys.unraisablehook = quiet.hook
+    try:
+        yield quiet
+    finally:
+        if not quiet.kept:
+            for logger in loggers:
+                logger.removeFilter(quiet)
+            sys.unraisablehook = quiet.previous_hook
 
 
 def _first_line(e: BaseException, limit: int = 160) -> str:
@@ -456,7 +566,8 @@ def plot_curves(
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with writing(path):
+        fig.savefig(path, dpi=120)
     plt.close(fig)
 
 

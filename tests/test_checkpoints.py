@@ -1,6 +1,7 @@
 """Reading a checkpoint written by an earlier version of the training state: after training,
 the rollout's env state may differ (an env gained a metric); nothing else may."""
 
+import json
 import warnings
 
 import jax
@@ -162,3 +163,39 @@ def test_plot_curves_keeps_each_run_colour_in_every_panel(tmp_path, monkeypatch)
     assert all(len(c) == 1 for c in colours.values()) and len(set.union(*colours.values())) == 3
     panels = {ax for ax, _, _ in drawn}
     assert len(panels) == 2 and all(ax.get_legend() is not None for ax in panels)
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_the_space_needed(tmp_path, monkeypatch):
+    """``NoSpace`` from the run folder's writes: the metrics rows (the OSError of the write), a
+    checkpoint larger than the free space (seen before Orbax writes anything) and the summary."""
+    import csv
+    import errno
+    import shutil
+
+    from pse_jax.errors import NoSpace
+
+    folder = RunFolder(tmp_path / "run")
+    folder.path.mkdir()
+
+    def no_space(*_, **__):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(csv.DictWriter, "writerows", no_space)
+    with pytest.raises(NoSpace) as e:
+        folder.append_metrics([{"update": 1, "return": 0.5}])
+    assert f"writing {folder.metrics_path} (No space left on device)" in str(e.value)
+    assert "the metrics rows needs about " in str(e.value)
+    monkeypatch.undo()
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: shutil._ntuple_diskusage(10, 10, 0))
+    state = {"w": jnp.zeros((256, 256))}
+    with pytest.raises(NoSpace) as e:
+        folder.save_checkpoint(folder.checkpoint_manager(), 7, state, {})
+    message = str(e.value)
+    assert f"writing {folder.path / 'checkpoints' / '7'} (0 bytes free)" in message, message
+    assert "the checkpoint needs about 256.0 KiB" in message, message
+    assert not (folder.path / "checkpoints" / "7").exists()
+
+    monkeypatch.setattr(json, "dump", no_space)
+    with pytest.raises(NoSpace, match="summary.json"):
+        folder.write_summary({"a": 1})

@@ -744,10 +744,20 @@ def test_train_resume_of_a_sweep_cell_points_to_the_sweep(tmp_path, capsys):
     assert sorted(p.name for p in cell.iterdir()) == ["config.yaml"]
 
 
+# the run's own write fails mid-checkpoint when the look-ahead check is switched off
+_WITHOUT_ROOM_CHECK = (
+    "import sys; import pse_jax.runs as r; r._check_room = lambda *a: None; "
+    "from pse_jax.train import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
 @pytest.mark.slow
-def test_a_full_disk_ends_the_run_with_one_error_line_and_exit_3(tmp_path):
-    """A file-size limit (as ``ulimit -f``: what a full disk looks like to the writes) hit while a
-    checkpoint is written: exit 3, the last line naming the file, the run resumable."""
+@pytest.mark.parametrize("when", ["seen ahead", "mid-write"])
+def test_a_full_disk_ends_the_run_with_one_error_line_and_exit_3(tmp_path, when):
+    """A file-size limit (as ``ulimit -f``: what a full disk looks like to the writes) too small
+    for a checkpoint: exit 3 and one line on stderr naming the file and the size the checkpoint
+    needs, seen before the write or met by Orbax's writer threads (whose tracebacks are kept
+    off the terminal); the run then resumes to its end."""
     import resource
 
     out = tmp_path / "run"
@@ -755,13 +765,28 @@ def test_a_full_disk_ends_the_run_with_one_error_line_and_exit_3(tmp_path):
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (100 * 1024, 100 * 1024))
 
+    launch = ["-m", "pse_jax.train"] if when == "seen ahead" else ["-c", _WITHOUT_ROOM_CHECK]
+    args = ["total_steps=300", f"out={out}", *TINY]
+    # the limit would cut the suite's compilation cache entries short (JAX then warns on reading)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     proc = subprocess.run(
-        [sys.executable, "-m", "pse_jax.train", "total_steps=300", f"out={out}", *TINY],
+        [sys.executable, *launch, *args],
         capture_output=True,
         text=True,
         timeout=600,
         preexec_fn=limit,
+        env={**env, "JAX_ENABLE_COMPILATION_CACHE": "false"},
     )
-    last = proc.stderr.strip().splitlines()[-1]
+    err = proc.stderr.strip().splitlines()
     assert proc.returncode == 3, proc.stderr[-3000:]
-    assert last.startswith("error: no space left writing ") and "then resume" in last, last
+    assert len(err) == 1, proc.stderr[-3000:]
+    assert err[0].startswith(f"error: no space left writing {out / 'checkpoints'}"), err[0]
+    assert "the checkpoint needs about " in err[0] and "then resume" in err[0], err[0]
+    again = subprocess.run(
+        [sys.executable, "-m", "pse_jax.train", f"resume={out}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (out / "summary.json").exists()
