@@ -3,7 +3,11 @@
 
 ``pse`` is the default PSE (``pse=pse``: adaptive weights, ``pse.images=1``, one drawn image per
 real sample); ``pse-all`` the same with ``pse.images=all`` (every element's image, the
-supplement's way). The wildlife and navigation rows run under the group each env is built with
+supplement's way). ``--modes`` adds two yardsticks that are not training modes: ``da`` (naive
+augmentation with one drawn image: the extra pass and its augmentation, no consistency term and
+no measurement) and ``copy`` (the same loss with each drawn image replaced by a copy of the real
+sample, ``pse.augment_each`` swapped out while the program is traced: one extra pass of both
+networks and nothing else, the floor of any method that runs them on one more sample). The wildlife and navigation rows run under the group each env is built with
 (``wildlife-d4``: ``env.group=d4``; wildlife's default is C4, navigation's D4), so that the
 sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
 
@@ -31,12 +35,13 @@ programs freed before the next env's compile.
 ``results/network_throughput.json``.
 
     python benchmarks/alg_throughput.py [--quick] [--networks] [--algs mappo,qmix]
-        [--envs wildlife,wildlife-d4] [--seeds 4] [--out PATH]
+        [--envs wildlife,wildlife-d4] [--modes none,copy,da,pse] [--seeds 4] [--out PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import statistics
@@ -60,7 +65,38 @@ MODES = {
     "none": dict(mode="none", weight=0.0, value_weight=0.0),
     "pse": {},
     "pse-all": dict(images="all"),
+    "da": dict(mode="da"),
+    "copy": dict(mode="da"),  # traced with copies for images (``copies_for_images``)
 }
+
+
+@contextlib.contextmanager
+def copies_for_images(on: bool):
+    """While a learner is traced: ``pse.augment_each`` gives every image the real sample's own
+    data (the ``copy`` yardstick)."""
+    if not on:
+        yield
+        return
+    import jax.numpy as jnp
+
+    from pse_jax import pse as P
+
+    real = P.augment_each
+
+    def copies(group, batch, roles, element):
+        images = element.shape[0]
+        return type(batch)(
+            **{
+                name: x if roles.get(name) == P.KEEP else jnp.broadcast_to(x, (images,) + x.shape)
+                for name, x in batch._asdict().items()
+            }
+        )
+
+    P.augment_each = copies
+    try:
+        yield
+    finally:
+        P.augment_each = real
 VARIANTS = {
     "mappo": ("mappo", {}),
     "mappo-gru": ("mappo", {"recurrent": True}),
@@ -130,7 +166,8 @@ class Bench:
 
         t = time.perf_counter()
         run = jax.jit(lambda states: jax.vmap(chunk, in_axes=(0, None))(states, states.update[0]))
-        self.compiled = run.lower(state).compile()
+        with copies_for_images(mode == "copy"):
+            self.compiled = run.lower(state).compile()
         self.compile_s = time.perf_counter() - t
         warm = -(-getattr(self.cfg, "learning_starts", 0) // (self.cfg.rollout_len * CHUNK)) + 1
         for _ in range(
@@ -188,6 +225,11 @@ def main(argv=None) -> int:
         help="comma-separated subset of the envs (default: all of the grid's)",
     )
     ap.add_argument(
+        "--modes",
+        default=None,
+        help="comma-separated modes (default: the grid's none,pse,pse-all; also da, copy)",
+    )
+    ap.add_argument(
         "--seeds",
         type=int,
         default=1,
@@ -208,6 +250,11 @@ def main(argv=None) -> int:
         ap.error(f"--seeds must be a positive integer, got {args.seeds}")
     if args.algs:
         cfg = {**cfg, "algs": tuple(a for a in cfg["algs"] if a in args.algs.split(","))}
+    if args.modes:
+        unknown = set(args.modes.split(",")) - set(MODES)
+        if unknown:
+            ap.error(f"unknown --modes {', '.join(sorted(unknown))}: choose from {', '.join(MODES)}")
+        cfg = {**cfg, "modes": tuple(args.modes.split(","))}
     if args.envs:
         cfg = {**cfg, "envs": tuple(e for e in cfg["envs"] if e in args.envs.split(","))}
     name = "network_throughput" if args.networks else "alg_throughput"

@@ -422,3 +422,32 @@ def test_processes_benchmark_quick(tmp_path):
     }
     for way in data["median"].values():
         assert way["wall_s"] >= way["compile_s"] + way["train_s"] > 0 and way["env_steps_per_s"] > 0
+
+
+def test_the_copy_yardstick_traces_images_that_are_the_real_sample():
+    """``alg_throughput``'s ``copy`` mode times one extra pass and nothing else: while it is on,
+    every image ``pse.augment_each`` makes is the real sample (the roles' ``KEEP`` fields left
+    as they are), and the real augmentation is back afterwards."""
+    import jax.numpy as jnp
+    from alg_throughput import copies_for_images
+
+    from envs.core import make
+    from pse_jax import pse as P
+    from train.mappo import PPO_ROLES, PPOBatch
+
+    group = make("wildlife").group
+    real = P.augment_each
+    x = jnp.arange(2 * 3 * 4 * 5, dtype=jnp.float32).reshape(2, 3, 4, 5)
+    fields = {name: jnp.zeros((2, 3)) for name in PPOBatch._fields}
+    batch = PPOBatch(**{**fields, "obs": x})
+    element = jnp.ones((2, 2, 3), jnp.int32)
+    with copies_for_images(True):
+        images = P.augment_each(group, batch, PPO_ROLES, element)
+    assert P.augment_each is real
+    keep = [n for n in PPOBatch._fields if PPO_ROLES.get(n) == P.KEEP]
+    for name in PPOBatch._fields:
+        got, want = getattr(images, name), getattr(batch, name)
+        if name in keep:
+            assert got is want
+        else:
+            np.testing.assert_array_equal(got, jnp.broadcast_to(want, (2,) + want.shape))
