@@ -150,25 +150,29 @@ def shared_machine(summary: dict) -> bool:
 
 
 def variant(conf: dict) -> str:
-    """The PSE variant of a run config: ``none``, ``da``, ``fixed`` (PSE at a fixed consistency
-    weight, the supplement's), ``adaptive`` (the default ``pse=pse``; ``-fade<x>``, ``-scale<x>``
-    and ``-local`` (``pse.trust=local``) when those differ from the defaults) or ``transformed``
-    (the ratio ablation of fixed PSE), with
-    ``-gru`` for a recurrent policy and ``-mpn`` / ``-eqmpn`` / ``-rpp`` for a message-passing
-    network (``none-eqmpn`` is EQ-MPN alone; ``-rpp<lambda>`` when ``alg.rpp_penalty`` is not
-    the default), ``-images<K>`` (``-imagesall``) when ``pse.images`` is not the default and
-    ``-floor<x>`` when an adaptive run's ``pse.floor`` is not. Fields a config leaves out take
-    ``PSEConfig``'s defaults, except that a run saved before ``pse.images`` and ``pse.floor``
-    existed (it read every element's image) keeps the label it had, also once a resume has
-    written their old values into its config (``images=all``, ``floor=0``, ``replay=images``:
-    that rule, chosen today, has the same label)."""
+    """The PSE variant of a run config, in the words of the options that made it: ``none``,
+    ``da``, ``pse`` (the default ``pse=pse``: adaptive per-element trust), with ``-weight<w>``
+    for a fixed consistency weight (``pse.weight=0.1``, the supplement's; ``-linear`` /
+    ``-cosine`` for its schedule), ``-fade<x>``, ``-scale<x>`` (``pse.adaptive_scale``),
+    ``-local`` (``pse.trust=local``), ``-images<K>`` (``-imagesall``) and ``-floor<x>`` where
+    those differ from the defaults, ``-transformed`` for ``pse.ratio=transformed``; ``-gru``
+    for a recurrent policy and ``-mpn`` / ``-eqmpn`` / ``-rpp`` for a message-passing network
+    (``none-eqmpn`` is EQ-MPN alone; ``-rpp<lambda>`` when ``alg.rpp_penalty`` is not the
+    default). Fields a config leaves out take ``PSEConfig``'s defaults, except that a run saved
+    before ``pse.images`` and ``pse.floor`` existed (it read every element's image) keeps the
+    label it had, also once a resume has written their old values into its config
+    (``images=all``, ``floor=0``, ``replay=images``: that rule, chosen today, has the same
+    label). Tables written before these labels say ``adaptive`` for ``pse`` under the defaults
+    of their day, ``fixed`` for ``pse-weight0.1`` (results/README.md)."""
     pse = conf["pse"]
     name = pse["mode"]
-    if name == "pse":
-        name = (
-            "adaptive" if pse.get("weight") in ("adaptive", None) else "fixed"
-        )  # None: pse's default
-    if name == "adaptive":
+    adaptive = name == "pse" and pse.get("weight") in ("adaptive", None)  # None: pse's default
+    if name == "pse" and not adaptive:
+        name += f"-weight{float(pse['weight']):g}"
+        schedule = pse.get("schedule", PSEConfig.schedule)
+        if schedule != PSEConfig.schedule:
+            name += f"-{schedule}"
+    if adaptive:
         fade = pse.get("fade", PSEConfig.fade)
         if fade != PSEConfig.fade:
             name += f"-fade{fade:g}"
@@ -182,14 +186,14 @@ def variant(conf: dict) -> str:
     if name != "none" and "images" in pse and pse["images"] != PSEConfig.images and not old_rule:
         name += f"-images{pse['images']}"
     if (
-        name.startswith("adaptive")
+        adaptive
         and pse.get("floor", PSEConfig.floor) not in (PSEConfig.floor, None)
         and "floor" in pse
         and not old_rule
     ):
         name += f"-floor{pse['floor']:g}"
     if pse.get("ratio", "behaviour") == "transformed" and name != "none":
-        name = "transformed" if name == "fixed" else f"{name}-transformed"
+        name += "-transformed"
     if conf["alg"].get("recurrent"):
         name += "-gru"
     if conf["alg"].get("network", "mlp") != "mlp":
@@ -482,8 +486,7 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
     return seed_rows, cells
 
 
-ORDER = ("none", "da", "fixed", "transformed", "adaptive")
-
+ORDER = ("none", "da", "pse")
 
 def default_baseline(variants) -> str:
     """The variant differences are taken to: plain training (``none``), or where every run has

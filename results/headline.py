@@ -22,7 +22,7 @@ def _diff(d) -> str:
     return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]{mark}"
 
 
-def rows(sweep: Path, pse: str = "adaptive") -> list[str]:
+def rows(sweep: Path, pse: str = "pse") -> list[str]:
     runs = load_runs([sweep])
     _, cells = analyse(runs, "none")
     _, vs_da = analyse(runs, "da")

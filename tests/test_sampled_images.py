@@ -368,10 +368,10 @@ def test_a_run_saved_before_sampled_images_resumes_under_its_own_rule():
             0.0,
             "images",
         )
-        assert variant(saved) == variant(conf) == "adaptive"
+        assert variant(saved) == variant(conf) == "pse"
         assert build(conf).alg.pse.images == "all"
-    assert variant(compose(["env=wildlife", "pse.images=all"])) == "adaptive-imagesall"
-    assert variant(compose(["env=wildlife"])) == "adaptive"
+    assert variant(compose(["env=wildlife", "pse.images=all"])) == "pse-imagesall"
+    assert variant(compose(["env=wildlife"])) == "pse"
     env = core.make("wildlife")
     old = MAPPOConfig(
         total_steps=80, recurrent=True, pse=PSEConfig(images="all", floor=0.0), **SMALL

@@ -106,24 +106,24 @@ def test_steps_to_threshold():
 def test_variant_names():
     base = {"alg": {"recurrent": False}}
     assert stats.variant({**base, "pse": {"mode": "none"}}) == "none"
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "fixed"
-    assert stats.variant({**base, "pse": {"mode": "pse"}}) == "adaptive"  # the default
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1}}) == "pse-weight0.1"
+    assert stats.variant({**base, "pse": {"mode": "pse"}}) == "pse"  # the default
     assert (
         stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "adaptive_scale": 1.0}})
-        == "adaptive-scale1"
+        == "pse-scale1"
     )
-    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "adaptive"
+    assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "pse"
     assert (
         stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}})
-        == "adaptive"
+        == "pse"
     )  # the default
     assert (
         stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.25}})
-        == "adaptive-fade0.25"
+        == "pse-fade0.25"
     )
     assert (
         stats.variant({**base, "pse": {"mode": "pse", "weight": 0.1, "ratio": "transformed"}})
-        == "transformed"
+        == "pse-weight0.1-transformed"
     )
     assert (
         stats.variant({"alg": {"recurrent": True}, "pse": {"mode": "da", "ratio": "behaviour"}})
@@ -131,11 +131,11 @@ def test_variant_names():
     )
     assert stats.variant({"alg": {"network": "mlp"}, "pse": {"mode": "none"}}) == "none"
     assert stats.variant({"alg": {"network": "eqmpn"}, "pse": {"mode": "none"}}) == "none-eqmpn"
-    assert stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse"}}) == "adaptive-mpn"
-    assert stats.variant({**base, "pse": {"mode": "pse", "trust": "global"}}) == "adaptive"
+    assert stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse"}}) == "pse-mpn"
+    assert stats.variant({**base, "pse": {"mode": "pse", "trust": "global"}}) == "pse"
     assert (
         stats.variant({"alg": {"network": "mpn"}, "pse": {"mode": "pse", "trust": "local"}})
-        == "adaptive-local-mpn"
+        == "pse-local-mpn"
     )
 
 
@@ -170,7 +170,7 @@ def fake_run(path, mode, finals, level=0.0, updates=10):
 
 def test_cli_table_from_run_folders(tmp_path, capsys):
     fake_run(tmp_path / "runs" / "a", "none", [1.0, 1.1, 0.9, 1.0])
-    fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])  # the default: adaptive
+    fake_run(tmp_path / "runs" / "b", "pse", [2.0, 2.1, 1.9, 2.0])  # the default: pse
     fake_run(tmp_path / "runs" / "c", "da", [1.0, 1.2, 0.8, 1.05])
     fake_run(tmp_path / "runs" / "d", "da", [1.0, 1.2, 0.8, 1.05])
     (tmp_path / "runs" / "d" / "summary.json").unlink()  # still training: left out, and said
@@ -183,15 +183,15 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     assert "warning: the runs differ in total_steps (1000, 2000)" in capsys.readouterr().err
     table = (tmp_path / "out" / "table.md").read_text()
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
-    assert set(lines) == {"`none`", "`adaptive`", "`da`"}
+    assert set(lines) == {"`none`", "`pse`", "`da`"}
     # final = mean of the last update (10 % of 10 updates):
-    # adaptive - none = 1.0, well away from zero
-    assert "+1.000" in lines["`adaptive`"] and "includes 0" not in lines["`adaptive`"]
+    # pse - none = 1.0, well away from zero
+    assert "+1.000" in lines["`pse`"] and "includes 0" not in lines["`pse`"]
     assert "includes 0" in lines["`da`"]
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
     assert (
-        "0.8k [" in lines["`adaptive`"]
-        and "(4/4)" in lines["`adaptive`"]
+        "0.8k [" in lines["`pse`"]
+        and "(4/4)" in lines["`pse`"]
         and "(0/4)" in lines["`none`"]
     )
     rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
@@ -231,8 +231,8 @@ def test_networks_are_variants_of_one_table_and_metrics_get_their_figures(tmp_pa
     table = (out / "table.md").read_text()
     assert table.count("### ") == 1
     lines = {ln.split("|")[2].strip(): ln for ln in table.splitlines() if ln.startswith("| 0 ")}
-    assert set(lines) == {"`none-mpn`", "`none-eqmpn`", "`adaptive-mpn`"}
-    assert "+1.000" in lines["`adaptive-mpn`"] and "-0.500" in lines["`none-eqmpn`"]
+    assert set(lines) == {"`none-mpn`", "`none-eqmpn`", "`pse-mpn`"}
+    assert "+1.000" in lines["`pse-mpn`"] and "-0.500" in lines["`none-eqmpn`"]
     assert (out / "levels_capture.png").exists() and (out / "curves_capture.png").exists()
     assert (
         stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "o2"), "--metrics", "nope"])
@@ -266,7 +266,7 @@ def test_runs_differing_in_more_than_level_and_variant_get_facets(tmp_path):
     for r in runs:
         r["facet"] = ""
     names = {r["variant"] for r in stats.disambiguate(runs)}
-    assert "none (c4-none)" in names and "adaptive (d4-pse)" in names
+    assert "none (c4-none)" in names and "pse (d4-pse)" in names
 
 
 def test_a_field_an_older_run_lacks_counts_at_its_default(tmp_path):
@@ -319,7 +319,7 @@ def test_a_baseline_no_run_has_is_one_line(tmp_path, capsys):
         == 2
     )
     assert (
-        "--baseline da is not a variant of these runs (none, adaptive)" in capsys.readouterr().err
+        "--baseline da is not a variant of these runs (none, pse)" in capsys.readouterr().err
     )
     assert not (tmp_path / "out").exists()
 
@@ -338,7 +338,7 @@ def test_eval_table_intervals_and_differences(tmp_path):
     import json
 
     runs = []
-    for variant_name, returns in (("adaptive", [4.0, 5.0, 6.0]), ("none", [1.0, 2.0, 3.0])):
+    for variant_name, returns in (("pse", [4.0, 5.0, 6.0]), ("none", [1.0, 2.0, 3.0])):
         path = tmp_path / variant_name
         (path / "eval").mkdir(parents=True)
         record = {
@@ -363,7 +363,7 @@ def test_eval_table_intervals_and_differences(tmp_path):
     # none first; mean 2 with t(2) = 4.303 * 1/sqrt(3); difference +3, Welch df 4: 2.776 * sqrt(2/3)
     assert rows[0] == "| 0 | episode_return | `none` | 3 | 2.000 [-0.484, 4.484] | — |"
     assert rows[1] == (
-        "| 0 | episode_return | `adaptive` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
+        "| 0 | episode_return | `pse` | 3 | 5.000 [2.516, 7.484] | +3.000 [+0.733, +5.267] |"
     )
     assert (
         len(rows) == 2 and "\n| 3 |" not in table
