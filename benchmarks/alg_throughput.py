@@ -7,7 +7,8 @@ supplement's way). ``--modes`` adds two yardsticks that are not training modes: 
 augmentation with one drawn image: the extra pass and its augmentation, no consistency term and
 no measurement) and ``copy`` (the same loss with each drawn image replaced by a copy of the real
 sample, ``pse.augment_each`` swapped out while the program is traced: one extra pass of both
-networks and nothing else, the floor of any method that runs them on one more sample). The wildlife and navigation rows run under the group each env is built with
+networks and nothing else, the floor of any method that runs them on one more sample).
+The wildlife and navigation rows run under the group each env is built with
 (``wildlife-d4``: ``env.group=d4``; wildlife's default is C4, navigation's D4), so that the
 sampled images' cost is seen not to grow with ``|G|`` while every-image's does.
 
@@ -97,6 +98,8 @@ def copies_for_images(on: bool):
         yield
     finally:
         P.augment_each = real
+
+
 VARIANTS = {
     "mappo": ("mappo", {}),
     "mappo-gru": ("mappo", {"recurrent": True}),
@@ -253,7 +256,9 @@ def main(argv=None) -> int:
     if args.modes:
         unknown = set(args.modes.split(",")) - set(MODES)
         if unknown:
-            ap.error(f"unknown --modes {', '.join(sorted(unknown))}: choose from {', '.join(MODES)}")
+            ap.error(
+                f"unknown --modes {', '.join(sorted(unknown))}: choose from {', '.join(MODES)}"
+            )
         cfg = {**cfg, "modes": tuple(args.modes.split(","))}
     if args.envs:
         cfg = {**cfg, "envs": tuple(e for e in cfg["envs"] if e in args.envs.split(","))}

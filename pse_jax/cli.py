@@ -3,11 +3,11 @@
 ``run_command(action)`` runs a CLI's body and returns its exit status: 0 (or the integer
 ``action`` returns); 2 with one ``error:`` line for bad input (``UsageError``, ``ConfigError``,
 ``RunFolderBusy``); 3 with one line for a diverged run or unreadable checkpoints
-(``TrainingFault``, ``CheckpointError``), for a full disk (``NoSpace``) and for a lost peer of a multi-process
-job (``PeerLost``); 130 after Ctrl-C and 143 after
-SIGTERM (what a scheduler sends; training keeps its last chunk either way), with the command
-that continues the work when ``resume_hint()`` names one. Any other exception is a fault of the
-code and keeps its traceback (docs/behaviour.md lists every case).
+(``TrainingFault``, ``CheckpointError``), for a full disk (``NoSpace``) and for a lost peer of a
+multi-process job (``PeerLost``); 130 after Ctrl-C and 143 after SIGTERM (what a scheduler
+sends; training keeps its last chunk either way), with the command that continues the work when
+``resume_hint()`` names one. Any other exception is a fault of the code and keeps its traceback
+(docs/behaviour.md lists every case).
 """
 
 from __future__ import annotations

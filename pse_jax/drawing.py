@@ -140,13 +140,11 @@ def save_movie(
 ) -> None:
     """Every episode in its own panel, frame ``t`` of each side by side, as a movie at ``path``
     written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
-    fig, axes = plt.subplots(1, len(episodes), figsize=(3.6 * len(episodes), 3.8), squeeze=False)
+    fig = Figure(figsize=(3.6 * len(episodes), 3.8))
+    axes = fig.subplots(1, len(episodes), squeeze=False)
     frames = max(ep.length for _, ep in episodes) + 1
 
     def draw(t):
@@ -159,20 +157,15 @@ def save_movie(
     FuncAnimation(fig, draw, frames=frames).save(
         str(path), writer=(writer or PillowWriter)(fps=fps)
     )
-    plt.close(fig)
 
 
 def save_strip(task: str, env, episodes: list[tuple[str, Episode]], path, frames: int) -> None:
     """``frames`` still frames of each episode, evenly spaced from its start to its end, one row
     per episode, as one image at ``path``."""
-    import matplotlib
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(
-        len(episodes), frames, figsize=(1.9 * frames, 2.1 * len(episodes)), squeeze=False
-    )
+    fig = Figure(figsize=(1.9 * frames, 2.1 * len(episodes)))
+    axes = fig.subplots(len(episodes), frames, squeeze=False)
     for row, (label, ep) in zip(axes, episodes):
         for ax, t in zip(row, np.linspace(0, ep.length, frames).round().astype(int)):
             draw_state(ax, task, env, state_at(ep, t))
@@ -180,7 +173,6 @@ def save_strip(task: str, env, episodes: list[tuple[str, Episode]], path, frames
         row[0].set_ylabel(label.rstrip(": "), fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def first_frame_equal(a: Episode, b: Episode) -> bool:

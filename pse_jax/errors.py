@@ -3,8 +3,9 @@
 Config dataclasses, env factories and the checks an algorithm makes of its env raise
 ``ConfigError`` with a message that names the value and says why; the CLIs raise ``UsageError``
 for other bad input and ``RunFolderBusy`` for a folder another process trains in (status 2);
-``TrainingFault`` (a run diverged), ``CheckpointError`` (no checkpoint can be read) and ``NoSpace``
-(a full disk or a file-size limit met by a write) give status 3. Any other exception is a fault of the code and keeps its traceback.
+``TrainingFault`` (a run diverged), ``CheckpointError`` (no checkpoint can be read) and
+``NoSpace`` (a full disk or a file-size limit met by a write) give status 3. Any other exception
+is a fault of the code and keeps its traceback.
 """
 
 import errno

@@ -143,12 +143,10 @@ def format_elements(label: str, levels, names, table: dict) -> str:
 def plot(results, levels, path, names=None) -> None:
     """Pooled delta and bound per sweep (left, middle) and per-element delta of the
     first sweep (right)."""
-    import matplotlib
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_d, ax_b, ax_e) = plt.subplots(1, 3, figsize=(13, 3.4))
+    fig = Figure(figsize=(13, 3.4))
+    (ax_d, ax_b, ax_e) = fig.subplots(1, 3)
     for label, _, table in results:
         ax_d.errorbar(
             levels, table["delta"], yerr=table["delta_se"], marker="o", capsize=3, label=label
@@ -170,7 +168,6 @@ def plot(results, levels, path, names=None) -> None:
     ax_e.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _main(argv) -> None:

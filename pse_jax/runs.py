@@ -541,15 +541,14 @@ def plot_curves(
     ``baselines``: optional ``{metric: value}`` drawn as a dashed line (the random policy).
     """
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
     from pse_jax.intervals import curve
 
-    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    palette = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     colour = {label: palette[i % len(palette)] for i, (label, _) in enumerate(runs)}
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
+    fig = Figure(figsize=(4.2 * len(keys), 3.4))
+    axes = fig.subplots(1, len(keys), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for label, rows in runs:
             if not rows or key not in rows[0]:
@@ -568,7 +567,6 @@ def plot_curves(
     fig.tight_layout()
     with writing(path):
         fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------

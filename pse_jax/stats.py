@@ -488,6 +488,7 @@ def analyse(runs: list[dict], baseline: str = "none", metrics=()) -> tuple[list[
 
 ORDER = ("none", "da", "pse")
 
+
 def default_baseline(variants) -> str:
     """The variant differences are taken to: plain training (``none``), or where every run has
     another network, the plain run of it (``none-mpn``)."""
@@ -615,13 +616,11 @@ def plot_levels(
 ) -> None:
     """Final return (or the final value of ``key``, one of ``analyse``'s ``metrics``) against the
     level, one line per variant with its 95 % band, one panel per env, algorithm and facet."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
     panels = _panels(cells)
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), squeeze=False)
+    fig = Figure(figsize=(5 * len(panels), 3.8))
+    axes = fig.subplots(1, len(panels), squeeze=False)
     for ax, panel in zip(axes[0], panels):
         cs = [c for c in cells if (c["env"], c["alg"], c.get("facet", "")) == panel]
         for v in sorted({c["variant"] for c in cs}, key=_order):
@@ -641,7 +640,6 @@ def plot_levels(
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 CURVE_COLUMNS = 6  # plot_level_curves: panels per row
@@ -653,10 +651,7 @@ def plot_level_curves(
 ) -> None:
     """Learning curves: one row per env, algorithm and facet, one panel per level, one line per
     variant (mean over seeds with its 95 % band)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
     panels = _panels(runs)
     every = sorted({r["level"] for r in runs})
@@ -666,10 +661,10 @@ def plot_level_curves(
     levels = [every[int(i)] for i in pick]
     cols = min(len(levels), CURVE_COLUMNS)
     wraps = -(-len(levels) // cols)  # rows per panel
-    fig, axes = plt.subplots(
+    fig = Figure(figsize=(3.6 * cols, 3.0 * len(panels) * wraps))
+    axes = fig.subplots(
         len(panels) * wraps,
         cols,
-        figsize=(3.6 * cols, 3.0 * len(panels) * wraps),
         squeeze=False,
         sharey="row",
     )
@@ -705,7 +700,6 @@ def plot_level_curves(
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def write_report(

@@ -199,3 +199,25 @@ def test_a_full_disk_is_one_line_naming_the_file_and_the_space_needed(tmp_path, 
     monkeypatch.setattr(json, "dump", no_space)
     with pytest.raises(NoSpace, match="summary.json"):
         folder.write_summary({"a": 1})
+
+
+def test_drawing_leaves_the_hosts_matplotlib_backend_as_it_is(tmp_path):
+    """A notebook's inline backend (here: svg) survives the library's figures: they are drawn
+    on ``matplotlib.figure.Figure`` without pyplot, never by ``matplotlib.use``."""
+    import matplotlib
+
+    from pse_jax.runs import plot_curves
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        rows = [
+            {"seed": s, "update": u, "env_steps": 100 * u, "episode_return": u}
+            for s in range(2)
+            for u in range(3)
+        ]
+        plot_curves([("a", rows)], ["episode_return"], tmp_path / "curves.png")
+        assert matplotlib.get_backend() == "svg"
+        assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    finally:
+        matplotlib.use(before)

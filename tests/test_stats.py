@@ -114,8 +114,7 @@ def test_variant_names():
     )
     assert stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive"}}) == "pse"
     assert (
-        stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}})
-        == "pse"
+        stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.0}}) == "pse"
     )  # the default
     assert (
         stats.variant({**base, "pse": {"mode": "pse", "weight": "adaptive", "fade": 0.25}})
@@ -189,11 +188,7 @@ def test_cli_table_from_run_folders(tmp_path, capsys):
     assert "+1.000" in lines["`pse`"] and "includes 0" not in lines["`pse`"]
     assert "includes 0" in lines["`da`"]
     # threshold 0 + 0.9 x 2.0 = 1.8: the trailing mean of 5 reaches it at update 8 (7 for 2.1)
-    assert (
-        "0.8k [" in lines["`pse`"]
-        and "(4/4)" in lines["`pse`"]
-        and "(0/4)" in lines["`none`"]
-    )
+    assert "0.8k [" in lines["`pse`"] and "(4/4)" in lines["`pse`"] and "(0/4)" in lines["`none`"]
     rows = (tmp_path / "out" / "cells.csv").read_text().splitlines()
     assert len(rows) == 1 + 12 and rows[0].startswith("env,alg,facet,level,variant,seed,")
     assert (tmp_path / "out" / "levels.png").exists() and (tmp_path / "out" / "curves.png").exists()
@@ -318,9 +313,7 @@ def test_a_baseline_no_run_has_is_one_line(tmp_path, capsys):
         stats.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--baseline", "da"])
         == 2
     )
-    assert (
-        "--baseline da is not a variant of these runs (none, pse)" in capsys.readouterr().err
-    )
+    assert "--baseline da is not a variant of these runs (none, pse)" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

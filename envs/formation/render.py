@@ -116,7 +116,7 @@ def episode(
 def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     """Draw ``ep``'s terrain, keep-out circles and goals on ``ax``; returns ``draw(t)``, which puts
     the robots, their trails and the title at step ``t`` and returns the artists it changed."""
-    import matplotlib.pyplot as plt
+    import matplotlib
     from matplotlib.patches import Circle
 
     w = env.half_width
@@ -131,7 +131,7 @@ def _panel(ax, env: FormationChange, ep: FormationEpisode, label: str = ""):
     for o in ep.obstacles:
         ax.add_patch(Circle(o, env.obstacle_radius, color="black"))
         ax.add_patch(Circle(o, env.avoid_radius, fill=False, ls="--", color="tab:red"))
-    colours = plt.cm.tab10(np.arange(env.n_agents) % 10)
+    colours = matplotlib.colormaps["tab10"](np.arange(env.n_agents) % 10)
     ax.scatter(ep.goals[:, 0], ep.goals[:, 1], marker="x", s=80, c=colours)
     trails = [ax.plot([], [], "-", color=c, lw=1)[0] for c in colours]
     bodies = [ax.add_patch(Circle((0, 0), BODY_RADIUS, color=c)) for c in colours]
@@ -162,19 +162,16 @@ def save_movie(
 ) -> None:
     """Every episode in its own panel, side by side, at most ``max_frames`` frames, as a movie
     written by the matplotlib animation ``writer`` class (default ``PillowWriter``: a GIF)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
-    fig, axes = plt.subplots(1, len(episodes), figsize=(5 * len(episodes), 5), squeeze=False)
+    fig = Figure(figsize=(5 * len(episodes), 5))
+    axes = fig.subplots(1, len(episodes), squeeze=False)
     draws = [_panel(ax, env, ep, label) for ax, (label, ep) in zip(axes[0], episodes)]
     steps = max(ep.steps for _, ep in episodes)
     frames = np.unique(np.linspace(0, steps, min(max_frames, steps + 1)).round().astype(int))
     animation = FuncAnimation(fig, lambda t: sum((d(t) for d in draws), []), frames=frames)
     animation.save(str(path), writer=(writer or PillowWriter)(fps=fps))
-    plt.close(fig)
 
 
 def save_strip(
@@ -182,14 +179,10 @@ def save_strip(
 ) -> None:
     """``frames`` still frames of each episode, evenly spaced from its start to its end, one row per
     episode, as one image at ``path``."""
-    import matplotlib
+    from matplotlib.figure import Figure  # not pyplot: the host's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(
-        len(episodes), frames, figsize=(2.4 * frames, 2.6 * len(episodes)), squeeze=False
-    )
+    fig = Figure(figsize=(2.4 * frames, 2.6 * len(episodes)))
+    axes = fig.subplots(len(episodes), frames, squeeze=False)
     for row, (label, ep) in zip(axes, episodes):
         for ax, t in zip(row, np.linspace(0, ep.steps, frames).round().astype(int)):
             _panel(ax, env, ep)(int(t))
@@ -198,7 +191,6 @@ def save_strip(
         row[0].set_ylabel(label.rstrip(": "), fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def render_episode(
