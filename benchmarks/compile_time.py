@@ -8,8 +8,8 @@ times; the medians of the run's ``compile_time_s`` and ``env_steps_per_s`` (from
 ``summary.json``) are reported with their ratios. ``--parts`` instead splits the default job's
 compile by what its update holds: the default (adaptive PSE), a fixed consistency weight (no
 breaking measurement), naive augmentation and plain training, each with the unrolled lowering
-and the default job's 4 seeds, into ``compile_parts.json``. Every run has a compilation cache
-of its own (``PSE_JAX_CACHE``), so that every run compiles. The random bits are the same either
+and the default job's 4 seeds, into ``compile_parts.json``. Every run has the compilation cache
+off (``compile_cache=false``), so that every run compiles. The random bits are the same either
 way, so each pair of runs gives the same metrics.
 
     python benchmarks/compile_time.py [--repeats N] [--out PATH]
@@ -48,12 +48,9 @@ STEPS = 16_000
 
 
 def run(overrides: str, rolled: bool, folder: Path, seeds: int = 2) -> dict:
-    # a fresh compilation cache per run, so that every run compiles
-    env = dict(
-        os.environ,
-        PSE_JAX_ROLLED_THREEFRY="1" if rolled else "0",
-        PSE_JAX_CACHE=str(folder / "xla-cache"),
-    )
+    # no compilation cache, so that every run compiles
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env["PSE_JAX_ROLLED_THREEFRY"] = "1" if rolled else "0"
     cmd = [
         sys.executable,
         "-m",
@@ -62,6 +59,7 @@ def run(overrides: str, rolled: bool, folder: Path, seeds: int = 2) -> dict:
         f"total_steps={STEPS}",
         f"seeds={seeds}",
         "progress=false",
+        "compile_cache=false",
         f"out={folder}",
     ]
     subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=HERE.parent)

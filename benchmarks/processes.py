@@ -36,7 +36,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, print_machine, table  # noqa: E402
 
-SWEEP = ["env=wildlife", "env.noise=0,3", "seeds=4", "progress=false", "checkpoint_every=600"]
+SWEEP = [
+    "env=wildlife",
+    "env.noise=0,3",
+    "seeds=4",
+    "progress=false",
+    "checkpoint_every=600",
+    "compile_cache=false",
+]
 WAYS = (
     "1 process, 1 device",
     "1 process, 2 devices",

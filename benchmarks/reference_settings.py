@@ -120,6 +120,7 @@ def main(argv=None) -> int:
                 "seeds=1",
                 f"total_steps={int(args.steps)}",
                 "progress=false",
+                "compile_cache=false",  # every run compiles
                 *extra.split(),
             ]
             r = train_rate(overrides, Path(tmp) / f"row{i}")

@@ -156,7 +156,13 @@ def cli_part(part: str, opt: dict) -> dict:
     from pse_jax.fit import fit
     from pse_jax.sweep import make_plan
 
-    base = ["env=wildlife", "pse=none", f"total_steps={opt['total_steps']}", "progress=false"]
+    base = [
+        "env=wildlife",
+        "pse=none",
+        f"total_steps={opt['total_steps']}",
+        "progress=false",
+        "compile_cache=false",
+    ]
     levels = ",".join(str(x) for x in opt["levels"])
     sink = io.StringIO()
     with tempfile.TemporaryDirectory() as tmp:

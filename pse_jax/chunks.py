@@ -4,17 +4,6 @@ NaN and inf."""
 
 from __future__ import annotations
 
-import os
-
-
-def enable_compile_cache() -> None:
-    import jax
-
-    cache = os.environ.get("PSE_JAX_CACHE", os.path.expanduser("~/.cache/pse_jax/xla"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 # a gradient step reading at least this many network rows per run runs faster one run at a time
 # on the CPU than vmapped over several (benchmarks/vmap_block.py)
 SEQUENTIAL_ROWS = 8192

@@ -56,7 +56,9 @@ class RunConfig:
         None  # a run folder to continue (its saved config is used; total_steps may grow)
     )
     progress: bool = True  # show a progress bar
-    compile_cache: bool = False  # persistent XLA cache in ~/.cache/pse_jax (faster second start)
+    # persistent XLA cache (PSE_JAX_CACHE, default ~/.cache/pse_jax/xla): a config compiled once
+    # starts again in seconds
+    compile_cache: bool = True
     vmap_runs: int | None = (
         None  # runs advanced by one vmap, the rest in sequence; default 1 on CPU, all elsewhere
     )

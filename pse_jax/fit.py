@@ -4,6 +4,7 @@ pse_jax.train`` trains one cell through ``fit``; ``python -m pse_jax.sweep`` a g
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
@@ -12,7 +13,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from pse_jax.chunks import chunk_program, enable_compile_cache, first_fault, vmap_block
+from pse_jax import compile_cache
+from pse_jax.chunks import chunk_program, first_fault, vmap_block
 from pse_jax.distributed import (
     agree,
     barrier,
@@ -96,10 +98,25 @@ def _fit(
     _write_configs(group, fresh=start.state is None)
     print("compiling (first call) ...", file=out, flush=True)
     ticker = _compile_ticker(group)
-    state, compiled, compile_time, random_metrics = _compile_and_init(group, start.state, ticker)
+    cached = group.exp.run.compile_cache
+    with compile_cache.loading() if cached else contextlib.nullcontext(lambda: 0) as served:
+        state, compiled, compile_time, random_metrics = _compile_and_init(
+            group, start.state, ticker
+        )
     if ticker is not None:
         print(file=sys.stderr)  # end the counter's line
-    print(f"compiled in {compile_time:.1f} s", file=out, flush=True)
+    loaded = served()
+    print(
+        f"compiled in {compile_time:.1f} s"
+        + (
+            f" ({loaded} program{'s' * (loaded != 1)} loaded from the compilation cache in "
+            f"{compile_cache.folder()}; compile_cache=false compiles afresh)"
+            if loaded
+            else ""
+        ),
+        file=out,
+        flush=True,
+    )
     totals = _Totals.carried(start.timing, compile_time)
     loads = _train_chunks(group, compiled, state, start.manager, totals, bar)
     summaries = (
@@ -166,7 +183,7 @@ def _group(cells: list[Cell], checkpoint_dir: Path, out) -> _Group:
     exp = cells[0].exp
     env, alg_cfg = exp.env, exp.alg
     if exp.run.compile_cache:
-        enable_compile_cache()
+        compile_cache.enable()
     num_cells, seeds, chunk = len(cells), exp.run.seeds, exp.run.log_every
     runs = num_cells * seeds
 
