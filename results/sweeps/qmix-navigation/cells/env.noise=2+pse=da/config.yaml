@@ -1,0 +1,65 @@
+seeds: 8
+seed: 0
+total_steps: 200000
+log_every: 5
+checkpoint_every: 60.0
+out: null
+resume: null
+progress: false
+compile_cache: false
+vmap_runs: null
+logger: csv
+env:
+  name: cooperative_navigation
+  n_agents: 3
+  n_landmarks: 3
+  max_steps: 25
+  noise: 2.0
+  noise_mean: null
+  noise_var: null
+  group: d4
+  actions: discrete
+alg:
+  name: qmix
+  num_envs: 8
+  rollout_len: 25
+  buffer_size: 50000
+  batch_size: 16
+  grad_steps: 4
+  learning_starts: 50
+  lr: 0.0005
+  max_grad_norm: 10.0
+  adam_eps: 1.0e-05
+  gamma: 0.99
+  tau: 0.005
+  target_period: 200
+  hidden:
+  - 64
+  feature_norm: true
+  bootstrap_truncated: true
+  gru_features: 64
+  mixer_embed: 32
+  seq_len: 60
+  burn_in: 10
+  eps_start: 1.0
+  eps_end: 0.05
+  eps_anneal: 0.2
+  double_q: true
+  action_step: 0.2
+pse:
+  mode: da
+  group: null
+  ratio: behaviour
+  weight: 0.0
+  weight_end: 0.0
+  schedule: fixed
+  value_weight: 0.0
+  adaptive_max: 0.1
+  adaptive_scale: 0.1
+  images: 1
+  floor: 0.05
+  replay: real
+  trust: global
+  fade: 0.0
+  remeasure_every: 10
+  measure_samples: 32
