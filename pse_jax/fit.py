@@ -452,6 +452,26 @@ def _random_policy(group: _Group) -> list[dict]:
 
 
 @dataclasses.dataclass
+class ChunkLoads:
+    """Per chunk of this segment: the 1-minute load average after it, its seconds and the CPU
+    seconds this process (every thread) spent in it. A chunk that got a small part of the CPU
+    the run's own busiest chunks got was starved by other work, which the load average does not
+    show when this process runs at a lower priority (``nice``)."""
+
+    load: list = dataclasses.field(default_factory=list)
+    seconds: list = dataclasses.field(default_factory=list)
+    cpu_seconds: list = dataclasses.field(default_factory=list)
+
+    def add(self, seconds: float, cpu_seconds: float) -> None:
+        self.load.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
+        self.seconds.append(seconds)
+        self.cpu_seconds.append(cpu_seconds)
+
+    def __bool__(self) -> bool:
+        return bool(self.seconds)
+
+
+@dataclasses.dataclass
 class _Totals:
     """Timing totals over every segment (process) of a run, kept in each checkpoint."""
 
@@ -525,13 +545,14 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
     """Run compiled chunks until the budget is done: log each chunk's rows, stop at a NaN or inf
     (``TrainingFault``), checkpoint at the cadence, show progress. The first Ctrl-C stops after
     the running chunk and saves it; a second one during a chunk keeps the last checkpoint.
-    ``-> the 1-minute load average after each chunk`` (was the machine otherwise idle?)."""
+    ``-> ChunkLoads``: the 1-minute load average after each chunk, and each chunk's seconds and
+    the CPU seconds this process spent in it (was the machine otherwise idle?)."""
     import jax
 
     start_update = updates_done(state)
     bar, own_bar = _progress_bar(group, bar, start_update)
     checkpoints = _Checkpoints(group, manager, totals, saved=start_update)
-    loads = []
+    loads = ChunkLoads()
     stop = GracefulStop()
     loggers = [open_loggers(group.exp.run.logger, f) if is_primary() else [] for f in group.folders]
     several = is_multiprocess()
@@ -541,13 +562,13 @@ def _train_chunks(group: _Group, compiled, state, manager, totals: _Totals, bar)
             if stop_agreed or (stop.requested and not several):
                 stop_agreed = True
                 raise stop.exception()
-            t = time.time()
+            t, cpu = time.time(), time.process_time()
             new_state, metrics = compiled(state)
             state = None  # donated to the chunk: only its output is valid
             metrics = gather(metrics)
             jax.block_until_ready(new_state)
             elapsed = time.time() - t
-            loads.append(os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"))
+            loads.add(elapsed, time.process_time() - cpu)
             latest = _log_chunk(group, loggers, metrics, totals.train_time, elapsed)
             _check_fault(group, metrics, checkpoints.saved)
             state = new_state

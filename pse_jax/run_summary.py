@@ -12,7 +12,8 @@ def write_summaries(
 ) -> list[dict]:
     """Each cell's curves and ``summary.json`` from its ``metrics.csv``; ``-> summaries``.
     ``group``: the compiled group (``pse_jax.fit``), ``totals`` its timing totals over every
-    segment, ``loads`` the load average after each chunk of this segment."""
+    segment, ``loads`` (``fit.ChunkLoads``) the load average, seconds and CPU seconds of this
+    segment's chunks."""
     from pse_jax.runs import CURVES_FILE, plot_curves
 
     summaries = []
@@ -29,6 +30,25 @@ def write_summaries(
         folder.write_summary(summary)
         summaries.append(summary)
     return summaries
+
+
+STARVED = 1 / 3  # a chunk below this part of the run's usual CPU per second was starved
+
+
+def cpu_share(loads) -> dict:
+    """How much CPU this segment's chunks got: the CPU seconds per second of the median chunk,
+    and the share of the training time spent in chunks that got less than ``STARVED`` of the
+    run's usual (its 90th-percentile chunk's) CPU per second."""
+    import numpy as np
+
+    seconds = np.asarray(loads.seconds, np.float64)
+    rate = np.asarray(loads.cpu_seconds, np.float64) / np.maximum(seconds, 1e-9)
+    starved = rate < STARVED * np.percentile(rate, 90)
+    return {
+        "cpu_per_second_median": float(np.median(rate)),
+        "starved_time_share": float(seconds[starved].sum() / max(seconds.sum(), 1e-9)),
+        "of": "this segment's chunks",
+    }
 
 
 def cell_summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes) -> dict:
@@ -67,13 +87,14 @@ def cell_summary(group, conf, folder, rows, rand, totals, loads, buffer_bytes) -
         "segments": totals.segments,
         "env_steps_per_s": totals.steps_done / train_time if train_time > 0 else None,
         "load_average_1m": {
-            "mean": float(np.mean(loads)),
-            "max": float(np.max(loads)),
+            "mean": float(np.mean(loads.load)),
+            "max": float(np.max(loads.load)),
             "cores": os.cpu_count(),
             "of": "this segment's chunks",
         }
         if loads
         else None,
+        "cpu_share": cpu_share(loads) if loads else None,
         "replay_buffer_bytes_per_seed": buffer_bytes,
         "run_dir": str(folder.path),
         "checkpoint": str(group.store.path / "checkpoints"),

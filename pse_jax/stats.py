@@ -137,11 +137,21 @@ def value_at_time(values, clock, budget: float, tail: float = 0.1) -> np.ndarray
         return np.nanmean(values[:, inside], axis=1)
 
 
+STARVED_SHARE = (
+    0.1  # a run that spent more than this part of its training starved shared the machine
+)
+
+
 def shared_machine(summary: dict) -> bool:
     """The run's training shared the machine: its mean 1-minute load average, sampled after
-    every chunk, exceeded the cores by a quarter (a run alone keeps about every core busy)."""
+    every chunk, exceeded the cores by a quarter (a run alone keeps about every core busy), or
+    it spent more than ``STARVED_SHARE`` of its training in chunks that got under a third of its
+    usual CPU per second (``cpu_share``: other work held the cores while it ran at a lower
+    priority, which the load average does not show)."""
     load = summary.get("load_average_1m") or {}
-    return bool(load) and load["mean"] > 1.25 * max(1, load.get("cores") or 1)
+    cpu = summary.get("cpu_share") or {}
+    busy = bool(load) and load["mean"] > 1.25 * max(1, load.get("cores") or 1)
+    return busy or cpu.get("starved_time_share", 0.0) > STARVED_SHARE
 
 
 # ----------------------------------------------------------------------------------------------
@@ -595,8 +605,9 @@ def format_table(cells: list[dict], baseline: str = "none") -> str:
             )
         if any(c.get("shared_machine") for c in cs):
             out.append(
-                "† trained while the machine was shared (mean load above 1.25 x the cores): its "
-                "times, and the comparison at equal time, are of a busier machine."
+                "† trained while the machine was shared (mean load above 1.25 x the cores, or over "
+                "a tenth of its training starved of CPU by other work): its times, and the "
+                "comparison at equal time, are of a busier machine."
             )
         out.append("")
     return "\n".join(out)

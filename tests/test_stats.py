@@ -431,3 +431,27 @@ def test_curves_of_many_levels_stay_a_readable_figure(tmp_path):
         width, height = im.size
     assert width <= 3.6 * 100 * stats.CURVE_COLUMNS + 10, width
     assert height <= 3.0 * 100 * -(-stats.CURVE_LEVELS // stats.CURVE_COLUMNS) + 10, height
+
+
+def test_a_run_starved_of_cpu_is_marked_as_shared_though_the_load_is_low():
+    """A sweep at ``nice 10`` under foreground work: a load average near the cores, but
+    stretches of chunks that got a tenth of the CPU. ``cpu_share`` finds the starved time and
+    ``shared_machine`` marks the run; an even run is not marked."""
+    from pse_jax.fit import ChunkLoads
+    from pse_jax.run_summary import cpu_share
+
+    loads = ChunkLoads()
+    for _ in range(16):
+        loads.add(1.0, 1.8)  # 1.8 CPU seconds a second: both cores mostly busy
+    for _ in range(2):
+        loads.add(10.0, 1.8)  # the same work in ten times the time: starved
+    share = cpu_share(loads)
+    assert share["cpu_per_second_median"] == pytest.approx(1.8)
+    assert share["starved_time_share"] == pytest.approx(20.0 / 36.0)
+    calm = {"mean": 2.1, "max": 2.4, "cores": 2}
+    assert stats.shared_machine({"load_average_1m": calm, "cpu_share": share})
+    even = ChunkLoads()
+    for _ in range(18):
+        even.add(1.0, 1.8)
+    assert not stats.shared_machine({"load_average_1m": calm, "cpu_share": cpu_share(even)})
+    assert not stats.shared_machine({"load_average_1m": calm})  # a run made before cpu_share
