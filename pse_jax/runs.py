@@ -36,6 +36,7 @@ from pse_jax.errors import (
     disk_full,
     no_space_message,
 )
+from pse_jax.memory import tree_bytes
 
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
@@ -63,18 +64,13 @@ class RunFolder:
         ):  # a run resumed from an older version keeps its header; newer columns are left out
             with open(self.metrics_path, newline="") as f:
                 fields = next(csv.reader(f), fields)
-        try:
+        needs = sum(len(",".join(str(r.get(k, "")) for k in fields)) + 2 for r in rows)
+        with writing(self.metrics_path, needs, "the metrics rows"):
             with open(self.metrics_path, "a", newline="") as f:
                 writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
                 if new:
                     writer.writeheader()
                 writer.writerows(rows)
-        except OSError as e:
-            if disk_full(e) is None:
-                raise
-            e.filename = e.filename or str(self.metrics_path)
-            needs = sum(len(",".join(str(r.get(k, "")) for k in fields)) + 2 for r in rows)
-            raise NoSpace(no_space_message(e, needs, "the metrics rows")) from e
 
     def read_metrics(self) -> list[dict]:
         """The rows of ``metrics.csv``, numbers parsed; a torn last row (a crash mid-write: no
@@ -141,7 +137,7 @@ class RunFolder:
         import orbax.checkpoint as ocp
 
         folder = (self.path / "checkpoints").absolute()
-        needs = sum(getattr(x, "nbytes", 0) for x in jax_leaves(state))
+        needs = tree_bytes(state)
         _check_room(folder, step, needs)
         with _quiet_disk_full_noise() as quiet:
             try:
@@ -297,8 +293,8 @@ class FolderLock:
 
 
 @contextlib.contextmanager
-def writing(path: str | os.PathLike):
-    """A full disk met while writing ``path`` is ``NoSpace`` naming it."""
+def writing(path: str | os.PathLike, needs: int | None = None, what: str = "the write"):
+    """A full disk met while writing ``path`` is ``NoSpace`` naming it (and ``needs`` bytes)."""
     try:
         yield
     except OSError as e:
@@ -306,13 +302,7 @@ def writing(path: str | os.PathLike):
         if full is None:
             raise
         full.filename = full.filename or str(path)
-        raise NoSpace(no_space_message(full)) from e
-
-
-def jax_leaves(tree) -> list:
-    import jax
-
-    return jax.tree_util.tree_leaves(tree)
+        raise NoSpace(no_space_message(full, needs, what)) from e
 
 
 def _check_room(folder: Path, step: int, needs: int) -> None:
